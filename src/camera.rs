@@ -1,0 +1,365 @@
+//! Downward pinhole camera: a pose over the orthophoto and the heading-up view it sees.
+//!
+//! A view is rendered by inverse mapping: every output pixel is traced to the ground and
+//! sampled bilinearly, so a rotated view has no black corners as long as its footprint lies on
+//! the map (the reference harness rotated after cropping, which left them). When the view is
+//! coarser than the map by a factor of two or more, sampling happens on a box-filtered level of
+//! a mip pyramid, so sub-metre maps do not alias. Pixels whose ground point is off the map get
+//! the fill colour and are counted; a view whose centre is off the map is an error.
+
+use serde::{Deserialize, Serialize};
+
+use crate::geo::{Affine, Georef, MapPoint, Orthophoto};
+
+/// Errors of rendering a view.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum RenderError {
+    #[error("view centre ({x_m:.1}, {y_m:.1}) m is outside the map")]
+    CentreOutsideMap { x_m: f64, y_m: f64 },
+    #[error("invalid pose: {reason}")]
+    InvalidPose { reason: String },
+    #[error("output buffer holds {got} bytes, a {width}x{height} RGB view needs {need}")]
+    BufferSize { got: usize, need: usize, width: u32, height: u32 },
+}
+
+/// A pinhole camera looking straight down.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Camera {
+    /// Horizontal field of view, degrees.
+    pub hfov_deg: f64,
+    pub width_px: u32,
+    pub height_px: u32,
+}
+
+impl Camera {
+    /// The paper's camera: 320x180 frames, 134 m wide at 80 m altitude (79.9 deg).
+    pub fn paper() -> Camera {
+        Camera { hfov_deg: 2.0 * (67.0f64 / 80.0).atan().to_degrees(), width_px: 320, height_px: 180 }
+    }
+
+    /// Ground footprint (width, height) in metres at an altitude.
+    pub fn footprint_m(&self, altitude_m: f64) -> (f64, f64) {
+        let width = 2.0 * altitude_m * (self.hfov_deg.to_radians() / 2.0).tan();
+        (width, width * self.height_px as f64 / self.width_px as f64)
+    }
+
+    /// Ground sampling distance of the view, metres per output pixel.
+    pub fn metres_per_pixel(&self, altitude_m: f64) -> f64 {
+        self.footprint_m(altitude_m).0 / self.width_px as f64
+    }
+
+    /// Radius of the circle that holds the footprint at any heading, metres.
+    pub fn footprint_radius_m(&self, altitude_m: f64) -> f64 {
+        let (w, h) = self.footprint_m(altitude_m);
+        0.5 * w.hypot(h)
+    }
+
+    pub fn buffer_len(&self) -> usize {
+        self.width_px as usize * self.height_px as usize * 3
+    }
+}
+
+/// Where the camera is: map position, altitude above ground, heading.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Pose {
+    pub position: MapPoint,
+    pub altitude_m: f64,
+    /// Direction the top of the image faces, degrees counter-clockwise from east.
+    pub heading_deg: f64,
+}
+
+/// What a render did besides writing pixels.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct RenderStats {
+    /// Output pixels whose ground point fell off the map (given the fill colour).
+    pub outside_pixels: u32,
+}
+
+struct Level {
+    width: usize,
+    height: usize,
+    rgb: Vec<u8>,
+    /// Map metres -> this level's pixel coordinates.
+    pixel_from_map: Affine,
+}
+
+/// Renders views of one orthophoto. Cheap to share between threads.
+pub struct Renderer {
+    georef: Georef,
+    levels: Vec<Level>,
+    fill: [u8; 3],
+}
+
+impl Renderer {
+    /// Builds the mip pyramid of a map (about a third more memory than the map itself).
+    pub fn new(map: &Orthophoto) -> Renderer {
+        let mut levels = vec![Level {
+            width: map.width_px(),
+            height: map.height_px(),
+            rgb: map.rgb.clone(),
+            pixel_from_map: map.georef.pixel_from_map,
+        }];
+        while let Some(last) = levels.last() {
+            if last.width < 128 || last.height < 128 {
+                break;
+            }
+            let next = downsample(last);
+            levels.push(next);
+        }
+        Renderer { georef: map.georef.clone(), levels, fill: [0, 0, 0] }
+    }
+
+    /// Colour of pixels whose ground point is off the map.
+    pub fn with_fill(mut self, fill: [u8; 3]) -> Renderer {
+        self.fill = fill;
+        self
+    }
+
+    pub fn georef(&self) -> &Georef {
+        &self.georef
+    }
+
+    /// Renders the view of `pose` into `out` (RGB, row-major, `camera.buffer_len()` bytes).
+    ///
+    /// # Errors
+    /// [`RenderError::CentreOutsideMap`] when the pose is off the map; invalid poses (non-finite
+    /// or non-positive altitude); a buffer of the wrong size.
+    pub fn render_into(&self, camera: &Camera, pose: &Pose, out: &mut [u8]) -> Result<RenderStats, RenderError> {
+        let need = camera.buffer_len();
+        if out.len() != need {
+            return Err(RenderError::BufferSize {
+                got: out.len(),
+                need,
+                width: camera.width_px,
+                height: camera.height_px,
+            });
+        }
+        if !pose.position.is_finite() || !pose.heading_deg.is_finite() {
+            return Err(RenderError::InvalidPose { reason: format!("non-finite pose {pose:?}") });
+        }
+        if !(pose.altitude_m.is_finite() && pose.altitude_m > 0.0) {
+            return Err(RenderError::InvalidPose { reason: format!("altitude {} m", pose.altitude_m) });
+        }
+        if !self.georef.contains(pose.position) {
+            return Err(RenderError::CentreOutsideMap { x_m: pose.position.x_m, y_m: pose.position.y_m });
+        }
+        let ground_per_px = camera.metres_per_pixel(pose.altitude_m);
+        let level_index = self.level_for(ground_per_px);
+        let level = &self.levels[level_index];
+
+        // Output pixel (u, v) centre -> map point: p0 + u * step_u + v * step_v.
+        let heading = pose.heading_deg.to_radians();
+        let forward = (heading.cos(), heading.sin());
+        let right = (heading.sin(), -heading.cos());
+        let (w, h) = (camera.width_px as f64, camera.height_px as f64);
+        let (du, dv) = (0.5 - w / 2.0, h / 2.0 - 0.5);
+        let p0 = (
+            pose.position.x_m + ground_per_px * (du * right.0 + dv * forward.0),
+            pose.position.y_m + ground_per_px * (du * right.1 + dv * forward.1),
+        );
+        let step_u = (ground_per_px * right.0, ground_per_px * right.1);
+        let step_v = (-ground_per_px * forward.0, -ground_per_px * forward.1);
+        // ... and into level pixels, shifted by half a pixel so integer coordinates are centres.
+        let t = &level.pixel_from_map.0;
+        let origin = level.pixel_from_map.apply(p0.0, p0.1);
+        let origin = (origin.0 - 0.5, origin.1 - 0.5);
+        let col_u = t[1] * step_u.0 + t[2] * step_u.1;
+        let row_u = t[4] * step_u.0 + t[5] * step_u.1;
+        let col_v = t[1] * step_v.0 + t[2] * step_v.1;
+        let row_v = t[4] * step_v.0 + t[5] * step_v.1;
+
+        let mut outside = 0u32;
+        let (lw, lh) = (level.width as f64, level.height as f64);
+        let stride = level.width * 3;
+        for v in 0..camera.height_px as usize {
+            let row_out = &mut out[v * camera.width_px as usize * 3..(v + 1) * camera.width_px as usize * 3];
+            let vf = v as f64;
+            let c_start = origin.0 + vf * col_v;
+            let r_start = origin.1 + vf * row_v;
+            for (u, px) in row_out.chunks_exact_mut(3).enumerate() {
+                let uf = u as f64;
+                let c = c_start + uf * col_u;
+                let r = r_start + uf * row_u;
+                // On the map when the point lies within the raster's outer edge.
+                if !(c >= -0.5 && r >= -0.5 && c <= lw - 0.5 && r <= lh - 0.5) {
+                    px.copy_from_slice(&self.fill);
+                    outside += 1;
+                    continue;
+                }
+                let c = c.clamp(0.0, lw - 1.0);
+                let r = r.clamp(0.0, lh - 1.0);
+                let c0 = (c as usize).min(level.width.saturating_sub(2));
+                let r0 = (r as usize).min(level.height.saturating_sub(2));
+                let fc = (c - c0 as f64) as f32;
+                let fr = (r - r0 as f64) as f32;
+                let c1 = (c0 + 1).min(level.width - 1);
+                let r1 = (r0 + 1).min(level.height - 1);
+                let i00 = r0 * stride + c0 * 3;
+                let i01 = r0 * stride + c1 * 3;
+                let i10 = r1 * stride + c0 * 3;
+                let i11 = r1 * stride + c1 * 3;
+                let src = &level.rgb;
+                for k in 0..3 {
+                    let top = src[i00 + k] as f32 + fc * (src[i01 + k] as f32 - src[i00 + k] as f32);
+                    let bottom = src[i10 + k] as f32 + fc * (src[i11 + k] as f32 - src[i10 + k] as f32);
+                    px[k] = (top + fr * (bottom - top) + 0.5) as u8;
+                }
+            }
+        }
+        Ok(RenderStats { outside_pixels: outside })
+    }
+
+    /// Renders the view of `pose` as a new image.
+    ///
+    /// # Errors
+    /// As [`Renderer::render_into`].
+    pub fn render(&self, camera: &Camera, pose: &Pose) -> Result<(image::RgbImage, RenderStats), RenderError> {
+        let mut buffer = vec![0u8; camera.buffer_len()];
+        let stats = self.render_into(camera, pose, &mut buffer)?;
+        let image =
+            image::RgbImage::from_raw(camera.width_px, camera.height_px, buffer).ok_or(RenderError::BufferSize {
+                got: 0,
+                need: camera.buffer_len(),
+                width: camera.width_px,
+                height: camera.height_px,
+            })?;
+        Ok((image, stats))
+    }
+
+    /// The pyramid level whose pixels are no larger than the view's (2^k source pixels each).
+    fn level_for(&self, ground_per_px: f64) -> usize {
+        let ratio = ground_per_px / self.georef.metres_per_pixel();
+        if ratio < 2.0 {
+            return 0;
+        }
+        (ratio.log2().floor() as usize).min(self.levels.len() - 1)
+    }
+}
+
+/// Halves a level with a 2x2 box filter.
+fn downsample(level: &Level) -> Level {
+    let width = level.width / 2;
+    let height = level.height / 2;
+    let mut rgb = vec![0u8; width * height * 3];
+    let stride = level.width * 3;
+    for r in 0..height {
+        for c in 0..width {
+            for k in 0..3 {
+                let i = 2 * r * stride + 2 * c * 3 + k;
+                let sum = level.rgb[i] as u32
+                    + level.rgb[i + 3] as u32
+                    + level.rgb[i + stride] as u32
+                    + level.rgb[i + stride + 3] as u32;
+                rgb[(r * width + c) * 3 + k] = ((sum + 2) / 4) as u8;
+            }
+        }
+    }
+    // Level pixel = source pixel / 2 (the box covers source pixels 2c and 2c+1).
+    let half = Affine([0.0, 0.5, 0.0, 0.0, 0.0, 0.5]);
+    Level { width, height, rgb, pixel_from_map: half.compose(&level.pixel_from_map) }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geo::MetricFrame;
+
+    /// A 64x64 map at 1 m/px whose red channel is the column and green the row.
+    fn gradient_map() -> Orthophoto {
+        let (w, h) = (64usize, 64usize);
+        let mut rgb = vec![0u8; w * h * 3];
+        for r in 0..h {
+            for c in 0..w {
+                rgb[(r * w + c) * 3] = (c * 4) as u8;
+                rgb[(r * w + c) * 3 + 1] = (r * 4) as u8;
+                rgb[(r * w + c) * 3 + 2] = 100;
+            }
+        }
+        let map_from_pixel = Affine([1000.0, 1.0, 0.0, 2064.0, 0.0, -1.0]);
+        Orthophoto {
+            path: "gradient".into(),
+            georef: Georef {
+                crs_wkt: String::new(),
+                crs_name: "test".into(),
+                crs_code: None,
+                frame: MetricFrame::Projected { metres_per_unit: 1.0 },
+                map_from_pixel,
+                pixel_from_map: map_from_pixel.inverse().unwrap(),
+                width_px: w,
+                height_px: h,
+            },
+            rgb,
+        }
+    }
+
+    fn small_camera() -> Camera {
+        // 16x8 px, 16 m wide at 10 m altitude: 1 m per output pixel.
+        Camera { hfov_deg: 2.0 * (0.8f64).atan().to_degrees(), width_px: 16, height_px: 8 }
+    }
+
+    #[test]
+    fn heading_up_view_faces_the_heading() {
+        let map = gradient_map();
+        let renderer = Renderer::new(&map);
+        let camera = small_camera();
+        let centre = MapPoint::new(1032.0, 2032.0);
+        // Heading north (90 deg): image up is north, so the top rows have smaller map rows.
+        let (img, stats) =
+            renderer.render(&camera, &Pose { position: centre, altitude_m: 10.0, heading_deg: 90.0 }).unwrap();
+        assert_eq!(stats.outside_pixels, 0);
+        assert!(img.get_pixel(8, 0)[1] < img.get_pixel(8, 7)[1]);
+        assert!(img.get_pixel(0, 4)[0] < img.get_pixel(15, 4)[0], "east is to the right");
+        // Heading east (0 deg): image up is east, so the top has larger columns; right is south.
+        let (img, _) =
+            renderer.render(&camera, &Pose { position: centre, altitude_m: 10.0, heading_deg: 0.0 }).unwrap();
+        assert!(img.get_pixel(8, 0)[0] > img.get_pixel(8, 7)[0]);
+        assert!(img.get_pixel(0, 4)[1] < img.get_pixel(15, 4)[1], "south is to the right");
+    }
+
+    #[test]
+    fn bilinear_sampling_reproduces_a_linear_ramp() {
+        let map = gradient_map();
+        let renderer = Renderer::new(&map);
+        let camera = small_camera();
+        let pose = Pose { position: MapPoint::new(1032.0, 2032.0), altitude_m: 10.0, heading_deg: 90.0 };
+        let (img, _) = renderer.render(&camera, &pose).unwrap();
+        // Output pixel u centre is at map x = 1032 - 8 + u + 0.5, i.e. column 24.5 + u; the
+        // ramp value at column c (centre convention, c - 0.5) is 4 * (c - 0.5).
+        for u in 0..16u32 {
+            let want = 4.0 * (24.5 + u as f64 - 0.5);
+            assert!((img.get_pixel(u, 3)[0] as f64 - want).abs() <= 1.0, "u {u}");
+        }
+    }
+
+    #[test]
+    fn off_map_pixels_are_filled_and_counted() {
+        let map = gradient_map();
+        let renderer = Renderer::new(&map).with_fill([7, 7, 7]);
+        let camera = small_camera();
+        // Centre 2 m inside the western edge: the left 6 columns are off the map.
+        let pose = Pose { position: MapPoint::new(1002.0, 2032.0), altitude_m: 10.0, heading_deg: 90.0 };
+        let (img, stats) = renderer.render(&camera, &pose).unwrap();
+        assert_eq!(stats.outside_pixels, 6 * 8);
+        assert_eq!(img.get_pixel(0, 0).0, [7, 7, 7]);
+        assert_ne!(img.get_pixel(15, 0).0, [7, 7, 7]);
+    }
+
+    #[test]
+    fn centre_off_the_map_is_an_error() {
+        let map = gradient_map();
+        let renderer = Renderer::new(&map);
+        let pose = Pose { position: MapPoint::new(990.0, 2032.0), altitude_m: 10.0, heading_deg: 0.0 };
+        let err = renderer.render(&small_camera(), &pose).unwrap_err();
+        assert!(matches!(err, RenderError::CentreOutsideMap { .. }));
+        let bad = Pose { altitude_m: f64::NAN, ..pose };
+        assert!(matches!(renderer.render(&small_camera(), &bad).unwrap_err(), RenderError::InvalidPose { .. }));
+    }
+
+    #[test]
+    fn paper_camera_matches_the_paper_footprint() {
+        let (w, h) = Camera::paper().footprint_m(80.0);
+        assert!((w - 134.0).abs() < 1e-9 && (h - 75.375).abs() < 1e-9);
+        assert!((Camera::paper().hfov_deg - 79.9).abs() < 0.05);
+    }
+}

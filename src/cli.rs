@@ -1,0 +1,245 @@
+//! The `uavnav` command line: clap arguments turned into built option structs in one place,
+//! progress bars, and the summaries printed at the end. The only module that uses anyhow.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::Duration;
+
+use anyhow::{Context as _, Result};
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use uavnav::dataset::{build_dataset, resplit_dataset, BuildOptions, SplitRule};
+use uavnav::route::Preset;
+use uavnav::validate::validate;
+
+/// The default orthophoto, as `scripts/setup.sh` fetches it.
+pub const DEFAULT_MAP: &str = "data/maps/DC_rgb.tif";
+
+#[derive(Parser)]
+#[command(name = "uavnav", version, about = "Dataset tooling and closed-loop benchmark for GNSS-free UAV navigation")]
+pub struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Build a route dataset (Parquet) from an orthophoto
+    Build(BuildArgs),
+    /// Rewrite the train/test split of an existing dataset without re-rendering
+    Split(SplitArgs),
+    /// Check a dataset's integrity; exits 1 if any check fails
+    Validate(ValidateArgs),
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum RuleName {
+    /// Base route index % 5 == 0 is test (the paper's rule)
+    Paper,
+    /// A seeded random share of base routes is test
+    Random,
+    /// Base routes furthest along a seeded direction are test
+    Spatial,
+}
+
+#[derive(Args)]
+struct SplitChoice {
+    /// Split rule
+    #[arg(long = "split", value_enum, default_value = "paper")]
+    rule: RuleName,
+    /// Share of base routes in the test split (random and spatial rules)
+    #[arg(long, default_value_t = 0.2)]
+    test_fraction: f64,
+    /// Seed of the random and spatial rules
+    #[arg(long, default_value_t = 0)]
+    split_seed: u64,
+}
+
+impl SplitChoice {
+    fn rule(&self) -> SplitRule {
+        match self.rule {
+            RuleName::Paper => SplitRule::Paper,
+            RuleName::Random => SplitRule::Random { test_fraction: self.test_fraction, seed: self.split_seed },
+            RuleName::Spatial => SplitRule::Spatial { test_fraction: self.test_fraction, seed: self.split_seed },
+        }
+    }
+}
+
+#[derive(Args)]
+struct BuildArgs {
+    /// Orthophoto: any raster GDAL reads (bands 1-3 are RGB)
+    #[arg(long, default_value = DEFAULT_MAP)]
+    map: PathBuf,
+    /// Built-in preset: paper, default, generalize or quick
+    #[arg(long, default_value = "quick", conflicts_with = "preset_file")]
+    preset: String,
+    /// A preset from a JSON file (the fields of the manifest's `preset`)
+    #[arg(long)]
+    preset_file: Option<PathBuf>,
+    /// Override the preset's number of base routes
+    #[arg(long)]
+    routes: Option<usize>,
+    /// Output dataset directory
+    #[arg(long)]
+    out: PathBuf,
+    /// Seed of every random draw of the build
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[command(flatten)]
+    split: SplitChoice,
+    /// Replace the output directory if it exists
+    #[arg(long)]
+    overwrite: bool,
+    /// CRS for rasters that carry none (e.g. a PNG with a world file): EPSG:32618, WKT, ...
+    #[arg(long)]
+    crs: Option<String>,
+    /// Worker threads (default: all cores)
+    #[arg(long)]
+    threads: Option<usize>,
+}
+
+#[derive(Args)]
+struct SplitArgs {
+    /// Dataset directory
+    dataset: PathBuf,
+    #[command(flatten)]
+    split: SplitChoice,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum Format {
+    Text,
+    Json,
+}
+
+#[derive(Args)]
+struct ValidateArgs {
+    /// Dataset directory
+    dataset: PathBuf,
+    /// Report format
+    #[arg(long, value_enum, default_value = "text")]
+    format: Format,
+    /// Worker threads (default: all cores)
+    #[arg(long)]
+    threads: Option<usize>,
+}
+
+fn bar(length: u64, what: &str) -> ProgressBar {
+    let bar = ProgressBar::new(length);
+    let style = ProgressStyle::with_template("{prefix} [{bar:40}] {pos}/{len} {per_sec} eta {eta}")
+        .unwrap_or_else(|_| ProgressStyle::default_bar())
+        .progress_chars("=> ");
+    bar.set_style(style);
+    bar.set_prefix(what.to_string());
+    bar.enable_steady_tick(Duration::from_millis(200));
+    bar
+}
+
+fn peak_memory_mb() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb / 1024.0)
+}
+
+fn run_build(args: BuildArgs) -> Result<ExitCode> {
+    let mut preset = match &args.preset_file {
+        Some(path) => Preset::from_file(path)?,
+        None => Preset::named(&args.preset)?,
+    };
+    if let Some(routes) = args.routes {
+        preset.base_routes = routes;
+    }
+    let options = BuildOptions {
+        map: args.map.clone(),
+        out: args.out.clone(),
+        preset,
+        seed: args.seed,
+        split: args.split.rule(),
+        overwrite: args.overwrite,
+        crs_override: args.crs.clone(),
+        threads: args.threads,
+    };
+    let progress = bar(0, "render");
+    let summary = build_dataset(&options, &progress).with_context(|| format!("building {}", args.out.display()))?;
+    progress.finish_and_clear();
+    let s = &summary;
+    println!(
+        "built {}: {} routes, {} frames ({} train, {} test), {} classes, {:.1} MB",
+        args.out.display(),
+        s.routes,
+        s.frames,
+        s.train_frames,
+        s.test_frames,
+        s.classes,
+        s.bytes as f64 / 1e6
+    );
+    println!(
+        "  {:.0} frames/s on {} threads; wall {:.2} s (prepare {:.2} s, frames {:.2} s)",
+        s.frames_per_s(),
+        s.threads,
+        s.wall_s,
+        s.prepare_s,
+        s.frames_wall_s
+    );
+    println!(
+        "  per frame: render {:.3} ms, encode {:.3} ms (CPU, summed over threads), write {:.3} ms (writer thread)",
+        1e3 * s.render_cpu_s / s.frames.max(1) as f64,
+        1e3 * s.encode_cpu_s / s.frames.max(1) as f64,
+        1e3 * s.write_s / s.frames.max(1) as f64
+    );
+    if let Some(mb) = peak_memory_mb() {
+        println!("  peak memory {mb:.0} MB");
+    }
+    println!("  preview: {}", args.out.join(uavnav::dataset::PREVIEW_FILE).display());
+    Ok(ExitCode::SUCCESS)
+}
+
+fn run_split(args: SplitArgs) -> Result<ExitCode> {
+    let rule = args.split.rule();
+    let summary =
+        resplit_dataset(&args.dataset, &rule).with_context(|| format!("re-splitting {}", args.dataset.display()))?;
+    println!(
+        "split {} by {}: {} routes, {} moved; {} train frames, {} test frames",
+        args.dataset.display(),
+        serde_json::to_string(&rule)?,
+        summary.routes,
+        summary.moved_routes,
+        summary.train_frames,
+        summary.test_frames
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+fn run_validate(args: ValidateArgs) -> Result<ExitCode> {
+    if !args.dataset.is_dir() {
+        anyhow::bail!("{}: not a dataset directory", args.dataset.display());
+    }
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(args.threads.unwrap_or(0)).build()?;
+    let progress = bar(0, "decode");
+    let report = pool.install(|| validate(Path::new(&args.dataset), &progress));
+    progress.finish_and_clear();
+    match args.format {
+        Format::Text => print!("{}", report.to_text()),
+        Format::Json => println!("{}", serde_json::to_string_pretty(&report)?),
+    }
+    Ok(if report.passed { ExitCode::SUCCESS } else { ExitCode::from(1) })
+}
+
+/// Parses the command line and runs it. Exit codes: 0 success, 1 validation failed, 2 error.
+pub fn run() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Build(args) => run_build(args),
+        Command::Split(args) => run_split(args),
+        Command::Validate(args) => run_validate(args),
+    };
+    match result {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::from(2)
+        }
+    }
+}

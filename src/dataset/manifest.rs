@@ -1,0 +1,173 @@
+//! `manifest.json`: what a dataset is made of and from. Written last, after every table, with
+//! the sha256, size and row count of each file, so `validate` can prove a copy intact.
+
+use std::collections::BTreeMap;
+use std::io::Read;
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use super::split::SplitRule;
+use super::DatasetError;
+use crate::geo::{Affine, MapBounds};
+use crate::route::{Preset, Range};
+
+/// The dataset manifest.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Manifest {
+    pub schema_version: String,
+    pub tool: ToolInfo,
+    pub source_map: SourceMap,
+    pub preset: Preset,
+    pub seed: u64,
+    pub split: SplitRule,
+    pub image: ImageInfo,
+    /// Plausible distance between consecutive frames of a route.
+    pub spacing_m: Range,
+    /// Augmentation tags this dataset may use.
+    pub augmentations: Vec<String>,
+    pub counts: Counts,
+    /// Every file of the dataset but the manifest, by name.
+    pub files: BTreeMap<String, FileEntry>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ToolInfo {
+    pub name: String,
+    pub version: String,
+}
+
+impl ToolInfo {
+    pub fn current() -> ToolInfo {
+        ToolInfo { name: env!("CARGO_PKG_NAME").to_string(), version: env!("CARGO_PKG_VERSION").to_string() }
+    }
+}
+
+/// The orthophoto a dataset was rendered from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SourceMap {
+    /// The path as given to the builder.
+    pub path: String,
+    pub sha256: String,
+    pub bytes: u64,
+    pub crs_name: String,
+    pub crs_code: Option<String>,
+    pub width_px: usize,
+    pub height_px: usize,
+    pub metres_per_pixel: f64,
+    /// Pixel `(col, row)` -> map metres.
+    pub map_from_pixel: Affine,
+    pub bounds: MapBounds,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ImageInfo {
+    pub width_px: u32,
+    pub height_px: u32,
+    pub format: String,
+}
+
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Counts {
+    pub routes: u64,
+    pub frames: u64,
+    pub classes: u64,
+    pub train_frames: u64,
+    pub test_frames: u64,
+}
+
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FileEntry {
+    pub sha256: String,
+    pub bytes: u64,
+    /// Rows, for Parquet tables.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rows: Option<u64>,
+}
+
+impl Manifest {
+    /// Reads and parses `manifest.json` of a dataset directory.
+    ///
+    /// # Errors
+    /// Missing, unreadable or malformed manifest.
+    pub fn read(dataset: &Path) -> Result<Manifest, DatasetError> {
+        let path = dataset.join(super::MANIFEST_FILE);
+        let text = std::fs::read_to_string(&path).map_err(DatasetError::io(&path))?;
+        serde_json::from_str(&text)
+            .map_err(|e| DatasetError::Invalid { path, reason: format!("malformed manifest: {e}") })
+    }
+
+    /// Writes the manifest into a dataset directory.
+    ///
+    /// # Errors
+    /// I/O failure.
+    pub fn write(&self, dataset: &Path) -> Result<(), DatasetError> {
+        let path = dataset.join(super::MANIFEST_FILE);
+        let mut text = serde_json::to_string_pretty(self)
+            .map_err(|e| DatasetError::Invalid { path: path.clone(), reason: e.to_string() })?;
+        text.push('\n');
+        std::fs::write(&path, text).map_err(DatasetError::io(&path))
+    }
+}
+
+/// Lower-case hex sha256 of a file, streamed.
+///
+/// # Errors
+/// I/O failure.
+pub fn sha256_file(path: &Path) -> Result<(String, u64), DatasetError> {
+    let mut file = std::fs::File::open(path).map_err(DatasetError::io(path))?;
+    let mut hasher = Sha256::new();
+    let mut buffer = vec![0u8; 1 << 20];
+    let mut total = 0u64;
+    loop {
+        let n = file.read(&mut buffer).map_err(DatasetError::io(path))?;
+        if n == 0 {
+            break;
+        }
+        hasher.update(&buffer[..n]);
+        total += n as u64;
+    }
+    Ok((hex(&hasher.finalize()), total))
+}
+
+pub fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// A writer that hashes what passes through it, so a table's sha256 costs no second read.
+pub struct HashingWriter<W> {
+    inner: W,
+    hasher: Sha256,
+    bytes: u64,
+}
+
+impl<W: std::io::Write> HashingWriter<W> {
+    pub fn new(inner: W) -> HashingWriter<W> {
+        HashingWriter { inner, hasher: Sha256::new(), bytes: 0 }
+    }
+
+    /// The inner writer, the hex sha256 and the byte count of everything written.
+    pub fn finish(self) -> (W, String, u64) {
+        (self.inner, hex(&self.hasher.finalize()), self.bytes)
+    }
+}
+
+impl<W: std::io::Write> std::io::Write for HashingWriter<W> {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        let n = self.inner.write(buf)?;
+        self.hasher.update(&buf[..n]);
+        self.bytes += n as u64;
+        Ok(n)
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.inner.flush()
+    }
+}

@@ -1,0 +1,211 @@
+//! The UAV_AR368-style route dataset: frame and route records, position classes, labels,
+//! splits, the Parquet tables with their versioned schemas, the manifest, and the builder.
+
+pub mod build;
+pub mod classes;
+pub mod labels;
+pub mod manifest;
+pub mod preview;
+pub mod schema;
+pub mod split;
+pub mod tables;
+
+use std::path::PathBuf;
+
+use serde::{Deserialize, Serialize};
+
+use crate::geo::{LatLon, MapPoint};
+
+pub use build::{build_dataset, BuildOptions, BuildSummary};
+pub use split::{resplit_dataset, SplitRule};
+
+/// File names inside a dataset directory.
+pub const FRAMES_FILE: &str = "frames.parquet";
+pub const ROUTES_FILE: &str = "routes.parquet";
+pub const CLASSES_FILE: &str = "classes.parquet";
+pub const MANIFEST_FILE: &str = "manifest.json";
+pub const PREVIEW_FILE: &str = "routes.png";
+
+/// Errors of building, reading or rewriting a dataset.
+#[derive(Debug, thiserror::Error)]
+pub enum DatasetError {
+    #[error(transparent)]
+    Geo(#[from] crate::geo::GeoError),
+    #[error(transparent)]
+    Route(#[from] crate::route::RouteError),
+    #[error("{path}: output exists; pass --overwrite to replace it")]
+    OutputExists { path: PathBuf },
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{path}: Parquet: {reason}")]
+    Parquet { path: PathBuf, reason: String },
+    #[error("{path}: {reason}")]
+    Invalid { path: PathBuf, reason: String },
+    #[error("route {route_id} frame {frame_index}: {source}")]
+    Render { route_id: i32, frame_index: i32, source: crate::camera::RenderError },
+    #[error("frame {frame_id}: PNG encoding failed: {reason}")]
+    Encode { frame_id: i64, reason: String },
+    #[error("{points} frame positions cannot make {classes} classes: {reason}")]
+    Classes { points: usize, classes: usize, reason: String },
+    #[error("split rule: {0}")]
+    SplitRule(String),
+}
+
+impl DatasetError {
+    pub(crate) fn io(path: impl Into<PathBuf>) -> impl FnOnce(std::io::Error) -> DatasetError {
+        let path = path.into();
+        move |source| DatasetError::Io { path, source }
+    }
+}
+
+/// Which half of the data a route belongs to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Split {
+    Train,
+    Test,
+}
+
+impl Split {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Split::Train => "train",
+            Split::Test => "test",
+        }
+    }
+
+    pub fn parse(text: &str) -> Option<Split> {
+        match text {
+            "train" => Some(Split::Train),
+            "test" => Some(Split::Test),
+            _ => None,
+        }
+    }
+}
+
+/// The image effect applied to a route's frames; `None` for base routes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Augmentation {
+    None,
+    Cutout,
+    Rain,
+    Snow,
+    Fog,
+    Bright,
+}
+
+impl Augmentation {
+    pub const ALL: [Augmentation; 6] = [
+        Augmentation::None,
+        Augmentation::Cutout,
+        Augmentation::Rain,
+        Augmentation::Snow,
+        Augmentation::Fog,
+        Augmentation::Bright,
+    ];
+
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Augmentation::None => "none",
+            Augmentation::Cutout => "cutout",
+            Augmentation::Rain => "rain",
+            Augmentation::Snow => "snow",
+            Augmentation::Fog => "fog",
+            Augmentation::Bright => "bright",
+        }
+    }
+
+    pub fn parse(text: &str) -> Option<Augmentation> {
+        Augmentation::ALL.into_iter().find(|a| a.as_str() == text)
+    }
+}
+
+/// Where a route's frames come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Source {
+    /// Rendered from the orthophoto along a planned route.
+    Rendered,
+    /// Real camera frames of a flight log.
+    Flight,
+}
+
+impl Source {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Source::Rendered => "rendered",
+            Source::Flight => "flight",
+        }
+    }
+
+    pub fn parse(text: &str) -> Option<Source> {
+        match text {
+            "rendered" => Some(Source::Rendered),
+            "flight" => Some(Source::Flight),
+            _ => None,
+        }
+    }
+}
+
+/// One row of the frames table without its image.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameRecord {
+    pub frame_id: i64,
+    pub route_id: i32,
+    pub frame_index: i32,
+    pub split: Split,
+    pub source: Source,
+    pub augmentation: Augmentation,
+    pub position: MapPoint,
+    pub lat_lon: LatLon,
+    pub altitude_m: f64,
+    pub heading_deg: f64,
+    pub speed_mps: f64,
+    pub class_id: i32,
+    pub next_class_id: i32,
+    pub angle_sin: f64,
+    pub angle_cos: f64,
+    pub angle_deg: f64,
+    pub dx_next_m: f64,
+    pub dy_next_m: f64,
+    pub outside_pixels: i32,
+}
+
+impl FrameRecord {
+    /// The image's path inside the dataset's virtual image folder.
+    pub fn image_path(&self) -> String {
+        format!("images/r{:05}_f{:05}.png", self.route_id, self.frame_index)
+    }
+}
+
+/// One row of the routes table.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RouteRecord {
+    pub route_id: i32,
+    pub base_route_id: i32,
+    pub split: Split,
+    pub source: Source,
+    pub augmentation: Augmentation,
+    pub mode: String,
+    pub start: MapPoint,
+    pub end: MapPoint,
+    pub altitude_m: f64,
+    pub speed_mps: f64,
+    pub capture_interval_s: f64,
+    pub length_m: f64,
+    pub frame_count: i32,
+    pub first_frame_id: i64,
+    pub plan: Vec<MapPoint>,
+    pub source_files: Vec<String>,
+    pub source_sha256: Vec<String>,
+}
+
+/// One row of the classes table.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ClassRecord {
+    pub class_id: i32,
+    pub centroid: MapPoint,
+    pub lat_lon: LatLon,
+    pub frame_count: i64,
+}

@@ -1,0 +1,13 @@
+//! uavnav: dataset tooling and a closed-loop benchmark for vision-based UAV navigation without
+//! GNSS, after "Angle Robustness UAV Navigation in GNSS-Denied Scenarios" (AAAI 2024).
+//!
+//! The modules follow the pipeline: [`geo`] (orthophoto I/O) -> [`camera`] (poses, rendering)
+//! -> [`route`] (flight plans) -> [`dataset`] (records, classes, splits, Parquet) ->
+//! [`validate`] (integrity checks).
+
+pub mod camera;
+pub mod dataset;
+pub mod geo;
+pub mod route;
+pub mod seeding;
+pub mod validate;

@@ -1,0 +1,87 @@
+//! V007: every route's frames are contiguous (frame_index 0..n-1 in frame_id order), match the
+//! routes table, and are spaced plausibly for the manifest's spacing range.
+
+use std::collections::{BTreeMap, BTreeSet};
+
+use super::need;
+use crate::validate::{frame_label, Check, Context, Outcome};
+
+pub struct RouteContinuity;
+
+impl Check for RouteContinuity {
+    fn code(&self) -> &'static str {
+        "V007"
+    }
+    fn name(&self) -> &'static str {
+        "route-continuity"
+    }
+    fn run(&self, context: &Context) -> Outcome {
+        let frames = need!(context.frames, "frames table");
+        let routes = need!(context.routes, "routes table");
+        let manifest = need!(context.manifest, "manifest");
+        let spacing = manifest.spacing_m;
+        let (min_gap, max_gap) = (0.9 * spacing.min - 0.5, 1.1 * spacing.max + 0.5);
+        let mut offenders = Vec::new();
+
+        let mut seen_ids = BTreeSet::new();
+        for f in frames {
+            if !seen_ids.insert(f.frame_id) {
+                offenders.push(format!("{}: frame_id used twice", frame_label(f)));
+            }
+        }
+        let mut by_route: BTreeMap<i32, Vec<_>> = BTreeMap::new();
+        for f in frames {
+            by_route.entry(f.route_id).or_default().push(f);
+        }
+        let mut known = BTreeSet::new();
+        for r in routes {
+            if !known.insert(r.route_id) {
+                offenders.push(format!("routes.parquet: route_id {} appears twice", r.route_id));
+            }
+            let members = by_route.get(&r.route_id).map(Vec::as_slice).unwrap_or(&[]);
+            if members.len() != r.frame_count.max(0) as usize {
+                offenders.push(format!(
+                    "route {}: {} frames, routes table says {}",
+                    r.route_id,
+                    members.len(),
+                    r.frame_count
+                ));
+            }
+            if let Some(first) = members.iter().map(|f| f.frame_id).min() {
+                if first != r.first_frame_id {
+                    offenders.push(format!(
+                        "route {}: first frame_id {first}, routes table says {}",
+                        r.route_id, r.first_frame_id
+                    ));
+                }
+            }
+        }
+        for (route_id, members) in &mut by_route {
+            if !known.contains(route_id) {
+                offenders.push(format!("route {route_id}: {} frames but no row in routes.parquet", members.len()));
+                continue;
+            }
+            members.sort_by_key(|f| f.frame_id);
+            for (i, f) in members.iter().enumerate() {
+                if f.frame_index != i as i32 {
+                    offenders.push(format!("{}: frame_index {} where {i} was due", frame_label(f), f.frame_index));
+                    break;
+                }
+                if i > 0 {
+                    let gap = members[i - 1].position.distance_to(f.position);
+                    if !(gap >= min_gap && gap <= max_gap) {
+                        offenders.push(format!(
+                            "{}: {gap:.1} m from the previous frame, outside {min_gap:.1}-{max_gap:.1} m",
+                            frame_label(f)
+                        ));
+                    }
+                }
+            }
+        }
+        crate::validate::conclude(
+            offenders,
+            format!("{} routes contiguous and plausibly spaced", routes.len()),
+            "continuity problem(s)",
+        )
+    }
+}

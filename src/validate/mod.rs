@@ -1,0 +1,265 @@
+//! Dataset integrity checks, the ones a maintainer runs in CI. The dataset is read once into a
+//! [`Context`] (every table, and every image decoded in parallel without being kept), then each
+//! check, one file each under `checks/`, looks at it and reports offenders by row and file.
+
+pub mod checks;
+
+use std::path::{Path, PathBuf};
+
+use arrow_array::Array;
+use arrow_schema::SchemaRef;
+use indicatif::ProgressBar;
+use rayon::prelude::*;
+use serde::Serialize;
+use sha2::{Digest, Sha256};
+
+use crate::dataset::manifest::Manifest;
+use crate::dataset::schema::Table;
+use crate::dataset::{tables, ClassRecord, DatasetError, FrameRecord, RouteRecord, FRAMES_FILE};
+
+/// How many offenders a check lists (all are counted).
+pub const MAX_LISTED: usize = 20;
+
+/// What decoding one frame's image found.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DecodedImage {
+    /// `(width, height)` of an RGB8 PNG, or why it is not one.
+    pub result: Result<(u32, u32), String>,
+    /// Hash of the decoded pixels (equal pictures, however encoded, hash alike).
+    pub pixel_hash: [u8; 16],
+}
+
+/// A table as far as it could be read.
+pub type Loaded<T> = Result<T, String>;
+
+/// Everything the checks look at.
+pub struct Context {
+    pub dir: PathBuf,
+    pub manifest: Loaded<Manifest>,
+    pub schemas: Vec<(Table, Loaded<SchemaRef>)>,
+    pub frames: Loaded<Vec<FrameRecord>>,
+    /// One per frame, in the order of `frames`.
+    pub images: Loaded<Vec<DecodedImage>>,
+    pub routes: Loaded<Vec<RouteRecord>>,
+    pub classes: Loaded<Vec<ClassRecord>>,
+    /// `(frame_id, route_id, augmentation)` read as plain strings, so an unknown tag is
+    /// reported by its own check rather than making the whole table unreadable.
+    pub frame_tags: Loaded<Vec<(i64, i32, String)>>,
+    /// `(route_id, augmentation)` of the routes table, likewise.
+    pub route_tags: Loaded<Vec<(i32, String)>>,
+}
+
+impl Context {
+    /// Reads a dataset directory; what cannot be read is recorded, not returned as an error.
+    pub fn load(dir: &Path, progress: &ProgressBar) -> Context {
+        let manifest = Manifest::read(dir).map_err(|e| e.to_string());
+        let schemas = Table::ALL
+            .iter()
+            .map(|t| (*t, tables::file_schema(&dir.join(t.file_name())).map_err(|e| e.to_string())))
+            .collect();
+        let (frames, images) = match read_frames_and_images(&dir.join(FRAMES_FILE), progress) {
+            Ok((f, i)) => (Ok(f), Ok(i)),
+            Err(e) => (Err(e.to_string()), Err(e.to_string())),
+        };
+        Context {
+            dir: dir.to_path_buf(),
+            manifest,
+            schemas,
+            frames,
+            images,
+            routes: tables::read_routes(&dir.join(Table::Routes.file_name())).map_err(|e| e.to_string()),
+            classes: tables::read_classes(&dir.join(Table::Classes.file_name())).map_err(|e| e.to_string()),
+            frame_tags: read_tags(&dir.join(FRAMES_FILE), &["frame_id", "route_id", "augmentation"])
+                .map(|rows| rows.into_iter().map(|(ids, tag)| (ids[0], ids[1] as i32, tag)).collect())
+                .map_err(|e| e.to_string()),
+            route_tags: read_tags(&dir.join(Table::Routes.file_name()), &["route_id", "augmentation"])
+                .map(|rows| rows.into_iter().map(|(ids, tag)| (ids[0] as i32, tag)).collect())
+                .map_err(|e| e.to_string()),
+        }
+    }
+}
+
+/// Integer id columns (all but the last name) and the string column (the last) of a table.
+fn read_tags(path: &Path, columns: &[&str]) -> Result<Vec<(Vec<i64>, String)>, DatasetError> {
+    let mut rows = Vec::new();
+    let (ids, tag) = columns.split_at(columns.len() - 1);
+    for batch in tables::open_reader(path, Some(columns))? {
+        let batch = batch.map_err(|e| DatasetError::Parquet { path: path.to_path_buf(), reason: e.to_string() })?;
+        let c = tables::Columns::new(path, &batch);
+        let tags = c.str(tag[0])?;
+        let mut id_columns: Vec<Vec<i64>> = Vec::new();
+        for name in ids {
+            let values = match c.i64(name) {
+                Ok(a) => a.values().to_vec(),
+                Err(_) => c.i32(name)?.values().iter().map(|v| *v as i64).collect(),
+            };
+            id_columns.push(values);
+        }
+        for row in 0..batch.num_rows() {
+            rows.push((id_columns.iter().map(|col| col[row]).collect(), tags.value(row).to_string()));
+        }
+    }
+    Ok(rows)
+}
+
+fn decode(bytes: &[u8]) -> DecodedImage {
+    match image::load_from_memory_with_format(bytes, image::ImageFormat::Png) {
+        Err(e) => DecodedImage { result: Err(format!("not a decodable PNG: {e}")), pixel_hash: [0; 16] },
+        Ok(img) => {
+            let mut hasher = Sha256::new();
+            hasher.update(img.width().to_le_bytes());
+            hasher.update(img.height().to_le_bytes());
+            hasher.update(img.as_bytes());
+            let mut pixel_hash = [0u8; 16];
+            pixel_hash.copy_from_slice(&hasher.finalize()[..16]);
+            let result = match img.color() {
+                image::ColorType::Rgb8 => Ok((img.width(), img.height())),
+                other => Err(format!("colour type {other:?}, not RGB8")),
+            };
+            DecodedImage { result, pixel_hash }
+        }
+    }
+}
+
+fn read_frames_and_images(
+    path: &Path,
+    progress: &ProgressBar,
+) -> Result<(Vec<FrameRecord>, Vec<DecodedImage>), DatasetError> {
+    progress.set_length(tables::row_count(path)?);
+    let mut frames = Vec::new();
+    let mut images = Vec::new();
+    for batch in tables::open_reader(path, None)? {
+        let batch = batch.map_err(|e| DatasetError::Parquet { path: path.to_path_buf(), reason: e.to_string() })?;
+        frames.extend(tables::frame_records(path, &batch)?);
+        let bytes = tables::Columns::new(path, &batch).image_bytes()?;
+        let decoded: Vec<DecodedImage> = (0..bytes.len()).into_par_iter().map(|i| decode(bytes.value(i))).collect();
+        images.extend(decoded);
+        progress.inc(batch.num_rows() as u64);
+    }
+    Ok((frames, images))
+}
+
+/// What one check concluded.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Outcome {
+    Pass(String),
+    /// A summary and every offender (rows or files), one line each.
+    Fail(String, Vec<String>),
+    /// The check could not run (what it needs is unreadable; another check reports that).
+    Skip(String),
+}
+
+/// An integrity check.
+pub trait Check: Sync {
+    /// Stable code, `V` and three digits.
+    fn code(&self) -> &'static str;
+    /// Short kebab-case name.
+    fn name(&self) -> &'static str;
+    fn run(&self, context: &Context) -> Outcome;
+}
+
+/// Status of a check in a report.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Status {
+    Pass,
+    Fail,
+    Skip,
+}
+
+/// One check's line of the report.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct CheckReport {
+    pub code: &'static str,
+    pub name: &'static str,
+    pub status: Status,
+    pub message: String,
+    pub offender_count: usize,
+    /// The first [`MAX_LISTED`] offenders.
+    pub offenders: Vec<String>,
+}
+
+/// The report of a validation run.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Report {
+    pub dataset: String,
+    pub passed: bool,
+    pub checks: Vec<CheckReport>,
+}
+
+impl Report {
+    /// Human-readable report: one line per check, offenders indented below failures.
+    pub fn to_text(&self) -> String {
+        let mut out = format!("validate {}\n", self.dataset);
+        for c in &self.checks {
+            let tag = match c.status {
+                Status::Pass => "ok  ",
+                Status::Fail => "FAIL",
+                Status::Skip => "skip",
+            };
+            out.push_str(&format!("{tag} {} {:<18} {}\n", c.code, c.name, c.message));
+            for o in &c.offenders {
+                out.push_str(&format!("       {o}\n"));
+            }
+            if c.offender_count > c.offenders.len() {
+                out.push_str(&format!("       ... and {} more\n", c.offender_count - c.offenders.len()));
+            }
+        }
+        let count = |s: Status| self.checks.iter().filter(|c| c.status == s).count();
+        out.push_str(&format!(
+            "checks: {} ok, {} failed, {} skipped -> {}\n",
+            count(Status::Pass),
+            count(Status::Fail),
+            count(Status::Skip),
+            if self.passed { "dataset is valid" } else { "dataset is NOT valid" }
+        ));
+        out
+    }
+
+    /// Codes of the failed checks.
+    pub fn failed_codes(&self) -> Vec<&'static str> {
+        self.checks.iter().filter(|c| c.status == Status::Fail).map(|c| c.code).collect()
+    }
+}
+
+/// Runs every check on a dataset directory. A skipped check fails the run too: something it
+/// needs could not be read.
+pub fn validate(dir: &Path, progress: &ProgressBar) -> Report {
+    let context = Context::load(dir, progress);
+    let checks = checks::all();
+    let results: Vec<CheckReport> = checks
+        .par_iter()
+        .map(|check| {
+            let (status, message, offenders) = match check.run(&context) {
+                Outcome::Pass(m) => (Status::Pass, m, Vec::new()),
+                Outcome::Fail(m, o) => (Status::Fail, m, o),
+                Outcome::Skip(m) => (Status::Skip, m, Vec::new()),
+            };
+            CheckReport {
+                code: check.code(),
+                name: check.name(),
+                status,
+                message,
+                offender_count: offenders.len(),
+                offenders: offenders.into_iter().take(MAX_LISTED).collect(),
+            }
+        })
+        .collect();
+    let passed = results.iter().all(|c| c.status == Status::Pass);
+    Report { dataset: dir.display().to_string(), passed, checks: results }
+}
+
+/// Describes a frame for an offender line.
+pub fn frame_label(f: &FrameRecord) -> String {
+    format!("{FRAMES_FILE} frame_id {} (route {} frame {})", f.frame_id, f.route_id, f.frame_index)
+}
+
+/// `Pass` with `ok` when there are no offenders, else `Fail` with a count and `what`.
+pub fn conclude(offenders: Vec<String>, ok: String, what: &str) -> Outcome {
+    if offenders.is_empty() {
+        Outcome::Pass(ok)
+    } else {
+        let first = offenders.first().cloned().unwrap_or_default();
+        Outcome::Fail(format!("{} {what}; first: {first}", offenders.len()), offenders)
+    }
+}
