@@ -79,10 +79,44 @@ pub struct RenderStats {
 struct Level {
     width: usize,
     height: usize,
-    rgb: Vec<u8>,
+    /// Pixels packed as `0x00BBGGRR`, so bilinear weights apply to two channels per multiply.
+    pixels: Vec<u32>,
     /// Map metres -> this level's pixel coordinates.
     pixel_from_map: Affine,
 }
+
+const LANES: u32 = 0x00FF_00FF;
+
+fn pack(rgb: &[u8]) -> u32 {
+    rgb[0] as u32 | (rgb[1] as u32) << 8 | (rgb[2] as u32) << 16
+}
+
+/// Bilinear blend of four packed pixels with 8-bit fractional offsets `wx`, `wy` (0-255).
+/// The four weights sum to exactly 256, so two channels share one multiply without carry.
+#[inline(always)]
+fn bilinear(p00: u32, p01: u32, p10: u32, p11: u32, wx: u32, wy: u32) -> u32 {
+    let w11 = (wx * wy + 128) >> 8;
+    let (w01, w10) = (wx - w11, wy - w11);
+    let w00 = 256 - wx - wy + w11;
+    let rb = ((p00 & LANES) * w00 + (p01 & LANES) * w01 + (p10 & LANES) * w10 + (p11 & LANES) * w11 + 0x0080_0080) >> 8;
+    let g = (((p00 >> 8) & LANES) * w00
+        + ((p01 >> 8) & LANES) * w01
+        + ((p10 >> 8) & LANES) * w10
+        + ((p11 >> 8) & LANES) * w11
+        + 0x0080_0080)
+        >> 8;
+    (rb & LANES) | ((g & LANES) << 8)
+}
+
+#[inline(always)]
+fn put(px: &mut [u8], packed: u32) {
+    px[0] = packed as u8;
+    px[1] = (packed >> 8) as u8;
+    px[2] = (packed >> 16) as u8;
+}
+
+/// Fixed-point scale of sampling coordinates (16 fractional bits).
+const FIX: f64 = 65536.0;
 
 /// Renders views of one orthophoto. Cheap to share between threads.
 pub struct Renderer {
@@ -97,7 +131,7 @@ impl Renderer {
         let mut levels = vec![Level {
             width: map.width_px(),
             height: map.height_px(),
-            rgb: map.rgb.clone(),
+            pixels: map.rgb.chunks_exact(3).map(pack).collect(),
             pixel_from_map: map.georef.pixel_from_map,
         }];
         while let Some(last) = levels.last() {
@@ -171,40 +205,49 @@ impl Renderer {
 
         let mut outside = 0u32;
         let (lw, lh) = (level.width as f64, level.height as f64);
-        let stride = level.width * 3;
-        for v in 0..camera.height_px as usize {
-            let row_out = &mut out[v * camera.width_px as usize * 3..(v + 1) * camera.width_px as usize * 3];
+        let width = camera.width_px as usize;
+        let src = &level.pixels;
+        for (v, row_out) in out.chunks_exact_mut(width * 3).enumerate() {
             let vf = v as f64;
             let c_start = origin.0 + vf * col_v;
             let r_start = origin.1 + vf * row_v;
+            let c_end = c_start + (width - 1) as f64 * col_u;
+            let r_end = r_start + (width - 1) as f64 * row_u;
+            // The row is a straight segment: inside the interior if both ends are.
+            let interior = c_start.min(c_end) >= 0.0
+                && r_start.min(r_end) >= 0.0
+                && c_start.max(c_end) < lw - 1.0
+                && r_start.max(r_end) < lh - 1.0;
+            if interior {
+                let (mut c, mut r) = ((c_start * FIX).round() as i64, (r_start * FIX).round() as i64);
+                let (dc, dr) = ((col_u * FIX).round() as i64, (row_u * FIX).round() as i64);
+                for px in row_out.chunks_exact_mut(3) {
+                    let i = (r >> 16) as usize * level.width + (c >> 16) as usize;
+                    let (wx, wy) = (((c >> 8) & 0xFF) as u32, ((r >> 8) & 0xFF) as u32);
+                    put(px, bilinear(src[i], src[i + 1], src[i + level.width], src[i + level.width + 1], wx, wy));
+                    c += dc;
+                    r += dr;
+                }
+                continue;
+            }
             for (u, px) in row_out.chunks_exact_mut(3).enumerate() {
-                let uf = u as f64;
-                let c = c_start + uf * col_u;
-                let r = r_start + uf * row_u;
+                let c = c_start + u as f64 * col_u;
+                let r = r_start + u as f64 * row_u;
                 // On the map when the point lies within the raster's outer edge.
                 if !(c >= -0.5 && r >= -0.5 && c <= lw - 0.5 && r <= lh - 0.5) {
-                    px.copy_from_slice(&self.fill);
+                    put(px, pack(&self.fill));
                     outside += 1;
                     continue;
                 }
+                // Within half a pixel of the edge the edge pixel is replicated.
                 let c = c.clamp(0.0, lw - 1.0);
                 let r = r.clamp(0.0, lh - 1.0);
-                let c0 = (c as usize).min(level.width.saturating_sub(2));
-                let r0 = (r as usize).min(level.height.saturating_sub(2));
-                let fc = (c - c0 as f64) as f32;
-                let fr = (r - r0 as f64) as f32;
-                let c1 = (c0 + 1).min(level.width - 1);
-                let r1 = (r0 + 1).min(level.height - 1);
-                let i00 = r0 * stride + c0 * 3;
-                let i01 = r0 * stride + c1 * 3;
-                let i10 = r1 * stride + c0 * 3;
-                let i11 = r1 * stride + c1 * 3;
-                let src = &level.rgb;
-                for k in 0..3 {
-                    let top = src[i00 + k] as f32 + fc * (src[i01 + k] as f32 - src[i00 + k] as f32);
-                    let bottom = src[i10 + k] as f32 + fc * (src[i11 + k] as f32 - src[i10 + k] as f32);
-                    px[k] = (top + fr * (bottom - top) + 0.5) as u8;
-                }
+                let (c0, r0) = (c.floor() as usize, r.floor() as usize);
+                let (c1, r1) = ((c0 + 1).min(level.width - 1), (r0 + 1).min(level.height - 1));
+                let wx = ((c - c0 as f64) * 256.0) as u32;
+                let wy = ((r - r0 as f64) * 256.0) as u32;
+                let at = |row: usize, col: usize| src[row * level.width + col];
+                put(px, bilinear(at(r0, c0), at(r0, c1), at(r1, c0), at(r1, c1), wx.min(255), wy.min(255)));
             }
         }
         Ok(RenderStats { outside_pixels: outside })
@@ -241,23 +284,20 @@ impl Renderer {
 fn downsample(level: &Level) -> Level {
     let width = level.width / 2;
     let height = level.height / 2;
-    let mut rgb = vec![0u8; width * height * 3];
-    let stride = level.width * 3;
+    let mut pixels = vec![0u32; width * height];
+    let stride = level.width;
     for r in 0..height {
         for c in 0..width {
-            for k in 0..3 {
-                let i = 2 * r * stride + 2 * c * 3 + k;
-                let sum = level.rgb[i] as u32
-                    + level.rgb[i + 3] as u32
-                    + level.rgb[i + stride] as u32
-                    + level.rgb[i + stride + 3] as u32;
-                rgb[(r * width + c) * 3 + k] = ((sum + 2) / 4) as u8;
-            }
+            let i = 2 * r * stride + 2 * c;
+            let quad = [level.pixels[i], level.pixels[i + 1], level.pixels[i + stride], level.pixels[i + stride + 1]];
+            let rb: u32 = quad.iter().map(|p| p & LANES).sum();
+            let g: u32 = quad.iter().map(|p| (p >> 8) & LANES).sum();
+            pixels[r * width + c] = ((rb + 0x0002_0002) >> 2) & LANES | ((((g + 0x0002_0002) >> 2) & LANES) << 8);
         }
     }
     // Level pixel = source pixel / 2 (the box covers source pixels 2c and 2c+1).
     let half = Affine([0.0, 0.5, 0.0, 0.0, 0.0, 0.5]);
-    Level { width, height, rgb, pixel_from_map: half.compose(&level.pixel_from_map) }
+    Level { width, height, pixels, pixel_from_map: half.compose(&level.pixel_from_map) }
 }
 
 #[cfg(test)]

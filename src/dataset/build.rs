@@ -195,7 +195,7 @@ pub(crate) fn file_entries(dir: &Path) -> Result<BTreeMap<String, FileEntry>, Da
 /// Encoder failure.
 pub fn encode_png(rgb: &[u8], camera: &Camera, out: &mut Vec<u8>) -> Result<(), image::ImageError> {
     out.clear();
-    PngEncoder::new_with_quality(&mut *out, CompressionType::Fast, FilterType::Up).write_image(
+    PngEncoder::new_with_quality(&mut *out, CompressionType::Fast, FilterType::Avg).write_image(
         rgb,
         camera.width_px,
         camera.height_px,
@@ -345,7 +345,8 @@ fn build_in_pool(options: &BuildOptions, progress: &ProgressBar, threads: usize)
                             source,
                         })?;
                     let t1 = Instant::now();
-                    let mut png = Vec::with_capacity(camera.buffer_len() / 2);
+                    // Room for an incompressible frame, so the buffer never regrows.
+                    let mut png = Vec::with_capacity(camera.buffer_len() + 4096);
                     encode_png(rgb, &camera, &mut png)
                         .map_err(|e| DatasetError::Encode { frame_id: job.record.frame_id, reason: e.to_string() })?;
                     let t2 = Instant::now();

@@ -5,11 +5,10 @@
 
 use std::collections::HashMap;
 use std::fs::File;
-use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use arrow_array::builder::{Float64Builder, ListBuilder, StringBuilder};
+use arrow_array::builder::{BinaryBuilder, Float64Builder, ListBuilder, StringBuilder};
 use arrow_array::{
     Array, ArrayRef, BinaryArray, Float64Array, Int32Array, Int64Array, ListArray, RecordBatch, StringArray,
     StructArray,
@@ -26,7 +25,7 @@ use super::{Augmentation, ClassRecord, DatasetError, FrameRecord, RouteRecord, S
 use crate::geo::{LatLon, MapPoint};
 
 /// Rows per Parquet row group of the frames table (about 25-40 MB of PNG at 320x180).
-pub const FRAMES_ROW_GROUP: usize = 256;
+pub const FRAMES_ROW_GROUP: usize = 128;
 
 fn image_fields() -> Fields {
     Fields::from(vec![Field::new("bytes", DataType::Binary, false), Field::new("path", DataType::Utf8, false)])
@@ -152,7 +151,8 @@ fn arrow_err(path: &Path) -> impl Fn(arrow_schema::ArrowError) -> DatasetError +
 /// A Parquet file being written batch by batch, hashed as it is written.
 pub struct TableWriter {
     path: PathBuf,
-    writer: ArrowWriter<HashingWriter<BufWriter<File>>>,
+    // No BufWriter: the Parquet writer buffers internally and writes whole pages.
+    writer: ArrowWriter<HashingWriter<File>>,
     rows: u64,
 }
 
@@ -163,7 +163,7 @@ impl TableWriter {
     /// The file cannot be created.
     pub fn create(path: &Path, schema: SchemaRef) -> Result<TableWriter, DatasetError> {
         let file = File::create(path).map_err(DatasetError::io(path))?;
-        let sink = HashingWriter::new(BufWriter::with_capacity(1 << 20, file));
+        let sink = HashingWriter::new(file);
         let writer = ArrowWriter::try_new(sink, schema, Some(writer_properties())).map_err(parquet_err(path))?;
         Ok(TableWriter { path: path.to_path_buf(), writer, rows: 0 })
     }
@@ -185,9 +185,7 @@ impl TableWriter {
     pub fn close(self) -> Result<FileEntry, DatasetError> {
         let path = self.path;
         let sink = self.writer.into_inner().map_err(parquet_err(&path))?;
-        let (buffered, sha256, bytes) = sink.finish();
-        let file =
-            buffered.into_inner().map_err(|e| DatasetError::Io { path: path.clone(), source: e.into_error() })?;
+        let (file, sha256, bytes) = sink.finish();
         file.sync_all().map_err(DatasetError::io(&path))?;
         Ok(FileEntry { sha256, bytes, rows: Some(self.rows) })
     }
@@ -213,7 +211,7 @@ pub fn frames_batch(records: &[FrameRecord], images: &[Vec<u8>]) -> Result<Recor
     let image = StructArray::new(
         image_fields(),
         vec![
-            Arc::new(BinaryArray::from_iter_values(images.iter())) as ArrayRef,
+            Arc::new(binary_array(images)) as ArrayRef,
             Arc::new(StringArray::from_iter_values(records.iter().map(|r| r.image_path()))) as ArrayRef,
         ],
         None,
@@ -245,6 +243,16 @@ pub fn frames_batch(records: &[FrameRecord], images: &[Vec<u8>]) -> Result<Recor
             Arc::new(image),
         ],
     )
+}
+
+/// A binary array built in one exactly-sized allocation (no regrowth copies of ~35 MB).
+fn binary_array(values: &[Vec<u8>]) -> BinaryArray {
+    let total = values.iter().map(Vec::len).sum();
+    let mut builder = BinaryBuilder::with_capacity(values.len(), total);
+    for v in values {
+        builder.append_value(v);
+    }
+    builder.finish()
 }
 
 fn routes_batch(routes: &[RouteRecord]) -> Result<RecordBatch, arrow_schema::ArrowError> {
