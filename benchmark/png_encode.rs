@@ -3,6 +3,8 @@
 //!
 //! cargo run --release --example png_encode -- [MAP] [FRAMES]
 
+#![allow(clippy::print_stdout)]
+
 use std::time::Instant;
 
 use image::codecs::png::{CompressionType, FilterType, PngEncoder};
@@ -32,7 +34,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     println!("{} frames of {}x{} from {map_path}", frames.len(), camera.width_px, camera.height_px);
     println!("| compression | filter | ms/frame (1 core) | KB/frame |");
     println!("|---|---|---|---|");
-    for (cname, compression) in [("fast", CompressionType::Fast), ("default", CompressionType::Default)] {
+    for (cname, compression) in [
+        ("fast", CompressionType::Fast),
+        ("level 1", CompressionType::Level(1)),
+        ("level 2", CompressionType::Level(2)),
+        ("default", CompressionType::Default),
+    ] {
         for (fname, filter) in [
             ("none", FilterType::NoFilter),
             ("sub", FilterType::Sub),

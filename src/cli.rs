@@ -1,6 +1,9 @@
 //! The `uavnav` command line: clap arguments turned into built option structs in one place,
 //! progress bars, and the summaries printed at the end. The only module that uses anyhow.
 
+// The command line is where results are printed; the library never prints.
+#![allow(clippy::print_stdout)]
+
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Duration;

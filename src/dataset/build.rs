@@ -29,6 +29,9 @@ use crate::camera::{Camera, Pose, Renderer};
 use crate::geo::{OpenOptions, Orthophoto};
 use crate::route::{plan_routes, Preset};
 
+/// Row groups rendered ahead of the writer at most.
+const WRITE_QUEUE: usize = 8;
+
 /// What to build.
 #[derive(Debug, Clone)]
 pub struct BuildOptions {
@@ -311,8 +314,10 @@ fn build_in_pool(options: &BuildOptions, progress: &ProgressBar, threads: usize)
     let encode_ns = AtomicU64::new(0);
     let frames_path = staging.path().join(FRAMES_FILE);
 
-    // One thread writes row groups while the pool renders and encodes the next.
-    let (sender, receiver) = mpsc::sync_channel::<(Vec<FrameRecord>, Vec<Vec<u8>>)>(2);
+    // One thread writes row groups while the pool renders and encodes the next ones. The queue
+    // holds up to WRITE_QUEUE row groups (~16 MB each), enough to ride out the stalls of
+    // kernel writeback without letting memory grow with the dataset.
+    let (sender, receiver) = mpsc::sync_channel::<(Vec<FrameRecord>, Vec<Vec<u8>>)>(WRITE_QUEUE);
     let writer_path = frames_path.clone();
     let writer = std::thread::spawn(move || -> Result<(FileEntry, f64), DatasetError> {
         let mut table = tables::TableWriter::create(&writer_path, tables::frames_schema())?;

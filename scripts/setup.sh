@@ -1,0 +1,34 @@
+#!/usr/bin/env bash
+# Prepares a fresh Debian machine for uavnav: system packages the build links against, the
+# Python packages the reader and parity checks use, and the default data (scripts/fetch_data.sh).
+# Idempotent: installs only what is missing.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+sudo_if_needed() { if [ "$(id -u)" -eq 0 ]; then "$@"; else sudo "$@"; fi; }
+
+packages=(libgdal-dev gdal-bin pkg-config build-essential)
+# npm and pip may come from elsewhere than Debian (nvm, pyenv): use them where they are.
+command -v npm >/dev/null 2>&1 || packages+=(npm)
+python3 -m pip --version >/dev/null 2>&1 || packages+=(python3-pip)
+missing=()
+for p in "${packages[@]}"; do
+  dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p")
+done
+if [ "${#missing[@]}" -gt 0 ]; then
+  echo "setup: installing ${missing[*]}"
+  sudo_if_needed apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive sudo_if_needed apt-get install -y -qq "${missing[@]}" >/dev/null
+fi
+
+if ! command -v cargo >/dev/null 2>&1; then
+  echo "setup: error: cargo not found; install a Rust toolchain (rustup, Rust >= 1.85) first" >&2
+  exit 1
+fi
+
+if ! python3 -c "import numpy, PIL, pyarrow" >/dev/null 2>&1; then
+  echo "setup: installing numpy, pillow, pyarrow for the reader and parity checks"
+  python3 -m pip install -q --disable-pip-version-check numpy pillow pyarrow 2>&1 | grep -v "as the 'root' user" || true
+fi
+
+bash scripts/fetch_data.sh

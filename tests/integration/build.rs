@@ -1,0 +1,132 @@
+//! Building datasets: contents, determinism, schemas, and refusing bad output paths.
+
+use indicatif::ProgressBar;
+use tempfile::tempdir;
+use uavnav::dataset::schema::{differences, Table};
+use uavnav::dataset::{build_dataset, tables, DatasetError, Split, CLASSES_FILE, FRAMES_FILE, ROUTES_FILE};
+
+use crate::{build_tiny, hashes, tiny_options};
+
+#[test]
+fn tiny_build_has_the_preset_geometry() {
+    let dir = tempdir().unwrap();
+    let (out, summary) = build_tiny(dir.path(), "d");
+    assert_eq!(summary.routes, 8);
+    assert_eq!(summary.classes, 12);
+    let frames = tables::read_frame_records(&out.join(FRAMES_FILE)).unwrap();
+    let routes = tables::read_routes(&out.join(ROUTES_FILE)).unwrap();
+    assert_eq!(frames.len() as u64, summary.frames);
+    // Shared pair: every route joins the same start and end, about 900 m apart.
+    for r in &routes {
+        assert_eq!(r.start, routes[0].start);
+        assert_eq!(r.end, routes[0].end);
+        assert!((r.start.distance_to(r.end) - 900.0).abs() < 1e-6);
+        assert!(r.length_m >= 850.0);
+        assert!((60.0..=80.0).contains(&r.altitude_m) && (5.0..=15.0).contains(&r.speed_mps));
+    }
+    // Paper rule: base routes 0 and 5 are test.
+    let test: Vec<i32> = routes.iter().filter(|r| r.split == Split::Test).map(|r| r.route_id).collect();
+    assert_eq!(test, vec![0, 5]);
+    // Consecutive frames 15-45 m apart; no fill pixels; every class used.
+    for pair in frames.windows(2).filter(|w| w[0].route_id == w[1].route_id) {
+        let gap = pair[0].position.distance_to(pair[1].position);
+        assert!((14.0..=45.0 + 1e-9).contains(&gap), "gap {gap}");
+    }
+    assert!(frames.iter().all(|f| f.outside_pixels == 0));
+    let classes = tables::read_classes(&out.join(CLASSES_FILE)).unwrap();
+    assert!(classes.iter().all(|c| c.frame_count > 0));
+    assert_eq!(classes.iter().map(|c| c.frame_count).sum::<i64>(), frames.len() as i64);
+    // Lat/lon of College Park, Maryland.
+    assert!(frames
+        .iter()
+        .all(|f| (38.9..39.1).contains(&f.lat_lon.lat_deg) && (-77.1..-76.9).contains(&f.lat_lon.lon_deg)));
+}
+
+#[test]
+fn writer_matches_the_published_schemas() {
+    let dir = tempdir().unwrap();
+    let (out, _) = build_tiny(dir.path(), "d");
+    for table in Table::ALL {
+        let published = table.published().unwrap();
+        assert_eq!(published.table, table.name());
+        let actual = tables::file_schema(&out.join(table.file_name())).unwrap();
+        assert_eq!(differences(&published, &actual), Vec::<String>::new(), "{}", table.name());
+    }
+}
+
+#[test]
+fn schema_differences_are_reported() {
+    let published = Table::Classes.published().unwrap();
+    let mut schema = (*tables::classes_schema()).clone();
+    let mut fields: Vec<_> = schema.fields().iter().map(|f| (**f).clone()).collect();
+    fields[1] = arrow_schema::Field::new("x_m", arrow_schema::DataType::Float32, false);
+    fields.pop();
+    schema = arrow_schema::Schema::new(fields);
+    let found = differences(&published, &schema);
+    assert!(found.iter().any(|d| d.contains("`x_m` has type float32")), "{found:?}");
+    assert!(found.iter().any(|d| d.contains("missing field `frame_count`")), "{found:?}");
+}
+
+#[test]
+fn same_seed_gives_identical_files_at_one_and_two_threads() {
+    let dir = tempdir().unwrap();
+    let mut one = tiny_options(&dir.path().join("one"));
+    one.threads = Some(1);
+    let mut two = tiny_options(&dir.path().join("two"));
+    two.threads = Some(2);
+    build_dataset(&one, &ProgressBar::hidden()).unwrap();
+    build_dataset(&two, &ProgressBar::hidden()).unwrap();
+    assert_eq!(hashes(&dir.path().join("one")), hashes(&dir.path().join("two")));
+    let mut other_seed = tiny_options(&dir.path().join("three"));
+    other_seed.seed = 8;
+    build_dataset(&other_seed, &ProgressBar::hidden()).unwrap();
+    assert_ne!(hashes(&dir.path().join("one")), hashes(&dir.path().join("three")));
+}
+
+#[test]
+fn existing_output_is_refused_without_overwrite_and_kept_on_failure() {
+    let dir = tempdir().unwrap();
+    let (out, _) = build_tiny(dir.path(), "d");
+    let before = hashes(&out);
+    let err = build_dataset(&tiny_options(&out), &ProgressBar::hidden()).unwrap_err();
+    assert!(matches!(err, DatasetError::OutputExists { .. }), "{err}");
+    assert!(err.to_string().contains("--overwrite"));
+
+    // A failing rebuild with --overwrite leaves the old dataset untouched.
+    let mut failing = tiny_options(&out);
+    failing.overwrite = true;
+    failing.preset.pair_distance_m = 5000.0;
+    let err = build_dataset(&failing, &ProgressBar::hidden()).unwrap_err();
+    assert!(err.to_string().contains("too small"), "{err}");
+    assert_eq!(hashes(&out), before);
+
+    let mut ok = tiny_options(&out);
+    ok.overwrite = true;
+    ok.seed = 99;
+    build_dataset(&ok, &ProgressBar::hidden()).unwrap();
+    assert_ne!(hashes(&out), before);
+    let leftovers: Vec<_> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
+    assert_eq!(leftovers, vec![std::ffi::OsString::from("d")], "no staging directories left behind");
+}
+
+#[test]
+fn map_too_small_for_the_preset_leaves_no_output() {
+    let dir = tempdir().unwrap();
+    let mut options = tiny_options(&dir.path().join("d"));
+    options.preset = uavnav::route::Preset::default_map();
+    let err = build_dataset(&options, &ProgressBar::hidden()).unwrap_err();
+    let text = err.to_string();
+    assert!(text.contains("too small for preset `default`"), "{text}");
+    assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
+}
+
+#[test]
+fn stale_staging_directory_of_a_dead_build_is_cleared() {
+    let dir = tempdir().unwrap();
+    // A build killed mid-way leaves .NAME.partial-PID; pid 4000000 cannot be alive.
+    let stale = dir.path().join(".d.partial-4000000");
+    std::fs::create_dir(&stale).unwrap();
+    std::fs::write(stale.join(FRAMES_FILE), b"half a table").unwrap();
+    build_tiny(dir.path(), "d");
+    assert!(!stale.exists());
+}

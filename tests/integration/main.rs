@@ -1,0 +1,78 @@
+//! Integration tests: one binary, helpers here, one module per area.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+mod build;
+mod cli;
+mod geo_inputs;
+mod split;
+mod validate;
+
+use std::path::{Path, PathBuf};
+
+use arrow_array::RecordBatch;
+use indicatif::ProgressBar;
+use uavnav::dataset::manifest::Manifest;
+use uavnav::dataset::{build_dataset, tables, BuildOptions, BuildSummary, SplitRule, FRAMES_FILE};
+use uavnav::route::Preset;
+
+pub fn fixture(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name)
+}
+
+pub fn tiny_preset() -> Preset {
+    Preset::from_file(&fixture("tiny_preset.json")).unwrap()
+}
+
+pub fn tiny_options(out: &Path) -> BuildOptions {
+    BuildOptions {
+        map: fixture("dc_crop_320.tif"),
+        out: out.to_path_buf(),
+        preset: tiny_preset(),
+        seed: 7,
+        split: SplitRule::Paper,
+        overwrite: false,
+        crs_override: None,
+        threads: Some(2),
+    }
+}
+
+/// Builds the tiny dataset into `dir/name`.
+pub fn build_tiny(dir: &Path, name: &str) -> (PathBuf, BuildSummary) {
+    let out = dir.join(name);
+    let summary = build_dataset(&tiny_options(&out), &ProgressBar::hidden()).unwrap();
+    (out, summary)
+}
+
+/// Rewrites the frames table of a dataset through `edit`, then updates the manifest so that
+/// only the check aimed at sees the damage.
+pub fn edit_frames(dataset: &Path, edit: impl Fn(Vec<RecordBatch>) -> Vec<RecordBatch>) {
+    let path = dataset.join(FRAMES_FILE);
+    let batches: Vec<RecordBatch> = tables::open_reader(&path, None).unwrap().map(|b| b.unwrap()).collect();
+    let edited = edit(batches);
+    let scratch = dataset.join("frames.parquet.new");
+    let mut writer = tables::TableWriter::create(&scratch, tables::frames_schema()).unwrap();
+    for b in &edited {
+        writer.write(b).unwrap();
+    }
+    let entry = writer.close().unwrap();
+    std::fs::rename(&scratch, &path).unwrap();
+    let mut manifest = Manifest::read(dataset).unwrap();
+    manifest.counts.frames = entry.rows.unwrap();
+    manifest.files.insert(FRAMES_FILE.to_string(), entry);
+    manifest.write(dataset).unwrap();
+}
+
+/// sha256 of every file of a directory, by name.
+pub fn hashes(dir: &Path) -> Vec<(String, String)> {
+    let mut out: Vec<(String, String)> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .map(|p| {
+            let name = p.file_name().unwrap().to_string_lossy().to_string();
+            (name, uavnav::dataset::manifest::sha256_file(&p).unwrap().0)
+        })
+        .collect();
+    out.sort();
+    out
+}
