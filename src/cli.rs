@@ -34,6 +34,8 @@ enum Command {
     Split(SplitArgs),
     /// Check a dataset's integrity; exits 1 if any check fails
     Validate(ValidateArgs),
+    /// Apply an imgaug-equivalent effect to an image, or to a folder of images over a seed range
+    Augment(AugmentArgs),
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -126,6 +128,34 @@ struct ValidateArgs {
     /// Worker threads (default: all cores)
     #[arg(long)]
     threads: Option<usize>,
+}
+
+#[derive(Args)]
+#[command(after_help = "Single image: uavnav augment --kind rain --seed 3 IN.png OUT.png\n\
+Batch:        uavnav augment --kind all --seeds 0..30 --inputs DIR --out OUT\n\
+              writes OUT/<kind>/<input-stem>__<seed>.png")]
+struct AugmentArgs {
+    /// cutout, rain, snow, fog or bright; in batch mode also a comma list or `all`
+    #[arg(long)]
+    kind: String,
+    /// Seed of the single-image form
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Parameter overrides as a JSON object, e.g. '{"density": {"min": 0.05, "max": 0.1}}'
+    #[arg(long)]
+    params: Option<String>,
+    /// Batch: seed range START..END (END excluded)
+    #[arg(long, requires = "inputs")]
+    seeds: Option<String>,
+    /// Batch: folder of input PNG/JPEG images
+    #[arg(long, requires = "seeds")]
+    inputs: Option<PathBuf>,
+    /// Batch: output folder
+    #[arg(long, requires = "seeds")]
+    out: Option<PathBuf>,
+    /// Single image: input and output paths
+    #[arg(num_args = 0..=2)]
+    files: Vec<PathBuf>,
 }
 
 fn bar(length: u64, what: &str) -> ProgressBar {
@@ -230,6 +260,54 @@ fn run_validate(args: ValidateArgs) -> Result<ExitCode> {
     Ok(if report.passed { ExitCode::SUCCESS } else { ExitCode::from(1) })
 }
 
+fn effect_for(kind: &str, params: &Option<String>) -> Result<uavnav::augment::Effect> {
+    Ok(match params {
+        Some(text) => {
+            let overrides: serde_json::Value =
+                serde_json::from_str(text).with_context(|| format!("--params {text}"))?;
+            uavnav::augment::Effect::with_overrides(kind, &overrides)?
+        }
+        None => uavnav::augment::Effect::default_for(kind)?,
+    })
+}
+
+fn run_augment(args: AugmentArgs) -> Result<ExitCode> {
+    use uavnav::augment::io::{augment_batch, augment_file, parse_seed_range};
+    match (&args.seeds, &args.inputs) {
+        (Some(seeds), Some(inputs)) => {
+            let kinds: Vec<String> = if args.kind == "all" {
+                ["cutout", "rain", "snow", "fog", "bright"].map(String::from).to_vec()
+            } else {
+                args.kind.split(',').map(|k| k.trim().to_string()).collect()
+            };
+            let effects = kinds.iter().map(|k| effect_for(k, &args.params)).collect::<Result<Vec<_>>>()?;
+            let seeds = parse_seed_range(seeds)?;
+            let out = args.out.clone().context("--out is required with --seeds")?;
+            let progress = bar(0, "augment");
+            let summary = augment_batch(&effects, inputs, &seeds, &out, &progress)?;
+            progress.finish_and_clear();
+            println!(
+                "augmented {} inputs x {} seeds x {} kinds = {} images into {} ({:.3} ms per image per thread)",
+                summary.inputs,
+                seeds.end - seeds.start,
+                effects.len(),
+                summary.images,
+                out.display(),
+                summary.cpu_ms_per_image
+            );
+        }
+        _ => {
+            let [input, output] = args.files.as_slice() else {
+                anyhow::bail!("give IN.png OUT.png, or --seeds, --inputs and --out for a batch");
+            };
+            let effect = effect_for(&args.kind, &args.params)?;
+            augment_file(&effect, input, output, args.seed)?;
+            println!("{} -> {} ({} seed {})", input.display(), output.display(), args.kind, args.seed);
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
 /// Parses the command line and runs it. Exit codes: 0 success, 1 validation failed, 2 error.
 pub fn run() -> ExitCode {
     let cli = Cli::parse();
@@ -237,6 +315,7 @@ pub fn run() -> ExitCode {
         Command::Build(args) => run_build(args),
         Command::Split(args) => run_split(args),
         Command::Validate(args) => run_validate(args),
+        Command::Augment(args) => run_augment(args),
     };
     match result {
         Ok(code) => code,

@@ -5,6 +5,7 @@
 //! -> [`route`] (flight plans) -> [`dataset`] (records, classes, splits, Parquet) ->
 //! [`validate`] (integrity checks).
 
+pub mod augment;
 pub mod camera;
 pub mod dataset;
 pub mod geo;

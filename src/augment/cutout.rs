@@ -1,0 +1,47 @@
+//! Cutout: one square of constant grey (imgaug `Cutout(size=0.2)`: side 0.2 of the shorter image
+//! side, centre uniform over the image, the part inside the image filled with 128).
+
+use image::RgbImage;
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+
+use super::{AugmentError, Span};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CutoutParams {
+    /// Side of the square as a fraction of the shorter image side.
+    pub size: Span,
+    /// Fill value for every channel.
+    pub fill: u8,
+}
+
+impl Default for CutoutParams {
+    fn default() -> Self {
+        CutoutParams { size: Span::new(0.2, 0.2), fill: 128 }
+    }
+}
+
+impl CutoutParams {
+    /// # Errors
+    /// A size outside (0, 1].
+    pub fn validate(&self) -> Result<(), AugmentError> {
+        self.size.check("cutout", "size", 1e-6, 1.0)
+    }
+}
+
+/// Applies cutout in place.
+pub fn cutout(image: &mut RgbImage, params: &CutoutParams, rng: &mut impl Rng) {
+    let (w, h) = (image.width() as f64, image.height() as f64);
+    let side = params.size.sample(rng) * w.min(h);
+    let (cx, cy) = (rng.random::<f64>() * w, rng.random::<f64>() * h);
+    let x0 = (cx - side / 2.0).round().max(0.0) as u32;
+    let y0 = (cy - side / 2.0).round().max(0.0) as u32;
+    let x1 = ((cx + side / 2.0).round().min(w)) as u32;
+    let y1 = ((cy + side / 2.0).round().min(h)) as u32;
+    for y in y0..y1 {
+        for x in x0..x1 {
+            image.put_pixel(x, y, image::Rgb([params.fill; 3]));
+        }
+    }
+}

@@ -1,0 +1,281 @@
+//! Rain and snow: imgaug 0.4.0's particle layers (`RainLayer`, `SnowflakesLayer`), 1-3 per image.
+//!
+//! A layer salts a black plane at a reduced resolution, gates it with coarse Beta noise,
+//! resizes it bicubically to the image, blurs it (snow: a little Gaussian blur first), smears
+//! it along the fall direction, and blends it over the image. Rain blends each drop towards a
+//! light grey. Snow adds a faint glow, then takes the maximum with the brightened flakes.
+
+use image::RgbImage;
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+
+use super::filters::{gaussian_blur, motion_blur, resize_cubic, Plane};
+use super::{AugmentError, Span};
+
+/// Rain drops' alpha gain (imgaug: "increases the visibility of drops a bit").
+const DROP_VISIBILITY: f32 = 1.3;
+
+/// The coarse resolution of the gate that thins particles out region by region, pixels.
+const GATE_SIZE_PX: usize = 8;
+
+/// Parameters of rain (imgaug `Rain()` defaults).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RainParams {
+    /// Layers per image, drawn uniformly (inclusive).
+    pub layers: (u32, u32),
+    /// Share of salted pixels per layer.
+    pub density: Span,
+    /// 1 = particles everywhere, 0 = strongly patchy.
+    pub density_uniformity: Span,
+    /// Drop size as a fraction of the image: the noise is drawn at `1 - drop_size` resolution.
+    pub drop_size: Span,
+    /// Unused by rain's blend (kept for imgaug parity of the parameter set).
+    pub drop_size_uniformity: Span,
+    /// Fall direction, degrees from vertical.
+    pub angle_deg: Span,
+    /// Streak length as a fraction of the long side of the image.
+    pub speed: Span,
+}
+
+impl Default for RainParams {
+    fn default() -> Self {
+        RainParams {
+            layers: (1, 3),
+            density: Span::new(0.03, 0.14),
+            density_uniformity: Span::new(0.8, 1.0),
+            drop_size: Span::new(0.01, 0.02),
+            drop_size_uniformity: Span::new(0.2, 0.5),
+            angle_deg: Span::new(-15.0, 15.0),
+            speed: Span::new(0.04, 0.20),
+        }
+    }
+}
+
+/// Parameters of snow (imgaug `Snowflakes()` defaults).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SnowParams {
+    pub layers: (u32, u32),
+    pub density: Span,
+    pub density_uniformity: Span,
+    pub flake_size: Span,
+    pub flake_size_uniformity: Span,
+    pub angle_deg: Span,
+    pub speed: Span,
+    /// Gaussian blur sigma as a fraction of the long side, clamped to `blur_sigma_limits`.
+    pub blur_sigma_fraction: Span,
+    pub blur_sigma_limits: (f64, f64),
+}
+
+impl Default for SnowParams {
+    fn default() -> Self {
+        SnowParams {
+            layers: (1, 3),
+            density: Span::new(0.005, 0.075),
+            density_uniformity: Span::new(0.3, 0.9),
+            flake_size: Span::new(0.2, 0.7),
+            flake_size_uniformity: Span::new(0.4, 0.8),
+            angle_deg: Span::new(-30.0, 30.0),
+            speed: Span::new(0.007, 0.03),
+            blur_sigma_fraction: Span::new(0.0001, 0.001),
+            blur_sigma_limits: (0.5, 3.75),
+        }
+    }
+}
+
+fn check_layers(kind: &str, layers: (u32, u32)) -> Result<(), AugmentError> {
+    if layers.0 == 0 || layers.1 < layers.0 || layers.1 > 10 {
+        return Err(AugmentError::Parameter {
+            kind: kind.into(),
+            name: "layers".into(),
+            reason: format!("{layers:?} must be 1 <= min <= max <= 10"),
+        });
+    }
+    Ok(())
+}
+
+impl RainParams {
+    /// # Errors
+    /// A parameter out of range.
+    pub fn validate(&self) -> Result<(), AugmentError> {
+        check_layers("rain", self.layers)?;
+        self.density.check("rain", "density", 0.0, 1.0)?;
+        self.density_uniformity.check("rain", "density_uniformity", 0.0, 1.0)?;
+        self.drop_size.check("rain", "drop_size", 0.0, 0.999)?;
+        self.drop_size_uniformity.check("rain", "drop_size_uniformity", 0.0, 1.0)?;
+        self.angle_deg.check("rain", "angle_deg", -90.0, 90.0)?;
+        self.speed.check("rain", "speed", 0.0, 1.0)
+    }
+}
+
+impl SnowParams {
+    /// # Errors
+    /// A parameter out of range.
+    pub fn validate(&self) -> Result<(), AugmentError> {
+        check_layers("snow", self.layers)?;
+        self.density.check("snow", "density", 0.0, 1.0)?;
+        self.density_uniformity.check("snow", "density_uniformity", 0.0, 1.0)?;
+        self.flake_size.check("snow", "flake_size", 0.0, 0.999)?;
+        self.flake_size_uniformity.check("snow", "flake_size_uniformity", 0.0, 1.0)?;
+        self.angle_deg.check("snow", "angle_deg", -90.0, 90.0)?;
+        self.speed.check("snow", "speed", 0.0, 1.0)?;
+        self.blur_sigma_fraction.check("snow", "blur_sigma_fraction", 0.0, 1.0)?;
+        let (lo, hi) = self.blur_sigma_limits;
+        if !(lo.is_finite() && hi.is_finite() && lo > 0.0 && hi >= lo) {
+            return Err(AugmentError::Parameter {
+                kind: "snow".into(),
+                name: "blur_sigma_limits".into(),
+                reason: format!("{:?}", self.blur_sigma_limits),
+            });
+        }
+        Ok(())
+    }
+}
+
+/// A salted plane: each pixel with probability `p` gets imgaug's salt value, 255 times
+/// `0.5 + |Beta(0.5, 0.5) - 0.5|` (U-shaped over 128-255), else 0. Gaps between salted pixels
+/// are drawn from the geometric distribution, so the cost follows the salted count.
+fn salt(width: usize, height: usize, p: f64, rng: &mut impl Rng) -> Plane {
+    let mut plane = Plane::new(width, height);
+    if p <= 0.0 {
+        return plane;
+    }
+    let n = plane.data.len();
+    let log_q = (1.0 - p.min(1.0 - 1e-12)).ln();
+    let mut i = 0usize;
+    loop {
+        let u: f64 = rng.random::<f64>().max(f64::MIN_POSITIVE);
+        let gap = if p >= 1.0 { 0 } else { (u.ln() / log_q).floor() as usize };
+        i = i.saturating_add(gap);
+        if i >= n {
+            break;
+        }
+        let v: f64 = rng.random();
+        // Beta(0.5, 0.5) = sin^2(pi v / 2); folded onto the upper half.
+        let value01 = 0.5 + 0.5 * (std::f64::consts::PI * v).cos().abs();
+        plane.data[i] = (value01 * 255.0).floor() as f32;
+        i += 1;
+    }
+    plane
+}
+
+/// Thins a salted plane with Beta(1, 1 - uniformity) gates drawn on an 8x8 grid and resized
+/// bicubically (clipped to 0-1), so particles thin out smoothly region by region.
+fn gate(plane: &mut Plane, uniformity: f64, rng: &mut impl Rng) {
+    let b = (1.0 - uniformity).max(1e-3);
+    let coarse = Plane {
+        width: GATE_SIZE_PX,
+        height: GATE_SIZE_PX,
+        // Beta(1, b) by inversion: 1 - (1 - U)^(1/b).
+        data: (0..GATE_SIZE_PX * GATE_SIZE_PX)
+            .map(|_| (1.0 - (1.0 - rng.random::<f64>()).powf(1.0 / b)) as f32)
+            .collect(),
+    };
+    let gates = resize_cubic(&coarse, plane.width, plane.height);
+    for (v, g) in plane.data.iter_mut().zip(&gates.data) {
+        *v = (*v * g.clamp(0.0, 1.0)).clamp(0.0, 255.0) as u32 as f32;
+    }
+}
+
+/// The smeared particle plane of one layer, at the image's size, in 0-255.
+struct LayerDraw {
+    density: f64,
+    density_uniformity: f64,
+    size: f64,
+    angle_deg: f64,
+    speed: f64,
+}
+
+fn particle_plane(
+    draw: &LayerDraw,
+    width: usize,
+    height: usize,
+    gaussian_sigma: Option<f32>,
+    rng: &mut impl Rng,
+) -> Plane {
+    let factor = (1.0 - draw.size).clamp(0.001, 1.0);
+    let (wd, hd) = (((width as f64 * factor) as usize).max(1), ((height as f64 * factor) as usize).max(1));
+    let mut noise = salt(wd, hd, draw.density, rng);
+    gate(&mut noise, draw.density_uniformity, rng);
+    let mut noise = resize_cubic(&noise, width, height);
+    noise.quantize_u8();
+    if let Some(sigma) = gaussian_sigma {
+        noise = gaussian_blur(&noise, sigma);
+        noise.quantize_u8();
+    }
+    let k = (draw.speed * width.max(height) as f64) as usize;
+    if k > 1 {
+        noise = motion_blur(&noise, k.max(3), draw.angle_deg as f32);
+        noise.quantize_u8();
+    }
+    noise
+}
+
+fn layer_count(layers: (u32, u32), rng: &mut impl Rng) -> u32 {
+    rng.random_range(layers.0..=layers.1)
+}
+
+/// Applies rain in place.
+pub fn rain(image: &mut RgbImage, params: &RainParams, rng: &mut impl Rng) {
+    let (w, h) = (image.width() as usize, image.height() as usize);
+    for _ in 0..layer_count(params.layers, rng) {
+        let draw = LayerDraw {
+            size: params.drop_size.sample(rng),
+            angle_deg: params.angle_deg.sample(rng),
+            speed: params.speed.sample(rng),
+            density: params.density.sample(rng),
+            density_uniformity: params.density_uniformity.sample(rng),
+        };
+        let _ = params.drop_size_uniformity.sample(rng);
+        let noise = particle_plane(&draw, w, h, None, rng);
+        // imgaug picks the drop colour from the noise itself: 240 unless the first row is
+        // nearly empty (the sum over the first 1000 channel values of the tiled noise).
+        let noise_sum: f32 = noise.data.iter().take(1000_usize.div_ceil(3)).map(|v| 3.0 * v).sum::<f32>().floor();
+        let noise_sum = if noise_sum > 0.0 { noise_sum } else { 1.0 };
+        let colour = 110.0 + (130.0 % noise_sum);
+        for (px, a) in image.pixels_mut().zip(&noise.data) {
+            // imgaug strengthens drops by 1.3 before blending.
+            let alpha = (DROP_VISIBILITY * a / 255.0).min(1.0);
+            for c in px.0.iter_mut() {
+                *c = ((1.0 - alpha) * *c as f32 + alpha * colour).clamp(0.0, 255.0) as u8;
+            }
+        }
+    }
+}
+
+/// Applies snow in place.
+pub fn snow(image: &mut RgbImage, params: &SnowParams, rng: &mut impl Rng) {
+    let (w, h) = (image.width() as usize, image.height() as usize);
+    for _ in 0..layer_count(params.layers, rng) {
+        let flake_size = params.flake_size.sample(rng);
+        let uniformity = params.flake_size_uniformity.sample(rng);
+        let draw = LayerDraw {
+            size: flake_size,
+            angle_deg: params.angle_deg.sample(rng),
+            speed: params.speed.sample(rng),
+            density: params.density.sample(rng),
+            density_uniformity: params.density_uniformity.sample(rng),
+        };
+        let sigma_fraction = params.blur_sigma_fraction.sample(rng);
+        let (lo, hi) = params.blur_sigma_limits;
+        let sigma = (w.max(h) as f64 * sigma_fraction).clamp(lo, hi) as f32;
+        let mut noise = particle_plane(&draw, w, h, Some(sigma), rng);
+        // Gamma contrast makes flake sizes less uniform; the gain makes them visible again.
+        let gamma = 1.0 + 2.0 * (1.0 - uniformity);
+        let gain = (1.0 + 5.0 * (1.0 - uniformity)) as f32;
+        let lut: Vec<f32> = (0..256).map(|v| (255.0 * (v as f64 / 255.0).powf(gamma)).round() as f32 * gain).collect();
+        for v in &mut noise.data {
+            *v = lut[*v as usize];
+        }
+        let glow = (0.1 + 20.0 * draw.speed) as f32;
+        let main = (1.0 + 20.0 * draw.speed) as f32;
+        for (px, n) in image.pixels_mut().zip(&noise.data) {
+            for c in px.0.iter_mut() {
+                // Each blend ends in 8 bits, as imgaug's does.
+                let summed = (*c as f32 + glow * n).clamp(0.0, 255.0) as u32 as f32;
+                *c = summed.max(main * n).clamp(0.0, 255.0) as u8;
+            }
+        }
+    }
+}
