@@ -9,8 +9,8 @@ cargo build --release --quiet --bin uavnav --example png_encode
 if [ -n "${1:-}" ]; then out=$1; mkdir -p "$out"; else out=$(mktemp -d); trap 'rm -rf "$out"' EXIT; fi
 rm -rf "$out/default"
 
-echo "== uavnav build --preset default --threads 2"
-./target/release/uavnav build --preset default --threads 2 --out "$out/default" | tee "$out/build.txt"
+echo "== uavnav build --preset default --augmented-copies 0 --threads 2 (the 184 base routes)"
+./target/release/uavnav build --preset default --augmented-copies 0 --threads 2 --out "$out/default" | tee "$out/build.txt"
 ours=$(sed -n 's/^ *\([0-9.]*\) frames\/s.*/\1/p' "$out/build.txt")
 
 echo "== Python/PIL reference, same frames, 1 core"

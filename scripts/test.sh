@@ -14,3 +14,4 @@ trap 'rm -rf "$out"' EXIT
 ./target/release/uavnav build --preset quick --out "$out/quick"
 ./target/release/uavnav validate "$out/quick"
 python3 scripts/check_readers.py "$out/quick"
+bash scripts/augment_parity.sh

@@ -85,6 +85,9 @@ struct BuildArgs {
     /// Override the preset's number of base routes
     #[arg(long)]
     routes: Option<usize>,
+    /// Override the preset's augmented copies per base route (0: base routes only)
+    #[arg(long)]
+    augmented_copies: Option<u32>,
     /// Output dataset directory
     #[arg(long)]
     out: PathBuf,
@@ -183,6 +186,9 @@ fn run_build(args: BuildArgs) -> Result<ExitCode> {
     };
     if let Some(routes) = args.routes {
         preset.base_routes = routes;
+    }
+    if let Some(copies) = args.augmented_copies {
+        preset.augmented_copies = copies;
     }
     let options = BuildOptions {
         map: args.map.clone(),

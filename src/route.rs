@@ -101,6 +101,16 @@ pub struct Preset {
     pub camera: Camera,
     /// Position classes (k-means clusters over all frame positions).
     pub classes: usize,
+    /// Augmented copies of every base route (the paper: one each, 184 + 184 routes).
+    #[serde(default)]
+    pub augmented_copies: u32,
+    /// Effects of the copies (imgaug defaults), assigned round-robin over the base routes.
+    #[serde(default = "all_effects")]
+    pub augment_kinds: Vec<crate::dataset::Augmentation>,
+}
+
+fn all_effects() -> Vec<crate::dataset::Augmentation> {
+    crate::dataset::Augmentation::ALL.iter().copied().filter(|a| *a != crate::dataset::Augmentation::None).collect()
 }
 
 impl Preset {
@@ -120,6 +130,8 @@ impl Preset {
             capture_interval_s: 3.0,
             camera: Camera::paper(),
             classes: 100,
+            augmented_copies: 1,
+            augment_kinds: all_effects(),
         }
     }
 
@@ -213,6 +225,11 @@ impl Preset {
         }
         if self.classes < 2 {
             return bad(format!("classes {} must be at least 2", self.classes));
+        }
+        if self.augmented_copies > 0
+            && (self.augment_kinds.is_empty() || self.augment_kinds.contains(&crate::dataset::Augmentation::None))
+        {
+            return bad("augment_kinds must name effects (not `none`) when augmented_copies > 0".into());
         }
         Ok(())
     }

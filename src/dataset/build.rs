@@ -25,9 +25,11 @@ use super::{
     Augmentation, ClassRecord, DatasetError, FrameRecord, RouteRecord, Source, Split, CLASSES_FILE, FRAMES_FILE,
     MANIFEST_FILE, PREVIEW_FILE, ROUTES_FILE,
 };
+use crate::augment::Effect;
 use crate::camera::{Camera, Pose, Renderer};
 use crate::geo::{OpenOptions, Orthophoto};
 use crate::route::{plan_routes, Preset};
+use crate::seeding::{stream, Purpose};
 
 /// Row groups rendered ahead of the writer at most.
 const WRITE_QUEUE: usize = 8;
@@ -59,7 +61,7 @@ pub struct BuildSummary {
     pub wall_s: f64,
     /// Planning, clustering and labelling (before the first frame is rendered).
     pub prepare_s: f64,
-    /// Time spent rendering, summed over threads.
+    /// Time spent rendering (and augmenting the augmented half), summed over threads.
     pub render_cpu_s: f64,
     /// Time spent PNG-encoding, summed over threads.
     pub encode_cpu_s: f64,
@@ -304,6 +306,34 @@ fn build_in_pool(options: &BuildOptions, progress: &ProgressBar, threads: usize)
             source_sha256: Vec::new(),
         });
     }
+    // The augmented half: copies of the base routes with one effect each, round-robin.
+    let base_routes = routes.len();
+    for copy in 1..=preset.augmented_copies as usize {
+        for base in 0..base_routes {
+            let kind = preset.augment_kinds[(base + copy - 1) % preset.augment_kinds.len()];
+            let mut route = routes[base].clone();
+            route.route_id = routes.len() as i32;
+            route.augmentation = kind;
+            route.first_frame_id = jobs.len() as i64;
+            let first = routes[base].first_frame_id as usize;
+            for i in first..first + routes[base].frame_count as usize {
+                let mut job = FrameJob { record: jobs[i].record.clone(), pose: jobs[i].pose };
+                job.record.frame_id = jobs.len() as i64;
+                job.record.route_id = route.route_id;
+                job.record.augmentation = kind;
+                class_counts[job.record.class_id as usize] += 1;
+                jobs.push(job);
+            }
+            routes.push(route);
+        }
+    }
+    let effects: Vec<(Augmentation, Effect)> = preset
+        .augment_kinds
+        .iter()
+        .map(|k| Effect::default_for(k.as_str()).map(|e| (*k, e)))
+        .collect::<Result<_, _>>()
+        .map_err(|e| DatasetError::Invalid { path: options.out.clone(), reason: e.to_string() })?;
+    let effect_of = |tag: Augmentation| effects.iter().find(|(k, _)| *k == tag).map(|(_, e)| e);
     let prepare_s = started.elapsed().as_secs_f64();
 
     let staging = Staging::create(&options.out)?;
@@ -349,6 +379,17 @@ fn build_in_pool(options: &BuildOptions, progress: &ProgressBar, threads: usize)
                             frame_index: job.record.frame_index,
                             source,
                         })?;
+                    if let Some(effect) = effect_of(job.record.augmentation) {
+                        let raw = std::mem::take(rgb);
+                        let mut image = image::RgbImage::from_raw(camera.width_px, camera.height_px, raw).ok_or(
+                            DatasetError::Encode { frame_id: job.record.frame_id, reason: "frame buffer size".into() },
+                        )?;
+                        let mut rng = stream(options.seed, Purpose::Augment, job.record.frame_id as u64);
+                        effect
+                            .apply(&mut image, &mut rng)
+                            .map_err(|source| DatasetError::Augment { frame_id: job.record.frame_id, source })?;
+                        *rgb = image.into_raw();
+                    }
                     let t1 = Instant::now();
                     // Room for an incompressible frame, so the buffer never regrows.
                     let mut png = Vec::with_capacity(camera.buffer_len() + 4096);

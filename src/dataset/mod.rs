@@ -43,6 +43,8 @@ pub enum DatasetError {
     Invalid { path: PathBuf, reason: String },
     #[error("route {route_id} frame {frame_index}: {source}")]
     Render { route_id: i32, frame_index: i32, source: crate::camera::RenderError },
+    #[error("frame {frame_id}: augmentation: {source}")]
+    Augment { frame_id: i64, source: crate::augment::AugmentError },
     #[error("frame {frame_id}: PNG encoding failed: {reason}")]
     Encode { frame_id: i64, reason: String },
     #[error("{points} frame positions cannot make {classes} classes: {reason}")]

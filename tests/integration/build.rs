@@ -130,3 +130,29 @@ fn stale_staging_directory_of_a_dead_build_is_cleared() {
     build_tiny(dir.path(), "d");
     assert!(!stale.exists());
 }
+
+#[test]
+fn augmented_half_carries_all_five_tags_and_validates() {
+    let dir = tempdir().unwrap();
+    let mut options = tiny_options(&dir.path().join("d"));
+    options.preset.augmented_copies = 1;
+    let summary = build_dataset(&options, &ProgressBar::hidden()).unwrap();
+    assert_eq!(summary.routes, 16);
+    let frames = tables::read_frame_records(&options.out.join(FRAMES_FILE)).unwrap();
+    let routes = tables::read_routes(&options.out.join(ROUTES_FILE)).unwrap();
+    let mut tags: Vec<&str> = routes.iter().map(|r| r.augmentation.as_str()).collect();
+    tags.sort();
+    tags.dedup();
+    assert_eq!(tags, ["bright", "cutout", "fog", "none", "rain", "snow"]);
+    // A copy flies its base route's frames with the same labels and split, other pixels.
+    for copy in &routes[8..] {
+        let base = &routes[copy.base_route_id as usize];
+        assert_eq!((copy.split, copy.frame_count, &copy.plan), (base.split, base.frame_count, &base.plan));
+        let a = &frames[base.first_frame_id as usize];
+        let b = &frames[copy.first_frame_id as usize];
+        assert_eq!((a.position, a.class_id, a.angle_deg), (b.position, b.class_id, b.angle_deg));
+        assert_eq!(b.augmentation, copy.augmentation);
+    }
+    let report = uavnav::validate::validate(&options.out, &ProgressBar::hidden());
+    assert!(report.passed, "{}", report.to_text());
+}

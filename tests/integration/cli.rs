@@ -71,3 +71,40 @@ fn help_matches_the_golden_file() {
     }
     assert_eq!(help, std::fs::read_to_string(&golden).unwrap(), "run with UPDATE_GOLDEN=1 to accept");
 }
+
+#[test]
+fn augment_writes_one_image_and_refuses_bad_input() {
+    let dir = tempdir().unwrap();
+    let input = dir.path().join("in.png");
+    image::RgbImage::from_fn(320, 180, |x, y| image::Rgb([x as u8, y as u8, 60])).save(&input).unwrap();
+    let output = dir.path().join("out.png");
+    let run = uavnav().args(["augment", "--kind", "rain", "--seed", "3"]).arg(&input).arg(&output).output().unwrap();
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    let first = std::fs::read(&output).unwrap();
+    uavnav().args(["augment", "--kind", "rain", "--seed", "3"]).arg(&input).arg(&output).output().unwrap();
+    assert_eq!(first, std::fs::read(&output).unwrap(), "same seed, same bytes");
+
+    let expect_error = |args: &[&str], input: &std::path::Path, needle: &str| {
+        let run = uavnav().args(args).arg(input).arg(dir.path().join("x.png")).output().unwrap();
+        assert_eq!(run.status.code(), Some(2), "{args:?}");
+        let err = String::from_utf8_lossy(&run.stderr);
+        assert!(err.contains(needle), "{args:?}: {err}");
+    };
+    expect_error(&["augment", "--kind", "hail"], &input, "unknown augmentation kind `hail`");
+    expect_error(
+        &["augment", "--kind", "rain", "--params", r#"{"speed": {"min": 0.1, "max": 7}}"#],
+        &input,
+        "parameter `speed`",
+    );
+    expect_error(
+        &["augment", "--kind", "fog", "--params", r#"{"thickness": 1}"#],
+        &input,
+        "`thickness`: unknown parameter",
+    );
+    let grey = dir.path().join("grey.png");
+    image::GrayImage::new(32, 32).save(&grey).unwrap();
+    expect_error(&["augment", "--kind", "snow"], &grey, "not an RGB image");
+    let broken = dir.path().join("broken.png");
+    std::fs::write(&broken, b"\x89PNG not really").unwrap();
+    expect_error(&["augment", "--kind", "snow"], &broken, "broken.png");
+}
