@@ -8,6 +8,10 @@
 
 use std::time::Instant;
 
+// As in the uavnav binary: effects allocate frame-sized planes, which glibc maps and unmaps.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 use uavnav::augment::io::{read_rgb, seeded};
 use uavnav::augment::Effect;
 

@@ -27,7 +27,8 @@ impl Plane {
     pub fn quantize_u8(&mut self) {
         for v in &mut self.data {
             // Clamp first, then round half up by truncation: no libm call in the loop.
-            *v = ((*v).clamp(0.0, 255.0) + 0.5) as u32 as f32;
+            // (signed conversion: SSE2 has a vector instruction for it, not for unsigned)
+            *v = ((*v).clamp(0.0, 255.0) + 0.5) as i32 as f32;
         }
     }
 }
@@ -196,18 +197,33 @@ pub fn motion_blur(plane: &Plane, length: usize, angle_deg: f32) -> Plane {
     let pw = source.width;
     let taps: Vec<(isize, isize, f32)> = taps.into_iter().map(|((r, c), v)| (r, c, v / total)).collect();
     let mut out = Plane::new(w, h);
+    let mut starts = vec![0usize; taps.len()];
     for y in 0..h {
-        let dst = &mut out.data[y * w..(y + 1) * w];
-        for &(dr, dc, weight) in &taps {
+        for (start, &(dr, dc, _)) in starts.iter_mut().zip(&taps) {
             let row = (y as isize + dr + margin as isize) as usize;
-            let start = row * pw + (dc + margin as isize) as usize;
-            for (d, s) in dst.iter_mut().zip(&source.data[start..start + w]) {
-                *d += weight * s;
+            *start = row * pw + (dc + margin as isize) as usize;
+        }
+        let dst = &mut out.data[y * w..(y + 1) * w];
+        // Blocks of LANES output pixels accumulate every tap in registers, stored once.
+        let mut x0 = 0;
+        while x0 < w {
+            let n = LANES.min(w - x0);
+            let mut acc = [0.0f32; LANES];
+            for (start, &(_, _, weight)) in starts.iter().zip(&taps) {
+                let src = &source.data[start + x0..start + x0 + n];
+                for (a, s) in acc.iter_mut().zip(src) {
+                    *a += weight * s;
+                }
             }
+            dst[x0..x0 + n].copy_from_slice(&acc[..n]);
+            x0 += n;
         }
     }
     out
 }
+
+/// Output pixels per register block of the motion blur.
+const LANES: usize = 16;
 
 /// Random phases are drawn from 2^12 steps of a turn: indistinguishable from continuous
 /// phases for noise, and a table lookup instead of a `sin_cos` per frequency bin.

@@ -146,7 +146,8 @@ fn salt(width: usize, height: usize, p: f64, rng: &mut impl Rng) -> Plane {
     let mut i = 0usize;
     loop {
         let u: f64 = rng.random::<f64>().max(f64::MIN_POSITIVE);
-        let gap = if p >= 1.0 { 0 } else { (u.ln() / log_q).floor() as usize };
+        // Both logs are negative, so the ratio is >= 0 and truncation is the floor.
+        let gap = if p >= 1.0 { 0 } else { (u.ln() / log_q) as usize };
         i = i.saturating_add(gap);
         if i >= n {
             break;
@@ -154,7 +155,7 @@ fn salt(width: usize, height: usize, p: f64, rng: &mut impl Rng) -> Plane {
         let v: f64 = rng.random();
         // Beta(0.5, 0.5) = sin^2(pi v / 2); folded onto the upper half.
         let value01 = 0.5 + 0.5 * (std::f64::consts::PI * v).cos().abs();
-        plane.data[i] = (value01 * 255.0).floor() as f32;
+        plane.data[i] = (value01 * 255.0) as u32 as f32;
         i += 1;
     }
     plane
@@ -234,11 +235,15 @@ pub fn rain(image: &mut RgbImage, params: &RainParams, rng: &mut impl Rng) {
         let noise_sum: f32 = noise.data.iter().take(1000_usize.div_ceil(3)).map(|v| 3.0 * v).sum::<f32>().floor();
         let noise_sum = if noise_sum > 0.0 { noise_sum } else { 1.0 };
         let colour = 110.0 + (130.0 % noise_sum);
-        for (px, a) in image.pixels_mut().zip(&noise.data) {
-            // imgaug strengthens drops by 1.3 before blending.
-            let alpha = (DROP_VISIBILITY * a / 255.0).min(1.0);
-            for c in px.0.iter_mut() {
-                *c = ((1.0 - alpha) * *c as f32 + alpha * colour).clamp(0.0, 255.0) as u8;
+        // The noise holds whole values 0-255: blend through a table per (noise, channel value).
+        let alpha: Vec<f32> = (0..256).map(|n| (DROP_VISIBILITY * n as f32 / 255.0).min(1.0)).collect();
+        let raw: &mut [u8] = image;
+        for (px, n) in raw.chunks_exact_mut(3).zip(&noise.data) {
+            let a = alpha[*n as usize];
+            let drop = a * colour;
+            let keep = 1.0 - a;
+            for c in px.iter_mut() {
+                *c = (keep * *c as f32 + drop) as i32 as u8;
             }
         }
     }
@@ -260,21 +265,23 @@ pub fn snow(image: &mut RgbImage, params: &SnowParams, rng: &mut impl Rng) {
         let sigma_fraction = params.blur_sigma_fraction.sample(rng);
         let (lo, hi) = params.blur_sigma_limits;
         let sigma = (w.max(h) as f64 * sigma_fraction).clamp(lo, hi) as f32;
-        let mut noise = particle_plane(&draw, w, h, Some(sigma), rng);
+        let noise = particle_plane(&draw, w, h, Some(sigma), rng);
         // Gamma contrast makes flake sizes less uniform; the gain makes them visible again.
+        // With the noise in whole values 0-255, both blends become tables: the glow adds
+        // floor(glow x flake) to a channel, then the flake itself is the floor of the maximum.
         let gamma = 1.0 + 2.0 * (1.0 - uniformity);
-        let gain = (1.0 + 5.0 * (1.0 - uniformity)) as f32;
-        let lut: Vec<f32> = (0..256).map(|v| (255.0 * (v as f64 / 255.0).powf(gamma)).round() as f32 * gain).collect();
-        for v in &mut noise.data {
-            *v = lut[*v as usize];
-        }
-        let glow = (0.1 + 20.0 * draw.speed) as f32;
-        let main = (1.0 + 20.0 * draw.speed) as f32;
-        for (px, n) in image.pixels_mut().zip(&noise.data) {
-            for c in px.0.iter_mut() {
-                // Each blend ends in 8 bits, as imgaug's does.
-                let summed = (*c as f32 + glow * n).clamp(0.0, 255.0) as u32 as f32;
-                *c = summed.max(main * n).clamp(0.0, 255.0) as u8;
+        let gain = 1.0 + 5.0 * (1.0 - uniformity);
+        let glow = 0.1 + 20.0 * draw.speed;
+        let main = 1.0 + 20.0 * draw.speed;
+        let flake = |v: usize| (255.0 * (v as f64 / 255.0).powf(gamma)).round() * gain;
+        let glow_add: Vec<u16> = (0..256).map(|v| (glow * flake(v)).clamp(0.0, 255.0) as u16).collect();
+        let peak: Vec<u8> = (0..256).map(|v| (main * flake(v)).clamp(0.0, 255.0) as u8).collect();
+        let raw: &mut [u8] = image;
+        for (px, n) in raw.chunks_exact_mut(3).zip(&noise.data) {
+            let n = *n as usize;
+            let (add, top) = (glow_add[n], peak[n]);
+            for c in px.iter_mut() {
+                *c = ((*c as u16 + add).min(255) as u8).max(top);
             }
         }
     }
