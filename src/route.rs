@@ -18,6 +18,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::camera::Camera;
 use crate::geo::{Georef, MapPoint};
+pub use crate::seeding::Range;
 use crate::seeding::{stream, Purpose};
 
 /// Errors of planning routes.
@@ -31,32 +32,6 @@ pub enum RouteError {
     UnknownPreset(String),
     #[error("{path}: {reason}")]
     PresetFile { path: String, reason: String },
-}
-
-/// A closed interval `[min, max]`.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Range {
-    pub min: f64,
-    pub max: f64,
-}
-
-impl Range {
-    pub const fn new(min: f64, max: f64) -> Range {
-        Range { min, max }
-    }
-
-    pub fn sample(&self, rng: &mut impl Rng) -> f64 {
-        if self.max > self.min {
-            rng.random_range(self.min..self.max)
-        } else {
-            self.min
-        }
-    }
-
-    fn is_valid_positive(&self) -> bool {
-        self.min.is_finite() && self.max.is_finite() && self.min > 0.0 && self.max >= self.min
-    }
 }
 
 /// How routes choose their start and end points.
@@ -198,10 +173,10 @@ impl Preset {
         if self.base_routes == 0 {
             return bad("base_routes must be at least 1".into());
         }
-        if !self.altitude_m.is_valid_positive() {
+        if !self.altitude_m.within(f64::MIN_POSITIVE, f64::INFINITY) {
             return bad(format!("altitude_m {:?} must be a positive range", self.altitude_m));
         }
-        if !self.speed_mps.is_valid_positive() {
+        if !self.speed_mps.within(f64::MIN_POSITIVE, f64::INFINITY) {
             return bad(format!("speed_mps {:?} must be a positive range", self.speed_mps));
         }
         if !(self.capture_interval_s.is_finite() && self.capture_interval_s > 0.0) {

@@ -1,8 +1,9 @@
 //! Seeded random streams: every draw in the toolkit comes from `stream(seed, purpose, item)`,
 //! so results do not depend on thread count or on the order items are processed in.
 
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
 
 /// What a random stream is for; keeps streams of different stages independent.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -26,6 +27,33 @@ pub fn stream(seed: u64, purpose: Purpose, item: u64) -> ChaCha8Rng {
     let mut rng = ChaCha8Rng::seed_from_u64(z);
     rng.set_stream(item);
     rng
+}
+
+/// A uniform range `[min, max)` to draw from (a single value when `min == max`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Range {
+    pub min: f64,
+    pub max: f64,
+}
+
+impl Range {
+    pub const fn new(min: f64, max: f64) -> Range {
+        Range { min, max }
+    }
+
+    pub fn sample(&self, rng: &mut impl Rng) -> f64 {
+        if self.max > self.min {
+            rng.random_range(self.min..self.max)
+        } else {
+            self.min
+        }
+    }
+
+    /// Whether both ends are finite, ordered, and within `[lo, hi]`.
+    pub fn within(&self, lo: f64, hi: f64) -> bool {
+        self.min.is_finite() && self.max.is_finite() && self.min <= self.max && self.min >= lo && self.max <= hi
+    }
 }
 
 #[cfg(test)]

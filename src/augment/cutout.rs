@@ -5,20 +5,20 @@ use image::RgbImage;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
-use super::{AugmentError, Span};
+use super::{check_range, AugmentError, Range};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct CutoutParams {
     /// Side of the square as a fraction of the shorter image side.
-    pub size: Span,
+    pub size: Range,
     /// Fill value for every channel.
     pub fill: u8,
 }
 
 impl Default for CutoutParams {
     fn default() -> Self {
-        CutoutParams { size: Span::new(0.2, 0.2), fill: 128 }
+        CutoutParams { size: Range::new(0.2, 0.2), fill: 128 }
     }
 }
 
@@ -26,7 +26,7 @@ impl CutoutParams {
     /// # Errors
     /// A size outside (0, 1].
     pub fn validate(&self) -> Result<(), AugmentError> {
-        self.size.check("cutout", "size", 1e-6, 1.0)
+        check_range(&self.size, "cutout", "size", 1e-6, 1.0)
     }
 }
 

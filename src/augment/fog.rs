@@ -7,39 +7,39 @@ use rand::Rng;
 use serde::{Deserialize, Serialize};
 
 use super::filters::{frequency_noise, resize_cubic, Plane};
-use super::{AugmentError, Span};
+use super::{check_range, AugmentError, Range};
 
 /// Parameters of fog (imgaug `Fog()` defaults).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct FogParams {
     /// Mean brightness of the cloud, 0-255.
-    pub intensity_mean: Span,
+    pub intensity_mean: Range,
     /// Spectral exponent of the fine intensity noise (more negative = smoother).
-    pub intensity_freq_exponent: Span,
+    pub intensity_freq_exponent: Range,
     /// Standard deviation of the coarse 8x8 intensity field.
     pub intensity_coarse_scale: f64,
-    pub alpha_min: Span,
+    pub alpha_min: Range,
     pub alpha_multiplier: f64,
     /// Resolution of the alpha noise on its long side, pixels (integers, inclusive).
     pub alpha_size_px_max: (u32, u32),
-    pub alpha_freq_exponent: Span,
+    pub alpha_freq_exponent: Range,
     pub sparsity: f64,
-    pub density_multiplier: Span,
+    pub density_multiplier: Range,
 }
 
 impl Default for FogParams {
     fn default() -> Self {
         FogParams {
-            intensity_mean: Span::new(220.0, 255.0),
-            intensity_freq_exponent: Span::new(-2.0, -1.5),
+            intensity_mean: Range::new(220.0, 255.0),
+            intensity_freq_exponent: Range::new(-2.0, -1.5),
             intensity_coarse_scale: 2.0,
-            alpha_min: Span::new(0.7, 0.9),
+            alpha_min: Range::new(0.7, 0.9),
             alpha_multiplier: 0.3,
             alpha_size_px_max: (2, 8),
-            alpha_freq_exponent: Span::new(-4.0, -2.0),
+            alpha_freq_exponent: Range::new(-4.0, -2.0),
             sparsity: 0.9,
-            density_multiplier: Span::new(0.4, 0.9),
+            density_multiplier: Range::new(0.4, 0.9),
         }
     }
 }
@@ -50,11 +50,11 @@ impl FogParams {
     pub fn validate(&self) -> Result<(), AugmentError> {
         let bad =
             |name: &str, reason: String| Err(AugmentError::Parameter { kind: "fog".into(), name: name.into(), reason });
-        self.intensity_mean.check("fog", "intensity_mean", 0.0, 255.0)?;
-        self.intensity_freq_exponent.check("fog", "intensity_freq_exponent", -10.0, 0.0)?;
-        self.alpha_min.check("fog", "alpha_min", 0.0, 1.0)?;
-        self.alpha_freq_exponent.check("fog", "alpha_freq_exponent", -10.0, 0.0)?;
-        self.density_multiplier.check("fog", "density_multiplier", 0.0, 1.0)?;
+        check_range(&self.intensity_mean, "fog", "intensity_mean", 0.0, 255.0)?;
+        check_range(&self.intensity_freq_exponent, "fog", "intensity_freq_exponent", -10.0, 0.0)?;
+        check_range(&self.alpha_min, "fog", "alpha_min", 0.0, 1.0)?;
+        check_range(&self.alpha_freq_exponent, "fog", "alpha_freq_exponent", -10.0, 0.0)?;
+        check_range(&self.density_multiplier, "fog", "density_multiplier", 0.0, 1.0)?;
         if !(self.intensity_coarse_scale.is_finite() && self.intensity_coarse_scale >= 0.0) {
             return bad("intensity_coarse_scale", format!("{} must be >= 0", self.intensity_coarse_scale));
         }

@@ -39,38 +39,21 @@ pub enum AugmentError {
     Pipeline(String),
 }
 
-/// A uniform range `[min, max)` (a single value when `min == max`).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Span {
-    pub min: f64,
-    pub max: f64,
-}
+pub use crate::seeding::Range;
 
-impl Span {
-    pub const fn new(min: f64, max: f64) -> Span {
-        Span { min, max }
-    }
-
-    pub fn sample(&self, rng: &mut impl Rng) -> f64 {
-        if self.max > self.min {
-            rng.random_range(self.min..self.max)
-        } else {
-            self.min
-        }
-    }
-
-    /// # Errors
-    /// Non-finite, reversed, or outside `[lo, hi]`.
-    pub fn check(&self, kind: &str, name: &str, lo: f64, hi: f64) -> Result<(), AugmentError> {
-        if !(self.min.is_finite() && self.max.is_finite()) || self.max < self.min || self.min < lo || self.max > hi {
-            return Err(AugmentError::Parameter {
-                kind: kind.into(),
-                name: name.into(),
-                reason: format!("{}..{} must lie within {lo}..{hi}, min <= max", self.min, self.max),
-            });
-        }
+/// Checks a parameter range of an effect.
+///
+/// # Errors
+/// Non-finite, reversed, or outside `[lo, hi]`.
+pub fn check_range(range: &Range, kind: &str, name: &str, lo: f64, hi: f64) -> Result<(), AugmentError> {
+    if range.within(lo, hi) {
         Ok(())
+    } else {
+        Err(AugmentError::Parameter {
+            kind: kind.into(),
+            name: name.into(),
+            reason: format!("{}..{} must lie within {lo}..{hi}, min <= max", range.min, range.max),
+        })
     }
 }
 
@@ -273,7 +256,7 @@ mod tests {
     fn overrides_are_checked() {
         let e = Effect::with_overrides("rain", &serde_json::json!({"density": {"min": 0.05, "max": 0.1}})).unwrap();
         let Effect::Rain(p) = e else { panic!() };
-        assert_eq!(p.density, Span::new(0.05, 0.1));
+        assert_eq!(p.density, Range::new(0.05, 0.1));
         assert!(matches!(
             Effect::with_overrides("rain", &serde_json::json!({"dennsity": 1})),
             Err(AugmentError::Parameter { .. })

@@ -10,7 +10,7 @@ use rand::Rng;
 use serde::{Deserialize, Serialize};
 
 use super::filters::{gaussian_blur, motion_blur, resize_cubic, Plane};
-use super::{AugmentError, Span};
+use super::{check_range, AugmentError, Range};
 
 /// Rain drops' alpha gain (imgaug: "increases the visibility of drops a bit").
 const DROP_VISIBILITY: f32 = 1.3;
@@ -25,29 +25,29 @@ pub struct RainParams {
     /// Layers per image, drawn uniformly (inclusive).
     pub layers: (u32, u32),
     /// Share of salted pixels per layer.
-    pub density: Span,
+    pub density: Range,
     /// 1 = particles everywhere, 0 = strongly patchy.
-    pub density_uniformity: Span,
+    pub density_uniformity: Range,
     /// Drop size as a fraction of the image: the noise is drawn at `1 - drop_size` resolution.
-    pub drop_size: Span,
+    pub drop_size: Range,
     /// Unused by rain's blend (kept for imgaug parity of the parameter set).
-    pub drop_size_uniformity: Span,
+    pub drop_size_uniformity: Range,
     /// Fall direction, degrees from vertical.
-    pub angle_deg: Span,
+    pub angle_deg: Range,
     /// Streak length as a fraction of the long side of the image.
-    pub speed: Span,
+    pub speed: Range,
 }
 
 impl Default for RainParams {
     fn default() -> Self {
         RainParams {
             layers: (1, 3),
-            density: Span::new(0.03, 0.14),
-            density_uniformity: Span::new(0.8, 1.0),
-            drop_size: Span::new(0.01, 0.02),
-            drop_size_uniformity: Span::new(0.2, 0.5),
-            angle_deg: Span::new(-15.0, 15.0),
-            speed: Span::new(0.04, 0.20),
+            density: Range::new(0.03, 0.14),
+            density_uniformity: Range::new(0.8, 1.0),
+            drop_size: Range::new(0.01, 0.02),
+            drop_size_uniformity: Range::new(0.2, 0.5),
+            angle_deg: Range::new(-15.0, 15.0),
+            speed: Range::new(0.04, 0.20),
         }
     }
 }
@@ -57,14 +57,14 @@ impl Default for RainParams {
 #[serde(default, deny_unknown_fields)]
 pub struct SnowParams {
     pub layers: (u32, u32),
-    pub density: Span,
-    pub density_uniformity: Span,
-    pub flake_size: Span,
-    pub flake_size_uniformity: Span,
-    pub angle_deg: Span,
-    pub speed: Span,
+    pub density: Range,
+    pub density_uniformity: Range,
+    pub flake_size: Range,
+    pub flake_size_uniformity: Range,
+    pub angle_deg: Range,
+    pub speed: Range,
     /// Gaussian blur sigma as a fraction of the long side, clamped to `blur_sigma_limits`.
-    pub blur_sigma_fraction: Span,
+    pub blur_sigma_fraction: Range,
     pub blur_sigma_limits: (f64, f64),
 }
 
@@ -72,13 +72,13 @@ impl Default for SnowParams {
     fn default() -> Self {
         SnowParams {
             layers: (1, 3),
-            density: Span::new(0.005, 0.075),
-            density_uniformity: Span::new(0.3, 0.9),
-            flake_size: Span::new(0.2, 0.7),
-            flake_size_uniformity: Span::new(0.4, 0.8),
-            angle_deg: Span::new(-30.0, 30.0),
-            speed: Span::new(0.007, 0.03),
-            blur_sigma_fraction: Span::new(0.0001, 0.001),
+            density: Range::new(0.005, 0.075),
+            density_uniformity: Range::new(0.3, 0.9),
+            flake_size: Range::new(0.2, 0.7),
+            flake_size_uniformity: Range::new(0.4, 0.8),
+            angle_deg: Range::new(-30.0, 30.0),
+            speed: Range::new(0.007, 0.03),
+            blur_sigma_fraction: Range::new(0.0001, 0.001),
             blur_sigma_limits: (0.5, 3.75),
         }
     }
@@ -100,12 +100,12 @@ impl RainParams {
     /// A parameter out of range.
     pub fn validate(&self) -> Result<(), AugmentError> {
         check_layers("rain", self.layers)?;
-        self.density.check("rain", "density", 0.0, 1.0)?;
-        self.density_uniformity.check("rain", "density_uniformity", 0.0, 1.0)?;
-        self.drop_size.check("rain", "drop_size", 0.0, 0.999)?;
-        self.drop_size_uniformity.check("rain", "drop_size_uniformity", 0.0, 1.0)?;
-        self.angle_deg.check("rain", "angle_deg", -90.0, 90.0)?;
-        self.speed.check("rain", "speed", 0.0, 1.0)
+        check_range(&self.density, "rain", "density", 0.0, 1.0)?;
+        check_range(&self.density_uniformity, "rain", "density_uniformity", 0.0, 1.0)?;
+        check_range(&self.drop_size, "rain", "drop_size", 0.0, 0.999)?;
+        check_range(&self.drop_size_uniformity, "rain", "drop_size_uniformity", 0.0, 1.0)?;
+        check_range(&self.angle_deg, "rain", "angle_deg", -90.0, 90.0)?;
+        check_range(&self.speed, "rain", "speed", 0.0, 1.0)
     }
 }
 
@@ -114,13 +114,13 @@ impl SnowParams {
     /// A parameter out of range.
     pub fn validate(&self) -> Result<(), AugmentError> {
         check_layers("snow", self.layers)?;
-        self.density.check("snow", "density", 0.0, 1.0)?;
-        self.density_uniformity.check("snow", "density_uniformity", 0.0, 1.0)?;
-        self.flake_size.check("snow", "flake_size", 0.0, 0.999)?;
-        self.flake_size_uniformity.check("snow", "flake_size_uniformity", 0.0, 1.0)?;
-        self.angle_deg.check("snow", "angle_deg", -90.0, 90.0)?;
-        self.speed.check("snow", "speed", 0.0, 1.0)?;
-        self.blur_sigma_fraction.check("snow", "blur_sigma_fraction", 0.0, 1.0)?;
+        check_range(&self.density, "snow", "density", 0.0, 1.0)?;
+        check_range(&self.density_uniformity, "snow", "density_uniformity", 0.0, 1.0)?;
+        check_range(&self.flake_size, "snow", "flake_size", 0.0, 0.999)?;
+        check_range(&self.flake_size_uniformity, "snow", "flake_size_uniformity", 0.0, 1.0)?;
+        check_range(&self.angle_deg, "snow", "angle_deg", -90.0, 90.0)?;
+        check_range(&self.speed, "snow", "speed", 0.0, 1.0)?;
+        check_range(&self.blur_sigma_fraction, "snow", "blur_sigma_fraction", 0.0, 1.0)?;
         let (lo, hi) = self.blur_sigma_limits;
         if !(lo.is_finite() && hi.is_finite() && lo > 0.0 && hi >= lo) {
             return Err(AugmentError::Parameter {
