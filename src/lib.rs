@@ -9,6 +9,7 @@ pub mod augment;
 pub mod camera;
 pub mod dataset;
 pub mod geo;
+pub mod metrics;
 pub mod route;
 pub mod seeding;
 pub mod validate;
