@@ -85,7 +85,7 @@ pub struct Preset {
 }
 
 fn all_effects() -> Vec<crate::dataset::Augmentation> {
-    crate::dataset::Augmentation::ALL.iter().copied().filter(|a| *a != crate::dataset::Augmentation::None).collect()
+    crate::dataset::Augmentation::EFFECTS.to_vec()
 }
 
 impl Preset {

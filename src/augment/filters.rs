@@ -79,19 +79,6 @@ pub fn resize_cubic(plane: &Plane, width: usize, height: usize) -> Plane {
     out
 }
 
-/// Nearest-neighbour resize (OpenCV `INTER_NEAREST`).
-pub fn resize_nearest(plane: &Plane, width: usize, height: usize) -> Plane {
-    let mut out = Plane::new(width, height);
-    for y in 0..height {
-        let sy = ((y * plane.height) / height).min(plane.height - 1);
-        for x in 0..width {
-            let sx = ((x * plane.width) / width).min(plane.width - 1);
-            out.data[y * width + x] = plane.at(sx, sy);
-        }
-    }
-    out
-}
-
 fn reflect101(i: isize, n: usize) -> usize {
     let n = n as isize;
     if n == 1 {

@@ -282,7 +282,7 @@ fn run_augment(args: AugmentArgs) -> Result<ExitCode> {
     match (&args.seeds, &args.inputs) {
         (Some(seeds), Some(inputs)) => {
             let kinds: Vec<String> = if args.kind == "all" {
-                ["cutout", "rain", "snow", "fog", "bright"].map(String::from).to_vec()
+                uavnav::dataset::Augmentation::EFFECTS.iter().map(|a| a.as_str().to_string()).collect()
             } else {
                 args.kind.split(',').map(|k| k.trim().to_string()).collect()
             };

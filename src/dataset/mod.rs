@@ -107,6 +107,10 @@ impl Augmentation {
         Augmentation::Bright,
     ];
 
+    /// The image effects, that is every tag but `none`.
+    pub const EFFECTS: [Augmentation; 5] =
+        [Augmentation::Cutout, Augmentation::Rain, Augmentation::Snow, Augmentation::Fog, Augmentation::Bright];
+
     pub fn as_str(&self) -> &'static str {
         match self {
             Augmentation::None => "none",
