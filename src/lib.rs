@@ -3,13 +3,17 @@
 //!
 //! The modules follow the pipeline: [`geo`] (orthophoto I/O) -> [`camera`] (poses, rendering)
 //! -> [`route`] (flight plans) -> [`dataset`] (records, classes, splits, Parquet) ->
-//! [`validate`] (integrity checks).
+//! [`validate`] (integrity checks) -> [`sim`] (the closed-loop flight) -> [`adapter`] (the
+//! one policy trait and its backends) -> [`metrics`] -> [`report`].
 
+pub mod adapter;
 pub mod augment;
 pub mod camera;
 pub mod dataset;
 pub mod geo;
 pub mod metrics;
+pub mod report;
 pub mod route;
 pub mod seeding;
+pub mod sim;
 pub mod validate;

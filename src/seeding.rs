@@ -15,6 +15,7 @@ pub enum Purpose {
     Split = 4,
     Augment = 5,
     Flight = 6,
+    FlightImage = 7,
 }
 
 /// The random stream of one item (a route, a frame, a flight) for one purpose.

@@ -35,6 +35,21 @@ impl<'a> MapCanvas<'a> {
         MapCanvas { georef: &map.georef, factor: 1.0 / step as f64, image }
     }
 
+    /// The map reduced as in [`MapCanvas::new`], in light grey quantised to 6 levels: coloured
+    /// lines stand out, and the PNG stays several times smaller than the colour canvas.
+    pub fn muted(map: &'a Orthophoto) -> MapCanvas<'a> {
+        let mut canvas = MapCanvas::new(map);
+        for px in canvas.image.pixels_mut() {
+            let [r, g, b] = px.0;
+            // Undo the darkening of `new` roughly, then grey, quantise and lift.
+            let grey = (r as u32 * 77 + g as u32 * 150 + b as u32 * 29) >> 8;
+            let level = (grey * 10 / 7).min(255) * 6 / 256;
+            let value = (120 + level * 20) as u8;
+            *px = Rgb([value, value, value]);
+        }
+        canvas
+    }
+
     fn to_canvas(&self, p: MapPoint) -> (f64, f64) {
         let (c, r) = self.georef.to_pixel(p);
         (c * self.factor, r * self.factor)

@@ -1,0 +1,210 @@
+//! The one model adapter: what a policy observes at each step, what it may answer, and the
+//! backends behind the trait (built-in `oracle` and `dead-reckoning`, external `process`).
+//!
+//! A policy sees only what a GNSS-free UAV knows: the current frame, the last K frames with
+//! their dead-reckoned positions (start plus the commanded moves, no wind) and commanded
+//! headings, the frame at the end point, the start and end coordinates, the planned route, and,
+//! for matching policies, the candidate images of the step. True positions reach only a
+//! policy that declares [`Needs::truth`], which only the built-in `oracle` does.
+
+pub mod builtin;
+pub mod process;
+
+use std::sync::Arc;
+
+use image::RgbImage;
+use serde::{Deserialize, Serialize};
+
+use crate::camera::Camera;
+use crate::geo::MapPoint;
+use crate::route::Polyline;
+
+/// Why a policy could not answer; the flight fails with this reason, the run goes on.
+#[derive(Debug, Clone, thiserror::Error, PartialEq)]
+pub enum PolicyError {
+    #[error("cannot start the policy: {0}")]
+    Start(String),
+    #[error("no answer within {seconds} s")]
+    Timeout { seconds: f64 },
+    #[error("policy process exited: {0}")]
+    Exited(String),
+    #[error("unparseable answer {line:?}: {reason}")]
+    Garbage { line: String, reason: String },
+    #[error("wrong answer shape {line:?}: {reason}")]
+    WrongShape { line: String, reason: String },
+    #[error("policy I/O failed: {0}")]
+    Io(String),
+}
+
+/// What a policy needs the runner to prepare.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct Needs {
+    /// Candidate images per step (N = 1 + 4k, k >= 1), for matching policies.
+    pub candidates: Option<usize>,
+    /// The true position (the `oracle` only; never offered to external policies).
+    pub truth: bool,
+}
+
+/// One frame seen in flight, with what the UAV believes about where it was taken.
+#[derive(Debug, Clone)]
+pub struct SeenFrame {
+    pub image: Arc<RgbImage>,
+    /// Start plus the commanded moves so far, map metres.
+    pub position_dr: MapPoint,
+    /// The commanded heading the camera faced, degrees counter-clockwise from east.
+    pub heading_deg: f64,
+    pub step: u32,
+}
+
+/// A candidate image of a matching policy: a view rendered at a known map position.
+#[derive(Debug, Clone)]
+pub struct Candidate {
+    pub image: Arc<RgbImage>,
+    pub position: MapPoint,
+    pub heading_deg: f64,
+}
+
+/// The candidate set of one route step, shared by every flight of the route.
+#[derive(Debug, Clone)]
+pub struct CandidateSet {
+    pub route_id: i32,
+    /// Index of the route step (the ideal route point at `index x step`).
+    pub index: u32,
+    pub candidates: Vec<Candidate>,
+}
+
+/// What a policy knows before the first step of a flight.
+#[derive(Debug, Clone)]
+pub struct Briefing {
+    pub flight_id: u32,
+    pub route_id: i32,
+    /// The nominal (un-jittered) start, map metres.
+    pub start: MapPoint,
+    pub end: MapPoint,
+    /// The planned route from start to end.
+    pub route: Arc<Polyline>,
+    /// The view at the end point (nominal altitude, heading of the route's last leg).
+    pub end_frame: Arc<RgbImage>,
+    pub camera: Camera,
+    pub nominal_altitude_m: f64,
+    pub step_m: f64,
+    pub history_frames: usize,
+    /// Map CRS, as WKT or authority code, for policies that convert coordinates.
+    pub crs: String,
+}
+
+/// What a policy sees at one step.
+#[derive(Debug, Clone)]
+pub struct Observation<'a> {
+    pub step: u32,
+    /// The last frames, oldest first; the last one is the current frame.
+    pub frames: &'a [SeenFrame],
+    pub candidates: Option<&'a CandidateSet>,
+    /// The true position, only for policies that declare [`Needs::truth`].
+    pub truth: Option<MapPoint>,
+}
+
+impl Observation<'_> {
+    /// The current frame.
+    pub fn current(&self) -> Option<&SeenFrame> {
+        self.frames.last()
+    }
+}
+
+/// A policy's answer at one step.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Answer {
+    /// Fly this way, degrees counter-clockwise from east.
+    Heading { heading_deg: f64 },
+    /// "I am here": the runner heads for the ideal route point one step ahead of it.
+    Position { position: MapPoint },
+}
+
+/// A navigation policy for one flight at a time. `reset` starts a flight.
+pub trait Policy: Send {
+    /// # Errors
+    /// The policy failed; the flight fails with the reason.
+    fn reset(&mut self, briefing: &Briefing) -> Result<(), PolicyError>;
+    /// # Errors
+    /// The policy failed; the flight fails with the reason.
+    fn step(&mut self, observation: &Observation) -> Result<Answer, PolicyError>;
+}
+
+/// Makes policies: one per worker thread, a fresh one after a policy failed.
+pub trait PolicyFactory: Sync {
+    /// The model's name in reports.
+    fn name(&self) -> String;
+    fn needs(&self) -> Needs;
+    /// # Errors
+    /// The policy cannot be started.
+    fn create(&self) -> Result<Box<dyn Policy>, PolicyError>;
+}
+
+/// Pure pursuit along the planned route: the heading from `position` to the route point one
+/// step beyond `position`'s closest route point, or straight to the end once within a step
+/// of it. This is how a position estimate becomes a heading (PAPER.md: classification and
+/// matching methods head for the next ideal route point).
+pub fn steer_along(route: &Polyline, end: MapPoint, position: MapPoint, step_m: f64) -> f64 {
+    let target = if position.distance_to(end) <= step_m {
+        end
+    } else {
+        let (_, along) = route.project(position);
+        route.at(along + step_m).0
+    };
+    position.bearing_to_deg(target)
+}
+
+/// The `N = 1 + 4k` candidate positions around an ideal route point: the point itself, then
+/// for j = 1..k the four diagonal offsets (+-j x spacing east, +-j x spacing north).
+pub fn candidate_offsets(count: usize, spacing_m: f64) -> Vec<(f64, f64)> {
+    let mut offsets = vec![(0.0, 0.0)];
+    let rings = count.saturating_sub(1) / 4;
+    for j in 1..=rings {
+        let d = j as f64 * spacing_m;
+        offsets.extend([(d, d), (-d, d), (-d, -d), (d, -d)]);
+    }
+    offsets
+}
+
+/// Checks a candidate count: 1 + 4k with k >= 1.
+///
+/// # Errors
+/// A count not of the form 1 + 4k.
+pub fn check_candidate_count(count: usize) -> Result<(), String> {
+    if count >= 5 && (count - 1) % 4 == 0 {
+        Ok(())
+    } else {
+        Err(format!("candidate count must be 1 + 4k (5, 9, 17, ...), got {count}"))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn steering_follows_the_route_and_ends_at_the_end() {
+        let route =
+            Polyline::new(vec![MapPoint::new(0.0, 0.0), MapPoint::new(300.0, 0.0), MapPoint::new(300.0, 300.0)]);
+        let end = MapPoint::new(300.0, 300.0);
+        // On the first leg, aim 30 m ahead along it.
+        assert!((steer_along(&route, end, MapPoint::new(100.0, 0.0), 30.0) - 0.0).abs() < 1e-9);
+        // 30 m left of the route: back towards the point 30 m ahead (south-east).
+        assert!((steer_along(&route, end, MapPoint::new(100.0, 30.0), 30.0) + 45.0).abs() < 1e-9);
+        // Near the end: straight at it.
+        let h = steer_along(&route, end, MapPoint::new(280.0, 290.0), 30.0);
+        assert!((h - MapPoint::new(280.0, 290.0).bearing_to_deg(end)).abs() < 1e-9);
+    }
+
+    #[test]
+    fn candidate_sets_have_the_papers_sizes() {
+        for count in [9, 17, 25, 33, 41] {
+            check_candidate_count(count).unwrap();
+            let offsets = candidate_offsets(count, 50.0);
+            assert_eq!(offsets.len(), count);
+            assert!(offsets.contains(&(((count - 1) / 4) as f64 * 50.0, -(((count - 1) / 4) as f64) * 50.0)));
+        }
+        assert!(check_candidate_count(10).is_err() && check_candidate_count(1).is_err());
+    }
+}

@@ -1,0 +1,371 @@
+//! The `process` backend: any program, in any language, spoken to over stdin/stdout in JSON
+//! lines. The protocol (also in the README):
+//!
+//! ```text
+//! -> {"type":"reset","flight_id":3,"route_id":5,"start":[x,y],"end":[x,y],"route":[[x,y],...],
+//!     "end_frame":"/abs/end.png","step_m":30.0,"history_frames":5,"nominal_altitude_m":400.0,
+//!     "camera":{"hfov_deg":79.9,"width_px":320,"height_px":180},"crs":"EPSG:26918"}
+//! <- {"type":"ready"}
+//! -> {"type":"step","step":0,"frames":[{"path":"/abs/f00000.png","step":0,"position_dr":[x,y],
+//!     "heading_deg":12.5}, ...],"candidates":[{"path":"...","position":[x,y],"heading_deg":h}, ...]}
+//! <- {"heading_deg": 10.0}        or        {"position": [x, y]}
+//! -> {"type":"shutdown"}
+//! ```
+//!
+//! Coordinates are map metres (x east, y north) in the dataset's map CRS; headings are degrees
+//! counter-clockwise from east. `frames` holds the last K frames, oldest first, the current one
+//! last; `candidates` appears only when the run asks for candidate sets. Frames are PNG files
+//! that stay readable until the next step. A step that takes longer than the timeout, a process
+//! that exits, a line that is not JSON or an answer of the wrong shape fails the flight with
+//! that reason; the process is killed and a fresh one serves the next flight.
+
+use std::io::{BufRead, BufReader, Write};
+use std::path::{Path, PathBuf};
+use std::process::{Child, ChildStdin, Command, Stdio};
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::sync::mpsc::{channel, Receiver, RecvTimeoutError};
+use std::time::Duration;
+
+use image::RgbImage;
+use serde_json::{json, Value};
+
+use super::{Answer, Briefing, Needs, Observation, Policy, PolicyError, PolicyFactory};
+use crate::geo::MapPoint;
+
+/// How to run an external policy.
+#[derive(Debug, Clone)]
+pub struct ProcessConfig {
+    /// Program and arguments.
+    pub command: Vec<String>,
+    /// Where frame files are written (one folder per process).
+    pub work_dir: PathBuf,
+    /// Longest wait for any answer.
+    pub timeout: Duration,
+    /// Candidate images per step, for matching policies.
+    pub candidates: Option<usize>,
+}
+
+/// Starts one process per worker, and a fresh one after a failure.
+pub struct ProcessFactory {
+    config: ProcessConfig,
+    started: AtomicU32,
+}
+
+impl ProcessFactory {
+    /// # Errors
+    /// An empty command, or a work folder that cannot be created.
+    pub fn new(config: ProcessConfig) -> Result<ProcessFactory, PolicyError> {
+        if config.command.is_empty() {
+            return Err(PolicyError::Start("empty command".into()));
+        }
+        std::fs::create_dir_all(&config.work_dir)
+            .map_err(|e| PolicyError::Start(format!("{}: {e}", config.work_dir.display())))?;
+        Ok(ProcessFactory { config, started: AtomicU32::new(0) })
+    }
+
+    /// Processes started so far.
+    pub fn started(&self) -> u32 {
+        self.started.load(Ordering::Relaxed)
+    }
+}
+
+impl PolicyFactory for ProcessFactory {
+    fn name(&self) -> String {
+        let program = Path::new(&self.config.command[0]);
+        let program = program.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        match self.config.command.get(1) {
+            Some(first) if ["python", "python3", "node", "ruby", "perl", "bash", "sh"].contains(&program.as_str()) => {
+                let script = Path::new(first).file_name().map(|n| n.to_string_lossy().into_owned());
+                format!("process:{}", script.unwrap_or(program))
+            }
+            _ => format!("process:{program}"),
+        }
+    }
+
+    fn needs(&self) -> Needs {
+        Needs { candidates: self.config.candidates, truth: false }
+    }
+
+    fn create(&self) -> Result<Box<dyn Policy>, PolicyError> {
+        let id = self.started.fetch_add(1, Ordering::Relaxed);
+        Ok(Box::new(ProcessPolicy::start(&self.config, id)?))
+    }
+}
+
+enum Line {
+    Text(String),
+    Closed,
+}
+
+/// One running policy process.
+pub struct ProcessPolicy {
+    child: Child,
+    stdin: Option<ChildStdin>,
+    lines: Receiver<Line>,
+    timeout: Duration,
+    dir: PathBuf,
+    stderr_path: PathBuf,
+    candidate_dir: PathBuf,
+    /// Frame files written for the current flight, oldest first.
+    written: Vec<(u32, PathBuf)>,
+    history: usize,
+}
+
+impl ProcessPolicy {
+    fn start(config: &ProcessConfig, id: u32) -> Result<ProcessPolicy, PolicyError> {
+        let dir = config.work_dir.join(format!("p{id:04}"));
+        let candidate_dir = config.work_dir.join("candidates");
+        for d in [&dir, &candidate_dir] {
+            std::fs::create_dir_all(d).map_err(|e| PolicyError::Start(format!("{}: {e}", d.display())))?;
+        }
+        let stderr_path = dir.join("stderr.log");
+        let stderr = std::fs::File::create(&stderr_path)
+            .map_err(|e| PolicyError::Start(format!("{}: {e}", stderr_path.display())))?;
+        let mut child = Command::new(&config.command[0])
+            .args(&config.command[1..])
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(stderr)
+            .spawn()
+            .map_err(|e| PolicyError::Start(format!("{}: {e}", config.command.join(" "))))?;
+        let stdin = child.stdin.take();
+        let stdout = child.stdout.take().ok_or_else(|| PolicyError::Start("no stdout pipe".into()))?;
+        let (sender, lines) = channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stdout).lines() {
+                match line {
+                    Ok(text) => {
+                        if sender.send(Line::Text(text)).is_err() {
+                            return;
+                        }
+                    }
+                    Err(_) => break,
+                }
+            }
+            let _ = sender.send(Line::Closed);
+        });
+        Ok(ProcessPolicy {
+            child,
+            stdin,
+            lines,
+            timeout: config.timeout,
+            dir,
+            stderr_path,
+            candidate_dir,
+            written: Vec::new(),
+            history: 1,
+        })
+    }
+
+    fn exit_reason(&mut self) -> PolicyError {
+        // Give a dying process a moment to be reaped, so its status can be reported.
+        let mut status = None;
+        for _ in 0..50 {
+            if let Ok(Some(s)) = self.child.try_wait() {
+                status = Some(s);
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        let tail = std::fs::read_to_string(&self.stderr_path)
+            .ok()
+            .and_then(|text| text.lines().rev().find(|l| !l.trim().is_empty()).map(str::to_string));
+        let status = status.map_or("still running, stdout closed".to_string(), |s| s.to_string());
+        PolicyError::Exited(match tail {
+            Some(line) => format!("{status}; last stderr line: {line}"),
+            None => status,
+        })
+    }
+
+    /// Sends one message and waits for one answer line.
+    fn request(&mut self, message: &Value) -> Result<Value, PolicyError> {
+        let mut text = message.to_string();
+        text.push('\n');
+        let written = match self.stdin.as_mut() {
+            Some(stdin) => stdin.write_all(text.as_bytes()).and_then(|_| stdin.flush()),
+            None => Err(std::io::Error::other("stdin closed")),
+        };
+        if written.is_err() {
+            return Err(self.exit_reason());
+        }
+        match self.lines.recv_timeout(self.timeout) {
+            Ok(Line::Text(line)) => serde_json::from_str(&line)
+                .map_err(|e| PolicyError::Garbage { line: truncate(&line), reason: e.to_string() }),
+            Ok(Line::Closed) | Err(RecvTimeoutError::Disconnected) => Err(self.exit_reason()),
+            Err(RecvTimeoutError::Timeout) => {
+                let _ = self.child.kill();
+                Err(PolicyError::Timeout { seconds: self.timeout.as_secs_f64() })
+            }
+        }
+    }
+
+    fn frame_path(&self, step: u32) -> PathBuf {
+        self.dir.join(format!("f{step:05}.png"))
+    }
+}
+
+fn truncate(line: &str) -> String {
+    if line.chars().count() > 120 {
+        let mut short: String = line.chars().take(120).collect();
+        short.push_str("...");
+        short
+    } else {
+        line.to_string()
+    }
+}
+
+/// Writes a PNG through a temporary name, so a reader never sees half a file.
+fn write_png(path: &Path, image: &RgbImage) -> Result<(), PolicyError> {
+    use image::codecs::png::{CompressionType, FilterType, PngEncoder};
+    use image::ImageEncoder;
+    let mut bytes = Vec::with_capacity(image.as_raw().len() / 2);
+    PngEncoder::new_with_quality(&mut bytes, CompressionType::Fast, FilterType::Sub)
+        .write_image(image.as_raw(), image.width(), image.height(), image::ExtendedColorType::Rgb8)
+        .map_err(|e| PolicyError::Io(format!("{}: {e}", path.display())))?;
+    static WRITES: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let unique = WRITES.fetch_add(1, Ordering::Relaxed);
+    let partial = path.with_extension(format!("partial-{}-{unique}", std::process::id()));
+    std::fs::write(&partial, &bytes)
+        .and_then(|_| std::fs::rename(&partial, path))
+        .map_err(|e| PolicyError::Io(format!("{}: {e}", path.display())))
+}
+
+fn point(p: MapPoint) -> Value {
+    json!([p.x_m, p.y_m])
+}
+
+fn finite_number(value: &Value) -> Option<f64> {
+    value.as_f64().filter(|v| v.is_finite())
+}
+
+/// Reads an answer object: `{"heading_deg": h}` or `{"position": [x, y]}`.
+pub fn parse_answer(value: &Value) -> Result<Answer, String> {
+    let Some(object) = value.as_object() else {
+        return Err("expected a JSON object".into());
+    };
+    match (object.get("heading_deg"), object.get("position")) {
+        (Some(h), None) => finite_number(h)
+            .map(|heading_deg| Answer::Heading { heading_deg })
+            .ok_or_else(|| "heading_deg must be a finite number".into()),
+        (None, Some(p)) => match p.as_array().map(|a| a.iter().map(finite_number).collect::<Vec<_>>()).as_deref() {
+            Some([Some(x), Some(y)]) => Ok(Answer::Position { position: MapPoint::new(*x, *y) }),
+            _ => Err("position must be [x, y], two finite numbers".into()),
+        },
+        (Some(_), Some(_)) => Err("give heading_deg or position, not both".into()),
+        (None, None) => Err("expected heading_deg or position".into()),
+    }
+}
+
+impl Policy for ProcessPolicy {
+    fn reset(&mut self, briefing: &Briefing) -> Result<(), PolicyError> {
+        for (_, path) in self.written.drain(..) {
+            let _ = std::fs::remove_file(path);
+        }
+        self.history = briefing.history_frames;
+        let end_path = self.dir.join("end.png");
+        write_png(&end_path, &briefing.end_frame)?;
+        let message = json!({
+            "type": "reset",
+            "flight_id": briefing.flight_id,
+            "route_id": briefing.route_id,
+            "start": point(briefing.start),
+            "end": point(briefing.end),
+            "route": briefing.route.vertices().iter().map(|p| point(*p)).collect::<Vec<_>>(),
+            "end_frame": end_path.to_string_lossy(),
+            "step_m": briefing.step_m,
+            "history_frames": briefing.history_frames,
+            "nominal_altitude_m": briefing.nominal_altitude_m,
+            "camera": briefing.camera,
+            "crs": briefing.crs,
+        });
+        let answer = self.request(&message)?;
+        if answer.get("type").and_then(Value::as_str) == Some("ready") {
+            Ok(())
+        } else {
+            Err(PolicyError::WrongShape {
+                line: truncate(&answer.to_string()),
+                reason: "expected {\"type\":\"ready\"}".into(),
+            })
+        }
+    }
+
+    fn step(&mut self, observation: &Observation) -> Result<Answer, PolicyError> {
+        let Some(current) = observation.current() else {
+            return Err(PolicyError::Io("no frame to observe".into()));
+        };
+        let path = self.frame_path(current.step);
+        write_png(&path, &current.image)?;
+        self.written.push((current.step, path));
+        while self.written.len() > self.history {
+            let (_, old) = self.written.remove(0);
+            let _ = std::fs::remove_file(old);
+        }
+        let frames: Vec<Value> = observation
+            .frames
+            .iter()
+            .map(|f| {
+                json!({
+                    "path": self.frame_path(f.step).to_string_lossy(),
+                    "step": f.step,
+                    "position_dr": point(f.position_dr),
+                    "heading_deg": f.heading_deg,
+                })
+            })
+            .collect();
+        let mut message = json!({"type": "step", "step": observation.step, "frames": frames});
+        if let Some(set) = observation.candidates {
+            let mut candidates = Vec::with_capacity(set.candidates.len());
+            for (i, candidate) in set.candidates.iter().enumerate() {
+                let path = self.candidate_dir.join(format!("r{:05}_s{:04}_{i:02}.png", set.route_id, set.index));
+                if !path.exists() {
+                    write_png(&path, &candidate.image)?;
+                }
+                candidates.push(json!({
+                    "path": path.to_string_lossy(),
+                    "position": point(candidate.position),
+                    "heading_deg": candidate.heading_deg,
+                }));
+            }
+            message["candidates"] = Value::Array(candidates);
+        }
+        let answer = self.request(&message)?;
+        parse_answer(&answer).map_err(|reason| PolicyError::WrongShape { line: truncate(&answer.to_string()), reason })
+    }
+}
+
+impl Drop for ProcessPolicy {
+    fn drop(&mut self) {
+        if let Some(mut stdin) = self.stdin.take() {
+            let _ = stdin.write_all(b"{\"type\":\"shutdown\"}\n");
+            let _ = stdin.flush();
+        }
+        for _ in 0..20 {
+            if let Ok(Some(_)) = self.child.try_wait() {
+                let _ = std::fs::remove_dir_all(&self.dir);
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn answers_are_parsed_strictly() {
+        let parse = |text: &str| parse_answer(&serde_json::from_str(text).unwrap());
+        assert_eq!(parse(r#"{"heading_deg": 12.5}"#), Ok(Answer::Heading { heading_deg: 12.5 }));
+        assert_eq!(parse(r#"{"position": [1, 2.5]}"#), Ok(Answer::Position { position: MapPoint::new(1.0, 2.5) }));
+        for bad in
+            [r#"[1, 2]"#, r#"{"heading_deg": "north"}"#, r#"{"position": [1]}"#, r#"{"position": [1, null]}"#, r#"{}"#]
+        {
+            assert!(parse(bad).is_err(), "{bad}");
+        }
+        assert!(parse(r#"{"heading_deg": 1, "position": [0, 0]}"#).unwrap_err().contains("not both"));
+    }
+}

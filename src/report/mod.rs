@@ -1,0 +1,298 @@
+//! Benchmark results: the results file of a run (every flight's tracks, headings, termination
+//! and latencies), metrics per trial set, the paper's Table 1 layout in Markdown, CSV, plots,
+//! and the merge of shards and of several models' runs.
+
+pub mod plot;
+pub mod table;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::adapter::Needs;
+use crate::dataset::manifest::ToolInfo;
+use crate::geo::MapPoint;
+use crate::metrics::{self, FlightTrack, Metrics, Termination};
+use crate::route::Polyline;
+use crate::sim::world::DatasetRef;
+use crate::sim::{FlightRecord, Scenario, Shard, StepTiming};
+
+/// Version of the results file layout.
+pub const RESULTS_FORMAT: &str = "uavnav-bench-results/1";
+pub const RESULTS_FILE: &str = "results.json";
+pub const TABLE_FILE: &str = "table.md";
+pub const SUMMARY_CSV: &str = "summary.csv";
+pub const FLIGHTS_CSV: &str = "flights.csv";
+pub const ROUTE_ERROR_PLOT: &str = "route_error.png";
+
+/// Errors of writing, reading and merging results.
+#[derive(Debug, thiserror::Error)]
+pub enum ReportError {
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{path}: not a results file: {reason}")]
+    Malformed { path: PathBuf, reason: String },
+    #[error("{path}: output exists; pass --overwrite to replace it")]
+    OutputExists { path: PathBuf },
+    #[error("{model} on {scenario}: {reason}")]
+    Merge { model: String, scenario: String, reason: String },
+    #[error("plot {path}: {reason}")]
+    Plot { path: PathBuf, reason: String },
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> ReportError + '_ {
+    move |source| ReportError::Io { path: path.to_path_buf(), source }
+}
+
+/// A test route as the results record it (for metrics and plots without the dataset).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RouteSummary {
+    pub route_id: i32,
+    pub plan: Vec<[f64; 2]>,
+}
+
+impl RouteSummary {
+    pub fn polyline(&self) -> Polyline {
+        Polyline::new(self.plan.iter().map(|p| MapPoint::new(p[0], p[1])).collect())
+    }
+}
+
+/// Wall time and the simulator's per-step split of a run (measured, so not deterministic).
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunTiming {
+    pub wall_s: f64,
+    pub threads: usize,
+    /// All sets together.
+    pub steps: StepTiming,
+    pub per_set: BTreeMap<String, StepTiming>,
+}
+
+/// Everything a run produced. The `timing` section and the flights' `latencies_ms` are
+/// measurements; everything else is a function of the dataset, scenario, model and seed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunResults {
+    pub format: String,
+    pub tool: ToolInfo,
+    pub model: String,
+    pub needs: Needs,
+    pub scenario: Scenario,
+    pub dataset: DatasetRef,
+    pub shard: Shard,
+    pub routes: Vec<RouteSummary>,
+    pub flights: Vec<FlightRecord>,
+    pub timing: RunTiming,
+}
+
+/// Metrics of one trial set, or of the ideal or all disturbed sets pooled.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SetSummary {
+    pub set: String,
+    pub metrics: Metrics,
+    pub arrived: usize,
+    pub step_limit: usize,
+    pub left_map: usize,
+    pub policy_failed: usize,
+}
+
+/// Metrics of a run: ideal ("w/o"), disturbed ("w/") and every set.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Summary {
+    pub model: String,
+    pub ideal: SetSummary,
+    pub disturbed: SetSummary,
+    pub sets: Vec<SetSummary>,
+}
+
+impl RunResults {
+    /// Reads a results file, or `results.json` inside a results directory.
+    ///
+    /// # Errors
+    /// Missing, unreadable or malformed file.
+    pub fn read(path: &Path) -> Result<RunResults, ReportError> {
+        let file = if path.is_dir() { path.join(RESULTS_FILE) } else { path.to_path_buf() };
+        let text = std::fs::read_to_string(&file).map_err(io(&file))?;
+        let results: RunResults = serde_json::from_str(&text)
+            .map_err(|e| ReportError::Malformed { path: file.clone(), reason: e.to_string() })?;
+        if results.format != RESULTS_FORMAT {
+            return Err(ReportError::Malformed {
+                path: file,
+                reason: format!("format {:?}, expected {RESULTS_FORMAT:?}", results.format),
+            });
+        }
+        Ok(results)
+    }
+
+    fn polylines(&self) -> BTreeMap<i32, Polyline> {
+        self.routes.iter().map(|r| (r.route_id, r.polyline())).collect()
+    }
+
+    /// Metrics per set and pooled.
+    pub fn summary(&self) -> Summary {
+        let routes = self.polylines();
+        let ideal_sets: Vec<&str> =
+            self.scenario.sets.iter().filter(|s| s.is_ideal()).map(|s| s.name.as_str()).collect();
+        let pick = |name: &str, keep: &dyn Fn(&FlightRecord) -> bool| summarise(name, &self.flights, &routes, keep);
+        Summary {
+            model: self.model.clone(),
+            ideal: pick("w/o", &|f| ideal_sets.contains(&f.set.as_str())),
+            disturbed: pick("w/", &|f| !ideal_sets.contains(&f.set.as_str())),
+            sets: self.scenario.sets.iter().map(|s| pick(&s.name, &|f| f.set == s.name)).collect(),
+        }
+    }
+
+    /// Writes results, table, CSVs and plots into `out` through a staging directory, so a
+    /// failure leaves no half-written output and an old one untouched.
+    ///
+    /// # Errors
+    /// `out` exists without `overwrite`; I/O failure; a map that cannot be read for plots.
+    pub fn write(&self, out: &Path, overwrite: bool, map: Option<&crate::geo::Orthophoto>) -> Result<(), ReportError> {
+        if out.exists() && !overwrite {
+            return Err(ReportError::OutputExists { path: out.to_path_buf() });
+        }
+        let name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "results".into());
+        let parent = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+        std::fs::create_dir_all(parent).map_err(io(parent))?;
+        let staging = parent.join(format!(".{name}.partial-{}", std::process::id()));
+        if staging.exists() {
+            std::fs::remove_dir_all(&staging).map_err(io(&staging))?;
+        }
+        std::fs::create_dir_all(&staging).map_err(io(&staging))?;
+        let written = self.write_files(&staging, map);
+        if let Err(e) = written {
+            let _ = std::fs::remove_dir_all(&staging);
+            return Err(e);
+        }
+        if out.exists() {
+            std::fs::remove_dir_all(out).map_err(io(out))?;
+        }
+        std::fs::rename(&staging, out).map_err(io(out))
+    }
+
+    fn write_files(&self, dir: &Path, map: Option<&crate::geo::Orthophoto>) -> Result<(), ReportError> {
+        let path = dir.join(RESULTS_FILE);
+        let mut text = serde_json::to_string(self)
+            .map_err(|e| ReportError::Malformed { path: path.clone(), reason: e.to_string() })?;
+        text.push('\n');
+        std::fs::write(&path, text).map_err(io(&path))?;
+        let summary = self.summary();
+        let path = dir.join(TABLE_FILE);
+        std::fs::write(&path, table::markdown(std::slice::from_ref(&summary))).map_err(io(&path))?;
+        let path = dir.join(SUMMARY_CSV);
+        std::fs::write(&path, table::summary_csv(std::slice::from_ref(&summary))).map_err(io(&path))?;
+        let path = dir.join(FLIGHTS_CSV);
+        std::fs::write(&path, table::flights_csv(self)).map_err(io(&path))?;
+        plot::route_error(self, &dir.join(ROUTE_ERROR_PLOT))?;
+        if let Some(map) = map {
+            use rayon::prelude::*;
+            self.scenario.sets.par_iter().try_for_each(|set| {
+                plot::tracks(self, map, &set.name, &dir.join(format!("tracks_{}.png", set.name)))
+            })?;
+        }
+        Ok(())
+    }
+}
+
+fn summarise(
+    name: &str,
+    flights: &[FlightRecord],
+    routes: &BTreeMap<i32, Polyline>,
+    keep: &dyn Fn(&FlightRecord) -> bool,
+) -> SetSummary {
+    let chosen: Vec<&FlightRecord> = flights.iter().filter(|f| keep(f)).collect();
+    let positions: Vec<Vec<MapPoint>> = chosen.iter().map(|f| f.positions()).collect();
+    let empty = Polyline::new(vec![MapPoint::default()]);
+    let tracks: Vec<FlightTrack> = chosen
+        .iter()
+        .zip(&positions)
+        .map(|(f, p)| FlightTrack {
+            positions: p,
+            end: MapPoint::new(f.end[0], f.end[1]),
+            ideal: routes.get(&f.route_id).unwrap_or(&empty),
+            latencies_ms: &f.latencies_ms,
+        })
+        .collect();
+    let storage =
+        if chosen.is_empty() { 0.0 } else { chosen.iter().map(|f| f.storage_mb).sum::<f64>() / chosen.len() as f64 };
+    let count = |test: fn(&Termination) -> bool| chosen.iter().filter(|f| test(&f.termination)).count();
+    SetSummary {
+        set: name.to_string(),
+        metrics: metrics::compute(&tracks, storage),
+        arrived: count(|t| matches!(t, Termination::Arrived)),
+        step_limit: count(|t| matches!(t, Termination::StepLimit)),
+        left_map: count(|t| matches!(t, Termination::LeftMap)),
+        policy_failed: count(|t| matches!(t, Termination::PolicyFailed { .. })),
+    }
+}
+
+/// Merges runs: shards of the same model, scenario and dataset become one run; different
+/// models stay side by side (in the order first seen).
+///
+/// # Errors
+/// Shards that disagree on their shard count, repeat a shard, or leave one out.
+pub fn merge(runs: Vec<RunResults>) -> Result<Vec<RunResults>, ReportError> {
+    let mut groups: Vec<Vec<RunResults>> = Vec::new();
+    for run in runs {
+        let same = |g: &Vec<RunResults>| {
+            let first = &g[0];
+            first.model == run.model
+                && first.scenario == run.scenario
+                && first.dataset.manifest_sha256 == run.dataset.manifest_sha256
+        };
+        match groups.iter_mut().find(|g| same(g)) {
+            Some(group) => group.push(run),
+            None => groups.push(vec![run]),
+        }
+    }
+    groups.into_iter().map(merge_group).collect()
+}
+
+fn merge_group(mut group: Vec<RunResults>) -> Result<RunResults, ReportError> {
+    let first = &group[0];
+    let fail = |reason: String| ReportError::Merge {
+        model: first.model.clone(),
+        scenario: first.scenario.name.clone(),
+        reason,
+    };
+    let count = first.shard.count;
+    if group.iter().any(|r| r.shard.count != count) {
+        return Err(fail("the runs were sharded differently".into()));
+    }
+    let mut seen = vec![false; count as usize];
+    for run in &group {
+        let slot = &mut seen[run.shard.index as usize];
+        if *slot {
+            return Err(fail(format!("shard {} given twice", run.shard)));
+        }
+        *slot = true;
+    }
+    let missing: Vec<String> =
+        seen.iter().enumerate().filter(|(_, s)| !**s).map(|(i, _)| format!("{i}/{count}")).collect();
+    if !missing.is_empty() {
+        return Err(fail(format!("missing shard(s) {}", missing.join(", "))));
+    }
+    if group.len() == 1 {
+        return Ok(group.remove(0));
+    }
+    let mut merged = group.remove(0);
+    for run in group {
+        merged.flights.extend(run.flights);
+        for route in run.routes {
+            if !merged.routes.iter().any(|r| r.route_id == route.route_id) {
+                merged.routes.push(route);
+            }
+        }
+        merged.timing.wall_s = merged.timing.wall_s.max(run.timing.wall_s);
+        merged.timing.steps.add(&run.timing.steps);
+        for (set, timing) in run.timing.per_set {
+            merged.timing.per_set.entry(set).or_default().add(&timing);
+        }
+    }
+    merged.flights.sort_by_key(|f| f.flight_id);
+    merged.routes.sort_by_key(|r| r.route_id);
+    merged.shard = Shard::WHOLE;
+    Ok(merged)
+}

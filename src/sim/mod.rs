@@ -1,0 +1,44 @@
+//! The closed-loop flight simulator (the paper's SFTI, with its defects mended): scenarios,
+//! the world a flight happens in (map, camera, test routes, candidate sets), one flight step
+//! by step, and the parallel, sharded runner.
+//!
+//! A flight is a test-split route of a dataset. The UAV starts at the route's start moved by
+//! the start jitter; at each step it renders the view at its true pose (the step's altitude,
+//! the camera facing the commanded heading), applies the set's image effect, asks the policy,
+//! and moves one step the commanded way plus the wind. It ends on arrival within the arrival
+//! radius, at the step limit, when the view centre leaves the map, or when the policy fails.
+
+pub mod flight;
+pub mod runner;
+pub mod scenario;
+pub mod world;
+
+use std::path::PathBuf;
+
+pub use flight::{fly, FlightRecord, StepTiming};
+pub use runner::{plan_flights, run_flights, FlightSpec, Shard};
+pub use scenario::{Scenario, TrialSet, Wind};
+pub use world::World;
+
+/// Errors of setting up or running a benchmark.
+#[derive(Debug, thiserror::Error)]
+pub enum SimError {
+    #[error("scenario {name}: {reason}")]
+    Scenario { name: String, reason: String },
+    #[error(transparent)]
+    Dataset(#[from] crate::dataset::DatasetError),
+    #[error(transparent)]
+    Geo(#[from] crate::geo::GeoError),
+    #[error("{dataset}: {reason}")]
+    Routes { dataset: PathBuf, reason: String },
+    #[error("{path}: not the dataset's map: sha256 {found}, the manifest records {expected}")]
+    MapMismatch { path: PathBuf, found: String, expected: String },
+    #[error("{path}: the dataset's map is missing; pass --map with its path")]
+    MapMissing { path: PathBuf },
+    #[error("route {route_id}: cannot render {what}: {source}")]
+    Render { route_id: i32, what: String, source: crate::camera::RenderError },
+    #[error("shard {0}: expected I/N with 0 <= I < N")]
+    Shard(String),
+    #[error("cannot start the policy: {0}")]
+    Policy(crate::adapter::PolicyError),
+}

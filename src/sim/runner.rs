@@ -1,0 +1,188 @@
+//! The runner: which flights a scenario holds, a deterministic share of them per shard, and
+//! flying them in parallel (rayon) with one policy per worker and a fresh one after a failure.
+
+use std::collections::BTreeMap;
+use std::fmt;
+use std::str::FromStr;
+
+use indicatif::ProgressBar;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::flight::{fly, FlightRecord, StepTiming};
+use super::scenario::Scenario;
+use super::world::World;
+use super::SimError;
+use crate::adapter::{Policy, PolicyFactory};
+use crate::augment::Effect;
+use crate::metrics::Termination;
+
+/// One flight to fly: its global id (the seed stream), its set and trial, its route.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FlightSpec {
+    pub flight_id: u32,
+    pub set_index: usize,
+    pub trial: u32,
+    pub route_index: usize,
+}
+
+/// A deterministic share of the flights: those whose id is `index` modulo `count`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Shard {
+    pub index: u32,
+    pub count: u32,
+}
+
+impl Shard {
+    pub const WHOLE: Shard = Shard { index: 0, count: 1 };
+
+    pub fn holds(&self, flight_id: u32) -> bool {
+        flight_id % self.count == self.index
+    }
+}
+
+impl fmt::Display for Shard {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}/{}", self.index, self.count)
+    }
+}
+
+impl FromStr for Shard {
+    type Err = SimError;
+
+    fn from_str(text: &str) -> Result<Shard, SimError> {
+        let bad = || SimError::Shard(text.to_string());
+        let (i, n) = text.split_once('/').ok_or_else(bad)?;
+        let (index, count): (u32, u32) = (i.trim().parse().map_err(|_| bad())?, n.trim().parse().map_err(|_| bad())?);
+        if count == 0 || index >= count {
+            return Err(bad());
+        }
+        Ok(Shard { index, count })
+    }
+}
+
+/// The flights of a scenario in this shard. Flight ids run over the sets in order; the trials
+/// of a set take the test routes in turn.
+pub fn plan_flights(scenario: &Scenario, routes: usize, shard: Shard) -> Vec<FlightSpec> {
+    let mut flights = Vec::new();
+    let mut flight_id = 0u32;
+    for (set_index, set) in scenario.sets.iter().enumerate() {
+        for trial in 0..set.flights {
+            if shard.holds(flight_id) {
+                flights.push(FlightSpec {
+                    flight_id,
+                    set_index,
+                    trial: trial as u32,
+                    route_index: trial % routes.max(1),
+                });
+            }
+            flight_id += 1;
+        }
+    }
+    flights
+}
+
+/// Flies the flights in parallel on the current rayon pool. Results are sorted by flight id,
+/// so they do not depend on the thread count; the simulator's timing comes back per set.
+///
+/// # Errors
+/// A scenario whose image effects cannot be built, or a policy that cannot be started at all
+/// (checked once before any flight).
+pub fn run_flights(
+    world: &World,
+    scenario: &Scenario,
+    factory: &dyn PolicyFactory,
+    flights: &[FlightSpec],
+    progress: &ProgressBar,
+) -> Result<(Vec<FlightRecord>, BTreeMap<String, StepTiming>), SimError> {
+    let effects: Vec<Vec<Effect>> = scenario
+        .sets
+        .iter()
+        .map(|set| set.image.as_ref().map_or(Ok(Vec::new()), |image| image.build(&set.name)))
+        .collect::<Result<_, _>>()?;
+    let needs = factory.needs();
+    // Start one policy up front: a command that cannot run is an error, not 280 failed flights.
+    let first = factory.create().map_err(SimError::Policy)?;
+    let spare = std::sync::Mutex::new(Some(first));
+    progress.set_length(flights.len() as u64);
+    let mut results: Vec<(FlightRecord, StepTiming)> = flights
+        .par_iter()
+        .map_init(
+            || None::<Box<dyn Policy>>,
+            |slot, spec| {
+                if slot.is_none() {
+                    *slot = spare.lock().ok().and_then(|mut s| s.take());
+                }
+                let (record, timing) = match slot {
+                    Some(policy) => fly(world, scenario, spec, &effects[spec.set_index], needs, policy.as_mut()),
+                    None => match factory.create() {
+                        Ok(mut policy) => {
+                            let flown = fly(world, scenario, spec, &effects[spec.set_index], needs, policy.as_mut());
+                            *slot = Some(policy);
+                            flown
+                        }
+                        Err(e) => {
+                            let mut failed = fly_nothing(world, scenario, spec);
+                            failed.termination = Termination::PolicyFailed { reason: e.to_string() };
+                            (failed, StepTiming::default())
+                        }
+                    },
+                };
+                if matches!(record.termination, Termination::PolicyFailed { .. }) {
+                    // A failed policy may be in any state; the next flight gets a fresh one.
+                    *slot = None;
+                }
+                progress.inc(1);
+                (record, timing)
+            },
+        )
+        .collect();
+    results.sort_by_key(|(record, _)| record.flight_id);
+    let mut per_set: BTreeMap<String, StepTiming> = BTreeMap::new();
+    for (record, t) in &results {
+        per_set.entry(record.set.clone()).or_default().add(t);
+    }
+    Ok((results.into_iter().map(|(record, _)| record).collect(), per_set))
+}
+
+/// The record of a flight that never started.
+fn fly_nothing(world: &World, scenario: &Scenario, spec: &FlightSpec) -> FlightRecord {
+    let route = &world.routes[spec.route_index];
+    FlightRecord {
+        flight_id: spec.flight_id,
+        set: scenario.sets[spec.set_index].name.clone(),
+        trial: spec.trial,
+        route_id: route.route_id,
+        termination: Termination::StepLimit,
+        steps: 0,
+        effect: None,
+        end: [route.end.x_m, route.end.y_m],
+        track_true: Vec::new(),
+        track_dr: Vec::new(),
+        headings_deg: Vec::new(),
+        altitudes_m: Vec::new(),
+        storage_mb: 0.0,
+        latencies_ms: Vec::new(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shards_partition_the_flights() {
+        let scenario = Scenario::load("paper").unwrap();
+        let all = plan_flights(&scenario, 7, Shard::WHOLE);
+        assert_eq!(all.len(), 260);
+        let mut merged: Vec<FlightSpec> =
+            (0..3).flat_map(|i| plan_flights(&scenario, 7, Shard { index: i, count: 3 })).collect();
+        merged.sort_by_key(|f| f.flight_id);
+        assert_eq!(merged, all);
+        assert_eq!("2/3".parse::<Shard>().unwrap(), Shard { index: 2, count: 3 });
+        for bad in ["3/3", "1", "a/b", "0/0"] {
+            assert!(bad.parse::<Shard>().is_err(), "{bad}");
+        }
+    }
+}

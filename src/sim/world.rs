@@ -1,0 +1,198 @@
+//! The world flights happen in: the dataset's map and camera, its test-split routes with their
+//! end-point frames, and the candidate sets of matching policies (rendered once per route and
+//! shared by all its flights).
+
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, OnceLock};
+
+use image::RgbImage;
+use serde::{Deserialize, Serialize};
+
+use super::SimError;
+use crate::adapter::{candidate_offsets, Candidate, CandidateSet};
+use crate::camera::{Camera, Pose, Renderer};
+use crate::dataset::manifest::{sha256_file, Manifest};
+use crate::dataset::{tables, Augmentation, Split, MANIFEST_FILE, ROUTES_FILE};
+use crate::geo::{MapPoint, OpenOptions, Orthophoto};
+use crate::route::Polyline;
+
+/// A test route as flights use it.
+pub struct FlightRoute {
+    pub route_id: i32,
+    pub plan: Arc<Polyline>,
+    pub start: MapPoint,
+    pub end: MapPoint,
+    pub altitude_m: f64,
+    pub end_frame: Arc<RgbImage>,
+    candidates: OnceLock<Result<RouteCandidates, String>>,
+}
+
+/// Every candidate set of a route, and what they weigh encoded.
+struct RouteCandidates {
+    sets: Vec<Arc<CandidateSet>>,
+    encoded_bytes: u64,
+}
+
+/// Where the results came from, for reports and for merging shards.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DatasetRef {
+    pub path: String,
+    pub manifest_sha256: String,
+    pub map_path: String,
+    pub map_sha256: String,
+}
+
+/// Map, camera and routes of a benchmark run. Shared by all worker threads.
+pub struct World {
+    pub map: Orthophoto,
+    pub renderer: Renderer,
+    pub camera: Camera,
+    pub crs: String,
+    pub routes: Vec<FlightRoute>,
+    pub dataset: DatasetRef,
+}
+
+fn render(renderer: &Renderer, camera: &Camera, pose: Pose, route_id: i32, what: &str) -> Result<RgbImage, SimError> {
+    renderer.render(camera, &pose).map(|(image, _)| image).map_err(|source| SimError::Render {
+        route_id,
+        what: what.to_string(),
+        source,
+    })
+}
+
+impl World {
+    /// Opens a dataset's map (or `map_override`) and its test-split base routes.
+    ///
+    /// # Errors
+    /// Unreadable manifest or routes table, a missing or different map, no test routes, a
+    /// route whose plan is degenerate or off the map.
+    pub fn open(dataset: &Path, map_override: Option<&Path>, crs_override: Option<String>) -> Result<World, SimError> {
+        let manifest = Manifest::read(dataset)?;
+        let (manifest_sha256, _) = sha256_file(&dataset.join(MANIFEST_FILE))?;
+        let map_path = map_override.map(Path::to_path_buf).unwrap_or_else(|| PathBuf::from(&manifest.source_map.path));
+        if !map_path.exists() {
+            return Err(SimError::MapMissing { path: map_path });
+        }
+        let (map_sha256, _) = sha256_file(&map_path)?;
+        if map_sha256 != manifest.source_map.sha256 {
+            return Err(SimError::MapMismatch {
+                path: map_path,
+                found: map_sha256,
+                expected: manifest.source_map.sha256.clone(),
+            });
+        }
+        let map = Orthophoto::open(&map_path, &OpenOptions { crs_override })?;
+        let renderer = Renderer::new(&map);
+        let camera = manifest.preset.camera;
+        let crs = map.georef.crs_code.clone().unwrap_or_else(|| map.georef.crs_wkt.clone());
+
+        let mut records = tables::read_routes(&dataset.join(ROUTES_FILE))?;
+        records.retain(|r| r.split == Split::Test && r.augmentation == Augmentation::None);
+        records.sort_by_key(|r| r.route_id);
+        if records.is_empty() {
+            return Err(SimError::Routes { dataset: dataset.to_path_buf(), reason: "no test-split routes".into() });
+        }
+        let mut routes = Vec::with_capacity(records.len());
+        for record in records {
+            let bad = |reason: String| SimError::Routes {
+                dataset: dataset.to_path_buf(),
+                reason: format!("route {}: {reason}", record.route_id),
+            };
+            if record.plan.len() < 2 || record.plan.iter().any(|p| !p.is_finite()) {
+                return Err(bad("plan has fewer than two finite points".into()));
+            }
+            if !(record.altitude_m.is_finite() && record.altitude_m > 0.0) {
+                return Err(bad(format!("altitude {} m", record.altitude_m)));
+            }
+            let plan = Polyline::new(record.plan.clone());
+            let (start, end) = (plan.vertices()[0], plan.vertices()[plan.vertices().len() - 1]);
+            if !map.georef.contains(start) || !map.georef.contains(end) {
+                return Err(bad("start or end is off the map".into()));
+            }
+            let (_, last_heading) = plan.at(plan.length_m());
+            let end_frame = render(
+                &renderer,
+                &camera,
+                Pose { position: end, altitude_m: record.altitude_m, heading_deg: last_heading },
+                record.route_id,
+                "the end-point frame",
+            )?;
+            routes.push(FlightRoute {
+                route_id: record.route_id,
+                plan: Arc::new(plan),
+                start,
+                end,
+                altitude_m: record.altitude_m,
+                end_frame: Arc::new(end_frame),
+                candidates: OnceLock::new(),
+            });
+        }
+        let dataset_ref = DatasetRef {
+            path: dataset.display().to_string(),
+            manifest_sha256,
+            map_path: map_path.display().to_string(),
+            map_sha256: manifest.source_map.sha256,
+        };
+        Ok(World { map, renderer, camera, crs, routes, dataset: dataset_ref })
+    }
+
+    /// The candidate set of a route at step `index` (the ideal point at `index x step_m`),
+    /// rendering all of the route's sets on first use.
+    ///
+    /// # Errors
+    /// A candidate that cannot be rendered (its centre off the map is filled, not an error).
+    pub fn candidates(
+        &self,
+        route: &FlightRoute,
+        index: u32,
+        count: usize,
+        spacing_m: f64,
+        step_m: f64,
+    ) -> Result<(Arc<CandidateSet>, u64), String> {
+        let all = route.candidates.get_or_init(|| self.render_candidates(route, count, spacing_m, step_m));
+        let all = all.as_ref().map_err(Clone::clone)?;
+        let last = all.sets.len().saturating_sub(1);
+        Ok((all.sets[(index as usize).min(last)].clone(), all.encoded_bytes))
+    }
+
+    fn render_candidates(
+        &self,
+        route: &FlightRoute,
+        count: usize,
+        spacing_m: f64,
+        step_m: f64,
+    ) -> Result<RouteCandidates, String> {
+        let sets_needed = (route.plan.length_m() / step_m).ceil() as u32 + 1;
+        let offsets = candidate_offsets(count, spacing_m);
+        let mut sets = Vec::with_capacity(sets_needed as usize);
+        let mut encoded_bytes = 0u64;
+        for index in 0..sets_needed {
+            let (centre, heading_deg) = route.plan.at(index as f64 * step_m);
+            let mut candidates = Vec::with_capacity(offsets.len());
+            for (dx, dy) in &offsets {
+                let position = MapPoint::new(centre.x_m + dx, centre.y_m + dy);
+                // A candidate beyond the map edge is a grey view at a known position.
+                let image = if self.map.georef.contains(position) {
+                    let pose = Pose { position, altitude_m: route.altitude_m, heading_deg };
+                    self.renderer.render(&self.camera, &pose).map(|(image, _)| image).map_err(|e| e.to_string())?
+                } else {
+                    RgbImage::from_pixel(self.camera.width_px, self.camera.height_px, image::Rgb([128, 128, 128]))
+                };
+                encoded_bytes += encoded_png_bytes(&image)?;
+                candidates.push(Candidate { image: Arc::new(image), position, heading_deg });
+            }
+            sets.push(Arc::new(CandidateSet { route_id: route.route_id, index, candidates }));
+        }
+        Ok(RouteCandidates { sets, encoded_bytes })
+    }
+}
+
+/// Size of an image as the dataset stores frames (PNG, default compression).
+fn encoded_png_bytes(image: &RgbImage) -> Result<u64, String> {
+    let mut bytes = Vec::new();
+    image
+        .write_with_encoder(image::codecs::png::PngEncoder::new(&mut bytes))
+        .map_err(|e| format!("PNG encoding: {e}"))?;
+    Ok(bytes.len() as u64)
+}
