@@ -16,6 +16,8 @@ use uavnav::dataset::{build_dataset, resplit_dataset, BuildOptions, SplitRule};
 use uavnav::route::Preset;
 use uavnav::validate::validate;
 
+mod bench;
+
 /// The default orthophoto, as `scripts/setup.sh` fetches it.
 pub const DEFAULT_MAP: &str = "data/maps/DC_rgb.tif";
 
@@ -36,6 +38,10 @@ enum Command {
     Validate(ValidateArgs),
     /// Apply an imgaug-equivalent effect to an image, or to a folder of images over a seed range
     Augment(AugmentArgs),
+    /// Fly a model through a scenario's closed-loop flights over a dataset's test routes
+    Bench(bench::BenchArgs),
+    /// Merge shards and put several models' benchmark results side by side
+    Report(bench::ReportArgs),
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -161,7 +167,7 @@ struct AugmentArgs {
     files: Vec<PathBuf>,
 }
 
-fn bar(length: u64, what: &str) -> ProgressBar {
+pub(crate) fn bar(length: u64, what: &str) -> ProgressBar {
     let bar = ProgressBar::new(length);
     let style = ProgressStyle::with_template("{prefix} [{bar:40}] {pos}/{len} {per_sec} eta {eta}")
         .unwrap_or_else(|_| ProgressStyle::default_bar())
@@ -322,6 +328,8 @@ pub fn run() -> ExitCode {
         Command::Split(args) => run_split(args),
         Command::Validate(args) => run_validate(args),
         Command::Augment(args) => run_augment(args),
+        Command::Bench(args) => bench::run_bench(args),
+        Command::Report(args) => bench::run_report(args),
     };
     match result {
         Ok(code) => code,

@@ -1,0 +1,276 @@
+//! `uavnav bench` and `uavnav report`: arguments turned into a world, a scenario and a policy
+//! factory; the run; the tables and the per-step timing printed at the end.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context as _, Result};
+use clap::Args;
+
+use uavnav::adapter::builtin::{DeadReckoningFactory, OracleFactory};
+use uavnav::adapter::process::{ProcessConfig, ProcessFactory};
+use uavnav::adapter::{check_candidate_count, PolicyFactory};
+use uavnav::dataset::manifest::ToolInfo;
+use uavnav::geo::{OpenOptions, Orthophoto};
+use uavnav::report::{self, table, RouteSummary, RunResults, RunTiming, RESULTS_FORMAT};
+use uavnav::sim::{plan_flights, run_flights, Scenario, Shard, World};
+
+#[derive(Args)]
+#[command(after_help = "Models: oracle, dead-reckoning, or process:COMMAND (an external policy speaking\n\
+JSON lines on stdin/stdout; the command is split on spaces), e.g.\n  \
+uavnav bench --dataset out/quick --model 'process:python3 examples/policy.py' --scenario quick --out out/bench")]
+pub struct BenchArgs {
+    /// Dataset directory (its test-split routes are flown)
+    #[arg(long)]
+    dataset: PathBuf,
+    /// oracle, dead-reckoning, or process:COMMAND
+    #[arg(long)]
+    model: String,
+    /// Built-in scenario (paper, default, quick) or a TOML file
+    #[arg(long, default_value = "quick")]
+    scenario: String,
+    /// Output results directory
+    #[arg(long)]
+    out: PathBuf,
+    /// Override the scenario's seed
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Fly only flights whose id is I modulo N
+    #[arg(long, value_name = "I/N")]
+    shard: Option<String>,
+    /// Worker threads (default: all cores)
+    #[arg(long)]
+    threads: Option<usize>,
+    /// The dataset's map, if it is no longer where the manifest says
+    #[arg(long)]
+    map: Option<PathBuf>,
+    /// CRS of a map that carries none (as given to `uavnav build --crs`)
+    #[arg(long)]
+    crs: Option<String>,
+    /// Candidate images per step for matching policies (1 + 4k: 9, 17, 25, 33, 41)
+    #[arg(long)]
+    candidates: Option<usize>,
+    /// Longest wait for an external policy's answer, seconds
+    #[arg(long, default_value_t = 10.0)]
+    step_timeout: f64,
+    /// Replace the output directory if it exists
+    #[arg(long)]
+    overwrite: bool,
+}
+
+#[derive(Args)]
+pub struct ReportArgs {
+    /// Results directories (or results.json files) of runs or shards
+    #[arg(required = true)]
+    results: Vec<PathBuf>,
+    /// Write the merged results (one directory per model), table.md and summary.csv here
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Replace the output directory if it exists
+    #[arg(long)]
+    overwrite: bool,
+    /// The map for track plots, if it is no longer where the results say
+    #[arg(long)]
+    map: Option<PathBuf>,
+}
+
+fn factory(args: &BenchArgs, work_dir: &Path) -> Result<Box<dyn PolicyFactory>> {
+    if args.candidates.is_some() && !args.model.starts_with("process:") {
+        bail!("--candidates is for matching policies run as process:COMMAND");
+    }
+    if let Some(count) = args.candidates {
+        check_candidate_count(count).map_err(anyhow::Error::msg).context("--candidates")?;
+    }
+    Ok(match args.model.as_str() {
+        "oracle" => Box::new(OracleFactory),
+        "dead-reckoning" => Box::new(DeadReckoningFactory),
+        model => match model.strip_prefix("process:") {
+            Some(command) => {
+                if !(args.step_timeout.is_finite() && args.step_timeout > 0.0) {
+                    bail!("--step-timeout must be a positive number of seconds");
+                }
+                let command: Vec<String> = command.split_whitespace().map(str::to_string).collect();
+                Box::new(ProcessFactory::new(ProcessConfig {
+                    command,
+                    work_dir: work_dir.to_path_buf(),
+                    timeout: Duration::from_secs_f64(args.step_timeout),
+                    candidates: args.candidates,
+                })?)
+            }
+            None => bail!("unknown model {model:?}: expected oracle, dead-reckoning or process:COMMAND"),
+        },
+    })
+}
+
+fn print_timing(timing: &RunTiming, scenario: &Scenario, flights: usize) {
+    let s = &timing.steps;
+    let per = |seconds: f64| 1e3 * seconds / s.steps.max(1) as f64;
+    println!(
+        "  {} flights, {} steps in {:.2} s on {} threads: {:.0} steps/s",
+        flights,
+        s.steps,
+        timing.wall_s,
+        timing.threads,
+        s.steps as f64 / timing.wall_s.max(1e-9)
+    );
+    println!(
+        "  per step (CPU, summed over threads): simulator {:.3} ms = render {:.3} + disturbance {:.3} + observation {:.3} + bookkeeping {:.3}; policy {:.3} ms",
+        s.overhead_ms_per_step(),
+        per(s.render_s),
+        per(s.disturbance_s),
+        per(s.observation_s),
+        per(s.other_s),
+        per(s.policy_s)
+    );
+    let sets: Vec<String> = scenario
+        .sets
+        .iter()
+        .filter_map(|set| {
+            timing.per_set.get(&set.name).map(|t| format!("{} {:.3}", set.name, t.overhead_ms_per_step()))
+        })
+        .collect();
+    println!("  simulator ms per step by set: {}", sets.join(", "));
+}
+
+pub fn run_bench(args: BenchArgs) -> Result<ExitCode> {
+    let mut scenario = Scenario::load(&args.scenario)?;
+    if let Some(seed) = args.seed {
+        scenario.seed = seed;
+    }
+    let shard = match &args.shard {
+        Some(text) => text.parse::<Shard>()?,
+        None => Shard::WHOLE,
+    };
+    if args.out.exists() && !args.overwrite {
+        bail!("{}: output exists; pass --overwrite to replace it", args.out.display());
+    }
+    let world = World::open(&args.dataset, args.map.as_deref(), args.crs.clone())
+        .with_context(|| format!("opening {}", args.dataset.display()))?;
+    let parent = args.out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    std::fs::create_dir_all(parent).with_context(|| format!("{}", parent.display()))?;
+    let name = args.out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "bench".into());
+    let work_dir = parent.join(format!(".{name}.work-{}", std::process::id()));
+    let factory = factory(&args, &work_dir)?;
+    let flights = plan_flights(&scenario, world.routes.len(), shard);
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(args.threads.unwrap_or(0)).build()?;
+    let threads = pool.current_num_threads();
+
+    let progress = super::bar(0, "fly");
+    let started = Instant::now();
+    let flown = pool.install(|| run_flights(&world, &scenario, factory.as_ref(), &flights, &progress));
+    let wall_s = started.elapsed().as_secs_f64();
+    progress.finish_and_clear();
+    let _ = std::fs::remove_dir_all(&work_dir);
+    let (records, per_set) = flown?;
+    let mut steps = uavnav::sim::StepTiming::default();
+    for timing in per_set.values() {
+        steps.add(timing);
+    }
+
+    let mut routes: Vec<RouteSummary> = world
+        .routes
+        .iter()
+        .filter(|r| records.iter().any(|f| f.route_id == r.route_id))
+        .map(|r| RouteSummary {
+            route_id: r.route_id,
+            plan: r.plan.vertices().iter().map(|p| [p.x_m, p.y_m]).collect(),
+        })
+        .collect();
+    routes.sort_by_key(|r| r.route_id);
+    let results = RunResults {
+        format: RESULTS_FORMAT.to_string(),
+        tool: ToolInfo::current(),
+        model: factory.name(),
+        needs: factory.needs(),
+        scenario,
+        dataset: world.dataset.clone(),
+        shard,
+        routes,
+        flights: records,
+        timing: RunTiming { wall_s, threads, steps, per_set },
+    };
+    results
+        .write(&args.out, args.overwrite, Some(&world.map))
+        .with_context(|| format!("writing {}", args.out.display()))?;
+
+    let summary = results.summary();
+    print!("{}", table::markdown(std::slice::from_ref(&summary)));
+    println!(
+        "benched {} on {} (shard {}) over {} test routes of {}",
+        results.model,
+        results.scenario.name,
+        results.shard,
+        world.routes.len(),
+        args.dataset.display()
+    );
+    print_timing(&results.timing, &results.scenario, results.flights.len());
+    let failed: Vec<_> = results
+        .flights
+        .iter()
+        .filter_map(|f| match &f.termination {
+            uavnav::metrics::Termination::PolicyFailed { reason } => Some((f.flight_id, reason.as_str())),
+            _ => None,
+        })
+        .collect();
+    if !failed.is_empty() {
+        println!("  {} flight(s) failed by the policy; first: flight {}: {}", failed.len(), failed[0].0, failed[0].1);
+    }
+    println!("  results, table.md, summary.csv, flights.csv and plots in {}", args.out.display());
+    Ok(ExitCode::SUCCESS)
+}
+
+fn safe_name(text: &str) -> String {
+    text.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect()
+}
+
+pub fn run_report(args: ReportArgs) -> Result<ExitCode> {
+    let runs = args.results.iter().map(|p| RunResults::read(p)).collect::<Result<Vec<_>, _>>()?;
+    let shards = runs.len();
+    let merged = report::merge(runs)?;
+    let summaries: Vec<_> = merged.iter().map(RunResults::summary).collect();
+    let markdown = table::markdown(&summaries);
+    print!("{markdown}");
+    println!("merged {shards} result file(s) into {} run(s)", merged.len());
+    for run in &merged {
+        print!("{} on {}:", run.model, run.scenario.name);
+        print_timing(&run.timing, &run.scenario, run.flights.len());
+    }
+    if let Some(out) = &args.out {
+        if out.exists() && !args.overwrite {
+            bail!("{}: output exists; pass --overwrite to replace it", out.display());
+        }
+        let staging = out.with_file_name(format!(
+            ".{}.partial-{}",
+            out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
+            std::process::id()
+        ));
+        let _ = std::fs::remove_dir_all(&staging);
+        std::fs::create_dir_all(&staging).with_context(|| format!("{}", staging.display()))?;
+        let write = || -> Result<()> {
+            std::fs::write(staging.join(report::TABLE_FILE), &markdown)?;
+            std::fs::write(staging.join(report::SUMMARY_CSV), table::summary_csv(&summaries))?;
+            for run in &merged {
+                let map_path = args.map.clone().unwrap_or_else(|| PathBuf::from(&run.dataset.map_path));
+                let map =
+                    if map_path.exists() { Orthophoto::open(&map_path, &OpenOptions::default()).ok() } else { None };
+                if map.is_none() {
+                    eprintln!("note: {}: map not readable, track plots skipped", map_path.display());
+                }
+                let dir = staging.join(safe_name(&format!("{}__{}", run.model, run.scenario.name)));
+                run.write(&dir, false, map.as_ref())?;
+            }
+            Ok(())
+        };
+        if let Err(e) = write() {
+            let _ = std::fs::remove_dir_all(&staging);
+            return Err(e.context(format!("writing {}", out.display())));
+        }
+        if out.exists() {
+            std::fs::remove_dir_all(out)?;
+        }
+        std::fs::rename(&staging, out)?;
+        println!("wrote {}", out.display());
+    }
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,299 @@
+//! The closed-loop benchmark from the command line: determinism across thread counts and
+//! shards, the process protocol with the README's example policy, misbehaving policies, and
+//! inputs that must be refused.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use serde_json::Value;
+use tempfile::tempdir;
+
+use crate::{build_tiny, fixture};
+
+fn uavnav() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_uavnav"))
+}
+
+fn example_policy() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("benchmark/policies/example_policy.py")
+}
+
+fn bench(dataset: &Path, model: &str, out: &Path, extra: &[&str]) -> Output {
+    let output = uavnav()
+        .args(["bench", "--dataset"])
+        .arg(dataset)
+        .args(["--model", model, "--scenario"])
+        .arg(fixture("tiny_scenario.toml"))
+        .arg("--out")
+        .arg(out)
+        .args(extra)
+        .output()
+        .unwrap();
+    output
+}
+
+fn ok(output: Output) -> String {
+    assert!(
+        output.status.success(),
+        "{}\n{}",
+        String::from_utf8_lossy(&output.stdout),
+        String::from_utf8_lossy(&output.stderr)
+    );
+    String::from_utf8_lossy(&output.stdout).into_owned()
+}
+
+fn results(dir: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(dir.join("results.json")).unwrap()).unwrap()
+}
+
+/// The results without what is measured rather than computed: timing and latencies.
+fn identity(mut results: Value) -> Value {
+    results.as_object_mut().unwrap().remove("timing");
+    results.as_object_mut().unwrap().remove("shard");
+    for flight in results["flights"].as_array_mut().unwrap() {
+        flight.as_object_mut().unwrap().remove("latencies_ms");
+    }
+    results
+}
+
+/// A Markdown table with its timing columns blanked.
+fn without_timing(markdown: &str) -> String {
+    let mut timing_columns = Vec::new();
+    markdown
+        .lines()
+        .map(|line| {
+            let cells: Vec<&str> = line.split('|').collect();
+            if line.starts_with("| Model") {
+                timing_columns = cells.iter().enumerate().filter(|(_, c)| c.contains("ms")).map(|(i, _)| i).collect();
+            }
+            cells
+                .iter()
+                .enumerate()
+                .map(|(i, c)| if timing_columns.contains(&i) { "" } else { c })
+                .collect::<Vec<_>>()
+                .join("|")
+        })
+        .collect::<Vec<_>>()
+        .join("\n")
+}
+
+fn terminations(results: &Value) -> Vec<(u64, String)> {
+    results["flights"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| {
+            let t = &f["termination"];
+            let text = match t["kind"].as_str().unwrap() {
+                "policy_failed" => format!("policy_failed: {}", t["reason"].as_str().unwrap()),
+                kind => kind.to_string(),
+            };
+            (f["flight_id"].as_u64().unwrap(), text)
+        })
+        .collect()
+}
+
+#[test]
+fn oracle_results_are_identical_at_any_thread_count_and_shards_merge_to_the_same_table() {
+    let dir = tempdir().unwrap();
+    let (dataset, _) = build_tiny(dir.path(), "d");
+    let one = dir.path().join("one");
+    let two = dir.path().join("two");
+    let text = ok(bench(&dataset, "oracle", &one, &["--threads", "1"]));
+    assert!(text.contains("| oracle | ideal | 4 | 100.0%"), "{text}");
+    assert!(text.contains("steps/s") && text.contains("render"), "{text}");
+    ok(bench(&dataset, "oracle", &two, &["--threads", "2"]));
+    let reference = identity(results(&one));
+    assert_eq!(reference, identity(results(&two)));
+    assert_eq!(reference["flights"].as_array().unwrap().len(), 9);
+    assert!(terminations(&reference).iter().all(|(_, t)| t == "arrived"), "{:?}", terminations(&reference));
+
+    let shards: Vec<PathBuf> = (0..3).map(|i| dir.path().join(format!("shard{i}"))).collect();
+    for (i, shard) in shards.iter().enumerate() {
+        ok(bench(&dataset, "oracle", shard, &["--shard", &format!("{i}/3")]));
+    }
+    let merged = dir.path().join("merged");
+    let text = ok(uavnav().arg("report").args(&shards).arg("--out").arg(&merged).output().unwrap());
+    assert!(text.contains("merged 3 result file(s) into 1 run(s)"), "{text}");
+    let run = merged.join("oracle__tiny");
+    assert_eq!(reference, identity(results(&run)));
+    let table = |dir: &Path| without_timing(&std::fs::read_to_string(dir.join("table.md")).unwrap());
+    assert_eq!(table(&one), table(&run));
+    for plot in ["route_error.png", "tracks_ideal.png", "tracks_combined.png"] {
+        let image = image::open(one.join(plot)).unwrap();
+        assert!(image.width() > 100, "{plot}");
+    }
+
+    // A missing shard is refused by name.
+    let run = uavnav().arg("report").args(&shards[..2]).output().unwrap();
+    assert_eq!(run.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&run.stderr).contains("missing shard(s) 2/3"));
+}
+
+#[test]
+fn the_readme_example_policy_scores_through_the_process_protocol() {
+    let readme = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("README.md")).unwrap();
+    let script = std::fs::read_to_string(example_policy()).unwrap();
+    assert!(readme.contains(&script), "README.md must carry benchmark/policies/example_policy.py verbatim");
+    assert!(script.lines().count() <= 30);
+
+    let dir = tempdir().unwrap();
+    let (dataset, _) = build_tiny(dir.path(), "d");
+    let out = dir.path().join("py");
+    let model = format!("process:python3 {}", example_policy().display());
+    let text = ok(bench(&dataset, &model, &out, &[]));
+    assert!(text.contains("process:example_policy.py"), "{text}");
+    let flights = terminations(&results(&out));
+    assert!(flights.iter().all(|(_, t)| !t.starts_with("policy_failed")), "{flights:?}");
+    assert!(flights.iter().filter(|(_, t)| t == "arrived").count() >= 4, "{flights:?}");
+    // The frame files live in a work folder that is gone after the run.
+    let leftovers: Vec<_> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
+    assert!(leftovers.iter().all(|n| !n.to_string_lossy().contains(".work-")), "{leftovers:?}");
+}
+
+/// A policy that behaves by flight: 0 mod 4 flies, 1 crashes, 2 hangs, 3 prints garbage;
+/// `shape` answers a wrong shape on flight 5.
+const FLAKY: &str = r#"
+import json, math, sys, time
+flight = None
+for line in sys.stdin:
+    m = json.loads(line)
+    if m["type"] == "reset":
+        flight, end = m["flight_id"], m["end"]
+        print(json.dumps({"type": "ready"}), flush=True)
+    elif m["type"] == "step":
+        if flight % 4 == 1 and m["step"] == 2:
+            sys.exit("deliberate crash")
+        if flight % 4 == 2 and m["step"] == 1:
+            time.sleep(30)
+        if flight % 4 == 3:
+            print("not json at all", flush=True)
+            continue
+        if flight == 8:
+            print(json.dumps({"speed": 3}), flush=True)
+            continue
+        x, y = m["frames"][-1]["position_dr"]
+        print(json.dumps({"heading_deg": math.degrees(math.atan2(end[1] - y, end[0] - x))}), flush=True)
+    else:
+        break
+"#;
+
+#[test]
+fn misbehaving_policies_fail_their_flights_with_the_reason_and_the_run_goes_on() {
+    let dir = tempdir().unwrap();
+    let (dataset, _) = build_tiny(dir.path(), "d");
+    let script = dir.path().join("flaky.py");
+    std::fs::write(&script, FLAKY).unwrap();
+    let out = dir.path().join("flaky");
+    let model = format!("process:python3 {}", script.display());
+    let text = ok(bench(&dataset, &model, &out, &["--step-timeout", "1", "--threads", "2"]));
+    assert!(text.contains("failed by the policy"), "{text}");
+    let flights = terminations(&results(&out));
+    assert_eq!(flights.len(), 9);
+    for (id, termination) in &flights {
+        let expected = match id {
+            8 => "wrong answer shape",
+            id if id % 4 == 1 => "exited",
+            id if id % 4 == 2 => "no answer within 1 s",
+            id if id % 4 == 3 => "unparseable answer",
+            _ => "",
+        };
+        if expected.is_empty() {
+            assert!(!termination.starts_with("policy_failed"), "flight {id}: {termination}");
+        } else {
+            assert!(termination.contains(expected), "flight {id}: {termination}");
+        }
+    }
+    let crash = flights.iter().find(|(id, _)| *id == 1).unwrap();
+    assert!(crash.1.contains("step 2") && crash.1.contains("deliberate crash"), "{}", crash.1);
+}
+
+/// A matching policy: answers the position of the first candidate (the ideal route point).
+const MATCHER: &str = r#"
+import json, os, sys
+for line in sys.stdin:
+    m = json.loads(line)
+    if m["type"] == "reset":
+        print(json.dumps({"type": "ready"}), flush=True)
+    elif m["type"] == "step":
+        candidates = m["candidates"]
+        assert len(candidates) == 9 and all(os.path.getsize(c["path"]) > 0 for c in candidates)
+        print(json.dumps({"position": candidates[0]["position"]}), flush=True)
+    else:
+        break
+"#;
+
+#[test]
+fn matching_policies_get_candidate_sets_and_their_storage_is_counted() {
+    let dir = tempdir().unwrap();
+    let (dataset, _) = build_tiny(dir.path(), "d");
+    let script = dir.path().join("matcher.py");
+    std::fs::write(&script, MATCHER).unwrap();
+    let out = dir.path().join("m");
+    let model = format!("process:python3 {}", script.display());
+    ok(bench(&dataset, &model, &out, &["--candidates", "9"]));
+    let results = results(&out);
+    let flights = terminations(&results);
+    assert!(flights.iter().all(|(_, t)| !t.starts_with("policy_failed")), "{flights:?}");
+    let storage = results["flights"][0]["storage_mb"].as_f64().unwrap();
+    assert!(storage > 0.1, "{storage}");
+    let csv = std::fs::read_to_string(out.join("summary.csv")).unwrap();
+    assert!(csv.lines().nth(1).unwrap().split(',').nth(10).unwrap().parse::<f64>().unwrap() > 0.1, "{csv}");
+}
+
+#[test]
+fn bad_benchmark_inputs_are_refused_naming_the_problem() {
+    let dir = tempdir().unwrap();
+    let (dataset, _) = build_tiny(dir.path(), "d");
+    let out = dir.path().join("r");
+    let cases: Vec<(Vec<String>, &str)> = vec![
+        (vec!["--model".into(), "process:/nonexistent/policy".into()], "cannot start the policy"),
+        (vec!["--model".into(), "telepathy".into()], "unknown model"),
+        (vec!["--model".into(), "oracle".into(), "--shard".into(), "2/2".into()], "shard 2/2"),
+        (
+            vec!["--model".into(), "oracle".into(), "--map".into(), fixture("help.txt").display().to_string()],
+            "not the dataset's map",
+        ),
+        (vec!["--model".into(), "oracle".into(), "--candidates".into(), "9".into()], "--candidates"),
+    ];
+    for (args, expected) in cases {
+        let run =
+            uavnav().args(["bench", "--dataset"]).arg(&dataset).arg("--out").arg(&out).args(&args).output().unwrap();
+        assert_eq!(run.status.code(), Some(2), "{args:?}");
+        let err = String::from_utf8_lossy(&run.stderr);
+        assert!(err.contains(expected), "{args:?}: {err}");
+        assert!(!out.exists(), "{args:?} left an output behind");
+    }
+    let bad_scenario = dir.path().join("bad.toml");
+    std::fs::write(&bad_scenario, "name = \"x\"\nstep_m = \"far\"\n").unwrap();
+    let run = uavnav()
+        .args(["bench", "--dataset"])
+        .arg(&dataset)
+        .args(["--model", "oracle", "--scenario"])
+        .arg(&bad_scenario)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert_eq!(run.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&run.stderr).contains("bad.toml"), "{}", String::from_utf8_lossy(&run.stderr));
+    let run = uavnav()
+        .args(["bench", "--dataset", "/nonexistent/d", "--model", "oracle", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert_eq!(run.status.code(), Some(2));
+    assert!(
+        String::from_utf8_lossy(&run.stderr).contains("/nonexistent/d"),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+
+    // An existing output is kept unless --overwrite.
+    ok(bench(&dataset, "oracle", &out, &[]));
+    let before = std::fs::read(out.join("results.json")).unwrap();
+    let run = bench(&dataset, "oracle", &out, &[]);
+    assert_eq!(run.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&run.stderr).contains("--overwrite"));
+    assert_eq!(before, std::fs::read(out.join("results.json")).unwrap());
+}
