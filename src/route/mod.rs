@@ -1,4 +1,4 @@
-//! Flight plans over a map: dataset presets, gently curving route polylines between start and
+//! Flight plans over a map, and flight logs of real flights (`log`): dataset presets, gently curving route polylines between start and
 //! end points, and the frames captured along them.
 //!
 //! Two ways of choosing start/end points:
@@ -10,6 +10,8 @@
 //!
 //! Every frame's whole footprint (at any heading) stays on the map, so rendered frames have no
 //! fill pixels.
+
+pub mod log;
 
 use std::path::Path;
 

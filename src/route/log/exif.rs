@@ -1,0 +1,133 @@
+//! Geotagged JPEG folders: each image's EXIF GPS latitude, longitude and altitude, its
+//! `DateTimeOriginal` (with `SubSecTimeOriginal` and `OffsetTimeOriginal` when present) and its
+//! `GPSImgDirection` as yaw. Read with the `kamadak-exif` crate.
+
+use std::io::BufReader;
+use std::path::{Path, PathBuf};
+
+use exif::{Exif, In, Tag, Value};
+
+use super::time::parse_datetime;
+use super::{FrameKey, LineProblem, LogError, LogRecord, ParsedLog};
+
+/// Image files of a folder (png, jpg, jpeg, tif, tiff), sorted by name.
+///
+/// # Errors
+/// The folder cannot be listed.
+pub fn image_files(dir: &Path) -> Result<Vec<PathBuf>, LogError> {
+    let entries = std::fs::read_dir(dir).map_err(|source| LogError::Io { path: dir.to_path_buf(), source })?;
+    let mut files: Vec<PathBuf> = entries
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.is_file()
+                && matches!(
+                    p.extension().map(|e| e.to_string_lossy().to_ascii_lowercase()).as_deref(),
+                    Some("png" | "jpg" | "jpeg" | "tif" | "tiff")
+                )
+        })
+        .collect();
+    files.sort();
+    Ok(files)
+}
+
+fn rationals(exif: &Exif, tag: Tag) -> Option<Vec<f64>> {
+    match &exif.get_field(tag, In::PRIMARY)?.value {
+        Value::Rational(values) => Some(values.iter().map(|r| r.to_f64()).collect()),
+        _ => None,
+    }
+}
+
+fn ascii(exif: &Exif, tag: Tag) -> Option<String> {
+    match &exif.get_field(tag, In::PRIMARY)?.value {
+        Value::Ascii(values) => {
+            values.first().map(|v| String::from_utf8_lossy(v).trim_end_matches('\0').trim().to_string())
+        }
+        _ => None,
+    }
+}
+
+fn degrees(exif: &Exif, value: Tag, reference: Tag, negative: char) -> Result<f64, String> {
+    let parts = rationals(exif, value).ok_or_else(|| format!("no {value}"))?;
+    let [d, m, s] = parts.as_slice() else {
+        return Err(format!("{value} has {} values, expected 3", parts.len()));
+    };
+    let sign = match ascii(exif, reference).as_deref().and_then(|r| r.chars().next()) {
+        Some(c) if c.eq_ignore_ascii_case(&negative) => -1.0,
+        _ => 1.0,
+    };
+    Ok(sign * (d + m / 60.0 + s / 3600.0))
+}
+
+/// The time an image was taken, epoch seconds, from its EXIF; `None` without `DateTimeOriginal`.
+pub fn capture_time(exif: &Exif) -> Option<f64> {
+    let base = ascii(exif, Tag::DateTimeOriginal)?;
+    let offset = ascii(exif, Tag::OffsetTimeOriginal).unwrap_or_default();
+    let mut time = parse_datetime(&format!("{base}{offset}"))?;
+    if let Some(sub) =
+        ascii(exif, Tag::SubSecTimeOriginal).filter(|s| !s.is_empty() && s.bytes().all(|b| b.is_ascii_digit()))
+    {
+        time += sub.parse::<f64>().ok()? / 10f64.powi(sub.len() as i32);
+    }
+    Some(time)
+}
+
+/// The EXIF of an image file, if it has any.
+pub fn read_exif(path: &Path) -> Result<Option<Exif>, String> {
+    let file = std::fs::File::open(path).map_err(|e| e.to_string())?;
+    match exif::Reader::new().read_from_container(&mut BufReader::new(file)) {
+        Ok(exif) => Ok(Some(exif)),
+        Err(exif::Error::NotFound(_)) => Ok(None),
+        Err(e) => Err(format!("EXIF: {e}")),
+    }
+}
+
+/// A log record from one image's EXIF.
+pub fn record_from_exif(exif: &Exif, index: usize, name: &str) -> Result<LogRecord, String> {
+    let lat = degrees(exif, Tag::GPSLatitude, Tag::GPSLatitudeRef, 'S')?;
+    let lon = degrees(exif, Tag::GPSLongitude, Tag::GPSLongitudeRef, 'W')?;
+    let altitude = rationals(exif, Tag::GPSAltitude).and_then(|v| v.first().copied()).map(|a| {
+        let below = matches!(exif.get_field(Tag::GPSAltitudeRef, In::PRIMARY).map(|f| &f.value), Some(Value::Byte(b)) if b.first() == Some(&1));
+        if below {
+            -a
+        } else {
+            a
+        }
+    });
+    Ok(LogRecord {
+        line: index + 1,
+        time_s: Some(capture_time(exif).ok_or("no DateTimeOriginal")?),
+        lat_deg: lat,
+        lon_deg: lon,
+        altitude_m: altitude,
+        yaw_deg: rationals(exif, Tag::GPSImgDirection).and_then(|v| v.first().copied()),
+        frame: Some(FrameKey::File(name.to_string())),
+    })
+}
+
+/// Reads the geotags of every image of a folder; images without usable tags are problems.
+///
+/// # Errors
+/// The folder cannot be listed.
+pub fn read(dir: &Path) -> Result<ParsedLog, LogError> {
+    let mut log = ParsedLog::default();
+    for (index, path) in image_files(dir)?.iter().enumerate() {
+        let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let problem = |reason: String| LineProblem { file: path.display().to_string(), line: 0, reason };
+        match read_exif(path) {
+            Ok(Some(exif)) => match record_from_exif(&exif, index, &name) {
+                Ok(record) => log.records.push(record),
+                Err(reason) => log.problems.push(problem(reason)),
+            },
+            Ok(None) => log.problems.push(problem("no EXIF".into())),
+            Err(reason) => log.problems.push(problem(reason)),
+        }
+    }
+    Ok(log)
+}
+
+/// A log record from the bytes of an image file (as [`read`] does for a file).
+pub fn record_from_bytes(bytes: &[u8], index: usize, name: &str) -> Result<LogRecord, String> {
+    let exif =
+        exif::Reader::new().read_from_container(&mut std::io::Cursor::new(bytes)).map_err(|e| format!("EXIF: {e}"))?;
+    record_from_exif(&exif, index, name)
+}

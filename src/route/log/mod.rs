@@ -1,0 +1,112 @@
+//! Flight logs: where each camera frame of a real flight was taken. One parser per format
+//! (`csv`, `srt` for DJI subtitle tracks, `exif` for geotagged JPEG folders), all producing
+//! [`LogRecord`]s; lines that cannot be parsed are reported with file and line and the rest is
+//! kept. [`clean`] then drops what a GNSS track should not contain.
+
+pub mod clean;
+pub mod csv;
+pub mod exif;
+pub mod srt;
+pub mod time;
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+/// Errors that stop a log from being read at all (bad lines are [`LineProblem`]s instead).
+#[derive(Debug, thiserror::Error)]
+pub enum LogError {
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{path}: {reason}")]
+    Format { path: PathBuf, reason: String },
+}
+
+/// How a log record names its frame.
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
+pub enum FrameKey {
+    /// An image file name (CSV `file` column, or the JPEG itself).
+    File(String),
+    /// A frame number (DJI `FrameCnt`), matched to the trailing number of a file stem.
+    Number(u64),
+}
+
+/// One position fix of a flight.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LogRecord {
+    /// Line (CSV, SRT block start) or file index (EXIF) it came from, 1-based.
+    pub line: usize,
+    /// Seconds; epoch seconds for absolute time stamps.
+    pub time_s: Option<f64>,
+    pub lat_deg: f64,
+    pub lon_deg: f64,
+    /// Metres above ground.
+    pub altitude_m: Option<f64>,
+    /// Camera yaw, degrees clockwise from north (compass convention).
+    pub yaw_deg: Option<f64>,
+    pub frame: Option<FrameKey>,
+}
+
+/// A line that could not be parsed (or a file that could not be used); the rest is kept.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct LineProblem {
+    pub file: String,
+    /// 1-based line, or 0 for a problem with the whole file (an image).
+    pub line: usize,
+    pub reason: String,
+}
+
+impl fmt::Display for LineProblem {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        if self.line == 0 {
+            write!(f, "{}: {}", self.file, self.reason)
+        } else {
+            write!(f, "{}:{}: {}", self.file, self.line, self.reason)
+        }
+    }
+}
+
+/// A parsed log.
+#[derive(Debug, Clone, Default)]
+pub struct ParsedLog {
+    pub records: Vec<LogRecord>,
+    pub problems: Vec<LineProblem>,
+}
+
+/// Log formats.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LogFormat {
+    Csv,
+    Srt,
+    Exif,
+}
+
+impl LogFormat {
+    /// From the path: a folder is a geotagged JPEG folder, `.srt` a DJI subtitle track, anything
+    /// else CSV.
+    pub fn detect(path: &Path) -> LogFormat {
+        if path.is_dir() {
+            return LogFormat::Exif;
+        }
+        match path.extension().map(|e| e.to_string_lossy().to_ascii_lowercase()).as_deref() {
+            Some("srt") => LogFormat::Srt,
+            _ => LogFormat::Csv,
+        }
+    }
+
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            LogFormat::Csv => "csv",
+            LogFormat::Srt => "srt",
+            LogFormat::Exif => "exif",
+        }
+    }
+}
+
+/// Reads a file as text, replacing bytes that are not UTF-8 (a parser must survive any input).
+pub(crate) fn read_text(path: &Path) -> Result<String, LogError> {
+    let bytes = std::fs::read(path).map_err(|source| LogError::Io { path: path.to_path_buf(), source })?;
+    Ok(String::from_utf8_lossy(&bytes).into_owned())
+}

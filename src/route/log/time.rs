@@ -1,0 +1,105 @@
+//! Time stamps of flight logs: ISO 8601 / DJI / EXIF date-times to epoch seconds, without a
+//! date library (the formats are few and fixed).
+
+/// Days from 1970-01-01 to a proleptic Gregorian date (Howard Hinnant's civil algorithm).
+fn days_from_civil(year: i64, month: u32, day: u32) -> i64 {
+    let y = if month <= 2 { year - 1 } else { year };
+    let era = y.div_euclid(400);
+    let yoe = y - era * 400;
+    let m = month as i64;
+    let doy = (153 * (if m > 2 { m - 3 } else { m + 9 }) + 2) / 5 + day as i64 - 1;
+    let doe = yoe * 365 + yoe / 4 - yoe / 100 + doy;
+    era * 146_097 + doe - 719_468
+}
+
+fn number<T: std::str::FromStr>(text: &str) -> Option<T> {
+    if text.is_empty() || !text.bytes().all(|b| b.is_ascii_digit()) {
+        return None;
+    }
+    text.parse().ok()
+}
+
+/// Parses `YYYY-MM-DD[T ]HH:MM:SS[.fff][Z|+hh:mm|-hh:mm]`, also with `:` or `/` as the date
+/// separator (EXIF, some DJI logs) and `,` as the decimal mark. Without a zone, UTC.
+pub fn parse_datetime(text: &str) -> Option<f64> {
+    let text = text.trim();
+    let (date, rest) = text.split_at_checked(10)?;
+    let sep = date.as_bytes().get(4).copied()?;
+    if !matches!(sep, b'-' | b':' | b'/') || date.as_bytes().get(7).copied() != Some(sep) {
+        return None;
+    }
+    let year: i64 = number(&date[0..4])?;
+    let month: u32 = number(&date[5..7])?;
+    let day: u32 = number(&date[8..10])?;
+    if !(1..=12).contains(&month) || !(1..=31).contains(&day) {
+        return None;
+    }
+    let rest = rest.strip_prefix(['T', 't', ' '])?;
+    let (clock, zone_s) = split_zone(rest)?;
+    let mut parts = clock.splitn(3, ':');
+    let hour: u32 = number(parts.next()?)?;
+    let minute: u32 = number(parts.next()?)?;
+    let seconds_text = parts.next()?.replace(',', ".");
+    let (whole, fraction) = seconds_text.split_once('.').unwrap_or((&seconds_text, ""));
+    let second: u32 = number(whole)?;
+    let fraction: f64 =
+        if fraction.is_empty() { 0.0 } else { number::<u64>(fraction)? as f64 / 10f64.powi(fraction.len() as i32) };
+    if hour > 23 || minute > 59 || second > 60 {
+        return None;
+    }
+    let days = days_from_civil(year, month, day);
+    Some((days * 86_400 + (hour * 3600 + minute * 60 + second) as i64) as f64 + fraction - zone_s)
+}
+
+/// Splits a trailing zone (`Z`, `+hh:mm`, `-hhmm`) off a clock; returns the offset in seconds.
+fn split_zone(clock: &str) -> Option<(&str, f64)> {
+    if let Some(stripped) = clock.strip_suffix(['Z', 'z']) {
+        return Some((stripped, 0.0));
+    }
+    if let Some(position) = clock.rfind(['+', '-']) {
+        let (body, zone) = clock.split_at(position);
+        let sign = if zone.starts_with('-') { -1.0 } else { 1.0 };
+        let digits: String = zone[1..].chars().filter(|c| *c != ':').collect();
+        if digits.len() != 4 {
+            return None;
+        }
+        let hours: f64 = number::<u32>(&digits[0..2])? as f64;
+        let minutes: f64 = number::<u32>(&digits[2..4])? as f64;
+        return Some((body, sign * (hours * 3600.0 + minutes * 60.0)));
+    }
+    Some((clock, 0.0))
+}
+
+/// Parses an SRT cue time `HH:MM:SS,mmm` to seconds.
+pub fn parse_cue_time(text: &str) -> Option<f64> {
+    let text = text.trim().replace('.', ",");
+    let (clock, millis) = text.split_once(',').unwrap_or((&text, "0"));
+    let mut parts = clock.splitn(3, ':');
+    let hours: u64 = number(parts.next()?)?;
+    let minutes: u64 = number(parts.next()?)?;
+    let seconds: u64 = number(parts.next()?)?;
+    let millis: u64 = number(millis)?;
+    Some((hours * 3600 + minutes * 60 + seconds) as f64 + millis as f64 / 1e3)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn date_times_in_the_formats_logs_use() {
+        assert_eq!(parse_datetime("1970-01-01T00:00:00Z"), Some(0.0));
+        assert_eq!(parse_datetime("2000-03-01 00:00:00"), Some(951_868_800.0));
+        assert_eq!(parse_datetime("2023:05:01 12:00:00"), Some(1_682_942_400.0));
+        assert_eq!(parse_datetime("2023-05-01T14:00:00+02:00"), Some(1_682_942_400.0));
+        let t = parse_datetime("2023-05-01 12:00:00,250").unwrap();
+        assert!((t - 1_682_942_400.25).abs() < 1e-6);
+        for bad in
+            ["", "2023-13-01 00:00:00", "2023-05-01", "yesterday", "2023-05-01 25:00:00", "2023-05-01 12:00:00+2"]
+        {
+            assert_eq!(parse_datetime(bad), None, "{bad}");
+        }
+        assert_eq!(parse_cue_time("00:01:02,500"), Some(62.5));
+        assert_eq!(parse_cue_time("1:2"), None);
+    }
+}
