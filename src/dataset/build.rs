@@ -477,6 +477,7 @@ fn build_in_pool(options: &BuildOptions, progress: &ProgressBar, threads: usize)
             test_frames: frames - train_frames,
         },
         files,
+        ingested: Vec::new(),
     };
     manifest.write(staging.path())?;
     staging.commit(&options.out, options.overwrite)?;

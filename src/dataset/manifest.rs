@@ -31,6 +31,9 @@ pub struct Manifest {
     pub counts: Counts,
     /// Every file of the dataset but the manifest, by name.
     pub files: BTreeMap<String, FileEntry>,
+    /// Flights ingested into the dataset, with their source files.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub ingested: Vec<super::ingest::IngestedRoute>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

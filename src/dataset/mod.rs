@@ -3,6 +3,7 @@
 
 pub mod build;
 pub mod classes;
+pub mod ingest;
 pub mod labels;
 pub mod manifest;
 pub mod preview;

@@ -1,5 +1,7 @@
 //! V007: every route's frames are contiguous (frame_index 0..n-1 in frame_id order), match the
-//! routes table, and are spaced plausibly for the manifest's spacing range.
+//! routes table, and are spaced plausibly: rendered routes within the manifest's spacing range,
+//! ingested flights (whose speed varies) within four times their own median spacing plus 5 m,
+//! which catches GNSS jumps and frames of another flight.
 
 use std::collections::{BTreeMap, BTreeSet};
 
@@ -34,6 +36,8 @@ impl Check for RouteContinuity {
             by_route.entry(f.route_id).or_default().push(f);
         }
         let mut known = BTreeSet::new();
+        let flights: BTreeSet<i32> =
+            routes.iter().filter(|r| r.source == crate::dataset::Source::Flight).map(|r| r.route_id).collect();
         for r in routes {
             if !known.insert(r.route_id) {
                 offenders.push(format!("routes.parquet: route_id {} appears twice", r.route_id));
@@ -62,6 +66,14 @@ impl Check for RouteContinuity {
                 continue;
             }
             members.sort_by_key(|f| f.frame_id);
+            let (lo, hi) = if flights.contains(route_id) {
+                let mut gaps: Vec<f64> = members.windows(2).map(|w| w[0].position.distance_to(w[1].position)).collect();
+                gaps.sort_by(f64::total_cmp);
+                let median = gaps.get(gaps.len() / 2).copied().unwrap_or(0.0);
+                (0.0, 4.0 * median + 5.0)
+            } else {
+                (min_gap, max_gap)
+            };
             for (i, f) in members.iter().enumerate() {
                 if f.frame_index != i as i32 {
                     offenders.push(format!("{}: frame_index {} where {i} was due", frame_label(f), f.frame_index));
@@ -69,9 +81,9 @@ impl Check for RouteContinuity {
                 }
                 if i > 0 {
                     let gap = members[i - 1].position.distance_to(f.position);
-                    if !(gap >= min_gap && gap <= max_gap) {
+                    if !(gap >= lo && gap <= hi) {
                         offenders.push(format!(
-                            "{}: {gap:.1} m from the previous frame, outside {min_gap:.1}-{max_gap:.1} m",
+                            "{}: {gap:.1} m from the previous frame, outside {lo:.1}-{hi:.1} m",
                             frame_label(f)
                         ));
                     }
