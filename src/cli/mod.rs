@@ -17,6 +17,7 @@ use uavnav::route::Preset;
 use uavnav::validate::validate;
 
 mod bench;
+mod ingest;
 
 /// The default orthophoto, as `scripts/setup.sh` fetches it.
 pub const DEFAULT_MAP: &str = "data/maps/DC_rgb.tif";
@@ -38,6 +39,8 @@ enum Command {
     Validate(ValidateArgs),
     /// Apply an imgaug-equivalent effect to an image, or to a folder of images over a seed range
     Augment(AugmentArgs),
+    /// Ingest a real flight (log plus frames) into a new or existing dataset
+    Ingest(ingest::IngestArgs),
     /// Fly a model through a scenario's closed-loop flights over a dataset's test routes
     Bench(bench::BenchArgs),
     /// Merge shards and put several models' benchmark results side by side
@@ -328,6 +331,7 @@ pub fn run() -> ExitCode {
         Command::Split(args) => run_split(args),
         Command::Validate(args) => run_validate(args),
         Command::Augment(args) => run_augment(args),
+        Command::Ingest(args) => ingest::run_ingest(args),
         Command::Bench(args) => bench::run_bench(args),
         Command::Report(args) => bench::run_report(args),
     };

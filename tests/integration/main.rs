@@ -6,6 +6,7 @@ mod bench;
 mod build;
 mod cli;
 mod geo_inputs;
+mod ingest;
 mod split;
 mod validate;
 

@@ -1,0 +1,222 @@
+//! `uavnav ingest`: a flight log and its frames into a new or existing dataset, with the
+//! summary of what was parsed, cleaned, matched and written.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{Context as _, Result};
+use clap::{Args, ValueEnum};
+
+use uavnav::camera::Camera;
+use uavnav::dataset::ingest::{ingest, IngestOptions, Matching};
+use uavnav::dataset::Split;
+use uavnav::route::log::clean::CleanOptions;
+use uavnav::route::log::csv::{CsvOptions, LengthUnit, TimeUnit};
+use uavnav::route::log::LogFormat;
+
+#[derive(Clone, Copy, ValueEnum)]
+enum FormatArg {
+    Csv,
+    Srt,
+    Exif,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum MatchArg {
+    Name,
+    Time,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum TimeUnitArg {
+    S,
+    Ms,
+    Us,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum LengthUnitArg {
+    M,
+    Ft,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum SplitArg {
+    Train,
+    Test,
+}
+
+#[derive(Args)]
+#[command(after_help = "Examples:\n  \
+uavnav ingest --log flight.csv --frames frames/ --out D            # CSV: time, lat, lon, altitude[, yaw, file]\n  \
+uavnav ingest --log DJI_0001.SRT --frames frames/ --out D --append # frames named ..._<FrameCnt>.jpg\n  \
+uavnav ingest --log photos/ --out D                               # geotagged JPEGs (EXIF GPS)")]
+pub struct IngestArgs {
+    /// Flight log: a CSV file, a DJI .SRT track, or a folder of geotagged JPEGs
+    #[arg(long)]
+    log: PathBuf,
+    /// Folder of the frames (default: the log itself when it is a folder)
+    #[arg(long)]
+    frames: Option<PathBuf>,
+    /// Orthophoto the positions are projected into (for --append: the dataset's map)
+    #[arg(long, default_value = super::DEFAULT_MAP)]
+    map: PathBuf,
+    /// CRS for a map that carries none
+    #[arg(long)]
+    crs: Option<String>,
+    /// Output dataset directory
+    #[arg(long)]
+    out: PathBuf,
+    /// Add the flight to the existing dataset at --out (classes are re-run over all frames)
+    #[arg(long)]
+    append: bool,
+    /// Replace --out if it exists (without --append)
+    #[arg(long)]
+    overwrite: bool,
+    /// Log format (default: from the path)
+    #[arg(long, value_enum)]
+    format: Option<FormatArg>,
+    /// Match frames to records by name (file name / frame number) or by EXIF time
+    /// (default: by name when the log names frames)
+    #[arg(long = "match", value_enum)]
+    matching: Option<MatchArg>,
+    /// Largest time difference between a frame and its record, seconds
+    #[arg(long, default_value_t = 0.5)]
+    tolerance_s: f64,
+    /// Seconds added to the log's times before matching by time
+    #[arg(long, default_value_t = 0.0)]
+    time_offset_s: f64,
+    /// CSV: time column (default: time, timestamp, t, ...)
+    #[arg(long)]
+    time_column: Option<String>,
+    /// CSV: latitude column (default: lat, latitude)
+    #[arg(long)]
+    lat_column: Option<String>,
+    /// CSV: longitude column (default: lon, lng, longitude)
+    #[arg(long)]
+    lon_column: Option<String>,
+    /// CSV: altitude-above-ground column (default: alt, altitude, height, rel_alt)
+    #[arg(long)]
+    altitude_column: Option<String>,
+    /// CSV: camera yaw column, degrees clockwise from north (default: yaw, heading)
+    #[arg(long)]
+    yaw_column: Option<String>,
+    /// CSV: frame file column (default: file, filename, image, frame)
+    #[arg(long)]
+    file_column: Option<String>,
+    /// CSV: unit of a numeric time column (date-time strings are read as such)
+    #[arg(long, value_enum, default_value = "s")]
+    time_unit: TimeUnitArg,
+    /// CSV: unit of the altitude column
+    #[arg(long, value_enum, default_value = "m")]
+    altitude_unit: LengthUnitArg,
+    /// Drop fixes implying a speed above this from the previous fix (GNSS jumps), m/s
+    #[arg(long, default_value_t = 60.0)]
+    max_speed_mps: f64,
+    /// Keep only frames at least this far apart, metres (e.g. a dataset's frame spacing)
+    #[arg(long)]
+    resample_m: Option<f64>,
+    /// Altitude above ground for logs that carry none, metres
+    #[arg(long)]
+    altitude_m: Option<f64>,
+    /// Split of the ingested route
+    #[arg(long, value_enum, default_value = "train")]
+    split: SplitArg,
+    /// Classes of a new dataset
+    #[arg(long, default_value_t = 100)]
+    classes: usize,
+    /// Seed of a new dataset's class clustering
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+pub fn run_ingest(args: IngestArgs) -> Result<ExitCode> {
+    let frames = match &args.frames {
+        Some(dir) => dir.clone(),
+        None if args.log.is_dir() => args.log.clone(),
+        None => anyhow::bail!("--frames is needed unless --log is a folder of geotagged JPEGs"),
+    };
+    if let Some(spacing) = args.resample_m {
+        anyhow::ensure!(spacing.is_finite() && spacing > 0.0, "--resample-m must be a positive number of metres");
+    }
+    anyhow::ensure!(args.max_speed_mps.is_finite() && args.max_speed_mps > 0.0, "--max-speed-mps must be positive");
+    let options = IngestOptions {
+        log: args.log.clone(),
+        format: args.format.map(|f| match f {
+            FormatArg::Csv => LogFormat::Csv,
+            FormatArg::Srt => LogFormat::Srt,
+            FormatArg::Exif => LogFormat::Exif,
+        }),
+        frames,
+        map: args.map.clone(),
+        crs_override: args.crs.clone(),
+        out: args.out.clone(),
+        append: args.append,
+        overwrite: args.overwrite,
+        matching: args.matching.map(|m| match m {
+            MatchArg::Name => Matching::Name,
+            MatchArg::Time => Matching::Time,
+        }),
+        tolerance_s: args.tolerance_s,
+        time_offset_s: args.time_offset_s,
+        csv: CsvOptions {
+            time: args.time_column.clone(),
+            lat: args.lat_column.clone(),
+            lon: args.lon_column.clone(),
+            altitude: args.altitude_column.clone(),
+            yaw: args.yaw_column.clone(),
+            file: args.file_column.clone(),
+            time_unit: match args.time_unit {
+                TimeUnitArg::S => TimeUnit::S,
+                TimeUnitArg::Ms => TimeUnit::Ms,
+                TimeUnitArg::Us => TimeUnit::Us,
+            },
+            altitude_unit: match args.altitude_unit {
+                LengthUnitArg::M => LengthUnit::M,
+                LengthUnitArg::Ft => LengthUnit::Ft,
+            },
+        },
+        clean: CleanOptions { max_speed_mps: args.max_speed_mps },
+        resample_m: args.resample_m,
+        altitude_m: args.altitude_m,
+        split: match args.split {
+            SplitArg::Train => Split::Train,
+            SplitArg::Test => Split::Test,
+        },
+        classes: args.classes,
+        camera: Camera::paper(),
+        seed: args.seed,
+    };
+    let progress = super::bar(0, "decode");
+    let summary = ingest(&options, &progress).with_context(|| format!("ingesting {}", args.log.display()))?;
+    progress.finish_and_clear();
+    let s = &summary;
+    let c = &s.cleaning;
+    println!(
+        "ingested {} ({}{}) into {}: route {}, {} frames, {:.0} m",
+        args.log.display(),
+        s.format.as_str(),
+        s.matching
+            .map_or(String::new(), |m| format!(", matched by {}", if m == Matching::Name { "name" } else { "time" })),
+        args.out.display(),
+        s.route_id,
+        s.frames,
+        s.length_m
+    );
+    println!(
+        "  log: {} records read, {} unparseable entries; cleaning dropped {} invalid, {} non-monotonic, {} duplicate, {} jump(s); {} off the map",
+        c.input, s.log_problems, c.invalid, c.non_monotonic, c.duplicates, c.jumps, s.off_map
+    );
+    println!(
+        "  frames: {} files, {} without a record, {} unreadable, {} dropped by resampling, {} turned to face the track",
+        s.frame_files, s.unmatched_frames, s.unreadable_frames, s.resampled_out, s.rotated_frames
+    );
+    println!("  dataset: {} routes, {} frames", s.dataset_routes, s.dataset_frames);
+    for problem in s.problems.iter().take(10) {
+        println!("  note: {problem}");
+    }
+    if s.problems.len() > 10 {
+        println!("  note: ... and {} more", s.problems.len() - 10);
+    }
+    Ok(ExitCode::SUCCESS)
+}

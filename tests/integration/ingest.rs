@@ -1,0 +1,400 @@
+//! Ingesting flights: a rendered route written out as geotagged JPEGs with a CSV log and a DJI
+//! SRT track comes back through each format with its positions and class labels; parsers
+//! survive arbitrary bytes; bad inputs are reported and leave nothing behind.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use image::ImageEncoder;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use tempfile::tempdir;
+use uavnav::dataset::{tables, FrameRecord, Source, FRAMES_FILE, ROUTES_FILE};
+
+use crate::{build_tiny, fixture, hashes};
+
+fn uavnav() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_uavnav"))
+}
+
+fn ok(output: Output) -> String {
+    let text = String::from_utf8_lossy(&output.stdout).into_owned();
+    assert!(output.status.success(), "{text}\n{}", String::from_utf8_lossy(&output.stderr));
+    text
+}
+
+/// One IFD (little-endian TIFF) at `offset`: entries `(tag, type, count, value bytes)` sorted by
+/// tag; values over four bytes go to a data area right after the IFD.
+fn ifd(entries: &[(u16, u16, u32, Vec<u8>)], offset: u32) -> Vec<u8> {
+    let data_start = offset + 2 + 12 * entries.len() as u32 + 4;
+    let (mut head, mut data) = (Vec::new(), Vec::new());
+    head.extend((entries.len() as u16).to_le_bytes());
+    for (tag, kind, count, value) in entries {
+        head.extend(tag.to_le_bytes());
+        head.extend(kind.to_le_bytes());
+        head.extend(count.to_le_bytes());
+        if value.len() <= 4 {
+            let mut inline = value.clone();
+            inline.resize(4, 0);
+            head.extend(inline);
+        } else {
+            head.extend((data_start + data.len() as u32).to_le_bytes());
+            data.extend(value);
+            if data.len() % 2 == 1 {
+                data.push(0);
+            }
+        }
+    }
+    head.extend(0u32.to_le_bytes());
+    head.extend(data);
+    head
+}
+
+fn rationals(values: &[(u32, u32)]) -> Vec<u8> {
+    values.iter().flat_map(|(n, d)| n.to_le_bytes().into_iter().chain(d.to_le_bytes())).collect()
+}
+
+fn dms(degrees: f64) -> Vec<u8> {
+    let a = degrees.abs();
+    let d = a.floor();
+    let m = ((a - d) * 60.0).floor();
+    let s = ((a - d) * 60.0 - m) * 60.0;
+    rationals(&[(d as u32, 1), (m as u32, 1), ((s * 1e6).round() as u32, 1_000_000)])
+}
+
+fn ascii(text: &str) -> (u32, Vec<u8>) {
+    let mut bytes = text.as_bytes().to_vec();
+    bytes.push(0);
+    (bytes.len() as u32, bytes)
+}
+
+/// A JPEG of `rgb` with EXIF GPS position, altitude, camera direction and capture time.
+fn geotagged_jpeg(image: &image::RgbImage, lat: f64, lon: f64, altitude: f64, yaw: f64, time: &str) -> Vec<u8> {
+    let mut jpeg = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 95)
+        .write_image(image.as_raw(), image.width(), image.height(), image::ExtendedColorType::Rgb8)
+        .unwrap();
+    let (n, dt) = ascii(time);
+    let (_, sub) = ascii("00");
+    let exif_entries = vec![(0x9003, 2, n, dt), (0x9291, 2, 3, sub)];
+    let (_, lat_ref) = ascii(if lat < 0.0 { "S" } else { "N" });
+    let (_, lon_ref) = ascii(if lon < 0.0 { "W" } else { "E" });
+    let (_, true_north) = ascii("T");
+    let gps_entries = vec![
+        (0x0000, 1, 4, vec![2, 3, 0, 0]),
+        (0x0001, 2, 2, lat_ref),
+        (0x0002, 5, 3, dms(lat)),
+        (0x0003, 2, 2, lon_ref),
+        (0x0004, 5, 3, dms(lon)),
+        (0x0005, 1, 1, vec![0]),
+        (0x0006, 5, 1, rationals(&[((altitude * 1000.0).round() as u32, 1000)])),
+        (0x0010, 2, 2, true_north),
+        (0x0011, 5, 1, rationals(&[((yaw * 1000.0).round() as u32, 1000)])),
+    ];
+    let exif_offset = 8 + 2 + 2 * 12 + 4;
+    let exif_ifd = ifd(&exif_entries, exif_offset);
+    let gps_offset = exif_offset + exif_ifd.len() as u32;
+    let gps_ifd = ifd(&gps_entries, gps_offset);
+    let ifd0 = ifd(
+        &[(0x8769, 4, 1, exif_offset.to_le_bytes().to_vec()), (0x8825, 4, 1, gps_offset.to_le_bytes().to_vec())],
+        8,
+    );
+    let mut tiff = b"II\x2a\x00\x08\x00\x00\x00".to_vec();
+    tiff.extend(ifd0);
+    tiff.extend(exif_ifd);
+    tiff.extend(gps_ifd);
+    let mut app1 = b"\xff\xe1".to_vec();
+    app1.extend(((2 + 6 + tiff.len()) as u16).to_be_bytes());
+    app1.extend(b"Exif\0\0");
+    app1.extend(tiff);
+    let mut out = jpeg[..2].to_vec();
+    out.extend(app1);
+    out.extend(&jpeg[2..]);
+    out
+}
+
+/// Frames of one route of a dataset, in order, with their PNG bytes.
+fn route_frames(dataset: &Path, route_id: i32) -> Vec<(FrameRecord, Vec<u8>)> {
+    let path = dataset.join(FRAMES_FILE);
+    let mut out = Vec::new();
+    for batch in tables::open_reader(&path, None).unwrap() {
+        let batch = batch.unwrap();
+        let records = tables::frame_records(&path, &batch).unwrap();
+        let images = tables::Columns::new(&path, &batch).image_bytes().unwrap();
+        for (i, r) in records.into_iter().enumerate() {
+            if r.route_id == route_id {
+                out.push((r, images.value(i).to_vec()));
+            }
+        }
+    }
+    out.sort_by_key(|(r, _)| r.frame_index);
+    out
+}
+
+fn clock(i: usize) -> (String, String) {
+    let seconds = 36_000 + 3 * i;
+    let hms = format!("{:02}:{:02}:{:02}", seconds / 3600, seconds / 60 % 60, seconds % 60);
+    (format!("2024:01:01 {hms}"), format!("2024-01-01T{hms}Z"))
+}
+
+/// Writes the route's frames as geotagged JPEGs plus a CSV log and an SRT track.
+fn write_flight(dir: &Path, frames: &[(FrameRecord, Vec<u8>)]) -> (PathBuf, PathBuf, PathBuf) {
+    let jpegs = dir.join("jpegs");
+    std::fs::create_dir_all(&jpegs).unwrap();
+    let mut csv = String::from("time,lat,lon,altitude,yaw,file\n");
+    let mut srt = String::new();
+    for (i, (record, png)) in frames.iter().enumerate() {
+        let image = image::load_from_memory(png).unwrap().to_rgb8();
+        let (exif_time, iso_time) = clock(i);
+        let yaw = (90.0 - record.heading_deg).rem_euclid(360.0);
+        let (lat, lon) = (record.lat_lon.lat_deg, record.lat_lon.lon_deg);
+        let name = format!("frame_{:05}.jpg", i + 1);
+        std::fs::write(jpegs.join(&name), geotagged_jpeg(&image, lat, lon, record.altitude_m, yaw, &exif_time))
+            .unwrap();
+        csv.push_str(&format!("{iso_time},{lat:.9},{lon:.9},{:.3},{yaw:.3},{name}\n", record.altitude_m));
+        srt.push_str(&format!(
+            "{n}\n00:00:{s:02},000 --> 00:00:{s:02},033\n<font size=\"28\">FrameCnt: {n}, DiffTime: 3000ms\n{date}.000\n\
+             [iso: 100] [shutter: 1/1000.0] [fnum: 2.8] [ev: 0] [latitude: {lat:.6}] [longitude: {lon:.6}] \
+             [rel_alt: {alt:.3} abs_alt: {abs:.3}] </font>\n\n",
+            n = i + 1,
+            s = (3 * i) % 60,
+            date = iso_time.replace('T', " ").trim_end_matches('Z'),
+            alt = record.altitude_m,
+            abs = record.altitude_m + 35.0,
+        ));
+    }
+    let (csv_path, srt_path) = (dir.join("flight.csv"), dir.join("DJI_0001.SRT"));
+    std::fs::write(&csv_path, csv).unwrap();
+    std::fs::write(&srt_path, srt).unwrap();
+    (jpegs, csv_path, srt_path)
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for entry in std::fs::read_dir(from).unwrap() {
+        let entry = entry.unwrap();
+        std::fs::copy(entry.path(), to.join(entry.file_name())).unwrap();
+    }
+}
+
+#[test]
+fn a_rendered_route_round_trips_through_exif_csv_and_srt() {
+    let dir = tempdir().unwrap();
+    let (dataset, _) = build_tiny(dir.path(), "d");
+    let original = route_frames(&dataset, 1);
+    assert!(original.len() > 10);
+    let (jpegs, csv, srt) = write_flight(dir.path(), &original);
+    let map = fixture("dc_crop_320.tif");
+
+    let runs: Vec<(&str, Vec<&std::ffi::OsStr>)> = vec![
+        ("exif", vec!["--log".as_ref(), jpegs.as_os_str()]),
+        ("csv-name", vec!["--log".as_ref(), csv.as_os_str(), "--frames".as_ref(), jpegs.as_os_str()]),
+        (
+            "csv-time",
+            vec![
+                "--log".as_ref(),
+                csv.as_os_str(),
+                "--frames".as_ref(),
+                jpegs.as_os_str(),
+                "--match".as_ref(),
+                "time".as_ref(),
+            ],
+        ),
+        ("srt", vec!["--log".as_ref(), srt.as_os_str(), "--frames".as_ref(), jpegs.as_os_str()]),
+    ];
+    for (name, args) in runs {
+        let target = dir.path().join(format!("mixed-{name}"));
+        copy_dir(&dataset, &target);
+        let text = ok(uavnav()
+            .arg("ingest")
+            .args(&args)
+            .arg("--map")
+            .arg(&map)
+            .arg("--out")
+            .arg(&target)
+            .arg("--append")
+            .output()
+            .unwrap());
+        assert!(text.contains(&format!("{} frames", original.len())), "{name}: {text}");
+        assert!(text.contains("0 without a record"), "{name}: {text}");
+
+        let routes = tables::read_routes(&target.join(ROUTES_FILE)).unwrap();
+        let flight = routes.iter().find(|r| r.source == Source::Flight).unwrap();
+        assert_eq!(flight.mode, "flight");
+        assert_eq!(flight.source_files.len(), flight.source_sha256.len());
+        assert!(flight.source_sha256.iter().all(|h| h.len() == 64));
+        let rendered = route_frames(&target, 1);
+        let ingested = route_frames(&target, flight.route_id);
+        assert_eq!(ingested.len(), rendered.len(), "{name}");
+        for ((a, _), (b, png)) in rendered.iter().zip(&ingested) {
+            let error = a.position.distance_to(b.position);
+            assert!(error < 0.5, "{name}: frame {} is {error:.3} m off", a.frame_index);
+            assert_eq!((a.class_id, a.next_class_id), (b.class_id, b.next_class_id), "{name}: frame {}", a.frame_index);
+            assert_eq!(b.source, Source::Flight);
+            let image = image::load_from_memory(png).unwrap();
+            assert_eq!((image.width(), image.height()), (320, 180));
+        }
+        let run = uavnav().arg("validate").arg(&target).output().unwrap();
+        assert_eq!(run.status.code(), Some(0), "{name}: {}", String::from_utf8_lossy(&run.stdout));
+    }
+
+    // A dataset of the flight alone, with classes of its own.
+    let alone = dir.path().join("alone");
+    let text = ok(uavnav()
+        .args(["ingest", "--log"])
+        .arg(&csv)
+        .arg("--frames")
+        .arg(&jpegs)
+        .arg("--map")
+        .arg(&map)
+        .arg("--out")
+        .arg(&alone)
+        .args(["--classes", "4", "--split", "test"])
+        .output()
+        .unwrap());
+    assert!(text.contains("dataset: 1 routes"), "{text}");
+    let run = uavnav().arg("validate").arg(&alone).output().unwrap();
+    assert_eq!(run.status.code(), Some(0), "{}", String::from_utf8_lossy(&run.stdout));
+}
+
+#[test]
+fn bad_lines_stray_frames_and_unreadable_images_are_reported_and_the_rest_kept() {
+    let dir = tempdir().unwrap();
+    let (dataset, _) = build_tiny(dir.path(), "d");
+    let original = route_frames(&dataset, 1);
+    let (jpegs, csv, _) = write_flight(dir.path(), &original);
+    let map = fixture("dc_crop_320.tif");
+    let mut text = std::fs::read_to_string(&csv).unwrap();
+    text.push_str("2024-01-01T11:00:00Z,not-a-latitude,-77.0,80,0,x.jpg\n");
+    text.push_str("2024-01-01T11:00:03Z,NaN,-77.0,80,0,y.jpg\n");
+    std::fs::write(&csv, text).unwrap();
+    std::fs::write(jpegs.join("stray_99999.jpg"), b"not an image").unwrap();
+    std::fs::write(jpegs.join("frame_00002.jpg"), b"truncated").unwrap();
+    let out = dir.path().join("flight");
+    let report = ok(uavnav()
+        .args(["ingest", "--log"])
+        .arg(&csv)
+        .arg("--frames")
+        .arg(&jpegs)
+        .arg("--map")
+        .arg(&map)
+        .arg("--out")
+        .arg(&out)
+        .args(["--classes", "4"])
+        .output()
+        .unwrap());
+    let line = original.len() + 2;
+    assert!(report.contains(&format!("flight.csv:{line}: latitude \"not-a-latitude\" is not a number")), "{report}");
+    assert!(report.contains("1 unparseable entries") && report.contains("1 invalid"), "{report}");
+    assert!(
+        report.contains("1 without a record") && report.contains("stray_99999.jpg: no log record names it"),
+        "{report}"
+    );
+    assert!(report.contains("1 unreadable") && report.contains("frame_00002.jpg"), "{report}");
+    assert!(report.contains(&format!("{} frames", original.len() - 1)), "{report}");
+}
+
+#[test]
+fn a_log_off_the_map_is_refused_and_an_append_target_is_left_untouched() {
+    let dir = tempdir().unwrap();
+    let (dataset, _) = build_tiny(dir.path(), "d");
+    let original = route_frames(&dataset, 1);
+    let (jpegs, csv, _) = write_flight(dir.path(), &original);
+    let shifted: String = std::fs::read_to_string(&csv)
+        .unwrap()
+        .lines()
+        .enumerate()
+        .map(|(i, line)| {
+            if i == 0 {
+                return format!("{line}\n");
+            }
+            let mut cells: Vec<String> = line.split(',').map(str::to_string).collect();
+            cells[1] = format!("{:.9}", cells[1].parse::<f64>().unwrap() + 1.0);
+            format!("{}\n", cells.join(","))
+        })
+        .collect();
+    std::fs::write(&csv, shifted).unwrap();
+    let before = hashes(&dataset);
+    let run = uavnav()
+        .args(["ingest", "--log"])
+        .arg(&csv)
+        .arg("--frames")
+        .arg(&jpegs)
+        .arg("--map")
+        .arg(fixture("dc_crop_320.tif"))
+        .arg("--out")
+        .arg(&dataset)
+        .arg("--append")
+        .output()
+        .unwrap();
+    assert_eq!(run.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(err.contains("flight.csv") && err.contains("no usable record falls on the map"), "{err}");
+    assert_eq!(before, hashes(&dataset));
+    let leftovers: Vec<_> =
+        std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    assert!(leftovers.iter().all(|n| !n.contains(".partial-")), "{leftovers:?}");
+
+    let run = uavnav()
+        .args(["ingest", "--log", "/nonexistent/log.csv", "--frames"])
+        .arg(&jpegs)
+        .arg("--map")
+        .arg(fixture("dc_crop_320.tif"))
+        .arg("--out")
+        .arg(dir.path().join("x"))
+        .output()
+        .unwrap();
+    assert_eq!(run.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&run.stderr).contains("/nonexistent/log.csv"));
+    assert!(!dir.path().join("x").exists());
+}
+
+/// Random bytes and random edits of valid inputs.
+fn mutations(seed: u64, valid: &[u8], count: usize) -> Vec<Vec<u8>> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    (0..count)
+        .map(|i| {
+            if i % 4 == 0 {
+                let n = rng.random_range(0..512);
+                return (0..n).map(|_| rng.random()).collect();
+            }
+            let mut bytes = valid.to_vec();
+            for _ in 0..rng.random_range(1..8) {
+                if bytes.is_empty() {
+                    break;
+                }
+                let at = rng.random_range(0..bytes.len());
+                match rng.random_range(0..4) {
+                    0 => bytes[at] = rng.random(),
+                    1 => bytes.truncate(at),
+                    2 => bytes.insert(at, *b",:[]-\n. 0e\"".get(rng.random_range(0..12)).unwrap_or(&b'9')),
+                    _ => {
+                        bytes.remove(at);
+                    }
+                }
+            }
+            bytes
+        })
+        .collect()
+}
+
+#[test]
+fn parsers_never_panic_on_arbitrary_bytes() {
+    use uavnav::route::log::{csv, exif, srt};
+    let csv_text =
+        b"time,lat,lon,altitude,yaw,file\n2024-01-01T10:00:00Z,38.9,-77.0,80,90,a.jpg\n1.5,38.9,-77.0,80,,b.jpg\n";
+    for bytes in mutations(1, csv_text, 3000) {
+        let text = String::from_utf8_lossy(&bytes);
+        let _ = csv::parse(&text, "fuzz.csv", &csv::CsvOptions::default());
+    }
+    let srt_text = b"1\n00:00:00,000 --> 00:00:00,033\nFrameCnt: 1, DiffTime: 33ms\n2023-05-01 12:00:00.123\n[latitude: 38.8977] [longitude: -77.0365] [rel_alt: 80.0 abs_alt: 120.5]\n\n2\n00:00:01,000 --> 00:00:01,033\nGPS(-77.0,38.9,80)\n";
+    for bytes in mutations(2, srt_text, 3000) {
+        let _ = srt::parse(&String::from_utf8_lossy(&bytes), "fuzz.srt");
+    }
+    let image = image::RgbImage::from_pixel(16, 16, image::Rgb([90, 120, 60]));
+    let jpeg = geotagged_jpeg(&image, 38.9, -77.03, 80.0, 45.0, "2024:01:01 10:00:00");
+    assert!(exif::record_from_bytes(&jpeg, 0, "x.jpg").is_ok());
+    for bytes in mutations(3, &jpeg[..jpeg.len().min(400)], 3000) {
+        let _ = exif::record_from_bytes(&bytes, 0, "fuzz.jpg");
+    }
+}
