@@ -85,7 +85,17 @@ pub struct IngestedRoute {
     pub log_sha256: String,
     pub frames_dir: String,
     pub frames: usize,
+    /// Every source file (the log, then each frame) with its sha256, as in the routes table.
+    pub sources: Vec<SourceFile>,
     pub cleaning: CleanReport,
+}
+
+/// A source file and its sha256.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SourceFile {
+    pub path: String,
+    pub sha256: String,
 }
 
 /// What an ingest did.
@@ -570,6 +580,12 @@ pub fn ingest(options: &IngestOptions, progress: &ProgressBar) -> Result<IngestS
         log_sha256,
         frames_dir: options.frames.display().to_string(),
         frames: n,
+        sources: routes[routes.len() - 1]
+            .source_files
+            .iter()
+            .zip(&routes[routes.len() - 1].source_sha256)
+            .map(|(path, sha256)| SourceFile { path: path.clone(), sha256: sha256.clone() })
+            .collect(),
         cleaning,
     };
     let manifest = match existing {

@@ -195,6 +195,19 @@ mod tests {
     }
 
     #[test]
+    fn the_committed_fixture_log() {
+        let log = parse(include_str!("../../../tests/fixtures/logs/flight.csv"), "flight.csv", &CsvOptions::default())
+            .unwrap();
+        assert_eq!(log.records.len(), 4);
+        assert_eq!(log.problems.len(), 1);
+        assert_eq!(log.problems[0].line, 6);
+        assert_eq!(log.records[2].altitude_m, None);
+        assert_eq!(log.records[3].yaw_deg, None);
+        assert_eq!(log.records[1].frame, Some(FrameKey::File("frame_00002.jpg".into())));
+        assert_eq!(log.records[1].time_s.unwrap() - log.records[0].time_s.unwrap(), 3.0);
+    }
+
+    #[test]
     fn missing_columns_are_named() {
         let err = parse("when,lat,lon\n1,2,3\n", "x.csv", &CsvOptions::default()).unwrap_err();
         assert!(err.contains("time"), "{err}");

@@ -8,12 +8,14 @@ use std::path::Path;
 use super::time::{parse_cue_time, parse_datetime};
 use super::{read_text, FrameKey, LineProblem, LogError, LogRecord, ParsedLog};
 
-/// The number after `key` (e.g. `latitude:`), up to the next space, comma or bracket.
-fn value_after(text: &str, key: &str) -> Option<f64> {
-    let start = text.find(key)? + key.len();
-    let rest = text[start..].trim_start();
-    let end = rest.find(|c: char| c.is_whitespace() || c == ']' || c == ',').unwrap_or(rest.len());
-    rest[..end].parse().ok()
+/// The number after `name:` (DJI writes `latitude:` or `latitude :`), up to the next space,
+/// comma or bracket.
+fn value_after(text: &str, name: &str) -> Option<f64> {
+    text.match_indices(name).find_map(|(at, _)| {
+        let rest = text[at + name.len()..].trim_start().strip_prefix(':')?.trim_start();
+        let end = rest.find(|c: char| c.is_whitespace() || c == ']' || c == ',').unwrap_or(rest.len());
+        rest[..end].parse().ok()
+    })
 }
 
 /// `GPS(lon, lat, alt)` of older DJI tracks.
@@ -69,10 +71,8 @@ fn parse_block(block: &[&str], line_number: usize) -> Result<LogRecord, String> 
         let trimmed = plain.trim();
         trimmed.get(..23).and_then(parse_datetime).or_else(|| trimmed.get(..19).and_then(parse_datetime))
     });
-    let (lat, lon, altitude) = match (value_after(&body, "latitude:"), value_after(&body, "longitude:")) {
-        (Some(lat), Some(lon)) => {
-            (lat, lon, value_after(&body, "rel_alt:").or_else(|| value_after(&body, "altitude:")))
-        }
+    let (lat, lon, altitude) = match (value_after(&body, "latitude"), value_after(&body, "longitude")) {
+        (Some(lat), Some(lon)) => (lat, lon, value_after(&body, "rel_alt").or_else(|| value_after(&body, "altitude"))),
         _ => legacy_gps(&body).ok_or("no [latitude: ...] [longitude: ...] or GPS(...) fields")?,
     };
     Ok(LogRecord {
@@ -81,7 +81,7 @@ fn parse_block(block: &[&str], line_number: usize) -> Result<LogRecord, String> 
         lat_deg: lat,
         lon_deg: lon,
         altitude_m: altitude,
-        yaw_deg: value_after(&body, "gb_yaw:").or_else(|| value_after(&body, "yaw:")),
+        yaw_deg: value_after(&body, "gb_yaw").or_else(|| value_after(&body, "yaw")),
         frame: frame_count.or(index).map(FrameKey::Number),
     })
 }
@@ -131,5 +131,20 @@ mod tests {
         assert_eq!((log.records[1].lat_deg, log.records[1].altitude_m), (38.8978, Some(81.0)));
         assert_eq!(log.problems.len(), 1);
         assert_eq!(log.problems[0].line, 7);
+    }
+
+    #[test]
+    fn the_committed_fixture_track() {
+        let log = parse(include_str!("../../../tests/fixtures/logs/DJI_0001.SRT"), "DJI_0001.SRT");
+        assert_eq!(log.records.len(), 3);
+        assert_eq!(log.problems.len(), 1);
+        assert_eq!(log.problems[0].line, 13);
+        // `[latitude : ...]` with a space, `[altitude: ...]`, and no FrameCnt: the block index.
+        let last = &log.records[2];
+        assert_eq!(
+            (last.lat_deg, last.altitude_m, last.frame.clone()),
+            (38.990103, Some(120.03), Some(FrameKey::Number(4)))
+        );
+        assert!((log.records[1].time_s.unwrap() - log.records[0].time_s.unwrap() - 0.033).abs() < 1e-6);
     }
 }
