@@ -12,6 +12,7 @@ pub mod camera;
 pub mod dataset;
 pub mod geo;
 pub mod metrics;
+pub mod models;
 pub mod report;
 pub mod route;
 pub mod seeding;

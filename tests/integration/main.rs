@@ -2,6 +2,7 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+mod backbone;
 mod bench;
 mod build;
 mod cli;
