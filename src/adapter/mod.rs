@@ -8,6 +8,7 @@
 //! policy that declares [`Needs::truth`], which only the built-in `oracle` does.
 
 pub mod builtin;
+pub mod candle;
 pub mod process;
 
 use std::sync::Arc;

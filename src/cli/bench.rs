@@ -17,14 +17,16 @@ use uavnav::report::{self, table, RouteSummary, RunResults, RunTiming, RESULTS_F
 use uavnav::sim::{plan_flights, run_flights, Scenario, Shard, World};
 
 #[derive(Args)]
-#[command(after_help = "Models: oracle, dead-reckoning, or process:COMMAND (an external policy speaking\n\
+#[command(
+    after_help = "Models: oracle, dead-reckoning, candle:DIR (a model of `uavnav train`), or process:COMMAND (an external policy speaking\n\
 JSON lines on stdin/stdout; the command is split on spaces), e.g.\n  \
-uavnav bench --dataset out/quick --model 'process:python3 examples/policy.py' --scenario quick --out out/bench")]
+uavnav bench --dataset out/quick --model 'process:python3 examples/policy.py' --scenario quick --out out/bench"
+)]
 pub struct BenchArgs {
     /// Dataset directory (its test-split routes are flown)
     #[arg(long)]
     dataset: PathBuf,
-    /// oracle, dead-reckoning, or process:COMMAND
+    /// oracle, dead-reckoning, candle:DIR, or process:COMMAND
     #[arg(long)]
     model: String,
     /// Built-in scenario (paper, default, quick) or a TOML file
@@ -85,6 +87,14 @@ fn factory(args: &BenchArgs, work_dir: &Path) -> Result<Box<dyn PolicyFactory>> 
     Ok(match args.model.as_str() {
         "oracle" => Box::new(OracleFactory),
         "dead-reckoning" => Box::new(DeadReckoningFactory),
+        model if model.starts_with("candle:") => {
+            let dir = Path::new(&model["candle:".len()..]);
+            Box::new(
+                uavnav::adapter::candle::NavigatorFactory::open(dir, None)
+                    .map_err(anyhow::Error::msg)
+                    .with_context(|| format!("loading {}", dir.display()))?,
+            )
+        }
         model => match model.strip_prefix("process:") {
             Some(command) => {
                 if !(args.step_timeout.is_finite() && args.step_timeout > 0.0) {
@@ -98,7 +108,7 @@ fn factory(args: &BenchArgs, work_dir: &Path) -> Result<Box<dyn PolicyFactory>> 
                     candidates: args.candidates,
                 })?)
             }
-            None => bail!("unknown model {model:?}: expected oracle, dead-reckoning or process:COMMAND"),
+            None => bail!("unknown model {model:?}: expected oracle, dead-reckoning, candle:DIR or process:COMMAND"),
         },
     })
 }

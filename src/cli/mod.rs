@@ -18,6 +18,7 @@ use uavnav::validate::validate;
 
 mod bench;
 mod ingest;
+mod train;
 
 /// The default orthophoto, as `scripts/setup.sh` fetches it.
 pub const DEFAULT_MAP: &str = "data/maps/DC_rgb.tif";
@@ -41,6 +42,8 @@ enum Command {
     Augment(AugmentArgs),
     /// Ingest a real flight (log plus frames) into a new or existing dataset
     Ingest(ingest::IngestArgs),
+    /// Train the angle-robust navigator (or an ablation) on a dataset, backbone frozen
+    Train(train::TrainArgs),
     /// Fly a model through a scenario's closed-loop flights over a dataset's test routes
     Bench(bench::BenchArgs),
     /// Merge shards and put several models' benchmark results side by side
@@ -332,6 +335,7 @@ pub fn run() -> ExitCode {
         Command::Validate(args) => run_validate(args),
         Command::Augment(args) => run_augment(args),
         Command::Ingest(args) => ingest::run_ingest(args),
+        Command::Train(args) => train::run_train(args),
         Command::Bench(args) => bench::run_bench(args),
         Command::Report(args) => bench::run_report(args),
     };

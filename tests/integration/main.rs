@@ -9,6 +9,7 @@ mod cli;
 mod geo_inputs;
 mod ingest;
 mod split;
+mod train;
 mod validate;
 
 use std::path::{Path, PathBuf};

@@ -1,0 +1,128 @@
+//! Backbone features of a dataset's frames, computed once per image and cached on disk under
+//! the sha256 of the image's PNG bytes (`CACHE/ab/abcdef....f32`), so a frozen backbone costs
+//! one pass per distinct image however many epochs, models or datasets use it.
+
+use std::path::{Path, PathBuf};
+
+use indicatif::ProgressBar;
+use rayon::prelude::*;
+use sha2::{Digest, Sha256};
+
+use super::mobilenet_v2::{MobileNetV2, FEATURES};
+use crate::dataset::{tables, FrameRecord, FRAMES_FILE};
+
+/// Errors of computing or reading features.
+#[derive(Debug, thiserror::Error)]
+pub enum FeatureError {
+    #[error(transparent)]
+    Dataset(#[from] crate::dataset::DatasetError),
+    #[error("{path}: {reason}")]
+    Cache { path: PathBuf, reason: String },
+    #[error("frame {frame_id}: {reason}")]
+    Frame { frame_id: i64, reason: String },
+}
+
+/// A content-addressed store of feature vectors.
+pub struct FeatureCache {
+    dir: PathBuf,
+}
+
+impl FeatureCache {
+    pub fn new(dir: &Path) -> FeatureCache {
+        FeatureCache { dir: dir.to_path_buf() }
+    }
+
+    fn path(&self, key: &str) -> PathBuf {
+        self.dir.join(&key[..2]).join(format!("{key}.f32"))
+    }
+
+    fn read(&self, key: &str) -> Option<Vec<f32>> {
+        let bytes = std::fs::read(self.path(key)).ok()?;
+        (bytes.len() == FEATURES * 4)
+            .then(|| bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+    }
+
+    fn write(&self, key: &str, features: &[f32]) -> Result<(), FeatureError> {
+        let path = self.path(key);
+        let fail = |e: std::io::Error| FeatureError::Cache { path: path.clone(), reason: e.to_string() };
+        if let Some(parent) = path.parent() {
+            std::fs::create_dir_all(parent).map_err(fail)?;
+        }
+        let bytes: Vec<u8> = features.iter().flat_map(|v| v.to_le_bytes()).collect();
+        let partial = path.with_extension(format!("partial-{}-{:?}", std::process::id(), std::thread::current().id()));
+        std::fs::write(&partial, bytes).map_err(fail)?;
+        std::fs::rename(&partial, &path).map_err(fail)
+    }
+
+    /// The features of an encoded image: from the cache, or computed and stored.
+    ///
+    /// # Errors
+    /// An undecodable image; a cache write failure.
+    pub fn features(&self, backbone: &MobileNetV2, encoded: &[u8]) -> Result<(Vec<f32>, bool), String> {
+        let key: String = Sha256::digest(encoded).iter().map(|b| format!("{b:02x}")).collect();
+        if let Some(features) = self.read(&key) {
+            return Ok((features, true));
+        }
+        let image = image::load_from_memory(encoded).map_err(|e| format!("undecodable image: {e}"))?.to_rgb8();
+        let features = backbone.features(&image).map_err(|e| e.to_string())?;
+        self.write(&key, &features).map_err(|e| e.to_string())?;
+        Ok((features, false))
+    }
+}
+
+/// Every frame's record and features, in frame-table order.
+pub struct DatasetFeatures {
+    pub records: Vec<FrameRecord>,
+    /// `records.len() x FEATURES`, row-major.
+    pub features: Vec<f32>,
+    pub computed: usize,
+    pub cached: usize,
+}
+
+impl DatasetFeatures {
+    pub fn row(&self, index: usize) -> &[f32] {
+        &self.features[index * FEATURES..(index + 1) * FEATURES]
+    }
+}
+
+/// Features of all frames of a dataset.
+///
+/// # Errors
+/// An unreadable frames table or image; a cache failure.
+pub fn dataset_features(
+    dataset: &Path,
+    backbone: &MobileNetV2,
+    cache: &FeatureCache,
+    progress: &ProgressBar,
+) -> Result<DatasetFeatures, FeatureError> {
+    let path = dataset.join(FRAMES_FILE);
+    progress.set_length(tables::row_count(&path)?);
+    let mut out = DatasetFeatures { records: Vec::new(), features: Vec::new(), computed: 0, cached: 0 };
+    for batch in tables::open_reader(&path, None)? {
+        let batch =
+            batch.map_err(|e| crate::dataset::DatasetError::Parquet { path: path.clone(), reason: e.to_string() })?;
+        let records = tables::frame_records(&path, &batch)?;
+        let images = tables::Columns::new(&path, &batch).image_bytes()?;
+        let rows: Vec<Result<(Vec<f32>, bool), FeatureError>> = (0..records.len())
+            .into_par_iter()
+            .map(|i| {
+                let result = cache
+                    .features(backbone, images.value(i))
+                    .map_err(|reason| FeatureError::Frame { frame_id: records[i].frame_id, reason });
+                progress.inc(1);
+                result
+            })
+            .collect();
+        for row in rows {
+            let (features, hit) = row?;
+            out.features.extend(features);
+            if hit {
+                out.cached += 1;
+            } else {
+                out.computed += 1;
+            }
+        }
+        out.records.extend(records);
+    }
+    Ok(out)
+}

@@ -1,0 +1,426 @@
+//! Training the navigator on a dataset, on CPU: the backbone is frozen and its features come
+//! from the cache, so an epoch costs only the transformer. Windows are K consecutive frames of
+//! a route (the first ones padded with the route's first frame) plus the route's end frame;
+//! displacement guidance comes from the frames' positions. AdamW with cosine warm restarts;
+//! a line per epoch (loss, angle error, class accuracy on the test split), a CSV log, and a
+//! checkpoint (safetensors plus a JSON config) after every epoch, from which training resumes.
+
+use std::collections::BTreeMap;
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{Optimizer, ParamsAdamW, VarBuilder, VarMap};
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::angle_robust::{fresh, parameter_count, AngleRobust, Config, Variant};
+use super::features::{DatasetFeatures, FeatureCache};
+use super::mobilenet_v2::{MobileNetV2, FEATURES};
+use crate::dataset::manifest::{sha256_file, Manifest};
+use crate::dataset::{tables, Augmentation, Split, ROUTES_FILE};
+
+pub const CONFIG_FILE: &str = "config.json";
+pub const WEIGHTS_FILE: &str = "model.safetensors";
+pub const LOG_FILE: &str = "log.csv";
+pub const MODEL_FORMAT: &str = "uavnav-navigator/1";
+
+/// Errors of training.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    #[error(transparent)]
+    Dataset(#[from] crate::dataset::DatasetError),
+    #[error(transparent)]
+    Features(#[from] super::features::FeatureError),
+    #[error(transparent)]
+    Model(#[from] super::mobilenet_v2::ModelError),
+    #[error("candle: {0}")]
+    Candle(#[from] candle_core::Error),
+    #[error("{path}: {reason}")]
+    Io { path: PathBuf, reason: String },
+    #[error("{0}")]
+    Invalid(String),
+}
+
+fn io(path: &Path) -> impl Fn(std::io::Error) -> TrainError + '_ {
+    move |e| TrainError::Io { path: path.to_path_buf(), reason: e.to_string() }
+}
+
+/// What to train and how.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainOptions {
+    pub variant: Variant,
+    pub epochs: usize,
+    pub batch: usize,
+    pub lr: f64,
+    pub weight_decay: f64,
+    /// Cosine warm restarts: first period and its growth factor, in epochs.
+    pub t0: usize,
+    pub t_mult: usize,
+    pub seed: u64,
+    pub backbone_weights: String,
+}
+
+/// The JSON beside the weights: everything needed to rebuild and to resume.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelConfig {
+    pub format: String,
+    pub config: Config,
+    pub options: TrainOptions,
+    pub backbone: String,
+    pub backbone_sha256: String,
+    pub dataset: String,
+    pub dataset_manifest_sha256: String,
+    /// Epochs completed.
+    pub epochs_done: usize,
+    pub parameters: usize,
+}
+
+/// One epoch's figures.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct EpochReport {
+    pub epoch: usize,
+    pub lr: f64,
+    pub loss: f64,
+    pub test_angle_error_deg: f64,
+    /// Share of test windows whose current class is right (`None` without that head).
+    pub test_class_accuracy: Option<f64>,
+    pub seconds: f64,
+}
+
+/// A training window: frame indices (into the features table) oldest first, then the end.
+struct Window {
+    frames: Vec<usize>,
+    end: usize,
+    target: usize,
+}
+
+/// Windows of every route of a split, and the displacement guidance of each.
+fn windows(data: &DatasetFeatures, end_of_base: &BTreeMap<i32, usize>, k: usize, split: Split) -> Vec<Window> {
+    let mut by_route: BTreeMap<i32, Vec<usize>> = BTreeMap::new();
+    for (i, r) in data.records.iter().enumerate() {
+        if r.split == split {
+            by_route.entry(r.route_id).or_default().push(i);
+        }
+    }
+    let mut out = Vec::new();
+    for members in by_route.values_mut() {
+        members.sort_by_key(|&i| data.records[i].frame_index);
+        let base = data.records[members[0]].route_id;
+        let end = end_of_base.get(&base).copied().unwrap_or(members[members.len() - 1]);
+        for t in 0..members.len() {
+            let frames: Vec<usize> = (0..k).map(|j| members[(t + j + 1).saturating_sub(k)]).collect();
+            out.push(Window { frames, end, target: members[t] });
+        }
+    }
+    out
+}
+
+/// Running sums of the unit moves between consecutive window frames; the last frame and the
+/// end token get no move of their own (PAPER.md's displacement guidance).
+pub fn displacement_guidance(positions: &[(f64, f64)]) -> Vec<[f32; 2]> {
+    let k = positions.len();
+    let mut out = vec![[0.0f32; 2]; k + 1];
+    let mut sum = [0.0f32; 2];
+    for i in 0..k {
+        if i + 1 < k {
+            let (dx, dy) = (positions[i + 1].0 - positions[i].0, positions[i + 1].1 - positions[i].1);
+            let n = dx.hypot(dy);
+            if n > 1e-9 {
+                sum[0] += (dx / n) as f32;
+                sum[1] += (dy / n) as f32;
+            }
+        }
+        out[i] = sum;
+    }
+    out[k] = sum;
+    out
+}
+
+struct Batch {
+    features: Tensor,
+    displacements: Tensor,
+    angle: Tensor,
+    current: Tensor,
+    next: Tensor,
+}
+
+fn batch(data: &DatasetFeatures, windows: &[&Window], classes: usize) -> Result<Batch, TrainError> {
+    let b = windows.len();
+    let tokens = windows[0].frames.len() + 1;
+    let mut features = Vec::with_capacity(b * tokens * FEATURES);
+    let mut displacements = Vec::with_capacity(b * tokens * 2);
+    let (mut angle, mut current, mut next) = (Vec::with_capacity(2 * b), Vec::with_capacity(b), Vec::with_capacity(b));
+    for w in windows {
+        for &f in &w.frames {
+            features.extend_from_slice(data.row(f));
+        }
+        features.extend_from_slice(data.row(w.end));
+        let positions: Vec<(f64, f64)> =
+            w.frames.iter().map(|&f| (data.records[f].position.x_m, data.records[f].position.y_m)).collect();
+        for d in displacement_guidance(&positions) {
+            displacements.extend(d);
+        }
+        let r = &data.records[w.target];
+        angle.extend([r.angle_sin as f32, r.angle_cos as f32]);
+        current.push((r.class_id.max(0) as u32).min(classes as u32 - 1));
+        next.push((r.next_class_id.max(0) as u32).min(classes as u32 - 1));
+    }
+    let device = Device::Cpu;
+    Ok(Batch {
+        features: Tensor::from_vec(features, (b, tokens, FEATURES), &device)?,
+        displacements: Tensor::from_vec(displacements, (b, tokens, 2), &device)?,
+        angle: Tensor::from_vec(angle, (b, 2), &device)?,
+        current: Tensor::from_vec(current, b, &device)?,
+        next: Tensor::from_vec(next, b, &device)?,
+    })
+}
+
+fn cosine_lr(options: &TrainOptions, epoch_position: f64) -> f64 {
+    let (mut start, mut period) = (0.0, options.t0.max(1) as f64);
+    while epoch_position >= start + period {
+        start += period;
+        period *= options.t_mult.max(1) as f64;
+    }
+    let t = (epoch_position - start) / period;
+    0.5 * options.lr * (1.0 + (std::f64::consts::PI * t).cos())
+}
+
+/// Mean angle error (degrees) and current-class accuracy of a model on windows.
+fn evaluate(
+    model: &AngleRobust,
+    data: &DatasetFeatures,
+    windows: &[Window],
+    classes: usize,
+) -> Result<(f64, Option<f64>), TrainError> {
+    let (mut error_sum, mut correct, mut n) = (0.0, 0usize, 0usize);
+    for chunk in windows.chunks(256) {
+        let refs: Vec<&Window> = chunk.iter().collect();
+        let b = batch(data, &refs, classes)?;
+        let out = model.forward(&b.features, &b.displacements, None)?;
+        let predicted = out.angle.to_vec2::<f32>()?;
+        let truth = b.angle.to_vec2::<f32>()?;
+        for (p, t) in predicted.iter().zip(&truth) {
+            let d = (p[0] as f64).atan2(p[1] as f64) - (t[0] as f64).atan2(t[1] as f64);
+            error_sum += d.sin().atan2(d.cos()).abs().to_degrees();
+        }
+        if let Some(logits) = &out.current {
+            let best = logits.argmax(1)?.to_vec1::<u32>()?;
+            let want = b.current.to_vec1::<u32>()?;
+            correct += best.iter().zip(&want).filter(|(a, b)| a == b).count();
+        }
+        n += chunk.len();
+    }
+    let n = n.max(1) as f64;
+    Ok((error_sum / n, model.config.variant_has_current().then_some(correct as f64 / n)))
+}
+
+impl Config {
+    fn variant_has_current(&self) -> bool {
+        !matches!(self.variant, Variant::NoCph | Variant::NoHeads)
+    }
+}
+
+/// Writes `bytes` to `path` through a temporary name.
+fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), TrainError> {
+    let partial = path.with_extension("partial");
+    std::fs::write(&partial, bytes).map_err(io(&partial))?;
+    std::fs::rename(&partial, path).map_err(io(path))
+}
+
+/// Trains (or resumes) a navigator into `out`, calling `on_epoch` after each epoch.
+///
+/// # Errors
+/// Unreadable dataset or weights; candle errors; I/O.
+pub fn train(
+    dataset: &Path,
+    out: &Path,
+    options: &TrainOptions,
+    resume: bool,
+    cache_dir: &Path,
+    progress: &indicatif::ProgressBar,
+    on_epoch: &mut dyn FnMut(&EpochReport),
+) -> Result<ModelConfig, TrainError> {
+    if options.batch == 0 || options.epochs == 0 {
+        return Err(TrainError::Invalid("epochs and batch must be at least 1".into()));
+    }
+    let manifest = Manifest::read(dataset)?;
+    let classes = manifest.counts.classes.max(1) as usize;
+    let backbone_path = PathBuf::from(&options.backbone_weights);
+    let backbone = MobileNetV2::from_checkpoint(&backbone_path)?;
+    let (backbone_sha256, _) = sha256_file(&backbone_path)?;
+    let data = super::features::dataset_features(dataset, &backbone, &FeatureCache::new(cache_dir), progress)?;
+    progress.finish_and_clear();
+
+    let routes = tables::read_routes(&dataset.join(ROUTES_FILE))?;
+    // The end frame of a route is the last frame of its un-augmented copy (the loop renders
+    // the end point clean).
+    let mut last_frame: BTreeMap<i32, usize> = BTreeMap::new();
+    for (i, r) in data.records.iter().enumerate() {
+        let entry = last_frame.entry(r.route_id).or_insert(i);
+        if data.records[*entry].frame_index < r.frame_index {
+            *entry = i;
+        }
+    }
+    let clean_of_base: BTreeMap<i32, i32> =
+        routes.iter().filter(|r| r.augmentation == Augmentation::None).map(|r| (r.base_route_id, r.route_id)).collect();
+    let end_of_route: BTreeMap<i32, usize> = routes
+        .iter()
+        .filter_map(|r| {
+            let clean = clean_of_base.get(&r.base_route_id).copied().unwrap_or(r.route_id);
+            last_frame.get(&clean).map(|&i| (r.route_id, i))
+        })
+        .collect();
+
+    let config = Config::paper(options.variant, classes);
+    let train_windows = windows(&data, &end_of_route, config.frames, Split::Train);
+    let test_windows = windows(&data, &end_of_route, config.frames, Split::Test);
+    if train_windows.is_empty() {
+        return Err(TrainError::Invalid(format!("{}: no train-split frames", dataset.display())));
+    }
+
+    std::fs::create_dir_all(out).map_err(io(out))?;
+    let (model, mut varmap) = fresh(config.clone(), options.seed)?;
+    let mut epochs_done = 0;
+    if resume && out.join(WEIGHTS_FILE).exists() {
+        let text = std::fs::read_to_string(out.join(CONFIG_FILE)).map_err(io(&out.join(CONFIG_FILE)))?;
+        let saved: ModelConfig = serde_json::from_str(&text)
+            .map_err(|e| TrainError::Invalid(format!("{}: {e}", out.join(CONFIG_FILE).display())))?;
+        if saved.config != config {
+            return Err(TrainError::Invalid("the checkpoint in --out was trained with another configuration".into()));
+        }
+        varmap.load(out.join(WEIGHTS_FILE))?;
+        epochs_done = saved.epochs_done;
+    }
+    let (manifest_sha256, _) = sha256_file(&dataset.join(crate::dataset::MANIFEST_FILE))?;
+    let mut model_config = ModelConfig {
+        format: MODEL_FORMAT.into(),
+        config: config.clone(),
+        options: options.clone(),
+        backbone: "mobilenet_v2".into(),
+        backbone_sha256,
+        dataset: dataset.display().to_string(),
+        dataset_manifest_sha256: manifest_sha256,
+        epochs_done,
+        parameters: parameter_count(&varmap),
+    };
+    let mut optimiser = candle_nn::AdamW::new(
+        varmap.all_vars(),
+        ParamsAdamW { lr: options.lr, weight_decay: options.weight_decay, ..Default::default() },
+    )?;
+    let log_path = out.join(LOG_FILE);
+    if epochs_done == 0 || !log_path.exists() {
+        write_atomic(&log_path, b"epoch,lr,loss,test_angle_error_deg,test_class_accuracy,seconds\n")?;
+    }
+    let batches_per_epoch = train_windows.len().div_ceil(options.batch);
+    for epoch in epochs_done..options.epochs {
+        let started = Instant::now();
+        let mut order: Vec<&Window> = train_windows.iter().collect();
+        let mut rng = ChaCha8Rng::seed_from_u64(options.seed ^ (epoch as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+        order.shuffle(&mut rng);
+        let (mut loss_sum, mut steps) = (0.0, 0usize);
+        let mut lr = options.lr;
+        for (i, chunk) in order.chunks(options.batch).enumerate() {
+            lr = cosine_lr(options, epoch as f64 + i as f64 / batches_per_epoch as f64);
+            optimiser.set_learning_rate(lr);
+            let b = batch(&data, chunk, classes)?;
+            let outputs = model.forward(&b.features, &b.displacements, Some(&mut rng))?;
+            let (loss, _) = model.loss(&outputs, &b.angle, &b.current, &b.next)?;
+            optimiser.backward_step(&loss)?;
+            loss_sum += loss.to_scalar::<f32>()? as f64;
+            steps += 1;
+        }
+        let (angle_error, accuracy) = evaluate(&model, &data, &test_windows, classes)?;
+        let report = EpochReport {
+            epoch: epoch + 1,
+            lr,
+            loss: loss_sum / steps.max(1) as f64,
+            test_angle_error_deg: angle_error,
+            test_class_accuracy: accuracy,
+            seconds: started.elapsed().as_secs_f64(),
+        };
+        // Checkpoint: weights, then the config that names them, each through a temporary file.
+        let partial = out.join("model.partial.safetensors");
+        varmap.save(&partial)?;
+        std::fs::rename(&partial, out.join(WEIGHTS_FILE)).map_err(io(out))?;
+        model_config.epochs_done = epoch + 1;
+        let text = serde_json::to_string_pretty(&model_config).map_err(|e| TrainError::Invalid(e.to_string()))?;
+        write_atomic(&out.join(CONFIG_FILE), text.as_bytes())?;
+        let mut log = std::fs::OpenOptions::new().append(true).open(&log_path).map_err(io(&log_path))?;
+        writeln!(
+            log,
+            "{},{:.6e},{:.6},{:.4},{},{:.2}",
+            report.epoch,
+            report.lr,
+            report.loss,
+            report.test_angle_error_deg,
+            report.test_class_accuracy.map_or(String::new(), |a| format!("{a:.4}")),
+            report.seconds
+        )
+        .map_err(io(&log_path))?;
+        on_epoch(&report);
+    }
+    Ok(model_config)
+}
+
+/// Loads a trained navigator from its directory.
+///
+/// # Errors
+/// Missing or malformed config or weights.
+pub fn load(dir: &Path) -> Result<(AngleRobust, ModelConfig), TrainError> {
+    let path = dir.join(CONFIG_FILE);
+    let text = std::fs::read_to_string(&path).map_err(io(&path))?;
+    let saved: ModelConfig =
+        serde_json::from_str(&text).map_err(|e| TrainError::Invalid(format!("{}: {e}", path.display())))?;
+    if saved.format != MODEL_FORMAT {
+        return Err(TrainError::Invalid(format!(
+            "{}: format {:?}, expected {MODEL_FORMAT:?}",
+            path.display(),
+            saved.format
+        )));
+    }
+    let mut varmap = VarMap::new();
+    let model = AngleRobust::new(saved.config.clone(), VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))?;
+    varmap.load(dir.join(WEIGHTS_FILE))?;
+    Ok((model, saved))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn displacement_guidance_is_a_running_sum_of_unit_moves() {
+        let d = displacement_guidance(&[(0.0, 0.0), (30.0, 0.0), (30.0, 10.0)]);
+        assert_eq!(d, vec![[1.0, 0.0], [1.0, 1.0], [1.0, 1.0], [1.0, 1.0]]);
+        // Padding (repeated first frame) adds nothing.
+        let d = displacement_guidance(&[(5.0, 5.0), (5.0, 5.0), (35.0, 5.0)]);
+        assert_eq!(d[0], [0.0, 0.0]);
+        assert_eq!(d[1], [1.0, 0.0]);
+    }
+
+    #[test]
+    fn cosine_warm_restarts_follow_t0_and_t_mult() {
+        let options = TrainOptions {
+            variant: Variant::AngleRobust,
+            epochs: 20,
+            batch: 128,
+            lr: 1e-3,
+            weight_decay: 0.1,
+            t0: 5,
+            t_mult: 2,
+            seed: 0,
+            backbone_weights: String::new(),
+        };
+        assert!((cosine_lr(&options, 0.0) - 1e-3).abs() < 1e-12);
+        assert!((cosine_lr(&options, 2.5) - 5e-4).abs() < 1e-12);
+        assert!((cosine_lr(&options, 5.0) - 1e-3).abs() < 1e-12); // restart
+        assert!((cosine_lr(&options, 10.0) - 5e-4).abs() < 1e-12); // middle of the 10-epoch period
+        assert!((cosine_lr(&options, 15.0) - 1e-3).abs() < 1e-12);
+    }
+}
