@@ -226,6 +226,12 @@ fn a_rendered_route_round_trips_through_exif_csv_and_srt() {
         let rendered = route_frames(&target, 1);
         let ingested = route_frames(&target, flight.route_id);
         assert_eq!(ingested.len(), rendered.len(), "{name}");
+        let worst = rendered
+            .iter()
+            .zip(&ingested)
+            .map(|((a, _), (b, _))| a.position.distance_to(b.position))
+            .fold(0.0, f64::max);
+        eprintln!("{name}: {} frames, worst position error {worst:.4} m", ingested.len());
         for ((a, _), (b, png)) in rendered.iter().zip(&ingested) {
             let error = a.position.distance_to(b.position);
             assert!(error < 0.5, "{name}: frame {} is {error:.3} m off", a.frame_index);
