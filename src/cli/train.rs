@@ -47,6 +47,10 @@ pub struct TrainArgs {
     /// Where backbone features are cached, by image hash
     #[arg(long, default_value = "data/feature-cache/mobilenet_v2")]
     cache: PathBuf,
+    /// Largest random turn of a training window's displacement guidance, degrees (0: the
+    /// paper's training, which lets the model just continue its own past moves in closed loop)
+    #[arg(long, default_value_t = 90.0)]
+    displacement_noise_deg: f64,
     /// Continue from the checkpoint in --out
     #[arg(long)]
     resume: bool,
@@ -72,6 +76,7 @@ pub fn run_train(args: TrainArgs) -> Result<ExitCode> {
         t_mult: args.t_mult,
         seed: args.seed,
         backbone_weights: args.backbone_weights.display().to_string(),
+        displacement_noise_deg: args.displacement_noise_deg,
     };
     let pool = rayon::ThreadPoolBuilder::new().num_threads(args.threads.unwrap_or(0)).build()?;
     let started = Instant::now();

@@ -13,7 +13,7 @@ use std::time::Instant;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{Optimizer, ParamsAdamW, VarBuilder, VarMap};
 use rand::seq::SliceRandom;
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
@@ -63,6 +63,9 @@ pub struct TrainOptions {
     pub t_mult: usize,
     pub seed: u64,
     pub backbone_weights: String,
+    /// Largest random turn of a training window's displacement guidance, degrees (0: none).
+    #[serde(default)]
+    pub displacement_noise_deg: f64,
 }
 
 /// The JSON beside the weights: everything needed to rebuild and to resume.
@@ -150,7 +153,15 @@ struct Batch {
     next: Tensor,
 }
 
-fn batch(data: &DatasetFeatures, windows: &[&Window], classes: usize) -> Result<Batch, TrainError> {
+/// Builds a batch; with `noise`, each window's moves are turned by one random angle within
+/// +-`noise_deg` (the targets stay those of the true positions), so the model cannot simply
+/// continue its own past moves: in closed loop those moves are its own, possibly wrong, output.
+fn batch(
+    data: &DatasetFeatures,
+    windows: &[&Window],
+    classes: usize,
+    mut noise: Option<(&mut ChaCha8Rng, f64)>,
+) -> Result<Batch, TrainError> {
     let b = windows.len();
     let tokens = windows[0].frames.len() + 1;
     let mut features = Vec::with_capacity(b * tokens * FEATURES);
@@ -163,8 +174,13 @@ fn batch(data: &DatasetFeatures, windows: &[&Window], classes: usize) -> Result<
         features.extend_from_slice(data.row(w.end));
         let positions: Vec<(f64, f64)> =
             w.frames.iter().map(|&f| (data.records[f].position.x_m, data.records[f].position.y_m)).collect();
-        for d in displacement_guidance(&positions) {
-            displacements.extend(d);
+        let turn = match noise.as_mut() {
+            Some((rng, noise_deg)) if *noise_deg > 0.0 => rng.random_range(-*noise_deg..=*noise_deg).to_radians(),
+            _ => 0.0,
+        };
+        let (sin, cos) = (turn.sin() as f32, turn.cos() as f32);
+        for [x, y] in displacement_guidance(&positions) {
+            displacements.extend([x * cos - y * sin, x * sin + y * cos]);
         }
         let r = &data.records[w.target];
         angle.extend([r.angle_sin as f32, r.angle_cos as f32]);
@@ -201,7 +217,7 @@ fn evaluate(
     let (mut error_sum, mut correct, mut n) = (0.0, 0usize, 0usize);
     for chunk in windows.chunks(256) {
         let refs: Vec<&Window> = chunk.iter().collect();
-        let b = batch(data, &refs, classes)?;
+        let b = batch(data, &refs, classes, None)?;
         let out = model.forward(&b.features, &b.displacements, None)?;
         let predicted = out.angle.to_vec2::<f32>()?;
         let truth = b.angle.to_vec2::<f32>()?;
@@ -328,7 +344,7 @@ pub fn train(
         for (i, chunk) in order.chunks(options.batch).enumerate() {
             lr = cosine_lr(options, epoch as f64 + i as f64 / batches_per_epoch as f64);
             optimiser.set_learning_rate(lr);
-            let b = batch(&data, chunk, classes)?;
+            let b = batch(&data, chunk, classes, Some((&mut rng, options.displacement_noise_deg)))?;
             let outputs = model.forward(&b.features, &b.displacements, Some(&mut rng))?;
             let (loss, _) = model.loss(&outputs, &b.angle, &b.current, &b.next)?;
             optimiser.backward_step(&loss)?;
@@ -416,6 +432,7 @@ mod tests {
             t_mult: 2,
             seed: 0,
             backbone_weights: String::new(),
+            displacement_noise_deg: 0.0,
         };
         assert!((cosine_lr(&options, 0.0) - 1e-3).abs() < 1e-12);
         assert!((cosine_lr(&options, 2.5) - 5e-4).abs() < 1e-12);
