@@ -22,8 +22,8 @@ use super::manifest::{sha256_file, Counts, FileEntry, ImageInfo, Manifest, Sourc
 use super::split::SplitRule;
 use super::tables::{self, FRAMES_ROW_GROUP};
 use super::{
-    Augmentation, ClassRecord, DatasetError, FrameRecord, RouteRecord, Source, Split, CLASSES_FILE, FRAMES_FILE,
-    MANIFEST_FILE, PREVIEW_FILE, ROUTES_FILE,
+    Augmentation, DatasetError, FrameRecord, RouteRecord, Source, Split, CLASSES_FILE, FRAMES_FILE, MANIFEST_FILE,
+    PREVIEW_FILE, ROUTES_FILE,
 };
 use crate::augment::Effect;
 use crate::camera::{Camera, Pose, Renderer};
@@ -426,18 +426,7 @@ fn build_in_pool(options: &BuildOptions, progress: &ProgressBar, threads: usize)
     let (frames_entry, write_s) = written?;
     let frames_wall_s = frames_started.elapsed().as_secs_f64();
 
-    let class_records: Vec<ClassRecord> = classes
-        .centroids
-        .iter()
-        .zip(&centroid_lat_lons)
-        .enumerate()
-        .map(|(i, (c, ll))| ClassRecord {
-            class_id: i as i32,
-            centroid: *c,
-            lat_lon: *ll,
-            frame_count: class_counts[i],
-        })
-        .collect();
+    let class_records = super::classes::class_records(&classes, &centroid_lat_lons, &class_counts);
     tables::write_routes(&staging.path().join(ROUTES_FILE), &routes)?;
     tables::write_classes(&staging.path().join(CLASSES_FILE), &class_records)?;
     let plan_lines: Vec<_> = routes.iter().map(|r| r.plan.clone()).collect();
@@ -451,18 +440,7 @@ fn build_in_pool(options: &BuildOptions, progress: &ProgressBar, threads: usize)
     let manifest = Manifest {
         schema_version: super::schema::SCHEMA_VERSION.to_string(),
         tool: ToolInfo::current(),
-        source_map: SourceMap {
-            path: options.map.display().to_string(),
-            sha256: map_sha256,
-            bytes: map_bytes,
-            crs_name: map.georef.crs_name.clone(),
-            crs_code: map.georef.crs_code.clone(),
-            width_px: map.width_px(),
-            height_px: map.height_px(),
-            metres_per_pixel: map.georef.metres_per_pixel(),
-            map_from_pixel: map.georef.map_from_pixel,
-            bounds: map.georef.bounds(),
-        },
+        source_map: SourceMap::describe(&options.map, &map, map_sha256, map_bytes),
         preset: preset.clone(),
         seed: options.seed,
         split: options.split.clone(),

@@ -116,6 +116,26 @@ pub fn kmeans(points: &[MapPoint], k: usize, seed: u64) -> Result<Classes, Datas
     Ok(Classes { centroids })
 }
 
+/// The classes table: each centroid with its lat/lon and how many frames it holds.
+pub(crate) fn class_records(
+    classes: &Classes,
+    lat_lons: &[crate::geo::LatLon],
+    frame_counts: &[i64],
+) -> Vec<super::ClassRecord> {
+    classes
+        .centroids
+        .iter()
+        .zip(lat_lons)
+        .enumerate()
+        .map(|(i, (c, ll))| super::ClassRecord {
+            class_id: i as i32,
+            centroid: *c,
+            lat_lon: *ll,
+            frame_count: frame_counts.get(i).copied().unwrap_or(0),
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

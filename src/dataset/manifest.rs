@@ -95,6 +95,24 @@ pub struct FileEntry {
     pub rows: Option<u64>,
 }
 
+impl SourceMap {
+    /// The manifest entry of an opened map, as given by `path`, with its checksum and size.
+    pub fn describe(path: &Path, map: &crate::geo::Orthophoto, sha256: String, bytes: u64) -> SourceMap {
+        SourceMap {
+            path: path.display().to_string(),
+            sha256,
+            bytes,
+            crs_name: map.georef.crs_name.clone(),
+            crs_code: map.georef.crs_code.clone(),
+            width_px: map.width_px(),
+            height_px: map.height_px(),
+            metres_per_pixel: map.georef.metres_per_pixel(),
+            map_from_pixel: map.georef.map_from_pixel,
+            bounds: map.georef.bounds(),
+        }
+    }
+}
+
 impl Manifest {
     /// Reads and parses `manifest.json` of a dataset directory.
     ///

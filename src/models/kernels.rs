@@ -85,6 +85,18 @@ fn gemm_accumulate(m: usize, n: usize, k: usize, dst: &mut [f32], lhs: &[f32], r
     }
 }
 
+/// `bias + lhs x weight` as a `height x width x bias.len()` map: `lhs` holds one row of `k`
+/// values per output pixel, `weight` is `k x bias.len()`.
+fn biased_product(height: usize, width: usize, bias: &[f32], lhs: &[f32], k: usize, weight: &[f32]) -> FeatureMap {
+    let cout = bias.len();
+    let mut out = FeatureMap::zeros(height, width, cout);
+    for row in out.data.chunks_exact_mut(cout) {
+        row.copy_from_slice(bias);
+    }
+    gemm_accumulate(height * width, cout, k, &mut out.data, lhs, weight);
+    out
+}
+
 /// 1x1 convolution: `weight` is `[in_channels][out_channels]`; an optional residual of the
 /// output's shape is added after the activation (MobileNetV2's projections are linear).
 pub fn pointwise(
@@ -94,12 +106,7 @@ pub fn pointwise(
     activation: Activation,
     residual: Option<&FeatureMap>,
 ) -> FeatureMap {
-    let (pixels, cin, cout) = (input.height * input.width, input.channels, bias.len());
-    let mut out = FeatureMap::zeros(input.height, input.width, cout);
-    for row in out.data.chunks_exact_mut(cout) {
-        row.copy_from_slice(bias);
-    }
-    gemm_accumulate(pixels, cout, cin, &mut out.data, &input.data, weight);
+    let mut out = biased_product(input.height, input.width, bias, &input.data, input.channels, weight);
     activate(&mut out.data, activation);
     if let Some(residual) = residual {
         for (o, r) in out.data.iter_mut().zip(&residual.data) {
@@ -191,7 +198,7 @@ pub fn depthwise3x3(
 /// with the tap-major order `(ky * 3 + kx) * in_channels + ci`.
 pub fn conv3x3(input: &FeatureMap, weight: &[f32], bias: &[f32], stride: usize, activation: Activation) -> FeatureMap {
     let (out_h, out_w) = ((input.height - 1) / stride + 1, (input.width - 1) / stride + 1);
-    let (cin, cout) = (input.channels, bias.len());
+    let cin = input.channels;
     let patch = 9 * cin;
     let mut columns = vec![0.0f32; out_h * out_w * patch];
     columns.par_chunks_mut(out_w * patch).enumerate().for_each(|(y, rows)| {
@@ -210,11 +217,7 @@ pub fn conv3x3(input: &FeatureMap, weight: &[f32], bias: &[f32], stride: usize, 
             }
         }
     });
-    let mut out = FeatureMap::zeros(out_h, out_w, cout);
-    for row in out.data.chunks_exact_mut(cout) {
-        row.copy_from_slice(bias);
-    }
-    gemm_accumulate(out_h * out_w, cout, patch, &mut out.data, &columns, weight);
+    let mut out = biased_product(out_h, out_w, bias, &columns, patch, weight);
     activate(&mut out.data, activation);
     out
 }
