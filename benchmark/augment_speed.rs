@@ -2,7 +2,7 @@
 //! over the augmentation fixture inputs and many seeds. `benchmark/augment_speed.sh` runs it
 //! beside imgaug 0.4.0 and prints the ratios.
 //!
-//! cargo run --release --example augment_speed -- [INPUT_DIR] [SEEDS]
+//! cargo run --release --example augment_speed -- [INPUT_DIR] [SEEDS] [KIND]
 
 #![allow(clippy::print_stdout)]
 
@@ -19,6 +19,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().collect();
     let dir = args.get(1).map(String::as_str).unwrap_or("../shared/fixtures/augment/inputs");
     let seeds: u64 = args.get(2).map(|s| s.parse()).transpose()?.unwrap_or(50);
+    let only: Option<&str> = args.get(3).map(String::as_str);
     let mut inputs = Vec::new();
     for entry in std::fs::read_dir(dir)? {
         let path = entry?.path();
@@ -28,6 +29,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     }
     println!("uavnav ms/frame (1 core, {} inputs x {seeds} seeds)", inputs.len());
     for kind in ["rain", "snow", "fog", "bright", "cutout"] {
+        if only.is_some_and(|o| o != kind) {
+            continue;
+        }
         let effect = Effect::default_for(kind)?;
         let mut total = 0.0;
         let mut n = 0;

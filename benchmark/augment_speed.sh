@@ -13,13 +13,7 @@ if [ "${1:-}" = "--no-imgaug" ]; then
   theirs=$'rain 16.0\nsnow 12.3\nfog 8.8\nbright 28.8\ncutout 0.24'
   source_note="imgaug figures quoted by the issue"
 else
-  venv=data/imgaug-venv
-  if [ ! -x "$venv/bin/python" ] || ! "$venv/bin/python" -c "import imgaug, imagecorruptions" 2>/dev/null; then
-    python3 -m venv "$venv"
-    "$venv/bin/pip" install -q --disable-pip-version-check "numpy==1.23.5" "opencv-python-headless==4.8.1.78" \
-      "scikit-image==0.21.0" "scipy<1.12" shapely imageio pillow six matplotlib
-    "$venv/bin/pip" install -q --disable-pip-version-check --no-deps imgaug==0.4.0 imagecorruptions==1.1.2
-  fi
+  venv=$(bash benchmark/imgaug_env.sh)
   theirs=$(taskset -c 0 "$venv/bin/python" - "$shared/fixtures/augment/inputs" <<'PY' 2>/dev/null
 import sys, time, pathlib, numpy as np
 from PIL import Image

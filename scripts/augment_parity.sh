@@ -1,13 +1,11 @@
 #!/usr/bin/env bash
 # Statistical parity of uavnav's effects with imgaug 0.4.0: 30 seeds per fixture input through
 # ../shared/tools/augment_stats.py against ../shared/fixtures/augment/reference.json.
-# The issue's bar is 45/45; today 42 statistics agree (snow's mad, dmean and changed_frac do
-# not: see README). This gate fails the job if fewer than PARITY_MIN (default 42) agree, so
-# that no change makes parity worse while the gap is open.
+# The bar is all 45 statistics; the job fails if fewer than PARITY_MIN (default 45) agree.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 shared=${SHARED:-../shared}
-min=${PARITY_MIN:-42}
+min=${PARITY_MIN:-45}
 out=$(mktemp -d)
 trap 'rm -rf "$out"' EXIT
 ./target/release/uavnav augment --kind all --seeds 0..30 --inputs "$shared/fixtures/augment/inputs" --out "$out/images"

@@ -6,7 +6,7 @@ use image::RgbImage;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
-use super::filters::{frequency_noise, resize_cubic, Plane};
+use super::filters::{exp2, frequency_noise, log2, resize_cubic, truncate_u8, Plane};
 use super::{check_range, AugmentError, Range};
 
 /// Parameters of fog (imgaug `Fog()` defaults).
@@ -96,23 +96,111 @@ pub fn fog(image: &mut RgbImage, params: &FogParams, rng: &mut impl Rng) {
 
     let alpha_size = rng.random_range(params.alpha_size_px_max.0..=params.alpha_size_px_max.1) as usize;
     let alpha_local = frequency_noise(w, h, params.alpha_freq_exponent.sample(rng) as f32, alpha_size, rng);
-    let multiplier = params.alpha_multiplier as f32;
-    // base^sparsity for base in [0, 2), tabulated finely (the alpha base is 0.7-1.2 by default).
-    let steps = 4096.0f32;
-    let power: Vec<f32> = (0..=4096 * 2).map(|i| (i as f64 / steps as f64).powf(params.sparsity) as f32).collect();
-    let pow = |base: f32| {
-        let x = (base.max(0.0) * steps).min((power.len() - 2) as f32);
-        let i = x as usize;
-        power[i] + (x - i as f32) * (power[i + 1] - power[i])
+    let shade = Shade {
+        intensity_mean,
+        alpha_min,
+        multiplier: params.alpha_multiplier as f32,
+        sparsity: params.sparsity as f32,
+        density,
     };
+    shade.apply(image, &intensity_coarse.data, &fine.data, &alpha_local.data);
+}
 
-    for (i, px) in image.pixels_mut().enumerate() {
-        let intensity =
-            (intensity_coarse.data[i] + intensity_mean * ((2.0 * fine.data[i] - 1.0) / 5.0)).clamp(0.0, 255.0);
-        let base = alpha_min + multiplier * alpha_local.data[i];
-        let alpha = (pow(base) * density).clamp(0.0, 1.0);
-        for c in px.0.iter_mut() {
-            *c = ((1.0 - alpha) * *c as f32 + alpha * intensity).clamp(0.0, 255.0) as u8;
+/// The per-pixel part of fog: the cloud's intensity and alpha, and the blend.
+struct Shade {
+    intensity_mean: f32,
+    alpha_min: f32,
+    multiplier: f32,
+    sparsity: f32,
+    density: f32,
+}
+
+/// Pixels this many at a time are shaded on the stack, their alpha and intensity spread to
+/// the three channels, so every step runs as a straight loop the compiler vectorises.
+const BLOCK: usize = 64;
+
+impl Shade {
+    fn apply(&self, image: &mut RgbImage, coarse: &[f32], fine: &[f32], alpha_local: &[f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU was checked for AVX2 and FMA just above.
+            unsafe { self.apply_avx2(image, coarse, fine, alpha_local) };
+            return;
         }
+        self.apply_portable(image, coarse, fine, alpha_local);
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn apply_avx2(&self, image: &mut RgbImage, coarse: &[f32], fine: &[f32], alpha_local: &[f32]) {
+        self.apply_portable(image, coarse, fine, alpha_local);
+    }
+
+    /// intensity = coarse + mean (2 fine - 1) / 5, in 0-255; alpha = (alpha_min + multiplier
+    /// local)^sparsity x density, in 0-1; then `c = (1 - alpha) c + alpha intensity`,
+    /// truncated (the result stays in 0-255 up to rounding, which truncation absorbs).
+    #[inline(always)]
+    fn apply_portable(&self, image: &mut RgbImage, coarse: &[f32], fine: &[f32], alpha_local: &[f32]) {
+        let raw: &mut [u8] = image;
+        let (mut a, mut i) = ([0.0f32; BLOCK], [0.0f32; BLOCK]);
+        let (mut a3, mut i3) = ([0.0f32; 3 * BLOCK], [0.0f32; 3 * BLOCK]);
+        for (((bytes, coarse), fine), local) in
+            raw.chunks_mut(3 * BLOCK).zip(coarse.chunks(BLOCK)).zip(fine.chunks(BLOCK)).zip(alpha_local.chunks(BLOCK))
+        {
+            let n = coarse.len();
+            for (((i, a), (c, f)), l) in i.iter_mut().zip(a.iter_mut()).zip(coarse.iter().zip(fine)).zip(local) {
+                *i = clamp(c + self.intensity_mean * ((2.0 * f - 1.0) / 5.0), 0.0, 255.0);
+                let base = self.alpha_min + self.multiplier * l;
+                // base^sparsity, 0 for a base at or below 0 (a select, not a branch).
+                let power = exp2(self.sparsity * log2(base.max(1e-30)));
+                *a = clamp(if base > 0.0 { power } else { 0.0 } * self.density, 0.0, 1.0);
+            }
+            for k in 0..n {
+                a3[3 * k..3 * k + 3].fill(a[k]);
+                i3[3 * k..3 * k + 3].fill(i[k]);
+            }
+            for ((c, a), i) in bytes.iter_mut().zip(&a3).zip(&i3) {
+                *c = truncate_u8((1.0 - a) * *c as f32 + a * i) as u8;
+            }
+        }
+    }
+}
+
+/// `clamp` by comparisons, which vectorise (`f32::clamp` also checks its bounds and NaN).
+#[inline(always)]
+fn clamp(v: f32, lo: f32, hi: f32) -> f32 {
+    if v < lo {
+        lo
+    } else if v > hi {
+        hi
+    } else {
+        v
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::seeding::{stream, Purpose};
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn vector_shading_matches_the_portable_one_bit_for_bit() {
+        if !(is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma")) {
+            return; // nothing to compare on this CPU
+        }
+        let mut rng = stream(9, Purpose::Augment, 0);
+        let (w, h) = (37u32, 23u32);
+        let n = (w * h) as usize;
+        let mut plane =
+            |scale: f32, offset: f32| -> Vec<f32> { (0..n).map(|_| rng.random::<f32>() * scale + offset).collect() };
+        let (coarse, fine, local) = (plane(40.0, 215.0), plane(1.0, 0.0), plane(1.2, -0.1));
+        let image = RgbImage::from_fn(w, h, |x, y| image::Rgb([(x * 7) as u8, (y * 11) as u8, ((x + y) * 5) as u8]));
+        let shade = Shade { intensity_mean: 240.0, alpha_min: 0.8, multiplier: 0.3, sparsity: 0.9, density: 0.6 };
+        let (mut a, mut b) = (image.clone(), image);
+        // SAFETY: the CPU was checked for AVX2 and FMA above.
+        unsafe { shade.apply_avx2(&mut a, &coarse, &fine, &local) };
+        shade.apply_portable(&mut b, &coarse, &fine, &local);
+        assert_eq!(a, b);
     }
 }

@@ -9,7 +9,7 @@ use image::RgbImage;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
-use super::filters::{gaussian_blur, motion_blur, resize_cubic, Plane};
+use super::filters::{gaussian_blur, motion_blur, resize_cubic, truncate_u8, Plane};
 use super::{check_range, AugmentError, Range};
 
 /// Rain drops' alpha gain (imgaug: "increases the visibility of drops a bit").
@@ -36,6 +36,9 @@ pub struct RainParams {
     pub angle_deg: Range,
     /// Streak length as a fraction of the long side of the image.
     pub speed: Range,
+    /// Draw every layer afresh. imgaug 0.4.0 (`false`, the default) gives its three layer
+    /// augmenters one copied random state, so an image with n layers gets one layer n times.
+    pub distinct_layers: bool,
 }
 
 impl Default for RainParams {
@@ -48,6 +51,7 @@ impl Default for RainParams {
             drop_size_uniformity: Range::new(0.2, 0.5),
             angle_deg: Range::new(-15.0, 15.0),
             speed: Range::new(0.04, 0.20),
+            distinct_layers: false,
         }
     }
 }
@@ -66,6 +70,8 @@ pub struct SnowParams {
     /// Gaussian blur sigma as a fraction of the long side, clamped to `blur_sigma_limits`.
     pub blur_sigma_fraction: Range,
     pub blur_sigma_limits: (f64, f64),
+    /// Draw every layer afresh; see [`RainParams::distinct_layers`].
+    pub distinct_layers: bool,
 }
 
 impl Default for SnowParams {
@@ -80,6 +86,7 @@ impl Default for SnowParams {
             speed: Range::new(0.007, 0.03),
             blur_sigma_fraction: Range::new(0.0001, 0.001),
             blur_sigma_limits: (0.5, 3.75),
+            distinct_layers: false,
         }
     }
 }
@@ -175,7 +182,7 @@ fn gate(plane: &mut Plane, uniformity: f64, rng: &mut impl Rng) {
     };
     let gates = resize_cubic(&coarse, plane.width, plane.height);
     for (v, g) in plane.data.iter_mut().zip(&gates.data) {
-        *v = (*v * g.clamp(0.0, 1.0)).clamp(0.0, 255.0) as u32 as f32;
+        *v = truncate_u8(*v * g.clamp(0.0, 1.0)) as f32;
     }
 }
 
@@ -220,69 +227,115 @@ fn layer_count(layers: (u32, u32), rng: &mut impl Rng) -> u32 {
 /// Applies rain in place.
 pub fn rain(image: &mut RgbImage, params: &RainParams, rng: &mut impl Rng) {
     let (w, h) = (image.width() as usize, image.height() as usize);
-    for _ in 0..layer_count(params.layers, rng) {
-        let draw = LayerDraw {
-            size: params.drop_size.sample(rng),
-            angle_deg: params.angle_deg.sample(rng),
-            speed: params.speed.sample(rng),
-            density: params.density.sample(rng),
-            density_uniformity: params.density_uniformity.sample(rng),
-        };
-        let _ = params.drop_size_uniformity.sample(rng);
-        let noise = particle_plane(&draw, w, h, None, rng);
-        // imgaug picks the drop colour from the noise itself: 240 unless the first row is
-        // nearly empty (the sum over the first 1000 channel values of the tiled noise).
-        let noise_sum: f32 = noise.data.iter().take(1000_usize.div_ceil(3)).map(|v| 3.0 * v).sum::<f32>().floor();
-        let noise_sum = if noise_sum > 0.0 { noise_sum } else { 1.0 };
-        let colour = 110.0 + (130.0 % noise_sum);
-        // The noise holds whole values 0-255: blend through a table per (noise, channel value).
-        let alpha: Vec<f32> = (0..256).map(|n| (DROP_VISIBILITY * n as f32 / 255.0).min(1.0)).collect();
+    let layers = layer_count(params.layers, rng);
+    let draws = if params.distinct_layers { layers } else { 1 };
+    for _ in 0..draws {
+        let (noise, colour) = rain_layer(params, w, h, rng);
+        // Each channel value moves towards the drop grey by the drop's alpha and is truncated,
+        // as imgaug's float-to-uint8 cast does: with whole noise values, a table per noise value.
+        let table = Lut::new(|n, c| {
+            let a = (DROP_VISIBILITY * n as f32 / 255.0).min(1.0);
+            truncate_u8((1.0 - a) * c as f32 + a * colour) as u8
+        });
+        let repeats = if params.distinct_layers { 1 } else { layers };
+        table.repeated(repeats).apply(image, &noise);
+    }
+}
+
+/// A blend of one particle layer as a table: `out = table[noise][channel value]`, for noise
+/// planes of whole values 0-255.
+struct Lut(Vec<u8>);
+
+impl Lut {
+    fn new(f: impl Fn(usize, usize) -> u8) -> Lut {
+        Lut((0..256 * 256).map(|i| f(i >> 8, i & 255)).collect())
+    }
+
+    /// The same blend applied `times` times in a row (imgaug's repeated layers).
+    fn repeated(self, times: u32) -> Lut {
+        let mut out = self.0.clone();
+        for _ in 1..times {
+            for (row_out, row) in out.chunks_exact_mut(256).zip(self.0.chunks_exact(256)) {
+                for v in row_out.iter_mut() {
+                    *v = row[*v as usize];
+                }
+            }
+        }
+        Lut(out)
+    }
+
+    fn apply(&self, image: &mut RgbImage, noise: &Plane) {
         let raw: &mut [u8] = image;
-        for (px, n) in raw.chunks_exact_mut(3).zip(&noise.data) {
-            let a = alpha[*n as usize];
-            let drop = a * colour;
-            let keep = 1.0 - a;
+        for (px, &n) in raw.chunks_exact_mut(3).zip(&noise.data) {
+            let n = n as usize;
+            if n == 0 {
+                continue; // no particle here: every blend leaves the pixel as it is
+            }
+            let row = &self.0[(n << 8)..(n << 8) + 256];
             for c in px.iter_mut() {
-                *c = (keep * *c as f32 + drop) as i32 as u8;
+                *c = row[*c as usize];
             }
         }
     }
 }
 
+/// One rain layer: its smeared drop plane and the drops' grey.
+fn rain_layer(params: &RainParams, w: usize, h: usize, rng: &mut impl Rng) -> (Plane, f32) {
+    let draw = LayerDraw {
+        size: params.drop_size.sample(rng),
+        angle_deg: params.angle_deg.sample(rng),
+        speed: params.speed.sample(rng),
+        density: params.density.sample(rng),
+        density_uniformity: params.density_uniformity.sample(rng),
+    };
+    let _ = params.drop_size_uniformity.sample(rng);
+    let noise = particle_plane(&draw, w, h, None, rng);
+    // imgaug picks the drop grey from the noise itself: 110 + 130 mod the sum of the first
+    // 1000 values of the noise tiled to three channels (333 whole pixels and one more value).
+    let head: f32 =
+        noise.data.iter().take(333).map(|v| 3.0 * v).sum::<f32>() + noise.data.get(333).copied().unwrap_or(0.0);
+    let noise_sum = if head > 0.0 { head } else { 1.0 };
+    (noise, 110.0 + (130.0 % noise_sum))
+}
+
+/// One snow layer's blend as a table over its noise: a faint glow added, then the maximum
+/// with the flake itself.
+fn snow_layer(params: &SnowParams, w: usize, h: usize, rng: &mut impl Rng) -> (Plane, Lut) {
+    let flake_size = params.flake_size.sample(rng);
+    let uniformity = params.flake_size_uniformity.sample(rng);
+    let draw = LayerDraw {
+        size: flake_size,
+        angle_deg: params.angle_deg.sample(rng),
+        speed: params.speed.sample(rng),
+        density: params.density.sample(rng),
+        density_uniformity: params.density_uniformity.sample(rng),
+    };
+    let sigma_fraction = params.blur_sigma_fraction.sample(rng);
+    let (lo, hi) = params.blur_sigma_limits;
+    let sigma = (w.max(h) as f64 * sigma_fraction).clamp(lo, hi) as f32;
+    let noise = particle_plane(&draw, w, h, Some(sigma), rng);
+    // Gamma contrast makes flake sizes less uniform; the gain makes them visible again.
+    // With the noise in whole values 0-255, both blends become tables: the glow adds
+    // floor(glow x flake) to a channel, then the flake itself is the floor of the maximum.
+    let gamma = 1.0 + 2.0 * (1.0 - uniformity);
+    let gain = 1.0 + 5.0 * (1.0 - uniformity);
+    let glow = 0.1 + 20.0 * draw.speed;
+    let main = 1.0 + 20.0 * draw.speed;
+    // imgaug's gamma table truncates (f32 arithmetic, then a cast to uint8).
+    let flake = |v: usize| ((255.0 * (v as f32 / 255.0).powf(gamma as f32)).clamp(0.0, 255.0) as u8) as f64 * gain;
+    let glow_add: Vec<u8> = (0..256).map(|v| (glow * flake(v)).clamp(0.0, 255.0) as u8).collect();
+    let peak: Vec<u8> = (0..256).map(|v| (main * flake(v)).clamp(0.0, 255.0) as u8).collect();
+    (noise, Lut::new(|n, c| (c as u8).saturating_add(glow_add[n]).max(peak[n])))
+}
+
 /// Applies snow in place.
 pub fn snow(image: &mut RgbImage, params: &SnowParams, rng: &mut impl Rng) {
     let (w, h) = (image.width() as usize, image.height() as usize);
-    for _ in 0..layer_count(params.layers, rng) {
-        let flake_size = params.flake_size.sample(rng);
-        let uniformity = params.flake_size_uniformity.sample(rng);
-        let draw = LayerDraw {
-            size: flake_size,
-            angle_deg: params.angle_deg.sample(rng),
-            speed: params.speed.sample(rng),
-            density: params.density.sample(rng),
-            density_uniformity: params.density_uniformity.sample(rng),
-        };
-        let sigma_fraction = params.blur_sigma_fraction.sample(rng);
-        let (lo, hi) = params.blur_sigma_limits;
-        let sigma = (w.max(h) as f64 * sigma_fraction).clamp(lo, hi) as f32;
-        let noise = particle_plane(&draw, w, h, Some(sigma), rng);
-        // Gamma contrast makes flake sizes less uniform; the gain makes them visible again.
-        // With the noise in whole values 0-255, both blends become tables: the glow adds
-        // floor(glow x flake) to a channel, then the flake itself is the floor of the maximum.
-        let gamma = 1.0 + 2.0 * (1.0 - uniformity);
-        let gain = 1.0 + 5.0 * (1.0 - uniformity);
-        let glow = 0.1 + 20.0 * draw.speed;
-        let main = 1.0 + 20.0 * draw.speed;
-        let flake = |v: usize| (255.0 * (v as f64 / 255.0).powf(gamma)).round() * gain;
-        let glow_add: Vec<u16> = (0..256).map(|v| (glow * flake(v)).clamp(0.0, 255.0) as u16).collect();
-        let peak: Vec<u8> = (0..256).map(|v| (main * flake(v)).clamp(0.0, 255.0) as u8).collect();
-        let raw: &mut [u8] = image;
-        for (px, n) in raw.chunks_exact_mut(3).zip(&noise.data) {
-            let n = *n as usize;
-            let (add, top) = (glow_add[n], peak[n]);
-            for c in px.iter_mut() {
-                *c = ((*c as u16 + add).min(255) as u8).max(top);
-            }
-        }
+    let layers = layer_count(params.layers, rng);
+    let draws = if params.distinct_layers { layers } else { 1 };
+    for _ in 0..draws {
+        let (noise, table) = snow_layer(params, w, h, rng);
+        let repeats = if params.distinct_layers { 1 } else { layers };
+        table.repeated(repeats).apply(image, &noise);
     }
 }
