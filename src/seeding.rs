@@ -16,6 +16,8 @@ pub enum Purpose {
     Augment = 5,
     Flight = 6,
     FlightImage = 7,
+    /// Expert rollouts that training flies for off-route views.
+    Rollout = 8,
 }
 
 /// The random stream of one item (a route, a frame, a flight) for one purpose.

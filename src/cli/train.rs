@@ -9,6 +9,7 @@ use anyhow::{Context as _, Result};
 use clap::Args;
 
 use uavnav::models::angle_robust::Variant;
+use uavnav::models::rollouts::RolloutOptions;
 use uavnav::models::train::{train, TrainOptions};
 
 /// The default backbone weights, as `scripts/setup.sh` fetches them.
@@ -51,6 +52,16 @@ pub struct TrainArgs {
     /// paper's training, which lets the model just continue its own past moves in closed loop)
     #[arg(long, default_value_t = 90.0)]
     displacement_noise_deg: f64,
+    /// Noisy-expert rollouts per train route, rendered by the simulator and labelled with the
+    /// oracle's heading, so the model sees views from off the route (0: route frames only)
+    #[arg(long, default_value_t = 0)]
+    rollouts: usize,
+    /// Heading noise of the rollouts' expert, degrees (standard deviation, AR(1))
+    #[arg(long, default_value_t = 25.0)]
+    rollout_noise_deg: f64,
+    /// Largest wind per step of the rollouts, metres
+    #[arg(long, default_value_t = 5.0)]
+    rollout_wind_m: f64,
     /// Continue from the checkpoint in --out
     #[arg(long)]
     resume: bool,
@@ -77,6 +88,12 @@ pub fn run_train(args: TrainArgs) -> Result<ExitCode> {
         seed: args.seed,
         backbone_weights: args.backbone_weights.display().to_string(),
         displacement_noise_deg: args.displacement_noise_deg,
+        rollouts: RolloutOptions {
+            per_route: args.rollouts,
+            heading_noise_deg: args.rollout_noise_deg,
+            wind_m_per_step: args.rollout_wind_m,
+            ..RolloutOptions::default()
+        },
     };
     let pool = rayon::ThreadPoolBuilder::new().num_threads(args.threads.unwrap_or(0)).build()?;
     let started = Instant::now();
@@ -97,8 +114,13 @@ pub fn run_train(args: TrainArgs) -> Result<ExitCode> {
             })
         })
         .with_context(|| format!("training on {}", args.dataset.display()))?;
+    let rollouts = if config.rollout_frames > 0 {
+        format!(", with {} frames of expert rollouts", config.rollout_frames)
+    } else {
+        String::new()
+    };
     println!(
-        "trained {} ({} parameters, MobileNetV2 features frozen) for {} epochs in {:.1} s into {}",
+        "trained {} ({} parameters, MobileNetV2 features frozen{rollouts}) for {} epochs in {:.1} s into {}",
         variant.name(),
         config.parameters,
         config.epochs_done,

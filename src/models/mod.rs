@@ -8,5 +8,6 @@ pub mod features;
 pub mod kernels;
 pub mod mobilenet_v2;
 pub mod mobilenet_v3_small;
+pub mod rollouts;
 pub mod torch_legacy;
 pub mod train;

@@ -20,6 +20,7 @@ use serde::{Deserialize, Serialize};
 use super::angle_robust::{fresh, parameter_count, AngleRobust, Config, Variant};
 use super::features::{DatasetFeatures, FeatureCache};
 use super::mobilenet_v2::{MobileNetV2, FEATURES};
+use super::rollouts::{expert_rollouts, RolloutOptions};
 use crate::dataset::manifest::{sha256_file, Manifest};
 use crate::dataset::{tables, Augmentation, Split, ROUTES_FILE};
 
@@ -66,6 +67,9 @@ pub struct TrainOptions {
     /// Largest random turn of a training window's displacement guidance, degrees (0: none).
     #[serde(default)]
     pub displacement_noise_deg: f64,
+    /// Noisy-expert rollouts over the train routes, rendered by the simulator (none by default).
+    #[serde(default)]
+    pub rollouts: RolloutOptions,
 }
 
 /// The JSON beside the weights: everything needed to rebuild and to resume.
@@ -82,6 +86,9 @@ pub struct ModelConfig {
     /// Epochs completed.
     pub epochs_done: usize,
     pub parameters: usize,
+    /// Frames of expert rollouts trained on beside the dataset's.
+    #[serde(default)]
+    pub rollout_frames: usize,
 }
 
 /// One epoch's figures.
@@ -197,6 +204,67 @@ fn batch(
     })
 }
 
+/// Route ids of rollouts start here, far above any dataset's.
+const ROLLOUT_ROUTE_BASE: i32 = 100_000_000;
+
+/// Flies the expert rollouts of `options.rollouts` over the train routes and appends their
+/// frames to `data` as train-split routes of their own (positions dead-reckoned, labels the
+/// oracle's headings), each ending on its base route's end frame.
+fn add_rollouts(
+    dataset: &Path,
+    data: &mut DatasetFeatures,
+    end_of_route: &mut BTreeMap<i32, usize>,
+    backbone: &MobileNetV2,
+    cache: &FeatureCache,
+    options: &TrainOptions,
+    progress: &indicatif::ProgressBar,
+) -> Result<(), TrainError> {
+    let world = crate::sim::world::World::open_split(dataset, None, None, Split::Train)
+        .map_err(|e| TrainError::Invalid(format!("rollouts: {e}")))?;
+    let classes = crate::dataset::classes::Classes {
+        centroids: tables::read_classes(&dataset.join(crate::dataset::CLASSES_FILE))?
+            .into_iter()
+            .map(|c| c.centroid)
+            .collect(),
+    };
+    progress.reset();
+    progress.set_message("expert rollouts");
+    let rollouts = expert_rollouts(&world, &classes, backbone, cache, &options.rollouts, options.seed, progress)
+        .map_err(|e| TrainError::Invalid(format!("rollouts: {e}")))?;
+    progress.finish_and_clear();
+    let template_of: BTreeMap<i32, usize> =
+        data.records.iter().enumerate().rev().map(|(i, r)| (r.route_id, i)).collect();
+    let mut next_frame_id = -1i64;
+    for (n, rollout) in rollouts.iter().enumerate() {
+        let (Some(&template), Some(&end)) = (template_of.get(&rollout.route_id), end_of_route.get(&rollout.route_id))
+        else {
+            continue;
+        };
+        let route_id = ROLLOUT_ROUTE_BASE + n as i32;
+        end_of_route.insert(route_id, end);
+        for (step, frame) in rollout.frames.iter().enumerate() {
+            let mut record = data.records[template].clone();
+            let (sin, cos) = frame.expert_heading_deg.to_radians().sin_cos();
+            record.frame_id = next_frame_id;
+            record.route_id = route_id;
+            record.frame_index = step as i32;
+            record.split = Split::Train;
+            record.augmentation = Augmentation::None;
+            record.position = frame.position_dr;
+            record.heading_deg = frame.expert_heading_deg;
+            record.angle_sin = sin;
+            record.angle_cos = cos;
+            record.angle_deg = frame.expert_heading_deg;
+            record.class_id = frame.class_id;
+            record.next_class_id = frame.next_class_id;
+            data.records.push(record);
+            data.features.extend_from_slice(&frame.features);
+            next_frame_id -= 1;
+        }
+    }
+    Ok(())
+}
+
 fn cosine_lr(options: &TrainOptions, epoch_position: f64) -> f64 {
     let (mut start, mut period) = (0.0, options.t0.max(1) as f64);
     while epoch_position >= start + period {
@@ -270,7 +338,8 @@ pub fn train(
     let backbone_path = PathBuf::from(&options.backbone_weights);
     let backbone = MobileNetV2::from_checkpoint(&backbone_path)?;
     let (backbone_sha256, _) = sha256_file(&backbone_path)?;
-    let data = super::features::dataset_features(dataset, &backbone, &FeatureCache::new(cache_dir), progress)?;
+    let cache = FeatureCache::new(cache_dir);
+    let mut data = super::features::dataset_features(dataset, &backbone, &cache, progress)?;
     progress.finish_and_clear();
 
     let routes = tables::read_routes(&dataset.join(ROUTES_FILE))?;
@@ -292,6 +361,13 @@ pub fn train(
             last_frame.get(&clean).map(|&i| (r.route_id, i))
         })
         .collect();
+
+    let mut end_of_route = end_of_route;
+    let dataset_frames = data.records.len();
+    if options.rollouts.per_route > 0 {
+        add_rollouts(dataset, &mut data, &mut end_of_route, &backbone, &cache, options, progress)?;
+    }
+    let rollout_frames = data.records.len() - dataset_frames;
 
     let config = Config::paper(options.variant, classes);
     let train_windows = windows(&data, &end_of_route, config.frames, Split::Train);
@@ -324,6 +400,7 @@ pub fn train(
         dataset_manifest_sha256: manifest_sha256,
         epochs_done,
         parameters: parameter_count(&varmap),
+        rollout_frames,
     };
     let mut optimiser = candle_nn::AdamW::new(
         varmap.all_vars(),
@@ -433,6 +510,7 @@ mod tests {
             seed: 0,
             backbone_weights: String::new(),
             displacement_noise_deg: 0.0,
+            rollouts: RolloutOptions::default(),
         };
         assert!((cosine_lr(&options, 0.0) - 1e-3).abs() < 1e-12);
         assert!((cosine_lr(&options, 2.5) - 5e-4).abs() < 1e-12);

@@ -86,7 +86,7 @@ fn point(p: MapPoint) -> [f64; 2] {
 }
 
 /// Wraps a heading into (-180, 180].
-fn wrap_deg(heading: f64) -> f64 {
+pub fn wrap_deg(heading: f64) -> f64 {
     let h = heading.rem_euclid(360.0);
     if h > 180.0 {
         h - 360.0

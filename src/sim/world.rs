@@ -68,6 +68,19 @@ impl World {
     /// Unreadable manifest or routes table, a missing or different map, no test routes, a
     /// route whose plan is degenerate or off the map.
     pub fn open(dataset: &Path, map_override: Option<&Path>, crs_override: Option<String>) -> Result<World, SimError> {
+        World::open_split(dataset, map_override, crs_override, Split::Test)
+    }
+
+    /// As [`World::open`], over the base routes of `split` (training flies the train split).
+    ///
+    /// # Errors
+    /// As [`World::open`].
+    pub fn open_split(
+        dataset: &Path,
+        map_override: Option<&Path>,
+        crs_override: Option<String>,
+        split: Split,
+    ) -> Result<World, SimError> {
         let manifest = Manifest::read(dataset)?;
         let (manifest_sha256, _) = sha256_file(&dataset.join(MANIFEST_FILE))?;
         let map_path = map_override.map(Path::to_path_buf).unwrap_or_else(|| PathBuf::from(&manifest.source_map.path));
@@ -88,10 +101,13 @@ impl World {
         let crs = map.georef.crs_code.clone().unwrap_or_else(|| map.georef.crs_wkt.clone());
 
         let mut records = tables::read_routes(&dataset.join(ROUTES_FILE))?;
-        records.retain(|r| r.split == Split::Test && r.augmentation == Augmentation::None);
+        records.retain(|r| r.split == split && r.augmentation == Augmentation::None);
         records.sort_by_key(|r| r.route_id);
         if records.is_empty() {
-            return Err(SimError::Routes { dataset: dataset.to_path_buf(), reason: "no test-split routes".into() });
+            return Err(SimError::Routes {
+                dataset: dataset.to_path_buf(),
+                reason: format!("no {}-split routes", split.as_str()),
+            });
         }
         let mut routes = Vec::with_capacity(records.len());
         for record in records {

@@ -87,3 +87,23 @@ fn train_resume_and_fly_the_navigator() {
     assert!(run.status.success(), "{text}\n{}", String::from_utf8_lossy(&run.stderr));
     assert!(text.contains("| candle:a | ideal | 4 |") && !text.contains("failed by the policy"), "{text}");
 }
+
+#[test]
+fn expert_rollouts_add_frames_deterministically_at_any_thread_count() {
+    let dir = tempdir().unwrap();
+    let (dataset, _) = build_tiny(dir.path(), "d");
+    let cache = dir.path().join("cache");
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    let text = train(&dataset, &a, &cache, "1", &["--rollouts", "1", "--threads", "1"]);
+    let frames: usize = text
+        .split("with ")
+        .nth(1)
+        .and_then(|t| t.split(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no rollout count in {text}"));
+    assert!(frames > 0, "{text}");
+    let text_b = train(&dataset, &b, &cache, "1", &["--rollouts", "1", "--threads", "2"]);
+    assert!(text_b.contains(&format!("with {frames} frames of expert rollouts")), "{text_b}");
+    let weights_of = |d: &Path| std::fs::read(d.join("model.safetensors")).unwrap();
+    assert_eq!(weights_of(&a), weights_of(&b), "same seed, same rollouts, same weights");
+}
