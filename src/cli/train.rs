@@ -62,6 +62,10 @@ pub struct TrainArgs {
     /// Largest wind per step of the rollouts, metres
     #[arg(long, default_value_t = 5.0)]
     rollout_wind_m: f64,
+    /// The orthophoto the rollouts render from (default: the dataset's recorded map path;
+    /// its sha256 must match the manifest's)
+    #[arg(long)]
+    map: Option<PathBuf>,
     /// Continue from the checkpoint in --out
     #[arg(long)]
     resume: bool,
@@ -92,6 +96,7 @@ pub fn run_train(args: TrainArgs) -> Result<ExitCode> {
             per_route: args.rollouts,
             heading_noise_deg: args.rollout_noise_deg,
             wind_m_per_step: args.rollout_wind_m,
+            map: args.map.as_ref().map(|p| p.display().to_string()),
             ..RolloutOptions::default()
         },
     };

@@ -42,6 +42,9 @@ pub struct RolloutOptions {
     pub step_m: f64,
     pub start_jitter_m: f64,
     pub max_steps: u32,
+    /// The orthophoto, when the dataset's recorded map path does not resolve from here.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub map: Option<String>,
 }
 
 impl Default for RolloutOptions {
@@ -55,6 +58,7 @@ impl Default for RolloutOptions {
             step_m: 30.0,
             start_jitter_m: 25.0,
             max_steps: 250,
+            map: None,
         }
     }
 }

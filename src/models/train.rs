@@ -219,7 +219,8 @@ fn add_rollouts(
     options: &TrainOptions,
     progress: &indicatif::ProgressBar,
 ) -> Result<(), TrainError> {
-    let world = crate::sim::world::World::open_split(dataset, None, None, Split::Train)
+    let map = options.rollouts.map.as_ref().map(PathBuf::from);
+    let world = crate::sim::world::World::open_split(dataset, map.as_deref(), None, Split::Train)
         .map_err(|e| TrainError::Invalid(format!("rollouts: {e}")))?;
     let classes = crate::dataset::classes::Classes {
         centroids: tables::read_classes(&dataset.join(crate::dataset::CLASSES_FILE))?

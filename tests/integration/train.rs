@@ -106,4 +106,25 @@ fn expert_rollouts_add_frames_deterministically_at_any_thread_count() {
     assert!(text_b.contains(&format!("with {frames} frames of expert rollouts")), "{text_b}");
     let weights_of = |d: &Path| std::fs::read(d.join("model.safetensors")).unwrap();
     assert_eq!(weights_of(&a), weights_of(&b), "same seed, same rollouts, same weights");
+
+    // A map that is not the dataset's is refused by name, before anything is written.
+    let wrong = fixture("tiny_scenario.toml");
+    let c = dir.path().join("c");
+    let run = uavnav()
+        .args(["train", "--dataset"])
+        .arg(&dataset)
+        .arg("--out")
+        .arg(&c)
+        .args(["--epochs", "1", "--rollouts", "1", "--cache"])
+        .arg(&cache)
+        .arg("--backbone-weights")
+        .arg(weights())
+        .arg("--map")
+        .arg(&wrong)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert_eq!(run.status.code(), Some(2), "{stderr}");
+    assert!(stderr.contains("rollouts") && stderr.contains("tiny_scenario.toml"), "{stderr}");
+    assert!(!c.exists(), "nothing written for a refused run");
 }
