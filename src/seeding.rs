@@ -20,6 +20,13 @@ pub enum Purpose {
     Rollout = 8,
 }
 
+/// A standard normal draw (Box-Muller, one uniform pair per draw).
+pub fn standard_normal(rng: &mut impl rand::Rng) -> f64 {
+    let u1: f64 = rng.random::<f64>().max(f64::MIN_POSITIVE);
+    let u2: f64 = rng.random();
+    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+}
+
 /// The random stream of one item (a route, a frame, a flight) for one purpose.
 pub fn stream(seed: u64, purpose: Purpose, item: u64) -> ChaCha8Rng {
     // Mix the purpose into the key (splitmix64 finaliser) and use the item as the stream id.

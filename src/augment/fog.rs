@@ -8,6 +8,7 @@ use serde::{Deserialize, Serialize};
 
 use super::filters::{exp2, frequency_noise, log2, resize_cubic, truncate_u8, Plane};
 use super::{check_range, AugmentError, Range};
+use crate::seeding::standard_normal;
 
 /// Parameters of fog (imgaug `Fog()` defaults).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -72,13 +73,6 @@ impl FogParams {
     }
 }
 
-/// A standard normal draw (Box-Muller).
-fn normal(rng: &mut impl Rng) -> f64 {
-    let u1: f64 = rng.random::<f64>().max(f64::MIN_POSITIVE);
-    let u2: f64 = rng.random();
-    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
-}
-
 /// Applies fog in place.
 pub fn fog(image: &mut RgbImage, params: &FogParams, rng: &mut impl Rng) {
     let (w, h) = (image.width() as usize, image.height() as usize);
@@ -89,7 +83,7 @@ pub fn fog(image: &mut RgbImage, params: &FogParams, rng: &mut impl Rng) {
     let coarse = Plane {
         width: 8,
         height: 8,
-        data: (0..64).map(|_| intensity_mean + (params.intensity_coarse_scale * normal(rng)) as f32).collect(),
+        data: (0..64).map(|_| intensity_mean + (params.intensity_coarse_scale * standard_normal(rng)) as f32).collect(),
     };
     let intensity_coarse = resize_cubic(&coarse, w, h);
     let fine = frequency_noise(w, h, params.intensity_freq_exponent.sample(rng) as f32, w.max(h), rng);

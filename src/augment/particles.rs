@@ -253,6 +253,9 @@ impl Lut {
 
     /// The same blend applied `times` times in a row (imgaug's repeated layers).
     fn repeated(self, times: u32) -> Lut {
+        if times <= 1 {
+            return self;
+        }
         let mut out = self.0.clone();
         for _ in 1..times {
             for (row_out, row) in out.chunks_exact_mut(256).zip(self.0.chunks_exact(256)) {

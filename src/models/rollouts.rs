@@ -8,7 +8,6 @@
 //! would command from the true position. The positions a window's displacement guidance is
 //! built from are dead-reckoned, as in flight.
 
-use image::RgbImage;
 use indicatif::ProgressBar;
 use rand::Rng;
 use rayon::prelude::*;
@@ -21,7 +20,8 @@ use crate::augment::Effect;
 use crate::camera::Pose;
 use crate::dataset::classes::Classes;
 use crate::geo::MapPoint;
-use crate::seeding::{stream, Purpose};
+use crate::seeding::{standard_normal, stream, Purpose};
+use crate::sim::scenario::Wind;
 use crate::sim::world::{FlightRoute, World};
 
 /// How the expert flies.
@@ -128,6 +128,7 @@ fn fly_expert(
     let one_way = rng.random_bool(0.5);
     let signs = [if rng.random_bool(0.5) { 1.0 } else { -1.0 }, if rng.random_bool(0.5) { 1.0 } else { -1.0 }];
     let w = options.wind_m_per_step * rng.random_range(0.0..=1.0);
+    let wind = if one_way { Wind::OneWay { max_m_per_step: w } } else { Wind::Random { max_m_per_step: w } };
     let effect = if rng.random_bool(options.effect_share.clamp(0.0, 1.0)) {
         let kinds = ["cutout", "rain", "snow", "fog", "bright"];
         Some(Effect::default_for(kinds[rng.random_range(0..kinds.len())]).map_err(|e| e.to_string())?)
@@ -151,7 +152,7 @@ fn fly_expert(
         }
         let expert = steer_along(&route.plan, route.end, truth, options.step_m);
         frames.push(ExpertFrame {
-            features: features(cache, backbone, &image)?,
+            features: cache.features_of_pixels(backbone, &image)?,
             position_dr,
             truth,
             expert_heading_deg: expert,
@@ -160,25 +161,10 @@ fn fly_expert(
         });
         drift = 0.8 * drift + sigma * standard_normal(&mut rng);
         heading = crate::sim::flight::wrap_deg(expert + drift);
-        let (wind_x, wind_y) = if one_way {
-            (signs[0] * rng.random_range(0.0..=w), signs[1] * rng.random_range(0.0..=w))
-        } else {
-            (rng.random_range(-w..=w), rng.random_range(-w..=w))
-        };
+        let (wind_x, wind_y) = wind.step(signs, &mut rng);
         let moved = truth.offset(heading, options.step_m);
         truth = MapPoint::new(moved.x_m + wind_x, moved.y_m + wind_y);
         position_dr = position_dr.offset(heading, options.step_m);
     }
     Ok(Rollout { route_id: route.route_id, frames })
-}
-
-/// A standard normal draw (Box-Muller).
-fn standard_normal(rng: &mut impl Rng) -> f64 {
-    let u1: f64 = rng.random::<f64>().max(f64::MIN_POSITIVE);
-    let u2: f64 = rng.random();
-    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
-}
-
-fn features(cache: &FeatureCache, backbone: &MobileNetV2, image: &RgbImage) -> Result<Vec<f32>, String> {
-    cache.features_of_pixels(backbone, image)
 }

@@ -8,7 +8,7 @@ use rand::Rng;
 use serde::{Deserialize, Serialize};
 
 use super::runner::FlightSpec;
-use super::scenario::{Scenario, Wind};
+use super::scenario::Scenario;
 use super::world::World;
 use crate::adapter::{steer_along, Answer, Briefing, Needs, Observation, Policy, SeenFrame};
 use crate::augment::Effect;
@@ -220,13 +220,7 @@ pub fn fly(
             Err(e) => break Termination::PolicyFailed { reason: format!("step {step}: {e}") },
         };
         let heading_cmd = wrap_deg(command);
-        let (wind_x, wind_y) = match set.wind {
-            Some(Wind::Random { max_m_per_step: w }) => (rng.random_range(-w..=w), rng.random_range(-w..=w)),
-            Some(Wind::OneWay { max_m_per_step: w }) => {
-                (wind_signs[0] * rng.random_range(0.0..=w), wind_signs[1] * rng.random_range(0.0..=w))
-            }
-            None => (0.0, 0.0),
-        };
+        let (wind_x, wind_y) = set.wind.map_or((0.0, 0.0), |wind| wind.step(wind_signs, &mut rng));
         let moved = position.offset(heading_cmd, scenario.step_m);
         position = MapPoint::new(moved.x_m + wind_x, moved.y_m + wind_y);
         position_dr = position_dr.offset(heading_cmd, scenario.step_m);

@@ -63,6 +63,18 @@ pub enum Wind {
     OneWay { max_m_per_step: f64 },
 }
 
+impl Wind {
+    /// This step's push (east, north) in metres; `signs` are the flight's one-way signs.
+    pub fn step(&self, signs: [f64; 2], rng: &mut impl rand::Rng) -> (f64, f64) {
+        match *self {
+            Wind::Random { max_m_per_step: w } => (rng.random_range(-w..=w), rng.random_range(-w..=w)),
+            Wind::OneWay { max_m_per_step: w } => {
+                (signs[0] * rng.random_range(0.0..=w), signs[1] * rng.random_range(0.0..=w))
+            }
+        }
+    }
+}
+
 /// Altitude drawn per frame as nominal x (1 + u), u uniform in `[-max_fraction, max_fraction]`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
