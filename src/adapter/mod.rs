@@ -9,6 +9,7 @@
 
 pub mod builtin;
 pub mod candle;
+pub mod homing;
 pub mod process;
 
 use std::sync::Arc;

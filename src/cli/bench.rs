@@ -9,6 +9,7 @@ use anyhow::{bail, Context as _, Result};
 use clap::Args;
 
 use uavnav::adapter::builtin::{DeadReckoningFactory, OracleFactory};
+use uavnav::adapter::homing::{HomingFactory, HomingOptions};
 use uavnav::adapter::process::{ProcessConfig, ProcessFactory};
 use uavnav::adapter::{check_candidate_count, PolicyFactory};
 use uavnav::dataset::manifest::ToolInfo;
@@ -56,6 +57,10 @@ pub struct BenchArgs {
     /// Longest wait for an external policy's answer, seconds
     #[arg(long, default_value_t = 10.0)]
     step_timeout: f64,
+    /// Wrap the model with end-frame homing: near the end, register each frame against the end
+    /// frame and, once two fixes agree, steer straight at the end (reported as MODEL+homing)
+    #[arg(long)]
+    homing: bool,
     /// Replace the output directory if it exists
     #[arg(long)]
     overwrite: bool,
@@ -84,7 +89,7 @@ fn factory(args: &BenchArgs, work_dir: &Path) -> Result<Box<dyn PolicyFactory>> 
     if let Some(count) = args.candidates {
         check_candidate_count(count).map_err(anyhow::Error::msg).context("--candidates")?;
     }
-    Ok(match args.model.as_str() {
+    let inner: Box<dyn PolicyFactory> = match args.model.as_str() {
         "oracle" => Box::new(OracleFactory),
         "dead-reckoning" => Box::new(DeadReckoningFactory),
         model if model.starts_with("candle:") => {
@@ -110,7 +115,8 @@ fn factory(args: &BenchArgs, work_dir: &Path) -> Result<Box<dyn PolicyFactory>> 
             }
             None => bail!("unknown model {model:?}: expected oracle, dead-reckoning, candle:DIR or process:COMMAND"),
         },
-    })
+    };
+    Ok(if args.homing { Box::new(HomingFactory::new(inner, HomingOptions::default())) } else { inner })
 }
 
 fn print_timing(timing: &RunTiming, scenario: &Scenario, flights: usize) {

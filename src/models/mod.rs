@@ -5,6 +5,7 @@
 
 pub mod angle_robust;
 pub mod features;
+pub mod homing;
 pub mod kernels;
 pub mod mobilenet_v2;
 pub mod mobilenet_v3_small;

@@ -297,3 +297,41 @@ fn bad_benchmark_inputs_are_refused_naming_the_problem() {
     assert!(String::from_utf8_lossy(&run.stderr).contains("--overwrite"));
     assert_eq!(before, std::fs::read(out.join("results.json")).unwrap());
 }
+
+#[test]
+fn homing_finds_the_end_that_wind_pushed_dead_reckoning_off() {
+    let dir = tempdir().unwrap();
+    let (dataset, _) = build_tiny(dir.path(), "d");
+    // A one-way wind strong enough to carry dead reckoning past its search square.
+    let scenario = dir.path().join("windy.toml");
+    std::fs::write(
+        &scenario,
+        "name = \"windy\"\nseed = 5\nstep_m = 30.0\narrival_m = 25.0\nmax_steps = 80\nstart_jitter_m = 25.0\n\
+         history_frames = 3\ncandidate_spacing_m = 50.0\n\n[[sets]]\nname = \"one_way_wind\"\nflights = 6\n\
+         wind = { kind = \"one_way\", max_m_per_step = 2.0 }\n\n[[sets]]\nname = \"fog\"\nflights = 2\n\
+         image = { effects = [\"fog\"] }\n",
+    )
+    .unwrap();
+    let run = |out: &Path, extra: &[&str]| {
+        let output = uavnav()
+            .args(["bench", "--dataset"])
+            .arg(&dataset)
+            .args(["--model", "dead-reckoning", "--scenario"])
+            .arg(&scenario)
+            .arg("--out")
+            .arg(out)
+            .args(extra)
+            .output()
+            .unwrap();
+        ok(output);
+        results(out)
+    };
+    let arrived = |results: &Value| terminations(results).iter().filter(|(_, t)| t == "arrived").count();
+    let plain = run(&dir.path().join("plain"), &[]);
+    let one = run(&dir.path().join("one"), &["--homing", "--threads", "1"]);
+    let two = run(&dir.path().join("two"), &["--homing", "--threads", "2"]);
+    assert_eq!(one["model"], "dead-reckoning+homing");
+    assert_eq!(identity(one.clone()), identity(two));
+    assert_eq!(arrived(&one), 8, "{:?}", terminations(&one));
+    assert!(arrived(&plain) < 8, "{:?}", terminations(&plain));
+}
