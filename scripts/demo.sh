@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # The main job on the default map: build the quick dataset and validate it, train the
 # angle-robust navigator on it (MobileNetV2 features frozen), then fly the quick benchmark
-# scenario with it, the built-in oracle and dead-reckoning policies and the example external
-# policy, and put the four side by side. Plots: out/quick/routes.png (the routes),
+# scenario with it (alone, and with end-frame homing), the built-in oracle and dead-reckoning
+# policies and the example external policy, and put the five side by side. Plots: out/quick/routes.png (the routes),
 # out/bench/*/tracks_*.png and route_error.png (the flights).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -14,10 +14,11 @@ $uavnav validate out/quick
 rm -rf out/models/angle-robust
 $uavnav train --dataset out/quick --model angle-robust --out out/models/angle-robust --epochs "${DEMO_EPOCHS:-4}"
 $uavnav bench --dataset out/quick --model candle:out/models/angle-robust --scenario quick --out out/bench/angle-robust --overwrite | sed -n '/^benched/,$p'
+$uavnav bench --dataset out/quick --model candle:out/models/angle-robust --homing --scenario quick --out out/bench/angle-robust+homing --overwrite | sed -n '/^benched/,$p'
 for model in oracle dead-reckoning; do
     $uavnav bench --dataset out/quick --model "$model" --scenario quick --out "out/bench/$model" --overwrite | sed -n '/^benched/,$p'
 done
 $uavnav bench --dataset out/quick --model 'process:python3 benchmark/policies/example_policy.py' \
     --scenario quick --out out/bench/example --overwrite | sed -n '/^benched/,$p'
-$uavnav report out/bench/angle-robust out/bench/oracle out/bench/dead-reckoning out/bench/example --out out/bench/report --overwrite
+$uavnav report out/bench/angle-robust out/bench/angle-robust+homing out/bench/oracle out/bench/dead-reckoning out/bench/example --out out/bench/report --overwrite
 echo "demo: dataset in out/quick (route plot: out/quick/routes.png); benchmark in out/bench (tracks_*.png, route_error.png)"

@@ -122,8 +122,12 @@ fn smoothed_grey(image: &RgbImage) -> (Vec<f32>, usize, usize) {
 /// north-up grid centred on the view centre, then removes the masked local mean and scales the
 /// footprint to zero mean and unit variance.
 fn ground_grid(image: &RgbImage, heading_deg: f64, metres_per_pixel: f64, config: &HomingConfig) -> Grid {
-    let (grey, w, h) = smoothed_grey(image);
     let n = config.cells;
+    let empty = || Grid { values: vec![0.0; n * n], mask: vec![0.0; n * n], area: 0.0 };
+    if image.width() < 4 || image.height() < 4 || !(metres_per_pixel.is_finite() && metres_per_pixel > 0.0) {
+        return empty();
+    }
+    let (grey, w, h) = smoothed_grey(image);
     let heading = heading_deg.to_radians();
     let (fwd, right) = ((heading.cos(), heading.sin()), (heading.sin(), -heading.cos()));
     let mut values = vec![0.0f32; n * n];
@@ -460,6 +464,16 @@ mod tests {
         let fix = target.locate(&current, 90.0, gpp).unwrap();
         assert!((fix.offset.0 - 30.0).hypot(fix.offset.1 + 20.0) < 6.0, "{fix:?}");
         assert!((fix.altitude_factor - 1.3).abs() < 0.1, "{fix:?}");
+    }
+
+    #[test]
+    fn degenerate_views_give_no_fix() {
+        let config = HomingConfig::default();
+        let target = EndTarget::new(&RgbImage::new(1, 1), 0.0, 2.0, config);
+        assert!(target.locate(&RgbImage::new(320, 180), 0.0, 2.0).is_none());
+        let target = EndTarget::new(&RgbImage::new(320, 180), 0.0, 2.0, config);
+        assert!(target.locate(&RgbImage::new(2, 2), 0.0, 2.0).is_none());
+        assert!(target.locate(&RgbImage::new(320, 180), 0.0, f64::NAN).is_none());
     }
 
     #[test]
