@@ -95,8 +95,14 @@ pub struct EndTarget {
     area: f64,
 }
 
-/// Grey levels of an RGB image, box-smoothed 3x3 (the grid cells are a few pixels wide).
-fn smoothed_grey(image: &RgbImage) -> (Vec<f32>, usize, usize) {
+/// Grey levels of a view, box-smoothed 3x3 (the grid cells are a few pixels wide).
+struct Grey {
+    values: Vec<f32>,
+    width: usize,
+    height: usize,
+}
+
+fn smoothed_grey(image: &RgbImage) -> Grey {
     let (w, h) = (image.width() as usize, image.height() as usize);
     let raw = image.as_raw();
     let grey: Vec<f32> =
@@ -115,19 +121,19 @@ fn smoothed_grey(image: &RgbImage) -> (Vec<f32>, usize, usize) {
             out[y * w + x] = (rows[a * w + x] + rows[y * w + x] + rows[b * w + x]) / 3.0;
         }
     }
-    (out, w, h)
+    Grey { values: out, width: w, height: h }
 }
 
 /// Resamples a view (camera top facing `heading_deg`, `metres_per_pixel` on the ground) onto a
 /// north-up grid centred on the view centre, then removes the masked local mean and scales the
 /// footprint to zero mean and unit variance.
-fn ground_grid(image: &RgbImage, heading_deg: f64, metres_per_pixel: f64, config: &HomingConfig) -> Grid {
+fn ground_grid(view: &Grey, heading_deg: f64, metres_per_pixel: f64, config: &HomingConfig) -> Grid {
     let n = config.cells;
     let empty = || Grid { values: vec![0.0; n * n], mask: vec![0.0; n * n], area: 0.0 };
-    if image.width() < 4 || image.height() < 4 || !(metres_per_pixel.is_finite() && metres_per_pixel > 0.0) {
+    let (grey, w, h) = (&view.values, view.width, view.height);
+    if w < 4 || h < 4 || !(metres_per_pixel.is_finite() && metres_per_pixel > 0.0) {
         return empty();
     }
-    let (grey, w, h) = smoothed_grey(image);
     let heading = heading_deg.to_radians();
     let (fwd, right) = ((heading.cos(), heading.sin()), (heading.sin(), -heading.cos()));
     let mut values = vec![0.0f32; n * n];
@@ -240,7 +246,7 @@ impl EndTarget {
         let mut planner = FftPlanner::<f32>::new();
         let fft = planner.plan_fft_forward(side);
         let ifft = planner.plan_fft_inverse(side);
-        let grid = ground_grid(end_frame, heading_deg, metres_per_pixel, &config);
+        let grid = ground_grid(&smoothed_grey(end_frame), heading_deg, metres_per_pixel, &config);
         let n = config.cells;
         let mut column = Vec::new();
         let mut z = vec![Complex::new(0.0, 0.0); side * side];
@@ -263,9 +269,11 @@ impl EndTarget {
     /// the end frame, trying the configured altitude factors; `None` when no shift is a
     /// confident match.
     pub fn locate(&self, view: &RgbImage, heading_deg: f64, metres_per_pixel: f64) -> Option<Fix> {
+        // The grey image is the same at every assumed altitude; only the resampling differs.
+        let grey = smoothed_grey(view);
         let mut best: Option<Fix> = None;
         for &factor in self.config.altitude_factors {
-            if let Some(fix) = self.locate_at(view, heading_deg, metres_per_pixel * factor, factor) {
+            if let Some(fix) = self.locate_at(&grey, heading_deg, metres_per_pixel * factor, factor) {
                 let better = best.is_none_or(|b| fix.score > b.score);
                 if better {
                     best = Some(fix);
@@ -278,7 +286,7 @@ impl EndTarget {
         best
     }
 
-    fn locate_at(&self, view: &RgbImage, heading_deg: f64, metres_per_pixel: f64, factor: f64) -> Option<Fix> {
+    fn locate_at(&self, view: &Grey, heading_deg: f64, metres_per_pixel: f64, factor: f64) -> Option<Fix> {
         let config = &self.config;
         let (n, side) = (config.cells, 2 * config.cells);
         let grid = ground_grid(view, heading_deg, metres_per_pixel, config);
@@ -426,6 +434,11 @@ mod tests {
         }
     }
 
+    /// The texture map's renderer and the paper's camera.
+    fn scene() -> (Renderer, Camera) {
+        (Renderer::new(&texture_map()), Camera::paper())
+    }
+
     fn view(renderer: &Renderer, camera: &Camera, x: f64, y: f64, altitude: f64, heading: f64) -> RgbImage {
         let pose = Pose { position: MapPoint::new(x, y), altitude_m: altitude, heading_deg: heading };
         renderer.render(camera, &pose).map(|(image, _)| image).unwrap()
@@ -433,9 +446,7 @@ mod tests {
 
     #[test]
     fn finds_the_end_from_a_rotated_shifted_view() {
-        let map = texture_map();
-        let renderer = Renderer::new(&map);
-        let camera = Camera::paper();
+        let (renderer, camera) = scene();
         let altitude = 150.0;
         let gpp = camera.metres_per_pixel(altitude);
         let config = HomingConfig { cell_m: 3.0, ..HomingConfig::default() };
@@ -452,9 +463,7 @@ mod tests {
 
     #[test]
     fn finds_the_end_at_an_unknown_altitude() {
-        let map = texture_map();
-        let renderer = Renderer::new(&map);
-        let camera = Camera::paper();
+        let (renderer, camera) = scene();
         let nominal = 150.0;
         let gpp = camera.metres_per_pixel(nominal);
         let config = HomingConfig { cell_m: 3.0, ..HomingConfig::default() };
@@ -478,9 +487,7 @@ mod tests {
 
     #[test]
     fn refuses_a_view_of_somewhere_else() {
-        let map = texture_map();
-        let renderer = Renderer::new(&map);
-        let camera = Camera::paper();
+        let (renderer, camera) = scene();
         let altitude = 150.0;
         let gpp = camera.metres_per_pixel(altitude);
         // 700 m away: no overlap at any shift the grid holds. (At other assumed altitudes a
