@@ -14,7 +14,7 @@
 //! is reproducible.
 
 use candle_core::{DType, Device, Module, Tensor, D};
-use candle_nn::{LayerNorm, Linear, VarBuilder, VarMap};
+use candle_nn::{Linear, VarBuilder, VarMap};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -151,6 +151,11 @@ pub struct Outputs {
 /// The navigator.
 pub struct AngleRobust {
     pub config: Config,
+    /// Per-dimension statistics of the train features (not trained): the backbone's pooled
+    /// activations are standardised before the first projection, which trains several times
+    /// faster than raw ReLU6 outputs.
+    input_mean: Tensor,
+    input_scale: Tensor,
     image_proj: Linear,
     displacement_proj: Option<Linear>,
     token: Linear,
@@ -166,8 +171,24 @@ pub struct AngleRobust {
     pub log_vars: Tensor,
 }
 
+/// Layer norm over the last dimension, built from differentiable tensor ops.
+///
+/// candle-nn's `LayerNorm` runs a fused kernel registered without a backward pass
+/// (`apply_op3_no_bwd`), so gradients stop at every norm: in a pre-norm transformer nothing
+/// below the heads would ever train. This one costs a few more ops and keeps the graph whole.
+struct LayerNorm {
+    weight: Tensor,
+    bias: Tensor,
+}
+
+impl LayerNorm {
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, 1e-5)
+    }
+}
+
 fn layer_norm(size: usize, vb: VarBuilder) -> candle_core::Result<LayerNorm> {
-    candle_nn::layer_norm(size, 1e-5, vb)
+    Ok(LayerNorm { weight: vb.get(size, "weight")?, bias: vb.get(size, "bias")? })
 }
 
 impl AngleRobust {
@@ -177,6 +198,8 @@ impl AngleRobust {
     /// Candle errors (shape mismatches with loaded weights).
     pub fn new(config: Config, vb: VarBuilder) -> candle_core::Result<AngleRobust> {
         let w = config.width;
+        let input_mean = vb.get(config.feature_dim, INPUT_MEAN)?;
+        let input_scale = vb.get(config.feature_dim, INPUT_SCALE)?;
         let image_proj = candle_nn::linear(config.feature_dim, w, vb.pp("image_proj"))?;
         let displacement_proj = if config.variant.displacement() {
             Some(candle_nn::linear(2, w, vb.pp("displacement_proj"))?)
@@ -217,6 +240,8 @@ impl AngleRobust {
         Ok(AngleRobust {
             dropout: Dropout { p: config.dropout },
             config,
+            input_mean,
+            input_scale,
             image_proj,
             displacement_proj,
             token,
@@ -245,7 +270,8 @@ impl AngleRobust {
     ) -> candle_core::Result<Outputs> {
         let (batch, tokens, _) = features.dims3()?;
         let w = self.config.width;
-        let image = self.image_proj.forward(features)?;
+        let standard = features.broadcast_sub(&self.input_mean)?.broadcast_mul(&self.input_scale)?;
+        let image = self.image_proj.forward(&standard)?;
         let joined = match &self.displacement_proj {
             Some(proj) => Tensor::cat(&[&image, &proj.forward(displacements)?], D::Minus1)?,
             None => image,
@@ -336,9 +362,9 @@ pub fn initialise(varmap: &VarMap, seed: u64) -> candle_core::Result<()> {
         let var = &data[name];
         let shape = var.shape().clone();
         let n = shape.elem_count();
-        let values: Vec<f32> = if name.ends_with("log_vars") || name.ends_with(".bias") {
+        let values: Vec<f32> = if name.ends_with("log_vars") || name.ends_with(".bias") || name == INPUT_MEAN {
             vec![0.0; n]
-        } else if name.contains("ln") && name.ends_with(".weight") {
+        } else if name == INPUT_SCALE || (name.contains("ln") && name.ends_with(".weight")) {
             vec![1.0; n]
         } else if name.ends_with("positions") {
             (0..n).map(|_| 0.02 * normal(&mut rng)).collect()
@@ -371,7 +397,63 @@ pub fn fresh(config: Config, seed: u64) -> candle_core::Result<(AngleRobust, Var
 
 /// Number of trainable values of the navigator.
 pub fn parameter_count(varmap: &VarMap) -> usize {
-    varmap.all_vars().iter().map(|v| v.elem_count()).sum()
+    trainable(varmap).iter().map(|v| v.elem_count()).sum()
+}
+
+/// Names of the input statistics, which are set from the data, not trained.
+pub const INPUT_MEAN: &str = "input.mean";
+pub const INPUT_SCALE: &str = "input.scale";
+
+/// The variables the optimiser updates: all but the input statistics.
+pub fn trainable(varmap: &VarMap) -> Vec<candle_core::Var> {
+    let Ok(data) = varmap.data().lock() else { return Vec::new() };
+    let mut named: Vec<(&String, &candle_core::Var)> =
+        data.iter().filter(|(name, _)| name.as_str() != INPUT_MEAN && name.as_str() != INPUT_SCALE).collect();
+    named.sort_by(|a, b| a.0.cmp(b.0));
+    named.into_iter().map(|(_, v)| v.clone()).collect()
+}
+
+/// Sets the input statistics: per-dimension mean and 1/std over `rows` (each `dim` long),
+/// accumulated in f64 in row order, so the result does not depend on thread count.
+///
+/// # Errors
+/// No rows, a row of another length, or a model without those variables.
+pub fn set_input_statistics<'a>(
+    varmap: &VarMap,
+    rows: impl Iterator<Item = &'a [f32]>,
+    dim: usize,
+) -> candle_core::Result<()> {
+    let (mut sum, mut squares) = (vec![0f64; dim], vec![0f64; dim]);
+    let mut count = 0usize;
+    for row in rows {
+        if row.len() != dim {
+            return Err(candle_core::Error::Msg(format!("input statistics: a row of {} values, not {dim}", row.len())));
+        }
+        count += 1;
+        for (j, &v) in row.iter().enumerate() {
+            sum[j] += v as f64;
+            squares[j] += (v as f64) * (v as f64);
+        }
+    }
+    if count == 0 {
+        return Err(candle_core::Error::Msg("input statistics: no rows".into()));
+    }
+    let n = count as f64;
+    let mean: Vec<f32> = sum.iter().map(|s| (s / n) as f32).collect();
+    let scale: Vec<f32> = sum
+        .iter()
+        .zip(&squares)
+        .map(|(s, q)| {
+            let var = (q / n - (s / n) * (s / n)).max(0.0);
+            (1.0 / (var.sqrt() + 1e-3)) as f32
+        })
+        .collect();
+    let data = varmap.data().lock().map_err(|_| candle_core::Error::Msg("variable map lock poisoned".into()))?;
+    for (name, values) in [(INPUT_MEAN, mean), (INPUT_SCALE, scale)] {
+        let var = data.get(name).ok_or_else(|| candle_core::Error::Msg(format!("the model has no {name}")))?;
+        var.set(&Tensor::from_vec(values, dim, &Device::Cpu)?)?;
+    }
+    Ok(())
 }
 
 #[cfg(test)]
@@ -411,6 +493,47 @@ mod tests {
             .unwrap();
         let b = model.forward(&changed, &moves, None).unwrap().angle.to_vec2::<f32>().unwrap();
         assert_ne!(a, b);
+    }
+
+    #[test]
+    fn the_loss_reaches_every_weight() {
+        // A norm without a backward pass would leave everything below the heads untrained.
+        let config = Config {
+            frames: 2,
+            feature_dim: 8,
+            width: 16,
+            depth: 2,
+            heads: 2,
+            ffn: 32,
+            dropout: 0.0,
+            classes: 3,
+            variant: Variant::AngleRobust,
+        };
+        let (model, varmap) = fresh(config, 3).unwrap();
+        let device = Device::Cpu;
+        let features = Tensor::rand(0f32, 1f32, (4, 3, 8), &device).unwrap();
+        let moves = Tensor::rand(-1f32, 1f32, (4, 3, 2), &device).unwrap();
+        let out = model.forward(&features, &moves, None).unwrap();
+        let angle = Tensor::new(&[[0f32, 1.0], [1.0, 0.0], [0.0, -1.0], [-1.0, 0.0]], &device).unwrap();
+        let classes = Tensor::new(&[0u32, 1, 2, 1], &device).unwrap();
+        let (loss, _) = model.loss(&out, &angle, &classes, &classes).unwrap();
+        let grads = loss.backward().unwrap();
+        let data = varmap.data().lock().unwrap();
+        for name in [
+            "image_proj.weight",
+            "displacement_proj.weight",
+            "token.weight",
+            "positions",
+            "layers.0.qkv.weight",
+            "layers.0.ln1.weight",
+            "layers.1.down.weight",
+            "angle.ln.weight",
+            "current.ffn1.weight",
+        ] {
+            let g = grads.get(data[name].as_tensor()).unwrap_or_else(|| panic!("no gradient for {name}"));
+            let norm = g.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
+            assert!(norm > 0.0, "zero gradient for {name}");
+        }
     }
 
     #[test]

@@ -17,7 +17,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::angle_robust::{fresh, parameter_count, AngleRobust, Config, Variant};
+use super::angle_robust::{fresh, parameter_count, set_input_statistics, trainable, AngleRobust, Config, Variant};
 use super::features::{DatasetFeatures, FeatureCache};
 use super::mobilenet_v2::{MobileNetV2, FEATURES};
 use super::rollouts::{expert_rollouts, RolloutOptions};
@@ -27,7 +27,10 @@ use crate::dataset::{tables, Augmentation, Split, ROUTES_FILE};
 pub const CONFIG_FILE: &str = "config.json";
 pub const WEIGHTS_FILE: &str = "model.safetensors";
 pub const LOG_FILE: &str = "log.csv";
-pub const MODEL_FORMAT: &str = "uavnav-navigator/1";
+/// Format 2: the layer norms pass gradients and the inputs are standardised. Format-1 models
+/// were trained with their transformer frozen at its initial weights (only the heads
+/// learned), so they are refused rather than silently flown.
+pub const MODEL_FORMAT: &str = "uavnav-navigator/2";
 
 /// Errors of training.
 #[derive(Debug, thiserror::Error)]
@@ -389,6 +392,9 @@ pub fn train(
         }
         varmap.load(out.join(WEIGHTS_FILE))?;
         epochs_done = saved.epochs_done;
+    } else {
+        let rows = data.records.iter().enumerate().filter(|(_, r)| r.split == Split::Train).map(|(i, _)| data.row(i));
+        set_input_statistics(&varmap, rows, FEATURES)?;
     }
     let (manifest_sha256, _) = sha256_file(&dataset.join(crate::dataset::MANIFEST_FILE))?;
     let mut model_config = ModelConfig {
@@ -404,7 +410,7 @@ pub fn train(
         rollout_frames,
     };
     let mut optimiser = candle_nn::AdamW::new(
-        varmap.all_vars(),
+        trainable(&varmap),
         ParamsAdamW { lr: options.lr, weight_decay: options.weight_decay, ..Default::default() },
     )?;
     let log_path = out.join(LOG_FILE);
@@ -473,7 +479,7 @@ pub fn load(dir: &Path) -> Result<(AngleRobust, ModelConfig), TrainError> {
         serde_json::from_str(&text).map_err(|e| TrainError::Invalid(format!("{}: {e}", path.display())))?;
     if saved.format != MODEL_FORMAT {
         return Err(TrainError::Invalid(format!(
-            "{}: format {:?}, expected {MODEL_FORMAT:?}",
+            "{}: format {:?}, expected {MODEL_FORMAT:?} (retrain the model with this version)",
             path.display(),
             saved.format
         )));
