@@ -5,7 +5,7 @@
 # (`uavnav report`: Table 1 layout, then a row per disturbance set).
 #
 #   bash benchmark/navigator_table.sh                      # quick dataset and scenario, all six models
-#   PRESET=default SCENARIO=default MODELS=angle-robust EPOCHS=5 bash benchmark/navigator_table.sh
+#   PRESET=default SCENARIO=default MODELS=angle-robust EPOCHS=3 T0=3 bash benchmark/navigator_table.sh
 #
 # A model directory that already holds a finished training is reused (delete it to retrain);
 # the dataset is built if missing. Training prints its time; each bench prints ms per step.
@@ -14,6 +14,7 @@ cd "$(dirname "$0")/.."
 PRESET=${PRESET:-quick}
 SCENARIO=${SCENARIO:-quick}
 EPOCHS=${EPOCHS:-4}
+T0=${T0:-5}   # first cosine period; set it to EPOCHS for a short run that anneals
 MODELS=${MODELS:-angle-robust backbone backbone-fc no-cph no-nph no-heads}
 DATA=${DATA:-out/$PRESET}
 OUT=${OUT:-out/navigator_table/$PRESET-$SCENARIO}
@@ -25,11 +26,11 @@ fi
 mkdir -p "$OUT"
 runs=()
 for model in $MODELS; do
-    dir="out/models/$PRESET-$model-e$EPOCHS"
+    dir="out/models/$PRESET-$model-e$EPOCHS-t$T0"
     if [ ! -f "$dir/log.csv" ] || [ "$(tail -n +2 "$dir/log.csv" | wc -l)" -lt "$EPOCHS" ]; then
         rm -rf "$dir"
         echo "== training $model on $DATA ($EPOCHS epochs)"
-        /usr/bin/time -f "  training wall %e s" $uavnav train --dataset "$DATA" --model "$model" --out "$dir" --epochs "$EPOCHS" | tail -n 2
+        /usr/bin/time -f "  training wall %e s" $uavnav train --dataset "$DATA" --model "$model" --out "$dir" --epochs "$EPOCHS" --t0 "$T0" | tail -n 2
     fi
     for homing in "" "--homing"; do
         name="$model${homing:++homing}"
