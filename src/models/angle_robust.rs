@@ -397,7 +397,7 @@ pub fn fresh(config: Config, seed: u64) -> candle_core::Result<(AngleRobust, Var
 
 /// Number of trainable values of the navigator.
 pub fn parameter_count(varmap: &VarMap) -> usize {
-    trainable(varmap).iter().map(|v| v.elem_count()).sum()
+    trainable(varmap).map_or(0, |vars| vars.iter().map(|v| v.elem_count()).sum())
 }
 
 /// Names of the input statistics, which are set from the data, not trained.
@@ -405,12 +405,15 @@ pub const INPUT_MEAN: &str = "input.mean";
 pub const INPUT_SCALE: &str = "input.scale";
 
 /// The variables the optimiser updates: all but the input statistics.
-pub fn trainable(varmap: &VarMap) -> Vec<candle_core::Var> {
-    let Ok(data) = varmap.data().lock() else { return Vec::new() };
+///
+/// # Errors
+/// A poisoned variable map.
+pub fn trainable(varmap: &VarMap) -> candle_core::Result<Vec<candle_core::Var>> {
+    let data = varmap.data().lock().map_err(|_| candle_core::Error::Msg("variable map lock poisoned".into()))?;
     let mut named: Vec<(&String, &candle_core::Var)> =
         data.iter().filter(|(name, _)| name.as_str() != INPUT_MEAN && name.as_str() != INPUT_SCALE).collect();
     named.sort_by(|a, b| a.0.cmp(b.0));
-    named.into_iter().map(|(_, v)| v.clone()).collect()
+    Ok(named.into_iter().map(|(_, v)| v.clone()).collect())
 }
 
 /// Sets the input statistics: per-dimension mean and 1/std over `rows` (each `dim` long),

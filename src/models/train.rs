@@ -410,7 +410,7 @@ pub fn train(
         rollout_frames,
     };
     let mut optimiser = candle_nn::AdamW::new(
-        trainable(&varmap),
+        trainable(&varmap)?,
         ParamsAdamW { lr: options.lr, weight_decay: options.weight_decay, ..Default::default() },
     )?;
     let log_path = out.join(LOG_FILE);
