@@ -347,6 +347,13 @@ impl AngleRobust {
     }
 }
 
+type Variables<'a> = std::sync::MutexGuard<'a, std::collections::HashMap<String, candle_core::Var>>;
+
+/// The named variables of `varmap`, locked.
+fn variables(varmap: &VarMap) -> candle_core::Result<Variables<'_>> {
+    varmap.data().lock().map_err(|_| candle_core::Error::Msg("variable map lock poisoned".into()))
+}
+
 /// Puts seeded starting values into every variable of `varmap` (sorted by name): zero biases,
 /// unit layer-norm gains, N(0, 0.02) positions, zero log variances, and weights uniform in
 /// +-1/sqrt(fan_in), PyTorch's linear default.
@@ -355,7 +362,7 @@ impl AngleRobust {
 /// Candle errors.
 pub fn initialise(varmap: &VarMap, seed: u64) -> candle_core::Result<()> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let data = varmap.data().lock().map_err(|_| candle_core::Error::Msg("variable map lock poisoned".into()))?;
+    let data = variables(varmap)?;
     let mut names: Vec<&String> = data.keys().collect();
     names.sort();
     for name in names {
@@ -409,7 +416,7 @@ pub const INPUT_SCALE: &str = "input.scale";
 /// # Errors
 /// A poisoned variable map.
 pub fn trainable(varmap: &VarMap) -> candle_core::Result<Vec<candle_core::Var>> {
-    let data = varmap.data().lock().map_err(|_| candle_core::Error::Msg("variable map lock poisoned".into()))?;
+    let data = variables(varmap)?;
     let mut named: Vec<(&String, &candle_core::Var)> =
         data.iter().filter(|(name, _)| name.as_str() != INPUT_MEAN && name.as_str() != INPUT_SCALE).collect();
     named.sort_by(|a, b| a.0.cmp(b.0));
@@ -451,7 +458,7 @@ pub fn set_input_statistics<'a>(
             (1.0 / (var.sqrt() + 1e-3)) as f32
         })
         .collect();
-    let data = varmap.data().lock().map_err(|_| candle_core::Error::Msg("variable map lock poisoned".into()))?;
+    let data = variables(varmap)?;
     for (name, values) in [(INPUT_MEAN, mean), (INPUT_SCALE, scale)] {
         let var = data.get(name).ok_or_else(|| candle_core::Error::Msg(format!("the model has no {name}")))?;
         var.set(&Tensor::from_vec(values, dim, &Device::Cpu)?)?;
