@@ -3,10 +3,14 @@
 //!
 //! No ImageNet weights for it ship in any package reachable here (DATA.md), so it is built to
 //! train from scratch or to load user-supplied safetensors whose names follow torchvision's
-//! (`features.{i}.block.{j}...`). It runs on stock candle.
+//! (`features.{i}.block.{j}...`). Its convolutions are [`super::conv`]'s, built from tensor
+//! ops so that training through it is practical on CPU; batch-norm is candle's (torchvision's
+//! eps 1e-3 and momentum 0.01).
 
-use candle_core::{Module, ModuleT, Tensor};
-use candle_nn::{BatchNorm, Conv2d, Conv2dConfig, VarBuilder};
+use candle_core::{ModuleT, Tensor};
+use candle_nn::{BatchNorm, VarBuilder};
+
+use super::conv::{conv2d, pointwise};
 
 /// Width of the features after the last layer.
 pub const FEATURES: usize = 576;
@@ -53,7 +57,10 @@ fn hardsigmoid(x: &Tensor) -> candle_core::Result<Tensor> {
 }
 
 struct ConvBn {
-    conv: Conv2d,
+    /// `[cout, cin / groups, k, k]`.
+    weight: Tensor,
+    stride: usize,
+    groups: usize,
     bn: BatchNorm,
     act: Option<Act>,
 }
@@ -69,15 +76,17 @@ impl ConvBn {
         groups: usize,
         act: Option<Act>,
     ) -> candle_core::Result<ConvBn> {
-        let config = Conv2dConfig { padding: (k - 1) / 2, stride, groups, ..Default::default() };
-        let conv = candle_nn::conv2d_no_bias(cin, cout, k, config, vb.pp("0"))?;
-        let bn =
-            candle_nn::batch_norm(cout, candle_nn::BatchNormConfig { eps: 1e-3, ..Default::default() }, vb.pp("1"))?;
-        Ok(ConvBn { conv, bn, act })
+        let weight = vb.pp("0").get((cout, cin / groups, k, k), "weight")?;
+        let bn = candle_nn::batch_norm(
+            cout,
+            candle_nn::BatchNormConfig { eps: 1e-3, momentum: 0.01, ..Default::default() },
+            vb.pp("1"),
+        )?;
+        Ok(ConvBn { weight, stride, groups, bn, act })
     }
 
     fn forward(&self, x: &Tensor, train: bool) -> candle_core::Result<Tensor> {
-        let y = self.bn.forward_t(&self.conv.forward(x)?, train)?;
+        let y = self.bn.forward_t(&conv2d(x, &self.weight, self.stride, self.groups)?, train)?;
         match self.act {
             Some(Act::Relu) => y.relu(),
             Some(Act::Hardswish) => hardswish(&y),
@@ -86,9 +95,18 @@ impl ConvBn {
     }
 }
 
+/// Two 1x1 convolutions with biases over the pooled map.
 struct SqueezeExcite {
-    fc1: Conv2d,
-    fc2: Conv2d,
+    fc1: (Tensor, Tensor),
+    fc2: (Tensor, Tensor),
+}
+
+fn pointwise_with_bias(x: &Tensor, (weight, bias): &(Tensor, Tensor)) -> candle_core::Result<Tensor> {
+    pointwise(x, weight)?.broadcast_add(&bias.reshape((1, (), 1, 1))?)
+}
+
+fn squeeze_layer(vb: VarBuilder, cin: usize, cout: usize) -> candle_core::Result<(Tensor, Tensor)> {
+    Ok((vb.get((cout, cin, 1, 1), "weight")?, vb.get(cout, "bias")?))
 }
 
 struct Block {
@@ -131,10 +149,9 @@ impl MobileNetV3Small {
                 let squeezed = make_divisible(exp / 4);
                 let sb = b.pp(j.to_string());
                 j += 1;
-                let config = Conv2dConfig::default();
                 Some(SqueezeExcite {
-                    fc1: candle_nn::conv2d(exp, squeezed, 1, config, sb.pp("fc1"))?,
-                    fc2: candle_nn::conv2d(squeezed, exp, 1, config, sb.pp("fc2"))?,
+                    fc1: squeeze_layer(sb.pp("fc1"), exp, squeezed)?,
+                    fc2: squeeze_layer(sb.pp("fc2"), squeezed, exp)?,
                 })
             } else {
                 None
@@ -161,7 +178,7 @@ impl MobileNetV3Small {
             y = block.depthwise.forward(&y, train)?;
             if let Some(se) = &block.squeeze {
                 let s = y.mean_keepdim(3)?.mean_keepdim(2)?;
-                let s = hardsigmoid(&se.fc2.forward(&se.fc1.forward(&s)?.relu()?)?)?;
+                let s = hardsigmoid(&pointwise_with_bias(&pointwise_with_bias(&s, &se.fc1)?.relu()?, &se.fc2)?)?;
                 y = y.broadcast_mul(&s)?;
             }
             y = block.project.forward(&y, train)?;
