@@ -12,12 +12,12 @@ use super::{Answer, Briefing, Needs, Observation, Policy, PolicyError, PolicyFac
 use crate::dataset::manifest::sha256_file;
 use crate::geo::MapPoint;
 use crate::models::angle_robust::AngleRobust;
-use crate::models::mobilenet_v2::{MobileNetV2, FEATURES};
-use crate::models::train::{displacement_guidance, load, ModelConfig};
+use crate::models::backbone::{BackboneKind, Frozen};
+use crate::models::train::{displacement_guidance, load, ModelConfig, BACKBONE_FILE};
 
 struct Shared {
     name: String,
-    backbone: MobileNetV2,
+    backbone: Frozen,
     model: AngleRobust,
     config: ModelConfig,
 }
@@ -33,16 +33,34 @@ impl NavigatorFactory {
     /// the ones it was trained with.
     pub fn open(dir: &Path, backbone_override: Option<&Path>) -> Result<NavigatorFactory, PolicyError> {
         let (model, config) = load(dir).map_err(|e| PolicyError::Start(e.to_string()))?;
-        let weights =
-            backbone_override.map(Path::to_path_buf).unwrap_or_else(|| PathBuf::from(&config.options.backbone_weights));
-        let (sha, _) = sha256_file(&weights).map_err(|e| PolicyError::Start(format!("backbone weights: {e}")))?;
-        if sha != config.backbone_sha256 {
+        let kind = BackboneKind::parse(&config.backbone)
+            .ok_or_else(|| PolicyError::Start(format!("{}: unknown backbone {:?}", dir.display(), config.backbone)))?;
+        let backbone = if config.backbone_trained {
+            // Trained with the navigator: its weights are the model's own.
+            Frozen::open(kind, &dir.join(BACKBONE_FILE))
+        } else {
+            let weights = backbone_override
+                .map(Path::to_path_buf)
+                .or_else(|| config.options.backbone_weights.as_ref().map(PathBuf::from))
+                .ok_or_else(|| PolicyError::Start(format!("{}: the model names no backbone weights", dir.display())))?;
+            let (sha, _) = sha256_file(&weights).map_err(|e| PolicyError::Start(format!("backbone weights: {e}")))?;
+            if sha != config.backbone_sha256 {
+                return Err(PolicyError::Start(format!(
+                    "{}: not the backbone the model was trained with",
+                    weights.display()
+                )));
+            }
+            Frozen::open(kind, &weights)
+        }
+        .map_err(|e| PolicyError::Start(e.to_string()))?;
+        if backbone.width() != config.config.feature_dim {
             return Err(PolicyError::Start(format!(
-                "{}: not the backbone the model was trained with",
-                weights.display()
+                "{}: a {}-d backbone for a navigator of {}-d tokens",
+                dir.display(),
+                backbone.width(),
+                config.config.feature_dim
             )));
         }
-        let backbone = MobileNetV2::from_checkpoint(&weights).map_err(|e| PolicyError::Start(e.to_string()))?;
         let leaf = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
         Ok(NavigatorFactory { shared: Arc::new(Shared { name: format!("candle:{leaf}"), backbone, model, config }) })
     }
@@ -89,7 +107,8 @@ impl Policy for Navigator {
         // Pad a short history with its first frame, as training pads route starts.
         let window: Vec<&(Vec<f32>, MapPoint)> =
             (0..k).map(|j| &self.frames[(j + self.frames.len()).saturating_sub(k)]).collect();
-        let mut tokens = Vec::with_capacity((k + 1) * FEATURES);
+        let width = self.shared.backbone.width();
+        let mut tokens = Vec::with_capacity((k + 1) * width);
         for (f, _) in &window {
             tokens.extend_from_slice(f);
         }
@@ -97,7 +116,7 @@ impl Policy for Navigator {
         let positions: Vec<(f64, f64)> = window.iter().map(|(_, p)| (p.x_m, p.y_m)).collect();
         let moves: Vec<f32> = displacement_guidance(&positions).into_iter().flatten().collect();
         let device = Device::Cpu;
-        let x = Tensor::from_vec(tokens, (1, k + 1, FEATURES), &device).map_err(model_error)?;
+        let x = Tensor::from_vec(tokens, (1, k + 1, width), &device).map_err(model_error)?;
         let d = Tensor::from_vec(moves, (1, k + 1, 2), &device).map_err(model_error)?;
         let out = self.shared.model.forward(&x, &d, None).map_err(model_error)?;
         let angle = out.angle.to_vec2::<f32>().map_err(model_error)?;

@@ -42,7 +42,7 @@ enum Command {
     Augment(AugmentArgs),
     /// Ingest a real flight (log plus frames) into a new or existing dataset
     Ingest(ingest::IngestArgs),
-    /// Train the angle-robust navigator (or an ablation) on a dataset, backbone frozen
+    /// Train the angle-robust navigator (or an ablation) on a dataset, backbone frozen or trained
     Train(train::TrainArgs),
     /// Fly a model through a scenario's closed-loop flights over a dataset's test routes
     Bench(bench::BenchArgs),

@@ -385,7 +385,7 @@ pub fn initialise(varmap: &VarMap, seed: u64) -> candle_core::Result<()> {
     Ok(())
 }
 
-fn normal(rng: &mut ChaCha8Rng) -> f32 {
+pub(crate) fn normal(rng: &mut ChaCha8Rng) -> f32 {
     let (u1, u2): (f32, f32) = (rng.random_range(f32::EPSILON..1.0), rng.random());
     (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
 }

@@ -1,6 +1,8 @@
 //! Backbone features of a dataset's frames, computed once per image and cached on disk under
 //! the sha256 of the image's PNG bytes (`CACHE/ab/abcdef....f32`), so a frozen backbone costs
-//! one pass per distinct image however many epochs, models or datasets use it.
+//! one pass per distinct image however many epochs, models or datasets use it. A cache holds
+//! one backbone's features: `CACHE/backbone.sha256` names its weights, and a cache of other
+//! weights is refused rather than read.
 
 use std::path::{Path, PathBuf};
 
@@ -8,7 +10,7 @@ use indicatif::ProgressBar;
 use rayon::prelude::*;
 use sha2::{Digest, Sha256};
 
-use super::mobilenet_v2::{MobileNetV2, FEATURES};
+use super::backbone::Frozen;
 use crate::dataset::{tables, FrameRecord, FRAMES_FILE};
 
 /// Errors of computing or reading features.
@@ -25,11 +27,41 @@ pub enum FeatureError {
 /// A content-addressed store of feature vectors.
 pub struct FeatureCache {
     dir: PathBuf,
+    width: usize,
 }
 
+/// The file of a cache that names the weights its features came from.
+pub const CACHE_OWNER_FILE: &str = "backbone.sha256";
+
 impl FeatureCache {
-    pub fn new(dir: &Path) -> FeatureCache {
-        FeatureCache { dir: dir.to_path_buf() }
+    /// Opens (or starts) the cache of the backbone whose weights have sha256 `weights_sha256`
+    /// and whose features are `width` values long.
+    ///
+    /// # Errors
+    /// A cache that holds another backbone's features; an unwritable directory.
+    pub fn open(dir: &Path, width: usize, weights_sha256: &str) -> Result<FeatureCache, FeatureError> {
+        let owner = dir.join(CACHE_OWNER_FILE);
+        let fail = |e: std::io::Error| FeatureError::Cache { path: owner.clone(), reason: e.to_string() };
+        match std::fs::read_to_string(&owner) {
+            Ok(text) if text.trim() == weights_sha256 => {}
+            Ok(text) => {
+                return Err(FeatureError::Cache {
+                    path: dir.to_path_buf(),
+                    reason: format!(
+                    "holds the features of backbone weights {}, not of these ({weights_sha256}); pass another --cache",
+                    text.trim()
+                ),
+                })
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                std::fs::create_dir_all(dir).map_err(fail)?;
+                let partial = owner.with_extension(format!("partial-{}", std::process::id()));
+                std::fs::write(&partial, format!("{weights_sha256}\n")).map_err(fail)?;
+                std::fs::rename(&partial, &owner).map_err(fail)?;
+            }
+            Err(e) => return Err(fail(e)),
+        }
+        Ok(FeatureCache { dir: dir.to_path_buf(), width })
     }
 
     fn path(&self, key: &str) -> PathBuf {
@@ -38,7 +70,7 @@ impl FeatureCache {
 
     fn read(&self, key: &str) -> Option<Vec<f32>> {
         let bytes = std::fs::read(self.path(key)).ok()?;
-        (bytes.len() == FEATURES * 4)
+        (bytes.len() == self.width * 4)
             .then(|| bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
     }
 
@@ -58,7 +90,7 @@ impl FeatureCache {
     ///
     /// # Errors
     /// An undecodable image; a cache write failure.
-    pub fn features(&self, backbone: &MobileNetV2, encoded: &[u8]) -> Result<(Vec<f32>, bool), String> {
+    pub fn features(&self, backbone: &Frozen, encoded: &[u8]) -> Result<(Vec<f32>, bool), String> {
         let key: String = Sha256::digest(encoded).iter().map(|b| format!("{b:02x}")).collect();
         if let Some(features) = self.read(&key) {
             return Ok((features, true));
@@ -73,15 +105,16 @@ impl FeatureCache {
 /// Every frame's record and features, in frame-table order.
 pub struct DatasetFeatures {
     pub records: Vec<FrameRecord>,
-    /// `records.len() x FEATURES`, row-major.
+    /// `records.len() x width`, row-major.
     pub features: Vec<f32>,
+    pub width: usize,
     pub computed: usize,
     pub cached: usize,
 }
 
 impl DatasetFeatures {
     pub fn row(&self, index: usize) -> &[f32] {
-        &self.features[index * FEATURES..(index + 1) * FEATURES]
+        &self.features[index * self.width..(index + 1) * self.width]
     }
 }
 
@@ -91,7 +124,7 @@ impl FeatureCache {
     ///
     /// # Errors
     /// A backbone or cache write failure.
-    pub fn features_of_pixels(&self, backbone: &MobileNetV2, image: &image::RgbImage) -> Result<Vec<f32>, String> {
+    pub fn features_of_pixels(&self, backbone: &Frozen, image: &image::RgbImage) -> Result<Vec<f32>, String> {
         let mut hasher = Sha256::new();
         hasher.update(format!("rgb8 {}x{}\n", image.width(), image.height()).as_bytes());
         hasher.update(image.as_raw());
@@ -111,13 +144,14 @@ impl FeatureCache {
 /// An unreadable frames table or image; a cache failure.
 pub fn dataset_features(
     dataset: &Path,
-    backbone: &MobileNetV2,
+    backbone: &Frozen,
     cache: &FeatureCache,
     progress: &ProgressBar,
 ) -> Result<DatasetFeatures, FeatureError> {
     let path = dataset.join(FRAMES_FILE);
     progress.set_length(tables::row_count(&path)?);
-    let mut out = DatasetFeatures { records: Vec::new(), features: Vec::new(), computed: 0, cached: 0 };
+    let mut out =
+        DatasetFeatures { records: Vec::new(), features: Vec::new(), width: backbone.width(), computed: 0, cached: 0 };
     for batch in tables::open_reader(&path, None)? {
         let batch =
             batch.map_err(|e| crate::dataset::DatasetError::Parquet { path: path.clone(), reason: e.to_string() })?;
@@ -145,4 +179,46 @@ pub fn dataset_features(
         out.records.extend(records);
     }
     Ok(out)
+}
+
+/// The frames of a dataset, in frame-table order, with their encoded images (for a backbone
+/// trained with the navigator, which needs pixels rather than cached features) and features
+/// left at zero, `width` wide.
+///
+/// # Errors
+/// An unreadable frames table.
+pub fn dataset_frames(dataset: &Path, width: usize) -> Result<(DatasetFeatures, Vec<Vec<u8>>), FeatureError> {
+    let path = dataset.join(FRAMES_FILE);
+    let mut out = DatasetFeatures { records: Vec::new(), features: Vec::new(), width, computed: 0, cached: 0 };
+    let mut encoded = Vec::new();
+    for batch in tables::open_reader(&path, None)? {
+        let batch =
+            batch.map_err(|e| crate::dataset::DatasetError::Parquet { path: path.clone(), reason: e.to_string() })?;
+        let records = tables::frame_records(&path, &batch)?;
+        let images = tables::Columns::new(&path, &batch).image_bytes()?;
+        encoded.extend((0..records.len()).map(|i| images.value(i).to_vec()));
+        out.records.extend(records);
+    }
+    out.features = vec![0.0; out.records.len() * width];
+    Ok((out, encoded))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_cache_of_other_backbone_weights_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let cache_dir = dir.path().join("cache");
+        let cache = FeatureCache::open(&cache_dir, 2, "aaaa").unwrap();
+        cache.write(&"ab".repeat(32), &[1.0, 2.0]).unwrap();
+        let again = FeatureCache::open(&cache_dir, 2, "aaaa").unwrap();
+        assert_eq!(again.read(&"ab".repeat(32)), Some(vec![1.0, 2.0]));
+        let err = FeatureCache::open(&cache_dir, 2, "bbbb").err().unwrap().to_string();
+        assert!(err.contains("cache") && err.contains("aaaa") && err.contains("bbbb"), "{err}");
+        // A row of another width is not taken for a hit.
+        let wider = FeatureCache::open(&cache_dir, 3, "aaaa").unwrap();
+        assert_eq!(wider.read(&"ab".repeat(32)), None);
+    }
 }

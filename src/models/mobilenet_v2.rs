@@ -248,22 +248,37 @@ pub fn normalise(image: &image::RgbImage) -> Result<FeatureMap, ModelError> {
     Ok(FeatureMap { height: height as usize, width: width as usize, channels: 3, data })
 }
 
-/// MobileNetV2 features in stock candle (NCHW), for comparison.
+/// MobileNetV2 features in candle (NCHW): on stock candle's convolutions, the baseline the
+/// benchmark compares against, or (for training) on [`super::conv`]'s.
 pub struct CandleMobileNetV2 {
     layers: Vec<CandleLayer>,
 }
 
 enum CandleLayer {
-    ConvBn { conv: Conv2d, bn: BatchNorm, relu6: bool },
+    ConvBn { conv: CandleConv, bn: BatchNorm, relu6: bool },
     Residual(Vec<CandleLayer>),
     Sequence(Vec<CandleLayer>),
 }
 
-impl CandleLayer {
+enum CandleConv {
+    Stock(Conv2d),
+    Taps { weight: Tensor, stride: usize, groups: usize },
+}
+
+impl CandleConv {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         match self {
+            CandleConv::Stock(conv) => conv.forward(x),
+            CandleConv::Taps { weight, stride, groups } => super::conv::conv2d(x, weight, *stride, *groups),
+        }
+    }
+}
+
+impl CandleLayer {
+    fn forward(&self, x: &Tensor, train: bool) -> candle_core::Result<Tensor> {
+        match self {
             CandleLayer::ConvBn { conv, bn, relu6 } => {
-                let y = bn.forward_t(&conv.forward(x)?, false)?;
+                let y = bn.forward_t(&conv.forward(x)?, train)?;
                 if *relu6 {
                     y.clamp(0f32, 6f32)
                 } else {
@@ -273,14 +288,14 @@ impl CandleLayer {
             CandleLayer::Residual(layers) => {
                 let mut y = x.clone();
                 for l in layers {
-                    y = l.forward(&y)?;
+                    y = l.forward(&y, train)?;
                 }
                 y + x
             }
             CandleLayer::Sequence(layers) => {
                 let mut y = x.clone();
                 for l in layers {
-                    y = l.forward(&y)?;
+                    y = l.forward(&y, train)?;
                 }
                 Ok(y)
             }
@@ -294,16 +309,29 @@ impl CandleMobileNetV2 {
     /// # Errors
     /// As [`MobileNetV2::from_checkpoint`], plus candle errors.
     pub fn from_checkpoint(path: &Path) -> Result<CandleMobileNetV2, ModelError> {
-        let tensors = canonical(read_state_dict(path)?)?;
-        let device = Device::Cpu;
-        let mut map = HashMap::new();
-        for t in &tensors {
-            if t.shape.is_empty() {
-                continue;
-            }
-            map.insert(t.name.clone(), Tensor::from_vec(t.data.clone(), t.shape.as_slice(), &device)?);
-        }
-        let vb = VarBuilder::from_tensors(map, DType::F32, &device);
+        let vb = VarBuilder::from_tensors(checkpoint_tensors(path)?, DType::F32, &Device::Cpu);
+        CandleMobileNetV2::new(vb)
+    }
+
+    /// Builds the network on `vb`, whose names are torchvision's (`features.0.0.weight`, ...):
+    /// constant tensors of a checkpoint, or the variables of a map when it is to be trained.
+    ///
+    /// # Errors
+    /// Candle errors: missing names or wrong shapes.
+    pub fn new(vb: VarBuilder) -> Result<CandleMobileNetV2, ModelError> {
+        CandleMobileNetV2::build(vb, false)
+    }
+
+    /// As [`CandleMobileNetV2::new`], on [`super::conv`]'s convolutions, whose backward pass
+    /// is practical on CPU (for training the backbone).
+    ///
+    /// # Errors
+    /// Candle errors: missing names or wrong shapes.
+    pub fn trainable(vb: VarBuilder) -> Result<CandleMobileNetV2, ModelError> {
+        CandleMobileNetV2::build(vb, true)
+    }
+
+    fn build(vb: VarBuilder, taps: bool) -> Result<CandleMobileNetV2, ModelError> {
         let conv_bn = |conv: &str,
                        bn: &str,
                        cin: usize,
@@ -314,7 +342,12 @@ impl CandleMobileNetV2 {
                        relu6: bool|
          -> Result<CandleLayer, ModelError> {
             let config = Conv2dConfig { padding: k / 2, stride, groups, ..Default::default() };
-            let conv = candle_nn::conv2d_no_bias(cin, cout, k, config, vb.pp(conv))?;
+            let conv = if taps {
+                let weight = vb.pp(conv).get((cout, cin / groups, k, k), "weight")?;
+                CandleConv::Taps { weight, stride, groups }
+            } else {
+                CandleConv::Stock(candle_nn::conv2d_no_bias(cin, cout, k, config, vb.pp(conv))?)
+            };
             let bn = candle_nn::batch_norm(
                 cout,
                 candle_nn::BatchNormConfig { eps: BN_EPS as f64, ..Default::default() },
@@ -377,10 +410,57 @@ impl CandleMobileNetV2 {
         let map = normalise(image)?;
         let (h, w) = (map.height, map.width);
         let x = Tensor::from_vec(map.data, (1, h, w, 3), &Device::Cpu)?.permute((0, 3, 1, 2))?.contiguous()?;
-        let mut y = x;
+        Ok(self.forward_t(&x, false)?.flatten_all()?.to_vec1::<f32>()?)
+    }
+
+    /// Pooled features `[batch, 1280]` of an ImageNet-normalised NCHW batch; with `train`,
+    /// batch-norm uses (and updates) the batch statistics.
+    ///
+    /// # Errors
+    /// Candle errors (wrong shapes).
+    pub fn forward_t(&self, x: &Tensor, train: bool) -> candle_core::Result<Tensor> {
+        let mut y = x.clone();
         for layer in &self.layers {
-            y = layer.forward(&y)?;
+            y = layer.forward(&y, train)?;
         }
-        Ok(y.mean((2, 3))?.flatten_all()?.to_vec1::<f32>()?)
+        y.mean((2, 3))
+    }
+}
+
+/// A checkpoint's tensors under torchvision's names (the step counters left out).
+///
+/// # Errors
+/// As [`MobileNetV2::from_checkpoint`].
+pub fn checkpoint_tensors(path: &Path) -> Result<HashMap<String, Tensor>, ModelError> {
+    let mut map = HashMap::new();
+    for t in canonical(read_state_dict(path)?)? {
+        if t.shape.is_empty() {
+            continue;
+        }
+        let tensor = Tensor::from_vec(t.data, t.shape.as_slice(), &Device::Cpu)?;
+        map.insert(t.name, tensor);
+    }
+    Ok(map)
+}
+
+impl MobileNetV2 {
+    /// Builds the fast network from tensors under torchvision's names (a fine-tuned backbone's
+    /// safetensors), folding its batch-norms.
+    ///
+    /// # Errors
+    /// A missing tensor or a wrong shape.
+    pub fn from_named(tensors: &HashMap<String, Tensor>) -> Result<MobileNetV2, ModelError> {
+        let mut ordered = Vec::new();
+        for (name, shape) in layout() {
+            if shape.is_empty() {
+                // num_batches_tracked: not used by inference.
+                ordered.push(NamedTensor { name, shape, data: vec![0.0] });
+                continue;
+            }
+            let tensor = tensors.get(&name).ok_or_else(|| ModelError::Weights(format!("no tensor {name}")))?;
+            let data = tensor.flatten_all()?.to_vec1::<f32>()?;
+            ordered.push(NamedTensor { name, shape: tensor.dims().to_vec(), data });
+        }
+        MobileNetV2::from_tensors(ordered)
     }
 }

@@ -4,6 +4,7 @@
 //! navigator, its feature cache and its training.
 
 pub mod angle_robust;
+pub mod backbone;
 pub mod conv;
 pub mod features;
 pub mod homing;

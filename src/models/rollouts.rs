@@ -13,8 +13,8 @@ use rand::Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use super::backbone::Frozen;
 use super::features::FeatureCache;
-use super::mobilenet_v2::MobileNetV2;
 use crate::adapter::steer_along;
 use crate::augment::Effect;
 use crate::camera::Pose;
@@ -89,7 +89,7 @@ pub struct Rollout {
 pub fn expert_rollouts(
     world: &World,
     classes: &Classes,
-    backbone: &MobileNetV2,
+    backbone: &Frozen,
     cache: &FeatureCache,
     options: &RolloutOptions,
     seed: u64,
@@ -114,7 +114,7 @@ fn fly_expert(
     world: &World,
     route: &FlightRoute,
     classes: &Classes,
-    backbone: &MobileNetV2,
+    backbone: &Frozen,
     cache: &FeatureCache,
     options: &RolloutOptions,
     mut rng: rand_chacha::ChaCha8Rng,

@@ -1,5 +1,6 @@
-//! Training the navigator on a dataset, on CPU: the backbone is frozen and its features come
-//! from the cache, so an epoch costs only the transformer. Windows are K consecutive frames of
+//! Training the navigator on a dataset, on CPU: by default the backbone is frozen and its
+//! features come from the cache, so an epoch costs only the transformer; with `fine_tune` the
+//! backbone (stock candle) trains with it on the frames' pixels. Windows are K consecutive frames of
 //! a route (the first ones padded with the route's first frame) plus the route's end frame;
 //! displacement guidance comes from the frames' positions. AdamW with cosine warm restarts;
 //! a line per epoch (loss, angle error, class accuracy on the test split), a CSV log, and a
@@ -17,9 +18,11 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use rayon::prelude::*;
+
 use super::angle_robust::{fresh, parameter_count, set_input_statistics, trainable, AngleRobust, Config, Variant};
-use super::features::{DatasetFeatures, FeatureCache};
-use super::mobilenet_v2::{MobileNetV2, FEATURES};
+use super::backbone::{input_batch, weight_tensors, BackboneKind, Frozen, Trainable};
+use super::features::{dataset_frames, DatasetFeatures, FeatureCache};
 use super::rollouts::{expert_rollouts, RolloutOptions};
 use crate::dataset::manifest::{sha256_file, Manifest};
 use crate::dataset::{tables, Augmentation, Split, ROUTES_FILE};
@@ -27,6 +30,11 @@ use crate::dataset::{tables, Augmentation, Split, ROUTES_FILE};
 pub const CONFIG_FILE: &str = "config.json";
 pub const WEIGHTS_FILE: &str = "model.safetensors";
 pub const LOG_FILE: &str = "log.csv";
+/// The weights of a backbone trained with the navigator (torchvision's names).
+pub const BACKBONE_FILE: &str = "backbone.safetensors";
+/// Mixed into the seed of a trained backbone's starting weights, so they do not share the
+/// navigator's stream.
+const BACKBONE_SEED: u64 = 0xB4C4_B0E5;
 /// Format 2: the layer norms pass gradients and the inputs are standardised. Format-1 models
 /// were trained with their transformer frozen at its initial weights (only the heads
 /// learned), so they are refused rather than silently flown.
@@ -66,7 +74,14 @@ pub struct TrainOptions {
     pub t0: usize,
     pub t_mult: usize,
     pub seed: u64,
-    pub backbone_weights: String,
+    /// The backbone network.
+    #[serde(default)]
+    pub backbone: BackboneKind,
+    /// Its weights (legacy PyTorch or safetensors); `None` only when it trains from scratch.
+    pub backbone_weights: Option<String>,
+    /// Train the backbone with the navigator instead of freezing it.
+    #[serde(default)]
+    pub fine_tune: bool,
     /// Largest random turn of a training window's displacement guidance, degrees (0: none).
     #[serde(default)]
     pub displacement_noise_deg: f64,
@@ -83,7 +98,13 @@ pub struct ModelConfig {
     pub config: Config,
     pub options: TrainOptions,
     pub backbone: String,
+    /// sha256 of the weights the backbone started from (empty when trained from scratch).
     pub backbone_sha256: String,
+    /// The backbone was trained too: its weights are in [`BACKBONE_FILE`].
+    #[serde(default)]
+    pub backbone_trained: bool,
+    #[serde(default)]
+    pub backbone_parameters: usize,
     pub dataset: String,
     pub dataset_manifest_sha256: String,
     /// Epochs completed.
@@ -174,7 +195,7 @@ fn batch(
 ) -> Result<Batch, TrainError> {
     let b = windows.len();
     let tokens = windows[0].frames.len() + 1;
-    let mut features = Vec::with_capacity(b * tokens * FEATURES);
+    let mut features = Vec::with_capacity(b * tokens * data.width);
     let mut displacements = Vec::with_capacity(b * tokens * 2);
     let (mut angle, mut current, mut next) = (Vec::with_capacity(2 * b), Vec::with_capacity(b), Vec::with_capacity(b));
     for w in windows {
@@ -199,7 +220,7 @@ fn batch(
     }
     let device = Device::Cpu;
     Ok(Batch {
-        features: Tensor::from_vec(features, (b, tokens, FEATURES), &device)?,
+        features: Tensor::from_vec(features, (b, tokens, data.width), &device)?,
         displacements: Tensor::from_vec(displacements, (b, tokens, 2), &device)?,
         angle: Tensor::from_vec(angle, (b, 2), &device)?,
         current: Tensor::from_vec(current, b, &device)?,
@@ -217,7 +238,7 @@ fn add_rollouts(
     dataset: &Path,
     data: &mut DatasetFeatures,
     end_of_route: &mut BTreeMap<i32, usize>,
-    backbone: &MobileNetV2,
+    backbone: &Frozen,
     cache: &FeatureCache,
     options: &TrainOptions,
     progress: &indicatif::ProgressBar,
@@ -265,6 +286,65 @@ fn add_rollouts(
             data.features.extend_from_slice(&frame.features);
             next_frame_id -= 1;
         }
+    }
+    Ok(())
+}
+
+/// The frames a set of windows reads (their frames and end frames), each once, in order of
+/// first use.
+fn frames_of(windows: &[&Window]) -> Vec<usize> {
+    let mut seen = std::collections::BTreeSet::new();
+    windows
+        .iter()
+        .flat_map(|w| w.frames.iter().chain(std::iter::once(&w.end)))
+        .copied()
+        .filter(|&f| seen.insert(f))
+        .collect()
+}
+
+/// A frame's image, decoded.
+fn decode(data: &DatasetFeatures, images: &[Vec<u8>], frame: usize) -> Result<image::RgbImage, TrainError> {
+    let encoded = images.get(frame).ok_or_else(|| TrainError::Invalid(format!("no image for frame row {frame}")))?;
+    image::load_from_memory(encoded)
+        .map(|i| i.to_rgb8())
+        .map_err(|e| TrainError::Invalid(format!("frame {}: undecodable image: {e}", data.records[frame].frame_id)))
+}
+
+/// Token features `[windows, K + 1, width]` of a batch from the trained backbone, each distinct
+/// frame passed once (batch-norm in training mode when `train`).
+fn backbone_tokens(
+    backbone: &Trainable,
+    data: &DatasetFeatures,
+    images: &[Vec<u8>],
+    windows: &[&Window],
+    train: bool,
+) -> Result<Tensor, TrainError> {
+    let frames = frames_of(windows);
+    let slot: BTreeMap<usize, u32> = frames.iter().enumerate().map(|(i, &f)| (f, i as u32)).collect();
+    let decoded: Vec<image::RgbImage> =
+        frames.par_iter().map(|&f| decode(data, images, f)).collect::<Result<_, _>>()?;
+    let features = backbone.forward(&input_batch(&decoded)?, train)?;
+    let index: Vec<u32> =
+        windows.iter().flat_map(|w| w.frames.iter().chain(std::iter::once(&w.end)).map(|f| slot[f])).collect();
+    let tokens = windows[0].frames.len() + 1;
+    let index = Tensor::from_vec(index, windows.len() * tokens, &Device::Cpu)?;
+    Ok(features.index_select(&index, 0)?.reshape((windows.len(), tokens, data.width))?)
+}
+
+/// Recomputes the cached-feature rows of `frames` with the backbone's current weights.
+fn refresh_features(
+    data: &mut DatasetFeatures,
+    images: &[Vec<u8>],
+    frames: &[usize],
+    backbone: &Frozen,
+) -> Result<(), TrainError> {
+    let rows: Vec<Vec<f32>> = frames
+        .par_iter()
+        .map(|&f| Ok(backbone.features(&decode(data, images, f)?)?))
+        .collect::<Result<_, TrainError>>()?;
+    let width = data.width;
+    for (&f, row) in frames.iter().zip(rows) {
+        data.features[f * width..(f + 1) * width].copy_from_slice(&row);
     }
     Ok(())
 }
@@ -339,12 +419,37 @@ pub fn train(
     }
     let manifest = Manifest::read(dataset)?;
     let classes = manifest.counts.classes.max(1) as usize;
-    let backbone_path = PathBuf::from(&options.backbone_weights);
-    let backbone = MobileNetV2::from_checkpoint(&backbone_path)?;
-    let (backbone_sha256, _) = sha256_file(&backbone_path)?;
-    let cache = FeatureCache::new(cache_dir);
-    let mut data = super::features::dataset_features(dataset, &backbone, &cache, progress)?;
+    let kind = options.backbone;
+    let weights = options.backbone_weights.as_ref().map(PathBuf::from);
+    if options.fine_tune && options.rollouts.per_route > 0 {
+        return Err(TrainError::Invalid(
+            "rollouts are rendered with a frozen backbone's cached features; they cannot be combined with fine-tuning"
+                .into(),
+        ));
+    }
+    if weights.is_none() && !options.fine_tune {
+        return Err(TrainError::Invalid(format!(
+            "{} has no weights to freeze: give backbone weights, or fine-tune to train it from scratch",
+            kind.title()
+        )));
+    }
+    let backbone_sha256 = match &weights {
+        Some(path) => sha256_file(path)?.0,
+        None => String::new(),
+    };
+    // The starting backbone, frozen: it gives the cached features (all of training when the
+    // backbone is frozen, the input statistics when it is fine-tuned).
+    let frozen = weights.as_deref().map(|path| Frozen::open(kind, path)).transpose()?;
+    let cache = match &frozen {
+        Some(f) => Some(FeatureCache::open(cache_dir, f.width(), &backbone_sha256)?),
+        None => None,
+    };
+    let mut data = match (&frozen, &cache) {
+        (Some(f), Some(c)) => super::features::dataset_features(dataset, f, c, progress)?,
+        _ => dataset_frames(dataset, kind.width())?.0,
+    };
     progress.finish_and_clear();
+    let images = if options.fine_tune { Some(dataset_frames(dataset, kind.width())?.1) } else { None };
 
     let routes = tables::read_routes(&dataset.join(ROUTES_FILE))?;
     // The end frame of a route is the last frame of its un-augmented copy (the loop renders
@@ -368,12 +473,15 @@ pub fn train(
 
     let mut end_of_route = end_of_route;
     let dataset_frames = data.records.len();
-    if options.rollouts.per_route > 0 {
-        add_rollouts(dataset, &mut data, &mut end_of_route, &backbone, &cache, options, progress)?;
+    if let (true, Some(frozen), Some(cache)) = (options.rollouts.per_route > 0, &frozen, &cache) {
+        add_rollouts(dataset, &mut data, &mut end_of_route, frozen, cache, options, progress)?;
     }
     let rollout_frames = data.records.len() - dataset_frames;
 
-    let config = Config::paper(options.variant, classes);
+    let config = match kind {
+        BackboneKind::MobilenetV2 => Config::paper(options.variant, classes),
+        BackboneKind::MobilenetV3Small => Config::paper_mobilenet_v3_small(options.variant, classes),
+    };
     let train_windows = windows(&data, &end_of_route, config.frames, Split::Train);
     let test_windows = windows(&data, &end_of_route, config.frames, Split::Test);
     if train_windows.is_empty() {
@@ -382,35 +490,50 @@ pub fn train(
 
     std::fs::create_dir_all(out).map_err(io(out))?;
     let (model, mut varmap) = fresh(config.clone(), options.seed)?;
+    let mut trained_backbone = match options.fine_tune {
+        true => Some(Trainable::new(kind, weights.as_deref(), options.seed ^ BACKBONE_SEED)?),
+        false => None,
+    };
     let mut epochs_done = 0;
     if resume && out.join(WEIGHTS_FILE).exists() {
         let text = std::fs::read_to_string(out.join(CONFIG_FILE)).map_err(io(&out.join(CONFIG_FILE)))?;
         let saved: ModelConfig = serde_json::from_str(&text)
             .map_err(|e| TrainError::Invalid(format!("{}: {e}", out.join(CONFIG_FILE).display())))?;
-        if saved.config != config {
+        if saved.config != config || saved.options.backbone != kind || saved.backbone_trained != options.fine_tune {
             return Err(TrainError::Invalid("the checkpoint in --out was trained with another configuration".into()));
         }
         varmap.load(out.join(WEIGHTS_FILE))?;
+        if let Some(backbone) = trained_backbone.as_mut() {
+            backbone.load(&weight_tensors(kind, &out.join(BACKBONE_FILE))?)?;
+        }
         epochs_done = saved.epochs_done;
-    } else {
+    } else if frozen.is_some() {
+        // A backbone trained from scratch has no features to measure: its inputs stay unscaled.
         let rows = data.records.iter().enumerate().filter(|(_, r)| r.split == Split::Train).map(|(i, _)| data.row(i));
-        set_input_statistics(&varmap, rows, FEATURES)?;
+        set_input_statistics(&varmap, rows, data.width)?;
     }
     let (manifest_sha256, _) = sha256_file(&dataset.join(crate::dataset::MANIFEST_FILE))?;
     let mut model_config = ModelConfig {
         format: MODEL_FORMAT.into(),
         config: config.clone(),
         options: options.clone(),
-        backbone: "mobilenet_v2".into(),
+        backbone: kind.name().replace('-', "_"),
         backbone_sha256,
+        backbone_trained: options.fine_tune,
+        backbone_parameters: trained_backbone.as_ref().map(Trainable::parameter_count).transpose()?.unwrap_or(0),
         dataset: dataset.display().to_string(),
         dataset_manifest_sha256: manifest_sha256,
         epochs_done,
         parameters: parameter_count(&varmap),
         rollout_frames,
     };
+    let mut variables = trainable(&varmap)?;
+    if let Some(backbone) = &trained_backbone {
+        variables.extend(backbone.trainable()?);
+    }
+    let test_frames = frames_of(&test_windows.iter().collect::<Vec<_>>());
     let mut optimiser = candle_nn::AdamW::new(
-        trainable(&varmap)?,
+        variables,
         ParamsAdamW { lr: options.lr, weight_decay: options.weight_decay, ..Default::default() },
     )?;
     let log_path = out.join(LOG_FILE);
@@ -425,15 +548,26 @@ pub fn train(
         order.shuffle(&mut rng);
         let (mut loss_sum, mut steps) = (0.0, 0usize);
         let mut lr = options.lr;
+        progress.reset();
+        progress.set_length(batches_per_epoch as u64);
+        progress.set_message(format!("epoch {}/{}", epoch + 1, options.epochs));
         for (i, chunk) in order.chunks(options.batch).enumerate() {
             lr = cosine_lr(options, epoch as f64 + i as f64 / batches_per_epoch as f64);
             optimiser.set_learning_rate(lr);
-            let b = batch(&data, chunk, classes, Some((&mut rng, options.displacement_noise_deg)))?;
+            let mut b = batch(&data, chunk, classes, Some((&mut rng, options.displacement_noise_deg)))?;
+            if let (Some(backbone), Some(images)) = (&trained_backbone, &images) {
+                b.features = backbone_tokens(backbone, &data, images, chunk, true)?;
+            }
             let outputs = model.forward(&b.features, &b.displacements, Some(&mut rng))?;
             let (loss, _) = model.loss(&outputs, &b.angle, &b.current, &b.next)?;
             optimiser.backward_step(&loss)?;
             loss_sum += loss.to_scalar::<f32>()? as f64;
             steps += 1;
+            progress.inc(1);
+        }
+        progress.finish_and_clear();
+        if let (Some(backbone), Some(images)) = (&trained_backbone, &images) {
+            refresh_features(&mut data, images, &test_frames, &backbone.frozen()?)?;
         }
         let (angle_error, accuracy) = evaluate(&model, &data, &test_windows, classes)?;
         let report = EpochReport {
@@ -445,6 +579,9 @@ pub fn train(
             seconds: started.elapsed().as_secs_f64(),
         };
         // Checkpoint: weights, then the config that names them, each through a temporary file.
+        if let Some(backbone) = &trained_backbone {
+            backbone.save(&out.join(BACKBONE_FILE))?;
+        }
         let partial = out.join("model.partial.safetensors");
         varmap.save(&partial)?;
         std::fs::rename(&partial, out.join(WEIGHTS_FILE)).map_err(io(out))?;
@@ -515,7 +652,9 @@ mod tests {
             t0: 5,
             t_mult: 2,
             seed: 0,
-            backbone_weights: String::new(),
+            backbone: BackboneKind::MobilenetV2,
+            backbone_weights: None,
+            fine_tune: false,
             displacement_noise_deg: 0.0,
             rollouts: RolloutOptions::default(),
         };

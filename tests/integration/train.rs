@@ -71,21 +71,30 @@ fn train_resume_and_fly_the_navigator() {
         .unwrap();
     assert!(String::from_utf8_lossy(&run.stderr).contains("no-heads"));
 
-    let out = dir.path().join("bench");
+    fly(&dataset, &a, &dir.path().join("bench"));
+}
+
+/// Flies a trained model through the tiny scenario; every ideal flight must be flown and no
+/// step refused by the policy.
+fn fly(dataset: &Path, model: &Path, out: &Path) {
     let run = uavnav()
         .args(["bench", "--dataset"])
-        .arg(&dataset)
+        .arg(dataset)
         .arg("--model")
-        .arg(format!("candle:{}", a.display()))
+        .arg(format!("candle:{}", model.display()))
         .arg("--scenario")
         .arg(fixture("tiny_scenario.toml"))
         .arg("--out")
-        .arg(&out)
+        .arg(out)
         .output()
         .unwrap();
     let text = String::from_utf8_lossy(&run.stdout);
     assert!(run.status.success(), "{text}\n{}", String::from_utf8_lossy(&run.stderr));
-    assert!(text.contains("| candle:a | ideal | 4 |") && !text.contains("failed by the policy"), "{text}");
+    let name = model.file_name().unwrap().to_string_lossy();
+    assert!(
+        text.contains(&format!("| candle:{name} | ideal | 4 |")) && !text.contains("failed by the policy"),
+        "{text}"
+    );
 }
 
 #[test]
@@ -127,4 +136,50 @@ fn expert_rollouts_add_frames_deterministically_at_any_thread_count() {
     assert_eq!(run.status.code(), Some(2), "{stderr}");
     assert!(stderr.contains("rollouts") && stderr.contains("tiny_scenario.toml"), "{stderr}");
     assert!(!c.exists(), "nothing written for a refused run");
+}
+
+#[test]
+fn mobilenet_v3_small_trains_from_scratch_with_the_navigator_and_flies() {
+    let dir = tempdir().unwrap();
+    // Three routes without augmented copies: the backbone sees pixels, so keep them few.
+    let dataset = dir.path().join("d");
+    let mut options = crate::tiny_options(&dataset);
+    options.preset.base_routes = 3;
+    options.preset.augmented_copies = 0;
+    uavnav::dataset::build_dataset(&options, &indicatif::ProgressBar::hidden()).unwrap();
+    let model = dir.path().join("m");
+    let run = |extra: &[&str]| {
+        uavnav()
+            .args(["train", "--dataset"])
+            .arg(&dataset)
+            .arg("--out")
+            .arg(&model)
+            .args(["--backbone", "mobilenet-v3-small", "--epochs", "1", "--batch", "8"])
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+
+    // Refused before anything is written: no weights to freeze, rollouts with a trained
+    // backbone, weights that are not safetensors.
+    let wrong_weights = fixture("tiny_scenario.toml").display().to_string();
+    for (extra, needle) in [
+        (&[][..], "--fine-tune"),
+        (&["--fine-tune", "--rollouts", "1"][..], "--rollouts"),
+        (&["--backbone-weights", wrong_weights.as_str()][..], "tiny_scenario.toml"),
+    ] {
+        let output = run(extra);
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert_eq!(output.status.code(), Some(2), "{extra:?}: {stderr}");
+        assert!(stderr.contains(needle), "{extra:?}: {stderr}");
+        assert!(!model.exists(), "{extra:?}: nothing written for a refused run");
+    }
+
+    let output = run(&["--fine-tune"]);
+    let text = String::from_utf8_lossy(&output.stdout);
+    assert!(output.status.success(), "{text}\n{}", String::from_utf8_lossy(&output.stderr));
+    assert!(text.contains("MobileNetV3-Small trained with it, 927008 parameters more"), "{text}");
+    assert!(model.join("backbone.safetensors").exists());
+
+    fly(&dataset, &model, &dir.path().join("bench"));
 }
