@@ -1,8 +1,9 @@
 //! The navigator's backbone: which network turns a frame into its token, and with which
 //! weights. Frozen, a backbone only extracts features (MobileNetV2 on the fast kernels,
-//! MobileNetV3-Small on stock candle) and they are cached; trained with the navigator
-//! (`uavnav train --fine-tune`), it runs in stock candle so gradients reach its weights, which
-//! live in a variable map of their own under torchvision's names.
+//! MobileNetV3-Small in candle on [`super::conv`]) and they are cached; trained with the
+//! navigator (`uavnav train --fine-tune`), it runs in candle on [`super::conv`]'s
+//! convolutions so gradients reach its weights, which live in a variable map of their own
+//! under torchvision's names.
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -162,7 +163,7 @@ enum Net {
     MobilenetV3Small(Box<MobileNetV3Small>),
 }
 
-/// A backbone trained with the navigator: stock candle, its weights in `varmap`.
+/// A backbone trained with the navigator: candle on [`super::conv`], its weights in `varmap`.
 pub struct Trainable {
     kind: BackboneKind,
     varmap: VarMap,

@@ -1,7 +1,7 @@
 //! Training the navigator on a dataset, on CPU: by default the backbone is frozen and its
 //! features come from the cache, so an epoch costs only the transformer; with `fine_tune` the
-//! backbone (stock candle) trains with it on the frames' pixels. Windows are K consecutive frames of
-//! a route (the first ones padded with the route's first frame) plus the route's end frame;
+//! backbone trains with it on the frames' pixels (see [`super::backbone`]). Windows are K
+//! consecutive frames of a route (the first ones padded with the route's first frame) plus the route's end frame;
 //! displacement guidance comes from the frames' positions. AdamW with cosine warm restarts;
 //! a line per epoch (loss, angle error, class accuracy on the test split), a CSV log, and a
 //! checkpoint (safetensors plus a JSON config) after every epoch, from which training resumes.
@@ -16,9 +16,8 @@ use candle_nn::{Optimizer, ParamsAdamW, VarBuilder, VarMap};
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use serde::{Deserialize, Serialize};
-
 use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
 
 use super::angle_robust::{fresh, parameter_count, set_input_statistics, trainable, AngleRobust, Config, Variant};
 use super::backbone::{input_batch, weight_tensors, BackboneKind, Frozen, Trainable};
