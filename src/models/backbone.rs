@@ -359,6 +359,33 @@ mod tests {
     }
 
     #[test]
+    fn a_training_step_is_byte_identical_at_one_and_two_threads() {
+        // Forward in training mode, backward, and the running statistics it moves: every
+        // byte must not depend on how many threads split the planes and the matrix products.
+        let step = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            pool.install(|| {
+                let backbone = Trainable::new(BackboneKind::MobilenetV3Small, None, 5).unwrap();
+                let x = input_batch(&images(3, 4)).unwrap();
+                let loss = backbone.forward(&x, true).unwrap().sqr().unwrap().mean_all().unwrap();
+                let grads = loss.backward().unwrap();
+                let mut bytes = Vec::new();
+                for var in backbone.trainable().unwrap() {
+                    let g = grads.get(var.as_tensor()).unwrap().flatten_all().unwrap();
+                    bytes.extend(g.to_vec1::<f32>().unwrap().iter().flat_map(|v| v.to_le_bytes()));
+                }
+                let stats = backbone.tensors().unwrap();
+                let mean = stats["features.0.1.running_mean"].to_vec1::<f32>().unwrap();
+                bytes.extend(mean.iter().flat_map(|v| v.to_le_bytes()));
+                bytes
+            })
+        };
+        let one = step(1);
+        assert!(!one.is_empty());
+        assert!(one == step(2), "gradients differ between 1 and 2 threads");
+    }
+
+    #[test]
     fn seeded_start_and_saved_weights_reload_as_the_frozen_network() {
         let dir = tempfile::tempdir().unwrap();
         let a = Trainable::new(BackboneKind::MobilenetV3Small, None, 7).unwrap();
