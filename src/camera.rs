@@ -97,7 +97,7 @@ fn pack(rgb: &[u8]) -> u32 {
 fn bilinear(p00: u32, p01: u32, p10: u32, p11: u32, wx: u32, wy: u32) -> u32 {
     let w11 = (wx * wy + 128) >> 8;
     let (w01, w10) = (wx - w11, wy - w11);
-    let w00 = 256 - wx - wy + w11;
+    let w00 = 256 + w11 - wx - wy;
     let rb = ((p00 & LANES) * w00 + (p01 & LANES) * w01 + (p10 & LANES) * w10 + (p11 & LANES) * w11 + 0x0080_0080) >> 8;
     let g = (((p00 >> 8) & LANES) * w00
         + ((p01 >> 8) & LANES) * w01
@@ -213,14 +213,20 @@ impl Renderer {
             let r_start = origin.1 + vf * row_v;
             let c_end = c_start + (width - 1) as f64 * col_u;
             let r_end = r_start + (width - 1) as f64 * row_u;
-            // The row is a straight segment: inside the interior if both ends are.
+            // The row is a straight segment: inside the interior if both ends are. The float
+            // test bounds the values; the fixed-point walk, whose rounded step drifts from the
+            // exact one, is then checked at its own ends, so every sample square is on the map.
             let interior = c_start.min(c_end) >= 0.0
                 && r_start.min(r_end) >= 0.0
                 && c_start.max(c_end) < lw - 1.0
                 && r_start.max(r_end) < lh - 1.0;
-            if interior {
-                let (mut c, mut r) = ((c_start * FIX).round() as i64, (r_start * FIX).round() as i64);
-                let (dc, dr) = ((col_u * FIX).round() as i64, (row_u * FIX).round() as i64);
+            let (c0, r0) = ((c_start * FIX).round() as i64, (r_start * FIX).round() as i64);
+            let (dc, dr) = ((col_u * FIX).round() as i64, (row_u * FIX).round() as i64);
+            let steps = (width - 1) as i64;
+            let (c1, r1) = (c0 + steps * dc, r0 + steps * dr);
+            let (last_c, last_r) = (((level.width - 1) as i64) << 16, ((level.height - 1) as i64) << 16);
+            if interior && c0.min(c1) >= 0 && r0.min(r1) >= 0 && c0.max(c1) < last_c && r0.max(r1) < last_r {
+                let (mut c, mut r) = (c0, r0);
                 for px in row_out.chunks_exact_mut(3) {
                     let i = (r >> 16) as usize * level.width + (c >> 16) as usize;
                     let (wx, wy) = (((c >> 8) & 0xFF) as u32, ((r >> 8) & 0xFF) as u32);
@@ -383,6 +389,24 @@ mod tests {
         assert_eq!(stats.outside_pixels, 6 * 8);
         assert_eq!(img.get_pixel(0, 0).0, [7, 7, 7]);
         assert_ne!(img.get_pixel(15, 0).0, [7, 7, 7]);
+    }
+
+    #[test]
+    fn a_row_ending_a_hair_inside_the_last_map_row_stays_on_the_map() {
+        // Heading east, each output row walks down the map's rows: r(u) = r0 + u * g. With g a
+        // shade over 1 px the fixed-point step rounds up, so 15 steps drift about 1e-4 px
+        // further than the exact end, which is placed 5e-5 px before the last row. A bench on
+        // `generalize` read past the raster's end there.
+        let map = gradient_map();
+        let renderer = Renderer::new(&map);
+        let camera = small_camera();
+        let g = 1.0 + 0.6 / FIX;
+        let y = 2000.5 + 7.5 * g + 5e-5;
+        let pose = Pose { position: MapPoint::new(1032.0, y), altitude_m: 10.0 * g, heading_deg: 0.0 };
+        let (img, stats) = renderer.render(&camera, &pose).unwrap();
+        assert_eq!(stats.outside_pixels, 0);
+        // The last sample sits on the last map row: green 4 * 63 = 252, within rounding.
+        assert!(img.get_pixel(15, 4)[1] >= 250, "{:?}", img.get_pixel(15, 4));
     }
 
     #[test]
