@@ -9,8 +9,11 @@
 #
 # A model directory that already holds a finished training is reused (delete it to retrain);
 # the dataset is built if missing. Training prints its time; each bench prints ms per step.
+# The merged table, each model's per-epoch training log and the wall times are published to
+# docs/results/navigator-$PRESET-$SCENARIO.md (benchmark/publish.sh).
 set -euo pipefail
 cd "$(dirname "$0")/.."
+source benchmark/publish.sh
 PRESET=${PRESET:-quick}
 SCENARIO=${SCENARIO:-quick}
 EPOCHS=${EPOCHS:-4}
@@ -18,6 +21,7 @@ T0=${T0:-5}   # first cosine period; set it to EPOCHS for a short run that annea
 MODELS=${MODELS:-angle-robust backbone backbone-fc no-cph no-nph no-heads}
 DATA=${DATA:-out/$PRESET}
 OUT=${OUT:-out/navigator_table/$PRESET-$SCENARIO}
+publish_command="PRESET=$PRESET SCENARIO=$SCENARIO MODELS='$MODELS' EPOCHS=$EPOCHS T0=$T0 bash benchmark/navigator_table.sh"
 uavnav=./target/release/uavnav
 cargo build --release --quiet
 if [ ! -f "$DATA/manifest.json" ]; then
@@ -25,13 +29,17 @@ if [ ! -f "$DATA/manifest.json" ]; then
 fi
 mkdir -p "$OUT"
 runs=()
+training_notes=()
 for model in $MODELS; do
     dir="out/models/$PRESET-$model-e$EPOCHS-t$T0"
     if [ ! -f "$dir/log.csv" ] || [ "$(tail -n +2 "$dir/log.csv" | wc -l)" -lt "$EPOCHS" ]; then
         rm -rf "$dir"
         echo "== training $model on $DATA ($EPOCHS epochs)"
-        /usr/bin/time -f "  training wall %e s" $uavnav train --dataset "$DATA" --model "$model" --out "$dir" --epochs "$EPOCHS" --t0 "$T0" | tail -n 2
+        start=$SECONDS
+        $uavnav train --dataset "$DATA" --model "$model" --out "$dir" --epochs "$EPOCHS" --t0 "$T0" | tail -n 2
+        echo "$((SECONDS - start))" >"$dir/training_wall_s"
     fi
+    training_notes+=("$model|$dir")
     for homing in "" "--homing"; do
         name="$model${homing:++homing}"
         echo "== $name, $SCENARIO scenario"
@@ -47,3 +55,23 @@ done
 $uavnav bench --dataset "$DATA" --model dead-reckoning --homing --scenario "$SCENARIO" --out "$OUT/dead-reckoning+homing" --overwrite >/dev/null
 runs+=("$OUT/dead-reckoning+homing")
 $uavnav report "${runs[@]}" --out "$OUT/report" --overwrite
+
+{
+    frames=$(python3 -c 'import json,sys; c=json.load(open(sys.argv[1]))["counts"]; print(c.get("frames", "?"))' "$DATA/manifest.json" 2>/dev/null || echo "?")
+    echo "Dataset \`$DATA\` (preset \`$PRESET\`, $frames frames), scenario \`$SCENARIO\`. Each model trained"
+    echo "$EPOCHS epoch(s) with \`--t0 $T0\`, MobileNetV2 features frozen; w/o = the ideal set, w/ = all disturbed sets."
+    echo
+    cat "$OUT/report/table.md"
+    echo
+    echo "## Training"
+    for note in "${training_notes[@]}"; do
+        model=${note%%|*}; dir=${note#*|}
+        wall=$(cat "$dir/training_wall_s" 2>/dev/null || echo "?")
+        echo
+        echo "\`$model\` (\`$dir\`), training wall time $wall s:"
+        echo
+        echo "| epoch | lr | loss | test angle error (deg) | test class accuracy | seconds |"
+        echo "|---|---|---|---|---|---|"
+        tail -n +2 "$dir/log.csv" | awk -F, '{acc = ($5 == "") ? "(no head)" : sprintf("%.1f%%", 100 * $5); printf "| %s | %.2e | %.3f | %.1f | %s | %.0f |\n", $1, $2, $3, $4, acc, $6}'
+    done
+} | publish "navigator-$PRESET-$SCENARIO" "Navigator table: \`$PRESET\` dataset, \`$SCENARIO\` scenario"
