@@ -10,8 +10,8 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
-use uavnav::models::kernels::{depthwise3x3, Activation, FeatureMap};
 use uavnav::models::mobilenet_v2::{CandleMobileNetV2, MobileNetV2};
+use uavnav::nn::kernels::{depthwise3x3, Activation, FeatureMap};
 
 fn median_ms(runs: usize, mut f: impl FnMut()) -> f64 {
     f(); // warm-up

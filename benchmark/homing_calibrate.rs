@@ -13,11 +13,11 @@ use std::path::Path;
 use std::time::Instant;
 
 use rand::Rng;
+use uavnav::adapter::homing::registration::{EndTarget, HomingConfig};
 use uavnav::augment::Effect;
 use uavnav::camera::Pose;
 use uavnav::dataset::Split;
 use uavnav::geo::MapPoint;
-use uavnav::models::homing::{EndTarget, HomingConfig};
 use uavnav::seeding::{stream, Purpose};
 use uavnav::sim::world::World;
 

@@ -13,7 +13,7 @@ use crate::dataset::manifest::sha256_file;
 use crate::geo::MapPoint;
 use crate::models::angle_robust::AngleRobust;
 use crate::models::backbone::{BackboneKind, Frozen};
-use crate::models::train::{displacement_guidance, load, ModelConfig, BACKBONE_FILE};
+use crate::models::saved::{displacement_guidance, load, ModelConfig, BACKBONE_FILE};
 
 struct Shared {
     name: String,

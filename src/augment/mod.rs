@@ -12,6 +12,7 @@ pub mod filters;
 pub mod fog;
 pub mod io;
 pub mod particles;
+pub mod tag;
 
 use image::RgbImage;
 use rand::Rng;
@@ -21,8 +22,7 @@ pub use brightness::BrightParams;
 pub use cutout::CutoutParams;
 pub use fog::FogParams;
 pub use particles::{RainParams, SnowParams};
-
-use crate::dataset::Augmentation;
+pub use tag::Augmentation;
 
 /// Errors of configuring or applying an effect.
 #[derive(Debug, thiserror::Error, PartialEq)]

@@ -8,11 +8,11 @@ use anyhow::{Context as _, Result};
 use clap::{Args, ValueEnum};
 
 use uavnav::camera::Camera;
-use uavnav::dataset::ingest::{ingest, IngestOptions, Matching};
 use uavnav::dataset::Split;
-use uavnav::route::log::clean::CleanOptions;
-use uavnav::route::log::csv::{CsvOptions, LengthUnit, TimeUnit};
-use uavnav::route::log::LogFormat;
+use uavnav::ingest::log::clean::CleanOptions;
+use uavnav::ingest::log::csv::{CsvOptions, LengthUnit, TimeUnit};
+use uavnav::ingest::log::LogFormat;
+use uavnav::ingest::{ingest, IngestOptions, Matching};
 
 #[derive(Clone, Copy, ValueEnum)]
 enum FormatArg {

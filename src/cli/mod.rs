@@ -294,7 +294,7 @@ fn run_augment(args: AugmentArgs) -> Result<ExitCode> {
     match (&args.seeds, &args.inputs) {
         (Some(seeds), Some(inputs)) => {
             let kinds: Vec<String> = if args.kind == "all" {
-                uavnav::dataset::Augmentation::EFFECTS.iter().map(|a| a.as_str().to_string()).collect()
+                uavnav::augment::Augmentation::EFFECTS.iter().map(|a| a.as_str().to_string()).collect()
             } else {
                 args.kind.split(',').map(|k| k.trim().to_string()).collect()
             };

@@ -16,18 +16,18 @@ use image::ImageEncoder;
 use indicatif::ProgressBar;
 use rayon::prelude::*;
 
-use super::classes::kmeans;
+use super::classes::{kmeans, Classes};
 use super::labels::label_route;
 use super::manifest::{sha256_file, Counts, FileEntry, ImageInfo, Manifest, SourceMap, ToolInfo};
 use super::split::SplitRule;
 use super::tables::{self, FRAMES_ROW_GROUP};
 use super::{
-    Augmentation, DatasetError, FrameRecord, RouteRecord, Source, Split, CLASSES_FILE, FRAMES_FILE, MANIFEST_FILE,
-    PREVIEW_FILE, ROUTES_FILE,
+    DatasetError, FrameRecord, RouteRecord, Source, Split, CLASSES_FILE, FRAMES_FILE, MANIFEST_FILE, PREVIEW_FILE,
+    ROUTES_FILE,
 };
-use crate::augment::Effect;
+use crate::augment::{Augmentation, Effect};
 use crate::camera::{Camera, Pose, Renderer};
-use crate::geo::{OpenOptions, Orthophoto};
+use crate::geo::{LatLon, OpenOptions, Orthophoto};
 use crate::route::{plan_routes, Preset};
 use crate::seeding::{stream, Purpose};
 
@@ -233,9 +233,54 @@ pub fn build_dataset(options: &BuildOptions, progress: &ProgressBar) -> Result<B
 
 fn build_in_pool(options: &BuildOptions, progress: &ProgressBar, threads: usize) -> Result<BuildSummary, DatasetError> {
     let started = Instant::now();
-    let preset = &options.preset;
     let map = Orthophoto::open(&options.map, &OpenOptions { crs_override: options.crs_override.clone() })?;
     let (map_sha256, map_bytes) = sha256_file(&options.map)?;
+    let mut plan = plan_base_routes(options, &map)?;
+    add_augmented_copies(&mut plan, &options.preset);
+    let effects = effects_of(options)?;
+    let prepare_s = started.elapsed().as_secs_f64();
+
+    let staging = Staging::create(&options.out)?;
+    let rendered = render_frames(options, &map, &plan.jobs, &effects, &staging.path().join(FRAMES_FILE), progress)?;
+    write_route_tables(staging.path(), &map, &plan)?;
+
+    let known = BTreeMap::from([(FRAMES_FILE.to_string(), rendered.entry)]);
+    let files = file_entries_with(staging.path(), &known)?;
+    let bytes = files.values().map(|f| f.bytes).sum();
+    let manifest = manifest_of(options, &map, map_sha256, map_bytes, &plan, files);
+    let counts = manifest.counts.clone();
+    manifest.write(staging.path())?;
+    staging.commit(&options.out, options.overwrite)?;
+    Ok(BuildSummary {
+        routes: counts.routes as usize,
+        frames: counts.frames,
+        classes: counts.classes as usize,
+        train_frames: counts.train_frames,
+        test_frames: counts.test_frames,
+        bytes,
+        wall_s: started.elapsed().as_secs_f64(),
+        prepare_s,
+        render_cpu_s: rendered.render_cpu_s,
+        encode_cpu_s: rendered.encode_cpu_s,
+        write_s: rendered.write_s,
+        frames_wall_s: rendered.wall_s,
+        threads,
+    })
+}
+
+/// Every frame to render and every route record, with the classes they are labelled by.
+struct Plan {
+    jobs: Vec<FrameJob>,
+    routes: Vec<RouteRecord>,
+    classes: Classes,
+    centroid_lat_lons: Vec<LatLon>,
+    class_counts: Vec<i64>,
+}
+
+/// Stage 1: plan the base routes, cluster all their frame positions into classes, split the
+/// routes, and label every frame.
+fn plan_base_routes(options: &BuildOptions, map: &Orthophoto) -> Result<Plan, DatasetError> {
+    let preset = &options.preset;
     let plans = plan_routes(preset, &map.georef, options.seed)?;
 
     // Frame positions of every route, then classes over all of them.
@@ -306,49 +351,76 @@ fn build_in_pool(options: &BuildOptions, progress: &ProgressBar, threads: usize)
             source_sha256: Vec::new(),
         });
     }
-    // The augmented half: copies of the base routes with one effect each, round-robin.
-    let base_routes = routes.len();
+    Ok(Plan { jobs, routes, classes, centroid_lat_lons, class_counts })
+}
+
+/// Stage 2: the augmented half, copies of the base routes with one effect each, round-robin
+/// over the preset's kinds.
+fn add_augmented_copies(plan: &mut Plan, preset: &Preset) {
+    let base_routes = plan.routes.len();
     for copy in 1..=preset.augmented_copies as usize {
         for base in 0..base_routes {
             let kind = preset.augment_kinds[(base + copy - 1) % preset.augment_kinds.len()];
-            let mut route = routes[base].clone();
-            route.route_id = routes.len() as i32;
+            let mut route = plan.routes[base].clone();
+            route.route_id = plan.routes.len() as i32;
             route.augmentation = kind;
-            route.first_frame_id = jobs.len() as i64;
-            let first = routes[base].first_frame_id as usize;
-            for i in first..first + routes[base].frame_count as usize {
-                let mut job = FrameJob { record: jobs[i].record.clone(), pose: jobs[i].pose };
-                job.record.frame_id = jobs.len() as i64;
+            route.first_frame_id = plan.jobs.len() as i64;
+            let first = plan.routes[base].first_frame_id as usize;
+            for i in first..first + plan.routes[base].frame_count as usize {
+                let mut job = FrameJob { record: plan.jobs[i].record.clone(), pose: plan.jobs[i].pose };
+                job.record.frame_id = plan.jobs.len() as i64;
                 job.record.route_id = route.route_id;
                 job.record.augmentation = kind;
-                class_counts[job.record.class_id as usize] += 1;
-                jobs.push(job);
+                plan.class_counts[job.record.class_id as usize] += 1;
+                plan.jobs.push(job);
             }
-            routes.push(route);
+            plan.routes.push(route);
         }
     }
-    let effects: Vec<(Augmentation, Effect)> = preset
+}
+
+/// The effect of each augmentation tag the preset uses, with imgaug's default parameters.
+fn effects_of(options: &BuildOptions) -> Result<Vec<(Augmentation, Effect)>, DatasetError> {
+    options
+        .preset
         .augment_kinds
         .iter()
         .map(|k| Effect::default_for(k.as_str()).map(|e| (*k, e)))
         .collect::<Result<_, _>>()
-        .map_err(|e| DatasetError::Invalid { path: options.out.clone(), reason: e.to_string() })?;
-    let effect_of = |tag: Augmentation| effects.iter().find(|(k, _)| *k == tag).map(|(_, e)| e);
-    let prepare_s = started.elapsed().as_secs_f64();
+        .map_err(|e| DatasetError::Invalid { path: options.out.clone(), reason: e.to_string() })
+}
 
-    let staging = Staging::create(&options.out)?;
-    let renderer = Renderer::new(&map);
+/// What writing the frames table produced and what it cost.
+struct RenderedFrames {
+    entry: FileEntry,
+    render_cpu_s: f64,
+    encode_cpu_s: f64,
+    write_s: f64,
+    wall_s: f64,
+}
+
+/// Stage 3: render, augment and PNG-encode every frame in parallel, row group by row group,
+/// while one thread streams the row groups into the frames table at `frames_path`.
+fn render_frames(
+    options: &BuildOptions,
+    map: &Orthophoto,
+    jobs: &[FrameJob],
+    effects: &[(Augmentation, Effect)],
+    frames_path: &Path,
+    progress: &ProgressBar,
+) -> Result<RenderedFrames, DatasetError> {
+    let effect_of = |tag: Augmentation| effects.iter().find(|(k, _)| *k == tag).map(|(_, e)| e);
+    let renderer = Renderer::new(map);
     progress.set_length(jobs.len() as u64);
     let frames_started = Instant::now();
     let render_ns = AtomicU64::new(0);
     let encode_ns = AtomicU64::new(0);
-    let frames_path = staging.path().join(FRAMES_FILE);
 
     // One thread writes row groups while the pool renders and encodes the next ones. The queue
     // holds up to WRITE_QUEUE row groups (~16 MB each), enough to ride out the stalls of
     // kernel writeback without letting memory grow with the dataset.
     let (sender, receiver) = mpsc::sync_channel::<(Vec<FrameRecord>, Vec<Vec<u8>>)>(WRITE_QUEUE);
-    let writer_path = frames_path.clone();
+    let writer_path = frames_path.to_path_buf();
     let writer = std::thread::spawn(move || -> Result<(FileEntry, f64), DatasetError> {
         let mut table = tables::TableWriter::create(&writer_path, tables::frames_schema())?;
         let mut busy = 0.0;
@@ -364,7 +436,7 @@ fn build_in_pool(options: &BuildOptions, progress: &ProgressBar, threads: usize)
         Ok((entry, busy + t.elapsed().as_secs_f64()))
     });
 
-    let camera = preset.camera;
+    let camera = options.preset.camera;
     let mut render_result = Ok(());
     for chunk in jobs.chunks(FRAMES_ROW_GROUP) {
         let encoded: Result<Vec<(FrameRecord, Vec<u8>)>, DatasetError> = chunk
@@ -419,28 +491,47 @@ fn build_in_pool(options: &BuildOptions, progress: &ProgressBar, threads: usize)
         }
     }
     drop(sender);
-    let written = writer
-        .join()
-        .map_err(|_| DatasetError::Invalid { path: frames_path.clone(), reason: "writer thread panicked".into() })?;
+    let written = writer.join().map_err(|_| DatasetError::Invalid {
+        path: frames_path.to_path_buf(),
+        reason: "writer thread panicked".into(),
+    })?;
     render_result?;
-    let (frames_entry, write_s) = written?;
-    let frames_wall_s = frames_started.elapsed().as_secs_f64();
+    let (entry, write_s) = written?;
+    Ok(RenderedFrames {
+        entry,
+        render_cpu_s: render_ns.into_inner() as f64 * 1e-9,
+        encode_cpu_s: encode_ns.into_inner() as f64 * 1e-9,
+        write_s,
+        wall_s: frames_started.elapsed().as_secs_f64(),
+    })
+}
 
-    let class_records = super::classes::class_records(&classes, &centroid_lat_lons, &class_counts);
-    tables::write_routes(&staging.path().join(ROUTES_FILE), &routes)?;
-    tables::write_classes(&staging.path().join(CLASSES_FILE), &class_records)?;
-    let plan_lines: Vec<_> = routes.iter().map(|r| r.plan.clone()).collect();
-    super::preview::write_preview(&staging.path().join(PREVIEW_FILE), &map, &plan_lines, &classes.centroids)?;
+/// Stage 4: the routes and classes tables and the route preview, beside the frames table.
+fn write_route_tables(dir: &Path, map: &Orthophoto, plan: &Plan) -> Result<(), DatasetError> {
+    let class_records = super::classes::class_records(&plan.classes, &plan.centroid_lat_lons, &plan.class_counts);
+    tables::write_routes(&dir.join(ROUTES_FILE), &plan.routes)?;
+    tables::write_classes(&dir.join(CLASSES_FILE), &class_records)?;
+    let plan_lines: Vec<_> = plan.routes.iter().map(|r| r.plan.clone()).collect();
+    super::preview::write_preview(&dir.join(PREVIEW_FILE), map, &plan_lines, &plan.classes.centroids)
+}
 
-    let train_frames = jobs.iter().filter(|j| j.record.split == Split::Train).count() as u64;
-    let frames = jobs.len() as u64;
-    let known = BTreeMap::from([(FRAMES_FILE.to_string(), frames_entry)]);
-    let files = file_entries_with(staging.path(), &known)?;
-    let bytes = files.values().map(|f| f.bytes).sum();
-    let manifest = Manifest {
+/// Stage 5: the manifest, listing `files` with their checksums.
+fn manifest_of(
+    options: &BuildOptions,
+    map: &Orthophoto,
+    map_sha256: String,
+    map_bytes: u64,
+    plan: &Plan,
+    files: BTreeMap<String, FileEntry>,
+) -> Manifest {
+    let preset = &options.preset;
+    let camera = preset.camera;
+    let train_frames = plan.jobs.iter().filter(|j| j.record.split == Split::Train).count() as u64;
+    let frames = plan.jobs.len() as u64;
+    Manifest {
         schema_version: super::schema::SCHEMA_VERSION.to_string(),
         tool: ToolInfo::current(),
-        source_map: SourceMap::describe(&options.map, &map, map_sha256, map_bytes),
+        source_map: SourceMap::describe(&options.map, map, map_sha256, map_bytes),
         preset: preset.clone(),
         seed: options.seed,
         split: options.split.clone(),
@@ -448,30 +539,13 @@ fn build_in_pool(options: &BuildOptions, progress: &ProgressBar, threads: usize)
         spacing_m: preset.spacing_m(),
         augmentations: Augmentation::ALL.iter().map(|a| a.as_str().to_string()).collect(),
         counts: Counts {
-            routes: routes.len() as u64,
+            routes: plan.routes.len() as u64,
             frames,
-            classes: classes.len() as u64,
+            classes: plan.classes.len() as u64,
             train_frames,
             test_frames: frames - train_frames,
         },
         files,
         ingested: Vec::new(),
-    };
-    manifest.write(staging.path())?;
-    staging.commit(&options.out, options.overwrite)?;
-    Ok(BuildSummary {
-        routes: routes.len(),
-        frames,
-        classes: classes.len(),
-        train_frames,
-        test_frames: frames - train_frames,
-        bytes,
-        wall_s: started.elapsed().as_secs_f64(),
-        prepare_s,
-        render_cpu_s: render_ns.into_inner() as f64 * 1e-9,
-        encode_cpu_s: encode_ns.into_inner() as f64 * 1e-9,
-        write_s,
-        frames_wall_s,
-        threads,
-    })
+    }
 }

@@ -33,7 +33,7 @@ pub struct Manifest {
     pub files: BTreeMap<String, FileEntry>,
     /// Flights ingested into the dataset, with their source files.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
-    pub ingested: Vec<super::ingest::IngestedRoute>,
+    pub ingested: Vec<super::provenance::IngestedRoute>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -3,10 +3,10 @@
 
 pub mod build;
 pub mod classes;
-pub mod ingest;
 pub mod labels;
 pub mod manifest;
 pub mod preview;
+pub mod provenance;
 pub mod schema;
 pub mod split;
 pub mod tables;
@@ -15,6 +15,7 @@ use std::path::PathBuf;
 
 use serde::{Deserialize, Serialize};
 
+use crate::augment::Augmentation;
 use crate::geo::{LatLon, MapPoint};
 
 pub use build::{build_dataset, BuildOptions, BuildSummary};
@@ -83,48 +84,6 @@ impl Split {
             "test" => Some(Split::Test),
             _ => None,
         }
-    }
-}
-
-/// The image effect applied to a route's frames; `None` for base routes.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Augmentation {
-    None,
-    Cutout,
-    Rain,
-    Snow,
-    Fog,
-    Bright,
-}
-
-impl Augmentation {
-    pub const ALL: [Augmentation; 6] = [
-        Augmentation::None,
-        Augmentation::Cutout,
-        Augmentation::Rain,
-        Augmentation::Snow,
-        Augmentation::Fog,
-        Augmentation::Bright,
-    ];
-
-    /// The image effects, that is every tag but `none`.
-    pub const EFFECTS: [Augmentation; 5] =
-        [Augmentation::Cutout, Augmentation::Rain, Augmentation::Snow, Augmentation::Fog, Augmentation::Bright];
-
-    pub fn as_str(&self) -> &'static str {
-        match self {
-            Augmentation::None => "none",
-            Augmentation::Cutout => "cutout",
-            Augmentation::Rain => "rain",
-            Augmentation::Snow => "snow",
-            Augmentation::Fog => "fog",
-            Augmentation::Bright => "bright",
-        }
-    }
-
-    pub fn parse(text: &str) -> Option<Augmentation> {
-        Augmentation::ALL.into_iter().find(|a| a.as_str() == text)
     }
 }
 

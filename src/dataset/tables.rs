@@ -21,7 +21,8 @@ use parquet::file::properties::{EnabledStatistics, WriterProperties};
 use parquet::schema::types::ColumnPath;
 
 use super::manifest::{FileEntry, HashingWriter};
-use super::{Augmentation, ClassRecord, DatasetError, FrameRecord, RouteRecord, Source, Split};
+use super::{ClassRecord, DatasetError, FrameRecord, RouteRecord, Source, Split};
+use crate::augment::Augmentation;
 use crate::geo::{LatLon, MapPoint};
 
 /// Rows per Parquet row group of the frames table (about 25-40 MB of PNG at 320x180).

@@ -1,7 +1,7 @@
 //! The navigator's backbone: which network turns a frame into its token, and with which
 //! weights. Frozen, a backbone only extracts features (MobileNetV2 on the fast kernels,
-//! MobileNetV3-Small in candle on [`super::conv`]) and they are cached; trained with the
-//! navigator (`uavnav train --fine-tune`), it runs in candle on [`super::conv`]'s
+//! MobileNetV3-Small in candle on [`crate::nn::conv`]) and they are cached; trained with the
+//! navigator (`uavnav train --fine-tune`), it runs in candle on [`crate::nn::conv`]'s
 //! convolutions so gradients reach its weights, which live in a variable map of their own
 //! under torchvision's names.
 
@@ -163,7 +163,7 @@ enum Net {
     MobilenetV3Small(Box<MobileNetV3Small>),
 }
 
-/// A backbone trained with the navigator: candle on [`super::conv`], its weights in `varmap`.
+/// A backbone trained with the navigator: candle on [`crate::nn::conv`], its weights in `varmap`.
 pub struct Trainable {
     kind: BackboneKind,
     varmap: VarMap,

@@ -4,7 +4,7 @@
 //!
 //! Two builds of the same weights:
 //! - [`MobileNetV2`]: batch-norm folded into the convolutions and run on the kernels of
-//!   [`super::kernels`] (channels last);
+//!   [`crate::nn::kernels`] (channels last);
 //! - [`CandleMobileNetV2`]: stock candle (`candle_nn::Conv2d` with groups, `BatchNorm`), the
 //!   baseline the benchmark compares against.
 //!
@@ -17,14 +17,14 @@ use std::path::Path;
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{BatchNorm, Conv2d, Conv2dConfig, ModuleT, VarBuilder};
 
-use super::kernels::{conv3x3, depthwise3x3, pointwise, Activation, FeatureMap};
-use super::torch_legacy::{read_state_dict, NamedTensor};
+use crate::nn::kernels::{conv3x3, depthwise3x3, pointwise, Activation, FeatureMap};
+use crate::nn::torch_legacy::{read_state_dict, NamedTensor};
 
 /// Errors of building the network.
 #[derive(Debug, thiserror::Error)]
 pub enum ModelError {
     #[error(transparent)]
-    Torch(#[from] super::torch_legacy::TorchError),
+    Torch(#[from] crate::nn::torch_legacy::TorchError),
     #[error("weights: {0}")]
     Weights(String),
     #[error("candle: {0}")]
@@ -249,7 +249,7 @@ pub fn normalise(image: &image::RgbImage) -> Result<FeatureMap, ModelError> {
 }
 
 /// MobileNetV2 features in candle (NCHW): on stock candle's convolutions, the baseline the
-/// benchmark compares against, or (for training) on [`super::conv`]'s.
+/// benchmark compares against, or (for training) on [`crate::nn::conv`]'s.
 pub struct CandleMobileNetV2 {
     layers: Vec<CandleLayer>,
 }
@@ -269,7 +269,7 @@ impl CandleConv {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         match self {
             CandleConv::Stock(conv) => conv.forward(x),
-            CandleConv::Taps { weight, stride, groups } => super::conv::conv2d(x, weight, *stride, *groups),
+            CandleConv::Taps { weight, stride, groups } => crate::nn::conv::conv2d(x, weight, *stride, *groups),
         }
     }
 }
@@ -322,7 +322,7 @@ impl CandleMobileNetV2 {
         CandleMobileNetV2::build(vb, false)
     }
 
-    /// As [`CandleMobileNetV2::new`], on [`super::conv`]'s convolutions, whose backward pass
+    /// As [`CandleMobileNetV2::new`], on [`crate::nn::conv`]'s convolutions, whose backward pass
     /// is practical on CPU (for training the backbone).
     ///
     /// # Errors

@@ -3,14 +3,14 @@
 //!
 //! No ImageNet weights for it ship in any package reachable here (DATA.md), so it is built to
 //! train from scratch or to load user-supplied safetensors whose names follow torchvision's
-//! (`features.{i}.block.{j}...`). Its convolutions are [`super::conv`]'s, built from tensor
+//! (`features.{i}.block.{j}...`). Its convolutions are [`crate::nn::conv`]'s, built from tensor
 //! ops so that training through it is practical on CPU; batch-norm is candle's (torchvision's
 //! eps 1e-3 and momentum 0.01).
 
 use candle_core::{ModuleT, Tensor};
 use candle_nn::{BatchNorm, VarBuilder};
 
-use super::conv::{conv2d, pointwise};
+use crate::nn::conv::{conv2d, pointwise};
 
 /// Width of the features after the last layer.
 pub const FEATURES: usize = 576;

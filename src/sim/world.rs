@@ -10,9 +10,10 @@ use serde::{Deserialize, Serialize};
 
 use super::SimError;
 use crate::adapter::{candidate_offsets, Candidate, CandidateSet};
+use crate::augment::Augmentation;
 use crate::camera::{Camera, Pose, Renderer};
 use crate::dataset::manifest::{sha256_file, Manifest};
-use crate::dataset::{tables, Augmentation, Split, MANIFEST_FILE, ROUTES_FILE};
+use crate::dataset::{tables, Split, MANIFEST_FILE, ROUTES_FILE};
 use crate::geo::{MapPoint, OpenOptions, Orthophoto};
 use crate::route::Polyline;
 

@@ -386,7 +386,7 @@ fn mutations(seed: u64, valid: &[u8], count: usize) -> Vec<Vec<u8>> {
 
 #[test]
 fn parsers_never_panic_on_arbitrary_bytes() {
-    use uavnav::route::log::{csv, exif, srt};
+    use uavnav::ingest::log::{csv, exif, srt};
     let csv_text =
         b"time,lat,lon,altitude,yaw,file\n2024-01-01T10:00:00Z,38.9,-77.0,80,90,a.jpg\n1.5,38.9,-77.0,80,,b.jpg\n";
     for bytes in mutations(1, csv_text, 3000) {

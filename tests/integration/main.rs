@@ -8,6 +8,7 @@ mod build;
 mod cli;
 mod geo_inputs;
 mod ingest;
+mod layers;
 mod split;
 mod train;
 mod validate;

@@ -4,7 +4,7 @@
 use std::collections::BTreeMap;
 
 use super::need;
-use crate::dataset::Augmentation;
+use crate::augment::Augmentation;
 use crate::validate::{Check, Context, Outcome};
 
 pub struct AugmentationTagsValid;

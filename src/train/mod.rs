@@ -1,43 +1,46 @@
 //! Training the navigator on a dataset, on CPU: by default the backbone is frozen and its
 //! features come from the cache, so an epoch costs only the transformer; with `fine_tune` the
-//! backbone trains with it on the frames' pixels (see [`super::backbone`]). Windows are K
+//! backbone trains with it on the frames' pixels (see [`crate::models::backbone`]). Windows are K
 //! consecutive frames of a route (the first ones padded with the route's first frame) plus the route's end frame;
 //! displacement guidance comes from the frames' positions. AdamW with cosine warm restarts;
 //! a line per epoch (loss, angle error, class accuracy on the test split), a CSV log, and a
-//! checkpoint (safetensors plus a JSON config) after every epoch, from which training resumes.
+//! checkpoint (safetensors plus a JSON config, [`crate::models::saved`]) after every epoch, from
+//! which training resumes.
+
+pub mod features;
+pub mod rollouts;
 
 use std::collections::BTreeMap;
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use candle_core::{DType, Device, Tensor};
-use candle_nn::{Optimizer, ParamsAdamW, VarBuilder, VarMap};
+use candle_core::{Device, Tensor};
+use candle_nn::{Optimizer, ParamsAdamW};
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::angle_robust::{fresh, parameter_count, set_input_statistics, trainable, AngleRobust, Config, Variant};
-use super::backbone::{input_batch, weight_tensors, BackboneKind, Frozen, Trainable};
-use super::features::{dataset_frames, DatasetFeatures, FeatureCache};
-use super::rollouts::{expert_rollouts, RolloutOptions};
+use self::features::{dataset_frames, DatasetFeatures, FeatureCache};
+use self::rollouts::expert_rollouts;
+use crate::augment::Augmentation;
 use crate::dataset::manifest::{sha256_file, Manifest};
-use crate::dataset::{tables, Augmentation, Split, ROUTES_FILE};
+use crate::dataset::{tables, Split, ROUTES_FILE};
+use crate::models::angle_robust::{
+    fresh, parameter_count, set_input_statistics, trainable, AngleRobust, Config, Variant,
+};
+use crate::models::backbone::{input_batch, weight_tensors, BackboneKind, Frozen, Trainable};
+use crate::models::saved::{
+    displacement_guidance, ModelConfig, BACKBONE_FILE, CONFIG_FILE, MODEL_FORMAT, WEIGHTS_FILE,
+};
+pub use crate::models::saved::{RolloutOptions, TrainOptions};
 
-pub const CONFIG_FILE: &str = "config.json";
-pub const WEIGHTS_FILE: &str = "model.safetensors";
 pub const LOG_FILE: &str = "log.csv";
-/// The weights of a backbone trained with the navigator (torchvision's names).
-pub const BACKBONE_FILE: &str = "backbone.safetensors";
 /// Mixed into the seed of a trained backbone's starting weights, so they do not share the
 /// navigator's stream.
 const BACKBONE_SEED: u64 = 0xB4C4_B0E5;
-/// Format 2: the layer norms pass gradients and the inputs are standardised. Format-1 models
-/// were trained with their transformer frozen at its initial weights (only the heads
-/// learned), so they are refused rather than silently flown.
-pub const MODEL_FORMAT: &str = "uavnav-navigator/2";
 
 /// Errors of training.
 #[derive(Debug, thiserror::Error)]
@@ -45,9 +48,11 @@ pub enum TrainError {
     #[error(transparent)]
     Dataset(#[from] crate::dataset::DatasetError),
     #[error(transparent)]
-    Features(#[from] super::features::FeatureError),
+    Features(#[from] self::features::FeatureError),
     #[error(transparent)]
-    Model(#[from] super::mobilenet_v2::ModelError),
+    Model(#[from] crate::models::mobilenet_v2::ModelError),
+    #[error(transparent)]
+    Saved(#[from] crate::models::saved::SavedError),
     #[error("candle: {0}")]
     Candle(#[from] candle_core::Error),
     #[error("{path}: {reason}")]
@@ -58,60 +63,6 @@ pub enum TrainError {
 
 fn io(path: &Path) -> impl Fn(std::io::Error) -> TrainError + '_ {
     move |e| TrainError::Io { path: path.to_path_buf(), reason: e.to_string() }
-}
-
-/// What to train and how.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct TrainOptions {
-    pub variant: Variant,
-    pub epochs: usize,
-    pub batch: usize,
-    pub lr: f64,
-    pub weight_decay: f64,
-    /// Cosine warm restarts: first period and its growth factor, in epochs.
-    pub t0: usize,
-    pub t_mult: usize,
-    pub seed: u64,
-    /// The backbone network.
-    #[serde(default)]
-    pub backbone: BackboneKind,
-    /// Its weights (legacy PyTorch or safetensors); `None` only when it trains from scratch.
-    pub backbone_weights: Option<String>,
-    /// Train the backbone with the navigator instead of freezing it.
-    #[serde(default)]
-    pub fine_tune: bool,
-    /// Largest random turn of a training window's displacement guidance, degrees (0: none).
-    #[serde(default)]
-    pub displacement_noise_deg: f64,
-    /// Noisy-expert rollouts over the train routes, rendered by the simulator (none by default).
-    #[serde(default)]
-    pub rollouts: RolloutOptions,
-}
-
-/// The JSON beside the weights: everything needed to rebuild and to resume.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ModelConfig {
-    pub format: String,
-    pub config: Config,
-    pub options: TrainOptions,
-    pub backbone: String,
-    /// sha256 of the weights the backbone started from (empty when trained from scratch).
-    pub backbone_sha256: String,
-    /// The backbone was trained too: its weights are in [`BACKBONE_FILE`].
-    #[serde(default)]
-    pub backbone_trained: bool,
-    #[serde(default)]
-    pub backbone_parameters: usize,
-    pub dataset: String,
-    pub dataset_manifest_sha256: String,
-    /// Epochs completed.
-    pub epochs_done: usize,
-    pub parameters: usize,
-    /// Frames of expert rollouts trained on beside the dataset's.
-    #[serde(default)]
-    pub rollout_frames: usize,
 }
 
 /// One epoch's figures.
@@ -151,27 +102,6 @@ fn windows(data: &DatasetFeatures, end_of_base: &BTreeMap<i32, usize>, k: usize,
             out.push(Window { frames, end, target: members[t] });
         }
     }
-    out
-}
-
-/// Running sums of the unit moves between consecutive window frames; the last frame and the
-/// end token get no move of their own (PAPER.md's displacement guidance).
-pub fn displacement_guidance(positions: &[(f64, f64)]) -> Vec<[f32; 2]> {
-    let k = positions.len();
-    let mut out = vec![[0.0f32; 2]; k + 1];
-    let mut sum = [0.0f32; 2];
-    for i in 0..k {
-        if i + 1 < k {
-            let (dx, dy) = (positions[i + 1].0 - positions[i].0, positions[i + 1].1 - positions[i].1);
-            let n = dx.hypot(dy);
-            if n > 1e-9 {
-                sum[0] += (dx / n) as f32;
-                sum[1] += (dy / n) as f32;
-            }
-        }
-        out[i] = sum;
-    }
-    out[k] = sum;
     out
 }
 
@@ -444,7 +374,7 @@ pub fn train(
         None => None,
     };
     let mut data = match (&frozen, &cache) {
-        (Some(f), Some(c)) => super::features::dataset_features(dataset, f, c, progress)?,
+        (Some(f), Some(c)) => self::features::dataset_features(dataset, f, c, progress)?,
         _ => dataset_frames(dataset, kind.width())?.0,
     };
     progress.finish_and_clear();
@@ -604,41 +534,9 @@ pub fn train(
     Ok(model_config)
 }
 
-/// Loads a trained navigator from its directory.
-///
-/// # Errors
-/// Missing or malformed config or weights.
-pub fn load(dir: &Path) -> Result<(AngleRobust, ModelConfig), TrainError> {
-    let path = dir.join(CONFIG_FILE);
-    let text = std::fs::read_to_string(&path).map_err(io(&path))?;
-    let saved: ModelConfig =
-        serde_json::from_str(&text).map_err(|e| TrainError::Invalid(format!("{}: {e}", path.display())))?;
-    if saved.format != MODEL_FORMAT {
-        return Err(TrainError::Invalid(format!(
-            "{}: format {:?}, expected {MODEL_FORMAT:?} (retrain the model with this version)",
-            path.display(),
-            saved.format
-        )));
-    }
-    let mut varmap = VarMap::new();
-    let model = AngleRobust::new(saved.config.clone(), VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))?;
-    varmap.load(dir.join(WEIGHTS_FILE))?;
-    Ok((model, saved))
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn displacement_guidance_is_a_running_sum_of_unit_moves() {
-        let d = displacement_guidance(&[(0.0, 0.0), (30.0, 0.0), (30.0, 10.0)]);
-        assert_eq!(d, vec![[1.0, 0.0], [1.0, 1.0], [1.0, 1.0], [1.0, 1.0]]);
-        // Padding (repeated first frame) adds nothing.
-        let d = displacement_guidance(&[(5.0, 5.0), (5.0, 5.0), (35.0, 5.0)]);
-        assert_eq!(d[0], [0.0, 0.0]);
-        assert_eq!(d[1], [1.0, 0.0]);
-    }
 
     #[test]
     fn cosine_warm_restarts_follow_t0_and_t_mult() {

@@ -11,57 +11,18 @@
 use indicatif::ProgressBar;
 use rand::Rng;
 use rayon::prelude::*;
-use serde::{Deserialize, Serialize};
 
-use super::backbone::Frozen;
 use super::features::FeatureCache;
 use crate::adapter::steer_along;
 use crate::augment::Effect;
 use crate::camera::Pose;
 use crate::dataset::classes::Classes;
 use crate::geo::MapPoint;
+use crate::models::backbone::Frozen;
+pub use crate::models::saved::RolloutOptions;
 use crate::seeding::{standard_normal, stream, Purpose};
 use crate::sim::scenario::Wind;
 use crate::sim::world::{FlightRoute, World};
-
-/// How the expert flies.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct RolloutOptions {
-    /// Rollouts per train route (0: none).
-    pub per_route: usize,
-    /// Standard deviation of the heading noise, degrees; the noise is AR(1) with
-    /// coefficient 0.8, so the expert wanders off the route and has to come back.
-    pub heading_noise_deg: f64,
-    /// Largest wind per step, metres (random or one-way per rollout, as the benchmark's sets).
-    pub wind_m_per_step: f64,
-    /// Largest relative altitude change per step.
-    pub altitude_fraction: f64,
-    /// Share of rollouts flown under one random image effect.
-    pub effect_share: f64,
-    pub step_m: f64,
-    pub start_jitter_m: f64,
-    pub max_steps: u32,
-    /// The orthophoto, when the dataset's recorded map path does not resolve from here.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub map: Option<String>,
-}
-
-impl Default for RolloutOptions {
-    fn default() -> Self {
-        RolloutOptions {
-            per_route: 0,
-            heading_noise_deg: 25.0,
-            wind_m_per_step: 5.0,
-            altitude_fraction: 0.3,
-            effect_share: 0.5,
-            step_m: 30.0,
-            start_jitter_m: 25.0,
-            max_steps: 250,
-            map: None,
-        }
-    }
-}
 
 /// One rendered step of a rollout.
 pub struct ExpertFrame {

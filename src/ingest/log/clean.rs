@@ -18,20 +18,7 @@ impl Default for CleanOptions {
     }
 }
 
-/// What the cleaning dropped.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-pub struct CleanReport {
-    pub input: usize,
-    /// NaN, infinite, out-of-range or (0, 0) coordinates, or no time stamp.
-    pub invalid: usize,
-    /// Time stamps not after the previous kept one (with a different position).
-    pub non_monotonic: usize,
-    /// The same time and position as the previous kept record.
-    pub duplicates: usize,
-    /// Faster than `max_speed_mps` from the previous kept record.
-    pub jumps: usize,
-    pub kept: usize,
-}
+pub use crate::dataset::provenance::CleanReport;
 
 /// Ground distance between two fixes, metres (equirectangular; exact enough below 10 km).
 pub fn ground_distance_m(a: &LogRecord, b: &LogRecord) -> f64 {

@@ -74,36 +74,7 @@ pub struct ParsedLog {
     pub problems: Vec<LineProblem>,
 }
 
-/// Log formats.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum LogFormat {
-    Csv,
-    Srt,
-    Exif,
-}
-
-impl LogFormat {
-    /// From the path: a folder is a geotagged JPEG folder, `.srt` a DJI subtitle track, anything
-    /// else CSV.
-    pub fn detect(path: &Path) -> LogFormat {
-        if path.is_dir() {
-            return LogFormat::Exif;
-        }
-        match path.extension().map(|e| e.to_string_lossy().to_ascii_lowercase()).as_deref() {
-            Some("srt") => LogFormat::Srt,
-            _ => LogFormat::Csv,
-        }
-    }
-
-    pub fn as_str(&self) -> &'static str {
-        match self {
-            LogFormat::Csv => "csv",
-            LogFormat::Srt => "srt",
-            LogFormat::Exif => "exif",
-        }
-    }
-}
+pub use crate::dataset::provenance::LogFormat;
 
 /// Reads a file as text, replacing bytes that are not UTF-8 (a parser must survive any input).
 pub(crate) fn read_text(path: &Path) -> Result<String, LogError> {

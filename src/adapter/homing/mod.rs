@@ -1,5 +1,5 @@
 //! `--homing`: end-frame homing around any policy. Near the end (by dead reckoning), every
-//! frame is registered against the end frame ([`crate::models::homing`]). Two consecutive
+//! frame is registered against the end frame ([`registration`]). Two consecutive
 //! fixes that agree (after the commanded move between them) lock on; from then the UAV steers
 //! straight at the end from its visual position estimate, which later fixes keep correcting
 //! and commanded moves carry between them. A single fix that contradicts the lock is ignored;
@@ -10,9 +10,11 @@
 //! their commanded headings and dead-reckoned positions, the end frame, the route), so it can
 //! wrap built-in and external policies alike, and results name it (`MODEL+homing`).
 
+pub mod registration;
+
+use self::registration::{EndTarget, HomingConfig};
 use super::{Answer, Briefing, Needs, Observation, Policy, PolicyError, PolicyFactory};
 use crate::geo::MapPoint;
-use crate::models::homing::{EndTarget, HomingConfig};
 
 /// When homing looks and what it trusts. Distances given in footprint widths scale with the
 /// camera's nominal ground footprint (670 m at the `default` presets' 400 m).

@@ -10,8 +10,8 @@ use indicatif::ProgressBar;
 use rayon::prelude::*;
 use sha2::{Digest, Sha256};
 
-use super::backbone::Frozen;
 use crate::dataset::{tables, FrameRecord, FRAMES_FILE};
+use crate::models::backbone::Frozen;
 
 /// Errors of computing or reading features.
 #[derive(Debug, thiserror::Error)]

@@ -1,5 +1,6 @@
-//! Flight plans over a map, and flight logs of real flights (`log`): dataset presets, gently curving route polylines between start and
-//! end points, and the frames captured along them.
+//! Flight plans over a map: dataset presets, gently curving route polylines between start and
+//! end points, and the frames captured along them. (Logs of real flights are
+//! read by the `ingest` stage.)
 //!
 //! Two ways of choosing start/end points:
 //! - `shared-pair` (the paper's protocol): every route joins the same start and end, placed
@@ -10,8 +11,6 @@
 //!
 //! Every frame's whole footprint (at any heading) stays on the map, so rendered frames have no
 //! fill pixels.
-
-pub mod log;
 
 use std::path::Path;
 
@@ -83,11 +82,11 @@ pub struct Preset {
     pub augmented_copies: u32,
     /// Effects of the copies (imgaug defaults), assigned round-robin over the base routes.
     #[serde(default = "all_effects")]
-    pub augment_kinds: Vec<crate::dataset::Augmentation>,
+    pub augment_kinds: Vec<crate::augment::Augmentation>,
 }
 
-fn all_effects() -> Vec<crate::dataset::Augmentation> {
-    crate::dataset::Augmentation::EFFECTS.to_vec()
+fn all_effects() -> Vec<crate::augment::Augmentation> {
+    crate::augment::Augmentation::EFFECTS.to_vec()
 }
 
 impl Preset {
@@ -204,7 +203,7 @@ impl Preset {
             return bad(format!("classes {} must be at least 2", self.classes));
         }
         if self.augmented_copies > 0
-            && (self.augment_kinds.is_empty() || self.augment_kinds.contains(&crate::dataset::Augmentation::None))
+            && (self.augment_kinds.is_empty() || self.augment_kinds.contains(&crate::augment::Augmentation::None))
         {
             return bad("augment_kinds must name effects (not `none`) when augmented_copies > 0".into());
         }

@@ -1,0 +1,201 @@
+//! The frames of a flight: pairing each image file with its log record (by name or by EXIF
+//! time), and turning each image into a dataset frame (centre-cropped to the camera's aspect,
+//! resized, turned to face the direction of travel).
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+
+use image::RgbImage;
+
+use super::log::exif::{capture_time, read_exif};
+use super::log::{FrameKey, LineProblem, LogRecord};
+use super::Matching;
+use crate::camera::Camera;
+use crate::geo::MapPoint;
+
+/// The trailing number of a file stem (`DJI_0001_frame_000123` -> 123).
+fn trailing_number(name: &str) -> Option<u64> {
+    let stem = Path::new(name).file_stem()?.to_string_lossy().into_owned();
+    let digits: String = stem.chars().rev().take_while(char::is_ascii_digit).collect();
+    let digits: String = digits.chars().rev().collect();
+    digits.parse().ok()
+}
+
+/// A frame as the dataset stores it.
+pub(super) struct Converted {
+    pub png: Vec<u8>,
+    pub outside_pixels: i32,
+    pub rotated: bool,
+}
+
+/// One frame matched to its record, with the position projected into the map.
+pub(super) struct Matched {
+    pub file: PathBuf,
+    pub record: LogRecord,
+    pub position: MapPoint,
+}
+
+fn file_name(path: &Path) -> String {
+    path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()
+}
+
+/// Pairs frame files with records; returns the pairs in time order and the unmatched files.
+pub(super) fn match_frames(
+    files: &[PathBuf],
+    records: &[(LogRecord, MapPoint)],
+    matching: Matching,
+    tolerance_s: f64,
+    problems: &mut Vec<LineProblem>,
+) -> (Vec<Matched>, usize) {
+    let mut used = BTreeSet::new();
+    let mut matched = Vec::new();
+    let mut unmatched = 0;
+    let by_name: BTreeMap<String, usize> = records
+        .iter()
+        .enumerate()
+        .filter_map(|(i, (r, _))| match &r.frame {
+            Some(FrameKey::File(name)) => Some((file_name(Path::new(name)), i)),
+            Some(FrameKey::Number(n)) => Some((format!("#{n}"), i)),
+            None => None,
+        })
+        .collect();
+    let mut times: Vec<(f64, usize)> =
+        records.iter().enumerate().filter_map(|(i, (r, _))| r.time_s.map(|t| (t, i))).collect();
+    times.sort_by(|a, b| a.0.total_cmp(&b.0));
+    for file in files {
+        let name = file_name(file);
+        let found = match matching {
+            Matching::Name => by_name
+                .get(&name)
+                .or_else(|| trailing_number(&name).and_then(|n| by_name.get(&format!("#{n}"))))
+                .copied()
+                .ok_or_else(|| "no log record names it".to_string()),
+            Matching::Time => match read_exif(file) {
+                Ok(Some(exif)) => match capture_time(&exif) {
+                    Some(t) => {
+                        let at = times.partition_point(|(time, _)| *time < t);
+                        let nearest = [at.checked_sub(1), Some(at)]
+                            .into_iter()
+                            .flatten()
+                            .filter_map(|i| times.get(i))
+                            .min_by(|a, b| (a.0 - t).abs().total_cmp(&(b.0 - t).abs()));
+                        match nearest {
+                            Some((time, i)) if (time - t).abs() <= tolerance_s => Ok(*i),
+                            Some((time, _)) => Err(format!("nearest log record is {:.3} s away", (time - t).abs())),
+                            None => Err("the log has no time stamps".into()),
+                        }
+                    }
+                    None => Err("no EXIF DateTimeOriginal to match by time".into()),
+                },
+                Ok(None) => Err("no EXIF time stamp to match by time".into()),
+                Err(reason) => Err(reason),
+            },
+        };
+        match found {
+            Ok(i) if used.insert(i) => {
+                let (record, position) = records[i].clone();
+                matched.push(Matched { file: file.clone(), record, position });
+            }
+            Ok(i) => {
+                unmatched += 1;
+                problems.push(LineProblem {
+                    file: file.display().to_string(),
+                    line: records[i].0.line,
+                    reason: "its log record is already taken by another frame".into(),
+                });
+            }
+            Err(reason) => {
+                unmatched += 1;
+                problems.push(LineProblem { file: file.display().to_string(), line: 0, reason });
+            }
+        }
+    }
+    matched.sort_by(|a, b| a.record.time_s.unwrap_or(0.0).total_cmp(&b.record.time_s.unwrap_or(0.0)));
+    (matched, unmatched)
+}
+
+/// Centre-crops to the camera's aspect, resizes to its size, and turns the view by `turn_deg`
+/// (counter-clockwise) so its top faces the direction of travel. Returns the frame and the
+/// pixels that fell outside the source (black).
+pub(super) fn convert(image: &RgbImage, camera: &Camera, turn_deg: f64) -> (RgbImage, i32) {
+    let (w, h) = (image.width(), image.height());
+    let aspect = camera.width_px as f64 / camera.height_px as f64;
+    let (cw, ch) = if w as f64 / h as f64 > aspect {
+        (((h as f64 * aspect).round() as u32).clamp(1, w), h)
+    } else {
+        (w, ((w as f64 / aspect).round() as u32).clamp(1, h))
+    };
+    let cropped = image::imageops::crop_imm(image, (w - cw) / 2, (h - ch) / 2, cw, ch).to_image();
+    let sized = if (cw, ch) == (camera.width_px, camera.height_px) {
+        cropped
+    } else {
+        image::imageops::resize(&cropped, camera.width_px, camera.height_px, image::imageops::FilterType::CatmullRom)
+    };
+    if turn_deg.abs() < 0.5 {
+        return (sized, 0);
+    }
+    // Output offset (right, up) from the centre -> source offset, rotated by `turn_deg`.
+    let (sin, cos) = turn_deg.to_radians().sin_cos();
+    let (cx, cy) = ((camera.width_px as f64 - 1.0) / 2.0, (camera.height_px as f64 - 1.0) / 2.0);
+    let mut out = RgbImage::new(camera.width_px, camera.height_px);
+    let mut outside = 0;
+    for (x, y, px) in out.enumerate_pixels_mut() {
+        let (right, up) = (x as f64 - cx, cy - y as f64);
+        let (sr, su) = (right * cos - up * sin, right * sin + up * cos);
+        let (sx, sy) = (cx + sr, cy - su);
+        let (max_x, max_y) = ((camera.width_px - 1) as f64, (camera.height_px - 1) as f64);
+        // A hair of slack, so an exact half turn does not lose its edges to rounding.
+        if sx < -1e-6 || sy < -1e-6 || sx > max_x + 1e-6 || sy > max_y + 1e-6 {
+            outside += 1;
+            continue;
+        }
+        let (sx, sy) = (sx.clamp(0.0, max_x), sy.clamp(0.0, max_y));
+        let (x0, y0) = (sx.floor() as u32, sy.floor() as u32);
+        let (x1, y1) = ((x0 + 1).min(camera.width_px - 1), (y0 + 1).min(camera.height_px - 1));
+        let (fx, fy) = (sx - x0 as f64, sy - y0 as f64);
+        let sample = |xx, yy| sized.get_pixel(xx, yy).0;
+        let (a, b, c, d) = (sample(x0, y0), sample(x1, y0), sample(x0, y1), sample(x1, y1));
+        for ch in 0..3 {
+            let top = a[ch] as f64 * (1.0 - fx) + b[ch] as f64 * fx;
+            let bottom = c[ch] as f64 * (1.0 - fx) + d[ch] as f64 * fx;
+            px.0[ch] = (top * (1.0 - fy) + bottom * fy).round() as u8;
+        }
+    }
+    (out, outside)
+}
+
+pub(super) fn wrap_deg(angle: f64) -> f64 {
+    let a = angle.rem_euclid(360.0);
+    if a > 180.0 {
+        a - 360.0
+    } else {
+        a
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn frame_numbers_come_from_the_end_of_the_stem() {
+        assert_eq!(trailing_number("DJI_0001_frame_000123.jpg"), Some(123));
+        assert_eq!(trailing_number("frame.png"), None);
+    }
+
+    #[test]
+    fn conversion_crops_to_16_9_and_turns_about_the_centre() {
+        let camera = Camera { hfov_deg: 80.0, width_px: 32, height_px: 18 };
+        // 64x64: cropped to 64x36, resized to 32x18.
+        let image = RgbImage::from_fn(64, 64, |x, _| image::Rgb([(x * 4) as u8, 0, 0]));
+        let (out, outside) = convert(&image, &camera, 0.0);
+        assert_eq!((out.width(), out.height(), outside), (32, 18, 0));
+        // A half turn maps left to right: the red ramp reverses.
+        let ramp = RgbImage::from_fn(32, 18, |x, _| image::Rgb([(x * 8) as u8, 0, 0]));
+        let (turned, outside) = convert(&ramp, &camera, 180.0);
+        assert_eq!(outside, 0);
+        assert_eq!(turned.get_pixel(0, 9).0[0], ramp.get_pixel(31, 9).0[0]);
+        let (_, outside) = convert(&ramp, &camera, 90.0);
+        assert!(outside > 0);
+    }
+}

@@ -1,0 +1,552 @@
+//! Ingesting a real flight: a flight log plus its camera frames become a route of the same
+//! tables as rendered routes. Frames are matched to log records (by name or by time), the track
+//! is cleaned, positions are projected into the map's CRS, frames are centre-cropped to 16:9,
+//! resized to the dataset's frame size and turned to face the direction of travel, and the
+//! route is labelled like a rendered one. A new dataset gets its own classes; `append` adds
+//! the route to an existing dataset and re-runs class assignment over all its frames.
+//! Everything is written through a staging directory: a failure changes nothing.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use image::RgbImage;
+use indicatif::ProgressBar;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+mod frames;
+pub mod log;
+mod write;
+
+use self::frames::{convert, match_frames, wrap_deg, Converted, Matched};
+use self::log::clean::{clean, CleanOptions, CleanReport};
+use self::log::csv::CsvOptions;
+use self::log::exif::image_files;
+use self::log::{LineProblem, LogFormat, LogRecord};
+use self::write::{new_manifest, relabel, write_batch};
+use crate::augment::Augmentation;
+use crate::camera::Camera;
+use crate::dataset::build::{encode_png, file_entries_with, Staging};
+use crate::dataset::classes::{kmeans, Classes};
+use crate::dataset::manifest::{sha256_file, Counts, Manifest, ToolInfo};
+use crate::dataset::tables::{self, FRAMES_ROW_GROUP};
+use crate::dataset::{
+    DatasetError, FrameRecord, RouteRecord, Source, Split, CLASSES_FILE, FRAMES_FILE, MANIFEST_FILE, PREVIEW_FILE,
+    ROUTES_FILE,
+};
+use crate::geo::{LatLon, MapPoint, OpenOptions, Orthophoto};
+
+/// How frames find their log record.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Matching {
+    /// The record's file name (CSV) or frame number (SRT `FrameCnt`, matched to the trailing
+    /// number of the file stem).
+    Name,
+    /// The nearest record in time to the frame's EXIF `DateTimeOriginal`, within a tolerance.
+    Time,
+}
+
+/// What to ingest and how.
+#[derive(Debug, Clone)]
+pub struct IngestOptions {
+    pub log: PathBuf,
+    /// `None`: from the path (folder: EXIF, `.srt`: SRT, else CSV).
+    pub format: Option<LogFormat>,
+    /// The frames' folder (for EXIF folders, the log folder itself).
+    pub frames: PathBuf,
+    pub map: PathBuf,
+    pub crs_override: Option<String>,
+    pub out: PathBuf,
+    pub append: bool,
+    pub overwrite: bool,
+    /// `None`: by name when the log names frames, else by time.
+    pub matching: Option<Matching>,
+    pub tolerance_s: f64,
+    /// Added to every log time before matching by time (a log clock in another zone).
+    pub time_offset_s: f64,
+    pub csv: CsvOptions,
+    pub clean: CleanOptions,
+    /// Keep only frames at least this far from the previous kept frame, metres.
+    pub resample_m: Option<f64>,
+    /// Altitude above ground for logs that carry none, metres.
+    pub altitude_m: Option<f64>,
+    pub split: Split,
+    /// Classes of a new dataset (at most one per frame).
+    pub classes: usize,
+    /// Camera of a new dataset (its frame size is what frames are resized to).
+    pub camera: Camera,
+    pub seed: u64,
+}
+
+pub use crate::dataset::provenance::{IngestedRoute, SourceFile};
+
+/// What an ingest did.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct IngestSummary {
+    pub format: LogFormat,
+    pub matching: Option<Matching>,
+    /// Unparseable lines, unreadable images, unmatched frames: each named.
+    pub problems: Vec<LineProblem>,
+    /// Entries of the log that could not be parsed (the first of `problems`).
+    pub log_problems: usize,
+    pub cleaning: CleanReport,
+    pub off_map: usize,
+    pub frame_files: usize,
+    pub unmatched_frames: usize,
+    pub unreadable_frames: usize,
+    pub resampled_out: usize,
+    pub route_id: i32,
+    pub frames: usize,
+    pub rotated_frames: usize,
+    pub length_m: f64,
+    pub dataset_routes: usize,
+    pub dataset_frames: u64,
+}
+
+fn invalid(path: &Path, reason: impl Into<String>) -> DatasetError {
+    DatasetError::Invalid { path: path.to_path_buf(), reason: reason.into() }
+}
+
+/// Ingests a flight as `options` says.
+///
+/// # Errors
+/// Unreadable log, map or dataset; a log off the map; no frame matched; an existing output
+/// without `overwrite` (or a missing one with `append`); I/O.
+pub fn ingest(options: &IngestOptions, progress: &ProgressBar) -> Result<IngestSummary, DatasetError> {
+    check_options(options)?;
+    let mut track = read_track(options)?;
+    let existing = if options.append { Some(Manifest::read(&options.out)?) } else { None };
+    let camera = existing.as_ref().map_or(options.camera, |m| m.preset.camera);
+    if let Some(manifest) = &existing {
+        let (sha, _) = sha256_file(&options.map)?;
+        if sha != manifest.source_map.sha256 {
+            return Err(invalid(
+                &options.map,
+                format!("not the dataset's map (sha256 {sha}, the manifest records {})", manifest.source_map.sha256),
+            ));
+        }
+    }
+    let frames = load_frames(options, &mut track, progress)?;
+    let motion = Motion::of(&frames.frames);
+    let converted = convert_frames(&frames.frames, &motion, camera)?;
+    let rotated_frames = converted.iter().filter(|c| c.rotated).count();
+
+    let staging = Staging::create(&options.out)?;
+    let (old_frames, old_routes) = match &existing {
+        Some(_) => (
+            tables::read_frame_records(&options.out.join(FRAMES_FILE))?,
+            tables::read_routes(&options.out.join(ROUTES_FILE))?,
+        ),
+        None => (Vec::new(), Vec::new()),
+    };
+    let (new_frames, route, log_sha256) =
+        new_route(options, &track.map, &frames.frames, &motion, &converted, &old_frames, &old_routes)?;
+    let route_id = route.route_id;
+    let n = new_frames.len();
+    let length_m = route.length_m;
+
+    // Classes over every frame of the dataset, then labels for every route.
+    let mut all_frames = old_frames;
+    all_frames.extend(new_frames);
+    let mut routes = old_routes;
+    routes.push(route);
+    let class_count = existing.as_ref().map_or(options.classes, |m| m.preset.classes).min(all_frames.len());
+    let seed = existing.as_ref().map_or(options.seed, |m| m.seed);
+    let all_positions: Vec<MapPoint> = all_frames.iter().map(|f| f.position).collect();
+    let classes = kmeans(&all_positions, class_count, seed)?;
+    relabel(&mut all_frames, &routes, &classes);
+
+    let pngs: Vec<Vec<u8>> = converted.into_iter().map(|c| c.png).collect();
+    let frames_entry = write_frames(options, existing.is_some(), staging.path(), &all_frames, &pngs)?;
+    write_side_tables(staging.path(), &track.map, &all_frames, &routes, &classes)?;
+
+    let known = BTreeMap::from([(FRAMES_FILE.to_string(), frames_entry)]);
+    let files_entries = file_entries_with(staging.path(), &known)?;
+    let train_frames = all_frames.iter().filter(|f| f.split == Split::Train).count() as u64;
+    let total_frames = all_frames.len() as u64;
+    let last = &routes[routes.len() - 1];
+    let ingested = IngestedRoute {
+        route_id,
+        format: track.format,
+        log: options.log.display().to_string(),
+        log_sha256,
+        frames_dir: options.frames.display().to_string(),
+        frames: n,
+        sources: last
+            .source_files
+            .iter()
+            .zip(&last.source_sha256)
+            .map(|(path, sha256)| SourceFile { path: path.clone(), sha256: sha256.clone() })
+            .collect(),
+        cleaning: track.cleaning,
+    };
+    let manifest = match existing {
+        Some(mut manifest) => {
+            manifest.tool = ToolInfo::current();
+            manifest.ingested.push(ingested);
+            manifest
+        }
+        None => new_manifest(options, &track.map, camera, class_count, ingested)?,
+    };
+    let manifest = Manifest {
+        counts: Counts {
+            routes: routes.len() as u64,
+            frames: total_frames,
+            classes: classes.len() as u64,
+            train_frames,
+            test_frames: total_frames - train_frames,
+        },
+        files: files_entries,
+        ..manifest
+    };
+    manifest.write(staging.path())?;
+    staging.commit(&options.out, options.append || options.overwrite)?;
+    Ok(IngestSummary {
+        format: track.format,
+        matching: (track.format != LogFormat::Exif).then_some(frames.matching),
+        problems: track.problems,
+        log_problems: track.log_problems,
+        cleaning: track.cleaning,
+        off_map: track.off_map,
+        frame_files: frames.files,
+        unmatched_frames: frames.unmatched,
+        unreadable_frames: frames.unreadable,
+        resampled_out: frames.resampled_out,
+        route_id,
+        frames: n,
+        rotated_frames,
+        length_m,
+        dataset_routes: routes.len(),
+        dataset_frames: total_frames,
+    })
+}
+
+/// The checks that need no file.
+fn check_options(options: &IngestOptions) -> Result<(), DatasetError> {
+    if options.append && !options.out.join(MANIFEST_FILE).exists() {
+        return Err(invalid(&options.out, "--append needs an existing dataset here"));
+    }
+    if !options.append && options.out.exists() && !options.overwrite {
+        return Err(DatasetError::OutputExists { path: options.out.clone() });
+    }
+    if !(options.tolerance_s.is_finite() && options.tolerance_s >= 0.0) {
+        return Err(invalid(&options.log, "the time tolerance must be >= 0 s"));
+    }
+    Ok(())
+}
+
+/// The flight's track: the log's records, cleaned, shifted by the time offset, and projected
+/// into the map; only records that fall on the map are kept.
+struct Track {
+    format: LogFormat,
+    map: Orthophoto,
+    on_map: Vec<(LogRecord, MapPoint)>,
+    off_map: usize,
+    cleaning: CleanReport,
+    /// Every problem so far (the log's unparseable lines first); later stages add theirs.
+    problems: Vec<LineProblem>,
+    log_problems: usize,
+}
+
+/// Stage 1: read, clean and project the log.
+fn read_track(options: &IngestOptions) -> Result<Track, DatasetError> {
+    let format = options.format.unwrap_or_else(|| LogFormat::detect(&options.log));
+    let parsed = match format {
+        LogFormat::Csv => log::csv::read(&options.log, &options.csv),
+        LogFormat::Srt => log::srt::read(&options.log),
+        LogFormat::Exif => log::exif::read(&options.log),
+    }
+    .map_err(|e| invalid(&options.log, e.to_string()))?;
+    let problems = parsed.problems;
+    let log_problems = problems.len();
+    let (mut records, cleaning) = clean(parsed.records, &options.clean);
+    for record in &mut records {
+        if let Some(t) = record.time_s.as_mut() {
+            *t += options.time_offset_s;
+        }
+    }
+
+    let map = Orthophoto::open(&options.map, &OpenOptions { crs_override: options.crs_override.clone() })?;
+    let lat_lons: Vec<LatLon> = records.iter().map(|r| LatLon { lat_deg: r.lat_deg, lon_deg: r.lon_deg }).collect();
+    let positions = map.georef.from_wgs84(&lat_lons)?;
+    let mut on_map: Vec<(LogRecord, MapPoint)> = Vec::with_capacity(records.len());
+    let mut off_map = 0;
+    for (record, position) in records.into_iter().zip(positions) {
+        if position.is_finite() && map.georef.contains(position) {
+            on_map.push((record, position));
+        } else {
+            off_map += 1;
+        }
+    }
+    if on_map.is_empty() {
+        return Err(invalid(
+            &options.log,
+            format!(
+                "no usable record falls on the map {} ({off_map} off the map, {} dropped by cleaning)",
+                options.map.display(),
+                cleaning.input - cleaning.kept
+            ),
+        ));
+    }
+    Ok(Track { format, map, on_map, off_map, cleaning, problems, log_problems })
+}
+
+/// The frames that made it through matching, resampling and decoding, in time order.
+struct LoadedFrames {
+    frames: Vec<(Matched, RgbImage)>,
+    matching: Matching,
+    files: usize,
+    unmatched: usize,
+    unreadable: usize,
+    resampled_out: usize,
+}
+
+/// Stage 2: pair the frame files with the track's records, thin them to `resample_m`, and
+/// decode them in parallel; unreadable ones are reported in the track's problems and dropped.
+fn load_frames(
+    options: &IngestOptions,
+    track: &mut Track,
+    progress: &ProgressBar,
+) -> Result<LoadedFrames, DatasetError> {
+    let files = image_files(&options.frames).map_err(|e| invalid(&options.frames, e.to_string()))?;
+    let names_frames = track.on_map.iter().any(|(r, _)| r.frame.is_some());
+    let matching = match track.format {
+        LogFormat::Exif => Matching::Name,
+        _ => options.matching.unwrap_or(if names_frames { Matching::Name } else { Matching::Time }),
+    };
+    let (mut matched, unmatched) =
+        match_frames(&files, &track.on_map, matching, options.tolerance_s, &mut track.problems);
+    let mut resampled_out = 0;
+    if let Some(spacing) = options.resample_m {
+        let mut kept: Vec<Matched> = Vec::with_capacity(matched.len());
+        for m in matched {
+            if kept.last().is_none_or(|last| last.position.distance_to(m.position) >= spacing) {
+                kept.push(m);
+            } else {
+                resampled_out += 1;
+            }
+        }
+        matched = kept;
+    }
+
+    progress.set_length(matched.len() as u64);
+    let decoded: Vec<Result<RgbImage, String>> = matched
+        .par_iter()
+        .map(|m| {
+            let image = image::open(&m.file).map(|i| i.to_rgb8()).map_err(|e| format!("unreadable image: {e}"));
+            progress.inc(1);
+            image
+        })
+        .collect();
+    let mut unreadable = 0;
+    let mut frames: Vec<(Matched, RgbImage)> = Vec::with_capacity(matched.len());
+    for (m, image) in matched.into_iter().zip(decoded) {
+        match image {
+            Ok(image) if image.width() > 0 && image.height() > 0 => frames.push((m, image)),
+            Ok(_) | Err(_) => {
+                unreadable += 1;
+                track.problems.push(LineProblem {
+                    file: m.file.display().to_string(),
+                    line: 0,
+                    reason: "unreadable or empty image".into(),
+                });
+            }
+        }
+    }
+    if frames.len() < 2 {
+        return Err(invalid(
+            &options.frames,
+            format!(
+                "{} usable frame(s) after matching ({} of {} files unmatched, {unreadable} unreadable); a route needs at least 2",
+                frames.len(),
+                unmatched,
+                files.len()
+            ),
+        ));
+    }
+    let default_altitude = options.altitude_m.filter(|a| a.is_finite() && *a > 0.0);
+    if frames.iter().any(|(m, _)| m.record.altitude_m.is_none_or(|a| a <= 0.0)) && default_altitude.is_none() {
+        return Err(invalid(&options.log, "some records carry no positive altitude above ground; pass --altitude-m"));
+    }
+    Ok(LoadedFrames { frames, matching, files: files.len(), unmatched, unreadable, resampled_out })
+}
+
+/// Where each frame was, when, and how it moved: the heading and speed of the leg that
+/// starts at it (the last frame takes the last leg's).
+struct Motion {
+    positions: Vec<MapPoint>,
+    times: Vec<f64>,
+    headings: Vec<f64>,
+    speeds: Vec<f64>,
+}
+
+impl Motion {
+    fn of(frames: &[(Matched, RgbImage)]) -> Motion {
+        let n = frames.len();
+        let positions: Vec<MapPoint> = frames.iter().map(|(m, _)| m.position).collect();
+        let times: Vec<f64> = frames.iter().map(|(m, _)| m.record.time_s.unwrap_or(0.0)).collect();
+        let leg = |i: usize| if i + 1 < n { (i, i + 1) } else { (n - 2, n - 1) };
+        let headings: Vec<f64> = (0..n)
+            .map(|i| {
+                let (a, b) = leg(i);
+                positions[a].bearing_to_deg(positions[b])
+            })
+            .collect();
+        let speeds: Vec<f64> = (0..n)
+            .map(|i| {
+                let (a, b) = leg(i);
+                positions[a].distance_to(positions[b]) / (times[b] - times[a]).max(1e-6)
+            })
+            .collect();
+        Motion { positions, times, headings, speeds }
+    }
+}
+
+/// Stage 3: each frame as the dataset stores it, turned to face its leg, PNG-encoded.
+fn convert_frames(
+    frames: &[(Matched, RgbImage)],
+    motion: &Motion,
+    camera: Camera,
+) -> Result<Vec<Converted>, DatasetError> {
+    frames
+        .par_iter()
+        .enumerate()
+        .map(|(i, (m, image))| {
+            let turn = m.record.yaw_deg.map_or(0.0, |yaw| wrap_deg(motion.headings[i] - (90.0 - yaw)));
+            let (frame, outside) = convert(image, &camera, turn);
+            let mut png = Vec::new();
+            encode_png(frame.as_raw(), &camera, &mut png)
+                .map_err(|e| DatasetError::Encode { frame_id: i as i64, reason: e.to_string() })?;
+            Ok(Converted { png, outside_pixels: outside, rotated: turn.abs() >= 0.5 })
+        })
+        .collect()
+}
+
+/// Stage 4: the new route's frame records (labelled later, with the classes) and its route
+/// record, numbered after the existing ones; also the log's sha256.
+fn new_route(
+    options: &IngestOptions,
+    map: &Orthophoto,
+    frames: &[(Matched, RgbImage)],
+    motion: &Motion,
+    converted: &[Converted],
+    old_frames: &[FrameRecord],
+    old_routes: &[RouteRecord],
+) -> Result<(Vec<FrameRecord>, RouteRecord, String), DatasetError> {
+    let n = frames.len();
+    let Motion { positions, times, headings, speeds } = motion;
+    let default_altitude = options.altitude_m.filter(|a| a.is_finite() && *a > 0.0);
+    let route_id = old_routes.iter().map(|r| r.route_id + 1).max().unwrap_or(0);
+    let base_route_id = old_routes.iter().map(|r| r.base_route_id + 1).max().unwrap_or(0);
+    let first_frame_id = old_frames.iter().map(|f| f.frame_id + 1).max().unwrap_or(0);
+    let lat_lons = map.georef.to_wgs84(positions)?;
+    let new_frames: Vec<FrameRecord> = (0..n)
+        .map(|i| FrameRecord {
+            frame_id: first_frame_id + i as i64,
+            route_id,
+            frame_index: i as i32,
+            split: options.split,
+            source: Source::Flight,
+            augmentation: Augmentation::None,
+            position: positions[i],
+            lat_lon: lat_lons[i],
+            altitude_m: frames[i].0.record.altitude_m.filter(|a| *a > 0.0).or(default_altitude).unwrap_or(1.0),
+            heading_deg: headings[i],
+            speed_mps: speeds[i],
+            class_id: 0,
+            next_class_id: 0,
+            angle_sin: 0.0,
+            angle_cos: 1.0,
+            angle_deg: 0.0,
+            dx_next_m: 0.0,
+            dy_next_m: 0.0,
+            outside_pixels: converted[i].outside_pixels,
+        })
+        .collect();
+    let length_m: f64 = positions.windows(2).map(|w| w[0].distance_to(w[1])).sum();
+    let mut intervals: Vec<f64> = times.windows(2).map(|w| w[1] - w[0]).collect();
+    intervals.sort_by(f64::total_cmp);
+    let log_sha256 = if options.log.is_file() { sha256_file(&options.log)?.0 } else { String::new() };
+    let mut source_files = Vec::with_capacity(n + 1);
+    let mut source_sha256 = Vec::with_capacity(n + 1);
+    if options.log.is_file() {
+        source_files.push(options.log.display().to_string());
+        source_sha256.push(log_sha256.clone());
+    }
+    for (m, _) in frames {
+        source_files.push(m.file.display().to_string());
+        source_sha256.push(sha256_file(&m.file)?.0);
+    }
+    let route = RouteRecord {
+        route_id,
+        base_route_id,
+        split: options.split,
+        source: Source::Flight,
+        augmentation: Augmentation::None,
+        mode: "flight".into(),
+        start: positions[0],
+        end: positions[n - 1],
+        altitude_m: new_frames.iter().map(|f| f.altitude_m).sum::<f64>() / n as f64,
+        speed_mps: length_m / (times[n - 1] - times[0]).max(1e-6),
+        capture_interval_s: intervals[intervals.len() / 2],
+        length_m,
+        frame_count: n as i32,
+        first_frame_id,
+        plan: positions.clone(),
+        source_files,
+        source_sha256,
+    };
+    Ok((new_frames, route, log_sha256))
+}
+
+/// Stage 5: the frames table: the existing rows (streamed, relabelled) then the new ones,
+/// whose images are `pngs`.
+fn write_frames(
+    options: &IngestOptions,
+    append: bool,
+    dir: &Path,
+    all_frames: &[FrameRecord],
+    pngs: &[Vec<u8>],
+) -> Result<crate::dataset::manifest::FileEntry, DatasetError> {
+    let frames_path = dir.join(FRAMES_FILE);
+    let mut writer = tables::TableWriter::create(&frames_path, tables::frames_schema())?;
+    let by_id: BTreeMap<i64, usize> = all_frames.iter().enumerate().map(|(i, f)| (f.frame_id, i)).collect();
+    if append {
+        let old_path = options.out.join(FRAMES_FILE);
+        for batch in tables::open_reader(&old_path, None)? {
+            let batch = batch.map_err(|e| DatasetError::Parquet { path: old_path.clone(), reason: e.to_string() })?;
+            let records = tables::frame_records(&old_path, &batch)?;
+            let images = tables::Columns::new(&old_path, &batch).image_bytes()?;
+            let relabelled: Vec<FrameRecord> =
+                records.iter().map(|r| by_id.get(&r.frame_id).map_or(r.clone(), |&i| all_frames[i].clone())).collect();
+            let images: Vec<Vec<u8>> = (0..records.len()).map(|i| images.value(i).to_vec()).collect();
+            write_batch(&mut writer, &frames_path, &relabelled, &images)?;
+        }
+    }
+    let new_start = all_frames.len() - pngs.len();
+    for (records, images) in all_frames[new_start..].chunks(FRAMES_ROW_GROUP).zip(pngs.chunks(FRAMES_ROW_GROUP)) {
+        write_batch(&mut writer, &frames_path, records, images)?;
+    }
+    writer.close()
+}
+
+/// Stage 6: the routes and classes tables and the route preview.
+fn write_side_tables(
+    dir: &Path,
+    map: &Orthophoto,
+    all_frames: &[FrameRecord],
+    routes: &[RouteRecord],
+    classes: &Classes,
+) -> Result<(), DatasetError> {
+    let mut class_counts = vec![0i64; classes.len()];
+    for f in all_frames {
+        class_counts[f.class_id as usize] += 1;
+    }
+    let centroid_lat_lons = map.georef.to_wgs84(&classes.centroids)?;
+    let class_records = crate::dataset::classes::class_records(classes, &centroid_lat_lons, &class_counts);
+    tables::write_routes(&dir.join(ROUTES_FILE), routes)?;
+    tables::write_classes(&dir.join(CLASSES_FILE), &class_records)?;
+    let plans: Vec<Vec<MapPoint>> = routes.iter().map(|r| r.plan.clone()).collect();
+    crate::dataset::preview::write_preview(&dir.join(PREVIEW_FILE), map, &plans, &classes.centroids)
+}

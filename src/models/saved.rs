@@ -1,0 +1,186 @@
+//! The saved form of a trained navigator, as `uavnav train` writes it and `candle:DIR` flies
+//! it: `config.json` ([`ModelConfig`]: the network's [`Config`], the recipe that trained it,
+//! the backbone and the dataset it came from), `model.safetensors`, and `backbone.safetensors`
+//! when the backbone was trained too. Also the displacement guidance both training and flight
+//! compute from positions, so the two cannot drift apart.
+
+use std::path::PathBuf;
+
+use candle_core::{DType, Device};
+use candle_nn::{VarBuilder, VarMap};
+use serde::{Deserialize, Serialize};
+
+use super::angle_robust::{AngleRobust, Config, Variant};
+use super::backbone::BackboneKind;
+
+pub const CONFIG_FILE: &str = "config.json";
+pub const WEIGHTS_FILE: &str = "model.safetensors";
+/// The weights of a backbone trained with the navigator (torchvision's names).
+pub const BACKBONE_FILE: &str = "backbone.safetensors";
+/// Format 2: the layer norms pass gradients and the inputs are standardised. Format-1 models
+/// were trained with their transformer frozen at its initial weights (only the heads
+/// learned), so they are refused rather than silently flown.
+pub const MODEL_FORMAT: &str = "uavnav-navigator/2";
+
+/// Errors of reading a saved navigator.
+#[derive(Debug, thiserror::Error)]
+pub enum SavedError {
+    #[error("candle: {0}")]
+    Candle(#[from] candle_core::Error),
+    #[error("{path}: {reason}")]
+    Io { path: PathBuf, reason: String },
+    #[error("{0}")]
+    Invalid(String),
+}
+
+/// What to train and how.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainOptions {
+    pub variant: Variant,
+    pub epochs: usize,
+    pub batch: usize,
+    pub lr: f64,
+    pub weight_decay: f64,
+    /// Cosine warm restarts: first period and its growth factor, in epochs.
+    pub t0: usize,
+    pub t_mult: usize,
+    pub seed: u64,
+    /// The backbone network.
+    #[serde(default)]
+    pub backbone: BackboneKind,
+    /// Its weights (legacy PyTorch or safetensors); `None` only when it trains from scratch.
+    pub backbone_weights: Option<String>,
+    /// Train the backbone with the navigator instead of freezing it.
+    #[serde(default)]
+    pub fine_tune: bool,
+    /// Largest random turn of a training window's displacement guidance, degrees (0: none).
+    #[serde(default)]
+    pub displacement_noise_deg: f64,
+    /// Noisy-expert rollouts over the train routes, rendered by the simulator (none by default).
+    #[serde(default)]
+    pub rollouts: RolloutOptions,
+}
+
+/// How the expert flies.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RolloutOptions {
+    /// Rollouts per train route (0: none).
+    pub per_route: usize,
+    /// Standard deviation of the heading noise, degrees; the noise is AR(1) with
+    /// coefficient 0.8, so the expert wanders off the route and has to come back.
+    pub heading_noise_deg: f64,
+    /// Largest wind per step, metres (random or one-way per rollout, as the benchmark's sets).
+    pub wind_m_per_step: f64,
+    /// Largest relative altitude change per step.
+    pub altitude_fraction: f64,
+    /// Share of rollouts flown under one random image effect.
+    pub effect_share: f64,
+    pub step_m: f64,
+    pub start_jitter_m: f64,
+    pub max_steps: u32,
+    /// The orthophoto, when the dataset's recorded map path does not resolve from here.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub map: Option<String>,
+}
+
+impl Default for RolloutOptions {
+    fn default() -> Self {
+        RolloutOptions {
+            per_route: 0,
+            heading_noise_deg: 25.0,
+            wind_m_per_step: 5.0,
+            altitude_fraction: 0.3,
+            effect_share: 0.5,
+            step_m: 30.0,
+            start_jitter_m: 25.0,
+            max_steps: 250,
+            map: None,
+        }
+    }
+}
+
+/// The JSON beside the weights: everything needed to rebuild and to resume.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelConfig {
+    pub format: String,
+    pub config: Config,
+    pub options: TrainOptions,
+    pub backbone: String,
+    /// sha256 of the weights the backbone started from (empty when trained from scratch).
+    pub backbone_sha256: String,
+    /// The backbone was trained too: its weights are in [`BACKBONE_FILE`].
+    #[serde(default)]
+    pub backbone_trained: bool,
+    #[serde(default)]
+    pub backbone_parameters: usize,
+    pub dataset: String,
+    pub dataset_manifest_sha256: String,
+    /// Epochs completed.
+    pub epochs_done: usize,
+    pub parameters: usize,
+    /// Frames of expert rollouts trained on beside the dataset's.
+    #[serde(default)]
+    pub rollout_frames: usize,
+}
+
+/// Running sums of the unit moves between consecutive window frames; the last frame and the
+/// end token get no move of their own (PAPER.md's displacement guidance).
+pub fn displacement_guidance(positions: &[(f64, f64)]) -> Vec<[f32; 2]> {
+    let k = positions.len();
+    let mut out = vec![[0.0f32; 2]; k + 1];
+    let mut sum = [0.0f32; 2];
+    for i in 0..k {
+        if i + 1 < k {
+            let (dx, dy) = (positions[i + 1].0 - positions[i].0, positions[i + 1].1 - positions[i].1);
+            let n = dx.hypot(dy);
+            if n > 1e-9 {
+                sum[0] += (dx / n) as f32;
+                sum[1] += (dy / n) as f32;
+            }
+        }
+        out[i] = sum;
+    }
+    out[k] = sum;
+    out
+}
+
+/// Loads a trained navigator from its directory.
+///
+/// # Errors
+/// Missing or malformed config or weights.
+pub fn load(dir: &std::path::Path) -> Result<(AngleRobust, ModelConfig), SavedError> {
+    let path = dir.join(CONFIG_FILE);
+    let text =
+        std::fs::read_to_string(&path).map_err(|e| SavedError::Io { path: path.clone(), reason: e.to_string() })?;
+    let saved: ModelConfig =
+        serde_json::from_str(&text).map_err(|e| SavedError::Invalid(format!("{}: {e}", path.display())))?;
+    if saved.format != MODEL_FORMAT {
+        return Err(SavedError::Invalid(format!(
+            "{}: format {:?}, expected {MODEL_FORMAT:?} (retrain the model with this version)",
+            path.display(),
+            saved.format
+        )));
+    }
+    let mut varmap = VarMap::new();
+    let model = AngleRobust::new(saved.config.clone(), VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))?;
+    varmap.load(dir.join(WEIGHTS_FILE))?;
+    Ok((model, saved))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn displacement_guidance_is_a_running_sum_of_unit_moves() {
+        let d = displacement_guidance(&[(0.0, 0.0), (30.0, 0.0), (30.0, 10.0)]);
+        assert_eq!(d, vec![[1.0, 0.0], [1.0, 1.0], [1.0, 1.0], [1.0, 1.0]]);
+        // Padding (repeated first frame) adds nothing.
+        let d = displacement_guidance(&[(5.0, 5.0), (5.0, 5.0), (35.0, 5.0)]);
+        assert_eq!(d[0], [0.0, 0.0]);
+        assert_eq!(d[1], [1.0, 0.0]);
+    }
+}
