@@ -36,6 +36,8 @@ pub enum PolicyError {
     WrongShape { line: String, reason: String },
     #[error("policy I/O failed: {0}")]
     Io(String),
+    #[error("answer line longer than {limit_bytes} bytes")]
+    AnswerTooLong { limit_bytes: usize },
 }
 
 /// What a policy needs the runner to prepare.

@@ -23,7 +23,7 @@ use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
 use std::process::{Child, ChildStdin, Command, Stdio};
 use std::sync::atomic::{AtomicU32, Ordering};
-use std::sync::mpsc::{channel, Receiver, RecvTimeoutError};
+use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError};
 use std::time::Duration;
 
 use image::RgbImage;
@@ -92,9 +92,54 @@ impl PolicyFactory for ProcessFactory {
     }
 }
 
+/// The longest answer line a policy may write, bytes. Longer fails the flight: an answer is a
+/// heading or a position, and a policy that never ends its line must not make the runner
+/// buffer all it prints.
+pub const MAX_ANSWER_BYTES: usize = 1 << 20;
+
+/// Answer lines read ahead of the runner at most. A policy that prints faster than it is asked
+/// blocks on its full pipe instead of growing the runner's memory.
+const READ_AHEAD_LINES: usize = 4;
+
 enum Line {
     Text(String),
+    /// A line grew past [`MAX_ANSWER_BYTES`]; nothing more is read from the process.
+    TooLong,
     Closed,
+}
+
+/// What [`read_line_bounded`] found.
+#[derive(Debug, PartialEq, Eq)]
+enum Read {
+    Line,
+    TooLong,
+    End,
+}
+
+/// Reads one `\n`-terminated line into `line` (without the newline), holding at most `limit`
+/// bytes of it: a longer line is [`Read::TooLong`] as soon as it passes the limit, however
+/// much more follows. A last line without a newline still counts as a line.
+fn read_line_bounded(reader: &mut impl BufRead, limit: usize, line: &mut Vec<u8>) -> std::io::Result<Read> {
+    line.clear();
+    loop {
+        let available = reader.fill_buf()?;
+        if available.is_empty() {
+            return Ok(if line.is_empty() { Read::End } else { Read::Line });
+        }
+        let (chunk, ends) = match available.iter().position(|&b| b == b'\n') {
+            Some(at) => (&available[..at], Some(at + 1)),
+            None => (available, None),
+        };
+        if line.len() + chunk.len() > limit {
+            return Ok(Read::TooLong);
+        }
+        line.extend_from_slice(chunk);
+        let used = ends.unwrap_or(chunk.len());
+        reader.consume(used);
+        if ends.is_some() {
+            return Ok(Read::Line);
+        }
+    }
 }
 
 /// One running policy process.
@@ -130,16 +175,21 @@ impl ProcessPolicy {
             .map_err(|e| PolicyError::Start(format!("{}: {e}", config.command.join(" "))))?;
         let stdin = child.stdin.take();
         let stdout = child.stdout.take().ok_or_else(|| PolicyError::Start("no stdout pipe".into()))?;
-        let (sender, lines) = channel();
+        let (sender, lines) = sync_channel(READ_AHEAD_LINES);
         std::thread::spawn(move || {
-            for line in BufReader::new(stdout).lines() {
-                match line {
-                    Ok(text) => {
-                        if sender.send(Line::Text(text)).is_err() {
-                            return;
-                        }
+            let mut reader = BufReader::new(stdout);
+            let mut line = Vec::new();
+            loop {
+                let message = match read_line_bounded(&mut reader, MAX_ANSWER_BYTES, &mut line) {
+                    Ok(Read::Line) => Line::Text(String::from_utf8_lossy(&line).into_owned()),
+                    Ok(Read::TooLong) => {
+                        let _ = sender.send(Line::TooLong);
+                        return;
                     }
-                    Err(_) => break,
+                    Ok(Read::End) | Err(_) => break,
+                };
+                if sender.send(message).is_err() {
+                    return;
                 }
             }
             let _ = sender.send(Line::Closed);
@@ -191,6 +241,10 @@ impl ProcessPolicy {
         match self.lines.recv_timeout(self.timeout) {
             Ok(Line::Text(line)) => serde_json::from_str(&line)
                 .map_err(|e| PolicyError::Garbage { line: truncate(&line), reason: e.to_string() }),
+            Ok(Line::TooLong) => {
+                let _ = self.child.kill();
+                Err(PolicyError::AnswerTooLong { limit_bytes: MAX_ANSWER_BYTES })
+            }
             Ok(Line::Closed) | Err(RecvTimeoutError::Disconnected) => Err(self.exit_reason()),
             Err(RecvTimeoutError::Timeout) => {
                 let _ = self.child.kill();
@@ -355,6 +409,25 @@ impl Drop for ProcessPolicy {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_line_longer_than_the_limit_is_refused_without_reading_it_all() {
+        let mut line = Vec::new();
+        let mut input = std::io::Cursor::new(b"{\"a\": 1}\nabc".to_vec());
+        assert_eq!(read_line_bounded(&mut input, 16, &mut line).unwrap(), Read::Line);
+        assert_eq!(line, b"{\"a\": 1}");
+        assert_eq!(read_line_bounded(&mut input, 16, &mut line).unwrap(), Read::Line);
+        assert_eq!(line, b"abc");
+        assert_eq!(read_line_bounded(&mut input, 16, &mut line).unwrap(), Read::End);
+        // A line exactly at the limit passes; one byte more does not, and the reader stops
+        // within one buffer of the limit (here 4 bytes), not at the end of the flood.
+        let mut exact = std::io::Cursor::new(b"0123456789abcdef\n".to_vec());
+        assert_eq!(read_line_bounded(&mut exact, 16, &mut line).unwrap(), Read::Line);
+        let mut reader = BufReader::with_capacity(4, std::io::Cursor::new(vec![b'x'; 1 << 20]));
+        assert_eq!(read_line_bounded(&mut reader, 16, &mut line).unwrap(), Read::TooLong);
+        assert!(line.len() <= 16);
+        assert!(reader.get_ref().position() <= 16 + 4, "read {} bytes", reader.get_ref().position());
+    }
 
     #[test]
     fn answers_are_parsed_strictly() {

@@ -208,6 +208,68 @@ fn misbehaving_policies_fail_their_flights_with_the_reason_and_the_run_goes_on()
     assert!(crash.1.contains("step 2") && crash.1.contains("deliberate crash"), "{}", crash.1);
 }
 
+/// A policy that answers its first step with output that never ends its line.
+const FLOOD: &str = r#"
+import json, sys
+for line in sys.stdin:
+    m = json.loads(line)
+    if m["type"] == "reset":
+        print(json.dumps({"type": "ready"}), flush=True)
+    elif m["type"] == "step":
+        chunk = "x" * 65536
+        while True:
+            sys.stdout.write(chunk)
+            sys.stdout.flush()
+    else:
+        break
+"#;
+
+/// Peak resident memory of a running process, KiB (`VmHWM` in `/proc`), read until it exits.
+fn peak_memory_kib(child: &mut std::process::Child) -> u64 {
+    let status = format!("/proc/{}/status", child.id());
+    let mut peak = 0;
+    while child.try_wait().unwrap().is_none() {
+        if let Ok(text) = std::fs::read_to_string(&status) {
+            if let Some(line) = text.lines().find(|l| l.starts_with("VmHWM:")) {
+                let kib: u64 = line.split_whitespace().nth(1).and_then(|v| v.parse().ok()).unwrap_or(0);
+                peak = peak.max(kib);
+            }
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    peak
+}
+
+#[test]
+fn a_policy_that_floods_stdout_fails_its_flights_and_memory_stays_bounded() {
+    let dir = tempdir().unwrap();
+    let (dataset, _) = build_tiny(dir.path(), "d");
+    let script = dir.path().join("flood.py");
+    std::fs::write(&script, FLOOD).unwrap();
+    let out = dir.path().join("flood");
+    let mut child = uavnav()
+        .args(["bench", "--dataset"])
+        .arg(&dataset)
+        .args(["--model", &format!("process:python3 {}", script.display()), "--scenario"])
+        .arg(fixture("tiny_scenario.toml"))
+        .arg("--out")
+        .arg(&out)
+        .args(["--step-timeout", "5", "--threads", "2"])
+        .stdout(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let peak_kib = peak_memory_kib(&mut child);
+    assert!(child.wait().unwrap().success());
+    let flights = terminations(&results(&out));
+    assert_eq!(flights.len(), 9);
+    for (id, termination) in &flights {
+        assert!(termination.contains("answer line longer than 1048576 bytes"), "flight {id}: {termination}");
+    }
+    // Unbounded, the runner buffered gigabytes within the step timeout.
+    eprintln!("runner peak memory with a flooding policy: {} MiB", peak_kib / 1024);
+    assert!(peak_kib < 300 * 1024, "peak memory {peak_kib} KiB");
+}
+
 /// A matching policy: answers the position of the first candidate (the ideal route point).
 const MATCHER: &str = r#"
 import json, os, sys
