@@ -283,13 +283,41 @@ fn read_track(options: &IngestOptions) -> Result<Track, DatasetError> {
         return Err(invalid(
             &options.log,
             format!(
-                "no usable record falls on the map {} ({off_map} off the map, {} dropped by cleaning)",
+                "no usable record falls on the map {} ({off_map} off the map, {} dropped by cleaning){}",
                 options.map.display(),
-                cleaning.input - cleaning.kept
+                cleaning.input - cleaning.kept,
+                first_problems(&problems)
             ),
         ));
     }
     Ok(Track { format, map, on_map, off_map, cleaning, problems, log_problems })
+}
+
+/// How many entries could not be read, and the first few with their reasons, for an error
+/// that would otherwise leave the user guessing; empty when there were none.
+fn first_problems(problems: &[LineProblem]) -> String {
+    const SHOWN: usize = 3;
+    if problems.is_empty() {
+        return String::new();
+    }
+    let first: Vec<String> = problems
+        .iter()
+        .take(SHOWN)
+        .map(|p| {
+            if p.line > 0 {
+                format!("{}:{}: {}", p.file, p.line, p.reason)
+            } else {
+                format!("{}: {}", p.file, p.reason)
+            }
+        })
+        .collect();
+    let more = if problems.len() > SHOWN { format!("; and {} more", problems.len() - SHOWN) } else { String::new() };
+    format!(
+        "; {} entr{} unreadable: {}{more}",
+        problems.len(),
+        if problems.len() == 1 { "y" } else { "ies" },
+        first.join("; ")
+    )
 }
 
 /// The frames that made it through matching, resampling and decoding, in time order.

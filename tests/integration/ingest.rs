@@ -355,6 +355,34 @@ fn a_log_off_the_map_is_refused_and_an_append_target_is_left_untouched() {
     assert!(!dir.path().join("x").exists());
 }
 
+#[test]
+fn a_folder_whose_exif_cannot_be_read_is_refused_with_the_first_reasons() {
+    let dir = tempdir().unwrap();
+    let jpegs = dir.path().join("jpegs");
+    std::fs::create_dir(&jpegs).unwrap();
+    let image = image::RgbImage::from_fn(64, 36, |x, y| image::Rgb([x as u8, y as u8, 90]));
+    for i in 0..5 {
+        // Plain JPEGs: no EXIF, so no position.
+        image.save(jpegs.join(format!("frame_{i:03}.jpg"))).unwrap();
+    }
+    let run = uavnav()
+        .args(["ingest", "--log"])
+        .arg(&jpegs)
+        .arg("--frames")
+        .arg(&jpegs)
+        .arg("--map")
+        .arg(fixture("dc_crop_320.tif"))
+        .arg("--out")
+        .arg(dir.path().join("d"))
+        .output()
+        .unwrap();
+    assert_eq!(run.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(err.contains("5 entries unreadable"), "{err}");
+    assert!(err.contains("frame_000.jpg") && err.contains("and 2 more"), "{err}");
+    assert!(!dir.path().join("d").exists());
+}
+
 /// Random bytes and random edits of valid inputs.
 fn mutations(seed: u64, valid: &[u8], count: usize) -> Vec<Vec<u8>> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
