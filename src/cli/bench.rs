@@ -21,7 +21,7 @@ use uavnav::sim::{plan_flights, run_flights, Scenario, Shard, World};
 #[command(
     after_help = "Models: oracle, dead-reckoning, candle:DIR (a model of `uavnav train`), or process:COMMAND (an external policy speaking\n\
 JSON lines on stdin/stdout; the command is split on spaces), e.g.\n  \
-uavnav bench --dataset out/quick --model 'process:python3 examples/policy.py' --scenario quick --out out/bench"
+uavnav bench --dataset out/quick --model 'process:python3 benchmark/policies/example_policy.py' --scenario quick --out out/bench"
 )]
 pub struct BenchArgs {
     /// Dataset directory (its test-split routes are flown)

@@ -1,5 +1,6 @@
 //! The binary: exit codes, messages and the help text.
 
+use std::path::Path;
 use std::process::Command;
 
 use tempfile::tempdir;
@@ -70,6 +71,18 @@ fn help_matches_the_golden_file() {
         std::fs::write(&golden, &help).unwrap();
     }
     assert_eq!(help, std::fs::read_to_string(&golden).unwrap(), "run with UPDATE_GOLDEN=1 to accept");
+}
+
+#[test]
+fn bench_help_names_an_example_policy_that_exists() {
+    let run = uavnav().args(["bench", "--help"]).output().unwrap();
+    let help = String::from_utf8(run.stdout).unwrap();
+    let named: Vec<&str> = help.split_whitespace().filter(|w| w.ends_with(".py")).collect();
+    assert!(!named.is_empty(), "{help}");
+    for path in named {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join(path.trim_end_matches('\''));
+        assert!(path.is_file(), "bench --help names {}, which does not exist", path.display());
+    }
 }
 
 #[test]
