@@ -3,9 +3,12 @@
 # (2 m/px, bilinear, as the fixtures were made) at other places. imgaug 0.4.0 augments them
 # at 100 seeds to make a reference, then uavnav's outputs at 30 seeds are checked against it
 # with ../shared/tools/augment_stats.py. Needs the default map (scripts/fetch_data.sh) and
-# gdal_translate; imgaug comes from benchmark/imgaug_env.sh.
+# gdal_translate; imgaug comes from benchmark/imgaug_env.sh. Publishes
+# docs/results/augment-unseen.md (benchmark/publish.sh).
 set -euo pipefail
 cd "$(dirname "$0")/.."
+source benchmark/publish.sh
+publish_command="bash benchmark/augment_unseen.sh"
 shared=${SHARED:-../shared}
 map=data/maps/DC_rgb.tif
 [ -f "$map" ] || { echo "augment_unseen: $map is missing; run scripts/fetch_data.sh" >&2; exit 2; }
@@ -39,4 +42,16 @@ for kind, new in make.items():
 PY
 python3 "$shared/tools/augment_stats.py" summarize --inputs "$work/inputs" --outputs "$work/imgaug" > "$work/reference.json"
 ./target/release/uavnav augment --kind all --seeds 0..30 --inputs "$work/inputs" --out "$work/uavnav" > /dev/null
-python3 "$shared/tools/augment_stats.py" check --reference "$work/reference.json" --inputs "$work/inputs" --outputs "$work/uavnav"
+status=0
+python3 "$shared/tools/augment_stats.py" check --reference "$work/reference.json" --inputs "$work/inputs" \
+    --outputs "$work/uavnav" >"$work/check.txt" 2>&1 || status=$?
+cat "$work/check.txt"
+{
+    echo "Six 320x180 views cut from the default map; imgaug 0.4.0 at seeds 1000-1099 makes the"
+    echo "reference, uavnav at seeds 0-29 is checked against it (\`augment_stats.py check\`, exit $status):"
+    echo
+    echo '```'
+    cat "$work/check.txt"
+    echo '```'
+} | publish augment-unseen "Augmentation parity on views the fixtures do not hold"
+exit "$status"
