@@ -77,10 +77,11 @@ fn help_matches_the_golden_file() {
 fn bench_help_names_an_example_policy_that_exists() {
     let run = uavnav().args(["bench", "--help"]).output().unwrap();
     let help = String::from_utf8(run.stdout).unwrap();
-    let named: Vec<&str> = help.split_whitespace().filter(|w| w.ends_with(".py")).collect();
+    let named: Vec<&str> =
+        help.split_whitespace().map(|w| w.trim_matches('\'')).filter(|w| w.ends_with(".py")).collect();
     assert!(!named.is_empty(), "{help}");
     for path in named {
-        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join(path.trim_end_matches('\''));
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join(path);
         assert!(path.is_file(), "bench --help names {}, which does not exist", path.display());
     }
 }
