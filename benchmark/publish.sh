@@ -2,7 +2,8 @@
 # Sourced by the benchmark scripts that produce a published table. `publish NAME TITLE`
 # reads the table (Markdown) on stdin and writes docs/results/NAME.md with where it came
 # from: the command, the commit (and whether the tree had uncommitted changes), the
-# machine, the date and the script's wall time so far. The file is written beside its
+# machine, the date, the load average (other work on the machine skews timings) and the
+# script's wall time so far. The file is written beside its
 # destination and renamed into place, so a failed run never leaves half a table. The README
 # and docs/ quote these files only (tests/integration/docs.rs checks the quoted blocks).
 #
@@ -31,6 +32,7 @@ publish() {
         echo "- commit: \`$commit\`$dirty"
         echo "- machine: $(nproc) cores (${cpu:-unknown CPU}), $(awk '/MemTotal/ {printf "%.0f GiB", $2 / 1048576}' /proc/meminfo)"
         echo "- date: $(date -u +%Y-%m-%dT%H:%MZ)"
+        echo "- load average (1, 5, 15 min) when published: $(cut -d' ' -f1-3 /proc/loadavg) (above 0 on an idle machine means other work shared it)"
         echo "- wall time: ${SECONDS} s"
         echo
         cat
