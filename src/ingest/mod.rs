@@ -383,13 +383,26 @@ fn load_frames(
         }
     }
     if frames.len() < 2 {
+        // By time, a log whose clock is not the frames' matches nothing: say which flags
+        // set the clock, as well as why the first files went unmatched.
+        let hint = if matching == Matching::Time && unmatched > 0 {
+            format!(
+                "; frames were matched by EXIF time to the log's times (shifted by --time-offset-s {} s, \
+                 within --tolerance-s {} s): pick the log's time column with --time-column, shift it with \
+                 --time-offset-s, or match by name with --match name",
+                options.time_offset_s, options.tolerance_s
+            )
+        } else {
+            String::new()
+        };
         return Err(invalid(
             &options.frames,
             format!(
-                "{} usable frame(s) after matching ({} of {} files unmatched, {unreadable} unreadable); a route needs at least 2",
+                "{} usable frame(s) after matching ({} of {} files unmatched, {unreadable} unreadable); a route needs at least 2{hint}{}",
                 frames.len(),
                 unmatched,
-                files.len()
+                files.len(),
+                first_problems(&track.problems[track.log_problems..])
             ),
         ));
     }

@@ -356,6 +356,30 @@ fn a_log_off_the_map_is_refused_and_an_append_target_is_left_untouched() {
 }
 
 #[test]
+fn matching_by_time_against_a_shifted_clock_names_the_offset_and_the_flags() {
+    let dir = tempdir().unwrap();
+    let (dataset, _) = build_tiny(dir.path(), "d");
+    let (jpegs, csv, _) = write_flight(dir.path(), &route_frames(&dataset, 1));
+    let run = uavnav()
+        .args(["ingest", "--log"])
+        .arg(&csv)
+        .arg("--frames")
+        .arg(&jpegs)
+        .args(["--match", "time", "--time-offset-s", "1000", "--map"])
+        .arg(fixture("dc_crop_320.tif"))
+        .arg("--out")
+        .arg(dir.path().join("x"))
+        .output()
+        .unwrap();
+    assert_eq!(run.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(err.contains("0 usable frame(s)"), "{err}");
+    assert!(err.contains("nearest log record is 1000.000 s away"), "{err}");
+    assert!(err.contains("--time-column") && err.contains("--time-offset-s 1000 s"), "{err}");
+    assert!(!dir.path().join("x").exists());
+}
+
+#[test]
 fn a_folder_whose_exif_cannot_be_read_is_refused_with_the_first_reasons() {
     let dir = tempdir().unwrap();
     let jpegs = dir.path().join("jpegs");
