@@ -1,5 +1,5 @@
 //! The `process` backend: any program, in any language, spoken to over stdin/stdout in JSON
-//! lines. The protocol (also in the README):
+//! lines. The protocol (also in docs/submissions.md):
 //!
 //! ```text
 //! -> {"type":"reset","flight_id":3,"route_id":5,"start":[x,y],"end":[x,y],"route":[[x,y],...],

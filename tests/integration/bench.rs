@@ -1,5 +1,5 @@
 //! The closed-loop benchmark from the command line: determinism across thread counts and
-//! shards, the process protocol with the README's example policy, misbehaving policies, and
+//! shards, the process protocol with the documented example policy, misbehaving policies, and
 //! inputs that must be refused.
 
 use std::path::{Path, PathBuf};
@@ -131,10 +131,10 @@ fn oracle_results_are_identical_at_any_thread_count_and_shards_merge_to_the_same
 }
 
 #[test]
-fn the_readme_example_policy_scores_through_the_process_protocol() {
-    let readme = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("README.md")).unwrap();
+fn the_documented_example_policy_scores_through_the_process_protocol() {
+    let page = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/submissions.md")).unwrap();
     let script = std::fs::read_to_string(example_policy()).unwrap();
-    assert!(readme.contains(&script), "README.md must carry benchmark/policies/example_policy.py verbatim");
+    assert!(page.contains(&script), "docs/submissions.md must carry benchmark/policies/example_policy.py verbatim");
     assert!(script.lines().count() <= 30);
 
     let dir = tempdir().unwrap();

@@ -6,6 +6,7 @@ mod backbone;
 mod bench;
 mod build;
 mod cli;
+mod docs;
 mod geo_inputs;
 mod ingest;
 mod layers;
