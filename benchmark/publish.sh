@@ -32,7 +32,7 @@ publish() {
         echo "- commit: \`$commit\`$dirty"
         echo "- machine: $(nproc) cores (${cpu:-unknown CPU}), $(awk '/MemTotal/ {printf "%.0f GiB", $2 / 1048576}' /proc/meminfo)"
         echo "- date: $(date -u +%Y-%m-%dT%H:%MZ)"
-        echo "- load average (1, 5, 15 min) when published: $(cut -d' ' -f1-3 /proc/loadavg) (above 0 on an idle machine means other work shared it)"
+        echo "- load average (1, 5, 15 min) when published: $(cut -d' ' -f1-3 /proc/loadavg) (the benchmark's own threads count; a load above them means other work shared the machine)"
         echo "- wall time: ${SECONDS} s"
         echo
         cat
