@@ -355,28 +355,36 @@ fn a_log_off_the_map_is_refused_and_an_append_target_is_left_untouched() {
     assert!(!dir.path().join("x").exists());
 }
 
+/// Runs an ingest onto the tiny map that must be refused: exit 2 and nothing at `out`.
+/// Returns the error text.
+fn refused_ingest(log: &Path, frames: &Path, out: &Path, extra: &[&str]) -> String {
+    let run = uavnav()
+        .args(["ingest", "--log"])
+        .arg(log)
+        .arg("--frames")
+        .arg(frames)
+        .arg("--map")
+        .arg(fixture("dc_crop_320.tif"))
+        .arg("--out")
+        .arg(out)
+        .args(extra)
+        .output()
+        .unwrap();
+    assert_eq!(run.status.code(), Some(2));
+    assert!(!out.exists(), "{} was written", out.display());
+    String::from_utf8_lossy(&run.stderr).into_owned()
+}
+
 #[test]
 fn matching_by_time_against_a_shifted_clock_names_the_offset_and_the_flags() {
     let dir = tempdir().unwrap();
     let (dataset, _) = build_tiny(dir.path(), "d");
     let (jpegs, csv, _) = write_flight(dir.path(), &route_frames(&dataset, 1));
-    let run = uavnav()
-        .args(["ingest", "--log"])
-        .arg(&csv)
-        .arg("--frames")
-        .arg(&jpegs)
-        .args(["--match", "time", "--time-offset-s", "1000", "--map"])
-        .arg(fixture("dc_crop_320.tif"))
-        .arg("--out")
-        .arg(dir.path().join("x"))
-        .output()
-        .unwrap();
-    assert_eq!(run.status.code(), Some(2));
-    let err = String::from_utf8_lossy(&run.stderr);
+    let out = dir.path().join("x");
+    let err = refused_ingest(&csv, &jpegs, &out, &["--match", "time", "--time-offset-s", "1000"]);
     assert!(err.contains("0 usable frame(s)"), "{err}");
     assert!(err.contains("nearest log record is 1000.000 s away"), "{err}");
     assert!(err.contains("--time-column") && err.contains("--time-offset-s 1000 s"), "{err}");
-    assert!(!dir.path().join("x").exists());
 }
 
 #[test]
@@ -389,22 +397,9 @@ fn a_folder_whose_exif_cannot_be_read_is_refused_with_the_first_reasons() {
         // Plain JPEGs: no EXIF, so no position.
         image.save(jpegs.join(format!("frame_{i:03}.jpg"))).unwrap();
     }
-    let run = uavnav()
-        .args(["ingest", "--log"])
-        .arg(&jpegs)
-        .arg("--frames")
-        .arg(&jpegs)
-        .arg("--map")
-        .arg(fixture("dc_crop_320.tif"))
-        .arg("--out")
-        .arg(dir.path().join("d"))
-        .output()
-        .unwrap();
-    assert_eq!(run.status.code(), Some(2));
-    let err = String::from_utf8_lossy(&run.stderr);
+    let err = refused_ingest(&jpegs, &jpegs, &dir.path().join("d"), &[]);
     assert!(err.contains("5 entries unreadable"), "{err}");
     assert!(err.contains("frame_000.jpg") && err.contains("and 2 more"), "{err}");
-    assert!(!dir.path().join("d").exists());
 }
 
 /// Random bytes and random edits of valid inputs.
