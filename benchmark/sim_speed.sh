@@ -27,8 +27,13 @@ echo "== dead-reckoning, default scenario, 2 threads"
     --out "$OUT/dead_reckoning" --overwrite | sed -n '/^benched/,$p'
 ./target/release/uavnav report "$OUT/oracle_t2" "$OUT/dead_reckoning" --out "$OUT/report" --overwrite >/dev/null
 cat "$OUT/report/table.md"
-cmp <(python3 -c 'import json,sys; r=json.load(open(sys.argv[1])); [f.pop(k, None) for f in r["flights"] for k in ("latencies_ms",)]; r.pop("timing", None); print(json.dumps(r, sort_keys=True))' "$OUT/oracle_t1/results.json") \
-    <(python3 -c 'import json,sys; r=json.load(open(sys.argv[1])); [f.pop(k, None) for f in r["flights"] for k in ("latencies_ms",)]; r.pop("timing", None); print(json.dumps(r, sort_keys=True))' "$OUT/oracle_t2/results.json") \
+# results.json without what may differ between runs: the timing and the measured latencies.
+deterministic_part() {
+    python3 -c 'import json, sys; r = json.load(open(sys.argv[1])); r.pop("timing", None)
+for f in r["flights"]: f.pop("latencies_ms", None)
+print(json.dumps(r, sort_keys=True))' "$1"
+}
+cmp <(deterministic_part "$OUT/oracle_t1/results.json") <(deterministic_part "$OUT/oracle_t2/results.json") \
     && same="identical" || same="DIFFERENT"
 {
     echo "The \`default\` scenario flown over \`$DATA\` (the default preset's base routes)."

@@ -79,6 +79,13 @@ pub struct IngestOptions {
     pub seed: u64,
 }
 
+impl IngestOptions {
+    /// `--altitude-m`, when it is a usable height above ground.
+    fn default_altitude_m(&self) -> Option<f64> {
+        self.altitude_m.filter(|a| a.is_finite() && *a > 0.0)
+    }
+}
+
 pub use crate::dataset::provenance::{IngestedRoute, SourceFile};
 
 /// What an ingest did.
@@ -300,17 +307,7 @@ fn first_problems(problems: &[LineProblem]) -> String {
     if problems.is_empty() {
         return String::new();
     }
-    let first: Vec<String> = problems
-        .iter()
-        .take(SHOWN)
-        .map(|p| {
-            if p.line > 0 {
-                format!("{}:{}: {}", p.file, p.line, p.reason)
-            } else {
-                format!("{}: {}", p.file, p.reason)
-            }
-        })
-        .collect();
+    let first: Vec<String> = problems.iter().take(SHOWN).map(LineProblem::to_string).collect();
     let more = if problems.len() > SHOWN { format!("; and {} more", problems.len() - SHOWN) } else { String::new() };
     format!(
         "; {} entr{} unreadable: {}{more}",
@@ -406,8 +403,9 @@ fn load_frames(
             ),
         ));
     }
-    let default_altitude = options.altitude_m.filter(|a| a.is_finite() && *a > 0.0);
-    if frames.iter().any(|(m, _)| m.record.altitude_m.is_none_or(|a| a <= 0.0)) && default_altitude.is_none() {
+    if frames.iter().any(|(m, _)| m.record.altitude_m.is_none_or(|a| a <= 0.0))
+        && options.default_altitude_m().is_none()
+    {
         return Err(invalid(&options.log, "some records carry no positive altitude above ground; pass --altitude-m"));
     }
     Ok(LoadedFrames { frames, matching, files: files.len(), unmatched, unreadable, resampled_out })
@@ -477,7 +475,7 @@ fn new_route(
 ) -> Result<(Vec<FrameRecord>, RouteRecord, String), DatasetError> {
     let n = frames.len();
     let Motion { positions, times, headings, speeds } = motion;
-    let default_altitude = options.altitude_m.filter(|a| a.is_finite() && *a > 0.0);
+    let default_altitude = options.default_altitude_m();
     let route_id = old_routes.iter().map(|r| r.route_id + 1).max().unwrap_or(0);
     let base_route_id = old_routes.iter().map(|r| r.base_route_id + 1).max().unwrap_or(0);
     let first_frame_id = old_frames.iter().map(|f| f.frame_id + 1).max().unwrap_or(0);
