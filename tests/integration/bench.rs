@@ -18,18 +18,22 @@ fn example_policy() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("benchmark/policies/example_policy.py")
 }
 
-fn bench(dataset: &Path, model: &str, out: &Path, extra: &[&str]) -> Output {
-    let output = uavnav()
+/// `uavnav bench` of `model` on the tiny scenario, ready to run.
+fn bench_command(dataset: &Path, model: &str, out: &Path, extra: &[&str]) -> Command {
+    let mut command = uavnav();
+    command
         .args(["bench", "--dataset"])
         .arg(dataset)
         .args(["--model", model, "--scenario"])
         .arg(fixture("tiny_scenario.toml"))
         .arg("--out")
         .arg(out)
-        .args(extra)
-        .output()
-        .unwrap();
-    output
+        .args(extra);
+    command
+}
+
+fn bench(dataset: &Path, model: &str, out: &Path, extra: &[&str]) -> Output {
+    bench_command(dataset, model, out, extra).output().unwrap()
 }
 
 fn ok(output: Output) -> String {
@@ -247,14 +251,8 @@ fn a_policy_that_floods_stdout_fails_its_flights_and_memory_stays_bounded() {
     let script = dir.path().join("flood.py");
     std::fs::write(&script, FLOOD).unwrap();
     let out = dir.path().join("flood");
-    let mut child = uavnav()
-        .args(["bench", "--dataset"])
-        .arg(&dataset)
-        .args(["--model", &format!("process:python3 {}", script.display()), "--scenario"])
-        .arg(fixture("tiny_scenario.toml"))
-        .arg("--out")
-        .arg(&out)
-        .args(["--step-timeout", "5", "--threads", "2"])
+    let model = format!("process:python3 {}", script.display());
+    let mut child = bench_command(&dataset, &model, &out, &["--step-timeout", "5", "--threads", "2"])
         .stdout(std::process::Stdio::null())
         .spawn()
         .unwrap();
