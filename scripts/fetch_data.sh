@@ -55,3 +55,41 @@ PY
   mv "$WEIGHTS.tmp" "$WEIGHTS"
   echo "fetch: $WEIGHTS sha256 ok"
 fi
+
+#   data/onnxruntime/libonnxruntime.so.1.32.0: ONNX Runtime's CPU library (MIT), from the PyPI
+#   wheel onnxruntime==1.32.0, for `bench --runtime ort`. The binary checks its sha256 again
+#   before loading it; everything else works without it.
+ORT_LIB=data/onnxruntime/libonnxruntime.so.1.32.0
+ORT_LIB_SHA256=6c1585d1bbf45b0712ea4a21b705c5fcb4ba04ff2e30f1fbf81a49faf658638f
+ORT_WHEEL=onnxruntime-1.32.0-cp311-cp311-manylinux_2_28_x86_64.whl
+ORT_WHEEL_SHA256=5a34fc4dfeb5a7b4a74c95dcba1e773d722abda720b474edf1b0c419dc6d163d
+if verified "$ORT_LIB" "$ORT_LIB_SHA256"; then
+  echo "fetch: $ORT_LIB present, sha256 ok"
+elif [ "$(uname -m)" != x86_64 ]; then
+  echo "fetch: skipping $ORT_LIB: the pinned wheel is for x86_64, this machine is $(uname -m) (--runtime tract works)"
+else
+  wheel_dir=$(mktemp -d)
+  echo "fetch: $ORT_LIB from the PyPI wheel onnxruntime==1.32.0"
+  python3 -m pip download --quiet --no-deps --only-binary=:all: --python-version 3.11 \
+    --platform manylinux_2_28_x86_64 --dest "$wheel_dir" onnxruntime==1.32.0
+  if ! verified "$wheel_dir/$ORT_WHEEL" "$ORT_WHEEL_SHA256"; then
+    rm -rf "$wheel_dir"
+    echo "fetch: error: $ORT_WHEEL does not have sha256 $ORT_WHEEL_SHA256" >&2
+    exit 1
+  fi
+  mkdir -p "$(dirname "$ORT_LIB")"
+  python3 - "$wheel_dir/$ORT_WHEEL" "$ORT_LIB.tmp" <<'PY'
+import sys, zipfile
+with zipfile.ZipFile(sys.argv[1]) as z:
+    data = z.read("onnxruntime/capi/libonnxruntime.so.1.32.0")
+open(sys.argv[2], "wb").write(data)
+PY
+  rm -rf "$wheel_dir"
+  if ! verified "$ORT_LIB.tmp" "$ORT_LIB_SHA256"; then
+    rm -f "$ORT_LIB.tmp"
+    echo "fetch: error: the wheel's libonnxruntime.so.1.32.0 does not have sha256 $ORT_LIB_SHA256" >&2
+    exit 1
+  fi
+  mv "$ORT_LIB.tmp" "$ORT_LIB"
+  echo "fetch: $ORT_LIB sha256 ok"
+fi

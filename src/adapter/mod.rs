@@ -1,5 +1,6 @@
 //! The one model adapter: what a policy observes at each step, what it may answer, and the
-//! backends behind the trait (built-in `oracle` and `dead-reckoning`, external `process`).
+//! backends behind the trait (built-in `oracle` and `dead-reckoning`, trained `candle`, model
+//! files `onnx`, external `process`).
 //!
 //! A policy sees only what a GNSS-free UAV knows: the current frame, the last K frames with
 //! their dead-reckoned positions (start plus the commanded moves, no wind) and commanded
@@ -10,6 +11,8 @@
 pub mod builtin;
 pub mod candle;
 pub mod homing;
+pub mod matching;
+pub mod onnx;
 pub mod process;
 
 use std::sync::Arc;
@@ -140,6 +143,10 @@ pub trait PolicyFactory: Sync {
     /// The model's name in reports.
     fn name(&self) -> String;
     fn needs(&self) -> Needs;
+    /// The runtime and version that run the model, for models run by one (`onnx:`).
+    fn runtime(&self) -> Option<String> {
+        None
+    }
     /// # Errors
     /// The policy cannot be started.
     fn create(&self) -> Result<Box<dyn Policy>, PolicyError>;

@@ -10,26 +10,53 @@ use clap::Args;
 
 use uavnav::adapter::builtin::{DeadReckoningFactory, OracleFactory};
 use uavnav::adapter::homing::{HomingFactory, HomingOptions};
+use uavnav::adapter::matching::ReferenceMatcherFactory;
+use uavnav::adapter::onnx::engine::{locate_ort_library, RuntimeKind};
+use uavnav::adapter::onnx::{OnnxFactory, OnnxOptions};
 use uavnav::adapter::process::{ProcessConfig, ProcessFactory};
 use uavnav::adapter::{check_candidate_count, PolicyFactory};
-use uavnav::dataset::manifest::ToolInfo;
+use uavnav::dataset::manifest::{sha256_file, ToolInfo};
+use uavnav::dataset::tables::read_classes;
+use uavnav::dataset::Split;
+use uavnav::dataset::CLASSES_FILE;
 use uavnav::geo::{OpenOptions, Orthophoto};
+use uavnav::models::backbone::{BackboneKind, Frozen};
 use uavnav::report::{self, table, RouteSummary, RunResults, RunTiming, RESULTS_FORMAT};
 use uavnav::sim::{plan_flights, run_flights, Scenario, Shard, World};
+use uavnav::train::features::{dataset_features, FeatureCache};
 
 #[derive(Args)]
 #[command(
-    after_help = "Models: oracle, dead-reckoning, candle:DIR (a model of `uavnav train`), or process:COMMAND (an external policy speaking\n\
-JSON lines on stdin/stdout; the command is split on spaces), e.g.\n  \
-uavnav bench --dataset out/quick --model 'process:python3 benchmark/policies/example_policy.py' --scenario quick --out out/bench"
+    after_help = "Models: oracle, dead-reckoning, matcher (frozen MobileNetV2 against the step's --candidates), retrieval\n\
+(frozen MobileNetV2 against the train split's frames), candle:DIR (a model of `uavnav train`), onnx:FILE (a model file; its tensor names\n\
+say its family, see docs/submissions.md), or process:COMMAND (an external policy speaking JSON lines on stdin/stdout; the\n\
+command is split on spaces), e.g.\n  \
+uavnav bench --dataset out/quick --model 'process:python3 benchmark/policies/example_policy.py' --scenario quick --out out/bench\n  \
+uavnav bench --dataset out/quick --model onnx:../shared/fixtures/onnx/angle_tiny.onnx --scenario quick --out out/bench-onnx"
 )]
 pub struct BenchArgs {
     /// Dataset directory (its test-split routes are flown)
     #[arg(long)]
     dataset: PathBuf,
-    /// oracle, dead-reckoning, candle:DIR, or process:COMMAND
+    /// oracle, dead-reckoning, matcher, retrieval, candle:DIR, onnx:FILE, or process:COMMAND
     #[arg(long)]
     model: String,
+    /// MobileNetV2 weights of the built-in matcher and retrieval models
+    #[arg(long, default_value = super::train::DEFAULT_WEIGHTS)]
+    backbone_weights: PathBuf,
+    /// Feature cache of the retrieval model's gallery (the train split's frames)
+    #[arg(long, default_value = "data/feature-cache/mobilenet_v2")]
+    cache: PathBuf,
+    /// Runtime for onnx: models: tract (built in) or ort (ONNX Runtime, fetched by setup)
+    #[arg(long, default_value = "tract")]
+    runtime: String,
+    /// The ONNX Runtime library for --runtime ort (default: data/onnxruntime/, as setup fetches it)
+    #[arg(long)]
+    ort_library: Option<PathBuf>,
+    /// Threads each run of an onnx: model may use (flights already run in parallel, one per
+    /// --threads; with tract, more than one needs --threads 1)
+    #[arg(long, default_value_t = 1)]
+    model_threads: usize,
     /// Built-in scenario (paper, default, quick) or a TOML file
     #[arg(long, default_value = "quick")]
     scenario: String,
@@ -82,9 +109,14 @@ pub struct ReportArgs {
     map: Option<PathBuf>,
 }
 
-fn factory(args: &BenchArgs, work_dir: &Path) -> Result<Box<dyn PolicyFactory>> {
-    if args.candidates.is_some() && !args.model.starts_with("process:") {
-        bail!("--candidates is for matching policies run as process:COMMAND");
+fn factory(args: &BenchArgs, world: &World, work_dir: &Path) -> Result<Box<dyn PolicyFactory>> {
+    let matching = args.model == "matcher" || args.model.starts_with("process:") || args.model.starts_with("onnx:");
+    if args.candidates.is_some() && !matching {
+        bail!("--candidates is for matching policies: matcher, onnx:FILE or process:COMMAND");
+    }
+    let runtime = RuntimeKind::parse(&args.runtime).map_err(anyhow::Error::msg).context("--runtime")?;
+    if runtime != RuntimeKind::Tract && !args.model.starts_with("onnx:") {
+        bail!("--runtime is for onnx:FILE models");
     }
     if let Some(count) = args.candidates {
         check_candidate_count(count).map_err(anyhow::Error::msg).context("--candidates")?;
@@ -92,6 +124,11 @@ fn factory(args: &BenchArgs, work_dir: &Path) -> Result<Box<dyn PolicyFactory>> 
     let inner: Box<dyn PolicyFactory> = match args.model.as_str() {
         "oracle" => Box::new(OracleFactory),
         "dead-reckoning" => Box::new(DeadReckoningFactory),
+        "matcher" => {
+            let count = args.candidates.context("--model matcher matches against candidate sets: pass --candidates N")?;
+            Box::new(ReferenceMatcherFactory::candidates(frozen_mobilenet_v2(&args.backbone_weights)?, count))
+        }
+        "retrieval" => Box::new(retrieval(args)?),
         model if model.starts_with("candle:") => {
             let dir = Path::new(&model["candle:".len()..]);
             Box::new(
@@ -99,6 +136,18 @@ fn factory(args: &BenchArgs, work_dir: &Path) -> Result<Box<dyn PolicyFactory>> 
                     .map_err(anyhow::Error::msg)
                     .with_context(|| format!("loading {}", dir.display()))?,
             )
+        }
+        model if model.starts_with("onnx:") => {
+            let path = Path::new(&model["onnx:".len()..]);
+            let options = OnnxOptions {
+                runtime,
+                ort_library: locate_ort_library(args.ort_library.as_deref()),
+                threads: args.model_threads.max(1),
+                class_centroids: read_classes(&args.dataset.join(CLASSES_FILE))?.into_iter().map(|c| c.centroid).collect(),
+                frame_size: (world.camera.width_px as usize, world.camera.height_px as usize),
+                candidates: args.candidates,
+            };
+            Box::new(OnnxFactory::open(path, &options)?)
         }
         model => match model.strip_prefix("process:") {
             Some(command) => {
@@ -113,10 +162,46 @@ fn factory(args: &BenchArgs, work_dir: &Path) -> Result<Box<dyn PolicyFactory>> 
                     candidates: args.candidates,
                 })?)
             }
-            None => bail!("unknown model {model:?}: expected oracle, dead-reckoning, candle:DIR or process:COMMAND"),
+            None => bail!(
+                "unknown model {model:?}: expected oracle, dead-reckoning, matcher, retrieval, candle:DIR, onnx:FILE or process:COMMAND"
+            ),
         },
     };
     Ok(if args.homing { Box::new(HomingFactory::new(inner, HomingOptions::default())) } else { inner })
+}
+
+fn frozen_mobilenet_v2(weights: &Path) -> Result<Frozen> {
+    Frozen::open(BackboneKind::MobilenetV2, weights)
+        .with_context(|| format!("{}: backbone weights (scripts/setup.sh fetches them)", weights.display()))
+}
+
+/// The retrieval model: a gallery of the train split's frames (their features, through the
+/// cache that training uses) and their positions.
+fn retrieval(args: &BenchArgs) -> Result<ReferenceMatcherFactory> {
+    let backbone = frozen_mobilenet_v2(&args.backbone_weights)?;
+    let (weights_sha256, _) = sha256_file(&args.backbone_weights)?;
+    let cache = FeatureCache::open(&args.cache, backbone.width(), &weights_sha256)?;
+    let progress = super::bar(0, "gallery features");
+    let data = dataset_features(&args.dataset, &backbone, &cache, &progress)?;
+    progress.finish_and_clear();
+    let mut features = Vec::new();
+    let mut positions = Vec::new();
+    for (i, record) in data.records.iter().enumerate() {
+        if record.split == Split::Train {
+            features.extend_from_slice(data.row(i));
+            positions.push(record.position);
+        }
+    }
+    eprintln!(
+        "retrieval: a gallery of {} train frames ({} features computed, {} from {})",
+        positions.len(),
+        data.computed,
+        data.cached,
+        args.cache.display()
+    );
+    ReferenceMatcherFactory::gallery(backbone, &features, positions)
+        .map_err(anyhow::Error::msg)
+        .with_context(|| format!("{}: the retrieval gallery", args.dataset.display()))
 }
 
 fn print_timing(timing: &RunTiming, scenario: &Scenario, flights: usize) {
@@ -167,10 +252,17 @@ pub fn run_bench(args: BenchArgs) -> Result<ExitCode> {
     std::fs::create_dir_all(parent).with_context(|| format!("{}", parent.display()))?;
     let name = args.out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "bench".into());
     let work_dir = parent.join(format!(".{name}.work-{}", std::process::id()));
-    let factory = factory(&args, &work_dir)?;
-    let flights = plan_flights(&scenario, world.routes.len(), shard);
     let pool = rayon::ThreadPoolBuilder::new().num_threads(args.threads.unwrap_or(0)).build()?;
     let threads = pool.current_num_threads();
+    if args.model_threads > 1 && threads > 1 && args.runtime == "tract" && args.model.starts_with("onnx:") {
+        bail!(
+            "--model-threads {} with --threads {threads}: tract's threads would let waiting workers start other \
+             flights and charge them to the step; use --threads 1 for a multithreaded tract model, or --runtime ort",
+            args.model_threads
+        );
+    }
+    let factory = factory(&args, &world, &work_dir)?;
+    let flights = plan_flights(&scenario, world.routes.len(), shard);
 
     let progress = super::bar(0, "fly");
     let started = Instant::now();
@@ -199,6 +291,7 @@ pub fn run_bench(args: BenchArgs) -> Result<ExitCode> {
         tool: ToolInfo::current(),
         model: factory.name(),
         needs: factory.needs(),
+        runtime: factory.runtime(),
         scenario,
         dataset: world.dataset.clone(),
         shard,

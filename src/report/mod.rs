@@ -79,6 +79,9 @@ pub struct RunResults {
     pub tool: ToolInfo,
     pub model: String,
     pub needs: Needs,
+    /// The runtime and version that ran the model (`onnx:` models), else absent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub runtime: Option<String>,
     pub scenario: Scenario,
     pub dataset: DatasetRef,
     pub shard: Shard,
@@ -239,6 +242,7 @@ pub fn merge(runs: Vec<RunResults>) -> Result<Vec<RunResults>, ReportError> {
         let same = |g: &Vec<RunResults>| {
             let first = &g[0];
             first.model == run.model
+                && first.runtime == run.runtime
                 && first.scenario == run.scenario
                 && first.dataset.manifest_sha256 == run.dataset.manifest_sha256
         };

@@ -191,10 +191,7 @@ pub fn fly(
         record.altitudes_m.push(altitude_m);
         let candidates = match needs.candidates {
             Some(count) => match world.candidates(route, step, count, scenario.candidate_spacing_m, scenario.step_m) {
-                Ok((set, bytes)) => {
-                    record.storage_mb = bytes as f64 / 1e6;
-                    Some(set)
-                }
+                Ok(set) => Some(set),
                 Err(reason) => break Termination::PolicyFailed { reason: format!("candidates: {reason}") },
             },
             None => None,

@@ -41,4 +41,6 @@ pub enum SimError {
     Shard(String),
     #[error("cannot start the policy: {0}")]
     Policy(crate::adapter::PolicyError),
+    #[error("route {route_id}: candidate storage: {reason}")]
+    CandidateStorage { route_id: i32, reason: String },
 }

@@ -106,39 +106,64 @@ pub fn run_flights(
     let first = factory.create().map_err(SimError::Policy)?;
     let spare = std::sync::Mutex::new(Some(first));
     progress.set_length(flights.len() as u64);
-    let mut results: Vec<(FlightRecord, StepTiming)> = flights
-        .par_iter()
-        .map_init(
-            || None::<Box<dyn Policy>>,
-            |slot, spec| {
-                if slot.is_none() {
-                    *slot = spare.lock().ok().and_then(|mut s| s.take());
+    let fly_one = |slot: &mut Option<Box<dyn Policy>>, spec: &FlightSpec| {
+        if slot.is_none() {
+            *slot = spare.lock().ok().and_then(|mut s| s.take());
+        }
+        let (record, timing) = match slot {
+            Some(policy) => fly(world, scenario, spec, &effects[spec.set_index], needs, policy.as_mut()),
+            None => match factory.create() {
+                Ok(mut policy) => {
+                    let flown = fly(world, scenario, spec, &effects[spec.set_index], needs, policy.as_mut());
+                    *slot = Some(policy);
+                    flown
                 }
-                let (record, timing) = match slot {
-                    Some(policy) => fly(world, scenario, spec, &effects[spec.set_index], needs, policy.as_mut()),
-                    None => match factory.create() {
-                        Ok(mut policy) => {
-                            let flown = fly(world, scenario, spec, &effects[spec.set_index], needs, policy.as_mut());
-                            *slot = Some(policy);
-                            flown
-                        }
-                        Err(e) => {
-                            let mut failed = fly_nothing(world, scenario, spec);
-                            failed.termination = Termination::PolicyFailed { reason: e.to_string() };
-                            (failed, StepTiming::default())
-                        }
-                    },
-                };
-                if matches!(record.termination, Termination::PolicyFailed { .. }) {
-                    // A failed policy may be in any state; the next flight gets a fresh one.
-                    *slot = None;
+                Err(e) => {
+                    let mut failed = fly_nothing(world, scenario, spec);
+                    failed.termination = Termination::PolicyFailed { reason: e.to_string() };
+                    (failed, StepTiming::default())
                 }
-                progress.inc(1);
-                (record, timing)
             },
-        )
-        .collect();
+        };
+        if matches!(record.termination, Termination::PolicyFailed { .. }) {
+            // A failed policy may be in any state; the next flight gets a fresh one.
+            *slot = None;
+        }
+        progress.inc(1);
+        (record, timing)
+    };
+    // One worker flies in order, outside rayon's work stealing: a policy that waits on a
+    // thread pool of its own (a model run on several threads) would otherwise let the waiting
+    // worker start the next flight, and the step it waits in would be charged that flight.
+    let mut results: Vec<(FlightRecord, StepTiming)> = if rayon::current_num_threads() == 1 {
+        let mut slot = None;
+        flights.iter().map(|spec| fly_one(&mut slot, spec)).collect()
+    } else {
+        flights.par_iter().map_init(|| None::<Box<dyn Policy>>, fly_one).collect()
+    };
     results.sort_by_key(|(record, _)| record.flight_id);
+    if let Some(count) = needs.candidates {
+        // What a matching policy needs stored, per route flown: a figure of the route, not of
+        // a step, so it is computed here and not charged to any step's observation.
+        let mut flown: Vec<usize> = flights.iter().map(|spec| spec.route_index).collect();
+        flown.sort_unstable();
+        flown.dedup();
+        let storage: BTreeMap<i32, u64> = flown
+            .par_iter()
+            .map(|&index| {
+                let route = &world.routes[index];
+                world
+                    .candidate_storage_bytes(route, count, scenario.candidate_spacing_m, scenario.step_m)
+                    .map(|bytes| (route.route_id, bytes))
+                    .map_err(|reason| SimError::CandidateStorage { route_id: route.route_id, reason })
+            })
+            .collect::<Result<_, _>>()?;
+        for (record, _) in &mut results {
+            if record.steps > 0 {
+                record.storage_mb = storage.get(&record.route_id).copied().unwrap_or(0) as f64 / 1e6;
+            }
+        }
+    }
     let mut per_set: BTreeMap<String, StepTiming> = BTreeMap::new();
     for (record, t) in &results {
         per_set.entry(record.set.clone()).or_default().add(t);

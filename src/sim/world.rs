@@ -17,6 +17,9 @@ use crate::dataset::{tables, Split, MANIFEST_FILE, ROUTES_FILE};
 use crate::geo::{MapPoint, OpenOptions, Orthophoto};
 use crate::route::Polyline;
 
+/// A candidate set rendered on first use (or why it could not be).
+type LazySet = OnceLock<Result<Arc<CandidateSet>, String>>;
+
 /// A test route as flights use it.
 pub struct FlightRoute {
     pub route_id: i32,
@@ -25,13 +28,10 @@ pub struct FlightRoute {
     pub end: MapPoint,
     pub altitude_m: f64,
     pub end_frame: Arc<RgbImage>,
-    candidates: OnceLock<Result<RouteCandidates, String>>,
-}
-
-/// Every candidate set of a route, and what they weigh encoded.
-struct RouteCandidates {
-    sets: Vec<Arc<CandidateSet>>,
-    encoded_bytes: u64,
+    /// The route's candidate sets, each rendered when a flight first reaches it.
+    candidates: OnceLock<Vec<LazySet>>,
+    /// What all of the route's sets weigh encoded, bytes.
+    candidate_bytes: OnceLock<Result<u64, String>>,
 }
 
 /// Where the results came from, for reports and for merging shards.
@@ -143,6 +143,7 @@ impl World {
                 altitude_m: record.altitude_m,
                 end_frame: Arc::new(end_frame),
                 candidates: OnceLock::new(),
+                candidate_bytes: OnceLock::new(),
             });
         }
         let dataset_ref = DatasetRef {
@@ -154,8 +155,8 @@ impl World {
         Ok(World { map, renderer, camera, crs, routes, dataset: dataset_ref })
     }
 
-    /// The candidate set of a route at step `index` (the ideal point at `index x step_m`),
-    /// rendering all of the route's sets on first use.
+    /// The candidate set of a route at step `index` (the ideal point at `index x step_m`; the
+    /// last set past the route's end), rendered on first use and shared by every flight.
     ///
     /// # Errors
     /// A candidate that cannot be rendered (its centre off the map is filled, not an error).
@@ -166,50 +167,73 @@ impl World {
         count: usize,
         spacing_m: f64,
         step_m: f64,
-    ) -> Result<(Arc<CandidateSet>, u64), String> {
-        let all = route.candidates.get_or_init(|| self.render_candidates(route, count, spacing_m, step_m));
-        let all = all.as_ref().map_err(Clone::clone)?;
-        let last = all.sets.len().saturating_sub(1);
-        Ok((all.sets[(index as usize).min(last)].clone(), all.encoded_bytes))
+    ) -> Result<Arc<CandidateSet>, String> {
+        let sets = route.candidates.get_or_init(|| {
+            let sets_needed = (route.plan.length_m() / step_m).ceil() as usize + 1;
+            (0..sets_needed).map(|_| OnceLock::new()).collect()
+        });
+        let index = (index as usize).min(sets.len().saturating_sub(1));
+        sets[index]
+            .get_or_init(|| self.render_candidate_set(route, index as u32, count, spacing_m, step_m).map(Arc::new))
+            .clone()
     }
 
-    fn render_candidates(
+    /// What a matching policy needs stored for a route: every candidate set of it, encoded as
+    /// the dataset stores frames. Computed once per route, apart from the flights' steps.
+    ///
+    /// # Errors
+    /// As [`World::candidates`].
+    pub fn candidate_storage_bytes(
         &self,
         route: &FlightRoute,
         count: usize,
         spacing_m: f64,
         step_m: f64,
-    ) -> Result<RouteCandidates, String> {
-        let sets_needed = (route.plan.length_m() / step_m).ceil() as u32 + 1;
-        let offsets = candidate_offsets(count, spacing_m);
-        let mut sets = Vec::with_capacity(sets_needed as usize);
-        let mut encoded_bytes = 0u64;
-        for index in 0..sets_needed {
-            let (centre, heading_deg) = route.plan.at(index as f64 * step_m);
-            let mut candidates = Vec::with_capacity(offsets.len());
-            for (dx, dy) in &offsets {
-                let position = MapPoint::new(centre.x_m + dx, centre.y_m + dy);
-                // A candidate beyond the map edge is a grey view at a known position.
-                let image = if self.map.georef.contains(position) {
-                    let pose = Pose { position, altitude_m: route.altitude_m, heading_deg };
-                    self.renderer.render(&self.camera, &pose).map(|(image, _)| image).map_err(|e| e.to_string())?
-                } else {
-                    RgbImage::from_pixel(self.camera.width_px, self.camera.height_px, image::Rgb([128, 128, 128]))
-                };
-                encoded_bytes += encoded_png_bytes(&image)?;
-                candidates.push(Candidate { image: Arc::new(image), position, heading_deg });
-            }
-            sets.push(Arc::new(CandidateSet { route_id: route.route_id, index, candidates }));
+    ) -> Result<u64, String> {
+        route
+            .candidate_bytes
+            .get_or_init(|| {
+                let sets_needed = (route.plan.length_m() / step_m).ceil() as u32 + 1;
+                let mut total = 0;
+                for index in 0..sets_needed {
+                    let set = self.candidates(route, index, count, spacing_m, step_m)?;
+                    for candidate in &set.candidates {
+                        total += encoded_png_bytes(&candidate.image, &self.camera)?;
+                    }
+                }
+                Ok(total)
+            })
+            .clone()
+    }
+
+    fn render_candidate_set(
+        &self,
+        route: &FlightRoute,
+        index: u32,
+        count: usize,
+        spacing_m: f64,
+        step_m: f64,
+    ) -> Result<CandidateSet, String> {
+        let (centre, heading_deg) = route.plan.at(f64::from(index) * step_m);
+        let mut candidates = Vec::with_capacity(count);
+        for (dx, dy) in candidate_offsets(count, spacing_m) {
+            let position = MapPoint::new(centre.x_m + dx, centre.y_m + dy);
+            // A candidate beyond the map edge is a grey view at a known position.
+            let image = if self.map.georef.contains(position) {
+                let pose = Pose { position, altitude_m: route.altitude_m, heading_deg };
+                self.renderer.render(&self.camera, &pose).map(|(image, _)| image).map_err(|e| e.to_string())?
+            } else {
+                RgbImage::from_pixel(self.camera.width_px, self.camera.height_px, image::Rgb([128, 128, 128]))
+            };
+            candidates.push(Candidate { image: Arc::new(image), position, heading_deg });
         }
-        Ok(RouteCandidates { sets, encoded_bytes })
+        Ok(CandidateSet { route_id: route.route_id, index, candidates })
     }
 }
 
-/// Size of an image as the dataset stores frames (PNG, default compression).
-fn encoded_png_bytes(image: &RgbImage) -> Result<u64, String> {
+/// Size of an image as the dataset stores frames (its PNG encoder and settings).
+fn encoded_png_bytes(image: &RgbImage, camera: &Camera) -> Result<u64, String> {
     let mut bytes = Vec::new();
-    image
-        .write_with_encoder(image::codecs::png::PngEncoder::new(&mut bytes))
-        .map_err(|e| format!("PNG encoding: {e}"))?;
+    crate::dataset::build::encode_png(image.as_raw(), camera, &mut bytes).map_err(|e| format!("PNG encoding: {e}"))?;
     Ok(bytes.len() as u64)
 }

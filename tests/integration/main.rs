@@ -10,6 +10,7 @@ mod docs;
 mod geo_inputs;
 mod ingest;
 mod layers;
+mod onnx;
 mod split;
 mod train;
 mod validate;

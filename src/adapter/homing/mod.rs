@@ -66,6 +66,9 @@ impl PolicyFactory for HomingFactory {
     fn needs(&self) -> Needs {
         self.inner.needs()
     }
+    fn runtime(&self) -> Option<String> {
+        self.inner.runtime()
+    }
     fn create(&self) -> Result<Box<dyn Policy>, PolicyError> {
         Ok(Box::new(Homing { inner: self.inner.create()?, options: self.options, flight: None }))
     }

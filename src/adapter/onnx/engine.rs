@@ -1,0 +1,252 @@
+//! The two runtimes an ONNX submission can be scored with, behind one small trait: tract (pure
+//! Rust, the default, always built in) and ONNX Runtime (the fast path, loaded at run time from
+//! the `libonnxruntime.so` that `scripts/fetch_data.sh` takes out of the PyPI wheel, after its
+//! sha256 is checked again here).
+
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, OnceLock};
+
+use tract_onnx::prelude::*;
+
+use super::contract::Contract;
+use crate::dataset::manifest::sha256_file;
+
+/// The tract-onnx release this binary is built with (Cargo.lock pins it; a test checks).
+pub const TRACT_VERSION: &str = "0.23.10";
+/// The ONNX Runtime release the fast path is verified against.
+pub const ORT_VERSION: &str = "1.32.0";
+/// sha256 of `libonnxruntime.so.1.32.0` in `onnxruntime-1.32.0-cp311-cp311-manylinux_2_28_x86_64.whl`.
+pub const ORT_LIBRARY_SHA256: &str = "6c1585d1bbf45b0712ea4a21b705c5fcb4ba04ff2e30f1fbf81a49faf658638f";
+/// Where `scripts/fetch_data.sh` puts the library, relative to the repository root.
+pub const ORT_LIBRARY_DEFAULT: &str = "data/onnxruntime/libonnxruntime.so.1.32.0";
+
+/// A runtime's failure, as one line.
+#[derive(Debug, Clone, thiserror::Error)]
+pub enum EngineError {
+    #[error("{path}: {runtime} cannot load the model: {reason}")]
+    Load { path: PathBuf, runtime: &'static str, reason: String },
+    #[error("ONNX Runtime library {path}: {reason}")]
+    Library { path: PathBuf, reason: String },
+    #[error("{runtime} run failed: {reason}")]
+    Run { runtime: &'static str, reason: String },
+}
+
+/// Which runtime scores a submission.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RuntimeKind {
+    Tract,
+    Ort,
+}
+
+impl RuntimeKind {
+    /// # Errors
+    /// A name other than `tract` or `ort`.
+    pub fn parse(text: &str) -> Result<RuntimeKind, String> {
+        match text {
+            "tract" => Ok(RuntimeKind::Tract),
+            "ort" => Ok(RuntimeKind::Ort),
+            other => Err(format!("unknown runtime {other:?}: expected tract or ort")),
+        }
+    }
+
+    /// The runtime and its version, as results record it.
+    pub fn describe(self) -> String {
+        match self {
+            RuntimeKind::Tract => format!("tract-onnx {TRACT_VERSION}"),
+            RuntimeKind::Ort => format!("onnxruntime {ORT_VERSION}"),
+        }
+    }
+}
+
+/// One input tensor, in the model's layout.
+pub struct InputTensor<'a> {
+    pub name: &'a str,
+    pub shape: &'a [usize],
+    pub data: &'a [f32],
+}
+
+/// A loaded model, run by one policy at a time.
+pub trait Engine: Send {
+    /// Runs the model and returns the named output, flattened.
+    ///
+    /// # Errors
+    /// The runtime failed.
+    fn run(&mut self, inputs: &[InputTensor], output: &str) -> Result<Vec<f32>, EngineError>;
+}
+
+/// Loads a model once and makes an [`Engine`] per policy.
+pub trait EngineFactory: Send + Sync {
+    /// # Errors
+    /// The runtime cannot make a session.
+    fn create(&self) -> Result<Box<dyn Engine>, EngineError>;
+}
+
+/// tract: the model is optimised once into a plan every policy shares.
+pub struct TractFactory {
+    plan: Arc<TypedRunnableModel>,
+    input_order: Vec<String>,
+}
+
+impl TractFactory {
+    /// Parses, types and optimises the model for the contract's concrete shapes, with tract's
+    /// multithreaded matrix products on `threads` threads.
+    ///
+    /// # Errors
+    /// An operator tract does not have, or shapes it cannot infer.
+    pub fn new(
+        contract: &Contract,
+        model: &tract_onnx::pb::ModelProto,
+        threads: usize,
+    ) -> Result<TractFactory, EngineError> {
+        let load = |e: TractError| EngineError::Load {
+            path: contract.path.clone(),
+            runtime: "tract",
+            reason: format!("{e:#}").replace('\n', " "),
+        };
+        let mut inference = tract_onnx::onnx().model_for_proto_model(model).map_err(load)?;
+        let shapes = contract.input_shapes();
+        for (index, (_, shape)) in shapes.iter().enumerate() {
+            inference = inference.with_input_fact(index, f32::fact(shape).into()).map_err(load)?;
+        }
+        inference.select_outputs_by_name([contract.output.tensor_name()]).map_err(load)?;
+        let typed = inference.into_optimized().map_err(load)?;
+        let executor = if threads > 1 { Some(tract_linalg::multithread::Executor::multithread(threads)) } else { None };
+        let options = RunOptions { executor, ..RunOptions::default() };
+        let plan = typed.into_runnable_with_options(&options).map_err(load)?;
+        Ok(TractFactory { plan, input_order: shapes.into_iter().map(|(name, _)| name).collect() })
+    }
+}
+
+impl EngineFactory for TractFactory {
+    fn create(&self) -> Result<Box<dyn Engine>, EngineError> {
+        Ok(Box::new(TractEngine { plan: self.plan.clone(), input_order: self.input_order.clone() }))
+    }
+}
+
+struct TractEngine {
+    plan: Arc<TypedRunnableModel>,
+    input_order: Vec<String>,
+}
+
+impl Engine for TractEngine {
+    fn run(&mut self, inputs: &[InputTensor], _output: &str) -> Result<Vec<f32>, EngineError> {
+        let fail = |e: TractError| EngineError::Run { runtime: "tract", reason: format!("{e:#}") };
+        let mut values = TVec::new();
+        for name in &self.input_order {
+            let input = inputs
+                .iter()
+                .find(|i| i.name == name)
+                .ok_or_else(|| EngineError::Run { runtime: "tract", reason: format!("no value for input {name}") })?;
+            values.push(Tensor::from_shape(input.shape, input.data).map_err(fail)?.into_tvalue());
+        }
+        let outputs = self.plan.run(values).map_err(fail)?;
+        let first = outputs.first().ok_or_else(|| EngineError::Run { runtime: "tract", reason: "no output".into() })?;
+        Ok(first.to_plain_array_view::<f32>().map_err(fail)?.iter().copied().collect())
+    }
+}
+
+/// The ONNX Runtime library, loaded once per process after its checksum is verified.
+static ORT_ENVIRONMENT: OnceLock<Result<ort::environment::Environment, EngineError>> = OnceLock::new();
+
+/// Finds the ONNX Runtime library: `explicit`, else `UAVNAV_ORT_LIBRARY`, else
+/// [`ORT_LIBRARY_DEFAULT`] under the working directory or the repository the binary was built
+/// in.
+pub fn locate_ort_library(explicit: Option<&Path>) -> PathBuf {
+    if let Some(path) = explicit {
+        return path.to_path_buf();
+    }
+    if let Some(path) = std::env::var_os("UAVNAV_ORT_LIBRARY").filter(|p| !p.is_empty()) {
+        return PathBuf::from(path);
+    }
+    let here = PathBuf::from(ORT_LIBRARY_DEFAULT);
+    if here.exists() {
+        return here;
+    }
+    let built_in = Path::new(env!("CARGO_MANIFEST_DIR")).join(ORT_LIBRARY_DEFAULT);
+    if built_in.exists() {
+        built_in
+    } else {
+        here
+    }
+}
+
+fn ort_environment(library: &Path) -> Result<&'static ort::environment::Environment, EngineError> {
+    let result = ORT_ENVIRONMENT.get_or_init(|| {
+        let fail = |reason: String| EngineError::Library { path: library.to_path_buf(), reason };
+        if !library.exists() {
+            return Err(fail("not found; `bash scripts/fetch_data.sh` fetches it (or pass --ort-library)".into()));
+        }
+        let (sha, _) = sha256_file(library).map_err(|e| fail(e.to_string()))?;
+        if sha != ORT_LIBRARY_SHA256 {
+            return Err(fail(format!("sha256 {sha}, expected {ORT_LIBRARY_SHA256} (onnxruntime {ORT_VERSION})")));
+        }
+        let builder = ort::init_from(library).map_err(|e| fail(e.to_string()))?;
+        builder.with_name("uavnav").with_telemetry(false).build().map_err(|e| fail(e.to_string()))
+    });
+    result.as_ref().map_err(Clone::clone)
+}
+
+/// ONNX Runtime: one session per policy (a session runs one call at a time).
+pub struct OrtFactory {
+    environment: &'static ort::environment::Environment,
+    path: PathBuf,
+    bytes: Arc<Vec<u8>>,
+    threads: usize,
+}
+
+impl OrtFactory {
+    /// Loads and verifies the library, and makes one session to check the model.
+    ///
+    /// # Errors
+    /// A missing or unverified library, or a model ONNX Runtime refuses.
+    pub fn new(contract: &Contract, bytes: Vec<u8>, library: &Path, threads: usize) -> Result<OrtFactory, EngineError> {
+        let environment = ort_environment(library)?;
+        let factory =
+            OrtFactory { environment, path: contract.path.clone(), bytes: Arc::new(bytes), threads: threads.max(1) };
+        factory.session()?;
+        Ok(factory)
+    }
+
+    fn session(&self) -> Result<ort::session::Session, EngineError> {
+        let load = |reason: String| EngineError::Load { path: self.path.clone(), runtime: "onnxruntime", reason };
+        ort::session::Session::builder(self.environment)
+            .map_err(|e| load(e.to_string()))?
+            .with_optimization_level(ort::session::builder::GraphOptimizationLevel::Level3)
+            .map_err(|e| load(e.to_string()))?
+            // One thread (bench's default) has no pool to spin; more are for one flight at a time.
+            .with_intra_threads(self.threads)
+            .map_err(|e| load(e.to_string()))?
+            .commit_from_memory(&self.bytes)
+            .map_err(|e| load(e.to_string()))
+    }
+}
+
+impl EngineFactory for OrtFactory {
+    fn create(&self) -> Result<Box<dyn Engine>, EngineError> {
+        Ok(Box::new(OrtEngine { session: self.session()? }))
+    }
+}
+
+struct OrtEngine {
+    session: ort::session::Session,
+}
+
+impl Engine for OrtEngine {
+    fn run(&mut self, inputs: &[InputTensor], output: &str) -> Result<Vec<f32>, EngineError> {
+        let fail = |e: ort::Error| EngineError::Run { runtime: "onnxruntime", reason: e.to_string() };
+        let mut values: Vec<(std::borrow::Cow<str>, ort::session::SessionInputValue)> =
+            Vec::with_capacity(inputs.len());
+        for input in inputs {
+            let shape: Vec<i64> = input.shape.iter().map(|&d| d as i64).collect();
+            let tensor = ort::value::Tensor::from_array((shape, input.data.to_vec())).map_err(fail)?;
+            values.push((input.name.to_string().into(), tensor.into()));
+        }
+        let outputs = self.session.run(values).map_err(fail)?;
+        let value = outputs
+            .get(output)
+            .ok_or_else(|| EngineError::Run { runtime: "onnxruntime", reason: format!("no output {output}") })?;
+        let (_, data) = value.try_extract_tensor::<f32>().map_err(fail)?;
+        Ok(data.to_vec())
+    }
+}
