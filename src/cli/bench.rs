@@ -54,7 +54,7 @@ pub struct BenchArgs {
     #[arg(long)]
     ort_library: Option<PathBuf>,
     /// Threads each run of an onnx: model may use (flights already run in parallel, one per
-    /// --threads; with tract, more than one needs --threads 1)
+    /// --threads)
     #[arg(long, default_value_t = 1)]
     model_threads: usize,
     /// Built-in scenario (paper, default, quick) or a TOML file
@@ -254,13 +254,6 @@ pub fn run_bench(args: BenchArgs) -> Result<ExitCode> {
     let work_dir = parent.join(format!(".{name}.work-{}", std::process::id()));
     let pool = rayon::ThreadPoolBuilder::new().num_threads(args.threads.unwrap_or(0)).build()?;
     let threads = pool.current_num_threads();
-    if args.model_threads > 1 && threads > 1 && args.runtime == "tract" && args.model.starts_with("onnx:") {
-        bail!(
-            "--model-threads {} with --threads {threads}: tract's threads would let waiting workers start other \
-             flights and charge them to the step; use --threads 1 for a multithreaded tract model, or --runtime ort",
-            args.model_threads
-        );
-    }
     let factory = factory(&args, &world, &work_dir)?;
     let flights = plan_flights(&scenario, world.routes.len(), shard);
 

@@ -41,6 +41,8 @@ pub enum SimError {
     Shard(String),
     #[error("cannot start the policy: {0}")]
     Policy(crate::adapter::PolicyError),
+    #[error("cannot start a flight worker: {0}")]
+    Worker(String),
     #[error("route {route_id}: candidate storage: {reason}")]
     CandidateStorage { route_id: i32, reason: String },
 }
