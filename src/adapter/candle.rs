@@ -1,6 +1,8 @@
-//! The `candle:DIR` backend: a trained navigator (see `uavnav train`) behind the adapter. Each
-//! step costs one backbone pass: the features of the last K frames are kept between steps, and
-//! the end frame's are computed once per flight.
+//! The `candle:DIR` backend: a model trained by `uavnav train` behind the adapter, either the
+//! navigator (each step costs one backbone pass: the features of the last K frames are kept
+//! between steps, and the end frame's are computed once per flight) or the classification
+//! reference model (the frame's predicted class's centroid is the position estimate). The
+//! directory's `config.json` says which.
 
 use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
@@ -13,6 +15,7 @@ use crate::dataset::manifest::sha256_file;
 use crate::geo::MapPoint;
 use crate::models::angle_robust::AngleRobust;
 use crate::models::backbone::{BackboneKind, Frozen};
+use crate::models::classifier::{self, Classifier, CLASSIFIER_FORMAT};
 use crate::models::saved::{displacement_guidance, load, ModelConfig, BACKBONE_FILE};
 
 struct Shared {
@@ -20,6 +23,36 @@ struct Shared {
     backbone: Frozen,
     model: AngleRobust,
     config: ModelConfig,
+}
+
+/// Opens a model directory of `uavnav train`, whichever model it holds.
+///
+/// # Errors
+/// As [`NavigatorFactory::open`] or [`ClassifierFactory::open`].
+pub fn open(dir: &Path, backbone_override: Option<&Path>) -> Result<Box<dyn PolicyFactory>, PolicyError> {
+    let format = classifier::saved_format(dir).map_err(|e| PolicyError::Start(e.to_string()))?;
+    if format == CLASSIFIER_FORMAT {
+        Ok(Box::new(ClassifierFactory::open(dir, backbone_override)?))
+    } else {
+        Ok(Box::new(NavigatorFactory::open(dir, backbone_override)?))
+    }
+}
+
+/// Opens backbone weights and checks they are the ones a model was trained with.
+fn verified_backbone(kind: BackboneKind, weights: &Path, sha256: &str, dir: &Path) -> Result<Frozen, PolicyError> {
+    let (sha, _) = sha256_file(weights).map_err(|e| PolicyError::Start(format!("backbone weights: {e}")))?;
+    if sha != sha256 {
+        return Err(PolicyError::Start(format!(
+            "{}: not the backbone {} was trained with",
+            weights.display(),
+            dir.display()
+        )));
+    }
+    Frozen::open(kind, weights).map_err(|e| PolicyError::Start(e.to_string()))
+}
+
+fn leaf_name(dir: &Path) -> String {
+    dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()
 }
 
 /// Loads a model directory once; every worker's policy shares it.
@@ -35,24 +68,26 @@ impl NavigatorFactory {
         let (model, config) = load(dir).map_err(|e| PolicyError::Start(e.to_string()))?;
         let kind = BackboneKind::parse(&config.backbone)
             .ok_or_else(|| PolicyError::Start(format!("{}: unknown backbone {:?}", dir.display(), config.backbone)))?;
-        let backbone = if config.backbone_trained {
+        if config.backbone_trained {
             // Trained with the navigator: its weights are the model's own.
-            Frozen::open(kind, &dir.join(BACKBONE_FILE))
-        } else {
-            let weights = backbone_override
-                .map(Path::to_path_buf)
-                .or_else(|| config.options.backbone_weights.as_ref().map(PathBuf::from))
-                .ok_or_else(|| PolicyError::Start(format!("{}: the model names no backbone weights", dir.display())))?;
-            let (sha, _) = sha256_file(&weights).map_err(|e| PolicyError::Start(format!("backbone weights: {e}")))?;
-            if sha != config.backbone_sha256 {
-                return Err(PolicyError::Start(format!(
-                    "{}: not the backbone the model was trained with",
-                    weights.display()
-                )));
-            }
-            Frozen::open(kind, &weights)
+            let backbone =
+                Frozen::open(kind, &dir.join(BACKBONE_FILE)).map_err(|e| PolicyError::Start(e.to_string()))?;
+            return NavigatorFactory::with_backbone(dir, model, config, backbone);
         }
-        .map_err(|e| PolicyError::Start(e.to_string()))?;
+        let weights = backbone_override
+            .map(Path::to_path_buf)
+            .or_else(|| config.options.backbone_weights.as_ref().map(PathBuf::from))
+            .ok_or_else(|| PolicyError::Start(format!("{}: the model names no backbone weights", dir.display())))?;
+        let backbone = verified_backbone(kind, &weights, &config.backbone_sha256, dir)?;
+        NavigatorFactory::with_backbone(dir, model, config, backbone)
+    }
+
+    fn with_backbone(
+        dir: &Path,
+        model: AngleRobust,
+        config: ModelConfig,
+        backbone: Frozen,
+    ) -> Result<NavigatorFactory, PolicyError> {
         if backbone.width() != config.config.feature_dim {
             return Err(PolicyError::Start(format!(
                 "{}: a {}-d backbone for a navigator of {}-d tokens",
@@ -61,8 +96,8 @@ impl NavigatorFactory {
                 config.config.feature_dim
             )));
         }
-        let leaf = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-        Ok(NavigatorFactory { shared: Arc::new(Shared { name: format!("candle:{leaf}"), backbone, model, config }) })
+        let name = format!("candle:{}", leaf_name(dir));
+        Ok(NavigatorFactory { shared: Arc::new(Shared { name, backbone, model, config }) })
     }
 }
 
@@ -122,5 +157,76 @@ impl Policy for Navigator {
         let angle = out.angle.to_vec2::<f32>().map_err(model_error)?;
         let (sin, cos) = (angle[0][0] as f64, angle[0][1] as f64);
         Ok(Answer::Heading { heading_deg: sin.atan2(cos).to_degrees() })
+    }
+}
+
+struct ClassifierShared {
+    name: String,
+    backbone: Frozen,
+    model: Classifier,
+    centroids: Vec<MapPoint>,
+}
+
+/// The classification reference model of `uavnav train --model classifier`.
+pub struct ClassifierFactory {
+    shared: Arc<ClassifierShared>,
+}
+
+impl ClassifierFactory {
+    /// # Errors
+    /// A directory that cannot be loaded, or backbone weights that are missing or not the
+    /// ones it was trained with.
+    pub fn open(dir: &Path, backbone_override: Option<&Path>) -> Result<ClassifierFactory, PolicyError> {
+        let (model, saved) = classifier::load(dir).map_err(|e| PolicyError::Start(e.to_string()))?;
+        let weights =
+            backbone_override.map_or_else(|| PathBuf::from(&saved.options.backbone_weights), Path::to_path_buf);
+        let backbone = verified_backbone(BackboneKind::MobilenetV2, &weights, &saved.backbone_sha256, dir)?;
+        if backbone.width() != saved.config.feature_dim {
+            return Err(PolicyError::Start(format!(
+                "{}: a {}-d backbone for a classifier of {}-d features",
+                dir.display(),
+                backbone.width(),
+                saved.config.feature_dim
+            )));
+        }
+        let centroids = saved.centroids.iter().map(|c| MapPoint::new(c[0], c[1])).collect();
+        let name = format!("candle:{}", leaf_name(dir));
+        Ok(ClassifierFactory { shared: Arc::new(ClassifierShared { name, backbone, model, centroids }) })
+    }
+}
+
+impl PolicyFactory for ClassifierFactory {
+    fn name(&self) -> String {
+        self.shared.name.clone()
+    }
+    fn needs(&self) -> Needs {
+        Needs::default()
+    }
+    fn create(&self) -> Result<Box<dyn Policy>, PolicyError> {
+        Ok(Box::new(ClassifierPolicy { shared: self.shared.clone() }))
+    }
+}
+
+struct ClassifierPolicy {
+    shared: Arc<ClassifierShared>,
+}
+
+impl Policy for ClassifierPolicy {
+    fn reset(&mut self, _briefing: &Briefing) -> Result<(), PolicyError> {
+        Ok(())
+    }
+
+    fn step(&mut self, observation: &Observation) -> Result<Answer, PolicyError> {
+        let current = observation.current().ok_or_else(|| PolicyError::Io("no frame".into()))?;
+        let features = self.shared.backbone.features(&current.image).map_err(model_error)?;
+        let x = Tensor::from_vec(features, (1, self.shared.backbone.width()), &Device::Cpu).map_err(model_error)?;
+        let logits = self.shared.model.forward(&x).map_err(model_error)?;
+        let class = logits.argmax(1).and_then(|c| c.to_vec1::<u32>()).map_err(model_error)?;
+        let position = class
+            .first()
+            .and_then(|&c| self.shared.centroids.get(c as usize))
+            .copied()
+            .ok_or_else(|| PolicyError::Io("model: a class without a centroid".into()))?;
+        Ok(Answer::Position { position })
     }
 }

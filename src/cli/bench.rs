@@ -131,11 +131,9 @@ fn factory(args: &BenchArgs, world: &World, work_dir: &Path) -> Result<Box<dyn P
         "retrieval" => Box::new(retrieval(args)?),
         model if model.starts_with("candle:") => {
             let dir = Path::new(&model["candle:".len()..]);
-            Box::new(
-                uavnav::adapter::candle::NavigatorFactory::open(dir, None)
-                    .map_err(anyhow::Error::msg)
-                    .with_context(|| format!("loading {}", dir.display()))?,
-            )
+            uavnav::adapter::candle::open(dir, None)
+                .map_err(anyhow::Error::msg)
+                .with_context(|| format!("loading {}", dir.display()))?
         }
         model if model.starts_with("onnx:") => {
             let path = Path::new(&model["onnx:".len()..]);

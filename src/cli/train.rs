@@ -10,6 +10,8 @@ use clap::Args;
 
 use uavnav::models::angle_robust::Variant;
 use uavnav::models::backbone::BackboneKind;
+use uavnav::models::classifier::ClassifierOptions;
+use uavnav::train::classifier::train_classifier;
 use uavnav::train::RolloutOptions;
 use uavnav::train::{train, TrainOptions};
 
@@ -21,7 +23,9 @@ pub struct TrainArgs {
     /// Dataset directory
     #[arg(long)]
     dataset: PathBuf,
-    /// angle-robust, or an ablation: backbone, backbone-fc, no-cph, no-nph, no-heads
+    /// angle-robust, or an ablation: backbone, backbone-fc, no-cph, no-nph, no-heads; or
+    /// classifier (the classification reference: a head over the frozen features that names
+    /// the frame's position class)
     #[arg(long, default_value = "angle-robust")]
     model: String,
     /// Output model directory (config.json, model.safetensors, log.csv)
@@ -87,8 +91,15 @@ pub struct TrainArgs {
 }
 
 pub fn run_train(args: TrainArgs) -> Result<ExitCode> {
+    if args.model == "classifier" {
+        return run_train_classifier(&args);
+    }
     let variant = Variant::parse(&args.model).with_context(|| {
-        format!("unknown model {:?}: expected one of {}", args.model, Variant::ALL.map(|v| v.name()).join(", "))
+        format!(
+            "unknown model {:?}: expected classifier or one of {}",
+            args.model,
+            Variant::ALL.map(|v| v.name()).join(", ")
+        )
     })?;
     let backbone = BackboneKind::parse(&args.backbone).with_context(|| {
         format!(
@@ -173,6 +184,49 @@ pub fn run_train(args: TrainArgs) -> Result<ExitCode> {
         variant.name(),
         config.parameters,
         config.epochs_done,
+        started.elapsed().as_secs_f64(),
+        args.out.display()
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `uavnav train --model classifier`: the classification reference model.
+fn run_train_classifier(args: &TrainArgs) -> Result<ExitCode> {
+    if args.backbone != "mobilenet-v2" || args.fine_tune || args.rollouts > 0 || args.resume {
+        anyhow::bail!("--model classifier trains a head over frozen mobilenet-v2 features: no --backbone, --fine-tune, --rollouts or --resume");
+    }
+    if args.out.join("config.json").exists() {
+        anyhow::bail!("{}: a model exists; choose another --out", args.out.display());
+    }
+    let weights = args.backbone_weights.clone().unwrap_or_else(|| PathBuf::from(DEFAULT_WEIGHTS));
+    let cache = args.cache.clone().unwrap_or_else(|| PathBuf::from("data/feature-cache/mobilenet_v2"));
+    let options = ClassifierOptions {
+        epochs: args.epochs,
+        batch: args.batch,
+        lr: args.lr,
+        weight_decay: args.weight_decay,
+        seed: args.seed,
+        backbone_weights: weights.display().to_string(),
+    };
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(args.threads.unwrap_or(0)).build()?;
+    let started = Instant::now();
+    let progress = super::bar(0, "features");
+    println!("epoch,lr,loss,test_accuracy,test_median_error_m,seconds");
+    let saved = pool
+        .install(|| {
+            train_classifier(&args.dataset, &args.out, &options, &cache, &progress, &mut |r| {
+                println!(
+                    "{},{:.2e},{:.4},{:.3},{:.1},{:.1}",
+                    r.epoch, r.lr, r.loss, r.test_accuracy, r.test_median_error_m, r.seconds
+                )
+            })
+        })
+        .with_context(|| format!("training on {}", args.dataset.display()))?;
+    println!(
+        "trained classifier ({} parameters over {} classes, MobileNetV2 features frozen) for {} epochs in {:.1} s into {}",
+        saved.parameters,
+        saved.config.classes,
+        saved.epochs_done,
         started.elapsed().as_secs_f64(),
         args.out.display()
     );

@@ -7,6 +7,7 @@
 //! checkpoint (safetensors plus a JSON config, [`crate::models::saved`]) after every epoch, from
 //! which training resumes.
 
+pub mod classifier;
 pub mod features;
 pub mod rollouts;
 

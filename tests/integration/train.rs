@@ -183,3 +183,77 @@ fn mobilenet_v3_small_trains_from_scratch_with_the_navigator_and_flies() {
 
     fly(&dataset, &model, &dir.path().join("bench"));
 }
+
+#[test]
+fn the_classifier_trains_deterministically_and_flies_as_candle() {
+    let dir = tempdir().unwrap();
+    let (dataset, _) = build_tiny(dir.path(), "d");
+    let cache = dir.path().join("cache");
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    let text = train(&dataset, &a, &cache, "3", &["--model", "classifier", "--threads", "1"]);
+    assert!(text.contains("trained classifier") && text.contains("over 12 classes"), "{text}");
+    train(&dataset, &b, &cache, "3", &["--model", "classifier", "--threads", "2"]);
+    let weights_of = |d: &Path| std::fs::read(d.join("model.safetensors")).unwrap();
+    assert_eq!(weights_of(&a), weights_of(&b), "same seed, same weights at any thread count");
+    let log = std::fs::read_to_string(a.join("log.csv")).unwrap();
+    assert_eq!(log.lines().count(), 4, "{log}");
+    // The loss falls: the head learns the classes of the train frames.
+    let losses: Vec<f64> = log.lines().skip(1).map(|l| l.split(',').nth(2).unwrap().parse().unwrap()).collect();
+    assert!(losses[2] < losses[0], "{losses:?}");
+    let run = uavnav()
+        .args(["train", "--dataset"])
+        .arg(&dataset)
+        .arg("--out")
+        .arg(dir.path().join("x"))
+        .args(["--model", "classifier", "--fine-tune"])
+        .output()
+        .unwrap();
+    assert_eq!(run.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&run.stderr).contains("frozen mobilenet-v2"));
+    fly(&dataset, &a, &dir.path().join("bench"));
+}
+
+fn bench_builtin(dataset: &Path, model: &str, out: &Path, extra: &[&str]) -> std::process::Output {
+    uavnav()
+        .args(["bench", "--dataset"])
+        .arg(dataset)
+        .args(["--model", model, "--scenario"])
+        .arg(fixture("tiny_scenario.toml"))
+        .arg("--out")
+        .arg(out)
+        .arg("--backbone-weights")
+        .arg(weights())
+        .args(extra)
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn the_matcher_and_retrieval_reference_models_fly_and_refuse_the_wrong_inputs() {
+    let dir = tempdir().unwrap();
+    let (dataset, _) = build_tiny(dir.path(), "d");
+    let cache = dir.path().join("cache");
+    let out = dir.path().join("matcher");
+    let run = bench_builtin(&dataset, "matcher", &out, &["--candidates", "9"]);
+    let text = String::from_utf8_lossy(&run.stdout);
+    assert!(run.status.success(), "{text}\n{}", String::from_utf8_lossy(&run.stderr));
+    assert!(text.contains("| matcher | ideal | 4 |") && !text.contains("failed by the policy"), "{text}");
+    let results: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap();
+    assert_eq!(results["needs"]["candidates"], 9);
+    assert!(results["flights"][0]["storage_mb"].as_f64().unwrap() > 0.0);
+
+    let out = dir.path().join("retrieval");
+    let run = bench_builtin(&dataset, "retrieval", &out, &["--cache", cache.to_str().unwrap()]);
+    let text = String::from_utf8_lossy(&run.stdout);
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert!(run.status.success(), "{text}\n{stderr}");
+    assert!(stderr.contains("a gallery of") && text.contains("| retrieval | ideal | 4 |"), "{stderr}\n{text}");
+
+    let run = bench_builtin(&dataset, "matcher", &dir.path().join("x"), &[]);
+    assert_eq!(run.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&run.stderr).contains("--candidates N"));
+    let run = bench_builtin(&dataset, "retrieval", &dir.path().join("x"), &["--candidates", "9"]);
+    assert_eq!(run.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&run.stderr).contains("--candidates is for matching policies"));
+}
