@@ -2,7 +2,7 @@
 # The main job on the default map: build the quick dataset and validate it, train the
 # angle-robust navigator on it (MobileNetV2 features frozen), then fly the quick benchmark
 # scenario with it (alone, and with end-frame homing), the built-in oracle and dead-reckoning
-# policies and the example external policy, and put the five side by side. Plots: out/quick/routes.png (the routes),
+# policies, the example external policy and an ONNX model file, and put the six side by side. Plots: out/quick/routes.png (the routes),
 # out/bench/*/tracks_*.png and route_error.png (the flights).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -20,5 +20,10 @@ for model in oracle dead-reckoning; do
 done
 $uavnav bench --dataset out/quick --model 'process:python3 benchmark/policies/example_policy.py' \
     --scenario quick --out out/bench/example --overwrite | sed -n '/^benched/,$p'
-$uavnav report out/bench/angle-robust out/bench/angle-robust+homing out/bench/oracle out/bench/dead-reckoning out/bench/example --out out/bench/report --overwrite
+# A model file as a participant hands it in (PyTorch export, ../shared/fixtures/onnx), scored by
+# ONNX Runtime (fetched by setup). Its weights are random: it shows the path, not a score.
+$uavnav bench --dataset out/quick --model "onnx:${SHARED:-../shared}/fixtures/onnx/angle_tiny.onnx" --runtime ort \
+    --scenario quick --out out/bench/onnx-angle-tiny --overwrite | sed -n '/^benched/,$p'
+$uavnav report out/bench/angle-robust out/bench/angle-robust+homing out/bench/oracle out/bench/dead-reckoning out/bench/example \
+    out/bench/onnx-angle-tiny --out out/bench/report --overwrite
 echo "demo: dataset in out/quick (route plot: out/quick/routes.png); benchmark in out/bench (tracks_*.png, route_error.png)"

@@ -203,6 +203,13 @@ fn every_fixture_flies_the_closed_loop_and_the_results_name_the_runtime() {
             assert!(!flight["termination"].to_string().contains("policy_failed"), "{name}: {flight}");
         }
     }
+    // Wrapped with homing, like any other backend; the runtime is still recorded.
+    let out = dir.path().join("angle_tiny-homing");
+    let output = bench_onnx(&dataset, &scenario, &onnx_dir().join("angle_tiny.onnx"), &out, &["--homing"]);
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let results: Value = serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap();
+    assert_eq!(results["model"], "onnx:angle_tiny+homing");
+    assert!(results["runtime"].as_str().unwrap().starts_with("tract-onnx"));
 }
 
 /// Writes a fixture after `edit`, for the refusals.

@@ -129,8 +129,29 @@ struct TractEngine {
     input_order: Vec<String>,
 }
 
+fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
+    panic
+        .downcast_ref::<&str>()
+        .map(|s| (*s).to_string())
+        .or_else(|| panic.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "no message".into())
+}
+
 impl Engine for TractEngine {
-    fn run(&mut self, inputs: &[InputTensor], _output: &str) -> Result<Vec<f32>, EngineError> {
+    fn run(&mut self, inputs: &[InputTensor], output: &str) -> Result<Vec<f32>, EngineError> {
+        std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| self.run_model(inputs, output))).unwrap_or_else(
+            |panic| {
+                Err(EngineError::Run {
+                    runtime: "tract",
+                    reason: format!("tract panicked: {}", panic_message(panic.as_ref())),
+                })
+            },
+        )
+    }
+}
+
+impl TractEngine {
+    fn run_model(&mut self, inputs: &[InputTensor], _output: &str) -> Result<Vec<f32>, EngineError> {
         let fail = |e: TractError| EngineError::Run { runtime: "tract", reason: format!("{e:#}") };
         let mut values = TVec::new();
         for name in &self.input_order {
