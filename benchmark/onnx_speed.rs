@@ -5,8 +5,9 @@
 //! - the `onnx:` backend's overhead per step: a policy step (frame to tensor, the run, the
 //!   answer) against the bare run of the same model, for a classifier and the angle model.
 //!
-//! cargo run --release --example onnx_speed -- FIXTURES_DIR OUT_DIR [THREADS]
-//! Writes OUT_DIR/mobilenet_v2_224.onnx for the Python side.
+//! cargo run --release --example onnx_speed -- FIXTURES_DIR OUT_DIR [THREADS [ort-only]]
+//! Writes OUT_DIR/mobilenet_v2_224.onnx for the Python side; `ort-only` prints only the
+//! median ms of MobileNetV2-224 through ONNX Runtime, for rounds alternated with Python's.
 
 #![allow(clippy::print_stdout, clippy::unwrap_used, clippy::expect_used)]
 
@@ -156,12 +157,18 @@ fn main() {
     let fixtures = PathBuf::from(args.next().expect("FIXTURES_DIR (../shared/fixtures/onnx)"));
     let out = PathBuf::from(args.next().expect("OUT_DIR"));
     let threads: usize = args.next().map_or(2, |t| t.parse().unwrap());
+    let ort_only = args.next().as_deref() == Some("ort-only");
     std::fs::create_dir_all(&out).unwrap();
     let library = locate_ort_library(None);
     let ort = library.exists();
 
     let path = mobilenet_v2_224(&fixtures, &out);
     let (contract, model, bytes) = open(&path);
+    if ort_only {
+        let engines = OrtFactory::new(&contract, bytes, &library, threads).unwrap();
+        println!("{:.3}", bare_run_ms(&contract, &engines, 50));
+        return;
+    }
     let tract = TractFactory::new(&contract, &model, threads).unwrap();
     let tract_ms = bare_run_ms(&contract, &tract, 50);
     let ort_ms =

@@ -38,18 +38,25 @@ times.sort()
 print(f"{times[len(times) // 2]:.2f}")
 PY
 }
-# The example writes the 224x224 model first; Python runs before and after it, and the mean of
-# its two medians is the reference, so that a drift of the machine during the run is shared.
-./target/release/examples/onnx_speed "$fixtures" "$work" "$threads" >/dev/null
-before=$(python_ort)
+# The example writes the 224x224 model first. Batch-1 timings on a shared machine drift by tens
+# of per cent within a minute, so the ort-to-Python ratio comes from five rounds that
+# alternate the two (50 runs each), compared median to median.
+./target/release/examples/onnx_speed "$fixtures" "$work" "$threads" ort-only >/dev/null
+py_rounds=()
+ort_rounds=()
+for _ in 1 2 3 4 5; do
+    py_rounds+=("$(python_ort)")
+    ort_rounds+=("$(./target/release/examples/onnx_speed "$fixtures" "$work" "$threads" ort-only)")
+done
+median() { printf '%s\n' "$@" | sort -g | sed -n 3p; }
+python=$(median "${py_rounds[@]}")
+ort_median=$(median "${ort_rounds[@]}")
 rust=$(./target/release/examples/onnx_speed "$fixtures" "$work" "$threads")
-after=$(python_ort)
-python=$(python3 -c "print(f'{($before + $after) / 2:.2f}')")
-ort_ms=$(echo "$rust" | sed -n 's/^| onnx: with ort[^|]*| \([0-9.]*\) |$/\1/p')
 table=$(echo "$rust" | sed "s/^| onnx: with tract/| ONNX Runtime 1.32.0 in Python (onnxruntime.InferenceSession) | $python |\n&/")
-ratio=$(python3 -c "print(f'{float(\"$ort_ms\") / float(\"$python\"):.2f}')" 2>/dev/null || echo "n/a")
+ratio=$(python3 -c "print(f'{$ort_median / $python:.2f}')")
 {
     echo "$table"
     echo
-    echo "onnx: with ort takes ${ratio}x ONNX Runtime's own time in Python (${ort_ms} ms against ${python} ms, the mean of ${before} ms before and ${after} ms after the Rust side)."
+    echo "Five alternated rounds of 50 runs, MobileNetV2-224: ONNX Runtime in Python ${py_rounds[*]} ms; onnx: with ort ${ort_rounds[*]} ms."
+    echo "onnx: with ort takes ${ratio}x ONNX Runtime's own time in Python (median round ${ort_median} ms against ${python} ms)."
 } | tee /dev/stderr | publish onnx-speed "ONNX submissions: inference speed and the backend's overhead"

@@ -168,10 +168,7 @@ impl World {
         spacing_m: f64,
         step_m: f64,
     ) -> Result<Arc<CandidateSet>, String> {
-        let sets = route.candidates.get_or_init(|| {
-            let sets_needed = (route.plan.length_m() / step_m).ceil() as usize + 1;
-            (0..sets_needed).map(|_| OnceLock::new()).collect()
-        });
+        let sets = route.candidates.get_or_init(|| (0..sets_needed(route, step_m)).map(|_| OnceLock::new()).collect());
         let index = (index as usize).min(sets.len().saturating_sub(1));
         sets[index]
             .get_or_init(|| self.render_candidate_set(route, index as u32, count, spacing_m, step_m).map(Arc::new))
@@ -193,9 +190,8 @@ impl World {
         route
             .candidate_bytes
             .get_or_init(|| {
-                let sets_needed = (route.plan.length_m() / step_m).ceil() as u32 + 1;
                 let mut total = 0;
-                for index in 0..sets_needed {
+                for index in 0..sets_needed(route, step_m) {
                     let set = self.candidates(route, index, count, spacing_m, step_m)?;
                     for candidate in &set.candidates {
                         total += encoded_png_bytes(&candidate.image, &self.camera)?;
@@ -229,6 +225,11 @@ impl World {
         }
         Ok(CandidateSet { route_id: route.route_id, index, candidates })
     }
+}
+
+/// Candidate sets of a route: one per step along it, and one at its end.
+fn sets_needed(route: &FlightRoute, step_m: f64) -> u32 {
+    (route.plan.length_m() / step_m).ceil() as u32 + 1
 }
 
 /// Size of an image as the dataset stores frames (its PNG encoder and settings).

@@ -233,7 +233,7 @@ impl OrtFactory {
         let load = |reason: String| EngineError::Load { path: self.path.clone(), runtime: "onnxruntime", reason };
         ort::session::Session::builder(self.environment)
             .map_err(|e| load(e.to_string()))?
-            .with_optimization_level(ort::session::builder::GraphOptimizationLevel::Level3)
+            .with_optimization_level(ort::session::builder::GraphOptimizationLevel::All)
             .map_err(|e| load(e.to_string()))?
             // One thread (bench's default) has no pool to spin; more are for one flight at a time.
             .with_intra_threads(self.threads)
