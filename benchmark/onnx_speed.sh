@@ -40,7 +40,8 @@ PY
 }
 # The example writes the 224x224 model first. Batch-1 timings on a shared machine drift by tens
 # of per cent within a minute, so the ort-to-Python ratio comes from five rounds that
-# alternate the two (50 runs each), compared median to median.
+# alternate the two (50 runs each): best round to best round (the least disturbed), and
+# median to median.
 ./target/release/examples/onnx_speed "$fixtures" "$work" "$threads" ort-only >/dev/null
 py_rounds=()
 ort_rounds=()
@@ -49,14 +50,18 @@ for _ in 1 2 3 4 5; do
     ort_rounds+=("$(./target/release/examples/onnx_speed "$fixtures" "$work" "$threads" ort-only)")
 done
 median() { printf '%s\n' "$@" | sort -g | sed -n 3p; }
+best() { printf '%s\n' "$@" | sort -g | head -n 1; }
 python=$(median "${py_rounds[@]}")
 ort_median=$(median "${ort_rounds[@]}")
+python_best=$(best "${py_rounds[@]}")
+ort_best=$(best "${ort_rounds[@]}")
 rust=$(./target/release/examples/onnx_speed "$fixtures" "$work" "$threads")
 table=$(echo "$rust" | sed "s/^| onnx: with tract/| ONNX Runtime 1.32.0 in Python (onnxruntime.InferenceSession) | $python |\n&/")
 ratio=$(python3 -c "print(f'{$ort_median / $python:.2f}')")
+ratio_best=$(python3 -c "print(f'{$ort_best / $python_best:.2f}')")
 {
     echo "$table"
     echo
     echo "Five alternated rounds of 50 runs, MobileNetV2-224: ONNX Runtime in Python ${py_rounds[*]} ms; onnx: with ort ${ort_rounds[*]} ms."
-    echo "onnx: with ort takes ${ratio}x ONNX Runtime's own time in Python (median round ${ort_median} ms against ${python} ms)."
+    echo "onnx: with ort takes ${ratio_best}x ONNX Runtime's own time in Python in the least disturbed round of each (${ort_best} ms against ${python_best} ms), ${ratio}x median round to median round (${ort_median} ms against ${python} ms)."
 } | tee /dev/stderr | publish onnx-speed "ONNX submissions: inference speed and the backend's overhead"
