@@ -4,10 +4,10 @@
 //! operator domains, a shape that fits no family) is refused with the file named.
 //!
 //! The contract (docs/submissions.md):
-//! - inputs `image` [1,3,H,W], or `frames` [1,K,3,H,W] + `end_frame` [1,3,H,W] +
-//!   `displacement` [1,K,2];
-//! - one output of `class_logits` [1,C], `embedding` [1,D] (with `image` only), `heading`
-//!   [1,2] (sin, cos, counter-clockwise from east) or `position` [1,2] (map metres);
+//! - inputs `image` `[1,3,H,W]`, or `frames` `[1,K,3,H,W]` + `end_frame` `[1,3,H,W]` +
+//!   `displacement` `[1,K,2]`;
+//! - one output of `class_logits` `[1,C]`, `embedding` `[1,D]` (with `image` only), `heading`
+//!   `[1,2]` (sin, cos, counter-clockwise from east) or `position` `[1,2]` (map metres);
 //! - pixels RGB, NCHW float32 in 0..255, unless `metadata_props` say `input_scale`, `mean`,
 //!   `std` (three comma-separated numbers each).
 
@@ -56,13 +56,13 @@ pub enum ContractError {
 /// The policy family a model's output makes it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Output {
-    /// `class_logits` [1,C]: the arg-max class's centroid is the position estimate.
+    /// `class_logits` `[1,C]`: the arg-max class's centroid is the position estimate.
     ClassLogits { classes: usize },
-    /// `embedding` [1,D]: the nearest candidate by cosine similarity is the position estimate.
+    /// `embedding` `[1,D]`: the nearest candidate by cosine similarity is the position estimate.
     Embedding { width: usize },
-    /// `heading` [1,2]: (sin, cos) of the heading to fly.
+    /// `heading` `[1,2]`: (sin, cos) of the heading to fly.
     Heading,
-    /// `position` [1,2]: the position estimate, map metres.
+    /// `position` `[1,2]`: the position estimate, map metres.
     Position,
 }
 
@@ -90,9 +90,9 @@ impl Output {
 /// What a model reads.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Input {
-    /// `image` [1,3,H,W]: the current frame.
+    /// `image` `[1,3,H,W]`: the current frame.
     Image,
-    /// `frames` [1,K,3,H,W], `end_frame` [1,3,H,W], `displacement` [1,K,2].
+    /// `frames` `[1,K,3,H,W]`, `end_frame` `[1,3,H,W]`, `displacement` `[1,K,2]`.
     Sequence { history: usize },
 }
 
