@@ -6,25 +6,16 @@
 
 #![allow(clippy::print_stdout, clippy::unwrap_used, clippy::expect_used)]
 
+#[path = "timing.rs"]
+mod timing;
+
 use std::path::PathBuf;
-use std::time::Instant;
+
+use timing::median_ms;
 
 use candle_core::{Device, Tensor};
 use uavnav::models::mobilenet_v2::{CandleMobileNetV2, MobileNetV2};
 use uavnav::nn::kernels::{depthwise3x3, Activation, FeatureMap};
-
-fn median_ms(runs: usize, mut f: impl FnMut()) -> f64 {
-    f(); // warm-up
-    let mut times: Vec<f64> = (0..runs)
-        .map(|_| {
-            let t = Instant::now();
-            f();
-            1e3 * t.elapsed().as_secs_f64()
-        })
-        .collect();
-    times.sort_by(f64::total_cmp);
-    times[times.len() / 2]
-}
 
 fn main() {
     let weights = std::env::args()

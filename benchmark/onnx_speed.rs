@@ -11,11 +11,15 @@
 
 #![allow(clippy::print_stdout, clippy::unwrap_used, clippy::expect_used)]
 
+#[path = "timing.rs"]
+mod timing;
+
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
 use prost::Message;
+use timing::median_ms;
 use tract_onnx::pb;
 use uavnav::adapter::onnx::contract::{self, Contract};
 use uavnav::adapter::onnx::engine::{
@@ -27,20 +31,6 @@ use uavnav::camera::Camera;
 use uavnav::geo::MapPoint;
 use uavnav::models::mobilenet_v2::{CandleMobileNetV2, MobileNetV2};
 use uavnav::route::Polyline;
-
-fn median_ms(runs: usize, mut f: impl FnMut()) -> f64 {
-    f();
-    f(); // warm-up
-    let mut times: Vec<f64> = (0..runs)
-        .map(|_| {
-            let t = Instant::now();
-            f();
-            1e3 * t.elapsed().as_secs_f64()
-        })
-        .collect();
-    times.sort_by(f64::total_cmp);
-    times[times.len() / 2]
-}
 
 /// The matcher fixture with its input declared 224x224: the same fully convolutional
 /// MobileNetV2 features, global mean, L2 norm.

@@ -10,7 +10,7 @@ use std::sync::Arc;
 
 use candle_core::{Device, Tensor};
 
-use super::{Answer, Briefing, Needs, Observation, Policy, PolicyError, PolicyFactory};
+use super::{class_centroid, Answer, Briefing, Needs, Observation, Policy, PolicyError, PolicyFactory};
 use crate::dataset::manifest::sha256_file;
 use crate::geo::MapPoint;
 use crate::models::angle_robust::AngleRobust;
@@ -220,13 +220,8 @@ impl Policy for ClassifierPolicy {
         let current = observation.current().ok_or_else(|| PolicyError::Io("no frame".into()))?;
         let features = self.shared.backbone.features(&current.image).map_err(model_error)?;
         let x = Tensor::from_vec(features, (1, self.shared.backbone.width()), &Device::Cpu).map_err(model_error)?;
-        let logits = self.shared.model.forward(&x).map_err(model_error)?;
-        let class = logits.argmax(1).and_then(|c| c.to_vec1::<u32>()).map_err(model_error)?;
-        let position = class
-            .first()
-            .and_then(|&c| self.shared.centroids.get(c as usize))
-            .copied()
-            .ok_or_else(|| PolicyError::Io("model: a class without a centroid".into()))?;
-        Ok(Answer::Position { position })
+        let logits =
+            self.shared.model.forward(&x).and_then(|l| l.flatten_all()?.to_vec1::<f32>()).map_err(model_error)?;
+        Ok(Answer::Position { position: class_centroid(&logits, &self.shared.centroids)? })
     }
 }

@@ -152,6 +152,21 @@ pub trait PolicyFactory: Sync {
     fn create(&self) -> Result<Box<dyn Policy>, PolicyError>;
 }
 
+/// The position estimate of a classification model: the centroid of the class with the
+/// largest logit (the lowest index on ties).
+///
+/// # Errors
+/// No logits, a non-finite one, or a class without a centroid.
+pub fn class_centroid(logits: &[f32], centroids: &[MapPoint]) -> Result<MapPoint, PolicyError> {
+    if logits.iter().any(|v| !v.is_finite()) {
+        return Err(PolicyError::Io("model: class logits are not finite".into()));
+    }
+    let best = (0..logits.len())
+        .reduce(|best, i| if logits[i] > logits[best] { i } else { best })
+        .ok_or_else(|| PolicyError::Io("model: no class logits".into()))?;
+    centroids.get(best).copied().ok_or_else(|| PolicyError::Io(format!("model: class {best} has no centroid")))
+}
+
 /// Pure pursuit along the planned route: the heading from `position` to the route point one
 /// step beyond `position`'s closest route point, or straight to the end once within a step
 /// of it. This is how a position estimate becomes a heading (PAPER.md: classification and

@@ -45,7 +45,7 @@ pub struct BenchArgs {
     #[arg(long, default_value = super::train::DEFAULT_WEIGHTS)]
     backbone_weights: PathBuf,
     /// Feature cache of the retrieval model's gallery (the train split's frames)
-    #[arg(long, default_value = "data/feature-cache/mobilenet_v2")]
+    #[arg(long, default_value = super::train::DEFAULT_MOBILENET_V2_CACHE)]
     cache: PathBuf,
     /// Runtime for onnx: models: tract (built in) or ort (ONNX Runtime, fetched by setup)
     #[arg(long, default_value = "tract")]

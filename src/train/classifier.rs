@@ -5,7 +5,6 @@
 //! median distance from a test frame to its predicted class's centroid), `log.csv`, and the
 //! model saved after every epoch through temporary files.
 
-use std::io::Write as _;
 use std::path::Path;
 use std::time::Instant;
 
@@ -16,7 +15,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use super::features::{dataset_features, DatasetFeatures, FeatureCache};
-use super::{io, write_atomic, TrainError, LOG_FILE};
+use super::{io, save_checkpoint, write_atomic, TrainError, LOG_FILE};
 use crate::dataset::manifest::{sha256_file, Manifest};
 use crate::dataset::{tables, Split, CLASSES_FILE, MANIFEST_FILE};
 use crate::models::angle_robust::{set_input_statistics, trainable};
@@ -24,7 +23,6 @@ use crate::models::backbone::{BackboneKind, Frozen};
 use crate::models::classifier::{
     fresh, Classifier, ClassifierConfig, ClassifierOptions, ClassifierSaved, CLASSIFIER_FORMAT,
 };
-use crate::models::saved::{CONFIG_FILE, WEIGHTS_FILE};
 
 /// One epoch's figures.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -172,19 +170,12 @@ pub fn train_classifier(
             test_median_error_m,
             seconds: started.elapsed().as_secs_f64(),
         };
-        let partial = out.join("model.partial.safetensors");
-        varmap.save(&partial)?;
-        std::fs::rename(&partial, out.join(WEIGHTS_FILE)).map_err(io(out))?;
         saved.epochs_done = epoch + 1;
-        let text = serde_json::to_string_pretty(&saved).map_err(|e| TrainError::Invalid(e.to_string()))?;
-        write_atomic(&out.join(CONFIG_FILE), text.as_bytes())?;
-        let mut log = std::fs::OpenOptions::new().append(true).open(&log_path).map_err(io(&log_path))?;
-        writeln!(
-            log,
+        let line = format!(
             "{},{:.6e},{:.6},{:.4},{:.1},{:.2}",
             report.epoch, report.lr, report.loss, report.test_accuracy, report.test_median_error_m, report.seconds
-        )
-        .map_err(io(&log_path))?;
+        );
+        save_checkpoint(out, &varmap, &saved, &line)?;
         on_epoch(&report);
     }
     Ok(saved)

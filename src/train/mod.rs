@@ -324,6 +324,24 @@ impl Config {
     }
 }
 
+/// An epoch's checkpoint: the weights, then the config that names them (each through a
+/// temporary file, so a crash leaves the previous epoch's pair), then its line in the log.
+fn save_checkpoint(
+    out: &Path,
+    varmap: &candle_nn::VarMap,
+    config: &impl Serialize,
+    log_line: &str,
+) -> Result<(), TrainError> {
+    let partial = out.join("model.partial.safetensors");
+    varmap.save(&partial)?;
+    std::fs::rename(&partial, out.join(WEIGHTS_FILE)).map_err(io(out))?;
+    let text = serde_json::to_string_pretty(config).map_err(|e| TrainError::Invalid(e.to_string()))?;
+    write_atomic(&out.join(CONFIG_FILE), text.as_bytes())?;
+    let log_path = out.join(LOG_FILE);
+    let mut log = std::fs::OpenOptions::new().append(true).open(&log_path).map_err(io(&log_path))?;
+    writeln!(log, "{log_line}").map_err(io(&log_path))
+}
+
 /// Writes `bytes` to `path` through a temporary name.
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), TrainError> {
     let partial = path.with_extension("partial");
@@ -512,15 +530,8 @@ pub fn train(
         if let Some(backbone) = &trained_backbone {
             backbone.save(&out.join(BACKBONE_FILE))?;
         }
-        let partial = out.join("model.partial.safetensors");
-        varmap.save(&partial)?;
-        std::fs::rename(&partial, out.join(WEIGHTS_FILE)).map_err(io(out))?;
         model_config.epochs_done = epoch + 1;
-        let text = serde_json::to_string_pretty(&model_config).map_err(|e| TrainError::Invalid(e.to_string()))?;
-        write_atomic(&out.join(CONFIG_FILE), text.as_bytes())?;
-        let mut log = std::fs::OpenOptions::new().append(true).open(&log_path).map_err(io(&log_path))?;
-        writeln!(
-            log,
+        let line = format!(
             "{},{:.6e},{:.6},{:.4},{},{:.2}",
             report.epoch,
             report.lr,
@@ -528,8 +539,8 @@ pub fn train(
             report.test_angle_error_deg,
             report.test_class_accuracy.map_or(String::new(), |a| format!("{a:.4}")),
             report.seconds
-        )
-        .map_err(io(&log_path))?;
+        );
+        save_checkpoint(out, &varmap, &model_config, &line)?;
         on_epoch(&report);
     }
     Ok(model_config)

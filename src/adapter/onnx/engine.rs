@@ -260,7 +260,8 @@ impl Engine for OrtEngine {
             Vec::with_capacity(inputs.len());
         for input in inputs {
             let shape: Vec<i64> = input.shape.iter().map(|&d| d as i64).collect();
-            let tensor = ort::value::Tensor::from_array((shape, input.data.to_vec())).map_err(fail)?;
+            // A view of the caller's buffer: the frames are not copied again.
+            let tensor = ort::value::TensorRef::from_array_view((shape, input.data)).map_err(fail)?;
             values.push((input.name.to_string().into(), tensor.into()));
         }
         let outputs = self.session.run(values).map_err(fail)?;

@@ -21,7 +21,7 @@ use image::RgbImage;
 use self::contract::{Contract, ContractError, Input, Output, PixelConvention};
 use self::engine::{Engine, EngineError, EngineFactory, InputTensor, OrtFactory, RuntimeKind, TractFactory};
 use super::matching::{normalised, CandidateEmbeddings};
-use super::{Answer, Briefing, Needs, Observation, Policy, PolicyError, PolicyFactory};
+use super::{class_centroid, Answer, Briefing, Needs, Observation, Policy, PolicyError, PolicyFactory};
 use crate::geo::MapPoint;
 use crate::models::saved::displacement_guidance;
 
@@ -189,14 +189,15 @@ impl OnnxPolicy {
             .engine
             .run(&[InputTensor { name: "image", shape: &shape, data: &data }], "embedding")
             .map_err(run_error)?;
-        Ok(normalised(finite(out, width, "embedding")?))
+        finite(out, width, "embedding")
     }
 
     /// The position of the step's candidate most like the current frame.
     fn nearest_candidate(&mut self, observation: &Observation, width: usize) -> Result<Answer, PolicyError> {
         let current = observation.current().ok_or_else(|| PolicyError::Io("no frame".into()))?;
         let set = observation.candidates.ok_or_else(|| PolicyError::Io("no candidate set".into()))?;
-        let query = self.embed(&current.image, width)?;
+        // Candidate rows are normalised as they are cached; the query here.
+        let query = normalised(self.embed(&current.image, width)?);
         let shared = self.shared.clone();
         let position = shared.candidate_embeddings.nearest(set, &query, |image| self.embed(image, width))?;
         Ok(Answer::Position { position })
@@ -255,18 +256,7 @@ impl Policy for OnnxPolicy {
             Output::Embedding { width } => self.nearest_candidate(observation, width),
             Output::ClassLogits { classes } => {
                 let logits = finite(self.run_model(observation)?, classes, "class_logits")?;
-                let mut best = 0;
-                for (i, v) in logits.iter().enumerate() {
-                    if *v > logits[best] {
-                        best = i;
-                    }
-                }
-                let position = *self
-                    .shared
-                    .centroids
-                    .get(best)
-                    .ok_or_else(|| PolicyError::Io(format!("class {best} has no centroid")))?;
-                Ok(Answer::Position { position })
+                Ok(Answer::Position { position: class_centroid(&logits, &self.shared.centroids)? })
             }
             Output::Heading => {
                 let v = finite(self.run_model(observation)?, 2, "heading")?;
