@@ -10,9 +10,12 @@
 #
 #   bash benchmark/table1.sh                                   # default dataset and scenario
 #   PRESET=quick SCENARIO=quick EPOCHS=4 T0=5 bash benchmark/table1.sh
+#   SKIP="retrieval" REUSE=1 bash benchmark/table1.sh          # leave a model out; keep finished flights
 #
 # Trains what is missing (a finished training is reused), builds the dataset if missing, and
-# publishes docs/results/table1-$PRESET-$SCENARIO.md with the wall time of every step.
+# publishes docs/results/table1-$PRESET-$SCENARIO.md with the wall time of every step. SKIP
+# names models not flown (the file says so); with REUSE=1 a model whose results.json is there
+# from an earlier run of the same settings is not flown again (its wall time reads "reused").
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source benchmark/publish.sh
@@ -22,10 +25,12 @@ EPOCHS=${EPOCHS:-3}
 T0=${T0:-3}
 CLASSIFIER_EPOCHS=${CLASSIFIER_EPOCHS:-10}
 CANDIDATES=${CANDIDATES:-9}
+SKIP=${SKIP:-}
+REUSE=${REUSE:-0}
 FIXTURES=${SHARED:-../shared}/fixtures/onnx
 DATA=out/$PRESET
 OUT=out/table1/$PRESET-$SCENARIO
-publish_command="PRESET=$PRESET SCENARIO=$SCENARIO EPOCHS=$EPOCHS T0=$T0 CLASSIFIER_EPOCHS=$CLASSIFIER_EPOCHS CANDIDATES=$CANDIDATES bash benchmark/table1.sh"
+publish_command="PRESET=$PRESET SCENARIO=$SCENARIO EPOCHS=$EPOCHS T0=$T0 CLASSIFIER_EPOCHS=$CLASSIFIER_EPOCHS CANDIDATES=$CANDIDATES SKIP=\"$SKIP\" REUSE=$REUSE bash benchmark/table1.sh"
 uavnav=./target/release/uavnav
 cargo build --release --quiet
 runtime=tract
@@ -58,6 +63,15 @@ runs=()
 fly() {  # fly NAME ARGS...
     local name=$1
     shift
+    if [[ " $SKIP " == *" $name "* ]]; then
+        steps+=("fly $name|skipped (SKIP)")
+        return
+    fi
+    if [ "$REUSE" = 1 ] && [ -f "$OUT/$name/results.json" ]; then
+        steps+=("fly $name|reused")
+        runs+=("$OUT/$name")
+        return
+    fi
     timed "fly $name" $uavnav bench --dataset "$DATA" --scenario "$SCENARIO" --out "$OUT/$name" --overwrite "$@" >/dev/null
     runs+=("$OUT/$name")
 }
