@@ -26,11 +26,10 @@ use uavnav::adapter::onnx::engine::{
     locate_ort_library, EngineFactory, InputTensor, OrtFactory, RuntimeKind, TractFactory,
 };
 use uavnav::adapter::onnx::{frame_tensor, OnnxFactory, OnnxOptions};
-use uavnav::adapter::{Briefing, Observation, PolicyFactory, SeenFrame};
+use uavnav::adapter::{Briefing, Observation, PolicyFactory, SeenFrame, Track};
 use uavnav::camera::Camera;
 use uavnav::geo::MapPoint;
 use uavnav::models::mobilenet_v2::{CandleMobileNetV2, MobileNetV2};
-use uavnav::route::Polyline;
 
 /// The matcher fixture with its input declared 224x224: the same fully convolutional
 /// MobileNetV2 features, global mean, L2 norm.
@@ -98,15 +97,13 @@ fn policy_stepper(path: &Path, runtime: RuntimeKind, threads: usize) -> impl FnM
     let briefing = Briefing {
         flight_id: 0,
         route_id: 0,
-        start: MapPoint::new(0.0, 0.0),
-        end: MapPoint::new(900.0, 0.0),
-        route: Arc::new(Polyline::new(vec![MapPoint::new(0.0, 0.0), MapPoint::new(900.0, 0.0)])),
+        track: Track::Paper,
+        coordinates: None,
         end_frame: Arc::new(test_image(320, 180)),
         camera,
         nominal_altitude_m: 80.0,
         step_m: 30.0,
         history_frames: 5,
-        crs: "EPSG:26918".into(),
     };
     policy.reset(&briefing).unwrap();
     let frames: Vec<SeenFrame> = (0..5)

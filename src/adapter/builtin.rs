@@ -2,7 +2,7 @@
 //! bound, and the proof that the loop can be flown) and `dead-reckoning` (believes the
 //! commanded moves: the floor any vision method must beat).
 
-use super::{steer_along, Answer, Briefing, Needs, Observation, Policy, PolicyError, PolicyFactory};
+use super::{steer_along, Answer, Briefing, Needs, Observation, Policy, PolicyError, PolicyFactory, Track};
 use crate::geo::MapPoint;
 use crate::route::Polyline;
 
@@ -29,7 +29,7 @@ impl PolicyFactory for OracleFactory {
         "oracle".into()
     }
     fn needs(&self) -> Needs {
-        Needs { candidates: None, truth: true }
+        Needs { candidates: None, truth: true, ..Needs::default() }
     }
     fn create(&self) -> Result<Box<dyn Policy>, PolicyError> {
         Ok(Box::new(Oracle))
@@ -76,7 +76,8 @@ impl DeadReckoning {
 
 impl Policy for DeadReckoning {
     fn reset(&mut self, briefing: &Briefing) -> Result<(), PolicyError> {
-        self.route = Some(((*briefing.route).clone(), briefing.end, briefing.step_m));
+        let full = briefing.full()?;
+        self.route = Some(((*full.route).clone(), full.end, briefing.step_m));
         self.corner = None;
         self.via = None;
         Ok(())
@@ -113,7 +114,8 @@ impl PolicyFactory for DeadReckoningFactory {
         "dead-reckoning".into()
     }
     fn needs(&self) -> Needs {
-        Needs::default()
+        // It flies the planned route: the full track.
+        Needs { track: Track::Full, ..Needs::default() }
     }
     fn create(&self) -> Result<Box<dyn Policy>, PolicyError> {
         Ok(Box::new(DeadReckoning::default()))
@@ -127,7 +129,7 @@ mod tests {
     use image::RgbImage;
 
     use super::*;
-    use crate::adapter::SeenFrame;
+    use crate::adapter::{Coordinates, SeenFrame};
     use crate::camera::Camera;
 
     /// Flies `policy` kinematically (no rendering) from a start offset by `jitter` and returns
@@ -139,15 +141,18 @@ mod tests {
         let briefing = Briefing {
             flight_id: 0,
             route_id: 0,
-            start: MapPoint::new(0.0, 0.0),
-            end,
-            route: Arc::new(route),
+            track: Track::Full,
+            coordinates: Some(Coordinates {
+                start: MapPoint::new(0.0, 0.0),
+                end,
+                route: Arc::new(route.clone()),
+                crs: String::new(),
+            }),
             end_frame: Arc::new(RgbImage::new(1, 1)),
             camera: Camera::paper(),
             nominal_altitude_m: 80.0,
             step_m: 30.0,
             history_frames: 1,
-            crs: String::new(),
         };
         policy.reset(&briefing).unwrap();
         let (mut dr, mut truth) = (MapPoint::new(0.0, 0.0), MapPoint::new(jitter.0, jitter.1));
@@ -157,7 +162,7 @@ mod tests {
             let observation = Observation { step, frames: &frames, candidates: None, truth: Some(truth) };
             let heading = match policy.step(&observation).unwrap() {
                 Answer::Heading { heading_deg } => heading_deg,
-                Answer::Position { position } => steer_along(&briefing.route, end, position, 30.0),
+                Answer::Position { position } => steer_along(&route, end, position, 30.0),
             };
             dr = dr.offset(heading, 30.0);
             truth = truth.offset(heading, 30.0);

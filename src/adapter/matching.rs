@@ -158,7 +158,7 @@ impl PolicyFactory for ReferenceMatcherFactory {
     }
     fn needs(&self) -> Needs {
         match &self.shared.reference {
-            Reference::Candidates { count, .. } => Needs { candidates: Some(*count), truth: false },
+            Reference::Candidates { count, .. } => Needs { candidates: Some(*count), ..Needs::default() },
             Reference::Gallery { .. } => Needs::default(),
         }
     }

@@ -2,11 +2,13 @@
 //! backends behind the trait (built-in `oracle` and `dead-reckoning`, trained `candle`, model
 //! files `onnx`, external `process`).
 //!
-//! A policy sees only what a GNSS-free UAV knows: the current frame, the last K frames with
-//! their dead-reckoned positions (start plus the commanded moves, no wind) and commanded
-//! headings, the frame at the end point, the start and end coordinates, the planned route, and,
-//! for matching policies, the candidate images of the step. True positions reach only a
-//! policy that declares [`Needs::truth`], which only the built-in `oracle` does.
+//! A policy sees only what a GNSS-free UAV knows, and of that what the scenario's [`Track`]
+//! gives: on the `paper` track, the current frame, the last K frames with their dead-reckoned
+//! moves (the commanded moves from the start, no wind) and commanded headings, the frame at
+//! the end point and, for matching policies, the candidate images of the step; on the `full`
+//! track also the start and end coordinates, the planned route and the map CRS
+//! ([`Briefing::coordinates`]). True positions reach only a policy that declares
+//! [`Needs::truth`], which only the built-in `oracle` does.
 
 pub mod builtin;
 pub mod candle;
@@ -14,6 +16,7 @@ pub mod homing;
 pub mod matching;
 pub mod onnx;
 pub mod process;
+pub mod sandbox;
 
 use std::sync::Arc;
 
@@ -43,6 +46,39 @@ pub enum PolicyError {
     AnswerTooLong { limit_bytes: usize },
 }
 
+/// What a policy observes, declared by the scenario and recorded in the results. The order
+/// is by what they give: `Paper` < `Full`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Track {
+    /// Frames, the end frame, dead-reckoned moves and headings (what the paper's model uses),
+    /// and the step's candidate set for matching policies. Positions in frames are relative
+    /// to the start.
+    #[default]
+    Paper,
+    /// Also the start and end coordinates, the planned route and the map CRS.
+    Full,
+}
+
+impl Track {
+    pub fn name(self) -> &'static str {
+        match self {
+            Track::Paper => "paper",
+            Track::Full => "full",
+        }
+    }
+
+    /// # Errors
+    /// A name other than `paper` or `full`.
+    pub fn parse(text: &str) -> Result<Track, String> {
+        match text {
+            "paper" => Ok(Track::Paper),
+            "full" => Ok(Track::Full),
+            other => Err(format!("unknown track {other:?}: expected paper or full")),
+        }
+    }
+}
+
 /// What a policy needs the runner to prepare.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 pub struct Needs {
@@ -50,13 +86,17 @@ pub struct Needs {
     pub candidates: Option<usize>,
     /// The true position (the `oracle` only; never offered to external policies).
     pub truth: bool,
+    /// The least track that gives what the policy reads; a run on a lesser one is refused.
+    #[serde(default)]
+    pub track: Track,
 }
 
 /// One frame seen in flight, with what the UAV believes about where it was taken.
 #[derive(Debug, Clone)]
 pub struct SeenFrame {
     pub image: Arc<RgbImage>,
-    /// Start plus the commanded moves so far, map metres.
+    /// Start plus the commanded moves so far, map metres; on the `paper` track the start is
+    /// the origin (the moves alone).
     pub position_dr: MapPoint,
     /// The commanded heading the camera faced, degrees counter-clockwise from east.
     pub heading_deg: f64,
@@ -80,24 +120,45 @@ pub struct CandidateSet {
     pub candidates: Vec<Candidate>,
 }
 
-/// What a policy knows before the first step of a flight.
+/// Where a flight is on the map: what the `full` track adds.
 #[derive(Debug, Clone)]
-pub struct Briefing {
-    pub flight_id: u32,
-    pub route_id: i32,
+pub struct Coordinates {
     /// The nominal (un-jittered) start, map metres.
     pub start: MapPoint,
     pub end: MapPoint,
     /// The planned route from start to end.
     pub route: Arc<Polyline>,
+    /// Map CRS, as WKT or authority code, for policies that convert coordinates.
+    pub crs: String,
+}
+
+/// What a policy knows before the first step of a flight.
+#[derive(Debug, Clone)]
+pub struct Briefing {
+    pub flight_id: u32,
+    pub route_id: i32,
+    pub track: Track,
+    /// The start, end, route and CRS: on the `full` track only.
+    pub coordinates: Option<Coordinates>,
     /// The view at the end point (nominal altitude, heading of the route's last leg).
     pub end_frame: Arc<RgbImage>,
     pub camera: Camera,
     pub nominal_altitude_m: f64,
     pub step_m: f64,
     pub history_frames: usize,
-    /// Map CRS, as WKT or authority code, for policies that convert coordinates.
-    pub crs: String,
+}
+
+impl Briefing {
+    /// The coordinates, for a policy that declared it needs the `full` track.
+    ///
+    /// # Errors
+    /// A briefing of the `paper` track (the runner refuses such a run before any flight, so
+    /// this is a policy's own inconsistency).
+    pub fn full(&self) -> Result<&Coordinates, PolicyError> {
+        self.coordinates.as_ref().ok_or_else(|| {
+            PolicyError::Io("the policy needs the start, end and route, which the paper track does not give".into())
+        })
+    }
 }
 
 /// What a policy sees at one step.
@@ -136,6 +197,8 @@ pub trait Policy: Send {
     /// # Errors
     /// The policy failed; the flight fails with the reason.
     fn step(&mut self, observation: &Observation) -> Result<Answer, PolicyError>;
+    /// The flight is over (however it ended); a policy may release what it held for it.
+    fn end_flight(&mut self) {}
 }
 
 /// Makes policies: one per worker thread, a fresh one after a policy failed.
@@ -145,6 +208,10 @@ pub trait PolicyFactory: Sync {
     fn needs(&self) -> Needs;
     /// The runtime and version that run the model, for models run by one (`onnx:`).
     fn runtime(&self) -> Option<String> {
+        None
+    }
+    /// How an external policy is contained (`process:` models), for the results.
+    fn containment(&self) -> Option<sandbox::Containment> {
         None
     }
     /// # Errors

@@ -2,9 +2,10 @@
 //! lines. The protocol (also in docs/submissions.md):
 //!
 //! ```text
-//! -> {"type":"reset","flight_id":3,"route_id":5,"start":[x,y],"end":[x,y],"route":[[x,y],...],
-//!     "end_frame":"/abs/end.png","step_m":30.0,"history_frames":5,"nominal_altitude_m":400.0,
-//!     "camera":{"hfov_deg":79.9,"width_px":320,"height_px":180},"crs":"EPSG:26918"}
+//! -> {"type":"reset","flight_id":3,"route_id":5,"track":"full","start":[x,y],"end":[x,y],
+//!     "route":[[x,y],...],"end_frame":"/abs/end.png","step_m":30.0,"history_frames":5,
+//!     "nominal_altitude_m":400.0,"camera":{"hfov_deg":79.9,"width_px":320,"height_px":180},
+//!     "crs":"EPSG:26918"}
 //! <- {"type":"ready"}
 //! -> {"type":"step","step":0,"frames":[{"path":"/abs/f00000.png","step":0,"position_dr":[x,y],
 //!     "heading_deg":12.5}, ...],"candidates":[{"path":"...","position":[x,y],"heading_deg":h}, ...]}
@@ -13,13 +14,15 @@
 //! ```
 //!
 //! Coordinates are map metres (x east, y north) in the dataset's map CRS; headings are degrees
-//! counter-clockwise from east. `frames` holds the last K frames, oldest first, the current one
+//! counter-clockwise from east. On the `paper` track the reset carries no `start`, `end`,
+//! `route` or `crs`, and `position_dr` is relative to the start (the moves alone). `frames` holds the last K frames, oldest first, the current one
 //! last; `candidates` appears only when the run asks for candidate sets. Frames are PNG files
 //! that stay readable until the next step. A step that takes longer than the timeout, a process
 //! that exits, a line that is not JSON or an answer of the wrong shape fails the flight with
 //! that reason; the process is killed and a fresh one serves the next flight.
 
 use std::io::{BufRead, BufReader, Write};
+use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, ChildStdin, Command, Stdio};
 use std::sync::atomic::{AtomicU32, Ordering};
@@ -29,6 +32,7 @@ use std::time::Duration;
 use image::RgbImage;
 use serde_json::{json, Value};
 
+use super::sandbox::{sandbox_uid, Containment, Sandbox};
 use super::{Answer, Briefing, Needs, Observation, Policy, PolicyError, PolicyFactory};
 use crate::geo::MapPoint;
 
@@ -43,6 +47,9 @@ pub struct ProcessConfig {
     pub timeout: Duration,
     /// Candidate images per step, for matching policies.
     pub candidates: Option<usize>,
+    /// The sandbox each flight's process runs in; `None` runs it unconfined, one process per
+    /// worker for all its flights.
+    pub sandbox: Option<Sandbox>,
 }
 
 /// Starts one process per worker, and a fresh one after a failure.
@@ -55,8 +62,17 @@ impl ProcessFactory {
     /// # Errors
     /// An empty command, or a work folder that cannot be created.
     pub fn new(config: ProcessConfig) -> Result<ProcessFactory, PolicyError> {
-        if config.command.is_empty() {
+        let Some(program) = config.command.first() else {
             return Err(PolicyError::Start("empty command".into()));
+        };
+        // In a sandbox a missing program would only show as every flight failing.
+        let found = if program.contains('/') {
+            Path::new(program).is_file()
+        } else {
+            super::sandbox::find_program(program).is_some()
+        };
+        if !found {
+            return Err(PolicyError::Start(format!("{program}: no such program")));
         }
         std::fs::create_dir_all(&config.work_dir)
             .map_err(|e| PolicyError::Start(format!("{}: {e}", config.work_dir.display())))?;
@@ -83,7 +99,11 @@ impl PolicyFactory for ProcessFactory {
     }
 
     fn needs(&self) -> Needs {
-        Needs { candidates: self.config.candidates, truth: false }
+        Needs { candidates: self.config.candidates, ..Needs::default() }
+    }
+
+    fn containment(&self) -> Option<Containment> {
+        Some(self.config.sandbox.as_ref().map_or_else(Containment::none, Sandbox::containment))
     }
 
     fn create(&self) -> Result<Box<dyn Policy>, PolicyError> {
@@ -144,9 +164,12 @@ fn read_line_bounded(reader: &mut impl BufRead, limit: usize, line: &mut Vec<u8>
 
 /// One running policy process.
 pub struct ProcessPolicy {
-    child: Child,
-    stdin: Option<ChildStdin>,
-    lines: Receiver<Line>,
+    /// The policy's index among those the factory started (its sandbox's user).
+    id: u32,
+    command: Vec<String>,
+    sandbox: Option<Sandbox>,
+    /// The process serving the current flight; in the sandbox, none between flights.
+    running: Option<Running>,
     timeout: Duration,
     dir: PathBuf,
     stderr_path: PathBuf,
@@ -156,6 +179,23 @@ pub struct ProcessPolicy {
     history: usize,
 }
 
+/// A started process: the child, its stdin, and the lines its stdout thread reads.
+struct Running {
+    child: Child,
+    stdin: Option<ChildStdin>,
+    lines: Receiver<Line>,
+}
+
+impl Running {
+    /// Kills the process and everything it started (its process group; in the sandbox, the
+    /// sandbox's pid namespace dies with `bwrap`) and reaps it.
+    fn kill(&mut self) {
+        super::sandbox::kill_group(self.child.id());
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
 impl ProcessPolicy {
     fn start(config: &ProcessConfig, id: u32) -> Result<ProcessPolicy, PolicyError> {
         let dir = config.work_dir.join(format!("p{id:04}"));
@@ -163,16 +203,44 @@ impl ProcessPolicy {
         for d in [&dir, &candidate_dir] {
             std::fs::create_dir_all(d).map_err(|e| PolicyError::Start(format!("{}: {e}", d.display())))?;
         }
-        let stderr_path = dir.join("stderr.log");
-        let stderr = std::fs::File::create(&stderr_path)
-            .map_err(|e| PolicyError::Start(format!("{}: {e}", stderr_path.display())))?;
-        let mut child = Command::new(&config.command[0])
-            .args(&config.command[1..])
+        let mut policy = ProcessPolicy {
+            id,
+            command: config.command.clone(),
+            sandbox: config.sandbox.clone(),
+            running: None,
+            timeout: config.timeout,
+            stderr_path: dir.join("stderr.log"),
+            dir,
+            candidate_dir,
+            written: Vec::new(),
+            history: 1,
+        };
+        policy.spawn()?;
+        Ok(policy)
+    }
+
+    /// Starts the program (in a fresh sandbox, when there is one).
+    fn spawn(&mut self) -> Result<(), PolicyError> {
+        let stderr = std::fs::File::create(&self.stderr_path)
+            .map_err(|e| PolicyError::Start(format!("{}: {e}", self.stderr_path.display())))?;
+        let mut command = match &self.sandbox {
+            Some(sandbox) => sandbox.command(
+                &self.command,
+                &[self.dir.as_path(), self.candidate_dir.as_path()],
+                sandbox_uid(self.id),
+            ),
+            None => {
+                let mut command = Command::new(&self.command[0]);
+                command.args(&self.command[1..]).process_group(0);
+                command
+            }
+        };
+        let mut child = command
             .stdin(Stdio::piped())
             .stdout(Stdio::piped())
             .stderr(stderr)
             .spawn()
-            .map_err(|e| PolicyError::Start(format!("{}: {e}", config.command.join(" "))))?;
+            .map_err(|e| PolicyError::Start(format!("{}: {e}", self.command.join(" "))))?;
         let stdin = child.stdin.take();
         let stdout = child.stdout.take().ok_or_else(|| PolicyError::Start("no stdout pipe".into()))?;
         let (sender, lines) = sync_channel(READ_AHEAD_LINES);
@@ -194,33 +262,45 @@ impl ProcessPolicy {
             }
             let _ = sender.send(Line::Closed);
         });
-        Ok(ProcessPolicy {
-            child,
-            stdin,
-            lines,
-            timeout: config.timeout,
-            dir,
-            stderr_path,
-            candidate_dir,
-            written: Vec::new(),
-            history: 1,
-        })
+        self.running = Some(Running { child, stdin, lines });
+        Ok(())
+    }
+
+    /// Asks the process to shut down, then kills what is left of it.
+    fn stop(&mut self) {
+        let Some(mut running) = self.running.take() else {
+            return;
+        };
+        if let Some(mut stdin) = running.stdin.take() {
+            let _ = stdin.write_all(b"{\"type\":\"shutdown\"}\n");
+            let _ = stdin.flush();
+        }
+        for _ in 0..20 {
+            if let Ok(Some(_)) = running.child.try_wait() {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        running.kill();
     }
 
     fn exit_reason(&mut self) -> PolicyError {
         // Give a dying process a moment to be reaped, so its status can be reported.
         let mut status = None;
-        for _ in 0..50 {
-            if let Ok(Some(s)) = self.child.try_wait() {
-                status = Some(s);
-                break;
+        if let Some(running) = self.running.as_mut() {
+            for _ in 0..50 {
+                if let Ok(Some(s)) = running.child.try_wait() {
+                    status = Some(s);
+                    break;
+                }
+                std::thread::sleep(Duration::from_millis(10));
             }
-            std::thread::sleep(Duration::from_millis(10));
         }
         let tail = std::fs::read_to_string(&self.stderr_path)
             .ok()
-            .and_then(|text| text.lines().rev().find(|l| !l.trim().is_empty()).map(str::to_string));
-        let status = status.map_or("still running, stdout closed".to_string(), |s| s.to_string());
+            .and_then(|text| text.lines().rev().find(|l| !l.trim().is_empty()).map(|l| truncate(l.trim())));
+        let status =
+            status.map_or("still running, stdout closed".to_string(), |s| describe_exit(s, self.sandbox.is_some()));
         PolicyError::Exited(match tail {
             Some(line) => format!("{status}; last stderr line: {line}"),
             None => status,
@@ -231,23 +311,26 @@ impl ProcessPolicy {
     fn request(&mut self, message: &Value) -> Result<Value, PolicyError> {
         let mut text = message.to_string();
         text.push('\n');
-        let written = match self.stdin.as_mut() {
+        let Some(running) = self.running.as_mut() else {
+            return Err(PolicyError::Exited("not running".into()));
+        };
+        let written = match running.stdin.as_mut() {
             Some(stdin) => stdin.write_all(text.as_bytes()).and_then(|_| stdin.flush()),
             None => Err(std::io::Error::other("stdin closed")),
         };
         if written.is_err() {
             return Err(self.exit_reason());
         }
-        match self.lines.recv_timeout(self.timeout) {
+        match running.lines.recv_timeout(self.timeout) {
             Ok(Line::Text(line)) => serde_json::from_str(&line)
                 .map_err(|e| PolicyError::Garbage { line: truncate(&line), reason: e.to_string() }),
             Ok(Line::TooLong) => {
-                let _ = self.child.kill();
+                running.kill();
                 Err(PolicyError::AnswerTooLong { limit_bytes: MAX_ANSWER_BYTES })
             }
             Ok(Line::Closed) | Err(RecvTimeoutError::Disconnected) => Err(self.exit_reason()),
             Err(RecvTimeoutError::Timeout) => {
-                let _ = self.child.kill();
+                running.kill();
                 Err(PolicyError::Timeout { seconds: self.timeout.as_secs_f64() })
             }
         }
@@ -315,23 +398,29 @@ impl Policy for ProcessPolicy {
         for (_, path) in self.written.drain(..) {
             let _ = std::fs::remove_file(path);
         }
+        if self.running.is_none() {
+            self.spawn()?;
+        }
         self.history = briefing.history_frames;
         let end_path = self.dir.join("end.png");
         write_png(&end_path, &briefing.end_frame)?;
-        let message = json!({
+        let mut message = json!({
             "type": "reset",
             "flight_id": briefing.flight_id,
             "route_id": briefing.route_id,
-            "start": point(briefing.start),
-            "end": point(briefing.end),
-            "route": briefing.route.vertices().iter().map(|p| point(*p)).collect::<Vec<_>>(),
+            "track": briefing.track.name(),
             "end_frame": end_path.to_string_lossy(),
             "step_m": briefing.step_m,
             "history_frames": briefing.history_frames,
             "nominal_altitude_m": briefing.nominal_altitude_m,
             "camera": briefing.camera,
-            "crs": briefing.crs,
         });
+        if let Some(full) = &briefing.coordinates {
+            message["start"] = point(full.start);
+            message["end"] = point(full.end);
+            message["route"] = full.route.vertices().iter().map(|p| point(*p)).collect();
+            message["crs"] = Value::String(full.crs.clone());
+        }
         let answer = self.request(&message)?;
         if answer.get("type").and_then(Value::as_str) == Some("ready") {
             Ok(())
@@ -385,24 +474,35 @@ impl Policy for ProcessPolicy {
         let answer = self.request(&message)?;
         parse_answer(&answer).map_err(|reason| PolicyError::WrongShape { line: truncate(&answer.to_string()), reason })
     }
+
+    fn end_flight(&mut self) {
+        // A sandbox lives one flight: nothing a policy started outlives it, and no state
+        // carries over to the next flight.
+        if self.sandbox.is_some() {
+            self.stop();
+        }
+    }
 }
 
 impl Drop for ProcessPolicy {
     fn drop(&mut self) {
-        if let Some(mut stdin) = self.stdin.take() {
-            let _ = stdin.write_all(b"{\"type\":\"shutdown\"}\n");
-            let _ = stdin.flush();
-        }
-        for _ in 0..20 {
-            if let Ok(Some(_)) = self.child.try_wait() {
-                let _ = std::fs::remove_dir_all(&self.dir);
-                return;
-            }
-            std::thread::sleep(Duration::from_millis(5));
-        }
-        let _ = self.child.kill();
-        let _ = self.child.wait();
+        self.stop();
         let _ = std::fs::remove_dir_all(&self.dir);
+    }
+}
+
+/// An exit status in words. `bwrap` passes on its program's exit code, and a program killed
+/// by signal N as code 128 + N; the limits' signals are named.
+fn describe_exit(status: std::process::ExitStatus, sandboxed: bool) -> String {
+    use std::os::unix::process::ExitStatusExt;
+    let signal = status.signal().or_else(|| status.code().filter(|c| sandboxed && *c > 128).map(|c| c - 128));
+    match signal {
+        Some(libc::SIGXCPU) => "killed for exceeding its CPU time limit (SIGXCPU)".into(),
+        Some(libc::SIGKILL) => "killed (SIGKILL)".into(),
+        Some(libc::SIGSEGV) => "crashed (SIGSEGV)".into(),
+        Some(libc::SIGABRT) => "aborted (SIGABRT)".into(),
+        Some(n) => format!("killed by signal {n}"),
+        None => status.to_string(),
     }
 }
 

@@ -14,6 +14,7 @@ use uavnav::adapter::matching::ReferenceMatcherFactory;
 use uavnav::adapter::onnx::engine::{locate_ort_library, RuntimeKind};
 use uavnav::adapter::onnx::{OnnxFactory, OnnxOptions};
 use uavnav::adapter::process::{ProcessConfig, ProcessFactory};
+use uavnav::adapter::sandbox::{find_program, submission_folders, Limits, Sandbox};
 use uavnav::adapter::{check_candidate_count, PolicyFactory};
 use uavnav::dataset::manifest::{sha256_file, ToolInfo};
 use uavnav::dataset::tables::read_classes;
@@ -22,7 +23,11 @@ use uavnav::dataset::CLASSES_FILE;
 use uavnav::geo::{OpenOptions, Orthophoto};
 use uavnav::models::backbone::{BackboneKind, Frozen};
 use uavnav::report::{self, table, RouteSummary, RunResults, RunTiming, RESULTS_FORMAT};
-use uavnav::sim::{plan_flights, run_flights, Scenario, Shard, World};
+use uavnav::sim::journal::{count_flights, Journal, RunIdentity, JOURNAL_FORMAT};
+use uavnav::sim::{
+    plan_flights, run_flights, set_candidate_storage, timing_per_set, FlightRecord, Scenario, Shard, SimError,
+    StepTiming, World,
+};
 use uavnav::train::features::{dataset_features, FeatureCache};
 
 #[derive(Args)]
@@ -66,6 +71,10 @@ pub struct BenchArgs {
     /// Override the scenario's seed
     #[arg(long)]
     seed: Option<u64>,
+    /// Override the scenario's track: paper (frames, end frame, dead-reckoned moves and
+    /// headings) or full (also the start, end and route)
+    #[arg(long)]
+    track: Option<String>,
     /// Fly only flights whose id is I modulo N
     #[arg(long, value_name = "I/N")]
     shard: Option<String>,
@@ -84,6 +93,30 @@ pub struct BenchArgs {
     /// Longest wait for an external policy's answer, seconds
     #[arg(long, default_value_t = 10.0)]
     step_timeout: f64,
+    /// Run a process: policy in a bubblewrap sandbox, a fresh one per flight (the default when
+    /// bwrap is installed): no network, nothing of the host but the system, its own folders and
+    /// its frames, limited memory, processes and CPU time
+    #[arg(long, conflicts_with = "no_sandbox")]
+    sandbox: bool,
+    /// Run a process: policy unconfined, with the runner's rights (one process per worker)
+    #[arg(long)]
+    no_sandbox: bool,
+    /// Address space of each process of a sandboxed policy (bytes, or with K, M, G suffix)
+    #[arg(long, default_value = "4G", value_parser = parse_bytes)]
+    policy_memory: u64,
+    /// Processes and threads a sandboxed policy may run at once
+    #[arg(long, default_value_t = 64)]
+    policy_processes: u64,
+    /// CPU seconds each process of a sandboxed policy may use in a flight
+    #[arg(long, default_value_t = 600)]
+    policy_cpu: u64,
+    /// A further host folder a sandboxed policy may read (its virtual environment, its
+    /// weights); the folders of the command's own files are readable already
+    #[arg(long, value_name = "DIR")]
+    sandbox_read: Vec<PathBuf>,
+    /// Finish an interrupted run: fly only the flights its journal lacks (same arguments)
+    #[arg(long)]
+    resume: bool,
     /// Wrap the model with end-frame homing: near the end, register each frame against the end
     /// frame and, once two fixes agree, steer straight at the end (reported as MODEL+homing)
     #[arg(long)]
@@ -107,6 +140,50 @@ pub struct ReportArgs {
     /// The map for track plots, if it is no longer where the results say
     #[arg(long)]
     map: Option<PathBuf>,
+}
+
+/// A size in bytes: a number, optionally with K, M, G or T (powers of 1024) and a B.
+fn parse_bytes(text: &str) -> Result<u64, String> {
+    let t = text.trim().trim_end_matches(['B', 'b']).trim_end_matches('i');
+    let (digits, unit) = match t.char_indices().last() {
+        Some((i, c)) if c.is_ascii_alphabetic() => (&t[..i], c.to_ascii_uppercase()),
+        _ => (t, ' '),
+    };
+    let shift = match unit {
+        ' ' => 0,
+        'K' => 10,
+        'M' => 20,
+        'G' => 30,
+        'T' => 40,
+        _ => return Err(format!("{text:?}: expected bytes, e.g. 4G or 512M")),
+    };
+    let value: f64 = digits.trim().parse().map_err(|_| format!("{text:?}: expected bytes, e.g. 4G or 512M"))?;
+    if !(value.is_finite() && value >= 1.0) {
+        return Err(format!("{text:?}: must be at least one byte"));
+    }
+    Ok((value * (1u64 << shift) as f64) as u64)
+}
+
+/// The sandbox of a process: policy, as the flags ask, or `None` to run it unconfined.
+fn sandbox(args: &BenchArgs, command: &mut [String], world: &World) -> Result<Option<Sandbox>> {
+    let installed = find_program("bwrap");
+    if args.no_sandbox || (!args.sandbox && installed.is_none()) {
+        if !args.no_sandbox {
+            eprintln!("note: bwrap is not installed, so the policy runs unconfined (apt-get install bubblewrap; --no-sandbox silences this)");
+        }
+        return Ok(None);
+    }
+    let mut read_only = submission_folders(command);
+    read_only.extend(args.sandbox_read.iter().cloned());
+    let forbidden =
+        [args.dataset.clone(), PathBuf::from(&world.dataset.map_path), args.out.clone(), args.backbone_weights.clone()];
+    let limits = Limits {
+        memory_bytes: args.policy_memory,
+        processes: args.policy_processes.max(1),
+        cpu_seconds: args.policy_cpu.max(1),
+        ..Limits::default()
+    };
+    Ok(Some(Sandbox::new(installed, limits, &read_only, &forbidden)?))
 }
 
 fn factory(args: &BenchArgs, world: &World, work_dir: &Path) -> Result<Box<dyn PolicyFactory>> {
@@ -152,12 +229,14 @@ fn factory(args: &BenchArgs, world: &World, work_dir: &Path) -> Result<Box<dyn P
                 if !(args.step_timeout.is_finite() && args.step_timeout > 0.0) {
                     bail!("--step-timeout must be a positive number of seconds");
                 }
-                let command: Vec<String> = command.split_whitespace().map(str::to_string).collect();
+                let mut command: Vec<String> = command.split_whitespace().map(str::to_string).collect();
+                let sandbox = sandbox(args, &mut command, world)?;
                 Box::new(ProcessFactory::new(ProcessConfig {
                     command,
                     work_dir: work_dir.to_path_buf(),
                     timeout: Duration::from_secs_f64(args.step_timeout),
                     candidates: args.candidates,
+                    sandbox,
                 })?)
             }
             None => bail!(
@@ -232,37 +311,113 @@ fn print_timing(timing: &RunTiming, scenario: &Scenario, flights: usize) {
     println!("  simulator ms per step by set: {}", sets.join(", "));
 }
 
+/// Removes the staging folder of a run that ends (an error, a refusal, the end) with no
+/// flight journaled: there is nothing to resume, and nothing should be left behind. A killed
+/// run drops nothing, so its journal stays.
+struct Staging {
+    folder: PathBuf,
+    journal: PathBuf,
+}
+
+impl Drop for Staging {
+    fn drop(&mut self) {
+        if count_flights(&self.journal).map_or(true, |flights| flights == 0) {
+            let _ = std::fs::remove_dir_all(&self.folder);
+        }
+    }
+}
+
 pub fn run_bench(args: BenchArgs) -> Result<ExitCode> {
     let mut scenario = Scenario::load(&args.scenario)?;
     if let Some(seed) = args.seed {
         scenario.seed = seed;
     }
+    if let Some(track) = &args.track {
+        scenario.track = uavnav::adapter::Track::parse(track).map_err(anyhow::Error::msg).context("--track")?;
+    }
     let shard = match &args.shard {
         Some(text) => text.parse::<Shard>()?,
         None => Shard::WHOLE,
     };
-    if args.out.exists() && !args.overwrite {
+    let parent = args.out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let name = args.out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "bench".into());
+    // The staging folder holds the journal and the external policy's frames; it outlives a
+    // killed run, for --resume, and goes once the results are written.
+    let staging = parent.join(format!(".{name}.staging"));
+    let journal_path = staging.join("journal.jsonl");
+    if args.resume {
+        if !journal_path.exists() {
+            bail!("{}: no interrupted run to resume (no journal at {})", args.out.display(), journal_path.display());
+        }
+    } else if journal_path.exists() {
+        let flown = count_flights(&journal_path)?;
+        if !args.overwrite {
+            bail!(
+                "{}: an interrupted run of {} flight(s) is journaled in {}; pass --resume to finish it, or --overwrite to discard it",
+                args.out.display(),
+                flown,
+                staging.display()
+            );
+        }
+        eprintln!("note: discarding the interrupted run journaled in {} ({flown} flights)", staging.display());
+    }
+    if args.out.exists() && !args.overwrite && !args.resume {
         bail!("{}: output exists; pass --overwrite to replace it", args.out.display());
     }
     let world = World::open(&args.dataset, args.map.as_deref(), args.crs.clone())
         .with_context(|| format!("opening {}", args.dataset.display()))?;
-    let parent = args.out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
     std::fs::create_dir_all(parent).with_context(|| format!("{}", parent.display()))?;
-    let name = args.out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "bench".into());
-    let work_dir = parent.join(format!(".{name}.work-{}", std::process::id()));
+    if !args.resume {
+        let _ = std::fs::remove_dir_all(&staging);
+    }
+    std::fs::create_dir_all(&staging).with_context(|| format!("{}", staging.display()))?;
+    let _cleanup = Staging { folder: staging.clone(), journal: journal_path.clone() };
+    let work_dir = staging.join(format!("work-{}", std::process::id()));
     let pool = rayon::ThreadPoolBuilder::new().num_threads(args.threads.unwrap_or(0)).build()?;
     let threads = pool.current_num_threads();
     let factory = factory(&args, &world, &work_dir)?;
-    let flights = plan_flights(&scenario, world.routes.len(), shard);
+    let identity = RunIdentity {
+        format: JOURNAL_FORMAT.to_string(),
+        tool: format!("{} {}", ToolInfo::current().name, ToolInfo::current().version),
+        model: factory.name(),
+        needs: factory.needs(),
+        runtime: factory.runtime(),
+        containment: factory.containment(),
+        scenario: scenario.clone(),
+        dataset_manifest_sha256: world.dataset.manifest_sha256.clone(),
+        map_sha256: world.dataset.map_sha256.clone(),
+        shard,
+    };
+    let (journal, done) = if args.resume {
+        let (journal, done) = Journal::resume(&journal_path, &identity)?;
+        eprintln!("resuming: {} flight(s) journaled in {}", done.len(), journal_path.display());
+        (journal, done)
+    } else {
+        (Journal::create(&journal_path, &identity)?, Vec::new())
+    };
+    let journal = std::sync::Mutex::new(journal);
+    let planned = plan_flights(&scenario, world.routes.len(), shard);
+    let flights: Vec<_> =
+        planned.iter().filter(|f| !done.iter().any(|(r, _)| r.flight_id == f.flight_id)).copied().collect();
 
     let progress = super::bar(0, "fly");
     let started = Instant::now();
-    let flown = pool.install(|| run_flights(&world, &scenario, factory.as_ref(), &flights, &progress));
+    let append = |record: &FlightRecord, timing: &StepTiming| match journal.lock() {
+        Ok(mut journal) => journal.append(record, timing).map_err(SimError::from),
+        Err(_) => Err(SimError::Worker("a worker died holding the journal".into())),
+    };
+    let flown = pool.install(|| run_flights(&world, &scenario, factory.as_ref(), &flights, &progress, &append));
     let wall_s = started.elapsed().as_secs_f64();
     progress.finish_and_clear();
     let _ = std::fs::remove_dir_all(&work_dir);
-    let (records, per_set) = flown?;
-    let mut steps = uavnav::sim::StepTiming::default();
+    let resumed_flights = done.len();
+    let mut flown = flown?;
+    flown.extend(done);
+    flown.sort_by_key(|(record, _)| record.flight_id);
+    let per_set = timing_per_set(&flown);
+    let mut records: Vec<_> = flown.into_iter().map(|(record, _)| record).collect();
+    set_candidate_storage(&world, &scenario, factory.needs(), &mut records)?;
+    let mut steps = StepTiming::default();
     for timing in per_set.values() {
         steps.add(timing);
     }
@@ -283,28 +438,46 @@ pub fn run_bench(args: BenchArgs) -> Result<ExitCode> {
         model: factory.name(),
         needs: factory.needs(),
         runtime: factory.runtime(),
+        containment: factory.containment(),
         scenario,
         dataset: world.dataset.clone(),
         shard,
         routes,
         flights: records,
-        timing: RunTiming { wall_s, threads, steps, per_set },
+        timing: RunTiming { wall_s, threads, steps, per_set, resumed_flights },
     };
     results
-        .write(&args.out, args.overwrite, Some(&world.map))
+        .write(&args.out, args.overwrite || args.resume, Some(&world.map))
         .with_context(|| format!("writing {}", args.out.display()))?;
+    let _ = std::fs::remove_dir_all(&staging);
 
     let summary = results.summary();
     print!("{}", table::markdown(std::slice::from_ref(&summary)));
     println!(
-        "benched {} on {} (shard {}) over {} test routes of {}",
+        "benched {} on {} ({} track, shard {}) over {} test routes of {}",
         results.model,
         results.scenario.name,
+        results.scenario.track.name(),
         results.shard,
         world.routes.len(),
         args.dataset.display()
     );
     print_timing(&results.timing, &results.scenario, results.flights.len());
+    if let Some(containment) = &results.containment {
+        match containment.limits {
+            Some(l) => println!(
+                "  policy sandboxed by {}, a fresh sandbox per flight: {:.1} GiB per process, {} processes, {} CPU s per process",
+                containment.sandbox,
+                l.memory_bytes as f64 / (1u64 << 30) as f64,
+                l.processes,
+                l.cpu_seconds
+            ),
+            None => println!("  policy unconfined (no sandbox): it ran with the runner's rights"),
+        }
+    }
+    if results.timing.resumed_flights > 0 {
+        println!("  resumed: {} flight(s) from the interrupted run's journal", results.timing.resumed_flights);
+    }
     let failed: Vec<_> = results
         .flights
         .iter()

@@ -10,6 +10,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use crate::adapter::sandbox::Containment;
 use crate::adapter::Needs;
 use crate::dataset::manifest::ToolInfo;
 use crate::geo::MapPoint;
@@ -68,6 +69,14 @@ pub struct RunTiming {
     /// All sets together.
     pub steps: StepTiming,
     pub per_set: BTreeMap<String, StepTiming>,
+    /// Flights taken from the journal of an interrupted run (`bench --resume`); `wall_s` is
+    /// the resumed session's alone.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub resumed_flights: usize,
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
 }
 
 /// Everything a run produced. The `timing` section and the flights' `latencies_ms` are
@@ -82,6 +91,10 @@ pub struct RunResults {
     /// The runtime and version that ran the model (`onnx:` models), else absent.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub runtime: Option<String>,
+    /// How an external (`process:`) policy was contained: the sandbox and its limits, or
+    /// `none`; absent for models run in the runner.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub containment: Option<Containment>,
     pub scenario: Scenario,
     pub dataset: DatasetRef,
     pub shard: Shard,
@@ -243,6 +256,7 @@ pub fn merge(runs: Vec<RunResults>) -> Result<Vec<RunResults>, ReportError> {
             let first = &g[0];
             first.model == run.model
                 && first.runtime == run.runtime
+                && first.containment == run.containment
                 && first.scenario == run.scenario
                 && first.dataset.manifest_sha256 == run.dataset.manifest_sha256
         };
@@ -291,6 +305,7 @@ fn merge_group(mut group: Vec<RunResults>) -> Result<RunResults, ReportError> {
         }
         merged.timing.wall_s = merged.timing.wall_s.max(run.timing.wall_s);
         merged.timing.steps.add(&run.timing.steps);
+        merged.timing.resumed_flights += run.timing.resumed_flights;
         for (set, timing) in run.timing.per_set {
             merged.timing.per_set.entry(set).or_default().add(&timing);
         }

@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 use super::runner::FlightSpec;
 use super::scenario::Scenario;
 use super::world::World;
-use crate::adapter::{steer_along, Answer, Briefing, Needs, Observation, Policy, SeenFrame};
+use crate::adapter::{steer_along, Answer, Briefing, Coordinates, Needs, Observation, Policy, SeenFrame, Track};
 use crate::augment::Effect;
 use crate::camera::Pose;
 use crate::geo::MapPoint;
@@ -137,19 +137,26 @@ pub fn fly(
     };
     let mut timing = StepTiming::default();
 
+    let track = scenario.track;
     let briefing = Briefing {
         flight_id: spec.flight_id,
         route_id: route.route_id,
-        start: route.start,
-        end: route.end,
-        route: route.plan.clone(),
+        track,
+        coordinates: (track == Track::Full).then(|| Coordinates {
+            start: route.start,
+            end: route.end,
+            route: route.plan.clone(),
+            crs: world.crs.clone(),
+        }),
         end_frame: route.end_frame.clone(),
         camera: world.camera,
         nominal_altitude_m: route.altitude_m,
         step_m: scenario.step_m,
         history_frames: scenario.history_frames,
-        crs: world.crs.clone(),
     };
+    // On the paper track a policy knows its moves, not where it started: dead-reckoned
+    // positions are seen relative to the start.
+    let origin = if track == Track::Full { MapPoint::new(0.0, 0.0) } else { route.start };
     if let Err(e) = policy.reset(&briefing) {
         record.termination = Termination::PolicyFailed { reason: format!("reset: {e}") };
         return (record, timing);
@@ -184,7 +191,8 @@ pub fn fly(
             }
         }
         let disturbed = Instant::now();
-        history.push_back(SeenFrame { image: Arc::new(frame), position_dr, heading_deg: heading, step });
+        let seen_dr = MapPoint::new(position_dr.x_m - origin.x_m, position_dr.y_m - origin.y_m);
+        history.push_back(SeenFrame { image: Arc::new(frame), position_dr: seen_dr, heading_deg: heading, step });
         while history.len() > scenario.history_frames {
             history.pop_front();
         }

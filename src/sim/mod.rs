@@ -1,6 +1,6 @@
 //! The closed-loop flight simulator (the paper's SFTI, with its defects mended): scenarios,
 //! the world a flight happens in (map, camera, test routes, candidate sets), one flight step
-//! by step, and the parallel, sharded runner.
+//! by step, the parallel, sharded runner, and the journal a killed run resumes from.
 //!
 //! A flight is a test-split route of a dataset. The UAV starts at the route's start moved by
 //! the start jitter; at each step it renders the view at its true pose (the step's altitude,
@@ -9,6 +9,7 @@
 //! radius, at the step limit, when the view centre leaves the map, or when the policy fails.
 
 pub mod flight;
+pub mod journal;
 pub mod runner;
 pub mod scenario;
 pub mod world;
@@ -16,7 +17,7 @@ pub mod world;
 use std::path::PathBuf;
 
 pub use flight::{fly, FlightRecord, StepTiming};
-pub use runner::{plan_flights, run_flights, FlightSpec, Shard};
+pub use runner::{plan_flights, run_flights, set_candidate_storage, timing_per_set, FlightSpec, OnFlight, Shard};
 pub use scenario::{Scenario, TrialSet, Wind};
 pub use world::World;
 
@@ -45,4 +46,8 @@ pub enum SimError {
     Worker(String),
     #[error("route {route_id}: candidate storage: {reason}")]
     CandidateStorage { route_id: i32, reason: String },
+    #[error("{model} needs the {} track (the start, end and route), and scenario's track is {}; fly it with --track full", needs.name(), track.name())]
+    Track { model: String, needs: crate::adapter::Track, track: crate::adapter::Track },
+    #[error("the run stopped: {0}")]
+    Journal(#[from] journal::JournalError),
 }

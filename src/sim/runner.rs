@@ -1,5 +1,6 @@
 //! The runner: which flights a scenario holds, a deterministic share of them per shard, and
-//! flying them in parallel (rayon) with one policy per worker and a fresh one after a failure.
+//! flying them in parallel with one policy per worker and a fresh one after a failure, each
+//! finished flight handed to a callback (the journal) as it lands.
 
 use std::collections::BTreeMap;
 use std::fmt;
@@ -84,38 +85,54 @@ pub fn plan_flights(scenario: &Scenario, routes: usize, shard: Shard) -> Vec<Fli
     flights
 }
 
+/// Called with each finished flight, from the worker that flew it; an error stops the run
+/// (no further flight is taken) and is returned.
+pub type OnFlight<'a> = dyn Fn(&FlightRecord, &StepTiming) -> Result<(), SimError> + Sync + 'a;
+
 /// Flies the flights in parallel on the current rayon pool. Results are sorted by flight id,
-/// so they do not depend on the thread count; the simulator's timing comes back per set.
+/// so they do not depend on the thread count; the simulator's timing comes back per flight.
+/// `on_flight` sees each flight as it finishes (the journal).
 ///
 /// # Errors
-/// A scenario whose image effects cannot be built, or a policy that cannot be started at all
-/// (checked once before any flight).
+/// A scenario whose image effects cannot be built, a policy that cannot be started at all
+/// (checked once before any flight), or an error of `on_flight`.
 pub fn run_flights(
     world: &World,
     scenario: &Scenario,
     factory: &dyn PolicyFactory,
     flights: &[FlightSpec],
     progress: &ProgressBar,
-) -> Result<(Vec<FlightRecord>, BTreeMap<String, StepTiming>), SimError> {
+    on_flight: &OnFlight,
+) -> Result<Vec<(FlightRecord, StepTiming)>, SimError> {
     let effects: Vec<Vec<Effect>> = scenario
         .sets
         .iter()
         .map(|set| set.image.as_ref().map_or(Ok(Vec::new()), |image| image.build(&set.name)))
         .collect::<Result<_, _>>()?;
     let needs = factory.needs();
+    if needs.track > scenario.track {
+        return Err(SimError::Track { model: factory.name(), needs: needs.track, track: scenario.track });
+    }
     // Start one policy up front: a command that cannot run is an error, not 280 failed flights.
     let first = factory.create().map_err(SimError::Policy)?;
     let spare = std::sync::Mutex::new(Some(first));
+    let stopped: std::sync::Mutex<Option<SimError>> = std::sync::Mutex::new(None);
+    let is_stopped = || stopped.lock().map_or(true, |s| s.is_some());
     progress.set_length(flights.len() as u64);
     let fly_one = |slot: &mut Option<Box<dyn Policy>>, spec: &FlightSpec| {
         if slot.is_none() {
             *slot = spare.lock().ok().and_then(|mut s| s.take());
         }
         let (record, timing) = match slot {
-            Some(policy) => fly(world, scenario, spec, &effects[spec.set_index], needs, policy.as_mut()),
+            Some(policy) => {
+                let flown = fly(world, scenario, spec, &effects[spec.set_index], needs, policy.as_mut());
+                policy.end_flight();
+                flown
+            }
             None => match factory.create() {
                 Ok(mut policy) => {
                     let flown = fly(world, scenario, spec, &effects[spec.set_index], needs, policy.as_mut());
+                    policy.end_flight();
                     *slot = Some(policy);
                     flown
                 }
@@ -130,6 +147,11 @@ pub fn run_flights(
             // A failed policy may be in any state; the next flight gets a fresh one.
             *slot = None;
         }
+        if let Err(e) = on_flight(&record, &timing) {
+            if let Ok(mut first) = stopped.lock() {
+                first.get_or_insert(e);
+            }
+        }
         progress.inc(1);
         (record, timing)
     };
@@ -140,7 +162,7 @@ pub fn run_flights(
     let workers = rayon::current_num_threads().clamp(1, flights.len().max(1));
     let mut results: Vec<(FlightRecord, StepTiming)> = if workers == 1 {
         let mut slot = None;
-        flights.iter().map(|spec| fly_one(&mut slot, spec)).collect()
+        flights.iter().take_while(|_| !is_stopped()).map(|spec| fly_one(&mut slot, spec)).collect()
     } else {
         let next = AtomicUsize::new(0);
         let worker = || -> Result<Vec<(FlightRecord, StepTiming)>, SimError> {
@@ -150,6 +172,9 @@ pub fn run_flights(
                 let mut slot = None;
                 let mut flown = Vec::new();
                 while let Some(spec) = flights.get(next.fetch_add(1, Ordering::Relaxed)) {
+                    if is_stopped() {
+                        break;
+                    }
                     flown.push(fly_one(&mut slot, spec));
                 }
                 flown
@@ -165,11 +190,28 @@ pub fn run_flights(
         }
         all
     };
+    if let Some(e) = stopped.into_inner().ok().flatten() {
+        return Err(e);
+    }
     results.sort_by_key(|(record, _)| record.flight_id);
+    Ok(results)
+}
+
+/// Sets each flight's candidate storage: what a matching policy needs stored for its route, a
+/// figure of the route, not of a step, so it is computed once per route after the flights
+/// and charged to no step. Flights that never moved store nothing.
+///
+/// # Errors
+/// A route whose candidate images cannot be rendered.
+pub fn set_candidate_storage(
+    world: &World,
+    scenario: &Scenario,
+    needs: crate::adapter::Needs,
+    records: &mut [FlightRecord],
+) -> Result<(), SimError> {
     if let Some(count) = needs.candidates {
-        // What a matching policy needs stored, per route flown: a figure of the route, not of
-        // a step, so it is computed here and not charged to any step's observation.
-        let mut flown: Vec<usize> = flights.iter().map(|spec| spec.route_index).collect();
+        let index_of: BTreeMap<i32, usize> = world.routes.iter().enumerate().map(|(i, r)| (r.route_id, i)).collect();
+        let mut flown: Vec<usize> = records.iter().filter_map(|r| index_of.get(&r.route_id).copied()).collect();
         flown.sort_unstable();
         flown.dedup();
         let storage: BTreeMap<i32, u64> = flown
@@ -182,17 +224,22 @@ pub fn run_flights(
                     .map_err(|reason| SimError::CandidateStorage { route_id: route.route_id, reason })
             })
             .collect::<Result<_, _>>()?;
-        for (record, _) in &mut results {
+        for record in records.iter_mut() {
             if record.steps > 0 {
                 record.storage_mb = storage.get(&record.route_id).copied().unwrap_or(0) as f64 / 1e6;
             }
         }
     }
+    Ok(())
+}
+
+/// The simulator's timing summed per set.
+pub fn timing_per_set(flown: &[(FlightRecord, StepTiming)]) -> BTreeMap<String, StepTiming> {
     let mut per_set: BTreeMap<String, StepTiming> = BTreeMap::new();
-    for (record, t) in &results {
+    for (record, t) in flown {
         per_set.entry(record.set.clone()).or_default().add(t);
     }
-    Ok((results.into_iter().map(|(record, _)| record).collect(), per_set))
+    per_set
 }
 
 /// The record of a flight that never started.

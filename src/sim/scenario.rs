@@ -6,6 +6,7 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 use super::SimError;
+use crate::adapter::Track;
 use crate::augment::Effect;
 
 /// A flight protocol.
@@ -28,7 +29,15 @@ pub struct Scenario {
     pub history_frames: usize,
     /// Spacing of the candidate images of matching policies, metres (PAPER.md: 50 m).
     pub candidate_spacing_m: f64,
+    /// What policies observe (`paper` or `full`; `full` when not given). A policy that needs
+    /// more than the track gives is refused before any flight.
+    #[serde(default = "full_track")]
+    pub track: Track,
     pub sets: Vec<TrialSet>,
+}
+
+fn full_track() -> Track {
+    Track::Full
 }
 
 /// A set of flights that share a disturbance.

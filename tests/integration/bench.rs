@@ -10,8 +10,18 @@ use tempfile::tempdir;
 
 use crate::{build_tiny, fixture};
 
-fn uavnav() -> Command {
+pub(crate) fn uavnav() -> Command {
     Command::new(env!("CARGO_BIN_EXE_uavnav"))
+}
+
+/// Writes a policy script into `dir/policies/`: a folder of its own, as the sandbox requires
+/// (it refuses a submission folder that holds the dataset or the results).
+pub(crate) fn write_policy(dir: &Path, name: &str, text: &str) -> PathBuf {
+    let folder = dir.join("policies");
+    std::fs::create_dir_all(&folder).unwrap();
+    let path = folder.join(name);
+    std::fs::write(&path, text).unwrap();
+    path
 }
 
 fn example_policy() -> PathBuf {
@@ -19,7 +29,7 @@ fn example_policy() -> PathBuf {
 }
 
 /// `uavnav bench` of `model` on the tiny scenario, ready to run.
-fn bench_command(dataset: &Path, model: &str, out: &Path, extra: &[&str]) -> Command {
+pub(crate) fn bench_command(dataset: &Path, model: &str, out: &Path, extra: &[&str]) -> Command {
     let mut command = uavnav();
     command
         .args(["bench", "--dataset"])
@@ -32,11 +42,11 @@ fn bench_command(dataset: &Path, model: &str, out: &Path, extra: &[&str]) -> Com
     command
 }
 
-fn bench(dataset: &Path, model: &str, out: &Path, extra: &[&str]) -> Output {
+pub(crate) fn bench(dataset: &Path, model: &str, out: &Path, extra: &[&str]) -> Output {
     bench_command(dataset, model, out, extra).output().unwrap()
 }
 
-fn ok(output: Output) -> String {
+pub(crate) fn ok(output: Output) -> String {
     assert!(
         output.status.success(),
         "{}\n{}",
@@ -46,12 +56,12 @@ fn ok(output: Output) -> String {
     String::from_utf8_lossy(&output.stdout).into_owned()
 }
 
-fn results(dir: &Path) -> Value {
+pub(crate) fn results(dir: &Path) -> Value {
     serde_json::from_str(&std::fs::read_to_string(dir.join("results.json")).unwrap()).unwrap()
 }
 
 /// The results without what is measured rather than computed: timing and latencies.
-fn identity(mut results: Value) -> Value {
+pub(crate) fn identity(mut results: Value) -> Value {
     results.as_object_mut().unwrap().remove("timing");
     results.as_object_mut().unwrap().remove("shard");
     for flight in results["flights"].as_array_mut().unwrap() {
@@ -81,7 +91,7 @@ fn without_timing(markdown: &str) -> String {
         .join("\n")
 }
 
-fn terminations(results: &Value) -> Vec<(u64, String)> {
+pub(crate) fn terminations(results: &Value) -> Vec<(u64, String)> {
     results["flights"]
         .as_array()
         .unwrap()
@@ -150,9 +160,9 @@ fn the_documented_example_policy_scores_through_the_process_protocol() {
     let flights = terminations(&results(&out));
     assert!(flights.iter().all(|(_, t)| !t.starts_with("policy_failed")), "{flights:?}");
     assert!(flights.iter().filter(|(_, t)| t == "arrived").count() >= 4, "{flights:?}");
-    // The frame files live in a work folder that is gone after the run.
+    // The frame files and the journal live in a staging folder that is gone after the run.
     let leftovers: Vec<_> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
-    assert!(leftovers.iter().all(|n| !n.to_string_lossy().contains(".work-")), "{leftovers:?}");
+    assert!(leftovers.iter().all(|n| !n.to_string_lossy().starts_with('.')), "{leftovers:?}");
 }
 
 /// A policy that behaves by flight: 0 mod 4 flies, 1 crashes, 2 hangs, 3 prints garbage;
@@ -186,8 +196,7 @@ for line in sys.stdin:
 fn misbehaving_policies_fail_their_flights_with_the_reason_and_the_run_goes_on() {
     let dir = tempdir().unwrap();
     let (dataset, _) = build_tiny(dir.path(), "d");
-    let script = dir.path().join("flaky.py");
-    std::fs::write(&script, FLAKY).unwrap();
+    let script = write_policy(dir.path(), "flaky.py", FLAKY);
     let out = dir.path().join("flaky");
     let model = format!("process:python3 {}", script.display());
     let text = ok(bench(&dataset, &model, &out, &["--step-timeout", "1", "--threads", "2"]));
@@ -229,7 +238,7 @@ for line in sys.stdin:
 "#;
 
 /// Peak resident memory of a running process, KiB (`VmHWM` in `/proc`), read until it exits.
-fn peak_memory_kib(child: &mut std::process::Child) -> u64 {
+pub(crate) fn peak_memory_kib(child: &mut std::process::Child) -> u64 {
     let status = format!("/proc/{}/status", child.id());
     let mut peak = 0;
     while child.try_wait().unwrap().is_none() {
@@ -248,8 +257,7 @@ fn peak_memory_kib(child: &mut std::process::Child) -> u64 {
 fn a_policy_that_floods_stdout_fails_its_flights_and_memory_stays_bounded() {
     let dir = tempdir().unwrap();
     let (dataset, _) = build_tiny(dir.path(), "d");
-    let script = dir.path().join("flood.py");
-    std::fs::write(&script, FLOOD).unwrap();
+    let script = write_policy(dir.path(), "flood.py", FLOOD);
     let out = dir.path().join("flood");
     let model = format!("process:python3 {}", script.display());
     let mut child = bench_command(&dataset, &model, &out, &["--step-timeout", "5", "--threads", "2"])
@@ -287,8 +295,7 @@ for line in sys.stdin:
 fn matching_policies_get_candidate_sets_and_their_storage_is_counted() {
     let dir = tempdir().unwrap();
     let (dataset, _) = build_tiny(dir.path(), "d");
-    let script = dir.path().join("matcher.py");
-    std::fs::write(&script, MATCHER).unwrap();
+    let script = write_policy(dir.path(), "matcher.py", MATCHER);
     let out = dir.path().join("m");
     let model = format!("process:python3 {}", script.display());
     ok(bench(&dataset, &model, &out, &["--candidates", "9"]));
@@ -394,4 +401,65 @@ fn homing_finds_the_end_that_wind_pushed_dead_reckoning_off() {
     assert_eq!(identity(one.clone()), identity(two));
     assert_eq!(arrived(&one), 8, "{:?}", terminations(&one));
     assert!(arrived(&plain) < 8, "{:?}", terminations(&plain));
+}
+
+/// A policy that checks what the paper track gives: no start, end, route or CRS, and
+/// dead-reckoned positions relative to the start; it flies east.
+const PAPER_TRACK: &str = r#"
+import json, sys
+for line in sys.stdin:
+    m = json.loads(line)
+    if m["type"] == "reset":
+        leaked = [k for k in ("start", "end", "route", "crs") if k in m]
+        if leaked or m["track"] != "paper":
+            sys.exit(f"the paper track gave {leaked} on track {m['track']}")
+        print(json.dumps({"type": "ready"}), flush=True)
+    elif m["type"] == "step":
+        if m["step"] == 0 and m["frames"][-1]["position_dr"] != [0.0, 0.0]:
+            sys.exit(f"the first dead-reckoned position is {m['frames'][-1]['position_dr']}, not the start")
+        print(json.dumps({"heading_deg": 0.0}), flush=True)
+    else:
+        break
+"#;
+
+#[test]
+fn the_scenarios_track_says_what_a_policy_observes_and_policies_needing_more_are_refused() {
+    let dir = tempdir().unwrap();
+    let (dataset, _) = build_tiny(dir.path(), "d");
+    let script = write_policy(dir.path(), "paper_track.py", PAPER_TRACK);
+    let model = format!("process:python3 {}", script.display());
+    let out = dir.path().join("paper");
+    let text = ok(bench(&dataset, &model, &out, &["--track", "paper"]));
+    assert!(text.contains("paper track"), "{text}");
+    let results = results(&out);
+    assert_eq!(results["scenario"]["track"], "paper");
+    assert!(
+        terminations(&results).iter().all(|(_, t)| !t.starts_with("policy_failed")),
+        "{:?}",
+        terminations(&results)
+    );
+    // The same policy on the full track sees the coordinates, and says so by failing.
+    let out = dir.path().join("full");
+    let flights = terminations(&crate::bench::results(&{
+        ok(bench(&dataset, &model, &out, &[]));
+        out.clone()
+    }));
+    assert!(flights.iter().all(|(_, t)| t.contains("the paper track gave")), "{flights:?}");
+
+    // Policies that read the start, end or route are refused on the paper track, by name.
+    for extra in [&["--model", "dead-reckoning"][..], &["--model", "oracle", "--homing"][..]] {
+        let out = dir.path().join("refused");
+        let run = uavnav()
+            .args(["bench", "--dataset"])
+            .arg(&dataset)
+            .args(["--scenario", "paper", "--out"])
+            .arg(&out)
+            .args(extra)
+            .output()
+            .unwrap();
+        assert_eq!(run.status.code(), Some(2), "{extra:?}");
+        let err = String::from_utf8_lossy(&run.stderr);
+        assert!(err.contains("needs the full track") && err.contains("--track full"), "{extra:?}: {err}");
+        assert!(!out.exists());
+    }
 }

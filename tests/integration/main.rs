@@ -11,6 +11,7 @@ mod geo_inputs;
 mod ingest;
 mod layers;
 mod onnx;
+mod sandbox;
 mod split;
 mod train;
 mod validate;

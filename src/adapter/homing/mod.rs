@@ -13,7 +13,7 @@
 pub mod registration;
 
 use self::registration::{EndTarget, HomingConfig};
-use super::{Answer, Briefing, Needs, Observation, Policy, PolicyError, PolicyFactory};
+use super::{Answer, Briefing, Needs, Observation, Policy, PolicyError, PolicyFactory, Track};
 use crate::geo::MapPoint;
 
 /// When homing looks and what it trusts. Distances given in footprint widths scale with the
@@ -64,10 +64,14 @@ impl PolicyFactory for HomingFactory {
         format!("{}+homing", self.inner.name())
     }
     fn needs(&self) -> Needs {
-        self.inner.needs()
+        // Homing steers at the end point and reads the route's last leg: the full track.
+        Needs { track: Track::Full, ..self.inner.needs() }
     }
     fn runtime(&self) -> Option<String> {
         self.inner.runtime()
+    }
+    fn containment(&self) -> Option<crate::adapter::sandbox::Containment> {
+        self.inner.containment()
     }
     fn create(&self) -> Result<Box<dyn Policy>, PolicyError> {
         Ok(Box::new(Homing { inner: self.inner.create()?, options: self.options, flight: None }))
@@ -98,14 +102,15 @@ struct Homing {
 impl Policy for Homing {
     fn reset(&mut self, briefing: &Briefing) -> Result<(), PolicyError> {
         self.inner.reset(briefing)?;
-        let (_, end_heading) = briefing.route.at(briefing.route.length_m());
+        let full = briefing.full()?;
+        let (_, end_heading) = full.route.at(full.route.length_m());
         let metres_per_pixel = briefing.camera.metres_per_pixel(briefing.nominal_altitude_m);
         let width_m = briefing.camera.footprint_m(briefing.nominal_altitude_m).0;
         let registration = HomingConfig { cell_m: width_m / self.options.cells_per_width, ..self.options.registration };
         let target = EndTarget::new(&briefing.end_frame, end_heading, metres_per_pixel, registration);
         self.flight = Some(Flight {
             target,
-            end: briefing.end,
+            end: full.end,
             metres_per_pixel,
             trigger_m: self.options.trigger_widths * width_m,
             max_drift_m: self.options.max_drift_widths * width_m,
@@ -114,6 +119,11 @@ impl Policy for Homing {
             locked: None,
         });
         Ok(())
+    }
+
+    fn end_flight(&mut self) {
+        self.inner.end_flight();
+        self.flight = None;
     }
 
     fn step(&mut self, observation: &Observation) -> Result<Answer, PolicyError> {

@@ -117,7 +117,7 @@ impl PolicyFactory for OnnxFactory {
         self.shared.name.clone()
     }
     fn needs(&self) -> Needs {
-        Needs { candidates: self.candidates, truth: false }
+        Needs { candidates: self.candidates, ..Needs::default() }
     }
     fn runtime(&self) -> Option<String> {
         Some(self.runtime.describe())
