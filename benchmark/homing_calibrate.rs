@@ -26,7 +26,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let dataset = args.get(1).ok_or("usage: homing_calibrate DATASET [VIEWS_PER_ROUTE] [RADIUS_M]")?;
     let per_route: usize = args.get(2).map(|s| s.parse()).transpose()?.unwrap_or(12);
     let radius: f64 = args.get(3).map(|s| s.parse()).transpose()?.unwrap_or(250.0);
-    let world = World::open_split(Path::new(dataset), None, None, Split::Train)?;
+    let world = World::open_split(Path::new(dataset), None, None, Split::Train, true)?;
     let config = HomingConfig::default();
     let kinds = ["none", "cutout", "rain", "snow", "fog", "bright"];
     println!(

@@ -19,7 +19,7 @@ use uavnav::adapter::{check_candidate_count, PolicyFactory};
 use uavnav::dataset::manifest::{sha256_file, ToolInfo};
 use uavnav::dataset::tables::read_classes;
 use uavnav::dataset::Split;
-use uavnav::dataset::CLASSES_FILE;
+use uavnav::dataset::{CLASSES_FILE, FRAMES_FILE};
 use uavnav::geo::{OpenOptions, Orthophoto};
 use uavnav::models::backbone::{BackboneKind, Frozen};
 use uavnav::report::{self, table, RouteSummary, RunResults, RunTiming, RESULTS_FORMAT};
@@ -117,6 +117,10 @@ pub struct BenchArgs {
     /// Finish an interrupted run: fly only the flights its journal lacks (same arguments)
     #[arg(long)]
     resume: bool,
+    /// Fly the dataset without checking its tables against the manifest's sha256 (recorded:
+    /// results list no verified files); the map is checked regardless
+    #[arg(long)]
+    no_verify: bool,
     /// Wrap the model with end-frame homing: near the end, register each frame against the end
     /// frame and, once two fixes agree, steer straight at the end (reported as MODEL+homing)
     #[arg(long)]
@@ -364,8 +368,18 @@ pub fn run_bench(args: BenchArgs) -> Result<ExitCode> {
     if args.out.exists() && !args.overwrite && !args.resume {
         bail!("{}: output exists; pass --overwrite to replace it", args.out.display());
     }
-    let world = World::open(&args.dataset, args.map.as_deref(), args.crs.clone())
-        .with_context(|| format!("opening {}", args.dataset.display()))?;
+    let mut world =
+        World::open_split(&args.dataset, args.map.as_deref(), args.crs.clone(), Split::Test, !args.no_verify)
+            .with_context(|| format!("opening {}", args.dataset.display()))?;
+    if !args.no_verify {
+        // What the models read besides the routes: the classes (class centroids), and the
+        // frames for the retrieval gallery. Each file is hashed once.
+        let mut files = vec![CLASSES_FILE];
+        if args.model == "retrieval" {
+            files.push(FRAMES_FILE);
+        }
+        world.verify_files(&args.dataset, &files).with_context(|| format!("checking {}", args.dataset.display()))?;
+    }
     std::fs::create_dir_all(parent).with_context(|| format!("{}", parent.display()))?;
     if !args.resume {
         let _ = std::fs::remove_dir_all(&staging);
@@ -463,6 +477,11 @@ pub fn run_bench(args: BenchArgs) -> Result<ExitCode> {
         args.dataset.display()
     );
     print_timing(&results.timing, &results.scenario, results.flights.len());
+    if results.dataset.verified.is_empty() {
+        println!("  dataset tables not checked against the manifest (--no-verify)");
+    } else {
+        println!("  checked against the manifest before flying: {}, and the map", results.dataset.verified.join(", "));
+    }
     if let Some(containment) = &results.containment {
         match containment.limits {
             Some(l) => println!(

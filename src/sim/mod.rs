@@ -34,6 +34,8 @@ pub enum SimError {
     Routes { dataset: PathBuf, reason: String },
     #[error("{path}: not the dataset's map: sha256 {found}, the manifest records {expected}")]
     MapMismatch { path: PathBuf, found: String, expected: String },
+    #[error("{path}: not as the dataset's manifest records it: {reason}")]
+    Tampered { path: PathBuf, reason: String },
     #[error("{path}: the dataset's map is missing; pass --map with its path")]
     MapMissing { path: PathBuf },
     #[error("route {route_id}: cannot render {what}: {source}")]

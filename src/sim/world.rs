@@ -42,6 +42,33 @@ pub struct DatasetRef {
     pub manifest_sha256: String,
     pub map_path: String,
     pub map_sha256: String,
+    /// The dataset files checked against the manifest's sha256 before flying (none with
+    /// `bench --no-verify`); the map is always checked.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub verified: Vec<String>,
+}
+
+/// Checks a dataset file against the sha256 and size its manifest records.
+///
+/// # Errors
+/// A file the manifest does not list, that cannot be read, or that differs.
+pub fn verify_file(dataset: &Path, manifest: &Manifest, name: &str) -> Result<(), SimError> {
+    let path = dataset.join(name);
+    let Some(expected) = manifest.files.get(name) else {
+        return Err(SimError::Tampered { path, reason: "the manifest does not list it".into() });
+    };
+    let (found, bytes) = sha256_file(&path)?;
+    if found != expected.sha256 || bytes != expected.bytes {
+        return Err(SimError::Tampered {
+            path,
+            reason: format!(
+                "sha256 {found} ({bytes} bytes), the manifest records {} ({} bytes): it changed after the build; \
+                 rebuild the dataset, or pass --no-verify to fly it as it is",
+                expected.sha256, expected.bytes
+            ),
+        });
+    }
+    Ok(())
 }
 
 /// Map, camera and routes of a benchmark run. Shared by all worker threads.
@@ -69,20 +96,25 @@ impl World {
     /// Unreadable manifest or routes table, a missing or different map, no test routes, a
     /// route whose plan is degenerate or off the map.
     pub fn open(dataset: &Path, map_override: Option<&Path>, crs_override: Option<String>) -> Result<World, SimError> {
-        World::open_split(dataset, map_override, crs_override, Split::Test)
+        World::open_split(dataset, map_override, crs_override, Split::Test, true)
     }
 
-    /// As [`World::open`], over the base routes of `split` (training flies the train split).
+    /// As [`World::open`], over the base routes of `split` (training flies the train split),
+    /// checking the routes table against the manifest when `verify`.
     ///
     /// # Errors
-    /// As [`World::open`].
+    /// As [`World::open`], and a routes table that differs from the manifest's record.
     pub fn open_split(
         dataset: &Path,
         map_override: Option<&Path>,
         crs_override: Option<String>,
         split: Split,
+        verify: bool,
     ) -> Result<World, SimError> {
         let manifest = Manifest::read(dataset)?;
+        if verify {
+            verify_file(dataset, &manifest, ROUTES_FILE)?;
+        }
         let (manifest_sha256, _) = sha256_file(&dataset.join(MANIFEST_FILE))?;
         let map_path = map_override.map(Path::to_path_buf).unwrap_or_else(|| PathBuf::from(&manifest.source_map.path));
         if !map_path.exists() {
@@ -151,8 +183,23 @@ impl World {
             manifest_sha256,
             map_path: map_path.display().to_string(),
             map_sha256: manifest.source_map.sha256,
+            verified: if verify { vec![ROUTES_FILE.to_string()] } else { Vec::new() },
         };
         Ok(World { map, renderer, camera, crs, routes, dataset: dataset_ref })
+    }
+
+    /// Checks more files of the world's dataset (those a policy reads: the classes, the
+    /// frames) against its manifest, and records them as verified.
+    ///
+    /// # Errors
+    /// As [`verify_file`].
+    pub fn verify_files(&mut self, dataset: &Path, names: &[&str]) -> Result<(), SimError> {
+        let manifest = Manifest::read(dataset)?;
+        for name in names {
+            verify_file(dataset, &manifest, name)?;
+            self.dataset.verified.push((*name).to_string());
+        }
+        Ok(())
     }
 
     /// The candidate set of a route at step `index` (the ideal point at `index x step_m`; the

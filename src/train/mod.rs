@@ -174,7 +174,7 @@ fn add_rollouts(
     progress: &indicatif::ProgressBar,
 ) -> Result<(), TrainError> {
     let map = options.rollouts.map.as_ref().map(PathBuf::from);
-    let world = crate::sim::world::World::open_split(dataset, map.as_deref(), None, Split::Train)
+    let world = crate::sim::world::World::open_split(dataset, map.as_deref(), None, Split::Train, true)
         .map_err(|e| TrainError::Invalid(format!("rollouts: {e}")))?;
     let classes = crate::dataset::classes::Classes {
         centroids: tables::read_classes(&dataset.join(crate::dataset::CLASSES_FILE))?

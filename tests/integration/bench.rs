@@ -463,3 +463,35 @@ fn the_scenarios_track_says_what_a_policy_observes_and_policies_needing_more_are
         assert!(!out.exists());
     }
 }
+
+#[test]
+fn a_dataset_edited_after_its_build_is_refused_before_flying_unless_told_not_to_check() {
+    let dir = tempdir().unwrap();
+    let (dataset, _) = build_tiny(dir.path(), "d");
+    let intact = dir.path().join("intact");
+    ok(bench(&dataset, "oracle", &intact, &[]));
+    assert_eq!(results(&intact)["dataset"]["verified"], serde_json::json!(["routes.parquet", "classes.parquet"]));
+
+    // Every end point moved, the manifest left as it was: a buggy re-export.
+    let path = dataset.join("routes.parquet");
+    let mut routes = uavnav::dataset::tables::read_routes(&path).unwrap();
+    for route in &mut routes {
+        route.end = uavnav::geo::MapPoint::new(route.end.x_m + 40.0, route.end.y_m);
+        if let Some(last) = route.plan.last_mut() {
+            last.x_m += 40.0;
+        }
+    }
+    uavnav::dataset::tables::write_routes(&path, &routes).unwrap();
+    let out = dir.path().join("edited");
+    let run = bench(&dataset, "oracle", &out, &[]);
+    assert_eq!(run.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(
+        err.contains("routes.parquet") && err.contains("changed after the build") && err.contains("--no-verify"),
+        "{err}"
+    );
+    assert!(!out.exists());
+    let text = ok(bench(&dataset, "oracle", &out, &["--no-verify"]));
+    assert!(text.contains("not checked against the manifest"), "{text}");
+    assert!(results(&out)["dataset"].get("verified").is_none());
+}
