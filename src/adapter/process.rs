@@ -76,6 +76,13 @@ impl ProcessFactory {
         }
         std::fs::create_dir_all(&config.work_dir)
             .map_err(|e| PolicyError::Start(format!("{}: {e}", config.work_dir.display())))?;
+        // Frame paths go to the policy, which may run elsewhere (the sandbox starts in its
+        // own /tmp): they must be absolute.
+        let mut config = config;
+        config.work_dir = config
+            .work_dir
+            .canonicalize()
+            .map_err(|e| PolicyError::Start(format!("{}: {e}", config.work_dir.display())))?;
         Ok(ProcessFactory { config, started: AtomicU32::new(0) })
     }
 

@@ -153,9 +153,11 @@ fn the_documented_example_policy_scores_through_the_process_protocol() {
 
     let dir = tempdir().unwrap();
     let (dataset, _) = build_tiny(dir.path(), "d");
+    // A relative --out, as the README and the demo give it: the frame paths the policy is
+    // sent must still be absolute (it runs in a sandbox that starts elsewhere).
     let out = dir.path().join("py");
     let model = format!("process:python3 {}", example_policy().display());
-    let text = ok(bench(&dataset, &model, &out, &[]));
+    let text = ok(bench_command(&dataset, &model, Path::new("py"), &[]).current_dir(dir.path()).output().unwrap());
     assert!(text.contains("process:example_policy.py"), "{text}");
     let flights = terminations(&results(&out));
     assert!(flights.iter().all(|(_, t)| !t.starts_with("policy_failed")), "{flights:?}");
