@@ -390,9 +390,10 @@ pub fn run_bench(args: BenchArgs) -> Result<ExitCode> {
     let pool = rayon::ThreadPoolBuilder::new().num_threads(args.threads.unwrap_or(0)).build()?;
     let threads = pool.current_num_threads();
     let factory = factory(&args, &world, &work_dir)?;
+    let tool = ToolInfo::current();
     let identity = RunIdentity {
         format: JOURNAL_FORMAT.to_string(),
-        tool: format!("{} {}", ToolInfo::current().name, ToolInfo::current().version),
+        tool: format!("{} {}", tool.name, tool.version),
         model: factory.name(),
         needs: factory.needs(),
         runtime: factory.runtime(),
@@ -410,9 +411,9 @@ pub fn run_bench(args: BenchArgs) -> Result<ExitCode> {
         (Journal::create(&journal_path, &identity)?, Vec::new())
     };
     let journal = std::sync::Mutex::new(journal);
+    let journaled: std::collections::BTreeSet<u32> = done.iter().map(|(r, _)| r.flight_id).collect();
     let planned = plan_flights(&scenario, world.routes.len(), shard);
-    let flights: Vec<_> =
-        planned.iter().filter(|f| !done.iter().any(|(r, _)| r.flight_id == f.flight_id)).copied().collect();
+    let flights: Vec<_> = planned.iter().filter(|f| !journaled.contains(&f.flight_id)).copied().collect();
 
     let progress = super::bar(0, "fly");
     let started = Instant::now();
@@ -448,7 +449,7 @@ pub fn run_bench(args: BenchArgs) -> Result<ExitCode> {
     routes.sort_by_key(|r| r.route_id);
     let results = RunResults {
         format: RESULTS_FORMAT.to_string(),
-        tool: ToolInfo::current(),
+        tool,
         model: factory.name(),
         needs: factory.needs(),
         runtime: factory.runtime(),

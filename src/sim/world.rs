@@ -2,6 +2,7 @@
 //! end-point frames, and the candidate sets of matching policies (rendered once per route and
 //! shared by all its flights).
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, OnceLock};
 
@@ -12,7 +13,7 @@ use super::SimError;
 use crate::adapter::{candidate_offsets, Candidate, CandidateSet};
 use crate::augment::Augmentation;
 use crate::camera::{Camera, Pose, Renderer};
-use crate::dataset::manifest::{sha256_file, Manifest};
+use crate::dataset::manifest::{sha256_file, FileEntry, Manifest};
 use crate::dataset::{tables, Split, MANIFEST_FILE, ROUTES_FILE};
 use crate::geo::{MapPoint, OpenOptions, Orthophoto};
 use crate::route::Polyline;
@@ -53,8 +54,12 @@ pub struct DatasetRef {
 /// # Errors
 /// A file the manifest does not list, that cannot be read, or that differs.
 pub fn verify_file(dataset: &Path, manifest: &Manifest, name: &str) -> Result<(), SimError> {
+    verify_entry(dataset, &manifest.files, name)
+}
+
+fn verify_entry(dataset: &Path, files: &BTreeMap<String, FileEntry>, name: &str) -> Result<(), SimError> {
     let path = dataset.join(name);
-    let Some(expected) = manifest.files.get(name) else {
+    let Some(expected) = files.get(name) else {
         return Err(SimError::Tampered { path, reason: "the manifest does not list it".into() });
     };
     let (found, bytes) = sha256_file(&path)?;
@@ -79,6 +84,9 @@ pub struct World {
     pub crs: String,
     pub routes: Vec<FlightRoute>,
     pub dataset: DatasetRef,
+    /// The manifest's record of each dataset file, for checking more of them later
+    /// ([`World::verify_files`]) without reading the manifest again.
+    manifest_files: BTreeMap<String, FileEntry>,
 }
 
 fn render(renderer: &Renderer, camera: &Camera, pose: Pose, route_id: i32, what: &str) -> Result<RgbImage, SimError> {
@@ -185,7 +193,7 @@ impl World {
             map_sha256: manifest.source_map.sha256,
             verified: if verify { vec![ROUTES_FILE.to_string()] } else { Vec::new() },
         };
-        Ok(World { map, renderer, camera, crs, routes, dataset: dataset_ref })
+        Ok(World { map, renderer, camera, crs, routes, dataset: dataset_ref, manifest_files: manifest.files })
     }
 
     /// Checks more files of the world's dataset (those a policy reads: the classes, the
@@ -194,9 +202,8 @@ impl World {
     /// # Errors
     /// As [`verify_file`].
     pub fn verify_files(&mut self, dataset: &Path, names: &[&str]) -> Result<(), SimError> {
-        let manifest = Manifest::read(dataset)?;
         for name in names {
-            verify_file(dataset, &manifest, name)?;
+            verify_entry(dataset, &self.manifest_files, name)?;
             self.dataset.verified.push((*name).to_string());
         }
         Ok(())
