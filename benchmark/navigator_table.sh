@@ -8,7 +8,8 @@
 #   PRESET=default SCENARIO=default MODELS=angle-robust EPOCHS=3 T0=3 bash benchmark/navigator_table.sh
 #
 # A model directory that already holds a finished training is reused (delete it to retrain);
-# the dataset is built if missing. Training prints its time; each bench prints ms per step.
+# the dataset is built if missing. REUSE=1 keeps the results of a bench that already finished
+# (same flights; only the report is made again). Training prints its time; each bench prints ms per step.
 # The merged table, each model's per-epoch training log and the wall times are published to
 # docs/results/navigator-$PRESET-$SCENARIO.md (benchmark/publish.sh).
 set -euo pipefail
@@ -19,9 +20,10 @@ SCENARIO=${SCENARIO:-quick}
 EPOCHS=${EPOCHS:-4}
 T0=${T0:-5}   # first cosine period; set it to EPOCHS for a short run that anneals
 MODELS=${MODELS:-angle-robust backbone backbone-fc no-cph no-nph no-heads}
+REUSE=${REUSE:-0}
 DATA=${DATA:-out/$PRESET}
 OUT=${OUT:-out/navigator_table/$PRESET-$SCENARIO}
-publish_command="PRESET=$PRESET SCENARIO=$SCENARIO MODELS='$MODELS' EPOCHS=$EPOCHS T0=$T0 bash benchmark/navigator_table.sh"
+publish_command="PRESET=$PRESET SCENARIO=$SCENARIO MODELS='$MODELS' EPOCHS=$EPOCHS T0=$T0 REUSE=$REUSE bash benchmark/navigator_table.sh"
 uavnav=./target/release/uavnav
 cargo build --release --quiet
 if [ ! -f "$DATA/manifest.json" ]; then
@@ -42,18 +44,25 @@ for model in $MODELS; do
     training_notes+=("$model|$dir")
     for homing in "" "--homing"; do
         name="$model${homing:++homing}"
+        runs+=("$OUT/$name")
+        if [ "$REUSE" = 1 ] && [ -f "$OUT/$name/results.json" ]; then
+            echo "== $name: reusing $OUT/$name"
+            continue
+        fi
         echo "== $name, $SCENARIO scenario"
         $uavnav bench --dataset "$DATA" --model "candle:$dir" $homing --scenario "$SCENARIO" --out "$OUT/$name" --overwrite \
             | sed -n '/^benched/,/per step/p'
-        runs+=("$OUT/$name")
     done
 done
-for model in oracle dead-reckoning; do
-    $uavnav bench --dataset "$DATA" --model "$model" --scenario "$SCENARIO" --out "$OUT/$model" --overwrite >/dev/null
-    runs+=("$OUT/$model")
+for name in oracle dead-reckoning dead-reckoning+homing; do
+    runs+=("$OUT/$name")
+    if [ "$REUSE" = 1 ] && [ -f "$OUT/$name/results.json" ]; then
+        continue
+    fi
+    homing=""
+    [ "$name" = dead-reckoning+homing ] && homing="--homing"
+    $uavnav bench --dataset "$DATA" --model "${name%+homing}" $homing --scenario "$SCENARIO" --out "$OUT/$name" --overwrite >/dev/null
 done
-$uavnav bench --dataset "$DATA" --model dead-reckoning --homing --scenario "$SCENARIO" --out "$OUT/dead-reckoning+homing" --overwrite >/dev/null
-runs+=("$OUT/dead-reckoning+homing")
 $uavnav report "${runs[@]}" --out "$OUT/report" --overwrite
 
 {

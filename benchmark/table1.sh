@@ -95,7 +95,12 @@ for run in runs:
               "matching" if r["needs"].get("candidates") or model == "retrieval" else
               "bound" if model in ("oracle", "dead-reckoning") else "angle-robust")
     info[model] = (family, r.get("runtime") or ("candle (uavnav kernels)" if model not in ("oracle", "dead-reckoning") else "-"))
-lines = open(table_md).read().split("\n\n")[0].strip().splitlines()
+text = open(table_md).read()
+blocks = text.split("\n\n")
+note = next(b for b in blocks if b.startswith("Rates in brackets"))
+lines = next(b for b in blocks if b.startswith("| Model | SR@25 w/o")).strip().splitlines()
+print(note.strip())
+print()
 header = lines[0].rstrip("|").rstrip() + " | Runtime |"
 print("| Family " + header)
 print("|---" + lines[1].rstrip("|") + "|---|")
@@ -103,6 +108,10 @@ for line in lines[2:]:
     model = line.split("|")[1].strip()
     family, runtime = info.get(model, ("?", "?"))
     print(f"| {family} " + line.rstrip("|").rstrip() + f" | {runtime} |")
+paired = text.find("Paired differences")
+if paired >= 0:
+    print()
+    print(text[paired:].strip())
 PY
 )
 {

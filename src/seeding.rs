@@ -18,6 +18,10 @@ pub enum Purpose {
     FlightImage = 7,
     /// Expert rollouts that training flies for off-route views.
     Rollout = 8,
+    /// The seed a flight hands its policy (different for every repeat of a flight).
+    PolicySeed = 9,
+    /// Resampling test routes for the intervals of the rates.
+    Bootstrap = 10,
 }
 
 /// A standard normal draw (Box-Muller, one uniform pair per draw).

@@ -140,6 +140,7 @@ mod tests {
         let end = MapPoint::new(1500.0, 0.0);
         let briefing = Briefing {
             flight_id: 0,
+            seed: 0,
             route_id: 0,
             track: Track::Full,
             coordinates: Some(Coordinates {

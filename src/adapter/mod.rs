@@ -136,6 +136,9 @@ pub struct Coordinates {
 #[derive(Debug, Clone)]
 pub struct Briefing {
     pub flight_id: u32,
+    /// A seed for the policy's own random draws, if it makes any: fixed per flight, different
+    /// for every repeat (`bench --repeats`).
+    pub seed: u64,
     pub route_id: i32,
     pub track: Track,
     /// The start, end, route and CRS: on the `full` track only.

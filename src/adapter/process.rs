@@ -2,7 +2,7 @@
 //! lines. The protocol (also in docs/submissions.md):
 //!
 //! ```text
-//! -> {"type":"reset","flight_id":3,"route_id":5,"track":"full","start":[x,y],"end":[x,y],
+//! -> {"type":"reset","flight_id":3,"route_id":5,"seed":81723,"track":"full","start":[x,y],"end":[x,y],
 //!     "route":[[x,y],...],"end_frame":"/abs/end.png","step_m":30.0,"history_frames":5,
 //!     "nominal_altitude_m":400.0,"camera":{"hfov_deg":79.9,"width_px":320,"height_px":180},
 //!     "crs":"EPSG:26918"}
@@ -415,6 +415,7 @@ impl Policy for ProcessPolicy {
             "type": "reset",
             "flight_id": briefing.flight_id,
             "route_id": briefing.route_id,
+            "seed": briefing.seed,
             "track": briefing.track.name(),
             "end_frame": end_path.to_string_lossy(),
             "step_m": briefing.step_m,

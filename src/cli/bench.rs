@@ -75,6 +75,10 @@ pub struct BenchArgs {
     /// headings) or full (also the start, end and route)
     #[arg(long)]
     track: Option<String>,
+    /// Fly every flight R times: the same start, wind and effects, a different seed for the
+    /// policy (for policies that are not deterministic); tables give the spread over repeats
+    #[arg(long, value_name = "R", value_parser = clap::value_parser!(u32).range(1..=1000))]
+    repeats: Option<u32>,
     /// Fly only flights whose id is I modulo N
     #[arg(long, value_name = "I/N")]
     shard: Option<String>,
@@ -339,6 +343,9 @@ pub fn run_bench(args: BenchArgs) -> Result<ExitCode> {
     if let Some(track) = &args.track {
         scenario.track = uavnav::adapter::Track::parse(track).map_err(anyhow::Error::msg).context("--track")?;
     }
+    if let Some(repeats) = args.repeats {
+        scenario.repeats = repeats;
+    }
     let shard = match &args.shard {
         Some(text) => text.parse::<Shard>()?,
         None => Shard::WHOLE,
@@ -522,7 +529,13 @@ pub fn run_report(args: ReportArgs) -> Result<ExitCode> {
     let shards = runs.len();
     let merged = report::merge(runs)?;
     let summaries: Vec<_> = merged.iter().map(RunResults::summary).collect();
-    let markdown = table::markdown(&summaries);
+    let comparisons = report::compare_all(&merged);
+    let mut markdown = table::markdown(&summaries);
+    let paired = table::comparisons_markdown(&comparisons);
+    if !paired.is_empty() {
+        markdown.push('\n');
+        markdown.push_str(&paired);
+    }
     print!("{markdown}");
     println!("merged {shards} result file(s) into {} run(s)", merged.len());
     for run in &merged {
@@ -543,6 +556,7 @@ pub fn run_report(args: ReportArgs) -> Result<ExitCode> {
         let write = || -> Result<()> {
             std::fs::write(staging.join(report::TABLE_FILE), &markdown)?;
             std::fs::write(staging.join(report::SUMMARY_CSV), table::summary_csv(&summaries))?;
+            std::fs::write(staging.join(report::COMPARISONS_CSV), table::comparisons_csv(&comparisons))?;
             for run in &merged {
                 let map_path = args.map.clone().unwrap_or_else(|| PathBuf::from(&run.dataset.map_path));
                 let map =

@@ -2,6 +2,7 @@
 //! and latencies), metrics per trial set, the paper's Table 1 layout in Markdown, CSV, plots,
 //! and the merge of shards and of several models' runs.
 
+pub mod intervals;
 pub mod plot;
 pub mod table;
 
@@ -14,7 +15,8 @@ use crate::adapter::sandbox::Containment;
 use crate::adapter::Needs;
 use crate::dataset::manifest::ToolInfo;
 use crate::geo::MapPoint;
-use crate::metrics::{self, FlightTrack, Metrics, Termination};
+use crate::metrics::{self, closest_approach_m, FlightTrack, Metrics, Termination};
+use intervals::{Interval, Spread};
 use crate::route::Polyline;
 use crate::sim::world::DatasetRef;
 use crate::sim::{FlightRecord, Scenario, Shard, StepTiming};
@@ -25,6 +27,7 @@ pub const RESULTS_FILE: &str = "results.json";
 pub const TABLE_FILE: &str = "table.md";
 pub const SUMMARY_CSV: &str = "summary.csv";
 pub const FLIGHTS_CSV: &str = "flights.csv";
+pub const COMPARISONS_CSV: &str = "comparisons.csv";
 pub const ROUTE_ERROR_PLOT: &str = "route_error.png";
 
 /// Errors of writing, reading and merging results.
@@ -103,15 +106,40 @@ pub struct RunResults {
     pub timing: RunTiming,
 }
 
+/// The results file: the run, and its summary (metrics and intervals per set) for readers
+/// that do not recompute it.
+#[derive(Serialize)]
+struct ResultsFile<'a> {
+    #[serde(flatten)]
+    results: &'a RunResults,
+    summary: &'a Summary,
+}
+
 /// Metrics of one trial set, or of the ideal or all disturbed sets pooled.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SetSummary {
     pub set: String,
     pub metrics: Metrics,
+    /// Test routes among the set's flights (the bootstrap's unit).
+    pub routes: usize,
+    /// 95 % route-bootstrap intervals of SR@25 and SR@50; `None` without flights.
+    pub sr25_ci: Option<Interval>,
+    pub sr50_ci: Option<Interval>,
+    /// The rates' spread over repeats, for runs with `--repeats` above 1.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub repeats: Option<RepeatSpread>,
     pub arrived: usize,
     pub step_limit: usize,
     pub left_map: usize,
     pub policy_failed: usize,
+}
+
+/// SR@25 and SR@50 computed per repeat, then their spread.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RepeatSpread {
+    pub repeats: usize,
+    pub sr25: Spread,
+    pub sr50: Spread,
 }
 
 /// Metrics of a run: ideal ("w/o"), disturbed ("w/") and every set.
@@ -131,8 +159,13 @@ impl RunResults {
     pub fn read(path: &Path) -> Result<RunResults, ReportError> {
         let file = if path.is_dir() { path.join(RESULTS_FILE) } else { path.to_path_buf() };
         let text = std::fs::read_to_string(&file).map_err(io(&file))?;
-        let results: RunResults = serde_json::from_str(&text)
-            .map_err(|e| ReportError::Malformed { path: file.clone(), reason: e.to_string() })?;
+        let malformed = |e: serde_json::Error| ReportError::Malformed { path: file.clone(), reason: e.to_string() };
+        let mut value: serde_json::Value = serde_json::from_str(&text).map_err(malformed)?;
+        // The summary is derived from the flights; it is recomputed, never trusted.
+        if let Some(object) = value.as_object_mut() {
+            object.remove("summary");
+        }
+        let results: RunResults = serde_json::from_value(value).map_err(malformed)?;
         if results.format != RESULTS_FORMAT {
             return Err(ReportError::Malformed {
                 path: file,
@@ -151,7 +184,9 @@ impl RunResults {
         let routes = self.polylines();
         let ideal_sets: Vec<&str> =
             self.scenario.sets.iter().filter(|s| s.is_ideal()).map(|s| s.name.as_str()).collect();
-        let pick = |name: &str, keep: &dyn Fn(&FlightRecord) -> bool| summarise(name, &self.flights, &routes, keep);
+        let seed = self.scenario.seed;
+        let pick =
+            |name: &str, keep: &dyn Fn(&FlightRecord) -> bool| summarise(name, &self.flights, &routes, seed, keep);
         Summary {
             model: self.model.clone(),
             ideal: pick("w/o", &|f| ideal_sets.contains(&f.set.as_str())),
@@ -190,11 +225,11 @@ impl RunResults {
 
     fn write_files(&self, dir: &Path, map: Option<&crate::geo::Orthophoto>) -> Result<(), ReportError> {
         let path = dir.join(RESULTS_FILE);
-        let mut text = serde_json::to_string(self)
+        let summary = self.summary();
+        let mut text = serde_json::to_string(&ResultsFile { results: self, summary: &summary })
             .map_err(|e| ReportError::Malformed { path: path.clone(), reason: e.to_string() })?;
         text.push('\n');
         std::fs::write(&path, text).map_err(io(&path))?;
-        let summary = self.summary();
         let path = dir.join(TABLE_FILE);
         std::fs::write(&path, table::markdown(std::slice::from_ref(&summary))).map_err(io(&path))?;
         let path = dir.join(SUMMARY_CSV);
@@ -212,10 +247,17 @@ impl RunResults {
     }
 }
 
+/// Whether a flight came within 25 m and within 50 m of the end, as 1 or 0.
+fn successes(flight: &FlightRecord) -> [f64; 2] {
+    let closest = closest_approach_m(&flight.positions(), MapPoint::new(flight.end[0], flight.end[1]));
+    [f64::from(u8::from(closest <= 25.0)), f64::from(u8::from(closest <= 50.0))]
+}
+
 fn summarise(
     name: &str,
     flights: &[FlightRecord],
     routes: &BTreeMap<i32, Polyline>,
+    seed: u64,
     keep: &dyn Fn(&FlightRecord) -> bool,
 ) -> SetSummary {
     let chosen: Vec<&FlightRecord> = flights.iter().filter(|f| keep(f)).collect();
@@ -234,9 +276,29 @@ fn summarise(
     let storage =
         if chosen.is_empty() { 0.0 } else { chosen.iter().map(|f| f.storage_mb).sum::<f64>() / chosen.len() as f64 };
     let count = |test: fn(&Termination) -> bool| chosen.iter().filter(|f| test(&f.termination)).count();
+    let outcomes: Vec<[f64; 2]> = chosen.iter().map(|f| successes(f)).collect();
+    let by_route = intervals::by_route(chosen.iter().zip(&outcomes).map(|(f, o)| (f.route_id, o.as_slice())));
+    let draws = intervals::resample(&by_route, 2, seed);
+    let metrics = metrics::compute(&tracks, storage);
+    let mut per_repeat: BTreeMap<u32, (f64, [f64; 2])> = BTreeMap::new();
+    for (f, o) in chosen.iter().zip(&outcomes) {
+        let entry = per_repeat.entry(f.repeat).or_default();
+        entry.0 += 1.0;
+        entry.1[0] += o[0];
+        entry.1[1] += o[1];
+    }
+    let rates = |k: usize| per_repeat.values().map(|(n, s)| s[k] / n).collect::<Vec<f64>>();
+    let repeats = match (Spread::of(&rates(0)), Spread::of(&rates(1))) {
+        (Some(sr25), Some(sr50)) if per_repeat.len() > 1 => Some(RepeatSpread { repeats: per_repeat.len(), sr25, sr50 }),
+        _ => None,
+    };
     SetSummary {
         set: name.to_string(),
-        metrics: metrics::compute(&tracks, storage),
+        routes: by_route.len(),
+        sr25_ci: intervals::rate_interval(&draws[0], by_route.len(), metrics.sr25),
+        sr50_ci: intervals::rate_interval(&draws[1], by_route.len(), metrics.sr50),
+        repeats,
+        metrics,
         arrived: count(|t| matches!(t, Termination::Arrived)),
         step_limit: count(|t| matches!(t, Termination::StepLimit)),
         left_map: count(|t| matches!(t, Termination::LeftMap)),
@@ -314,4 +376,108 @@ fn merge_group(mut group: Vec<RunResults>) -> Result<RunResults, ReportError> {
     merged.routes.sort_by_key(|r| r.route_id);
     merged.shard = Shard::WHOLE;
     Ok(merged)
+}
+
+/// The paired difference of one rate between two runs that flew the same flights.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Difference {
+    pub a: String,
+    pub b: String,
+    /// `w/o` (the ideal sets) or `w/` (the disturbed sets).
+    pub set: String,
+    /// `SR@25` or `SR@50`.
+    pub rate: String,
+    pub flights: usize,
+    pub routes: usize,
+    pub rate_a: f64,
+    pub rate_b: f64,
+    /// `rate_a - rate_b`.
+    pub difference: f64,
+    /// 95 % route-bootstrap interval of the difference.
+    pub ci: Option<Interval>,
+    pub p: f64,
+    /// `p` adjusted over every difference of the report (Holm).
+    pub p_holm: f64,
+    pub significant: bool,
+}
+
+/// Every pair of runs of a report compared, and the pairs that could not be, with why.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct Comparisons {
+    pub differences: Vec<Difference>,
+    pub not_compared: Vec<String>,
+}
+
+/// Compares every pair of runs (in the order given) on SR@25 and SR@50, ideal and disturbed,
+/// paired by flight and resampling routes; then adjusts all p-values together (Holm).
+pub fn compare_all(runs: &[RunResults]) -> Comparisons {
+    let mut out = Comparisons::default();
+    for (i, a) in runs.iter().enumerate() {
+        for b in &runs[i + 1..] {
+            match paired(a, b) {
+                Ok(rows) => out.differences.extend(rows),
+                Err(reason) => out.not_compared.push(format!("{} vs {}: {reason}", a.model, b.model)),
+            }
+        }
+    }
+    let p: Vec<f64> = out.differences.iter().map(|d| d.p).collect();
+    for (d, adjusted) in out.differences.iter_mut().zip(intervals::holm(&p)) {
+        d.p_holm = adjusted;
+        d.significant = adjusted < intervals::ALPHA;
+    }
+    out
+}
+
+fn paired(a: &RunResults, b: &RunResults) -> Result<Vec<Difference>, String> {
+    let mut scenario = b.scenario.clone();
+    scenario.track = a.scenario.track;
+    if a.scenario != scenario {
+        return Err(format!("different scenarios ({} and {}, or their seeds, sets or repeats)", a.scenario.name, b.scenario.name));
+    }
+    if a.dataset.manifest_sha256 != b.dataset.manifest_sha256 {
+        return Err("different datasets".into());
+    }
+    let flights_b: BTreeMap<u32, &FlightRecord> = b.flights.iter().map(|f| (f.flight_id, f)).collect();
+    if a.flights.len() != flights_b.len()
+        || a.flights.iter().any(|f| flights_b.get(&f.flight_id).is_none_or(|g| g.set != f.set || g.route_id != f.route_id))
+    {
+        return Err("not the same flights (a shard, or another run)".into());
+    }
+    let ideal: Vec<&str> = a.scenario.sets.iter().filter(|s| s.is_ideal()).map(|s| s.name.as_str()).collect();
+    let mut rows = Vec::new();
+    for (label, want_ideal) in [("w/o", true), ("w/", false)] {
+        let pairs: Vec<(i32, [f64; 2], [f64; 2])> = a
+            .flights
+            .iter()
+            .filter(|f| ideal.contains(&f.set.as_str()) == want_ideal)
+            .map(|f| (f.route_id, successes(f), successes(flights_b[&f.flight_id])))
+            .collect();
+        if pairs.is_empty() {
+            continue;
+        }
+        let diffs: Vec<[f64; 2]> = pairs.iter().map(|(_, x, y)| [x[0] - y[0], x[1] - y[1]]).collect();
+        let by_route = intervals::by_route(pairs.iter().zip(&diffs).map(|(p, d)| (p.0, d.as_slice())));
+        let draws = intervals::resample(&by_route, 2, a.scenario.seed);
+        let n = pairs.len() as f64;
+        for (k, rate) in ["SR@25", "SR@50"].into_iter().enumerate() {
+            let rate_a = pairs.iter().map(|p| p.1[k]).sum::<f64>() / n;
+            let rate_b = pairs.iter().map(|p| p.2[k]).sum::<f64>() / n;
+            rows.push(Difference {
+                a: a.model.clone(),
+                b: b.model.clone(),
+                set: label.into(),
+                rate: rate.into(),
+                flights: pairs.len(),
+                routes: by_route.len(),
+                rate_a,
+                rate_b,
+                difference: rate_a - rate_b,
+                ci: intervals::percentile_interval(&draws[k]),
+                p: intervals::p_value(&draws[k]),
+                p_holm: 1.0,
+                significant: false,
+            });
+        }
+    }
+    Ok(rows)
 }

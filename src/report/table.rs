@@ -3,11 +3,20 @@
 
 use std::fmt::Write as _;
 
-use super::{RunResults, SetSummary, Summary};
+use super::intervals::{Interval, ALPHA, CONFIDENCE, RESAMPLES};
+use super::{Comparisons, RunResults, SetSummary, Summary};
 use crate::metrics::{closest_approach_m, route_adherence, Termination, CORRIDOR_M};
 
 fn percent(share: f64) -> String {
     format!("{:.1}%", 100.0 * share)
+}
+
+/// A rate with its interval: `11.0% [5.0, 18.0]`.
+fn rate(share: f64, ci: Option<Interval>) -> String {
+    match ci {
+        Some(ci) => format!("{:.1}% [{:.1}, {:.1}]", 100.0 * share, 100.0 * ci.lo, 100.0 * ci.hi),
+        None => percent(share),
+    }
 }
 
 fn metres(value: Option<f64>) -> String {
@@ -18,9 +27,19 @@ fn millis(value: Option<f64>) -> String {
     value.map_or("-".into(), |v| if v < 0.1 { format!("{v:.4}") } else { format!("{v:.2}") })
 }
 
+/// What the brackets of the tables are.
+pub fn interval_note() -> String {
+    format!(
+        "Rates in brackets: {:.0} % interval, bootstrap over test routes ({RESAMPLES} draws, seeded by the scenario; \
+         for a rate of 0 or 100 %, the exact binomial bound over the routes).\n",
+        100.0 * CONFIDENCE
+    )
+}
+
 /// The Markdown tables of one or more models.
 pub fn markdown(summaries: &[Summary]) -> String {
-    let mut out = String::new();
+    let mut out = interval_note();
+    out.push('\n');
     out.push_str(
         "| Model | SR@25 w/o | SR@25 w/ | SR@50 w/o | SR@50 w/ | MEPE w/o (m) | MEPE w/ (m) | MRE w/o (m) | MRE w/ (m) \
          | MRD w/o (m) | MRD w/ (m) | ms/step | Storage (MB) |\n",
@@ -32,10 +51,10 @@ pub fn markdown(summaries: &[Summary]) -> String {
             out,
             "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.2} |",
             s.model,
-            percent(a.sr25),
-            percent(b.sr25),
-            percent(a.sr50),
-            percent(b.sr50),
+            rate(a.sr25, s.ideal.sr25_ci),
+            rate(b.sr25, s.disturbed.sr25_ci),
+            rate(a.sr50, s.ideal.sr50_ci),
+            rate(b.sr50, s.disturbed.sr50_ci),
             metres(a.mepe_m),
             metres(b.mepe_m),
             metres(a.mre_m),
@@ -48,14 +67,117 @@ pub fn markdown(summaries: &[Summary]) -> String {
     }
     out.push('\n');
     out.push_str(
-        "| Model | Set | Flights | SR@25 | SR@50 | MEPE (m) | MRE (m) | MRD (m) | ms median | ms p95 \
+        "| Model | Set | Flights | Routes | SR@25 | SR@50 | MEPE (m) | MRE (m) | MRD (m) | ms median | ms p95 \
          | Arrived | Step limit | Left map | Policy failed |\n",
     );
-    out.push_str("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
+    out.push_str("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
     for s in summaries {
         for set in &s.sets {
             out.push_str(&set_row(&s.model, set));
         }
+    }
+    let repeated: Vec<(&str, &SetSummary)> = summaries
+        .iter()
+        .flat_map(|s| std::iter::once(&s.ideal).chain(std::iter::once(&s.disturbed)).chain(&s.sets).map(|set| (s.model.as_str(), set)))
+        .filter(|(_, set)| set.repeats.is_some())
+        .collect();
+    if !repeated.is_empty() {
+        out.push_str("\nSpread over repeats (the same flights, a different policy seed each time):\n\n");
+        out.push_str("| Model | Set | Repeats | SR@25 min-max | SR@25 sd | SR@50 min-max | SR@50 sd |\n");
+        out.push_str("|---|---|---|---|---|---|---|\n");
+        for (model, set) in repeated {
+            if let Some(r) = &set.repeats {
+                let _ = writeln!(
+                    out,
+                    "| {model} | {} | {} | {:.1}-{:.1}% | {:.1} | {:.1}-{:.1}% | {:.1} |",
+                    set.set,
+                    r.repeats,
+                    100.0 * r.sr25.min,
+                    100.0 * r.sr25.max,
+                    100.0 * r.sr25.sd,
+                    100.0 * r.sr50.min,
+                    100.0 * r.sr50.max,
+                    100.0 * r.sr50.sd
+                );
+            }
+        }
+    }
+    out
+}
+
+/// The paired differences of a report in Markdown: one row per pair, set and rate.
+pub fn comparisons_markdown(comparisons: &Comparisons) -> String {
+    let mut out = String::new();
+    if comparisons.differences.is_empty() && comparisons.not_compared.is_empty() {
+        return out;
+    }
+    let _ = writeln!(
+        out,
+        "Paired differences (A - B, the same flights; {:.0} % interval and p-value from a bootstrap over \
+         routes; Holm-adjusted over the {} comparisons below; significant: adjusted p < {ALPHA}):",
+        100.0 * CONFIDENCE,
+        comparisons.differences.len()
+    );
+    out.push('\n');
+    if !comparisons.differences.is_empty() {
+        out.push_str("| A | B | Set | Rate | A | B | A - B | 95% interval | p | p (Holm) | Significant |\n");
+        out.push_str("|---|---|---|---|---|---|---|---|---|---|---|\n");
+        for d in &comparisons.differences {
+            let ci = d.ci.map_or("-".into(), |c| format!("[{:+.1}, {:+.1}]", 100.0 * c.lo, 100.0 * c.hi));
+            let _ = writeln!(
+                out,
+                "| {} | {} | {} | {} | {} | {} | {:+.1} | {ci} | {} | {} | {} |",
+                d.a,
+                d.b,
+                d.set,
+                d.rate,
+                percent(d.rate_a),
+                percent(d.rate_b),
+                100.0 * d.difference,
+                p_text(d.p),
+                p_text(d.p_holm),
+                if d.significant { "yes" } else { "no" }
+            );
+        }
+    }
+    for reason in &comparisons.not_compared {
+        let _ = writeln!(out, "- not compared: {reason}");
+    }
+    out
+}
+
+/// A bootstrap p-value: below the resolution of the draws it is `< 1/RESAMPLES`.
+fn p_text(p: f64) -> String {
+    let floor = 1.0 / RESAMPLES as f64;
+    if p < floor {
+        format!("< {floor}")
+    } else {
+        format!("{p:.4}")
+    }
+}
+
+/// The paired differences as CSV.
+pub fn comparisons_csv(comparisons: &Comparisons) -> String {
+    let mut out = String::from("a,b,set,rate,flights,routes,rate_a,rate_b,difference,ci_lo,ci_hi,p,p_holm,significant\n");
+    for d in &comparisons.differences {
+        let _ = writeln!(
+            out,
+            "{},{},{},{},{},{},{:.6},{:.6},{:.6},{},{},{:.6},{:.6},{}",
+            csv_field(&d.a),
+            csv_field(&d.b),
+            csv_field(&d.set),
+            d.rate,
+            d.flights,
+            d.routes,
+            d.rate_a,
+            d.rate_b,
+            d.difference,
+            opt(d.ci.map(|c| c.lo)),
+            opt(d.ci.map(|c| c.hi)),
+            d.p,
+            d.p_holm,
+            d.significant
+        );
     }
     out
 }
@@ -63,11 +185,12 @@ pub fn markdown(summaries: &[Summary]) -> String {
 fn set_row(model: &str, set: &SetSummary) -> String {
     let m = &set.metrics;
     format!(
-        "| {model} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
+        "| {model} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
         set.set,
         m.flights,
-        percent(m.sr25),
-        percent(m.sr50),
+        set.routes,
+        rate(m.sr25, set.sr25_ci),
+        rate(m.sr50, set.sr50_ci),
         metres(m.mepe_m),
         metres(m.mre_m),
         metres(m.mrd_m),
@@ -96,14 +219,15 @@ fn opt(value: Option<f64>) -> String {
 pub fn summary_csv(summaries: &[Summary]) -> String {
     let mut out = String::from(
         "model,set,flights,sr25,sr50,mepe_m,mre_m,mrd_m,latency_median_ms,latency_p95_ms,storage_mb,\
-         arrived,step_limit,left_map,policy_failed\n",
+         arrived,step_limit,left_map,policy_failed,routes,sr25_lo,sr25_hi,sr50_lo,sr50_hi,\
+         repeats,sr25_repeat_sd,sr50_repeat_sd\n",
     );
     for s in summaries {
         for set in std::iter::once(&s.ideal).chain(std::iter::once(&s.disturbed)).chain(&s.sets) {
             let m = &set.metrics;
             let _ = writeln!(
                 out,
-                "{},{},{},{:.6},{:.6},{},{},{},{},{},{:.6},{},{},{},{}",
+                "{},{},{},{:.6},{:.6},{},{},{},{},{},{:.6},{},{},{},{},{},{},{},{},{},{},{},{}",
                 csv_field(&s.model),
                 csv_field(&set.set),
                 m.flights,
@@ -118,7 +242,15 @@ pub fn summary_csv(summaries: &[Summary]) -> String {
                 set.arrived,
                 set.step_limit,
                 set.left_map,
-                set.policy_failed
+                set.policy_failed,
+                set.routes,
+                opt(set.sr25_ci.map(|c| c.lo)),
+                opt(set.sr25_ci.map(|c| c.hi)),
+                opt(set.sr50_ci.map(|c| c.lo)),
+                opt(set.sr50_ci.map(|c| c.hi)),
+                set.repeats.as_ref().map_or(1, |r| r.repeats),
+                opt(set.repeats.as_ref().map(|r| r.sr25.sd)),
+                opt(set.repeats.as_ref().map(|r| r.sr50.sd)),
             );
         }
     }
@@ -129,7 +261,7 @@ pub fn summary_csv(summaries: &[Summary]) -> String {
 pub fn flights_csv(results: &RunResults) -> String {
     let routes = results.polylines();
     let mut out = String::from(
-        "flight_id,set,trial,route_id,effect,termination,reason,steps,closest_m,mre_m,mrd_m,latency_median_ms\n",
+        "flight_id,set,trial,route_id,effect,termination,reason,steps,closest_m,mre_m,mrd_m,latency_median_ms,repeat\n",
     );
     for f in &results.flights {
         let positions = f.positions();
@@ -144,7 +276,7 @@ pub fn flights_csv(results: &RunResults) -> String {
         };
         let _ = writeln!(
             out,
-            "{},{},{},{},{},{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{}",
             f.flight_id,
             csv_field(&f.set),
             f.trial,
@@ -157,6 +289,7 @@ pub fn flights_csv(results: &RunResults) -> String {
             opt(adherence.map(|a| a.0)),
             opt(adherence.map(|a| a.1)),
             opt(crate::metrics::quantile(&f.latencies_ms, 0.5)),
+            f.repeat,
         );
     }
     out

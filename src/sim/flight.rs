@@ -22,6 +22,9 @@ use crate::seeding::{stream, Purpose};
 #[serde(deny_unknown_fields)]
 pub struct FlightRecord {
     pub flight_id: u32,
+    /// Which repeat of its conditions the flight is (`bench --repeats`); 0 when not repeated.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub repeat: u32,
     pub set: String,
     /// Index of the flight within its set.
     pub trial: u32,
@@ -45,6 +48,10 @@ pub struct FlightRecord {
     pub storage_mb: f64,
     /// Milliseconds of each policy call, timed by the runner (the only non-deterministic field).
     pub latencies_ms: Vec<f64>,
+}
+
+fn is_zero(n: &u32) -> bool {
+    *n == 0
 }
 
 impl FlightRecord {
@@ -107,8 +114,8 @@ pub fn fly(
 ) -> (FlightRecord, StepTiming) {
     let set = &scenario.sets[spec.set_index];
     let route = &world.routes[spec.route_index];
-    let mut rng = stream(scenario.seed, Purpose::Flight, spec.flight_id as u64);
-    let mut image_rng = stream(scenario.seed, Purpose::FlightImage, spec.flight_id as u64);
+    let mut rng = stream(scenario.seed, Purpose::Flight, spec.conditions_id as u64);
+    let mut image_rng = stream(scenario.seed, Purpose::FlightImage, spec.conditions_id as u64);
     let jitter = scenario.start_jitter_m;
     let mut position = MapPoint::new(
         route.start.x_m + rng.random_range(-jitter..=jitter),
@@ -121,6 +128,7 @@ pub fn fly(
 
     let mut record = FlightRecord {
         flight_id: spec.flight_id,
+        repeat: spec.repeat,
         set: set.name.clone(),
         trial: spec.trial,
         route_id: route.route_id,
@@ -140,6 +148,8 @@ pub fn fly(
     let track = scenario.track;
     let briefing = Briefing {
         flight_id: spec.flight_id,
+        // 53 bits, so that a JSON reader that parses numbers as doubles gets it exactly.
+        seed: stream(scenario.seed, Purpose::PolicySeed, spec.flight_id as u64).random::<u64>() >> 11,
         route_id: route.route_id,
         track,
         coordinates: (track == Track::Full).then(|| Coordinates {

@@ -19,10 +19,13 @@ use crate::adapter::{Policy, PolicyFactory};
 use crate::augment::Effect;
 use crate::metrics::Termination;
 
-/// One flight to fly: its global id (the seed stream), its set and trial, its route.
+/// One flight to fly: its global id, the id of its conditions (the seed stream of its start,
+/// wind and effects: the same for every repeat), its repeat, set, trial and route.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct FlightSpec {
     pub flight_id: u32,
+    pub conditions_id: u32,
+    pub repeat: u32,
     pub set_index: usize,
     pub trial: u32,
     pub route_index: usize,
@@ -64,22 +67,29 @@ impl FromStr for Shard {
     }
 }
 
-/// The flights of a scenario in this shard. Flight ids run over the sets in order; the trials
-/// of a set take the test routes in turn.
+/// The flights of a scenario in this shard. Flight ids run over the repeats, then the sets in
+/// order; the trials of a set take the test routes in turn. A repeat's flight has the
+/// conditions of the first repeat's flight of the same set and trial.
 pub fn plan_flights(scenario: &Scenario, routes: usize, shard: Shard) -> Vec<FlightSpec> {
     let mut flights = Vec::new();
     let mut flight_id = 0u32;
-    for (set_index, set) in scenario.sets.iter().enumerate() {
-        for trial in 0..set.flights {
-            if shard.holds(flight_id) {
-                flights.push(FlightSpec {
-                    flight_id,
-                    set_index,
-                    trial: trial as u32,
-                    route_index: trial % routes.max(1),
-                });
+    for repeat in 0..scenario.repeats.max(1) {
+        let mut conditions_id = 0u32;
+        for (set_index, set) in scenario.sets.iter().enumerate() {
+            for trial in 0..set.flights {
+                if shard.holds(flight_id) {
+                    flights.push(FlightSpec {
+                        flight_id,
+                        conditions_id,
+                        repeat,
+                        set_index,
+                        trial: trial as u32,
+                        route_index: trial % routes.max(1),
+                    });
+                }
+                flight_id += 1;
+                conditions_id += 1;
             }
-            flight_id += 1;
         }
     }
     flights
@@ -247,6 +257,7 @@ fn fly_nothing(world: &World, scenario: &Scenario, spec: &FlightSpec) -> FlightR
     let route = &world.routes[spec.route_index];
     FlightRecord {
         flight_id: spec.flight_id,
+        repeat: spec.repeat,
         set: scenario.sets[spec.set_index].name.clone(),
         trial: spec.trial,
         route_id: route.route_id,
@@ -277,6 +288,16 @@ mod tests {
         merged.sort_by_key(|f| f.flight_id);
         assert_eq!(merged, all);
         assert_eq!("2/3".parse::<Shard>().unwrap(), Shard { index: 2, count: 3 });
+        // Repeats get new ids and keep their conditions.
+        let mut repeated = scenario.clone();
+        repeated.repeats = 3;
+        let thrice = plan_flights(&repeated, 7, Shard::WHOLE);
+        assert_eq!(thrice.len(), 780);
+        for (i, f) in thrice.iter().enumerate() {
+            let first = &all[i % 260];
+            assert_eq!((f.flight_id, f.repeat), (i as u32, (i / 260) as u32));
+            assert_eq!((f.conditions_id, f.set_index, f.route_index), (first.flight_id, first.set_index, first.route_index));
+        }
         for bad in ["3/3", "1", "a/b", "0/0"] {
             assert!(bad.parse::<Shard>().is_err(), "{bad}");
         }

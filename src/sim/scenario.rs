@@ -33,11 +33,24 @@ pub struct Scenario {
     /// more than the track gives is refused before any flight.
     #[serde(default = "full_track")]
     pub track: Track,
+    /// Times every flight is flown (`bench --repeats`): the same start, wind and effects each
+    /// time, with a different seed for the policy, to measure a non-deterministic policy's
+    /// spread. One when not given.
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub repeats: u32,
     pub sets: Vec<TrialSet>,
 }
 
 fn full_track() -> Track {
     Track::Full
+}
+
+fn one() -> u32 {
+    1
+}
+
+fn is_one(n: &u32) -> bool {
+    *n == 1
 }
 
 /// A set of flights that share a disturbance.
@@ -177,6 +190,9 @@ impl Scenario {
         }
         if self.history_frames == 0 {
             return Err("history_frames must be at least 1".into());
+        }
+        if self.repeats == 0 {
+            return Err("repeats must be at least 1".into());
         }
         if self.sets.is_empty() {
             return Err("no trial sets".into());

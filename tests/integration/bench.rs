@@ -60,10 +60,12 @@ pub(crate) fn results(dir: &Path) -> Value {
     serde_json::from_str(&std::fs::read_to_string(dir.join("results.json")).unwrap()).unwrap()
 }
 
-/// The results without what is measured rather than computed: timing and latencies.
+/// The results without what is measured rather than computed: timing and latencies (and the
+/// summary, which holds the latencies' quantiles; the tables are compared on their own).
 pub(crate) fn identity(mut results: Value) -> Value {
     results.as_object_mut().unwrap().remove("timing");
     results.as_object_mut().unwrap().remove("shard");
+    results.as_object_mut().unwrap().remove("summary");
     for flight in results["flights"].as_array_mut().unwrap() {
         flight.as_object_mut().unwrap().remove("latencies_ms");
     }
@@ -114,7 +116,7 @@ fn oracle_results_are_identical_at_any_thread_count_and_shards_merge_to_the_same
     let one = dir.path().join("one");
     let two = dir.path().join("two");
     let text = ok(bench(&dataset, "oracle", &one, &["--threads", "1"]));
-    assert!(text.contains("| oracle | ideal | 4 | 100.0%"), "{text}");
+    assert!(text.contains("| oracle | ideal | 4 | ") && text.contains(" | 100.0% ["), "{text}");
     assert!(text.contains("steps/s") && text.contains("render"), "{text}");
     ok(bench(&dataset, "oracle", &two, &["--threads", "2"]));
     let reference = identity(results(&one));
