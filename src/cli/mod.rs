@@ -38,6 +38,8 @@ enum Command {
     Split(SplitArgs),
     /// Check a dataset's integrity; exits 1 if any check fails
     Validate(ValidateArgs),
+    /// Write the participants' copy of a dataset: the train split and the classes only
+    Release(ReleaseArgs),
     /// Apply an imgaug-equivalent effect to an image, or to a folder of images over a seed range
     Augment(AugmentArgs),
     /// Ingest a real flight (log plus frames) into a new or existing dataset
@@ -131,6 +133,20 @@ struct SplitArgs {
 enum Format {
     Text,
     Json,
+}
+
+#[derive(Args)]
+#[command(after_help = "The host keeps DATASET and flies its test routes; PUBLIC holds no test frame and no \
+test route, and its manifest records release_of (the full dataset's manifest sha256 and what was withheld).")]
+struct ReleaseArgs {
+    /// The full dataset
+    dataset: PathBuf,
+    /// Where to write the release
+    #[arg(long)]
+    out: PathBuf,
+    /// Replace the output directory if it exists
+    #[arg(long)]
+    overwrite: bool,
 }
 
 #[derive(Args)]
@@ -263,6 +279,24 @@ fn run_split(args: SplitArgs) -> Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
+fn run_release(args: ReleaseArgs) -> Result<ExitCode> {
+    let progress = bar(0, "release");
+    let summary = uavnav::dataset::release_dataset(&args.dataset, &args.out, args.overwrite, &progress)
+        .with_context(|| format!("releasing {}", args.dataset.display()))?;
+    progress.finish_and_clear();
+    println!(
+        "released {} as {}: {} train routes, {} frames, {:.1} MB; withheld {} test routes and {} frames",
+        args.dataset.display(),
+        args.out.display(),
+        summary.routes,
+        summary.frames,
+        summary.bytes as f64 / 1e6,
+        summary.withheld_routes,
+        summary.withheld_frames
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
 fn run_validate(args: ValidateArgs) -> Result<ExitCode> {
     if !args.dataset.is_dir() {
         anyhow::bail!("{}: not a dataset directory", args.dataset.display());
@@ -333,6 +367,7 @@ pub fn run() -> ExitCode {
         Command::Build(args) => run_build(args),
         Command::Split(args) => run_split(args),
         Command::Validate(args) => run_validate(args),
+        Command::Release(args) => run_release(args),
         Command::Augment(args) => run_augment(args),
         Command::Ingest(args) => ingest::run_ingest(args),
         Command::Train(args) => train::run_train(args),

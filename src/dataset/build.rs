@@ -547,5 +547,6 @@ fn manifest_of(
         },
         files,
         ingested: Vec::new(),
+        release_of: None,
     }
 }

@@ -34,6 +34,10 @@ pub struct Manifest {
     /// Flights ingested into the dataset, with their source files.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub ingested: Vec<super::provenance::IngestedRoute>,
+    /// Set in a participants' release (`uavnav release`): the dataset it was made from and
+    /// what it withholds.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub release_of: Option<super::release::ReleaseOf>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -7,6 +7,7 @@ pub mod labels;
 pub mod manifest;
 pub mod preview;
 pub mod provenance;
+pub mod release;
 pub mod schema;
 pub mod split;
 pub mod tables;
@@ -19,6 +20,7 @@ use crate::augment::Augmentation;
 use crate::geo::{LatLon, MapPoint};
 
 pub use build::{build_dataset, BuildOptions, BuildSummary};
+pub use release::{release_dataset, ReleaseSummary};
 pub use split::{resplit_dataset, SplitRule};
 
 /// File names inside a dataset directory.

@@ -78,5 +78,6 @@ pub(super) fn new_manifest(
         counts: Counts { routes: 0, frames: 0, classes: 0, train_frames: 0, test_frames: 0 },
         files: BTreeMap::new(),
         ingested: vec![ingested],
+        release_of: None,
     })
 }

@@ -145,9 +145,15 @@ impl World {
         records.retain(|r| r.split == split && r.augmentation == Augmentation::None);
         records.sort_by_key(|r| r.route_id);
         if records.is_empty() {
+            let release = if manifest.release_of.is_some() && split == Split::Test {
+                " (it is a participants' release, made by `uavnav release`, which holds the train split only; \
+                 fly the full dataset it was made from)"
+            } else {
+                ""
+            };
             return Err(SimError::Routes {
                 dataset: dataset.to_path_buf(),
-                reason: format!("no {}-split routes", split.as_str()),
+                reason: format!("no {}-split routes{release}", split.as_str()),
             });
         }
         let mut routes = Vec::with_capacity(records.len());

@@ -11,6 +11,7 @@ mod docs;
 mod geo_inputs;
 mod ingest;
 mod layers;
+mod release;
 mod onnx;
 mod sandbox;
 mod scores;

@@ -68,9 +68,27 @@ impl Check for ManifestMatchesFiles {
                 manifest.counts.frames
             ));
         }
+        let release = manifest.release_of.as_ref().map_or(String::new(), |r| {
+            format!(
+                "; a release of manifest {} ({} split, {} test routes withheld)",
+                &r.manifest_sha256[..r.manifest_sha256.len().min(12)],
+                r.splits.join(", "),
+                r.withheld_routes
+            )
+        });
+        if manifest.release_of.is_some() && manifest.counts.test_frames != 0 {
+            offenders.push(format!(
+                "{MANIFEST_FILE}: a release with {} test frames (a release holds the train split only)",
+                manifest.counts.test_frames
+            ));
+        }
         crate::validate::conclude(
             offenders,
-            format!("{} files match sha256, size and rows; schema {}", manifest.files.len(), manifest.schema_version),
+            format!(
+                "{} files match sha256, size and rows; schema {}{release}",
+                manifest.files.len(),
+                manifest.schema_version
+            ),
             "mismatch(es) between manifest and files",
         )
     }
