@@ -22,6 +22,8 @@ pub enum Purpose {
     PolicySeed = 9,
     /// Resampling test routes for the intervals of the rates.
     Bootstrap = 10,
+    /// The frames `validate --sample N` compares with the map.
+    ValidateSample = 11,
 }
 
 /// A standard normal draw (Box-Muller, one uniform pair per draw).

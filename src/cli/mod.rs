@@ -14,7 +14,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use uavnav::dataset::{build_dataset, resplit_dataset, BuildOptions, SplitRule};
 use uavnav::route::Preset;
-use uavnav::validate::validate;
+use uavnav::validate::{validate_with, ValidateOptions};
 
 mod bench;
 mod ingest;
@@ -153,6 +153,16 @@ struct ReleaseArgs {
 struct ValidateArgs {
     /// Dataset directory
     dataset: PathBuf,
+    /// Compare only N frames' pictures with the map at their poses (V011), a seeded sample
+    /// (default: every frame)
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u64).range(1..))]
+    sample: Option<u64>,
+    /// Seed of that sample
+    #[arg(long, default_value_t = 0)]
+    sample_seed: u64,
+    /// The dataset's map, if it is no longer where the manifest says (V011 renders it)
+    #[arg(long)]
+    map: Option<PathBuf>,
     /// Report format
     #[arg(long, value_enum, default_value = "text")]
     format: Format,
@@ -303,7 +313,12 @@ fn run_validate(args: ValidateArgs) -> Result<ExitCode> {
     }
     let pool = rayon::ThreadPoolBuilder::new().num_threads(args.threads.unwrap_or(0)).build()?;
     let progress = bar(0, "decode");
-    let report = pool.install(|| validate(Path::new(&args.dataset), &progress));
+    let options = ValidateOptions {
+        sample: args.sample.map(|n| n as usize),
+        sample_seed: args.sample_seed,
+        map: args.map.clone(),
+    };
+    let report = pool.install(|| validate_with(Path::new(&args.dataset), &options, &progress));
     progress.finish_and_clear();
     match args.format {
         Format::Text => print!("{}", report.to_text()),

@@ -32,14 +32,63 @@ pub struct DecodedImage {
 /// A table as far as it could be read.
 pub type Loaded<T> = Result<T, String>;
 
+/// How much of the dataset the checks look at.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ValidateOptions {
+    /// Compare only this many frames' pictures with the map (a seeded sample); all when `None`.
+    pub sample: Option<usize>,
+    /// Seed of that sample.
+    pub sample_seed: u64,
+    /// The dataset's map, if it is no longer where the manifest says.
+    pub map: Option<PathBuf>,
+}
+
+/// Side of the grey thumbnail a picture is compared at: the frame shrunk by this factor.
+pub const THUMBNAIL_FACTOR: u32 = 4;
+
+/// A frame's picture as the pose check compares it: grey, shrunk by [`THUMBNAIL_FACTOR`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct Thumbnail {
+    pub width: u32,
+    pub height: u32,
+    pub grey: Vec<f32>,
+}
+
+impl Thumbnail {
+    /// Box-filtered grey (Rec. 601 weights) of an RGB8 buffer.
+    pub fn of_rgb(rgb: &[u8], width: u32, height: u32) -> Thumbnail {
+        let f = THUMBNAIL_FACTOR;
+        let (w, h) = (width / f, height / f);
+        let mut grey = vec![0f32; (w * h) as usize];
+        for ty in 0..h {
+            for tx in 0..w {
+                let mut sum = 0f32;
+                for y in ty * f..(ty + 1) * f {
+                    let row = (y * width) as usize * 3;
+                    for x in tx * f..(tx + 1) * f {
+                        let p = row + x as usize * 3;
+                        sum += 0.299 * f32::from(rgb[p]) + 0.587 * f32::from(rgb[p + 1]) + 0.114 * f32::from(rgb[p + 2]);
+                    }
+                }
+                grey[(ty * w + tx) as usize] = sum / (f * f) as f32;
+            }
+        }
+        Thumbnail { width: w, height: h, grey }
+    }
+}
+
 /// Everything the checks look at.
 pub struct Context {
+    pub options: ValidateOptions,
     pub dir: PathBuf,
     pub manifest: Loaded<Manifest>,
     pub schemas: Vec<(Table, Loaded<SchemaRef>)>,
     pub frames: Loaded<Vec<FrameRecord>>,
     /// One per frame, in the order of `frames`.
     pub images: Loaded<Vec<DecodedImage>>,
+    /// The thumbnails of the frames the pose check samples (`None` for the others), in the
+    /// order of `frames`.
+    pub thumbnails: Loaded<Vec<Option<Thumbnail>>>,
     pub routes: Loaded<Vec<RouteRecord>>,
     pub classes: Loaded<Vec<ClassRecord>>,
     /// `(frame_id, route_id, augmentation)` read as plain strings, so an unknown tag is
@@ -51,17 +100,19 @@ pub struct Context {
 
 impl Context {
     /// Reads a dataset directory; what cannot be read is recorded, not returned as an error.
-    pub fn load(dir: &Path, progress: &ProgressBar) -> Context {
+    pub fn load(dir: &Path, options: &ValidateOptions, progress: &ProgressBar) -> Context {
         let manifest = Manifest::read(dir).map_err(|e| e.to_string());
         let schemas = Table::ALL
             .iter()
             .map(|t| (*t, tables::file_schema(&dir.join(t.file_name())).map_err(|e| e.to_string())))
             .collect();
-        let (frames, images) = match read_frames_and_images(&dir.join(FRAMES_FILE), progress) {
-            Ok((f, i)) => (Ok(f), Ok(i)),
-            Err(e) => (Err(e.to_string()), Err(e.to_string())),
+        let (frames, images, thumbnails) = match read_frames_and_images(&dir.join(FRAMES_FILE), options, progress) {
+            Ok((f, i, t)) => (Ok(f), Ok(i), Ok(t)),
+            Err(e) => (Err(e.to_string()), Err(e.to_string()), Err(e.to_string())),
         };
         Context {
+            options: options.clone(),
+            thumbnails,
             dir: dir.to_path_buf(),
             manifest,
             schemas,
@@ -102,9 +153,9 @@ fn read_tags(path: &Path, columns: &[&str]) -> Result<Vec<(Vec<i64>, String)>, D
     Ok(rows)
 }
 
-fn decode(bytes: &[u8]) -> DecodedImage {
+fn decode(bytes: &[u8], thumbnail: bool) -> (DecodedImage, Option<Thumbnail>) {
     match image::load_from_memory_with_format(bytes, image::ImageFormat::Png) {
-        Err(e) => DecodedImage { result: Err(format!("not a decodable PNG: {e}")), pixel_hash: [0; 16] },
+        Err(e) => (DecodedImage { result: Err(format!("not a decodable PNG: {e}")), pixel_hash: [0; 16] }, None),
         Ok(img) => {
             let mut hasher = Sha256::new();
             hasher.update(img.width().to_le_bytes());
@@ -116,27 +167,64 @@ fn decode(bytes: &[u8]) -> DecodedImage {
                 image::ColorType::Rgb8 => Ok((img.width(), img.height())),
                 other => Err(format!("colour type {other:?}, not RGB8")),
             };
-            DecodedImage { result, pixel_hash }
+            let thumb = (thumbnail && result.is_ok()).then(|| Thumbnail::of_rgb(img.as_bytes(), img.width(), img.height()));
+            (DecodedImage { result, pixel_hash }, thumb)
         }
     }
 }
 
+/// Which rows of a table of `rows` the pose check samples: all, or `n` drawn without
+/// replacement from the seeded stream.
+fn sample_rows(rows: usize, options: &ValidateOptions) -> Vec<bool> {
+    match options.sample {
+        None => vec![true; rows],
+        Some(n) if n >= rows => vec![true; rows],
+        Some(n) => {
+            use rand::Rng;
+            let mut order: Vec<usize> = (0..rows).collect();
+            let mut rng = crate::seeding::stream(options.sample_seed, crate::seeding::Purpose::ValidateSample, 0);
+            for i in 0..n {
+                let j = rng.random_range(i..rows);
+                order.swap(i, j);
+            }
+            let mut chosen = vec![false; rows];
+            for &row in &order[..n] {
+                chosen[row] = true;
+            }
+            chosen
+        }
+    }
+}
+
+type FramesAndImages = (Vec<FrameRecord>, Vec<DecodedImage>, Vec<Option<Thumbnail>>);
+
 fn read_frames_and_images(
     path: &Path,
+    options: &ValidateOptions,
     progress: &ProgressBar,
-) -> Result<(Vec<FrameRecord>, Vec<DecodedImage>), DatasetError> {
-    progress.set_length(tables::row_count(path)?);
+) -> Result<FramesAndImages, DatasetError> {
+    let rows = tables::row_count(path)?;
+    progress.set_length(rows);
+    let sampled = sample_rows(rows as usize, options);
     let mut frames = Vec::new();
     let mut images = Vec::new();
+    let mut thumbnails = Vec::new();
     for batch in tables::open_reader(path, None)? {
         let batch = batch.map_err(|e| DatasetError::Parquet { path: path.to_path_buf(), reason: e.to_string() })?;
+        let first = frames.len();
         frames.extend(tables::frame_records(path, &batch)?);
         let bytes = tables::Columns::new(path, &batch).image_bytes()?;
-        let decoded: Vec<DecodedImage> = (0..bytes.len()).into_par_iter().map(|i| decode(bytes.value(i))).collect();
-        images.extend(decoded);
+        let decoded: Vec<(DecodedImage, Option<Thumbnail>)> = (0..bytes.len())
+            .into_par_iter()
+            .map(|i| decode(bytes.value(i), sampled.get(first + i).copied().unwrap_or(false)))
+            .collect();
+        for (image, thumb) in decoded {
+            images.push(image);
+            thumbnails.push(thumb);
+        }
         progress.inc(batch.num_rows() as u64);
     }
-    Ok((frames, images))
+    Ok((frames, images, thumbnails))
 }
 
 /// What one check concluded.
@@ -225,7 +313,12 @@ impl Report {
 /// Runs every check on a dataset directory. A skipped check fails the run too: something it
 /// needs could not be read.
 pub fn validate(dir: &Path, progress: &ProgressBar) -> Report {
-    let context = Context::load(dir, progress);
+    validate_with(dir, &ValidateOptions::default(), progress)
+}
+
+/// [`validate`] with a sample size for the pose check, or another map.
+pub fn validate_with(dir: &Path, options: &ValidateOptions, progress: &ProgressBar) -> Report {
+    let context = Context::load(dir, options, progress);
     let checks = checks::all();
     let results: Vec<CheckReport> = checks
         .par_iter()

@@ -6,7 +6,7 @@ use arrow_array::{Array, ArrayRef, BinaryArray, Int32Array, RecordBatch, StringA
 use indicatif::ProgressBar;
 use tempfile::tempdir;
 use uavnav::dataset::FRAMES_FILE;
-use uavnav::validate::{validate, Status};
+use uavnav::validate::{validate, validate_with, Status, ValidateOptions};
 
 use crate::{build_tiny, edit_frames};
 
@@ -23,9 +23,11 @@ fn clean_dataset_passes_every_check() {
     let (out, _) = build_tiny(dir.path(), "d");
     let report = validate(&out, &ProgressBar::hidden());
     assert!(report.passed, "{}", report.to_text());
-    assert_eq!(report.checks.len(), 10);
+    assert_eq!(report.checks.len(), 11);
     let codes: Vec<&str> = report.checks.iter().map(|c| c.code).collect();
-    assert_eq!(codes, ["V001", "V002", "V003", "V004", "V005", "V006", "V007", "V008", "V009", "V010"]);
+    assert_eq!(codes, ["V001", "V002", "V003", "V004", "V005", "V006", "V007", "V008", "V009", "V010", "V011"]);
+    let pictures = report.checks.iter().find(|c| c.code == "V011").unwrap();
+    assert!(pictures.message.contains("rendered 1.000"), "{}", pictures.message);
 }
 
 #[test]
@@ -145,7 +147,57 @@ fn json_report_lists_every_check() {
     let report = validate(&out, &ProgressBar::hidden());
     let json: serde_json::Value = serde_json::to_value(&report).unwrap();
     assert_eq!(json["passed"], true);
-    assert_eq!(json["checks"].as_array().unwrap().len(), 10);
+    assert_eq!(json["checks"].as_array().unwrap().len(), 11);
     assert_eq!(json["checks"][2]["name"], "images");
     assert_eq!(json["checks"][2]["status"], "pass");
+}
+
+/// Exchanges the pictures of two frames (by row), leaving every other column as it was: what a
+/// re-export that sorted the images and the metadata apart would leave.
+fn swap_pictures(dataset: &std::path::Path, a: usize, b: usize) {
+    edit_frames(dataset, |batches| {
+        let all = arrow_concat(&batches);
+        let image = all.column_by_name("image").unwrap().as_any().downcast_ref::<StructArray>().unwrap();
+        let bytes = image.column(0).as_any().downcast_ref::<BinaryArray>().unwrap();
+        let mut values: Vec<Vec<u8>> = (0..bytes.len()).map(|i| bytes.value(i).to_vec()).collect();
+        values.swap(a, b);
+        let new_bytes = BinaryArray::from_iter_values(values.iter());
+        let new_image = StructArray::new(image.fields().clone(), vec![Arc::new(new_bytes), image.column(1).clone()], None);
+        vec![replace(&all, "image", Arc::new(new_image))]
+    });
+}
+
+#[test]
+fn two_exchanged_test_pictures_of_one_route_fail_the_picture_check_only() {
+    let dir = tempdir().unwrap();
+    let (out, _) = build_tiny(dir.path(), "d");
+    let frames = uavnav::dataset::tables::read_frame_records(&out.join(FRAMES_FILE)).unwrap();
+    let test: Vec<usize> = (0..frames.len())
+        .filter(|&i| frames[i].split == uavnav::dataset::Split::Test && frames[i].augmentation.as_str() == "none")
+        .collect();
+    let route = frames[test[0]].route_id;
+    let of_route: Vec<usize> = test.iter().copied().filter(|&i| frames[i].route_id == route).collect();
+    // Adjacent frames (the hardest case: their views overlap most), then two far apart.
+    for (a, b) in [(of_route[2], of_route[3]), (of_route[1], of_route[of_route.len() - 2])] {
+        let (copy, _) = build_tiny(dir.path(), &format!("swap-{a}-{b}"));
+        swap_pictures(&copy, a, b);
+        let report = validate(&copy, &ProgressBar::hidden());
+        assert_eq!(report.failed_codes(), vec!["V011"], "{}", report.to_text());
+        let pictures = report.checks.iter().find(|c| c.code == "V011").unwrap();
+        assert_eq!(pictures.offender_count, 2, "{:?}", pictures.offenders);
+        for i in [a, b] {
+            let label = format!("frame_id {} ", frames[i].frame_id);
+            assert!(pictures.offenders.iter().any(|o| o.contains(&label)), "{label}: {:?}", pictures.offenders);
+        }
+    }
+    // A seeded sample checks that many frames, the same ones every time.
+    let options = ValidateOptions { sample: Some(10), sample_seed: 4, map: None };
+    let sampled = validate_with(&out, &options, &ProgressBar::hidden());
+    let message = &sampled.checks.iter().find(|c| c.code == "V011").unwrap().message;
+    assert!(message.starts_with("a seeded sample of 10 of "), "{message}");
+    // Without its map the check cannot run, and says how to point at it.
+    let moved = ValidateOptions { map: Some(dir.path().join("nowhere.tif")), ..Default::default() };
+    let report = validate_with(&out, &moved, &ProgressBar::hidden());
+    let pictures = report.checks.iter().find(|c| c.code == "V011").unwrap();
+    assert!(pictures.status == Status::Skip && pictures.message.contains("--map"), "{}", pictures.message);
 }

@@ -6,6 +6,7 @@ mod classes;
 mod duplicate_images;
 mod images;
 mod manifest;
+mod pictures;
 mod positions;
 mod route_continuity;
 mod schema;
@@ -26,6 +27,7 @@ pub fn all() -> Vec<Box<dyn Check>> {
         Box::new(split_leak::NoRouteInTwoSplits),
         Box::new(duplicate_images::NoDuplicateImagesAcrossSplits),
         Box::new(augmentation_tags::AugmentationTagsValid),
+        Box::new(pictures::PicturesMatchPoses),
     ]
 }
 
