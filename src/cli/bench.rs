@@ -140,8 +140,12 @@ pub struct ReportArgs {
     #[arg(required = true)]
     results: Vec<PathBuf>,
     /// Write the merged results (one directory per model), table.md and summary.csv here
-    #[arg(long)]
+    #[arg(long, conflicts_with = "html")]
     out: Option<PathBuf>,
+    /// As --out, plus index.html: a static leaderboard page that reads offline (tables with
+    /// intervals, each model's plots)
+    #[arg(long, value_name = "OUT")]
+    html: Option<PathBuf>,
     /// Replace the output directory if it exists
     #[arg(long)]
     overwrite: bool,
@@ -542,7 +546,7 @@ pub fn run_report(args: ReportArgs) -> Result<ExitCode> {
         print!("{} on {}:", run.model, run.scenario.name);
         print_timing(&run.timing, &run.scenario, run.flights.len());
     }
-    if let Some(out) = &args.out {
+    if let Some(out) = args.out.as_ref().or(args.html.as_ref()) {
         if out.exists() && !args.overwrite {
             bail!("{}: output exists; pass --overwrite to replace it", out.display());
         }
@@ -557,6 +561,7 @@ pub fn run_report(args: ReportArgs) -> Result<ExitCode> {
             std::fs::write(staging.join(report::TABLE_FILE), &markdown)?;
             std::fs::write(staging.join(report::SUMMARY_CSV), table::summary_csv(&summaries))?;
             std::fs::write(staging.join(report::COMPARISONS_CSV), table::comparisons_csv(&comparisons))?;
+            let mut plots = Vec::new();
             for run in &merged {
                 let map_path = args.map.clone().unwrap_or_else(|| PathBuf::from(&run.dataset.map_path));
                 let map =
@@ -564,8 +569,13 @@ pub fn run_report(args: ReportArgs) -> Result<ExitCode> {
                 if map.is_none() {
                     eprintln!("note: {}: map not readable, track plots skipped", map_path.display());
                 }
-                let dir = staging.join(safe_name(&format!("{}__{}", run.model, run.scenario.name)));
-                run.write(&dir, false, map.as_ref())?;
+                let folder = safe_name(&format!("{}__{}", run.model, run.scenario.name));
+                run.write(&staging.join(&folder), false, map.as_ref())?;
+                plots.push((folder, map.is_some()));
+            }
+            if args.html.is_some() {
+                let page = report::html::page(&merged, &summaries, &comparisons, &plots);
+                std::fs::write(staging.join("index.html"), page)?;
             }
             Ok(())
         };
@@ -577,7 +587,11 @@ pub fn run_report(args: ReportArgs) -> Result<ExitCode> {
             std::fs::remove_dir_all(out)?;
         }
         std::fs::rename(&staging, out)?;
-        println!("wrote {}", out.display());
+        if args.html.is_some() {
+            println!("wrote {} (open {})", out.display(), out.join("index.html").display());
+        } else {
+            println!("wrote {}", out.display());
+        }
     }
     Ok(ExitCode::SUCCESS)
 }

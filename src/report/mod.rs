@@ -2,6 +2,7 @@
 //! and latencies), metrics per trial set, the paper's Table 1 layout in Markdown, CSV, plots,
 //! and the merge of shards and of several models' runs.
 
+pub mod html;
 pub mod intervals;
 pub mod plot;
 pub mod table;
@@ -28,7 +29,7 @@ pub const TABLE_FILE: &str = "table.md";
 pub const SUMMARY_CSV: &str = "summary.csv";
 pub const FLIGHTS_CSV: &str = "flights.csv";
 pub const COMPARISONS_CSV: &str = "comparisons.csv";
-pub const ROUTE_ERROR_PLOT: &str = "route_error.png";
+pub const ROUTE_ERROR_PLOT: &str = "route_error.svg";
 
 /// Errors of writing, reading and merging results.
 #[derive(Debug, thiserror::Error)]
@@ -240,7 +241,7 @@ impl RunResults {
         if let Some(map) = map {
             use rayon::prelude::*;
             self.scenario.sets.par_iter().try_for_each(|set| {
-                plot::tracks(self, map, &set.name, &dir.join(format!("tracks_{}.png", set.name)))
+                plot::tracks(self, map, &set.name, &dir.join(format!("tracks_{}.svg", set.name)))
             })?;
         }
         Ok(())

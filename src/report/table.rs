@@ -147,7 +147,7 @@ pub fn comparisons_markdown(comparisons: &Comparisons) -> String {
 }
 
 /// A bootstrap p-value: below the resolution of the draws it is `< 1/RESAMPLES`.
-fn p_text(p: f64) -> String {
+pub(crate) fn p_text(p: f64) -> String {
     let floor = 1.0 / RESAMPLES as f64;
     if p < floor {
         format!("< {floor}")

@@ -135,10 +135,11 @@ fn oracle_results_are_identical_at_any_thread_count_and_shards_merge_to_the_same
     assert_eq!(reference, identity(results(&run)));
     let table = |dir: &Path| without_timing(&std::fs::read_to_string(dir.join("table.md")).unwrap());
     assert_eq!(table(&one), table(&run));
-    for plot in ["route_error.png", "tracks_ideal.png", "tracks_combined.png"] {
-        let image = image::open(one.join(plot)).unwrap();
-        assert!(image.width() > 100, "{plot}");
+    for plot in ["route_error.svg", "tracks_ideal.svg", "tracks_combined.svg"] {
+        let svg = std::fs::read_to_string(one.join(plot)).unwrap();
+        assert!(svg.starts_with("<svg") && svg.contains("arrived") && svg.contains("(km"), "{plot}");
     }
+    assert!(std::fs::read_to_string(one.join("tracks_ideal.svg")).unwrap().contains("data:image/png;base64,"));
 
     // A missing shard is refused by name.
     let run = uavnav().arg("report").args(&shards[..2]).output().unwrap();

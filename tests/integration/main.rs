@@ -12,6 +12,7 @@ mod geo_inputs;
 mod ingest;
 mod layers;
 mod release;
+mod report_page;
 mod onnx;
 mod sandbox;
 mod scores;

@@ -1,0 +1,211 @@
+//! The leaderboard page (`uavnav report --html OUT`): one static HTML file that reads offline
+//! (no script or style from elsewhere), with the models ranked by SR@25 under disturbance,
+//! every rate with its interval, the paired differences, and each run's per-set table and
+//! plots (the SVGs beside it, in the run folders). A small inline script counts the images
+//! that loaded into `body[data-images-loaded]`, so a headless browser can check the page.
+
+use std::fmt::Write as _;
+
+use super::intervals::{Interval, CONFIDENCE, RESAMPLES};
+use super::{Comparisons, RunResults, SetSummary, Summary, ROUTE_ERROR_PLOT};
+
+/// Escapes text for HTML content and attribute values.
+pub fn escape(text: &str) -> String {
+    let mut out = String::with_capacity(text.len());
+    for c in text.chars() {
+        match c {
+            '&' => out.push_str("&amp;"),
+            '<' => out.push_str("&lt;"),
+            '>' => out.push_str("&gt;"),
+            '"' => out.push_str("&quot;"),
+            '\'' => out.push_str("&#39;"),
+            c => out.push(c),
+        }
+    }
+    out
+}
+
+fn rate(share: f64, ci: Option<Interval>) -> String {
+    match ci {
+        Some(ci) => format!(
+            "{:.1}% <span class=\"ci\">[{:.1}, {:.1}]</span>",
+            100.0 * share,
+            100.0 * ci.lo,
+            100.0 * ci.hi
+        ),
+        None => format!("{:.1}%", 100.0 * share),
+    }
+}
+
+fn metres(value: Option<f64>) -> String {
+    value.map_or("-".into(), |v| format!("{v:.1}"))
+}
+
+fn millis(value: Option<f64>) -> String {
+    value.map_or("-".into(), |v| if v < 0.1 { format!("{v:.4}") } else { format!("{v:.2}") })
+}
+
+const STYLE: &str = "body{font-family:sans-serif;margin:2em;max-width:1400px;color:#222}\
+table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:4px 8px;text-align:right}\
+th{background:#f0f0f0}td:first-child,th:first-child,td.name{text-align:left}.ci{color:#666;font-size:85%}\
+.yes{font-weight:bold}img{max-width:100%;border:1px solid #ddd;margin:4px 0}\
+.plots{display:flex;flex-wrap:wrap;gap:12px}.plots figure{margin:0;width:440px}figcaption{font-size:85%}";
+
+const IMAGES_SCRIPT: &str = "window.addEventListener('load',function(){var i=Array.prototype.slice.call(document.images);\
+document.body.setAttribute('data-images-loaded',i.filter(function(x){return x.complete&&x.naturalWidth>0}).length+'/'+i.length);});";
+
+fn set_rows(out: &mut String, set: &SetSummary) {
+    let m = &set.metrics;
+    let _ = writeln!(
+        out,
+        "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
+        escape(&set.set),
+        m.flights,
+        set.routes,
+        rate(m.sr25, set.sr25_ci),
+        rate(m.sr50, set.sr50_ci),
+        metres(m.mepe_m),
+        metres(m.mre_m),
+        metres(m.mrd_m),
+        millis(m.latency_median_ms),
+        set.arrived,
+        set.policy_failed
+    );
+}
+
+/// The page. `plots[i]` is the folder (relative to the page) holding run `i`'s plots, and
+/// whether it has the track plots (they need the map).
+pub fn page(runs: &[RunResults], summaries: &[Summary], comparisons: &Comparisons, plots: &[(String, bool)]) -> String {
+    let mut out = String::new();
+    out.push_str("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">\n");
+    out.push_str("<title>uavnav leaderboard</title>\n");
+    let _ = writeln!(out, "<style>{STYLE}</style></head><body>");
+    out.push_str("<h1>uavnav leaderboard</h1>\n");
+    let mut scenarios: Vec<String> = runs
+        .iter()
+        .map(|r| {
+            format!(
+                "scenario <b>{}</b> (seed {}, {} track), dataset <code>{}</code> (manifest {})",
+                escape(&r.scenario.name),
+                r.scenario.seed,
+                r.scenario.track.name(),
+                escape(&r.dataset.path),
+                escape(&r.dataset.manifest_sha256[..r.dataset.manifest_sha256.len().min(12)])
+            )
+        })
+        .collect();
+    scenarios.dedup();
+    for s in &scenarios {
+        let _ = writeln!(out, "<p>{s}</p>");
+    }
+    let _ = writeln!(
+        out,
+        "<p>Ranked by SR@25 under disturbance (w/). Brackets: {:.0} % interval, a bootstrap over test routes \
+         ({RESAMPLES} draws; for 0 or 100 %, the exact binomial bound over the routes). w/o = the ideal sets, \
+         w/ = all disturbed sets. Written by uavnav {}.</p>",
+        100.0 * CONFIDENCE,
+        escape(&runs.first().map(|r| r.tool.version.clone()).unwrap_or_default())
+    );
+    let mut order: Vec<usize> = (0..summaries.len()).collect();
+    order.sort_by(|a, b| summaries[*b].disturbed.metrics.sr25.total_cmp(&summaries[*a].disturbed.metrics.sr25).then(a.cmp(b)));
+    out.push_str("<table id=\"leaderboard\"><tr><th>#</th><th>Model</th><th>SR@25 w/o</th><th>SR@25 w/</th><th>SR@50 w/o</th>\
+        <th>SR@50 w/</th><th>MEPE w/o (m)</th><th>MEPE w/ (m)</th><th>MRE w/o (m)</th><th>MRE w/ (m)</th>\
+        <th>MRD w/o (m)</th><th>MRD w/ (m)</th><th>ms/step</th><th>Storage (MB)</th></tr>\n");
+    for (rank, &i) in order.iter().enumerate() {
+        let s = &summaries[i];
+        let (a, b) = (&s.ideal.metrics, &s.disturbed.metrics);
+        let _ = writeln!(
+            out,
+            "<tr><td>{}</td><td class=\"name\"><a href=\"#run{i}\">{}</a></td><td>{}</td><td>{}</td><td>{}</td><td>{}</td>\
+             <td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{:.2}</td></tr>",
+            rank + 1,
+            escape(&s.model),
+            rate(a.sr25, s.ideal.sr25_ci),
+            rate(b.sr25, s.disturbed.sr25_ci),
+            rate(a.sr50, s.ideal.sr50_ci),
+            rate(b.sr50, s.disturbed.sr50_ci),
+            metres(a.mepe_m),
+            metres(b.mepe_m),
+            metres(a.mre_m),
+            metres(b.mre_m),
+            metres(a.mrd_m),
+            metres(b.mrd_m),
+            millis(a.latency_median_ms.or(b.latency_median_ms)),
+            a.storage_mb.max(b.storage_mb)
+        );
+    }
+    out.push_str("</table>\n");
+
+    if !comparisons.differences.is_empty() || !comparisons.not_compared.is_empty() {
+        out.push_str("<h2>Paired differences</h2>\n<p>A - B over the same flights, interval and p-value from the route \
+            bootstrap; p adjusted over all rows (Holm); significant: adjusted p &lt; 0.05.</p>\n");
+        out.push_str("<table id=\"differences\"><tr><th>A</th><th>B</th><th>Set</th><th>Rate</th><th>A</th><th>B</th>\
+            <th>A - B</th><th>95% interval</th><th>p (Holm)</th><th>Significant</th></tr>\n");
+        for d in &comparisons.differences {
+            let ci = d.ci.map_or("-".into(), |c| format!("[{:+.1}, {:+.1}]", 100.0 * c.lo, 100.0 * c.hi));
+            let _ = writeln!(
+                out,
+                "<tr><td>{}</td><td class=\"name\">{}</td><td>{}</td><td>{}</td><td>{:.1}%</td><td>{:.1}%</td><td>{:+.1}</td>\
+                 <td>{ci}</td><td>{}</td><td class=\"{}\">{}</td></tr>",
+                escape(&d.a),
+                escape(&d.b),
+                escape(&d.set),
+                d.rate,
+                100.0 * d.rate_a,
+                100.0 * d.rate_b,
+                100.0 * d.difference,
+                escape(&super::table::p_text(d.p_holm)),
+                if d.significant { "yes" } else { "no" },
+                if d.significant { "yes" } else { "no" }
+            );
+        }
+        out.push_str("</table>\n");
+        for reason in &comparisons.not_compared {
+            let _ = writeln!(out, "<p>Not compared: {}</p>", escape(reason));
+        }
+    }
+
+    for (i, (run, summary)) in runs.iter().zip(summaries).enumerate() {
+        let (folder, tracks) = plots.get(i).map_or((".", false), |(f, t)| (f.as_str(), *t));
+        let _ = writeln!(out, "<h2 id=\"run{i}\">{}</h2>", escape(&run.model));
+        let _ = writeln!(
+            out,
+            "<p>{} flights over {} test routes; runtime {}; files in <a href=\"{}/\">{}</a>.</p>",
+            run.flights.len(),
+            run.routes.len(),
+            escape(run.runtime.as_deref().unwrap_or("built in")),
+            escape(folder),
+            escape(folder)
+        );
+        out.push_str("<table><tr><th>Set</th><th>Flights</th><th>Routes</th><th>SR@25</th><th>SR@50</th><th>MEPE (m)</th>\
+            <th>MRE (m)</th><th>MRD (m)</th><th>ms median</th><th>Arrived</th><th>Policy failed</th></tr>\n");
+        for set in std::iter::once(&summary.ideal).chain(std::iter::once(&summary.disturbed)).chain(&summary.sets) {
+            set_rows(&mut out, set);
+        }
+        out.push_str("</table>\n<div class=\"plots\">\n");
+        let _ = writeln!(
+            out,
+            "<figure style=\"width:100%\"><img src=\"{}/{ROUTE_ERROR_PLOT}\" alt=\"distance from the route, {}\">\
+             <figcaption>Distance from the ideal route along it, per set.</figcaption></figure>",
+            escape(folder),
+            escape(&run.model)
+        );
+        for set in &run.scenario.sets {
+            let file = format!("{folder}/tracks_{}.svg", set.name);
+            if tracks {
+                let _ = writeln!(
+                    out,
+                    "<figure><img src=\"{}\" alt=\"tracks of {} in {}\" loading=\"eager\"><figcaption>{}: the flown \
+                     tracks over the map.</figcaption></figure>",
+                    escape(&file),
+                    escape(&run.model),
+                    escape(&set.name),
+                    escape(&set.name)
+                );
+            }
+        }
+        out.push_str("</div>\n");
+    }
+    let _ = writeln!(out, "<script>{IMAGES_SCRIPT}</script>\n</body></html>");
+    out
+}
