@@ -2,8 +2,10 @@
 # The main job on the default map: build the quick dataset and validate it, train the
 # angle-robust navigator on it (MobileNetV2 features frozen), then fly the quick benchmark
 # scenario with it (alone, and with end-frame homing), the built-in oracle and dead-reckoning
-# policies, the example external policy and an ONNX model file, and put the six side by side. Plots: out/quick/routes.png (the routes),
-# out/bench/*/tracks_*.png and route_error.png (the flights).
+# policies, the example external policy and an ONNX model file, and put the six side by side
+# on a leaderboard page (out/bench/site/index.html: tables with intervals, paired differences,
+# plots). Plots: out/quick/routes.png (the routes), out/bench/*/tracks_*.svg and
+# route_error.svg (the flights). Also writes the participants' release of the dataset.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -11,6 +13,8 @@ cargo build --release --quiet
 uavnav=./target/release/uavnav
 $uavnav build --preset quick --out out/quick --overwrite
 $uavnav validate out/quick
+$uavnav release out/quick --out out/quick-public --overwrite
+$uavnav validate out/quick-public | tail -n 1
 rm -rf out/models/angle-robust
 $uavnav train --dataset out/quick --model angle-robust --out out/models/angle-robust --epochs "${DEMO_EPOCHS:-4}"
 $uavnav bench --dataset out/quick --model candle:out/models/angle-robust --scenario quick --out out/bench/angle-robust --overwrite | sed -n '/^benched/,$p'
@@ -25,5 +29,6 @@ $uavnav bench --dataset out/quick --model 'process:python3 benchmark/policies/ex
 $uavnav bench --dataset out/quick --model "onnx:${SHARED:-../shared}/fixtures/onnx/angle_tiny.onnx" --runtime ort \
     --scenario quick --out out/bench/onnx-angle-tiny --overwrite | sed -n '/^benched/,$p'
 $uavnav report out/bench/angle-robust out/bench/angle-robust+homing out/bench/oracle out/bench/dead-reckoning out/bench/example \
-    out/bench/onnx-angle-tiny --out out/bench/report --overwrite
-echo "demo: dataset in out/quick (route plot: out/quick/routes.png); benchmark in out/bench (tracks_*.png, route_error.png)"
+    out/bench/onnx-angle-tiny --html out/bench/site --overwrite
+echo "demo: dataset in out/quick (route plot: out/quick/routes.png), its release in out/quick-public;" \
+    "benchmark in out/bench (tracks_*.svg, route_error.svg), leaderboard out/bench/site/index.html"
