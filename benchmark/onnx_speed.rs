@@ -95,6 +95,7 @@ fn policy_stepper(path: &Path, runtime: RuntimeKind, threads: usize) -> impl FnM
     let mut policy = factory.create().unwrap();
     let camera = Camera { hfov_deg: 79.9, width_px: 320, height_px: 180 };
     let briefing = Briefing {
+        seed: 0,
         flight_id: 0,
         route_id: 0,
         track: Track::Paper,
