@@ -113,25 +113,13 @@ pub fn page(runs: &[RunResults], summaries: &[Summary], comparisons: &Comparison
         <th>MRD w/o (m)</th><th>MRD w/ (m)</th><th>ms/step</th><th>Storage (MB)</th></tr>\n");
     for (rank, &i) in order.iter().enumerate() {
         let s = &summaries[i];
-        let (a, b) = (&s.ideal.metrics, &s.disturbed.metrics);
+        let cells: String =
+            super::table::table1_cells(s, &rate).iter().map(|c| format!("<td>{c}</td>")).collect();
         let _ = writeln!(
             out,
-            "<tr><td>{}</td><td class=\"name\"><a href=\"#run{i}\">{}</a></td><td>{}</td><td>{}</td><td>{}</td><td>{}</td>\
-             <td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{:.2}</td></tr>",
+            "<tr><td>{}</td><td class=\"name\"><a href=\"#run{i}\">{}</a></td>{cells}</tr>",
             rank + 1,
-            escape(&s.model),
-            rate(a.sr25, s.ideal.sr25_ci),
-            rate(b.sr25, s.disturbed.sr25_ci),
-            rate(a.sr50, s.ideal.sr50_ci),
-            rate(b.sr50, s.disturbed.sr50_ci),
-            metres(a.mepe_m),
-            metres(b.mepe_m),
-            metres(a.mre_m),
-            metres(b.mre_m),
-            metres(a.mrd_m),
-            metres(b.mrd_m),
-            millis(a.latency_median_ms.or(b.latency_median_ms)),
-            a.storage_mb.max(b.storage_mb)
+            escape(&s.model)
         );
     }
     out.push_str("</table>\n");

@@ -27,6 +27,26 @@ fn millis(value: Option<f64>) -> String {
     value.map_or("-".into(), |v| if v < 0.1 { format!("{v:.4}") } else { format!("{v:.2}") })
 }
 
+/// The cells of a model's Table 1 row after its name (SR@25, SR@50, MEPE, MRE, MRD w/o and
+/// w/, ms/step, storage), each rate written by `rate` with its interval.
+pub(crate) fn table1_cells(s: &Summary, rate: &dyn Fn(f64, Option<Interval>) -> String) -> Vec<String> {
+    let (a, b) = (&s.ideal.metrics, &s.disturbed.metrics);
+    vec![
+        rate(a.sr25, s.ideal.sr25_ci),
+        rate(b.sr25, s.disturbed.sr25_ci),
+        rate(a.sr50, s.ideal.sr50_ci),
+        rate(b.sr50, s.disturbed.sr50_ci),
+        metres(a.mepe_m),
+        metres(b.mepe_m),
+        metres(a.mre_m),
+        metres(b.mre_m),
+        metres(a.mrd_m),
+        metres(b.mrd_m),
+        millis(a.latency_median_ms.or(b.latency_median_ms)),
+        format!("{:.2}", a.storage_mb.max(b.storage_mb)),
+    ]
+}
+
 /// What the brackets of the tables are.
 pub fn interval_note() -> String {
     format!(
@@ -46,24 +66,7 @@ pub fn markdown(summaries: &[Summary]) -> String {
     );
     out.push_str("|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
     for s in summaries {
-        let (a, b) = (&s.ideal.metrics, &s.disturbed.metrics);
-        let _ = writeln!(
-            out,
-            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.2} |",
-            s.model,
-            rate(a.sr25, s.ideal.sr25_ci),
-            rate(b.sr25, s.disturbed.sr25_ci),
-            rate(a.sr50, s.ideal.sr50_ci),
-            rate(b.sr50, s.disturbed.sr50_ci),
-            metres(a.mepe_m),
-            metres(b.mepe_m),
-            metres(a.mre_m),
-            metres(b.mre_m),
-            metres(a.mrd_m),
-            metres(b.mrd_m),
-            millis(a.latency_median_ms.or(b.latency_median_ms)),
-            a.storage_mb.max(b.storage_mb),
-        );
+        let _ = writeln!(out, "| {} | {} |", s.model, table1_cells(s, &rate).join(" | "));
     }
     out.push('\n');
     out.push_str(
