@@ -79,7 +79,10 @@ pub fn release_dataset(
         if sha256 != expected.sha256 || bytes != expected.bytes {
             return Err(invalid(
                 &path,
-                format!("sha256 {sha256} ({bytes} bytes), the manifest records {}: it changed after the build", expected.sha256),
+                format!(
+                    "sha256 {sha256} ({bytes} bytes), the manifest records {}: it changed after the build",
+                    expected.sha256
+                ),
             ));
         }
     }
@@ -103,7 +106,8 @@ pub fn release_dataset(
     for batch in tables::open_reader(&frames_in, None)? {
         let batch = batch.map_err(|e| DatasetError::Parquet { path: frames_in.clone(), reason: e.to_string() })?;
         let columns = tables::Columns::new(&frames_in, &batch);
-        let (route_ids, splits, class_ids) = (columns.i32("route_id")?, columns.str("split")?, columns.i32("class_id")?);
+        let (route_ids, splits, class_ids) =
+            (columns.i32("route_id")?, columns.str("split")?, columns.i32("class_id")?);
         let mut keep = Vec::with_capacity(batch.num_rows());
         for row in 0..batch.num_rows() {
             let route = route_ids.value(row);

@@ -27,12 +27,9 @@ pub fn escape(text: &str) -> String {
 
 fn rate(share: f64, ci: Option<Interval>) -> String {
     match ci {
-        Some(ci) => format!(
-            "{:.1}% <span class=\"ci\">[{:.1}, {:.1}]</span>",
-            100.0 * share,
-            100.0 * ci.lo,
-            100.0 * ci.hi
-        ),
+        Some(ci) => {
+            format!("{:.1}% <span class=\"ci\">[{:.1}, {:.1}]</span>", 100.0 * share, 100.0 * ci.lo, 100.0 * ci.hi)
+        }
         None => format!("{:.1}%", 100.0 * share),
     }
 }
@@ -107,14 +104,17 @@ pub fn page(runs: &[RunResults], summaries: &[Summary], comparisons: &Comparison
         escape(&runs.first().map(|r| r.tool.version.clone()).unwrap_or_default())
     );
     let mut order: Vec<usize> = (0..summaries.len()).collect();
-    order.sort_by(|a, b| summaries[*b].disturbed.metrics.sr25.total_cmp(&summaries[*a].disturbed.metrics.sr25).then(a.cmp(b)));
-    out.push_str("<table id=\"leaderboard\"><tr><th>#</th><th>Model</th><th>SR@25 w/o</th><th>SR@25 w/</th><th>SR@50 w/o</th>\
+    order.sort_by(|a, b| {
+        summaries[*b].disturbed.metrics.sr25.total_cmp(&summaries[*a].disturbed.metrics.sr25).then(a.cmp(b))
+    });
+    out.push_str(
+        "<table id=\"leaderboard\"><tr><th>#</th><th>Model</th><th>SR@25 w/o</th><th>SR@25 w/</th><th>SR@50 w/o</th>\
         <th>SR@50 w/</th><th>MEPE w/o (m)</th><th>MEPE w/ (m)</th><th>MRE w/o (m)</th><th>MRE w/ (m)</th>\
-        <th>MRD w/o (m)</th><th>MRD w/ (m)</th><th>ms/step</th><th>Storage (MB)</th></tr>\n");
+        <th>MRD w/o (m)</th><th>MRD w/ (m)</th><th>ms/step</th><th>Storage (MB)</th></tr>\n",
+    );
     for (rank, &i) in order.iter().enumerate() {
         let s = &summaries[i];
-        let cells: String =
-            super::table::table1_cells(s, &rate).iter().map(|c| format!("<td>{c}</td>")).collect();
+        let cells: String = super::table::table1_cells(s, &rate).iter().map(|c| format!("<td>{c}</td>")).collect();
         let _ = writeln!(
             out,
             "<tr><td>{}</td><td class=\"name\"><a href=\"#run{i}\">{}</a></td>{cells}</tr>",
@@ -125,10 +125,14 @@ pub fn page(runs: &[RunResults], summaries: &[Summary], comparisons: &Comparison
     out.push_str("</table>\n");
 
     if !comparisons.differences.is_empty() || !comparisons.not_compared.is_empty() {
-        out.push_str("<h2>Paired differences</h2>\n<p>A - B over the same flights, interval and p-value from the route \
-            bootstrap; p adjusted over all rows (Holm); significant: adjusted p &lt; 0.05.</p>\n");
-        out.push_str("<table id=\"differences\"><tr><th>A</th><th>B</th><th>Set</th><th>Rate</th><th>A</th><th>B</th>\
-            <th>A - B</th><th>95% interval</th><th>p (Holm)</th><th>Significant</th></tr>\n");
+        out.push_str(
+            "<h2>Paired differences</h2>\n<p>A - B over the same flights, interval and p-value from the route \
+            bootstrap; p adjusted over all rows (Holm); significant: adjusted p &lt; 0.05.</p>\n",
+        );
+        out.push_str(
+            "<table id=\"differences\"><tr><th>A</th><th>B</th><th>Set</th><th>Rate</th><th>A</th><th>B</th>\
+            <th>A - B</th><th>95% interval</th><th>p (Holm)</th><th>Significant</th></tr>\n",
+        );
         for d in &comparisons.differences {
             let ci = d.ci.map_or("-".into(), |c| format!("[{:+.1}, {:+.1}]", 100.0 * c.lo, 100.0 * c.hi));
             let _ = writeln!(
@@ -165,8 +169,10 @@ pub fn page(runs: &[RunResults], summaries: &[Summary], comparisons: &Comparison
             escape(folder),
             escape(folder)
         );
-        out.push_str("<table><tr><th>Set</th><th>Flights</th><th>Routes</th><th>SR@25</th><th>SR@50</th><th>MEPE (m)</th>\
-            <th>MRE (m)</th><th>MRD (m)</th><th>ms median</th><th>Arrived</th><th>Policy failed</th></tr>\n");
+        out.push_str(
+            "<table><tr><th>Set</th><th>Flights</th><th>Routes</th><th>SR@25</th><th>SR@50</th><th>MEPE (m)</th>\
+            <th>MRE (m)</th><th>MRD (m)</th><th>ms median</th><th>Arrived</th><th>Policy failed</th></tr>\n",
+        );
         for set in std::iter::once(&summary.ideal).chain(std::iter::once(&summary.disturbed)).chain(&summary.sets) {
             set_rows(&mut out, set);
         }

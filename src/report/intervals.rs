@@ -43,8 +43,7 @@ pub struct RouteSums {
 pub fn by_route<'a>(items: impl Iterator<Item = (i32, &'a [f64])>) -> Vec<RouteSums> {
     let mut groups: std::collections::BTreeMap<i32, RouteSums> = std::collections::BTreeMap::new();
     for (route, values) in items {
-        let group =
-            groups.entry(route).or_insert_with(|| RouteSums { flights: 0.0, sums: vec![0.0; values.len()] });
+        let group = groups.entry(route).or_insert_with(|| RouteSums { flights: 0.0, sums: vec![0.0; values.len()] });
         group.flights += 1.0;
         for (sum, value) in group.sums.iter_mut().zip(values) {
             *sum += value;

@@ -17,10 +17,10 @@ use crate::adapter::Needs;
 use crate::dataset::manifest::ToolInfo;
 use crate::geo::MapPoint;
 use crate::metrics::{self, closest_approach_m, FlightTrack, Metrics, Termination};
-use intervals::{Interval, Spread};
 use crate::route::Polyline;
 use crate::sim::world::DatasetRef;
 use crate::sim::{FlightRecord, Scenario, Shard, StepTiming};
+use intervals::{Interval, Spread};
 
 /// Version of the results file layout.
 pub const RESULTS_FORMAT: &str = "uavnav-bench-results/1";
@@ -290,7 +290,9 @@ fn summarise(
     }
     let rates = |k: usize| per_repeat.values().map(|(n, s)| s[k] / n).collect::<Vec<f64>>();
     let repeats = match (Spread::of(&rates(0)), Spread::of(&rates(1))) {
-        (Some(sr25), Some(sr50)) if per_repeat.len() > 1 => Some(RepeatSpread { repeats: per_repeat.len(), sr25, sr50 }),
+        (Some(sr25), Some(sr50)) if per_repeat.len() > 1 => {
+            Some(RepeatSpread { repeats: per_repeat.len(), sr25, sr50 })
+        }
         _ => None,
     };
     SetSummary {
@@ -433,14 +435,19 @@ fn paired(a: &RunResults, b: &RunResults) -> Result<Vec<Difference>, String> {
     let mut scenario = b.scenario.clone();
     scenario.track = a.scenario.track;
     if a.scenario != scenario {
-        return Err(format!("different scenarios ({} and {}, or their seeds, sets or repeats)", a.scenario.name, b.scenario.name));
+        return Err(format!(
+            "different scenarios ({} and {}, or their seeds, sets or repeats)",
+            a.scenario.name, b.scenario.name
+        ));
     }
     if a.dataset.manifest_sha256 != b.dataset.manifest_sha256 {
         return Err("different datasets".into());
     }
     let flights_b: BTreeMap<u32, &FlightRecord> = b.flights.iter().map(|f| (f.flight_id, f)).collect();
     if a.flights.len() != flights_b.len()
-        || a.flights.iter().any(|f| flights_b.get(&f.flight_id).is_none_or(|g| g.set != f.set || g.route_id != f.route_id))
+        || a.flights
+            .iter()
+            .any(|f| flights_b.get(&f.flight_id).is_none_or(|g| g.set != f.set || g.route_id != f.route_id))
     {
         return Err("not the same flights (a shard, or another run)".into());
     }

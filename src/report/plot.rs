@@ -93,7 +93,9 @@ pub fn tracks_svg(results: &RunResults, map: &Orthophoto, set: &str, path: &Path
                 .draw_series(LineSeries::new(route.plan.iter().map(to_xy), IDEAL.stroke_width(3)))
                 .map_err(|e| err(e.to_string()))?;
             if std::mem::take(&mut first) {
-                series.label("ideal route").legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], IDEAL.stroke_width(3)));
+                series
+                    .label("ideal route")
+                    .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], IDEAL.stroke_width(3)));
             }
         }
         // Failed flights first, so arrived ones stay visible where they overlap.
@@ -104,7 +106,9 @@ pub fn tracks_svg(results: &RunResults, map: &Orthophoto, set: &str, path: &Path
                     .draw_series(LineSeries::new(flight.track_true.iter().map(to_xy), colour.stroke_width(1)))
                     .map_err(|e| err(e.to_string()))?;
                 if std::mem::take(&mut first) {
-                    series.label(label).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2)));
+                    series
+                        .label(label)
+                        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2)));
                 }
             }
         }
@@ -181,7 +185,12 @@ fn route_error_panel(
         .draw()
         .map_err(|e| e.to_string())?;
     chart
-        .draw_series(DashedLineSeries::new([(0.0, CORRIDOR_M), (x_max_km, CORRIDOR_M)], 6, 4, BLACK.mix(0.5).stroke_width(1)))
+        .draw_series(DashedLineSeries::new(
+            [(0.0, CORRIDOR_M), (x_max_km, CORRIDOR_M)],
+            6,
+            4,
+            BLACK.mix(0.5).stroke_width(1),
+        ))
         .map_err(|e| e.to_string())?
         .label(format!("corridor ({CORRIDOR_M:.0} m)"))
         .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLACK.mix(0.5)));
@@ -197,9 +206,12 @@ fn route_error_panel(
                     (along / 1e3, distance.min(y_max))
                 })
                 .collect();
-            let series = chart.draw_series(LineSeries::new(points, colour.stroke_width(1))).map_err(|e| e.to_string())?;
+            let series =
+                chart.draw_series(LineSeries::new(points, colour.stroke_width(1))).map_err(|e| e.to_string())?;
             if std::mem::take(&mut first) {
-                series.label(label).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2)));
+                series
+                    .label(label)
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2)));
             }
         }
     }

@@ -81,7 +81,12 @@ pub fn markdown(summaries: &[Summary]) -> String {
     }
     let repeated: Vec<(&str, &SetSummary)> = summaries
         .iter()
-        .flat_map(|s| std::iter::once(&s.ideal).chain(std::iter::once(&s.disturbed)).chain(&s.sets).map(|set| (s.model.as_str(), set)))
+        .flat_map(|s| {
+            std::iter::once(&s.ideal)
+                .chain(std::iter::once(&s.disturbed))
+                .chain(&s.sets)
+                .map(|set| (s.model.as_str(), set))
+        })
         .filter(|(_, set)| set.repeats.is_some())
         .collect();
     if !repeated.is_empty() {
@@ -161,7 +166,8 @@ pub(crate) fn p_text(p: f64) -> String {
 
 /// The paired differences as CSV.
 pub fn comparisons_csv(comparisons: &Comparisons) -> String {
-    let mut out = String::from("a,b,set,rate,flights,routes,rate_a,rate_b,difference,ci_lo,ci_hi,p,p_holm,significant\n");
+    let mut out =
+        String::from("a,b,set,rate,flights,routes,rate_a,rate_b,difference,ci_lo,ci_hi,p,p_holm,significant\n");
     for d in &comparisons.differences {
         let _ = writeln!(
             out,

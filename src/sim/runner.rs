@@ -296,7 +296,10 @@ mod tests {
         for (i, f) in thrice.iter().enumerate() {
             let first = &all[i % 260];
             assert_eq!((f.flight_id, f.repeat), (i as u32, (i / 260) as u32));
-            assert_eq!((f.conditions_id, f.set_index, f.route_index), (first.flight_id, first.set_index, first.route_index));
+            assert_eq!(
+                (f.conditions_id, f.set_index, f.route_index),
+                (first.flight_id, first.set_index, first.route_index)
+            );
         }
         for bad in ["3/3", "1", "a/b", "0/0"] {
             assert!(bad.parse::<Shard>().is_err(), "{bad}");

@@ -67,7 +67,8 @@ impl Thumbnail {
                     let row = (y * width) as usize * 3;
                     for x in tx * f..(tx + 1) * f {
                         let p = row + x as usize * 3;
-                        sum += 0.299 * f32::from(rgb[p]) + 0.587 * f32::from(rgb[p + 1]) + 0.114 * f32::from(rgb[p + 2]);
+                        sum +=
+                            0.299 * f32::from(rgb[p]) + 0.587 * f32::from(rgb[p + 1]) + 0.114 * f32::from(rgb[p + 2]);
                     }
                 }
                 grey[(ty * w + tx) as usize] = sum / (f * f) as f32;
@@ -167,7 +168,8 @@ fn decode(bytes: &[u8], thumbnail: bool) -> (DecodedImage, Option<Thumbnail>) {
                 image::ColorType::Rgb8 => Ok((img.width(), img.height())),
                 other => Err(format!("colour type {other:?}, not RGB8")),
             };
-            let thumb = (thumbnail && result.is_ok()).then(|| Thumbnail::of_rgb(img.as_bytes(), img.width(), img.height()));
+            let thumb =
+                (thumbnail && result.is_ok()).then(|| Thumbnail::of_rgb(img.as_bytes(), img.width(), img.height()));
             (DecodedImage { result, pixel_hash }, thumb)
         }
     }

@@ -39,12 +39,13 @@ fn shards_run_side_by_side_by_the_cluster_scripts_merge_to_the_single_run() {
     };
     // One task per way a scheduler gives the index (INDEX by hand, a Kubernetes Indexed Job,
     // a Slurm array through slurm.sh), all three at once.
-    let children: Vec<_> = [("shard.sh", "INDEX", 0), ("shard.sh", "JOB_COMPLETION_INDEX", 1), ("slurm.sh", "SLURM_ARRAY_TASK_ID", 2)]
-        .into_iter()
-        .map(|(script, variable, index)| {
-            task(script, variable, index).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap()
-        })
-        .collect();
+    let children: Vec<_> =
+        [("shard.sh", "INDEX", 0), ("shard.sh", "JOB_COMPLETION_INDEX", 1), ("slurm.sh", "SLURM_ARRAY_TASK_ID", 2)]
+            .into_iter()
+            .map(|(script, variable, index)| {
+                task(script, variable, index).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap()
+            })
+            .collect();
     for child in children {
         ok(child.wait_with_output().unwrap());
     }

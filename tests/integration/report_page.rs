@@ -61,7 +61,11 @@ fn the_leaderboard_page_renders_its_tables_and_every_plot_in_headless_chromium()
 
     // The screenshot is the page drawn, not a blank window.
     let shot = dir.path().join("page.png");
-    headless(&page, &dir.path().join("profile2"), &["--window-size=1400,2400", &format!("--screenshot={}", shot.display())]);
+    headless(
+        &page,
+        &dir.path().join("profile2"),
+        &["--window-size=1400,2400", &format!("--screenshot={}", shot.display())],
+    );
     let image = image::open(&shot).unwrap().to_rgb8();
     assert_eq!((image.width(), image.height()), (1400, 2400));
     let colours: std::collections::BTreeSet<[u8; 3]> = image.pixels().map(|p| p.0).collect();

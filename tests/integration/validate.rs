@@ -162,7 +162,8 @@ fn swap_pictures(dataset: &std::path::Path, a: usize, b: usize) {
         let mut values: Vec<Vec<u8>> = (0..bytes.len()).map(|i| bytes.value(i).to_vec()).collect();
         values.swap(a, b);
         let new_bytes = BinaryArray::from_iter_values(values.iter());
-        let new_image = StructArray::new(image.fields().clone(), vec![Arc::new(new_bytes), image.column(1).clone()], None);
+        let new_image =
+            StructArray::new(image.fields().clone(), vec![Arc::new(new_bytes), image.column(1).clone()], None);
         vec![replace(&all, "image", Arc::new(new_image))]
     });
 }
