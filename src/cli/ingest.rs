@@ -175,6 +175,7 @@ pub fn run_ingest(args: IngestArgs) -> Result<ExitCode> {
                 LengthUnitArg::M => LengthUnit::M,
                 LengthUnitArg::Ft => LengthUnit::Ft,
             },
+            ..CsvOptions::default()
         },
         clean: CleanOptions { max_speed_mps: args.max_speed_mps },
         resample_m: args.resample_m,

@@ -39,17 +39,20 @@ fn file_name(path: &Path) -> String {
     path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()
 }
 
-/// Pairs frame files with records; returns the pairs in time order and the unmatched files.
+/// Pairs frame files with records; returns the pairs in time order, the number of unmatched
+/// files, and (matching by time) the smallest signed gap from a frame's EXIF time to its nearest
+/// log time, in seconds (what `--time-offset-s` should add to align them).
 pub(super) fn match_frames(
     files: &[PathBuf],
     records: &[(LogRecord, MapPoint)],
     matching: Matching,
     tolerance_s: f64,
     problems: &mut Vec<LineProblem>,
-) -> (Vec<Matched>, usize) {
+) -> (Vec<Matched>, usize, Option<f64>) {
     let mut used = BTreeSet::new();
     let mut matched = Vec::new();
     let mut unmatched = 0;
+    let mut nearest_gap: Option<f64> = None;
     let by_name: BTreeMap<String, usize> = records
         .iter()
         .enumerate()
@@ -79,6 +82,12 @@ pub(super) fn match_frames(
                             .flatten()
                             .filter_map(|i| times.get(i))
                             .min_by(|a, b| (a.0 - t).abs().total_cmp(&(b.0 - t).abs()));
+                        if let Some((time, _)) = nearest {
+                            let gap = t - time;
+                            if nearest_gap.is_none_or(|g| gap.abs() < g.abs()) {
+                                nearest_gap = Some(gap);
+                            }
+                        }
                         match nearest {
                             Some((time, i)) if (time - t).abs() <= tolerance_s => Ok(*i),
                             Some((time, _)) => Err(format!("nearest log record is {:.3} s away", (time - t).abs())),
@@ -111,7 +120,7 @@ pub(super) fn match_frames(
         }
     }
     matched.sort_by(|a, b| a.record.time_s.unwrap_or(0.0).total_cmp(&b.record.time_s.unwrap_or(0.0)));
-    (matched, unmatched)
+    (matched, unmatched, nearest_gap)
 }
 
 /// Centre-crops to the camera's aspect, resizes to its size, and turns the view by `turn_deg`

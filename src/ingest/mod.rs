@@ -254,18 +254,25 @@ struct Track {
     /// Every problem so far (the log's unparseable lines first); later stages add theirs.
     problems: Vec<LineProblem>,
     log_problems: usize,
+    /// The CSV column the times came from.
+    time_column: Option<String>,
 }
 
 /// Stage 1: read, clean and project the log.
 fn read_track(options: &IngestOptions) -> Result<Track, DatasetError> {
     let format = options.format.unwrap_or_else(|| LogFormat::detect(&options.log));
+    let csv = log::csv::CsvOptions {
+        match_by_time: options.csv.match_by_time || options.matching == Some(Matching::Time),
+        ..options.csv.clone()
+    };
     let parsed = match format {
-        LogFormat::Csv => log::csv::read(&options.log, &options.csv),
+        LogFormat::Csv => log::csv::read(&options.log, &csv),
         LogFormat::Srt => log::srt::read(&options.log),
         LogFormat::Exif => log::exif::read(&options.log),
     }
     .map_err(|e| invalid(&options.log, e.to_string()))?;
     let problems = parsed.problems;
+    let time_column = parsed.time_column;
     let log_problems = problems.len();
     let (mut records, cleaning) = clean(parsed.records, &options.clean);
     for record in &mut records {
@@ -297,7 +304,7 @@ fn read_track(options: &IngestOptions) -> Result<Track, DatasetError> {
             ),
         ));
     }
-    Ok(Track { format, map, on_map, off_map, cleaning, problems, log_problems })
+    Ok(Track { format, map, on_map, off_map, cleaning, problems, log_problems, time_column })
 }
 
 /// How many entries could not be read, and the first few with their reasons, for an error
@@ -340,7 +347,7 @@ fn load_frames(
         LogFormat::Exif => Matching::Name,
         _ => options.matching.unwrap_or(if names_frames { Matching::Name } else { Matching::Time }),
     };
-    let (mut matched, unmatched) =
+    let (mut matched, unmatched, nearest_gap_s) =
         match_frames(&files, &track.on_map, matching, options.tolerance_s, &mut track.problems);
     let mut resampled_out = 0;
     if let Some(spacing) = options.resample_m {
@@ -383,9 +390,16 @@ fn load_frames(
         // By time, a log whose clock is not the frames' matches nothing: say which flags
         // set the clock, as well as why the first files went unmatched.
         let hint = if matching == Matching::Time && unmatched > 0 {
+            let column = track.time_column.as_ref().map_or(String::new(), |c| format!(" (column {c:?})"));
+            let gap = nearest_gap_s.map_or(String::new(), |g| {
+                format!(
+                    "; the closest frame is {g:.3} s from a log time, so --time-offset-s {:.3} would align it",
+                    options.time_offset_s + g
+                )
+            });
             format!(
-                "; frames were matched by EXIF time to the log's times (shifted by --time-offset-s {} s, \
-                 within --tolerance-s {} s): pick the log's time column with --time-column, shift it with \
+                "; frames were matched by EXIF time to the log's times{column} (shifted by --time-offset-s {} s, \
+                 within --tolerance-s {} s){gap}: pick the log's time column with --time-column, shift it with \
                  --time-offset-s, or match by name with --match name",
                 options.time_offset_s, options.tolerance_s
             )

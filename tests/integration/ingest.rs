@@ -387,6 +387,100 @@ fn matching_by_time_against_a_shifted_clock_names_the_offset_and_the_flags() {
     assert!(err.contains("--time-column") && err.contains("--time-offset-s 1000 s"), "{err}");
 }
 
+/// The flight's CSV log as some autopilots write it: seconds from take-off first, then UTC
+/// date-times, and no frame-file column (so frames are matched by EXIF time).
+fn two_clock_log(dir: &Path, frames: &[(FrameRecord, Vec<u8>)]) -> PathBuf {
+    let mut csv = String::from("time_s,datetime_utc,lat,lon,altitude,yaw\n");
+    for (i, (record, _)) in frames.iter().enumerate() {
+        let (_, iso_time) = clock(i);
+        let yaw = (90.0 - record.heading_deg).rem_euclid(360.0);
+        let (lat, lon) = (record.lat_lon.lat_deg, record.lat_lon.lon_deg);
+        csv.push_str(&format!(
+            "{:.1},{iso_time},{lat:.9},{lon:.9},{:.3},{yaw:.3}\n",
+            3.0 * i as f64,
+            record.altitude_m
+        ));
+    }
+    let path = dir.join("two-clocks.csv");
+    std::fs::write(&path, csv).unwrap();
+    path
+}
+
+#[test]
+fn a_log_with_two_clocks_is_matched_by_its_date_times() {
+    let dir = tempdir().unwrap();
+    let (dataset, _) = build_tiny(dir.path(), "d");
+    let frames = route_frames(&dataset, 1);
+    let (jpegs, _, _) = write_flight(dir.path(), &frames);
+    let log = two_clock_log(dir.path(), &frames);
+    let out = dir.path().join("flight");
+    let text = ok(uavnav()
+        .args(["ingest", "--log"])
+        .arg(&log)
+        .arg("--frames")
+        .arg(&jpegs)
+        .arg("--map")
+        .arg(fixture("dc_crop_320.tif"))
+        .arg("--out")
+        .arg(&out)
+        .args(["--classes", "4"])
+        .output()
+        .unwrap());
+    assert!(text.contains(&format!("{} frames", frames.len())), "{text}");
+    let flight = tables::read_routes(&out.join(ROUTES_FILE)).unwrap()[0].route_id;
+    let ingested = route_frames(&out, flight);
+    assert_eq!(ingested.len(), frames.len());
+    for ((a, _), (b, _)) in frames.iter().zip(&ingested) {
+        assert!(a.position.distance_to(b.position) < 0.5, "frame {} is off", a.frame_index);
+    }
+
+    // Told to use the take-off clock, it cannot match, and says which column, by how much, and
+    // which flags fix it.
+    let err = refused_ingest(&log, &jpegs, &dir.path().join("x"), &["--time-column", "time_s"]);
+    assert!(err.contains("(column \"time_s\")"), "{err}");
+    // The first frame's EXIF time (2024-01-01T10:00:00Z) against the log's last time stamp.
+    let gap = 1_704_103_200.0 - 3.0 * (frames.len() - 1) as f64;
+    assert!(err.contains(&format!("the closest frame is {gap:.3} s from a log time")), "{err}");
+    assert!(err.contains(&format!("--time-offset-s {gap:.3} would align it")), "{err}");
+    assert!(err.contains("--time-column") && err.contains("--time-offset-s"), "{err}");
+}
+
+#[test]
+fn exif_with_overlapping_ifd_offsets_is_read_leniently() {
+    let dir = tempdir().unwrap();
+    let (dataset, _) = build_tiny(dir.path(), "d");
+    let frames = route_frames(&dataset, 1);
+    let (jpegs, _, _) = write_flight(dir.path(), &frames);
+    // Point IFD0's next-IFD offset at the Exif IFD it already links to: a strict reader stops
+    // at "already visited IFD"; the GPS and time tags are intact.
+    let mut names: Vec<PathBuf> = std::fs::read_dir(&jpegs).unwrap().map(|e| e.unwrap().path()).collect();
+    names.sort();
+    // SOI (2) + APP1 marker and length (4) + "Exif\0\0" (6) + header (8) + count (2) + 2 entries.
+    let next_ifd_at = 2 + 4 + 6 + 8 + 2 + 2 * 12;
+    let exif_ifd_offset = 8u32 + 2 + 2 * 12 + 4;
+    for path in &names {
+        let mut bytes = std::fs::read(path).unwrap();
+        assert_eq!(bytes[next_ifd_at..next_ifd_at + 4], [0, 0, 0, 0]);
+        bytes[next_ifd_at..next_ifd_at + 4].copy_from_slice(&exif_ifd_offset.to_le_bytes());
+        std::fs::write(path, bytes).unwrap();
+    }
+    let strict = ::exif::Reader::new()
+        .read_from_container(&mut std::io::BufReader::new(std::fs::File::open(&names[0]).unwrap()));
+    assert!(strict.is_err(), "the edit should break a strict reader");
+    let out = dir.path().join("flight");
+    let text = ok(uavnav()
+        .args(["ingest", "--log"])
+        .arg(&jpegs)
+        .arg("--map")
+        .arg(fixture("dc_crop_320.tif"))
+        .arg("--out")
+        .arg(&out)
+        .args(["--classes", "4"])
+        .output()
+        .unwrap());
+    assert!(text.contains(&format!("{} frames", frames.len())), "{text}");
+}
+
 #[test]
 fn a_folder_whose_exif_cannot_be_read_is_refused_with_the_first_reasons() {
     let dir = tempdir().unwrap();

@@ -38,9 +38,26 @@ pub struct CsvOptions {
     pub file: Option<String>,
     pub time_unit: TimeUnit,
     pub altitude_unit: LengthUnit,
+    /// The frames will be matched to the log by EXIF capture time: among several time
+    /// columns, one of calendar date-times (what EXIF clocks can match) is taken over one of
+    /// seconds from take-off. A log without a frame-file column is matched by time anyway.
+    pub match_by_time: bool,
 }
 
-const TIME_NAMES: &[&str] = &["time", "timestamp", "time_s", "t", "datetime", "date_time"];
+const TIME_NAMES: &[&str] = &[
+    "time",
+    "timestamp",
+    "time_s",
+    "t",
+    "datetime",
+    "date_time",
+    "datetime_utc",
+    "date_time_utc",
+    "time_utc",
+    "utc_time",
+    "gps_time",
+    "timestamp_utc",
+];
 const LAT_NAMES: &[&str] = &["lat", "latitude", "lat_deg", "latitude_deg"];
 const LON_NAMES: &[&str] = &["lon", "lng", "long", "longitude", "lon_deg", "longitude_deg"];
 const ALT_NAMES: &[&str] = &["alt", "altitude", "altitude_m", "alt_m", "height", "rel_alt", "relative_altitude"];
@@ -87,6 +104,28 @@ fn find(header: &[String], wanted: &Option<String>, names: &[&str], what: &str) 
     }
 }
 
+/// The time column when none is named: the first header in [`TIME_NAMES`], unless frames will
+/// be matched by time and another such column holds date-times in the first data row while
+/// the first does not (seconds from take-off cannot match an EXIF clock).
+fn time_column(header: &[String], first_row: Option<&[String]>, by_time: bool) -> Option<usize> {
+    let candidates: Vec<usize> = header
+        .iter()
+        .enumerate()
+        .filter(|(_, h)| TIME_NAMES.contains(&h.trim().to_ascii_lowercase().as_str()))
+        .map(|(i, _)| i)
+        .collect();
+    let first = *candidates.first()?;
+    let calendar = |i: usize| {
+        first_row.and_then(|row| row.get(i)).is_some_and(|v| v.parse::<f64>().is_err() && parse_datetime(v).is_some())
+    };
+    if by_time && !calendar(first) {
+        if let Some(&dated) = candidates.iter().find(|&&i| calendar(i)) {
+            return Some(dated);
+        }
+    }
+    Some(first)
+}
+
 /// Parses CSV text; `file` names the log in problems.
 ///
 /// # Errors
@@ -99,12 +138,17 @@ pub fn parse(text: &str, file: &str, options: &CsvOptions) -> Result<ParsedLog, 
     let header_line = header_line.trim_start_matches('\u{feff}');
     let separator = if header_line.matches(';').count() > header_line.matches(',').count() { ';' } else { ',' };
     let header = fields(header_line, separator).map_err(|e| format!("header: {e}"))?;
-    let time = find(&header, &options.time, TIME_NAMES, "time")?.ok_or("no time column (e.g. `time`)")?;
     let lat = find(&header, &options.lat, LAT_NAMES, "latitude")?.ok_or("no latitude column (e.g. `lat`)")?;
     let lon = find(&header, &options.lon, LON_NAMES, "longitude")?.ok_or("no longitude column (e.g. `lon`)")?;
     let altitude = find(&header, &options.altitude, ALT_NAMES, "altitude")?;
     let yaw = find(&header, &options.yaw, YAW_NAMES, "yaw")?;
     let frame = find(&header, &options.file, FILE_NAMES, "frame file")?;
+    let first_row = lines.clone().next().and_then(|(_, line)| fields(line, separator).ok());
+    let time = match &options.time {
+        Some(_) => find(&header, &options.time, TIME_NAMES, "time")?,
+        None => time_column(&header, first_row.as_deref(), options.match_by_time || frame.is_none()),
+    }
+    .ok_or("no time column (e.g. `time`)")?;
     let time_scale = match options.time_unit {
         TimeUnit::S => 1.0,
         TimeUnit::Ms => 1e-3,
@@ -114,7 +158,7 @@ pub fn parse(text: &str, file: &str, options: &CsvOptions) -> Result<ParsedLog, 
         LengthUnit::M => 1.0,
         LengthUnit::Ft => 0.3048,
     };
-    let mut log = ParsedLog::default();
+    let mut log = ParsedLog { time_column: Some(header[time].clone()), ..ParsedLog::default() };
     for (index, line) in lines {
         let line_number = index + 1;
         let problem = |reason: String| LineProblem { file: file.to_string(), line: line_number, reason };
@@ -205,6 +249,21 @@ mod tests {
         assert_eq!(log.records[3].yaw_deg, None);
         assert_eq!(log.records[1].frame, Some(FrameKey::File("frame_00002.jpg".into())));
         assert_eq!(log.records[1].time_s.unwrap() - log.records[0].time_s.unwrap(), 3.0);
+    }
+
+    #[test]
+    fn frames_matched_by_time_take_the_date_time_column() {
+        let text =
+            "time_s,datetime_utc,lat,lon\n0.0,2024-01-01T10:00:00Z,38.9,-77.0\n3.0,2024-01-01T10:00:03Z,38.9,-77.0\n";
+        let log = parse(text, "x.csv", &CsvOptions::default()).unwrap();
+        assert_eq!(log.time_column.as_deref(), Some("datetime_utc"));
+        assert_eq!(log.records[1].time_s, Some(1_704_103_203.0));
+        // Matched by name, the first time column stays.
+        let named = "time_s,datetime_utc,lat,lon,file\n0.0,2024-01-01T10:00:00Z,38.9,-77.0,a.jpg\n";
+        let log = parse(named, "x.csv", &CsvOptions::default()).unwrap();
+        assert_eq!(log.time_column.as_deref(), Some("time_s"));
+        let log = parse(named, "x.csv", &CsvOptions { match_by_time: true, ..Default::default() }).unwrap();
+        assert_eq!(log.time_column.as_deref(), Some("datetime_utc"));
     }
 
     #[test]

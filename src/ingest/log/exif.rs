@@ -74,8 +74,11 @@ pub fn capture_time(exif: &Exif) -> Option<f64> {
 /// The EXIF of an image file, if it has any.
 pub fn read_exif(path: &Path) -> Result<Option<Exif>, String> {
     let file = std::fs::File::open(path).map_err(|e| e.to_string())?;
-    match exif::Reader::new().read_from_container(&mut BufReader::new(file)) {
+    // Leniently, as exiftool and Pillow read: a writer's overlapping or repeated IFD offsets
+    // cost the fields they garble, not the GPS and time tags that are intact.
+    match exif::Reader::new().continue_on_error(true).read_from_container(&mut BufReader::new(file)) {
         Ok(exif) => Ok(Some(exif)),
+        Err(exif::Error::PartialResult(partial)) => Ok(Some(partial.into_inner().0)),
         Err(exif::Error::NotFound(_)) => Ok(None),
         Err(e) => Err(format!("EXIF: {e}")),
     }

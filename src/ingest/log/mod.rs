@@ -72,6 +72,8 @@ impl fmt::Display for LineProblem {
 pub struct ParsedLog {
     pub records: Vec<LogRecord>,
     pub problems: Vec<LineProblem>,
+    /// The column the times came from (CSV logs).
+    pub time_column: Option<String>,
 }
 
 pub use crate::dataset::provenance::LogFormat;
