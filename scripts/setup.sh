@@ -28,9 +28,10 @@ if ! command -v cargo >/dev/null 2>&1; then
   exit 1
 fi
 
-if ! python3 -c "import numpy, PIL, pyarrow" >/dev/null 2>&1; then
-  echo "setup: installing numpy, pillow, pyarrow for the reader and parity checks"
-  python3 -m pip install -q --disable-pip-version-check numpy pillow pyarrow 2>&1 | grep -v "as the 'root' user" || true
+if ! python3 -c "import numpy, PIL, pyarrow, datasets" >/dev/null 2>&1; then
+  echo "setup: installing numpy, pillow, pyarrow, datasets for the reader and parity checks"
+  python3 -m pip install -q --disable-pip-version-check numpy pillow pyarrow "datasets==5.2.0" 2>&1 \
+    | grep -v "as the 'root' user" || true
 fi
 
 bash scripts/fetch_data.sh

@@ -28,8 +28,11 @@ use crate::geo::{LatLon, MapPoint};
 /// Rows per Parquet row group of the frames table (about 25-40 MB of PNG at 320x180).
 pub const FRAMES_ROW_GROUP: usize = 128;
 
+/// The Hugging Face `Image` feature's struct, field for field: `datasets` decodes the column
+/// only when its Arrow field equals the feature's, which is nullable, as are its children. The writers
+/// never leave them null, and the readers refuse a null.
 fn image_fields() -> Fields {
-    Fields::from(vec![Field::new("bytes", DataType::Binary, false), Field::new("path", DataType::Utf8, false)])
+    Fields::from(vec![Field::new("bytes", DataType::Binary, true), Field::new("path", DataType::Utf8, true)])
 }
 
 fn float_list() -> DataType {
@@ -84,7 +87,8 @@ pub fn frames_schema() -> SchemaRef {
         Field::new("dx_next_m", DataType::Float64, false),
         Field::new("dy_next_m", DataType::Float64, false),
         Field::new("outside_pixels", DataType::Int32, false),
-        Field::new("image", DataType::Struct(image_fields()), false),
+        // Nullable like its children: `datasets` compares the whole field, nullability included.
+        Field::new("image", DataType::Struct(image_fields()), true),
     ];
     let metadata = huggingface_metadata(&fields);
     Arc::new(Schema::new_with_metadata(fields, metadata))
@@ -435,9 +439,22 @@ impl<'a> Columns<'a> {
     /// The PNG bytes of the image struct column.
     pub fn image_bytes(&self) -> Result<&'a BinaryArray, DatasetError> {
         let image: &StructArray = self.column("image")?;
-        image.column_by_name("bytes").and_then(|c| c.as_any().downcast_ref::<BinaryArray>()).ok_or_else(|| {
-            DatasetError::Invalid { path: self.path.to_path_buf(), reason: "column `image.bytes` is missing".into() }
-        })
+        let bytes =
+            image.column_by_name("bytes").and_then(|c| c.as_any().downcast_ref::<BinaryArray>()).ok_or_else(|| {
+                DatasetError::Invalid {
+                    path: self.path.to_path_buf(),
+                    reason: "column `image.bytes` is missing".into(),
+                }
+            })?;
+        // The struct's children are nullable (the Hugging Face layout); a frame without its
+        // picture is not a frame.
+        if let Some(row) = (0..bytes.len()).find(|&i| bytes.is_null(i) || image.is_null(i)) {
+            return Err(DatasetError::Invalid {
+                path: self.path.to_path_buf(),
+                reason: format!("row {row}: column `image.bytes` is null"),
+            });
+        }
+        Ok(bytes)
     }
 
     fn invalid(&self, row: usize, column: &str, value: &str) -> DatasetError {
