@@ -2,7 +2,8 @@
 //! GNSS, after "Angle Robustness UAV Navigation in GNSS-Denied Scenarios" (AAAI 2024).
 //!
 //! The modules are layers, each importing only those before it (ARCHITECTURE.md draws them,
-//! and a test holds the code to the drawing): [`seeding`] -> [`geo`] (orthophoto I/O) ->
+//! and a test holds the code to the drawing): [`seeding`] -> [`datadir`] (where the default
+//! data is) -> [`geo`] (orthophoto I/O) ->
 //! [`camera`] (poses, rendering) -> [`augment`] (image effects and their tag) -> [`route`]
 //! (flight plans) -> [`dataset`] (records, classes, splits, Parquet, the builder) -> [`ingest`]
 //! (real flights) -> [`validate`] (integrity checks) -> [`metrics`] -> [`nn`] (kernels,
@@ -12,6 +13,7 @@
 pub mod adapter;
 pub mod augment;
 pub mod camera;
+pub mod datadir;
 pub mod dataset;
 pub mod geo;
 pub mod ingest;

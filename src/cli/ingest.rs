@@ -59,8 +59,9 @@ pub struct IngestArgs {
     #[arg(long)]
     frames: Option<PathBuf>,
     /// Orthophoto the positions are projected into (for --append: the dataset's map)
-    #[arg(long, default_value = super::DEFAULT_MAP)]
-    map: PathBuf,
+    /// [default: maps/DC_rgb.tif in the data folder]
+    #[arg(long)]
+    map: Option<PathBuf>,
     /// CRS for a map that carries none
     #[arg(long)]
     crs: Option<String>,
@@ -148,7 +149,7 @@ pub fn run_ingest(args: IngestArgs) -> Result<ExitCode> {
             FormatArg::Exif => LogFormat::Exif,
         }),
         frames,
-        map: args.map.clone(),
+        map: args.map.clone().unwrap_or_else(super::default_map),
         crs_override: args.crs.clone(),
         out: args.out.clone(),
         append: args.append,

@@ -21,7 +21,10 @@ mod ingest;
 mod train;
 
 /// The default orthophoto, as `scripts/setup.sh` fetches it.
-pub const DEFAULT_MAP: &str = "data/maps/DC_rgb.tif";
+/// The default map: `maps/DC_rgb.tif` in the data folder (`uavnav::datadir`).
+pub fn default_map() -> PathBuf {
+    uavnav::datadir::locate(uavnav::datadir::DEFAULT_MAP)
+}
 
 #[derive(Parser)]
 #[command(name = "uavnav", version, about = "Dataset tooling and closed-loop benchmark for GNSS-free UAV navigation")]
@@ -87,9 +90,10 @@ impl SplitChoice {
 
 #[derive(Args)]
 struct BuildArgs {
-    /// Orthophoto: any raster GDAL reads (bands 1-3 are RGB)
-    #[arg(long, default_value = DEFAULT_MAP)]
-    map: PathBuf,
+    /// Orthophoto: any raster GDAL reads (bands 1-3 are RGB) [default: maps/DC_rgb.tif in the
+    /// data folder: $UAVNAV_DATA, ./data, or the repository's data/]
+    #[arg(long)]
+    map: Option<PathBuf>,
     /// Built-in preset: paper, default, generalize or quick
     #[arg(long, default_value = "quick", conflicts_with = "preset_file")]
     preset: String,
@@ -229,7 +233,7 @@ fn run_build(args: BuildArgs) -> Result<ExitCode> {
         preset.augmented_copies = copies;
     }
     let options = BuildOptions {
-        map: args.map.clone(),
+        map: args.map.clone().unwrap_or_else(default_map),
         out: args.out.clone(),
         preset,
         seed: args.seed,

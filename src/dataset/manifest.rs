@@ -57,7 +57,8 @@ impl ToolInfo {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SourceMap {
-    /// The path as given to the builder.
+    /// The map's absolute path when the dataset was built (older datasets: as given). When it
+    /// is gone, readers look for a file of the same sha256 in the data folders' `maps/`.
     pub path: String,
     pub sha256: String,
     pub bytes: u64,
@@ -102,8 +103,9 @@ pub struct FileEntry {
 impl SourceMap {
     /// The manifest entry of an opened map, as given by `path`, with its checksum and size.
     pub fn describe(path: &Path, map: &crate::geo::Orthophoto, sha256: String, bytes: u64) -> SourceMap {
+        let absolute = std::fs::canonicalize(path).unwrap_or_else(|_| path.to_path_buf());
         SourceMap {
-            path: path.display().to_string(),
+            path: absolute.display().to_string(),
             sha256,
             bytes,
             crs_name: map.georef.crs_name.clone(),
@@ -114,6 +116,32 @@ impl SourceMap {
             map_from_pixel: map.georef.map_from_pixel,
             bounds: map.georef.bounds(),
         }
+    }
+}
+
+/// A file with this sha256 (and size, when known) directly under `sub` of a data folder
+/// ([`crate::datadir`]), for a map or weights that moved since they were recorded.
+pub fn find_by_sha256(sub: &str, sha256: &str, bytes: Option<u64>) -> Option<std::path::PathBuf> {
+    let candidates = match bytes {
+        Some(bytes) => crate::datadir::files_of_size(sub, bytes),
+        None => crate::datadir::search_path()
+            .into_iter()
+            .flat_map(|d| std::fs::read_dir(d.join(sub)).into_iter().flatten().flatten().map(|e| e.path()))
+            .filter(|p| p.is_file())
+            .collect(),
+    };
+    candidates.into_iter().find(|p| sha256_file(p).is_ok_and(|(found, _)| found == sha256))
+}
+
+impl SourceMap {
+    /// The map file: the recorded path if it is there, else a file of the same sha256 and
+    /// size in a data folder's `maps/`; `None` when neither exists.
+    pub fn locate(&self) -> Option<std::path::PathBuf> {
+        let recorded = std::path::PathBuf::from(&self.path);
+        if recorded.exists() {
+            return Some(recorded);
+        }
+        find_by_sha256("maps", &self.sha256, Some(self.bytes))
     }
 }
 

@@ -36,7 +36,10 @@ pub enum SimError {
     MapMismatch { path: PathBuf, found: String, expected: String },
     #[error("{path}: not as the dataset's manifest records it: {reason}")]
     Tampered { path: PathBuf, reason: String },
-    #[error("{path}: the dataset's map is missing; pass --map with its path")]
+    #[error(
+        "{path}: the dataset's map is missing, and no file with its sha256 is in a data folder's maps/ \
+         ($UAVNAV_DATA, ./data, the repository's data/); pass --map with its path"
+    )]
     MapMissing { path: PathBuf },
     #[error("route {route_id}: cannot render {what}: {source}")]
     Render { route_id: i32, what: String, source: crate::camera::RenderError },

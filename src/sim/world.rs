@@ -124,10 +124,14 @@ impl World {
             verify_file(dataset, &manifest, ROUTES_FILE)?;
         }
         let (manifest_sha256, _) = sha256_file(&dataset.join(MANIFEST_FILE))?;
-        let map_path = map_override.map(Path::to_path_buf).unwrap_or_else(|| PathBuf::from(&manifest.source_map.path));
-        if !map_path.exists() {
-            return Err(SimError::MapMissing { path: map_path });
-        }
+        let map_path = match map_override {
+            Some(path) if !path.exists() => return Err(SimError::MapMissing { path: path.to_path_buf() }),
+            Some(path) => path.to_path_buf(),
+            None => manifest
+                .source_map
+                .locate()
+                .ok_or_else(|| SimError::MapMissing { path: PathBuf::from(&manifest.source_map.path) })?,
+        };
         let (map_sha256, _) = sha256_file(&map_path)?;
         if map_sha256 != manifest.source_map.sha256 {
             return Err(SimError::MapMismatch {

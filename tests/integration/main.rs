@@ -7,6 +7,7 @@ mod bench;
 mod build;
 mod cli;
 mod cluster;
+mod datadir;
 mod docs;
 mod geo_inputs;
 mod ingest;

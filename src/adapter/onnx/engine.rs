@@ -17,8 +17,6 @@ pub const TRACT_VERSION: &str = "0.23.10";
 pub const ORT_VERSION: &str = "1.32.0";
 /// sha256 of `libonnxruntime.so.1.32.0` in `onnxruntime-1.32.0-cp311-cp311-manylinux_2_28_x86_64.whl`.
 pub const ORT_LIBRARY_SHA256: &str = "6c1585d1bbf45b0712ea4a21b705c5fcb4ba04ff2e30f1fbf81a49faf658638f";
-/// Where `scripts/fetch_data.sh` puts the library, relative to the repository root.
-pub const ORT_LIBRARY_DEFAULT: &str = "data/onnxruntime/libonnxruntime.so.1.32.0";
 
 /// A runtime's failure, as one line.
 #[derive(Debug, Clone, thiserror::Error)]
@@ -171,8 +169,7 @@ impl TractEngine {
 static ORT_ENVIRONMENT: OnceLock<Result<ort::environment::Environment, EngineError>> = OnceLock::new();
 
 /// Finds the ONNX Runtime library: `explicit`, else `UAVNAV_ORT_LIBRARY`, else
-/// [`ORT_LIBRARY_DEFAULT`] under the working directory or the repository the binary was built
-/// in.
+/// [`crate::datadir::ORT_LIBRARY`] in the data folders.
 pub fn locate_ort_library(explicit: Option<&Path>) -> PathBuf {
     if let Some(path) = explicit {
         return path.to_path_buf();
@@ -180,16 +177,7 @@ pub fn locate_ort_library(explicit: Option<&Path>) -> PathBuf {
     if let Some(path) = std::env::var_os("UAVNAV_ORT_LIBRARY").filter(|p| !p.is_empty()) {
         return PathBuf::from(path);
     }
-    let here = PathBuf::from(ORT_LIBRARY_DEFAULT);
-    if here.exists() {
-        return here;
-    }
-    let built_in = Path::new(env!("CARGO_MANIFEST_DIR")).join(ORT_LIBRARY_DEFAULT);
-    if built_in.exists() {
-        built_in
-    } else {
-        here
-    }
+    crate::datadir::locate(crate::datadir::ORT_LIBRARY)
 }
 
 fn ort_environment(library: &Path) -> Result<&'static ort::environment::Environment, EngineError> {

@@ -83,8 +83,12 @@ impl Check for PicturesMatchPoses {
         let frames = need!(context.frames, "frames table");
         let thumbnails = need!(context.thumbnails, "frames table");
         let manifest = need!(context.manifest, "manifest");
-        let map_path =
-            context.options.map.clone().unwrap_or_else(|| std::path::PathBuf::from(&manifest.source_map.path));
+        let map_path = context
+            .options
+            .map
+            .clone()
+            .or_else(|| manifest.source_map.locate())
+            .unwrap_or_else(|| std::path::PathBuf::from(&manifest.source_map.path));
         if !map_path.exists() {
             return Outcome::Skip(format!(
                 "the dataset's map {} is not there; pass --map with its path",
