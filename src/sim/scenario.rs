@@ -128,10 +128,11 @@ impl ImageDisturbance {
     }
 }
 
-const BUILT_IN: [(&str, &str); 3] = [
+const BUILT_IN: [(&str, &str); 4] = [
     ("paper", include_str!("../../benchmark/scenarios/paper.toml")),
     ("default", include_str!("../../benchmark/scenarios/default.toml")),
     ("quick", include_str!("../../benchmark/scenarios/quick.toml")),
+    ("hard", include_str!("../../benchmark/scenarios/hard.toml")),
 ];
 
 impl Scenario {
@@ -249,6 +250,10 @@ mod tests {
         let combined = default.sets.iter().find(|s| s.name == "combined").unwrap();
         assert!(combined.wind.is_some() && combined.image.is_some());
         assert!(Scenario::load("quick").unwrap().total_flights() < 40);
+        // Every set of `hard` drifts: without drift, dead reckoning arrives by construction.
+        let hard = Scenario::load("hard").unwrap();
+        assert_eq!(hard.total_flights(), 160);
+        assert!(hard.sets.iter().all(|s| matches!(s.wind, Some(Wind::OneWay { .. }))));
     }
 
     #[test]
