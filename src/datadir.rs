@@ -47,16 +47,16 @@ pub fn locate(relative: &str) -> PathBuf {
     search_path().into_iter().map(|d| d.join(relative)).find(|p| p.exists()).unwrap_or_else(|| home().join(relative))
 }
 
-/// Files directly under `sub` of every data folder whose size is `bytes`: the candidates for a
-/// file known by its checksum (the caller hashes them).
-pub fn files_of_size(sub: &str, bytes: u64) -> Vec<PathBuf> {
+/// Files directly under `sub` of every data folder whose size is `bytes` (any size when
+/// `None`): the candidates for a file known by its checksum (the caller hashes them).
+pub fn files_of_size(sub: &str, bytes: Option<u64>) -> Vec<PathBuf> {
     let mut out = Vec::new();
     for dir in search_path() {
         let Ok(entries) = std::fs::read_dir(dir.join(sub)) else { continue };
         let mut names: Vec<PathBuf> = entries
             .flatten()
             .map(|e| e.path())
-            .filter(|p| std::fs::metadata(p).is_ok_and(|m| m.is_file() && m.len() == bytes))
+            .filter(|p| std::fs::metadata(p).is_ok_and(|m| m.is_file() && bytes.is_none_or(|b| m.len() == b)))
             .collect();
         names.sort();
         out.extend(names);

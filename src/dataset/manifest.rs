@@ -101,6 +101,16 @@ pub struct FileEntry {
 }
 
 impl SourceMap {
+    /// The map file: the recorded path if it is there, else a file of the same sha256 and
+    /// size in a data folder's `maps/`; `None` when neither exists.
+    pub fn locate(&self) -> Option<std::path::PathBuf> {
+        let recorded = std::path::PathBuf::from(&self.path);
+        if recorded.exists() {
+            return Some(recorded);
+        }
+        find_by_sha256("maps", &self.sha256, Some(self.bytes))
+    }
+
     /// The manifest entry of an opened map, as given by `path`, with its checksum and size.
     pub fn describe(path: &Path, map: &crate::geo::Orthophoto, sha256: String, bytes: u64) -> SourceMap {
         let absolute = std::fs::canonicalize(path).unwrap_or_else(|_| path.to_path_buf());
@@ -122,27 +132,9 @@ impl SourceMap {
 /// A file with this sha256 (and size, when known) directly under `sub` of a data folder
 /// ([`crate::datadir`]), for a map or weights that moved since they were recorded.
 pub fn find_by_sha256(sub: &str, sha256: &str, bytes: Option<u64>) -> Option<std::path::PathBuf> {
-    let candidates = match bytes {
-        Some(bytes) => crate::datadir::files_of_size(sub, bytes),
-        None => crate::datadir::search_path()
-            .into_iter()
-            .flat_map(|d| std::fs::read_dir(d.join(sub)).into_iter().flatten().flatten().map(|e| e.path()))
-            .filter(|p| p.is_file())
-            .collect(),
-    };
-    candidates.into_iter().find(|p| sha256_file(p).is_ok_and(|(found, _)| found == sha256))
-}
-
-impl SourceMap {
-    /// The map file: the recorded path if it is there, else a file of the same sha256 and
-    /// size in a data folder's `maps/`; `None` when neither exists.
-    pub fn locate(&self) -> Option<std::path::PathBuf> {
-        let recorded = std::path::PathBuf::from(&self.path);
-        if recorded.exists() {
-            return Some(recorded);
-        }
-        find_by_sha256("maps", &self.sha256, Some(self.bytes))
-    }
+    crate::datadir::files_of_size(sub, bytes)
+        .into_iter()
+        .find(|p| sha256_file(p).is_ok_and(|(found, _)| found == sha256))
 }
 
 impl Manifest {

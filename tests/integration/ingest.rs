@@ -387,6 +387,23 @@ fn matching_by_time_against_a_shifted_clock_names_the_offset_and_the_flags() {
     assert!(err.contains("--time-column") && err.contains("--time-offset-s 1000 s"), "{err}");
 }
 
+/// Ingests a flight into a dataset of its own at `out` (4 classes) on the test map; its report.
+fn ingested_alone(log: &Path, frames: Option<&Path>, out: &Path) -> String {
+    let mut command = uavnav();
+    command.args(["ingest", "--log"]).arg(log);
+    if let Some(frames) = frames {
+        command.arg("--frames").arg(frames);
+    }
+    ok(command
+        .arg("--map")
+        .arg(fixture("dc_crop_320.tif"))
+        .arg("--out")
+        .arg(out)
+        .args(["--classes", "4"])
+        .output()
+        .unwrap())
+}
+
 /// The flight's CSV log as some autopilots write it: seconds from take-off first, then UTC
 /// date-times, and no frame-file column (so frames are matched by EXIF time).
 fn two_clock_log(dir: &Path, frames: &[(FrameRecord, Vec<u8>)]) -> PathBuf {
@@ -414,18 +431,7 @@ fn a_log_with_two_clocks_is_matched_by_its_date_times() {
     let (jpegs, _, _) = write_flight(dir.path(), &frames);
     let log = two_clock_log(dir.path(), &frames);
     let out = dir.path().join("flight");
-    let text = ok(uavnav()
-        .args(["ingest", "--log"])
-        .arg(&log)
-        .arg("--frames")
-        .arg(&jpegs)
-        .arg("--map")
-        .arg(fixture("dc_crop_320.tif"))
-        .arg("--out")
-        .arg(&out)
-        .args(["--classes", "4"])
-        .output()
-        .unwrap());
+    let text = ingested_alone(&log, Some(&jpegs), &out);
     assert!(text.contains(&format!("{} frames", frames.len())), "{text}");
     let flight = tables::read_routes(&out.join(ROUTES_FILE)).unwrap()[0].route_id;
     let ingested = route_frames(&out, flight);
@@ -468,16 +474,7 @@ fn exif_with_overlapping_ifd_offsets_is_read_leniently() {
         .read_from_container(&mut std::io::BufReader::new(std::fs::File::open(&names[0]).unwrap()));
     assert!(strict.is_err(), "the edit should break a strict reader");
     let out = dir.path().join("flight");
-    let text = ok(uavnav()
-        .args(["ingest", "--log"])
-        .arg(&jpegs)
-        .arg("--map")
-        .arg(fixture("dc_crop_320.tif"))
-        .arg("--out")
-        .arg(&out)
-        .args(["--classes", "4"])
-        .output()
-        .unwrap());
+    let text = ingested_alone(&jpegs, None, &out);
     assert!(text.contains(&format!("{} frames", frames.len())), "{text}");
 }
 
