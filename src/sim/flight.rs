@@ -10,7 +10,9 @@ use serde::{Deserialize, Serialize};
 use super::runner::FlightSpec;
 use super::scenario::Scenario;
 use super::world::World;
-use crate::adapter::{steer_along, Answer, Briefing, Coordinates, Needs, Observation, Policy, SeenFrame, Track};
+use crate::adapter::{
+    steer_along, Answer, Briefing, CandidateSet, Coordinates, Needs, Observation, Policy, PolicyError, SeenFrame, Track,
+};
 use crate::augment::Effect;
 use crate::camera::Pose;
 use crate::geo::MapPoint;
@@ -112,148 +114,269 @@ pub fn fly(
     needs: Needs,
     policy: &mut dyn Policy,
 ) -> (FlightRecord, StepTiming) {
-    let set = &scenario.sets[spec.set_index];
-    let route = &world.routes[spec.route_index];
-    let mut rng = stream(scenario.seed, Purpose::Flight, spec.conditions_id as u64);
-    let mut image_rng = stream(scenario.seed, Purpose::FlightImage, spec.conditions_id as u64);
-    let jitter = scenario.start_jitter_m;
-    let mut position = MapPoint::new(
-        route.start.x_m + rng.random_range(-jitter..=jitter),
-        route.start.y_m + rng.random_range(-jitter..=jitter),
-    );
-    let wind_signs = [if rng.random_bool(0.5) { 1.0 } else { -1.0 }, if rng.random_bool(0.5) { 1.0 } else { -1.0 }];
-    let effect = (!effects.is_empty()).then(|| &effects[rng.random_range(0..effects.len())]);
-    let mut position_dr = route.start;
-    let mut heading = route.plan.at(0.0).1;
-
-    let mut record = FlightRecord {
-        flight_id: spec.flight_id,
-        repeat: spec.repeat,
-        set: set.name.clone(),
-        trial: spec.trial,
-        route_id: route.route_id,
-        termination: Termination::StepLimit,
-        steps: 0,
-        effect: effect.map(|e| e.tag().as_str().to_string()),
-        end: point(route.end),
-        track_true: vec![point(position)],
-        track_dr: vec![point(position_dr)],
-        headings_deg: Vec::new(),
-        altitudes_m: Vec::new(),
-        storage_mb: 0.0,
-        latencies_ms: Vec::new(),
-    };
-    let mut timing = StepTiming::default();
-
-    let track = scenario.track;
-    let briefing = Briefing {
-        flight_id: spec.flight_id,
-        // 53 bits, so that a JSON reader that parses numbers as doubles gets it exactly.
-        seed: stream(scenario.seed, Purpose::PolicySeed, spec.flight_id as u64).random::<u64>() >> 11,
-        route_id: route.route_id,
-        track,
-        coordinates: (track == Track::Full).then(|| Coordinates {
-            start: route.start,
-            end: route.end,
-            route: route.plan.clone(),
-            crs: world.crs.clone(),
-        }),
-        end_frame: route.end_frame.clone(),
-        camera: world.camera,
-        nominal_altitude_m: route.altitude_m,
-        step_m: scenario.step_m,
-        history_frames: scenario.history_frames,
-    };
-    // On the paper track a policy knows its moves, not where it started: dead-reckoned
-    // positions are seen relative to the start.
-    let origin = if track == Track::Full { MapPoint::new(0.0, 0.0) } else { route.start };
+    let (mut flight, briefing) = Flight::start(world, scenario, spec, effects);
     if let Err(e) = policy.reset(&briefing) {
-        record.termination = Termination::PolicyFailed { reason: format!("reset: {e}") };
-        return (record, timing);
+        return flight.finish(Termination::PolicyFailed { reason: format!("reset: {e}") });
+    }
+    let termination = loop {
+        if let Err(ended) = flight.observe(world, scenario, needs) {
+            break ended;
+        }
+        let answer = policy.step(&flight.observation());
+        if let Err(ended) = flight.act(world, scenario, answer) {
+            break ended;
+        }
+    };
+    flight.finish(termination)
+}
+
+/// A flight in progress, one step at a time: what [`fly`] runs, and what an environment that
+/// takes one action per call (the Python package's) steps, so that both fly the same flight.
+/// Each step is [`Flight::observe`], then [`Flight::observation`] for the policy, then
+/// [`Flight::act`] with its answer; [`Flight::finish`] gives the record.
+pub struct Flight {
+    set_index: usize,
+    route_index: usize,
+    rng: rand_chacha::ChaCha8Rng,
+    image_rng: rand_chacha::ChaCha8Rng,
+    wind_signs: [f64; 2],
+    effect: Option<Effect>,
+    position: MapPoint,
+    position_dr: MapPoint,
+    heading: f64,
+    /// What dead-reckoned positions are seen relative to: the start on the `paper` track.
+    origin: MapPoint,
+    history: VecDeque<SeenFrame>,
+    candidates: Option<Arc<CandidateSet>>,
+    truth: Option<MapPoint>,
+    step: u32,
+    record: FlightRecord,
+    timing: StepTiming,
+    /// When the current step began and when its observation was ready (for the timing).
+    started: Instant,
+    prepared: Instant,
+}
+
+impl Flight {
+    /// Draws the flight's start jitter, wind signs and image effect, and tells what the
+    /// policy knows before the first step.
+    pub fn start(world: &World, scenario: &Scenario, spec: &FlightSpec, effects: &[Effect]) -> (Flight, Briefing) {
+        let set = &scenario.sets[spec.set_index];
+        let route = &world.routes[spec.route_index];
+        let mut rng = stream(scenario.seed, Purpose::Flight, spec.conditions_id as u64);
+        let image_rng = stream(scenario.seed, Purpose::FlightImage, spec.conditions_id as u64);
+        let jitter = scenario.start_jitter_m;
+        let position = MapPoint::new(
+            route.start.x_m + rng.random_range(-jitter..=jitter),
+            route.start.y_m + rng.random_range(-jitter..=jitter),
+        );
+        let wind_signs =
+            [if rng.random_bool(0.5) { 1.0 } else { -1.0 }, if rng.random_bool(0.5) { 1.0 } else { -1.0 }];
+        let effect = (!effects.is_empty()).then(|| effects[rng.random_range(0..effects.len())].clone());
+        let record = FlightRecord {
+            flight_id: spec.flight_id,
+            repeat: spec.repeat,
+            set: set.name.clone(),
+            trial: spec.trial,
+            route_id: route.route_id,
+            termination: Termination::StepLimit,
+            steps: 0,
+            effect: effect.as_ref().map(|e| e.tag().as_str().to_string()),
+            end: point(route.end),
+            track_true: vec![point(position)],
+            track_dr: vec![point(route.start)],
+            headings_deg: Vec::new(),
+            altitudes_m: Vec::new(),
+            storage_mb: 0.0,
+            latencies_ms: Vec::new(),
+        };
+        let track = scenario.track;
+        let briefing = Briefing {
+            flight_id: spec.flight_id,
+            // 53 bits, so that a JSON reader that parses numbers as doubles gets it exactly.
+            seed: stream(scenario.seed, Purpose::PolicySeed, spec.flight_id as u64).random::<u64>() >> 11,
+            route_id: route.route_id,
+            track,
+            coordinates: (track == Track::Full).then(|| Coordinates {
+                start: route.start,
+                end: route.end,
+                route: route.plan.clone(),
+                crs: world.crs.clone(),
+            }),
+            end_frame: route.end_frame.clone(),
+            camera: world.camera,
+            nominal_altitude_m: route.altitude_m,
+            step_m: scenario.step_m,
+            history_frames: scenario.history_frames,
+        };
+        let now = Instant::now();
+        let flight = Flight {
+            set_index: spec.set_index,
+            route_index: spec.route_index,
+            rng,
+            image_rng,
+            wind_signs,
+            effect,
+            position,
+            position_dr: route.start,
+            heading: route.plan.at(0.0).1,
+            // On the paper track a policy knows its moves, not where it started:
+            // dead-reckoned positions are seen relative to the start.
+            origin: if track == Track::Full { MapPoint::new(0.0, 0.0) } else { route.start },
+            history: VecDeque::with_capacity(scenario.history_frames + 1),
+            candidates: None,
+            truth: None,
+            step: 0,
+            record,
+            timing: StepTiming::default(),
+            started: now,
+            prepared: now,
+        };
+        (flight, briefing)
     }
 
-    let mut history: VecDeque<SeenFrame> = VecDeque::with_capacity(scenario.history_frames + 1);
-    let mut step: u32 = 0;
-    record.termination = loop {
-        if position.distance_to(route.end) <= scenario.arrival_m {
-            break Termination::Arrived;
+    /// Begins the next step: ends the flight if it arrived, reached the step limit or left
+    /// the map, else renders and disturbs the view at the true pose and prepares what the
+    /// policy sees.
+    ///
+    /// # Errors
+    /// The flight is over, and how it ended.
+    pub fn observe(&mut self, world: &World, scenario: &Scenario, needs: Needs) -> Result<(), Termination> {
+        let set = &scenario.sets[self.set_index];
+        let route = &world.routes[self.route_index];
+        if self.position.distance_to(route.end) <= scenario.arrival_m {
+            return Err(Termination::Arrived);
         }
-        if step >= scenario.max_steps {
-            break Termination::StepLimit;
+        if self.step >= scenario.max_steps {
+            return Err(Termination::StepLimit);
         }
-        if !world.map.georef.contains(position) {
-            break Termination::LeftMap;
+        if !world.map.georef.contains(self.position) {
+            return Err(Termination::LeftMap);
         }
-        let started = Instant::now();
+        self.started = Instant::now();
         let altitude_m = match set.altitude {
-            Some(a) => route.altitude_m * (1.0 + rng.random_range(-a.max_fraction..=a.max_fraction)),
+            Some(a) => route.altitude_m * (1.0 + self.rng.random_range(-a.max_fraction..=a.max_fraction)),
             None => route.altitude_m,
         };
-        let pose = Pose { position, altitude_m, heading_deg: heading };
-        let mut frame = match world.renderer.render(&world.camera, &pose) {
-            Ok((image, _)) => image,
-            Err(_) => break Termination::LeftMap,
+        let pose = Pose { position: self.position, altitude_m, heading_deg: self.heading };
+        let Ok((mut frame, _)) = world.renderer.render(&world.camera, &pose) else {
+            return Err(Termination::LeftMap);
         };
         let rendered = Instant::now();
-        if let Some(effect) = effect {
-            if let Err(e) = effect.apply(&mut frame, &mut image_rng) {
-                break Termination::PolicyFailed { reason: format!("step {step}: image effect: {e}") };
+        if let Some(effect) = &self.effect {
+            if let Err(e) = effect.apply(&mut frame, &mut self.image_rng) {
+                return Err(Termination::PolicyFailed { reason: format!("step {}: image effect: {e}", self.step) });
             }
         }
         let disturbed = Instant::now();
-        let seen_dr = MapPoint::new(position_dr.x_m - origin.x_m, position_dr.y_m - origin.y_m);
-        history.push_back(SeenFrame { image: Arc::new(frame), position_dr: seen_dr, heading_deg: heading, step });
-        while history.len() > scenario.history_frames {
-            history.pop_front();
+        let seen_dr = MapPoint::new(self.position_dr.x_m - self.origin.x_m, self.position_dr.y_m - self.origin.y_m);
+        self.history.push_back(SeenFrame {
+            image: Arc::new(frame),
+            position_dr: seen_dr,
+            heading_deg: self.heading,
+            step: self.step,
+        });
+        while self.history.len() > scenario.history_frames {
+            self.history.pop_front();
         }
-        record.altitudes_m.push(altitude_m);
-        let candidates = match needs.candidates {
-            Some(count) => match world.candidates(route, step, count, scenario.candidate_spacing_m, scenario.step_m) {
-                Ok(set) => Some(set),
-                Err(reason) => break Termination::PolicyFailed { reason: format!("candidates: {reason}") },
-            },
+        self.history.make_contiguous();
+        self.record.altitudes_m.push(altitude_m);
+        self.candidates = match needs.candidates {
+            Some(count) => {
+                match world.candidates(route, self.step, count, scenario.candidate_spacing_m, scenario.step_m) {
+                    Ok(set) => Some(set),
+                    Err(reason) => return Err(Termination::PolicyFailed { reason: format!("candidates: {reason}") }),
+                }
+            }
             None => None,
         };
-        let prepared = Instant::now();
-        let observation = Observation {
-            step,
-            frames: history.make_contiguous(),
-            candidates: candidates.as_deref(),
-            truth: needs.truth.then_some(position),
-        };
-        let answer = policy.step(&observation);
+        self.truth = needs.truth.then_some(self.position);
+        self.prepared = Instant::now();
+        self.timing.render_s += (rendered - self.started).as_secs_f64();
+        self.timing.disturbance_s += (disturbed - rendered).as_secs_f64();
+        self.timing.observation_s += (self.prepared - disturbed).as_secs_f64();
+        Ok(())
+    }
+
+    /// What the policy sees at the step [`Flight::observe`] began.
+    pub fn observation(&self) -> Observation<'_> {
+        Observation {
+            step: self.step,
+            frames: self.history.as_slices().0,
+            candidates: self.candidates.as_deref(),
+            truth: self.truth,
+        }
+    }
+
+    /// Ends the step with the policy's answer: the commanded move plus the wind.
+    ///
+    /// # Errors
+    /// The policy failed or answered a non-finite value: the flight is over.
+    pub fn act(
+        &mut self,
+        world: &World,
+        scenario: &Scenario,
+        answer: Result<Answer, PolicyError>,
+    ) -> Result<(), Termination> {
         let answered = Instant::now();
-        record.latencies_ms.push(1e3 * (answered - prepared).as_secs_f64());
+        self.record.latencies_ms.push(1e3 * (answered - self.prepared).as_secs_f64());
+        let route = &world.routes[self.route_index];
+        let step = self.step;
         let command = match answer {
             Ok(Answer::Heading { heading_deg }) if heading_deg.is_finite() => heading_deg,
             Ok(Answer::Position { position: estimate }) if estimate.is_finite() => {
                 steer_along(&route.plan, route.end, estimate, scenario.step_m)
             }
             Ok(other) => {
-                break Termination::PolicyFailed { reason: format!("step {step}: non-finite answer {other:?}") }
+                return Err(Termination::PolicyFailed { reason: format!("step {step}: non-finite answer {other:?}") })
             }
-            Err(e) => break Termination::PolicyFailed { reason: format!("step {step}: {e}") },
+            Err(e) => return Err(Termination::PolicyFailed { reason: format!("step {step}: {e}") }),
         };
         let heading_cmd = wrap_deg(command);
-        let (wind_x, wind_y) = set.wind.map_or((0.0, 0.0), |wind| wind.step(wind_signs, &mut rng));
-        let moved = position.offset(heading_cmd, scenario.step_m);
-        position = MapPoint::new(moved.x_m + wind_x, moved.y_m + wind_y);
-        position_dr = position_dr.offset(heading_cmd, scenario.step_m);
-        heading = heading_cmd;
-        step += 1;
-        record.headings_deg.push(heading_cmd);
-        record.track_true.push(point(position));
-        record.track_dr.push(point(position_dr));
+        let set = &scenario.sets[self.set_index];
+        let (wind_x, wind_y) = set.wind.map_or((0.0, 0.0), |wind| wind.step(self.wind_signs, &mut self.rng));
+        let moved = self.position.offset(heading_cmd, scenario.step_m);
+        self.position = MapPoint::new(moved.x_m + wind_x, moved.y_m + wind_y);
+        self.position_dr = self.position_dr.offset(heading_cmd, scenario.step_m);
+        self.heading = heading_cmd;
+        self.step += 1;
+        self.record.headings_deg.push(heading_cmd);
+        self.record.track_true.push(point(self.position));
+        self.record.track_dr.push(point(self.position_dr));
         let done = Instant::now();
-        timing.steps += 1;
-        timing.render_s += (rendered - started).as_secs_f64();
-        timing.disturbance_s += (disturbed - rendered).as_secs_f64();
-        timing.observation_s += (prepared - disturbed).as_secs_f64();
-        timing.policy_s += (answered - prepared).as_secs_f64();
-        timing.other_s += (done - answered).as_secs_f64();
-    };
-    record.steps = step;
-    (record, timing)
+        self.timing.steps += 1;
+        self.timing.policy_s += (answered - self.prepared).as_secs_f64();
+        self.timing.other_s += (done - answered).as_secs_f64();
+        Ok(())
+    }
+
+    /// The true position now, map metres (for an environment's reward and info; never a
+    /// policy's, except through [`Needs::truth`]).
+    pub fn position(&self) -> MapPoint {
+        self.position
+    }
+
+    /// The dead-reckoned position now (start plus commanded moves), map metres.
+    pub fn position_dr(&self) -> MapPoint {
+        self.position_dr
+    }
+
+    /// Moves flown so far.
+    pub fn steps(&self) -> u32 {
+        self.step
+    }
+
+    /// The record so far (its termination is set by [`Flight::finish`]).
+    pub fn record(&self) -> &FlightRecord {
+        &self.record
+    }
+
+    /// Ends the flight as `termination` says.
+    pub fn finish(mut self, termination: Termination) -> (FlightRecord, StepTiming) {
+        self.record.termination = termination;
+        self.record.steps = self.step;
+        (self.record, self.timing)
+    }
 }
 
 #[cfg(test)]

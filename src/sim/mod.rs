@@ -16,7 +16,7 @@ pub mod world;
 
 use std::path::PathBuf;
 
-pub use flight::{fly, FlightRecord, StepTiming};
+pub use flight::{fly, Flight, FlightRecord, StepTiming};
 pub use runner::{plan_flights, run_flights, set_candidate_storage, timing_per_set, FlightSpec, OnFlight, Shard};
 pub use scenario::{Scenario, TrialSet, Wind};
 pub use world::World;
