@@ -411,24 +411,9 @@ impl Policy for ProcessPolicy {
         self.history = briefing.history_frames;
         let end_path = self.dir.join("end.png");
         write_png(&end_path, &briefing.end_frame)?;
-        let mut message = json!({
-            "type": "reset",
-            "flight_id": briefing.flight_id,
-            "route_id": briefing.route_id,
-            "seed": briefing.seed,
-            "track": briefing.track.name(),
-            "end_frame": end_path.to_string_lossy(),
-            "step_m": briefing.step_m,
-            "history_frames": briefing.history_frames,
-            "nominal_altitude_m": briefing.nominal_altitude_m,
-            "camera": briefing.camera,
-        });
-        if let Some(full) = &briefing.coordinates {
-            message["start"] = point(full.start);
-            message["end"] = point(full.end);
-            message["route"] = full.route.vertices().iter().map(|p| point(*p)).collect();
-            message["crs"] = Value::String(full.crs.clone());
-        }
+        let mut message = briefing_message(briefing);
+        message["type"] = json!("reset");
+        message["end_frame"] = json!(end_path.to_string_lossy());
         let answer = self.request(&message)?;
         if answer.get("type").and_then(Value::as_str) == Some("ready") {
             Ok(())
@@ -512,6 +497,28 @@ fn describe_exit(status: std::process::ExitStatus, sandboxed: bool) -> String {
         Some(n) => format!("killed by signal {n}"),
         None => status.to_string(),
     }
+}
+
+/// What the reset message tells of a flight, without its `type` and `end_frame` path (the
+/// Python environment gives the same dictionary as its reset's `info["briefing"]`).
+pub fn briefing_message(briefing: &Briefing) -> Value {
+    let mut message = json!({
+        "flight_id": briefing.flight_id,
+        "route_id": briefing.route_id,
+        "seed": briefing.seed,
+        "track": briefing.track.name(),
+        "step_m": briefing.step_m,
+        "history_frames": briefing.history_frames,
+        "nominal_altitude_m": briefing.nominal_altitude_m,
+        "camera": briefing.camera,
+    });
+    if let Some(full) = &briefing.coordinates {
+        message["start"] = point(full.start);
+        message["end"] = point(full.end);
+        message["route"] = full.route.vertices().iter().map(|p| point(*p)).collect();
+        message["crs"] = Value::String(full.crs.clone());
+    }
+    message
 }
 
 #[cfg(test)]

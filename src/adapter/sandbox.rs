@@ -306,6 +306,35 @@ pub fn submission_folders(command: &mut [String]) -> Vec<PathBuf> {
     folders
 }
 
+/// The installation a program outside the system's folders comes from, for a program run as
+/// `PREFIX/bin/NAME` (or a version manager's `PREFIX/shims/NAME`): `PREFIX`, as named and
+/// with symlinks resolved. An interpreter needs it: Python's standard library and installed
+/// packages (a virtual environment's included) live under its prefix, not beside the program.
+pub fn program_installation(program: &str) -> Vec<PathBuf> {
+    let found = if program.contains('/') { Some(PathBuf::from(program)) } else { find_program(program) };
+    let Some(found) = found.filter(|p| p.is_file()) else { return Vec::new() };
+    let mut prefixes = Vec::new();
+    let as_named = if found.is_absolute() {
+        found.clone()
+    } else {
+        std::env::current_dir().map(|cwd| cwd.join(&found)).unwrap_or_else(|_| found.clone())
+    };
+    for path in [as_named, absolute(&found)] {
+        let Some(folder) = path.parent() else { continue };
+        let named = folder.file_name().and_then(|n| n.to_str());
+        if !matches!(named, Some("bin" | "shims")) {
+            continue;
+        }
+        if let Some(prefix) = folder.parent().filter(|p| p.parent().is_some()) {
+            let prefix = absolute(prefix);
+            if !is_system(&prefix) && !prefixes.contains(&prefix) {
+                prefixes.push(prefix);
+            }
+        }
+    }
+    prefixes
+}
+
 /// Kills a process group (the sandbox's `bwrap` and everything it started, or an unconfined
 /// policy and its children).
 pub fn kill_group(leader: u32) {
@@ -334,5 +363,20 @@ mod tests {
         // A system program named by path is bound anyway and not counted as the submission's.
         let mut system = vec!["/usr/bin/env".to_string()];
         assert!(submission_folders(&mut system).is_empty());
+    }
+
+    #[test]
+    fn a_program_outside_the_system_brings_its_installation() {
+        let dir = tempfile::tempdir().unwrap();
+        let bin = dir.path().join("venv/bin");
+        std::fs::create_dir_all(&bin).unwrap();
+        std::fs::write(bin.join("python3"), "").unwrap();
+        let program = bin.join("python3").display().to_string();
+        assert_eq!(program_installation(&program), vec![dir.path().join("venv").canonicalize().unwrap()]);
+        // A program not in a bin folder, or a system one, brings nothing more.
+        std::fs::write(dir.path().join("tool"), "").unwrap();
+        assert!(program_installation(&dir.path().join("tool").display().to_string()).is_empty());
+        assert!(program_installation("/usr/bin/env").is_empty());
+        assert!(program_installation("no-such-program-here").is_empty());
     }
 }

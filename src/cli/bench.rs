@@ -14,7 +14,7 @@ use uavnav::adapter::matching::ReferenceMatcherFactory;
 use uavnav::adapter::onnx::engine::{locate_ort_library, RuntimeKind};
 use uavnav::adapter::onnx::{OnnxFactory, OnnxOptions};
 use uavnav::adapter::process::{ProcessConfig, ProcessFactory};
-use uavnav::adapter::sandbox::{find_program, submission_folders, Limits, Sandbox};
+use uavnav::adapter::sandbox::{find_program, program_installation, submission_folders, Limits, Sandbox};
 use uavnav::adapter::{check_candidate_count, PolicyFactory};
 use uavnav::dataset::manifest::{sha256_file, ToolInfo};
 use uavnav::dataset::tables::read_classes;
@@ -188,6 +188,13 @@ fn sandbox(args: &BenchArgs, command: &mut [String], world: &World) -> Result<Op
         return Ok(None);
     }
     let mut read_only = submission_folders(command);
+    if let Some(program) = command.first() {
+        for prefix in program_installation(program) {
+            if !read_only.contains(&prefix) {
+                read_only.push(prefix);
+            }
+        }
+    }
     read_only.extend(args.sandbox_read.iter().cloned());
     let forbidden =
         [args.dataset.clone(), PathBuf::from(&world.dataset.map_path), args.out.clone(), args.backbone_weights.clone()];

@@ -170,8 +170,7 @@ impl Flight {
             route.start.x_m + rng.random_range(-jitter..=jitter),
             route.start.y_m + rng.random_range(-jitter..=jitter),
         );
-        let wind_signs =
-            [if rng.random_bool(0.5) { 1.0 } else { -1.0 }, if rng.random_bool(0.5) { 1.0 } else { -1.0 }];
+        let wind_signs = [if rng.random_bool(0.5) { 1.0 } else { -1.0 }, if rng.random_bool(0.5) { 1.0 } else { -1.0 }];
         let effect = (!effects.is_empty()).then(|| effects[rng.random_range(0..effects.len())].clone());
         let record = FlightRecord {
             flight_id: spec.flight_id,

@@ -1,0 +1,112 @@
+"""The Python package against the simulator: Gymnasium's checker passes, a flight replayed
+through the environment is bench's flight, and the vector environment flies the same flights.
+
+Needs a built dataset (UAVNAV_TEST_DATASET, default out/quick) and the uavnav binary
+(UAVNAV_BIN, default target/release/uavnav). Run: python3 -m unittest discover python/tests
+"""
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import unittest
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+import uavnav
+
+ROOT = Path(__file__).resolve().parents[2]
+DATASET = Path(os.environ.get("UAVNAV_TEST_DATASET", ROOT / "out" / "quick"))
+BINARY = Path(os.environ.get("UAVNAV_BIN", ROOT / "target" / "release" / "uavnav"))
+sys.path.insert(0, str(Path(__file__).parent))
+from pixel_policy import Pixels  # noqa: E402
+
+IDENTITY = ("flight_id", "set", "trial", "route_id", "termination", "steps", "effect", "end", "track_true",
+            "track_dr", "headings_deg", "altitudes_m")
+
+
+def fly(env, policy, flight_id, seed):
+    obs, info = env.reset(seed=seed, options={"flight": flight_id})
+    policy.briefing = info["briefing"]
+    policy.reset(info["briefing"])
+    while True:
+        obs, reward, terminated, truncated, info = env.step(np.array([policy.act(obs)]))
+        if terminated or truncated:
+            return info["record"]
+
+
+class Env(unittest.TestCase):
+    @classmethod
+    def setUpClass(cls):
+        if not (DATASET / "manifest.json").is_file():
+            raise unittest.SkipTest(f"{DATASET}: no dataset; build one with uavnav build --preset quick")
+
+    def test_gymnasium_checker_passes(self):
+        from gymnasium.utils.env_checker import check_env
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the unbounded position boxes
+            check_env(uavnav.make_env(DATASET, "quick"), skip_render_check=True)
+            check_env(uavnav.make_env(DATASET, "quick", action="position", track="paper"), skip_render_check=True)
+            check_env(uavnav.make_env(DATASET, "quick", candidates=5), skip_render_check=True)
+
+    def test_a_replayed_flight_is_benchs_flight(self):
+        with tempfile.TemporaryDirectory() as tmp:
+            out = Path(tmp) / "bench"
+            policy = Path(__file__).with_name("pixel_policy.py")
+            subprocess.run([str(BINARY), "bench", "--dataset", str(DATASET), "--scenario", "quick", "--seed", "5",
+                            "--model", f"process:{sys.executable} {policy}", "--out", str(out), "--threads", "2"],
+                           check=True, stdout=subprocess.DEVNULL)
+            results = json.loads((out / "results.json").read_text())
+        env = uavnav.make_env(DATASET, "quick")
+        flown = results["flights"]
+        self.assertGreater(len(flown), 10)
+        for bench in flown:
+            self.assertNotIn("policy_failed", json.dumps(bench["termination"]))
+            ours = fly(env, Pixels(), bench["flight_id"], 5)
+            for key in IDENTITY:
+                self.assertEqual(ours.get(key), bench.get(key), f"flight {bench['flight_id']}: {key}")
+
+    def test_the_vector_env_flies_the_single_envs_flights(self):
+        vec = uavnav.make_vec_env(DATASET, "quick", num_envs=2, set="ideal")
+        single = uavnav.make_env(DATASET, "quick", set="ideal")
+        obs, infos = vec.reset(seed=3)
+        ids = list(infos["flight_id"])
+        self.assertEqual(ids, single.flight_ids()[:2])
+        headings = np.full((2, 1), 30.0)
+        records = {}
+        for _ in range(400):
+            obs, rewards, terminated, truncated, infos = vec.step(headings)
+            for i in np.flatnonzero(terminated | truncated):
+                record = infos["record"][i]
+                records.setdefault(int(record["flight_id"]), record)
+            if len(records) >= 2:
+                break
+        self.assertEqual(sorted(records), sorted(ids))
+        for flight_id, record in records.items():
+            obs, info = single.reset(seed=3, options={"flight": flight_id})
+            while True:
+                obs, reward, terminated, truncated, info = single.step(np.array([30.0]))
+                if terminated or truncated:
+                    break
+            for key in IDENTITY:
+                self.assertEqual(info["record"].get(key), record.get(key), f"flight {flight_id}: {key}")
+
+    def test_bad_input_is_refused_with_the_reason(self):
+        with self.assertRaisesRegex(ValueError, 'no set "nope"'):
+            uavnav.make_env(DATASET, "quick", set="nope")
+        with self.assertRaisesRegex(RuntimeError, "manifest"):
+            uavnav.make_env(DATASET / "missing", "quick")
+        env = uavnav.make_env(DATASET, "quick")
+        with self.assertRaisesRegex(ValueError, "reset first"):
+            env.step(np.array([0.0]))
+        env.reset(seed=0)
+        with self.assertRaisesRegex(ValueError, "non-finite"):
+            env.step(np.array([np.nan]))
+        env.step(np.array([0.0]))  # a refused action leaves the flight as it was
+
+
+if __name__ == "__main__":
+    unittest.main()
