@@ -28,10 +28,12 @@ if ! command -v cargo >/dev/null 2>&1; then
   exit 1
 fi
 
-if ! python3 -c "import numpy, PIL, pyarrow, datasets" >/dev/null 2>&1; then
-  echo "setup: installing numpy, pillow, pyarrow, datasets for the reader and parity checks"
-  python3 -m pip install -q --disable-pip-version-check numpy pillow pyarrow "datasets==5.2.0" 2>&1 \
-    | grep -v "as the 'root' user" || true
+# A Debian system Python refuses pip installs without this (PEP 668); others ignore it.
+export PIP_BREAK_SYSTEM_PACKAGES=1
+if ! python3 -c "import numpy, PIL, pyarrow, datasets, gymnasium, maturin" >/dev/null 2>&1; then
+  echo "setup: installing numpy, pillow, pyarrow, datasets, gymnasium, maturin for the checks and the Python package"
+  python3 -m pip install -q --disable-pip-version-check --root-user-action=ignore \
+    numpy pillow pyarrow "datasets==5.2.0" "gymnasium>=1,<2" "maturin>=1.9,<2"
 fi
 
 bash scripts/fetch_data.sh

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 
@@ -11,24 +10,13 @@ __all__ = ["load_dataset"]
 _TABLES = ("frames", "routes", "classes")
 
 
-def _split_files(folder: Path, table: str) -> dict:
-    """The table's per-split files, as the dataset card lists them, or None without a card."""
-    manifest = json.loads((folder / "manifest.json").read_text())
-    files = manifest.get("files", {})
-    splits = {}
-    for name in sorted(files):
-        stem = name[: -len(".parquet")] if name.endswith(".parquet") else None
-        if stem and stem.startswith(f"{table}-"):
-            splits[stem[len(table) + 1:]] = str(folder / name)
-    return splits
-
-
 def load_dataset(folder, table: str = "frames", split=None, **kwargs):
     """The table ``table`` (``frames``, ``routes`` or ``classes``) of a dataset built by
-    ``uavnav build`` (or ``uavnav release``) as a ``datasets.DatasetDict`` keyed by split
-    (``train``, ``test``; a release has ``train`` only), or the one ``split`` asked for. The
-    frames' ``image`` column decodes to PIL images. Keywords go to
-    ``datasets.load_dataset``."""
+    ``uavnav build`` (or ``uavnav release``) with Hugging Face ``datasets``: for the frames
+    and routes, a ``datasets.DatasetDict`` keyed by their ``split`` column (``train``,
+    ``test``; a release has ``train`` only), or the one ``split`` asked for; the classes, one
+    ``datasets.Dataset``. The frames' ``image`` column decodes to PIL images. Keywords go to
+    ``datasets.load_dataset`` (which, as always, converts the table into its cache first)."""
     import datasets
 
     folder = Path(os.fspath(folder))
@@ -36,20 +24,21 @@ def load_dataset(folder, table: str = "frames", split=None, **kwargs):
         raise ValueError(f"table {table!r}: expected one of {', '.join(_TABLES)}")
     if not (folder / "manifest.json").is_file():
         raise FileNotFoundError(f"{folder}: not a uavnav dataset (no manifest.json)")
-    files = _split_files(folder, table)
-    if not files:
-        path = folder / f"{table}.parquet"
-        if not path.is_file():
-            raise FileNotFoundError(f"{path}: missing")
-        whole = datasets.load_dataset("parquet", data_files={"all": str(path)}, split="all", **kwargs)
-        if "split" not in whole.column_names:
-            return whole if split is None else whole
-        names = sorted(set(whole.unique("split")))
-        result = datasets.DatasetDict(
-            {name: whole.filter(lambda s, name=name: s == name, input_columns=["split"]) for name in names})
-        return result if split is None else result[split]
+    path = folder / f"{table}.parquet"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: missing")
+    whole = datasets.load_dataset("parquet", data_files={"all": str(path)}, split="all", **kwargs)
+    if "split" not in whole.column_names:
+        if split is not None:
+            raise ValueError(f"{path}: the {table} table has no splits")
+        return whole
+    names = sorted(set(whole.unique("split")))
+    if split is not None and split not in names:
+        raise ValueError(f"{path}: no {split!r} split; it has {', '.join(names)}")
+
+    def part(name):
+        return whole.filter(lambda s: s == name, input_columns=["split"])
+
     if split is not None:
-        if split not in files:
-            raise ValueError(f"{folder}: no {split!r} split of {table}; it has {', '.join(files)}")
-        return datasets.load_dataset("parquet", data_files={split: files[split]}, split=split, **kwargs)
-    return datasets.load_dataset("parquet", data_files=files, **kwargs)
+        return part(split)
+    return datasets.DatasetDict({name: part(name) for name in names})

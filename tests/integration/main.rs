@@ -9,6 +9,7 @@ mod cli;
 mod cluster;
 mod datadir;
 mod docs;
+mod env;
 mod geo_inputs;
 mod ingest;
 mod layers;
