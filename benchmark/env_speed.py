@@ -18,6 +18,7 @@ import numpy as np
 
 import uavnav
 
+VECTORS = (2, 8, 32)
 IDENTITY = ("flight_id", "termination", "steps", "track_true", "track_dr", "headings_deg", "altitudes_m")
 
 
@@ -88,7 +89,7 @@ def main():
             runs.setdefault("bench2", []).append((steps, wall, True))
             records, steps, wall = single(dataset, scenario)
             runs.setdefault("single", []).append((steps, wall, same(records, ref1)))
-            for n in (2, 8):
+            for n in VECTORS:
                 records, steps, wall = vector(dataset, scenario, n, 2)
                 runs.setdefault(f"vec{n}", []).append((steps, wall, same(records, ref1)))
     best = {name: max(rs, key=lambda r: r[0] / r[1]) for name, rs in runs.items()}
@@ -99,8 +100,7 @@ def main():
         ("`uavnav bench --model oracle`, 2 threads", "bench2", None),
         ("`make_env`, one env (Python oracle)", "single", "bench1"),
         ("`make_vec_env`, 2 envs on 2 threads", "vec2", "bench2"),
-        ("`make_vec_env`, 8 envs on 2 threads", "vec8", "bench2"),
-    ]
+    ] + [(f"`make_vec_env`, {n} envs on 2 threads", f"vec{n}", "bench2") for n in VECTORS[1:]]
     print(f"The `{scenario}` scenario over `{dataset}`, every flight once, flown by the oracle; "
           f"the fastest of {rounds} alternating rounds of each run.\n")
     print("| run | steps | wall (s) | steps/s | against bench (same threads) | Python layer's cost | tracks as bench's |")

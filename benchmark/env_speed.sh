@@ -11,7 +11,7 @@ SCENARIO=${SCENARIO:-default}
 ROUNDS=${ROUNDS:-3}
 publish_command="DATA=$DATA SCENARIO=$SCENARIO ROUNDS=$ROUNDS bash benchmark/env_speed.sh"
 cargo build --release --quiet
-python3 -m pip install -q --disable-pip-version-check ./python 2>&1 | grep -v "as the 'root' user" || true
+PIP_BREAK_SYSTEM_PACKAGES=1 python3 -m pip install -q --disable-pip-version-check --root-user-action=ignore ./python
 if [ ! -f "$DATA/manifest.json" ]; then
     ./target/release/uavnav build --preset default --out "$DATA"
 fi

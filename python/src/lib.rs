@@ -420,14 +420,14 @@ impl NativeVecEnv {
         let stepped: Vec<Option<EnvStep>> = outcomes.into_iter().collect::<Result<_, _>>().map_err(error)?;
         let results =
             which.iter().filter_map(|&i| stepped[i].as_ref().map(|s| (s.reward, s.terminated, s.truncated))).collect();
-        let envs = &self.envs;
+        let (envs, pool) = (&self.envs, &self.pool);
         let ends = filled_bytearray(py, n * frame, |out| {
-            for (slot, env) in out.chunks_exact_mut(frame).zip(envs) {
-                match env.flight() {
+            pool.install(|| {
+                out.par_chunks_mut(frame).zip(envs.par_iter()).for_each(|(slot, env)| match env.flight() {
                     Some((_, briefing, _)) => slot.copy_from_slice(briefing.end_frame.as_raw()),
                     None => slot.fill(0),
-                }
-            }
+                })
+            })
         })?;
         Ok((results, frames, ends, self.small(py, k)?))
     }

@@ -27,7 +27,7 @@ def load_dataset(folder, table: str = "frames", split=None, **kwargs):
     path = folder / f"{table}.parquet"
     if not path.is_file():
         raise FileNotFoundError(f"{path}: missing")
-    whole = datasets.load_dataset("parquet", data_files={"all": str(path)}, split="all", **kwargs)
+    whole = datasets.load_dataset("parquet", data_files={"table": str(path)}, split="table", **kwargs)
     if "split" not in whole.column_names:
         if split is not None:
             raise ValueError(f"{path}: the {table} table has no splits")

@@ -38,7 +38,10 @@ fn the_oracles_answers_through_the_environment_fly_benchs_oracle_flights() {
             let step = env.step(Answer::Position { position }).unwrap();
             rewards += step.reward;
             if step.terminated || step.truncated {
-                assert_eq!(step.terminated, env.finished().unwrap().termination == uavnav::metrics::Termination::Arrived);
+                assert_eq!(
+                    step.terminated,
+                    env.finished().unwrap().termination == uavnav::metrics::Termination::Arrived
+                );
                 break;
             }
         }
@@ -49,7 +52,17 @@ fn the_oracles_answers_through_the_environment_fly_benchs_oracle_flights() {
     }
     ours.sort_by_key(|r| r["flight_id"].as_u64());
     for (mine, theirs) in ours.iter().zip(&flown) {
-        for key in ["flight_id", "set", "trial", "termination", "steps", "track_true", "track_dr", "headings_deg", "altitudes_m"] {
+        for key in [
+            "flight_id",
+            "set",
+            "trial",
+            "termination",
+            "steps",
+            "track_true",
+            "track_dr",
+            "headings_deg",
+            "altitudes_m",
+        ] {
             assert_eq!(mine[key], theirs[key], "flight {}: {key}", theirs["flight_id"]);
         }
     }
@@ -57,10 +70,16 @@ fn the_oracles_answers_through_the_environment_fly_benchs_oracle_flights() {
     // A flight asked for by id, with the seed bench used, is that flight again.
     let mut env = Env::new(shared, 0, 1);
     let last = flown.last().unwrap();
-    env.reset(Some(results(&out)["scenario"]["seed"].as_u64().unwrap()), Some(last["flight_id"].as_u64().unwrap() as u32))
-        .unwrap();
+    env.reset(
+        Some(results(&out)["scenario"]["seed"].as_u64().unwrap()),
+        Some(last["flight_id"].as_u64().unwrap() as u32),
+    )
+    .unwrap();
     let first = env.flight().unwrap().0.position();
-    assert_eq!([first.x_m, first.y_m], [last["track_true"][0][0].as_f64().unwrap(), last["track_true"][0][1].as_f64().unwrap()]);
+    assert_eq!(
+        [first.x_m, first.y_m],
+        [last["track_true"][0][0].as_f64().unwrap(), last["track_true"][0][1].as_f64().unwrap()]
+    );
 }
 
 #[test]
