@@ -14,6 +14,9 @@ class LoadDataset(unittest.TestCase):
     def setUpClass(cls):
         if not (DATASET / "manifest.json").is_file():
             raise unittest.SkipTest(f"{DATASET}: no dataset; build one with uavnav build --preset quick")
+        import datasets
+
+        datasets.disable_progress_bars()  # the test log shows the results, not datasets' bars
 
     def test_frames_come_as_splits_of_pil_images(self):
         import pyarrow.parquet as pq
