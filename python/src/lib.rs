@@ -13,7 +13,7 @@ use pyo3::types::{PyByteArray, PyDict};
 use rayon::prelude::*;
 
 use uavnav::adapter::process::briefing_message;
-use uavnav::adapter::{Answer, Briefing, Observation, Track};
+use uavnav::adapter::{Answer, Observation, Track};
 use uavnav::geo::MapPoint;
 use uavnav::sim::env::{Env, EnvError, EnvOptions, EnvShared, EnvStep};
 
@@ -29,8 +29,11 @@ fn error(e: EnvError) -> PyErr {
     }
 }
 
-#[allow(clippy::too_many_arguments)]
-fn options(
+/// How to open an environment, as the Python side passes it: a dict with every key (the
+/// defaults live in `uavnav/env.py`).
+#[derive(FromPyObject)]
+#[pyo3(from_item_all)]
+struct Options {
     dataset: PathBuf,
     scenario: String,
     set: Option<String>,
@@ -40,16 +43,28 @@ fn options(
     map: Option<PathBuf>,
     verify: bool,
     arrival_bonus: f64,
-) -> PyResult<EnvOptions> {
-    let track = match track {
-        Some(t) => Some(Track::parse(&t).map_err(PyValueError::new_err)?),
-        None => None,
-    };
-    Ok(EnvOptions { dataset, scenario, set, seed, track, candidates, map, verify, arrival_bonus })
 }
 
-fn open(py: Python<'_>, options: EnvOptions) -> PyResult<Arc<EnvShared>> {
-    py.detach(|| EnvShared::open(&options)).map(Arc::new).map_err(error)
+impl Options {
+    /// Opens the world and the scenario, with the GIL released.
+    fn open(self, py: Python<'_>) -> PyResult<Arc<EnvShared>> {
+        let track = match self.track {
+            Some(t) => Some(Track::parse(&t).map_err(PyValueError::new_err)?),
+            None => None,
+        };
+        let options = EnvOptions {
+            dataset: self.dataset,
+            scenario: self.scenario,
+            set: self.set,
+            seed: self.seed,
+            track,
+            candidates: self.candidates,
+            map: self.map,
+            verify: self.verify,
+            arrival_bonus: self.arrival_bonus,
+        };
+        py.detach(|| EnvShared::open(&options)).map(Arc::new).map_err(error)
+    }
 }
 
 /// A new `bytearray` of `len` bytes, filled by `fill` with the GIL released (on the caller's
@@ -115,52 +130,6 @@ fn point(p: MapPoint) -> [f64; 2] {
     [p.x_m, p.y_m]
 }
 
-/// The small, per-step part of what a policy sees (everything but the pixels), and the
-/// metrics' ingredients the environment's `info` carries.
-fn step_dict<'py>(py: Python<'py>, env: &Env, frames: usize) -> PyResult<Bound<'py, PyDict>> {
-    let d = PyDict::new(py);
-    let Some((flight, _, spec)) = env.flight() else { return Ok(d) };
-    let observation = flight.observation();
-    let k = frames;
-    let seen = &observation.frames[observation.frames.len().saturating_sub(k)..];
-    let pad = k - seen.len();
-    let mut steps = vec![-1i64; pad];
-    let mut positions = vec![[0.0f64; 2]; pad];
-    let mut headings = vec![0.0f64; pad];
-    for f in seen {
-        steps.push(f.step as i64);
-        positions.push(point(f.position_dr));
-        headings.push(f.heading_deg);
-    }
-    d.set_item("step", observation.step)?;
-    d.set_item("frame_count", seen.len())?;
-    d.set_item("frame_steps", steps)?;
-    d.set_item("positions_dr", positions)?;
-    d.set_item("headings_deg", headings)?;
-    if let Some(set) = observation.candidates {
-        let positions: Vec<[f64; 2]> = set.candidates.iter().map(|c| point(c.position)).collect();
-        let headings: Vec<f64> = set.candidates.iter().map(|c| c.heading_deg).collect();
-        d.set_item("candidate_positions", positions)?;
-        d.set_item("candidate_headings_deg", headings)?;
-    }
-    d.set_item("flight_id", spec.flight_id)?;
-    d.set_item("set", &env.scenario().sets[spec.set_index].name)?;
-    d.set_item("trial", spec.trial)?;
-    d.set_item("position", point(flight.position()))?;
-    d.set_item("position_dr_abs", point(flight.position_dr()))?;
-    let record = flight.record();
-    d.set_item("altitude_m", record.altitudes_m.last().copied())?;
-    d.set_item("effect", record.effect.clone())?;
-    let end = record.end;
-    let p = flight.position();
-    d.set_item("distance_to_end_m", ((p.x_m - end[0]).powi(2) + (p.y_m - end[1]).powi(2)).sqrt())?;
-    Ok(d)
-}
-
-fn briefing_json(briefing: &Briefing) -> String {
-    briefing_message(briefing).to_string()
-}
-
 fn answer(kind: &str, action: &[f64]) -> PyResult<Answer> {
     match (kind, action) {
         ("heading", [h]) => Ok(Answer::Heading { heading_deg: *h }),
@@ -173,6 +142,35 @@ fn answer(kind: &str, action: &[f64]) -> PyResult<Answer> {
             Err(PyValueError::new_err(format!("unknown action kind {other:?}: expected heading or position")))
         }
     }
+}
+
+/// The step's candidate set: (images, N x height x width x 3 bytes; positions; headings), or
+/// None.
+#[allow(clippy::type_complexity)]
+fn candidate_set<'py>(
+    py: Python<'py>,
+    env: &Env,
+) -> PyResult<Option<(Bound<'py, PyByteArray>, Vec<[f64; 2]>, Vec<f64>)>> {
+    let frame = frame_bytes(env.shared());
+    let Some(observation) = env.observation() else { return Ok(None) };
+    let Some(set) = observation.candidates else { return Ok(None) };
+    let images = filled_bytearray(py, set.candidates.len() * frame, |out| write_candidates(&observation, out, frame))?;
+    let positions = set.candidates.iter().map(|c| point(c.position)).collect();
+    let headings = set.candidates.iter().map(|c| c.heading_deg).collect();
+    Ok(Some((images, positions, headings)))
+}
+
+/// The end frame of the flight in progress, height x width x 3 bytes.
+fn end_frame<'py>(py: Python<'py>, env: &Env) -> PyResult<Bound<'py, PyByteArray>> {
+    let (_, briefing, _) = env.flight().ok_or_else(|| error(EnvError::NotStarted("")))?;
+    Ok(PyByteArray::new(py, briefing.end_frame.as_raw()))
+}
+
+/// The briefing of the flight in progress as JSON (the `process` protocol's reset message
+/// without its `type` and `end_frame`).
+fn briefing_json(env: &Env) -> PyResult<String> {
+    let (_, briefing, _) = env.flight().ok_or_else(|| error(EnvError::NotStarted("")))?;
+    Ok(briefing_message(briefing).to_string())
 }
 
 fn record_json(env: &Env) -> PyResult<Option<String>> {
@@ -188,22 +186,8 @@ struct NativeEnv {
 #[pymethods]
 impl NativeEnv {
     #[new]
-    #[pyo3(signature = (dataset, scenario, set=None, seed=None, track=None, candidates=None, map=None, verify=true, arrival_bonus=10.0))]
-    #[allow(clippy::too_many_arguments)]
-    fn new(
-        py: Python<'_>,
-        dataset: PathBuf,
-        scenario: String,
-        set: Option<String>,
-        seed: Option<u64>,
-        track: Option<String>,
-        candidates: Option<usize>,
-        map: Option<PathBuf>,
-        verify: bool,
-        arrival_bonus: f64,
-    ) -> PyResult<NativeEnv> {
-        let shared = open(py, options(dataset, scenario, set, seed, track, candidates, map, verify, arrival_bonus)?)?;
-        Ok(NativeEnv { env: Env::new(shared, 0, 1) })
+    fn new(py: Python<'_>, options: Options) -> PyResult<NativeEnv> {
+        Ok(NativeEnv { env: Env::new(options.open(py)?, 0, 1) })
     }
 
     /// The scenario as JSON (seed, step, thresholds, sets).
@@ -228,40 +212,29 @@ impl NativeEnv {
         py.detach(|| env.reset(seed, flight)).map_err(error)
     }
 
-    /// The briefing of the flight in progress as JSON (the `process` protocol's reset
-    /// message without its `type` and `end_frame`).
     fn briefing_json(&self) -> PyResult<String> {
-        let (_, briefing, _) = self.env.flight().ok_or_else(|| error(EnvError::NotStarted("")))?;
-        Ok(briefing_json(briefing))
+        briefing_json(&self.env)
     }
 
-    /// The end frame of the flight in progress, height x width x 3 bytes.
     fn end_frame<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyByteArray>> {
-        let (_, briefing, _) = self.env.flight().ok_or_else(|| error(EnvError::NotStarted("")))?;
-        Ok(PyByteArray::new(py, briefing.end_frame.as_raw()))
+        end_frame(py, &self.env)
     }
 
-    /// The current view and its history: (K x height x width x 3 bytes, the small part as a
-    /// dict, the candidate images' bytes or None).
-    #[allow(clippy::type_complexity)]
-    fn observe<'py>(
-        &self,
-        py: Python<'py>,
-    ) -> PyResult<(Bound<'py, PyByteArray>, Bound<'py, PyDict>, Option<Bound<'py, PyByteArray>>)> {
+    /// The current view and its history: (K x height x width x 3 bytes, the rest as
+    /// [`small_parts`] of one environment).
+    fn observe<'py>(&self, py: Python<'py>) -> PyResult<(Bound<'py, PyByteArray>, Bound<'py, PyDict>)> {
         let observation = self.env.observation().ok_or_else(|| error(EnvError::NotStarted("")))?;
         let frame = frame_bytes(self.env.shared());
         let k = self.env.scenario().history_frames;
         let frames = filled_bytearray(py, k * frame, |out| {
             write_frames(&observation, out, frame);
         })?;
-        let candidates = match observation.candidates {
-            Some(set) => Some(PyByteArray::new_with(py, set.candidates.len() * frame, |out| {
-                write_candidates(&observation, out, frame);
-                Ok(())
-            })?),
-            None => None,
-        };
-        Ok((frames, step_dict(py, &self.env, k)?, candidates))
+        Ok((frames, small_parts(py, std::slice::from_ref(&self.env), k)?))
+    }
+
+    #[allow(clippy::type_complexity)]
+    fn candidates<'py>(&self, py: Python<'py>) -> PyResult<Option<(Bound<'py, PyByteArray>, Vec<[f64; 2]>, Vec<f64>)>> {
+        candidate_set(py, &self.env)
     }
 
     /// Moves: `kind` is "heading" (one number, degrees counter-clockwise from east) or
@@ -291,26 +264,12 @@ struct NativeVecEnv {
 #[pymethods]
 impl NativeVecEnv {
     #[new]
-    #[pyo3(signature = (dataset, scenario, num_envs, set=None, seed=None, track=None, candidates=None, map=None, verify=true, arrival_bonus=10.0, threads=None))]
-    #[allow(clippy::too_many_arguments)]
-    fn new(
-        py: Python<'_>,
-        dataset: PathBuf,
-        scenario: String,
-        num_envs: usize,
-        set: Option<String>,
-        seed: Option<u64>,
-        track: Option<String>,
-        candidates: Option<usize>,
-        map: Option<PathBuf>,
-        verify: bool,
-        arrival_bonus: f64,
-        threads: Option<usize>,
-    ) -> PyResult<NativeVecEnv> {
+    #[pyo3(signature = (options, num_envs, threads=None))]
+    fn new(py: Python<'_>, options: Options, num_envs: usize, threads: Option<usize>) -> PyResult<NativeVecEnv> {
         if num_envs == 0 {
             return Err(PyValueError::new_err("num_envs must be at least 1"));
         }
-        let shared = open(py, options(dataset, scenario, set, seed, track, candidates, map, verify, arrival_bonus)?)?;
+        let shared = options.open(py)?;
         let envs = (0..num_envs).map(|i| Env::new(Arc::clone(&shared), i, num_envs)).collect();
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(threads.unwrap_or(0))
@@ -429,121 +388,110 @@ impl NativeVecEnv {
                 })
             })
         })?;
-        Ok((results, frames, ends, self.small(py, k)?))
+        Ok((results, frames, ends, small_parts(py, &self.envs, k)?))
     }
 
-    /// Environment i's candidate set: (images, N x height x width x 3 bytes; positions;
-    /// headings), or None.
+    /// Environment i's candidate set: as [`candidate_set`].
     #[allow(clippy::type_complexity)]
     fn candidates<'py>(
         &self,
         py: Python<'py>,
         i: usize,
     ) -> PyResult<Option<(Bound<'py, PyByteArray>, Vec<[f64; 2]>, Vec<f64>)>> {
-        let env = self.envs.get(i).ok_or_else(|| PyValueError::new_err(format!("environment {i}")))?;
-        let frame = frame_bytes(env.shared());
-        let Some(observation) = env.observation() else { return Ok(None) };
-        let Some(set) = observation.candidates else { return Ok(None) };
-        let images = PyByteArray::new_with(py, set.candidates.len() * frame, |out| {
-            write_candidates(&observation, out, frame);
-            Ok(())
-        })?;
-        let positions = set.candidates.iter().map(|c| point(c.position)).collect();
-        let headings = set.candidates.iter().map(|c| c.heading_deg).collect();
-        Ok(Some((images, positions, headings)))
+        candidate_set(py, self.env_at(i)?)
     }
 
     fn briefing_json(&self, i: usize) -> PyResult<String> {
-        let env = self.envs.get(i).ok_or_else(|| PyValueError::new_err(format!("environment {i}")))?;
-        let (_, briefing, _) = env.flight().ok_or_else(|| error(EnvError::NotStarted("")))?;
-        Ok(briefing_json(briefing))
+        briefing_json(self.env_at(i)?)
     }
 
     fn end_frame<'py>(&self, py: Python<'py>, i: usize) -> PyResult<Bound<'py, PyByteArray>> {
-        let env = self.envs.get(i).ok_or_else(|| PyValueError::new_err(format!("environment {i}")))?;
-        let (_, briefing, _) = env.flight().ok_or_else(|| error(EnvError::NotStarted("")))?;
-        Ok(PyByteArray::new(py, briefing.end_frame.as_raw()))
+        end_frame(py, self.env_at(i)?)
     }
 
     fn record_json(&self, i: usize) -> PyResult<Option<String>> {
-        let env = self.envs.get(i).ok_or_else(|| PyValueError::new_err(format!("environment {i}")))?;
-        record_json(env)
+        record_json(self.env_at(i)?)
     }
 }
 
 impl NativeVecEnv {
-    /// Everything but the pixels, per environment, as flat arrays.
-    fn small<'py>(&self, py: Python<'py>, k: usize) -> PyResult<Bound<'py, PyDict>> {
-        let envs = &self.envs;
-        let n = envs.len();
-        let mut active = Vec::with_capacity(n);
-        let (mut step, mut count) = (Vec::with_capacity(n), Vec::with_capacity(n));
-        let (mut steps, mut positions, mut headings) =
-            (Vec::with_capacity(n * k), Vec::with_capacity(n * k * 2), Vec::with_capacity(n * k));
-        let (mut flight_id, mut trial, mut set, mut effect) =
-            (Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n));
-        let (mut position, mut position_dr, mut distance, mut altitude) =
-            (Vec::with_capacity(2 * n), Vec::with_capacity(2 * n), Vec::with_capacity(n), Vec::with_capacity(n));
-        for env in envs {
-            let Some((flight, _, spec)) = env.flight() else {
-                active.push(false);
-                step.push(0i64);
-                count.push(0i64);
-                steps.extend(std::iter::repeat_n(-1i64, k));
-                positions.extend(std::iter::repeat_n(0.0, 2 * k));
-                headings.extend(std::iter::repeat_n(0.0, k));
-                flight_id.push(0i64);
-                trial.push(0i64);
-                set.push(String::new());
-                effect.push(None);
-                position.extend([f64::NAN; 2]);
-                position_dr.extend([f64::NAN; 2]);
-                distance.push(f64::NAN);
-                altitude.push(f64::NAN);
-                continue;
-            };
-            let observation = flight.observation();
-            let seen = &observation.frames[observation.frames.len().saturating_sub(k)..];
-            let pad = k - seen.len();
-            active.push(true);
-            step.push(i64::from(observation.step));
-            count.push(seen.len() as i64);
-            steps.extend(std::iter::repeat_n(-1i64, pad));
-            positions.extend(std::iter::repeat_n(0.0, 2 * pad));
-            headings.extend(std::iter::repeat_n(0.0, pad));
-            for f in seen {
-                steps.push(f.step as i64);
-                positions.extend(point(f.position_dr));
-                headings.push(f.heading_deg);
-            }
-            flight_id.push(i64::from(spec.flight_id));
-            trial.push(i64::from(spec.trial));
-            set.push(env.scenario().sets[spec.set_index].name.clone());
-            let record = flight.record();
-            effect.push(record.effect.clone());
-            let p = flight.position();
-            position.extend(point(p));
-            position_dr.extend(point(flight.position_dr()));
-            distance.push(((p.x_m - record.end[0]).powi(2) + (p.y_m - record.end[1]).powi(2)).sqrt());
-            altitude.push(record.altitudes_m.last().copied().unwrap_or(f64::NAN));
-        }
-        let d = PyDict::new(py);
-        d.set_item("active", active)?;
-        d.set_item("step", i64s(py, &step))?;
-        d.set_item("frame_count", i64s(py, &count))?;
-        d.set_item("frame_steps", i64s(py, &steps))?;
-        d.set_item("positions_dr", f64s(py, &positions))?;
-        d.set_item("headings_deg", f64s(py, &headings))?;
-        d.set_item("flight_id", i64s(py, &flight_id))?;
-        d.set_item("trial", i64s(py, &trial))?;
-        d.set_item("set", set)?;
-        d.set_item("effect", effect)?;
-        d.set_item("position", f64s(py, &position))?;
-        d.set_item("position_dr_abs", f64s(py, &position_dr))?;
-        d.set_item("distance_to_end_m", f64s(py, &distance))?;
-        d.set_item("altitude_m", f64s(py, &altitude))?;
-        Ok(d)
+    fn env_at(&self, i: usize) -> PyResult<&Env> {
+        self.envs.get(i).ok_or_else(|| PyValueError::new_err(format!("environment {i} of {}", self.envs.len())))
     }
+}
+
+/// Everything but the pixels of what the environments see, and the metrics' ingredients of
+/// their `info`, one flat array per key (numbers as native-endian f64 or i64 bytes), with
+/// `active` false for an environment with no flight in progress.
+fn small_parts<'py>(py: Python<'py>, envs: &[Env], k: usize) -> PyResult<Bound<'py, PyDict>> {
+    let n = envs.len();
+    let mut active = Vec::with_capacity(n);
+    let (mut step, mut count) = (Vec::with_capacity(n), Vec::with_capacity(n));
+    let (mut steps, mut positions, mut headings) =
+        (Vec::with_capacity(n * k), Vec::with_capacity(n * k * 2), Vec::with_capacity(n * k));
+    let (mut flight_id, mut trial, mut set, mut effect) =
+        (Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n));
+    let (mut position, mut position_dr, mut distance, mut altitude) =
+        (Vec::with_capacity(2 * n), Vec::with_capacity(2 * n), Vec::with_capacity(n), Vec::with_capacity(n));
+    for env in envs {
+        let Some((flight, _, spec)) = env.flight() else {
+            active.push(false);
+            step.push(0i64);
+            count.push(0i64);
+            steps.extend(std::iter::repeat_n(-1i64, k));
+            positions.extend(std::iter::repeat_n(0.0, 2 * k));
+            headings.extend(std::iter::repeat_n(0.0, k));
+            flight_id.push(0i64);
+            trial.push(0i64);
+            set.push(String::new());
+            effect.push(None);
+            position.extend([f64::NAN; 2]);
+            position_dr.extend([f64::NAN; 2]);
+            distance.push(f64::NAN);
+            altitude.push(f64::NAN);
+            continue;
+        };
+        let observation = flight.observation();
+        let seen = &observation.frames[observation.frames.len().saturating_sub(k)..];
+        let pad = k - seen.len();
+        active.push(true);
+        step.push(i64::from(observation.step));
+        count.push(seen.len() as i64);
+        steps.extend(std::iter::repeat_n(-1i64, pad));
+        positions.extend(std::iter::repeat_n(0.0, 2 * pad));
+        headings.extend(std::iter::repeat_n(0.0, pad));
+        for f in seen {
+            steps.push(f.step as i64);
+            positions.extend(point(f.position_dr));
+            headings.push(f.heading_deg);
+        }
+        flight_id.push(i64::from(spec.flight_id));
+        trial.push(i64::from(spec.trial));
+        set.push(env.scenario().sets[spec.set_index].name.clone());
+        let record = flight.record();
+        effect.push(record.effect.clone());
+        let p = flight.position();
+        position.extend(point(p));
+        position_dr.extend(point(flight.position_dr()));
+        distance.push(((p.x_m - record.end[0]).powi(2) + (p.y_m - record.end[1]).powi(2)).sqrt());
+        altitude.push(record.altitudes_m.last().copied().unwrap_or(f64::NAN));
+    }
+    let d = PyDict::new(py);
+    d.set_item("active", active)?;
+    d.set_item("step", i64s(py, &step))?;
+    d.set_item("frame_count", i64s(py, &count))?;
+    d.set_item("frame_steps", i64s(py, &steps))?;
+    d.set_item("positions_dr", f64s(py, &positions))?;
+    d.set_item("headings_deg", f64s(py, &headings))?;
+    d.set_item("flight_id", i64s(py, &flight_id))?;
+    d.set_item("trial", i64s(py, &trial))?;
+    d.set_item("set", set)?;
+    d.set_item("effect", effect)?;
+    d.set_item("position", f64s(py, &position))?;
+    d.set_item("position_dr_abs", f64s(py, &position_dr))?;
+    d.set_item("distance_to_end_m", f64s(py, &distance))?;
+    d.set_item("altitude_m", f64s(py, &altitude))?;
+    Ok(d)
 }
 
 #[pymodule]

@@ -52,8 +52,6 @@ from . import _native
 
 __all__ = ["FlightEnv", "FlightVectorEnv", "make_env", "make_vec_env"]
 
-_SMALL = ("frame_steps", "positions_dr", "headings_deg")
-_INFO = ("flight_id", "set", "trial", "position", "position_dr_abs", "distance_to_end_m", "altitude_m", "effect")
 
 
 def _spaces(scenario: dict, frame_shape: tuple, candidates: Optional[int], action: str):
@@ -86,59 +84,76 @@ def _spaces(scenario: dict, frame_shape: tuple, candidates: Optional[int], actio
     return spaces.Dict(obs), act
 
 
-def _frames(raw, k: int, shape: tuple) -> np.ndarray:
-    return np.frombuffer(raw, dtype=np.uint8).reshape((k, shape[0], shape[1], 3))
+def _options(dataset, scenario, set, seed, track, candidates, map, verify, arrival_bonus) -> dict:
+    """What the native module opens an environment from."""
+    return {"dataset": str(dataset), "scenario": scenario, "set": set, "seed": seed, "track": track,
+            "candidates": candidates, "map": None if map is None else str(map), "verify": verify,
+            "arrival_bonus": arrival_bonus}
 
 
-def _image(raw, shape: tuple) -> np.ndarray:
-    return np.frombuffer(raw, dtype=np.uint8).reshape((shape[0], shape[1], 3))
-
-
-class _Flight:
-    """What stays fixed during one flight: the end frame, and start and end on the full track."""
-
-    def __init__(self, briefing: dict, end_frame: np.ndarray):
-        self.briefing = briefing
-        self.end_frame = end_frame
-        self.start = np.asarray(briefing["start"], np.float64) if "start" in briefing else None
-        self.end = np.asarray(briefing["end"], np.float64) if "end" in briefing else None
-
-
-def _observation(frames: np.ndarray, small: dict, flight: _Flight, candidates, shape, full: bool) -> dict:
-    k = frames.shape[0]
-    mask = np.zeros(k, np.int8)
-    mask[k - small["frame_count"]:] = 1
-    obs = {
-        "frames": frames,
-        "frame_mask": mask,
-        "frame_steps": np.asarray(small["frame_steps"], np.int64),
-        "positions_dr": np.asarray(small["positions_dr"], np.float64).reshape(k, 2),
-        "headings_deg": np.asarray(small["headings_deg"], np.float64),
-        "step": np.asarray(small["step"], np.int64),
-        # Copies: Gymnasium's users keep observations, and one flight's arrays are shared.
-        "end_frame": flight.end_frame.copy(),
+def _assemble(frames, ends, small, n, k, shape, start, end, candidates):
+    """The batch of ``n`` observations and its infos (Gymnasium's vector form, each key with a
+    ``_key`` mask), from the native module's buffers: ``frames`` and ``ends`` raw bytes,
+    ``small`` its flat arrays, ``start`` and ``end`` ``(n, 2)`` or None, ``candidates`` a
+    function of the environment index giving its candidate set, or None."""
+    h, w = shape
+    count = np.frombuffer(small["frame_count"], np.int64)
+    batch = {
+        "frames": np.frombuffer(frames, np.uint8).reshape((n, k, h, w, 3)),
+        "frame_mask": (np.arange(k)[None, :] >= (k - count)[:, None]).astype(np.int8),
+        "frame_steps": np.frombuffer(small["frame_steps"], np.int64).reshape(n, k),
+        "positions_dr": np.frombuffer(small["positions_dr"], np.float64).reshape(n, k, 2),
+        "headings_deg": np.frombuffer(small["headings_deg"], np.float64).reshape(n, k),
+        "step": np.frombuffer(small["step"], np.int64),
+        "end_frame": np.frombuffer(ends, np.uint8).reshape((n, h, w, 3)),
     }
-    if full:
-        obs["start"] = flight.start.copy()
-        obs["end"] = flight.end.copy()
+    if start is not None:
+        batch["start"], batch["end"] = start.copy(), end.copy()
+    active = np.asarray(small["active"], bool)
     if candidates is not None:
-        n = len(small["candidate_positions"])
-        obs["candidates"] = np.frombuffer(candidates, np.uint8).reshape((n, shape[0], shape[1], 3))
-        obs["candidate_positions"] = np.asarray(small["candidate_positions"], np.float64).reshape(n, 2)
-        obs["candidate_headings_deg"] = np.asarray(small["candidate_headings_deg"], np.float64)
-    return obs
+        c = None
+        rows = {}
+        for i in np.flatnonzero(active):
+            raw, where, facing = candidates(i)
+            c = len(where)
+            rows[i] = (np.frombuffer(raw, np.uint8).reshape((c, h, w, 3)), where, facing)
+        c = c or 1
+        images = np.zeros((n, c, h, w, 3), np.uint8)
+        positions, headings = np.zeros((n, c, 2)), np.zeros((n, c))
+        for i, (image, where, facing) in rows.items():
+            images[i], positions[i], headings[i] = image, where, facing
+        batch["candidates"], batch["candidate_positions"], batch["candidate_headings_deg"] = \
+            images, positions, headings
+    infos = {
+        "flight_id": np.frombuffer(small["flight_id"], np.int64),
+        "set": np.asarray(small["set"], object),
+        "trial": np.frombuffer(small["trial"], np.int64),
+        "position": np.frombuffer(small["position"], np.float64).reshape(n, 2),
+        "position_dr_abs": np.frombuffer(small["position_dr_abs"], np.float64).reshape(n, 2),
+        "distance_to_end_m": np.frombuffer(small["distance_to_end_m"], np.float64),
+        "altitude_m": np.frombuffer(small["altitude_m"], np.float64),
+        "effect": np.asarray(small["effect"], object),
+    }
+    for key in list(infos):
+        infos["_" + key] = active
+    return batch, infos, active
 
 
-def _info(small: dict) -> dict:
-    info = {key: small[key] for key in _INFO if key in small}
-    for key in ("position", "position_dr_abs"):
-        info[key] = np.asarray(info[key], np.float64)
-    return info
+_NUMBERS = ("flight_id", "trial", "distance_to_end_m", "altitude_m")
 
 
-def _action(action, kind: str) -> list:
-    values = np.asarray(action, dtype=np.float64).reshape(-1)
-    return [float(v) for v in values]
+def _row(batch: dict, infos: dict):
+    """The observation and info of a batch of one (the single environment's)."""
+    obs = {key: value[0] for key, value in batch.items()}
+    obs["step"] = np.asarray(obs["step"])
+    info = {key: value[0] for key, value in infos.items() if key[0] != "_"}
+    for key in _NUMBERS:
+        info[key] = info[key].item()
+    return obs, info
+
+
+def _action(action) -> list:
+    return [float(v) for v in np.asarray(action, dtype=np.float64).reshape(-1)]
 
 
 class FlightEnv(gym.Env):
@@ -153,17 +168,19 @@ class FlightEnv(gym.Env):
 
     def __init__(self, dataset, scenario="default", *, set=None, seed=None, track=None, action="heading",
                  candidates=None, map=None, verify=True, arrival_bonus=10.0, render_mode=None):
-        self._native = _native.NativeEnv(str(dataset), scenario, set, seed, track, candidates,
-                                         None if map is None else str(map), verify, arrival_bonus)
+        self._native = _native.NativeEnv(
+            _options(dataset, scenario, set, seed, track, candidates, map, verify, arrival_bonus))
         self.scenario = json.loads(self._native.scenario_json())
         self._shape = self._native.frame_shape()
         self._kind = action
         self._full = self.scenario.get("track", "full") == "full"
+        self._candidates = candidates
         self.observation_space, self.action_space = _spaces(self.scenario, self._shape, candidates, action)
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode {render_mode!r}: only 'rgb_array' is offered")
         self.render_mode = render_mode
-        self._flight: Optional[_Flight] = None
+        self._end_frame: Optional[bytes] = None
+        self._start = self._end = None
         self._last: Optional[dict] = None
 
     def flight_ids(self) -> list:
@@ -171,24 +188,30 @@ class FlightEnv(gym.Env):
         return self._native.flight_ids()
 
     def _observe(self):
-        frames, small, candidates = self._native.observe()
+        frames, small = self._native.observe()
         k = int(self.scenario["history_frames"])
-        obs = _observation(_frames(frames, k, self._shape), small, self._flight, candidates, self._shape, self._full)
-        return obs, _info(small)
+        candidates = (lambda i: self._native.candidates()) if self._candidates else None
+        # A fresh copy of the end frame: Gymnasium's users keep observations.
+        batch, infos, _ = _assemble(frames, bytearray(self._end_frame), small, 1, k, self._shape, self._start,
+                                    self._end, candidates)
+        return _row(batch, infos)
 
     def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
         super().reset(seed=seed)
         flight = None if options is None else options.get("flight")
         self._native.reset(seed, flight)
         briefing = json.loads(self._native.briefing_json())
-        self._flight = _Flight(briefing, _image(self._native.end_frame(), self._shape))
+        self._end_frame = bytes(self._native.end_frame())
+        if self._full:
+            self._start = np.asarray([briefing["start"]], np.float64)
+            self._end = np.asarray([briefing["end"]], np.float64)
         obs, info = self._observe()
         info["briefing"] = briefing
         self._last = obs
         return obs, info
 
     def step(self, action):
-        reward, terminated, truncated = self._native.step(self._kind, _action(action, self._kind))
+        reward, terminated, truncated = self._native.step(self._kind, _action(action))
         if terminated or truncated:
             obs, info = {key: np.array(value) for key, value in self._last.items()}, {}
             record = json.loads(self._native.record_json())
@@ -224,8 +247,8 @@ class FlightVectorEnv(VectorEnv):
 
     def __init__(self, dataset, scenario="default", num_envs=2, *, set=None, seed=None, track=None,
                  action="heading", candidates=None, map=None, verify=True, arrival_bonus=10.0, threads=None):
-        self._native = _native.NativeVecEnv(str(dataset), scenario, num_envs, set, seed, track, candidates,
-                                            None if map is None else str(map), verify, arrival_bonus, threads)
+        self._native = _native.NativeVecEnv(
+            _options(dataset, scenario, set, seed, track, candidates, map, verify, arrival_bonus), num_envs, threads)
         self.num_envs = num_envs
         self.scenario = json.loads(self._native.scenario_json())
         self._shape = self._native.frame_shape()
@@ -248,48 +271,15 @@ class FlightVectorEnv(VectorEnv):
                 self._start[i], self._end[i] = briefing["start"], briefing["end"]
 
     def _observe(self, frames, ends, small):
-        """The batch, from the native module's batched buffers."""
-        n, k = self.num_envs, int(self.scenario["history_frames"])
-        h, w = self._shape
-        active = np.asarray(small["active"], bool)
-        count = np.frombuffer(small["frame_count"], np.int64)
-        batch = {
-            "frames": np.frombuffer(frames, np.uint8).reshape((n, k, h, w, 3)),
-            "frame_mask": (np.arange(k)[None, :] >= (k - count)[:, None]).astype(np.int8),
-            "frame_steps": np.frombuffer(small["frame_steps"], np.int64).reshape(n, k),
-            "positions_dr": np.frombuffer(small["positions_dr"], np.float64).reshape(n, k, 2),
-            "headings_deg": np.frombuffer(small["headings_deg"], np.float64).reshape(n, k),
-            "step": np.frombuffer(small["step"], np.int64),
-            "end_frame": np.frombuffer(ends, np.uint8).reshape((n, h, w, 3)),
-        }
-        if self._full:
-            batch["start"], batch["end"] = self._start.copy(), self._end.copy()
-        if self._candidates:
-            c = self._candidates
-            images = np.zeros((n, c, h, w, 3), np.uint8)
-            positions = np.zeros((n, c, 2))
-            headings = np.zeros((n, c))
-            for i in np.flatnonzero(active):
-                raw, where, facing = self._native.candidates(i)
-                images[i] = np.frombuffer(raw, np.uint8).reshape((c, h, w, 3))
-                positions[i], headings[i] = where, facing
-            batch["candidates"], batch["candidate_positions"], batch["candidate_headings_deg"] = \
-                images, positions, headings
+        """The batch; an environment whose flight just ended keeps its last row (the flight
+        renders no view after its end)."""
+        k = int(self.scenario["history_frames"])
+        start, end = (self._start, self._end) if self._full else (None, None)
+        candidates = self._native.candidates if self._candidates else None
+        batch, infos, active = _assemble(frames, ends, small, self.num_envs, k, self._shape, start, end, candidates)
         if not active.all() and self._last is not None:
             for key, value in batch.items():
                 value[~active] = self._last[key][~active]
-        infos = {
-            "flight_id": np.frombuffer(small["flight_id"], np.int64),
-            "set": np.asarray(small["set"], object),
-            "trial": np.frombuffer(small["trial"], np.int64),
-            "position": np.frombuffer(small["position"], np.float64).reshape(n, 2),
-            "position_dr_abs": np.frombuffer(small["position_dr_abs"], np.float64).reshape(n, 2),
-            "distance_to_end_m": np.frombuffer(small["distance_to_end_m"], np.float64),
-            "altitude_m": np.frombuffer(small["altitude_m"], np.float64),
-            "effect": np.asarray(small["effect"], object),
-        }
-        for key in list(infos):
-            infos["_" + key] = active
         return batch, infos
 
     def reset(self, *, seed=None, options=None):
