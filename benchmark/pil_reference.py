@@ -23,7 +23,9 @@ def main(dataset, map_path, count):
     camera = manifest["preset"]["camera"]
     width, height = camera["width_px"], camera["height_px"]
     tan_half = math.tan(math.radians(camera["hfov_deg"]) / 2)
-    poses = pq.read_table(root / "frames.parquet", columns=["x_m", "y_m", "altitude_m", "heading_deg"]).slice(0, count).to_pylist()
+    # The first frames of the frames table (frames-train.parquet; frames.parquet before 1.1.0).
+    first = next(root / n for n in ("frames.parquet", "frames-train.parquet", "frames-test.parquet") if n in manifest["files"])
+    poses = pq.read_table(first, columns=["x_m", "y_m", "altitude_m", "heading_deg"]).slice(0, count).to_pylist()
     ortho = Image.open(map_path)
     ortho = Image.merge("RGB", ortho.split()[:3])
     metres_per_px = math.sqrt(abs(det))

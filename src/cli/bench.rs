@@ -19,7 +19,7 @@ use uavnav::adapter::{check_candidate_count, PolicyFactory};
 use uavnav::dataset::manifest::{sha256_file, ToolInfo};
 use uavnav::dataset::tables::read_classes;
 use uavnav::dataset::Split;
-use uavnav::dataset::{CLASSES_FILE, FRAMES_FILE};
+use uavnav::dataset::CLASSES_FILE;
 use uavnav::geo::{OpenOptions, Orthophoto};
 use uavnav::models::backbone::{BackboneKind, Frozen};
 use uavnav::report::{self, table, RouteSummary, RunResults, RunTiming, RESULTS_FORMAT};
@@ -394,10 +394,12 @@ pub fn run_bench(args: BenchArgs) -> Result<ExitCode> {
     if !args.no_verify {
         // What the models read besides the routes: the classes (class centroids), and the
         // frames for the retrieval gallery. Each file is hashed once.
-        let mut files = vec![CLASSES_FILE];
+        let mut files = vec![CLASSES_FILE.to_string()];
         if args.model == "retrieval" {
-            files.push(FRAMES_FILE);
+            let parts = uavnav::dataset::frame_parts(&args.dataset)?;
+            files.extend(parts.iter().filter_map(|p| p.file_name()).map(|n| n.to_string_lossy().into_owned()));
         }
+        let files: Vec<&str> = files.iter().map(String::as_str).collect();
         world.verify_files(&args.dataset, &files).with_context(|| format!("checking {}", args.dataset.display()))?;
     }
     std::fs::create_dir_all(parent).with_context(|| format!("{}", parent.display()))?;

@@ -123,6 +123,10 @@ struct BuildArgs {
     /// Worker threads (default: all cores)
     #[arg(long)]
     threads: Option<usize>,
+    /// Licence of the map, for the dataset card (a hub licence id such as cc-by-4.0, or a
+    /// name such as public-domain; default: known for the default map, else unknown)
+    #[arg(long, value_name = "ID")]
+    map_licence: Option<String>,
 }
 
 #[derive(Args)]
@@ -241,6 +245,7 @@ fn run_build(args: BuildArgs) -> Result<ExitCode> {
         overwrite: args.overwrite,
         crs_override: args.crs.clone(),
         threads: args.threads,
+        map_licence: args.map_licence.clone(),
     };
     let progress = bar(0, "render");
     let summary = build_dataset(&options, &progress).with_context(|| format!("building {}", args.out.display()))?;

@@ -22,7 +22,7 @@ use super::manifest::{sha256_file, Counts, FileEntry, ImageInfo, Manifest, Sourc
 use super::split::SplitRule;
 use super::tables::{self, FRAMES_ROW_GROUP};
 use super::{
-    DatasetError, FrameRecord, RouteRecord, Source, Split, CLASSES_FILE, FRAMES_FILE, MANIFEST_FILE, PREVIEW_FILE,
+    DatasetError, FrameRecord, RouteRecord, Source, Split, CARD_FILE, CLASSES_FILE, MANIFEST_FILE, PREVIEW_FILE,
     ROUTES_FILE,
 };
 use crate::augment::{Augmentation, Effect};
@@ -47,6 +47,8 @@ pub struct BuildOptions {
     pub crs_override: Option<String>,
     /// Worker threads; `None` uses every core.
     pub threads: Option<usize>,
+    /// The map's licence for the dataset card; `None`: known by the map's sha256, else unknown.
+    pub map_licence: Option<String>,
 }
 
 /// What a build did and how long each stage took.
@@ -173,7 +175,7 @@ pub(crate) fn file_entries_with(
         .filter_map(|e| e.ok())
         .filter(|e| e.path().is_file())
         .map(|e| e.file_name().to_string_lossy().to_string())
-        .filter(|n| n != MANIFEST_FILE)
+        .filter(|n| n != MANIFEST_FILE && n != CARD_FILE)
         .collect();
     names.sort();
     for name in names {
@@ -187,11 +189,6 @@ pub(crate) fn file_entries_with(
         entries.insert(name, FileEntry { sha256, bytes, rows });
     }
     Ok(entries)
-}
-
-/// [`file_entries_with`] with nothing known.
-pub(crate) fn file_entries(dir: &Path) -> Result<BTreeMap<String, FileEntry>, DatasetError> {
-    file_entries_with(dir, &BTreeMap::new())
 }
 
 /// Encodes an RGB frame as PNG with the fast deflate settings.
@@ -224,6 +221,9 @@ pub fn build_dataset(options: &BuildOptions, progress: &ProgressBar) -> Result<B
     }
     options.split.validate()?;
     options.preset.validate()?;
+    if let Some(licence) = &options.map_licence {
+        super::card::check_licence(licence)?;
+    }
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(options.threads.unwrap_or(0))
         .build()
@@ -241,11 +241,10 @@ fn build_in_pool(options: &BuildOptions, progress: &ProgressBar, threads: usize)
     let prepare_s = started.elapsed().as_secs_f64();
 
     let staging = Staging::create(&options.out)?;
-    let rendered = render_frames(options, &map, &plan.jobs, &effects, &staging.path().join(FRAMES_FILE), progress)?;
+    let rendered = render_frames(options, &map, &plan.jobs, &effects, staging.path(), progress)?;
     write_route_tables(staging.path(), &map, &plan)?;
 
-    let known = BTreeMap::from([(FRAMES_FILE.to_string(), rendered.entry)]);
-    let files = file_entries_with(staging.path(), &known)?;
+    let files = file_entries_with(staging.path(), &rendered.entries)?;
     let bytes = files.values().map(|f| f.bytes).sum();
     let manifest = manifest_of(options, &map, map_sha256, map_bytes, &plan, files);
     let counts = manifest.counts.clone();
@@ -392,7 +391,7 @@ fn effects_of(options: &BuildOptions) -> Result<Vec<(Augmentation, Effect)>, Dat
 
 /// What writing the frames table produced and what it cost.
 struct RenderedFrames {
-    entry: FileEntry,
+    entries: BTreeMap<String, FileEntry>,
     render_cpu_s: f64,
     encode_cpu_s: f64,
     write_s: f64,
@@ -400,13 +399,13 @@ struct RenderedFrames {
 }
 
 /// Stage 3: render, augment and PNG-encode every frame in parallel, row group by row group,
-/// while one thread streams the row groups into the frames table at `frames_path`.
+/// while one thread streams the row groups into the frames table, one file per split in `dir`.
 fn render_frames(
     options: &BuildOptions,
     map: &Orthophoto,
     jobs: &[FrameJob],
     effects: &[(Augmentation, Effect)],
-    frames_path: &Path,
+    dir: &Path,
     progress: &ProgressBar,
 ) -> Result<RenderedFrames, DatasetError> {
     let effect_of = |tag: Augmentation| effects.iter().find(|(k, _)| *k == tag).map(|(_, e)| e);
@@ -420,20 +419,17 @@ fn render_frames(
     // holds up to WRITE_QUEUE row groups (~16 MB each), enough to ride out the stalls of
     // kernel writeback without letting memory grow with the dataset.
     let (sender, receiver) = mpsc::sync_channel::<(Vec<FrameRecord>, Vec<Vec<u8>>)>(WRITE_QUEUE);
-    let writer_path = frames_path.to_path_buf();
-    let writer = std::thread::spawn(move || -> Result<(FileEntry, f64), DatasetError> {
-        let mut table = tables::TableWriter::create(&writer_path, tables::frames_schema())?;
+    let mut table = tables::SplitWriters::new(dir);
+    let writer = std::thread::spawn(move || -> Result<(BTreeMap<String, FileEntry>, f64), DatasetError> {
         let mut busy = 0.0;
         for (records, images) in receiver {
             let t = Instant::now();
-            let batch = tables::frames_batch(&records, &images)
-                .map_err(|e| DatasetError::Parquet { path: writer_path.clone(), reason: e.to_string() })?;
-            table.write(&batch)?;
+            table.write_records(&records, &images)?;
             busy += t.elapsed().as_secs_f64();
         }
         let t = Instant::now();
-        let entry = table.close()?;
-        Ok((entry, busy + t.elapsed().as_secs_f64()))
+        let entries = table.close()?;
+        Ok((entries, busy + t.elapsed().as_secs_f64()))
     });
 
     let camera = options.preset.camera;
@@ -491,14 +487,13 @@ fn render_frames(
         }
     }
     drop(sender);
-    let written = writer.join().map_err(|_| DatasetError::Invalid {
-        path: frames_path.to_path_buf(),
-        reason: "writer thread panicked".into(),
-    })?;
+    let written = writer
+        .join()
+        .map_err(|_| DatasetError::Invalid { path: dir.to_path_buf(), reason: "writer thread panicked".into() })?;
     render_result?;
-    let (entry, write_s) = written?;
+    let (entries, write_s) = written?;
     Ok(RenderedFrames {
-        entry,
+        entries,
         render_cpu_s: render_ns.into_inner() as f64 * 1e-9,
         encode_cpu_s: encode_ns.into_inner() as f64 * 1e-9,
         write_s,
@@ -531,7 +526,10 @@ fn manifest_of(
     Manifest {
         schema_version: super::schema::SCHEMA_VERSION.to_string(),
         tool: ToolInfo::current(),
-        source_map: SourceMap::describe(&options.map, map, map_sha256, map_bytes),
+        source_map: SourceMap {
+            licence: options.map_licence.clone().or_else(|| super::card::known_licence(&map_sha256)),
+            ..SourceMap::describe(&options.map, map, map_sha256, map_bytes)
+        },
         preset: preset.clone(),
         seed: options.seed,
         split: options.split.clone(),

@@ -70,6 +70,9 @@ pub struct SourceMap {
     /// Pixel `(col, row)` -> map metres.
     pub map_from_pixel: Affine,
     pub bounds: MapBounds,
+    /// The map's licence (`--map-licence`, or known by its sha256), for the dataset card.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub licence: Option<String>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -115,6 +118,7 @@ impl SourceMap {
     pub fn describe(path: &Path, map: &crate::geo::Orthophoto, sha256: String, bytes: u64) -> SourceMap {
         let absolute = std::fs::canonicalize(path).unwrap_or_else(|_| path.to_path_buf());
         SourceMap {
+            licence: super::card::known_licence(&sha256),
             path: absolute.display().to_string(),
             sha256,
             bytes,
@@ -149,7 +153,7 @@ impl Manifest {
             .map_err(|e| DatasetError::Invalid { path, reason: format!("malformed manifest: {e}") })
     }
 
-    /// Writes the manifest into a dataset directory.
+    /// Writes the manifest into a dataset directory, and the dataset card derived from it.
     ///
     /// # Errors
     /// I/O failure.
@@ -158,7 +162,8 @@ impl Manifest {
         let mut text = serde_json::to_string_pretty(self)
             .map_err(|e| DatasetError::Invalid { path: path.clone(), reason: e.to_string() })?;
         text.push('\n');
-        std::fs::write(&path, text).map_err(DatasetError::io(&path))
+        std::fs::write(&path, text).map_err(DatasetError::io(&path))?;
+        super::card::write(dataset, self)
     }
 }
 

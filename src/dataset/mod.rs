@@ -2,6 +2,7 @@
 //! splits, the Parquet tables with their versioned schemas, the manifest, and the builder.
 
 pub mod build;
+pub mod card;
 pub mod classes;
 pub mod labels;
 pub mod manifest;
@@ -23,12 +24,22 @@ pub use build::{build_dataset, BuildOptions, BuildSummary};
 pub use release::{release_dataset, ReleaseSummary};
 pub use split::{resplit_dataset, SplitRule};
 
-/// File names inside a dataset directory.
-pub const FRAMES_FILE: &str = "frames.parquet";
+/// File names inside a dataset directory. The frames table is one file per split
+/// ([`frames_file`]), so that a dataset card can map each split to its own data files.
 pub const ROUTES_FILE: &str = "routes.parquet";
 pub const CLASSES_FILE: &str = "classes.parquet";
 pub const MANIFEST_FILE: &str = "manifest.json";
 pub const PREVIEW_FILE: &str = "routes.png";
+/// The dataset card (Hugging Face `README.md` with a YAML header), derived from the manifest.
+pub const CARD_FILE: &str = "README.md";
+/// The single frames table of schema 1.0.0 datasets, both splits in one file. Still read;
+/// never written (`uavnav split` rewrites such a dataset in the current layout).
+pub const LEGACY_FRAMES_FILE: &str = "frames.parquet";
+
+/// The frames table file of one split.
+pub fn frames_file(split: Split) -> String {
+    format!("frames-{}.parquet", split.as_str())
+}
 
 /// Errors of building, reading or rewriting a dataset.
 #[derive(Debug, thiserror::Error)]
@@ -57,6 +68,39 @@ pub enum DatasetError {
     SplitRule(String),
 }
 
+/// The frames table files of a dataset directory, train before test: those its manifest lists
+/// (a split without frames has none), or the one file of a 1.0.0 dataset. Readers that need
+/// frame-id order merge them ([`tables::read_frame_records_in`] does).
+///
+/// # Errors
+/// An unreadable manifest, or a listed file that is missing.
+pub fn frame_parts(dir: &std::path::Path) -> Result<Vec<PathBuf>, DatasetError> {
+    let legacy = dir.join(LEGACY_FRAMES_FILE);
+    if legacy.is_file() {
+        return Ok(vec![legacy]);
+    }
+    let manifest = manifest::Manifest::read(dir)?;
+    let parts: Vec<PathBuf> = Split::ALL
+        .iter()
+        .map(|s| frames_file(*s))
+        .filter(|name| manifest.files.contains_key(name))
+        .map(|name| dir.join(name))
+        .collect();
+    if parts.is_empty() {
+        return Err(DatasetError::Invalid {
+            path: dir.join(MANIFEST_FILE),
+            reason: format!("lists no frames table ({} or {})", frames_file(Split::Train), frames_file(Split::Test)),
+        });
+    }
+    if let Some(missing) = parts.iter().find(|p| !p.is_file()) {
+        return Err(DatasetError::Invalid {
+            path: missing.clone(),
+            reason: "file not found (the manifest lists it)".into(),
+        });
+    }
+    Ok(parts)
+}
+
 impl DatasetError {
     pub(crate) fn io(path: impl Into<PathBuf>) -> impl FnOnce(std::io::Error) -> DatasetError {
         let path = path.into();
@@ -73,6 +117,8 @@ pub enum Split {
 }
 
 impl Split {
+    pub const ALL: [Split; 2] = [Split::Train, Split::Test];
+
     pub fn as_str(&self) -> &'static str {
         match self {
             Split::Train => "train",

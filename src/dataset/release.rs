@@ -2,7 +2,7 @@
 //! keeps the full dataset and flies its test routes; participants train on the release. The
 //! release has no test frame, no test route and no record of their geometry (the routes
 //! table, the frames table and the manifest's ingest provenance hold train routes only), and
-//! its manifest says what it is a release of.
+//! its manifest and card say what it is a release of.
 //!
 //! The classes table is kept as built (the models predict its classes), with each class's
 //! frame count recounted over the released frames. A class is a mean of frame positions
@@ -16,9 +16,9 @@ use arrow_array::BooleanArray;
 use indicatif::ProgressBar;
 use serde::{Deserialize, Serialize};
 
-use super::build::{file_entries, Staging};
+use super::build::{file_entries_with, Staging};
 use super::manifest::{sha256_file, Manifest};
-use super::{tables, DatasetError, Split, CLASSES_FILE, FRAMES_FILE, MANIFEST_FILE, ROUTES_FILE};
+use super::{tables, DatasetError, Split, CLASSES_FILE, MANIFEST_FILE, ROUTES_FILE};
 
 /// What a release's manifest says it is.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -72,9 +72,12 @@ pub fn release_dataset(
         return Err(invalid(out, "the release must be written outside the dataset it is made from"));
     }
     // Copy only what the manifest vouches for.
-    for name in [FRAMES_FILE, ROUTES_FILE, CLASSES_FILE] {
-        let path = dataset.join(name);
-        let expected = manifest.files.get(name).ok_or_else(|| invalid(&path, "the manifest does not list it"))?;
+    let parts = super::frame_parts(dataset)?;
+    let mut vouched: Vec<std::path::PathBuf> = parts.clone();
+    vouched.extend([dataset.join(ROUTES_FILE), dataset.join(CLASSES_FILE)]);
+    for path in vouched {
+        let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let expected = manifest.files.get(&name).ok_or_else(|| invalid(&path, "the manifest does not list it"))?;
         let (sha256, bytes) = sha256_file(&path)?;
         if sha256 != expected.sha256 || bytes != expected.bytes {
             return Err(invalid(
@@ -97,43 +100,43 @@ pub fn release_dataset(
     let released_routes: Vec<_> = routes.into_iter().filter(|r| kept.contains(&r.route_id)).collect();
     tables::write_routes(&staging.path().join(ROUTES_FILE), &released_routes)?;
 
-    let frames_in = dataset.join(FRAMES_FILE);
-    let frames_out = staging.path().join(FRAMES_FILE);
-    let mut writer = tables::TableWriter::create(&frames_out, tables::frames_schema())?;
+    let mut writers = tables::SplitWriters::new(staging.path());
     let (mut frames, mut withheld_frames) = (0u64, 0u64);
     let mut class_counts: BTreeMap<i32, i64> = BTreeMap::new();
     progress.set_length(manifest.counts.frames);
-    for batch in tables::open_reader(&frames_in, None)? {
-        let batch = batch.map_err(|e| DatasetError::Parquet { path: frames_in.clone(), reason: e.to_string() })?;
-        let columns = tables::Columns::new(&frames_in, &batch);
-        let (route_ids, splits, class_ids) =
-            (columns.i32("route_id")?, columns.str("split")?, columns.i32("class_id")?);
-        let mut keep = Vec::with_capacity(batch.num_rows());
-        for row in 0..batch.num_rows() {
-            let route = route_ids.value(row);
-            let train = kept.contains(&route);
-            if train != (splits.value(row) == Split::Train.as_str()) {
-                return Err(invalid(
-                    &frames_in,
-                    format!("row of route {route} has split {}, its route does not", splits.value(row)),
-                ));
+    for frames_in in &parts {
+        for batch in tables::open_reader(frames_in, None)? {
+            let batch = batch.map_err(|e| DatasetError::Parquet { path: frames_in.clone(), reason: e.to_string() })?;
+            let columns = tables::Columns::new(frames_in, &batch);
+            let (route_ids, splits, class_ids) =
+                (columns.i32("route_id")?, columns.str("split")?, columns.i32("class_id")?);
+            let mut keep = Vec::with_capacity(batch.num_rows());
+            for row in 0..batch.num_rows() {
+                let route = route_ids.value(row);
+                let train = kept.contains(&route);
+                if train != (splits.value(row) == Split::Train.as_str()) {
+                    return Err(invalid(
+                        frames_in,
+                        format!("row of route {route} has split {}, its route does not", splits.value(row)),
+                    ));
+                }
+                if train {
+                    *class_counts.entry(class_ids.value(row)).or_default() += 1;
+                    frames += 1;
+                } else {
+                    withheld_frames += 1;
+                }
+                keep.push(train);
             }
-            if train {
-                *class_counts.entry(class_ids.value(row)).or_default() += 1;
-                frames += 1;
-            } else {
-                withheld_frames += 1;
+            let filtered = arrow_select::filter::filter_record_batch(&batch, &BooleanArray::from(keep))
+                .map_err(|e| DatasetError::Parquet { path: frames_in.clone(), reason: e.to_string() })?;
+            if filtered.num_rows() > 0 {
+                writers.write(&filtered, &vec![Split::Train; filtered.num_rows()])?;
             }
-            keep.push(train);
+            progress.inc(batch.num_rows() as u64);
         }
-        let filtered = arrow_select::filter::filter_record_batch(&batch, &BooleanArray::from(keep))
-            .map_err(|e| DatasetError::Parquet { path: frames_out.clone(), reason: e.to_string() })?;
-        if filtered.num_rows() > 0 {
-            writer.write(&filtered)?;
-        }
-        progress.inc(batch.num_rows() as u64);
     }
-    writer.close()?;
+    let known = writers.close()?;
 
     let mut classes = tables::read_classes(&dataset.join(CLASSES_FILE))?;
     for class in &mut classes {
@@ -154,7 +157,8 @@ pub fn release_dataset(
     released.counts.frames = frames;
     released.counts.train_frames = frames;
     released.counts.test_frames = 0;
-    released.files = file_entries(staging.path())?;
+    released.schema_version = super::schema::SCHEMA_VERSION.to_string();
+    released.files = file_entries_with(staging.path(), &known)?;
     released.write(staging.path())?;
     let bytes = released.files.values().map(|f| f.bytes).sum();
     staging.commit(out, overwrite)?;

@@ -5,8 +5,10 @@
 use arrow_schema::{DataType, Schema};
 use serde::{Deserialize, Serialize};
 
-/// Version of the dataset layout this build writes and reads.
-pub const SCHEMA_VERSION: &str = "1.0.0";
+/// Version of the dataset layout this build writes and validates. 1.1.0 splits the frames
+/// table into one file per split and adds the dataset card; the table schemas are v1 still.
+/// Readers also take a 1.0.0 dataset (one `frames.parquet`).
+pub const SCHEMA_VERSION: &str = "1.1.0";
 
 /// The tables of a dataset.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -27,11 +29,15 @@ impl Table {
         }
     }
 
-    pub fn file_name(&self) -> &'static str {
+    /// The files that hold this table in a dataset directory (the frames table: one per split).
+    ///
+    /// # Errors
+    /// As [`super::frame_parts`].
+    pub fn files(&self, dir: &std::path::Path) -> Result<Vec<std::path::PathBuf>, super::DatasetError> {
         match self {
-            Table::Frames => super::FRAMES_FILE,
-            Table::Routes => super::ROUTES_FILE,
-            Table::Classes => super::CLASSES_FILE,
+            Table::Frames => super::frame_parts(dir),
+            Table::Routes => Ok(vec![dir.join(super::ROUTES_FILE)]),
+            Table::Classes => Ok(vec![dir.join(super::CLASSES_FILE)]),
         }
     }
 

@@ -10,7 +10,7 @@ use rand::Rng;
 use serde::{Deserialize, Serialize};
 
 use super::manifest::Manifest;
-use super::{tables, DatasetError, Split, FRAMES_FILE, ROUTES_FILE};
+use super::{tables, DatasetError, Split, ROUTES_FILE};
 use crate::geo::MapPoint;
 use crate::route::Polyline;
 use crate::seeding::{stream, Purpose};
@@ -92,9 +92,10 @@ pub struct ResplitSummary {
     pub moved_routes: usize,
 }
 
-/// Rewrites the split of an existing dataset under a new rule: the routes and frames tables
-/// and the manifest are rewritten into a new directory that then replaces the old one, so an
-/// interruption leaves the old dataset as it was.
+/// Rewrites the split of an existing dataset under a new rule: the routes and frames tables,
+/// the manifest and the card are rewritten into a new directory that then replaces the old
+/// one, so an interruption leaves the old dataset as it was. A 1.0.0 dataset (one frames
+/// file) comes out in the current layout, one frames file per split.
 ///
 /// # Errors
 /// Unreadable dataset, invalid rule, I/O failure.
@@ -120,32 +121,34 @@ pub fn resplit_dataset(dataset: &Path, rule: &SplitRule) -> Result<ResplitSummar
 
     let staging = super::build::Staging::create(dataset)?;
     tables::write_routes(&staging.path().join(ROUTES_FILE), &routes)?;
-    let frames_in = dataset.join(FRAMES_FILE);
-    let frames_out = staging.path().join(FRAMES_FILE);
-    let mut writer = tables::TableWriter::create(&frames_out, tables::frames_schema())?;
+    let mut writers = tables::SplitWriters::new(staging.path());
     let (mut train_frames, mut test_frames) = (0u64, 0u64);
-    for batch in tables::open_reader(&frames_in, None)? {
-        let batch = batch.map_err(|e| DatasetError::Parquet { path: frames_in.clone(), reason: e.to_string() })?;
-        let route_ids = tables::Columns::new(&frames_in, &batch).i32("route_id")?;
-        let mut splits = Vec::with_capacity(batch.num_rows());
-        for route_id in route_ids.values() {
-            let split = route_split.get(route_id).copied().ok_or_else(|| DatasetError::Invalid {
-                path: frames_in.clone(),
-                reason: format!("frame of route {route_id}, which the routes table does not have"),
-            })?;
-            match split {
-                Split::Train => train_frames += 1,
-                Split::Test => test_frames += 1,
+    let parts = super::frame_parts(dataset)?;
+    for frames_in in &parts {
+        for batch in tables::open_reader(frames_in, None)? {
+            let batch = batch.map_err(|e| DatasetError::Parquet { path: frames_in.clone(), reason: e.to_string() })?;
+            let route_ids = tables::Columns::new(frames_in, &batch).i32("route_id")?;
+            let mut splits = Vec::with_capacity(batch.num_rows());
+            for route_id in route_ids.values() {
+                let split = route_split.get(route_id).copied().ok_or_else(|| DatasetError::Invalid {
+                    path: frames_in.clone(),
+                    reason: format!("frame of route {route_id}, which the routes table does not have"),
+                })?;
+                match split {
+                    Split::Train => train_frames += 1,
+                    Split::Test => test_frames += 1,
+                }
+                splits.push(split);
             }
-            splits.push(split.as_str());
+            let batch = tables::replace_string_column(&batch, "split", splits.iter().map(|s| s.as_str()))
+                .map_err(|e| DatasetError::Parquet { path: frames_in.clone(), reason: e.to_string() })?;
+            writers.write(&batch, &splits)?;
         }
-        let batch = tables::replace_string_column(&batch, "split", splits.into_iter())
-            .map_err(|e| DatasetError::Parquet { path: frames_out.clone(), reason: e.to_string() })?;
-        writer.write(&batch)?;
     }
-    writer.close()?;
+    let known = writers.close()?;
+    let frame_files: Vec<&std::ffi::OsStr> = parts.iter().filter_map(|p| p.file_name()).collect();
     for name in manifest.files.keys() {
-        if name != FRAMES_FILE && name != ROUTES_FILE {
+        if name != ROUTES_FILE && !frame_files.iter().any(|f| *f == name.as_str()) {
             let (from, to) = (dataset.join(name), staging.path().join(name));
             std::fs::copy(&from, &to).map_err(DatasetError::io(&from))?;
         }
@@ -153,7 +156,9 @@ pub fn resplit_dataset(dataset: &Path, rule: &SplitRule) -> Result<ResplitSummar
     manifest.split = rule.clone();
     manifest.counts.train_frames = train_frames;
     manifest.counts.test_frames = test_frames;
-    manifest.files = super::build::file_entries(staging.path())?;
+    manifest.files = super::build::file_entries_with(staging.path(), &known)?;
+    // The rewrite is in the current layout, whatever the dataset's was.
+    manifest.schema_version = super::schema::SCHEMA_VERSION.to_string();
     manifest.write(staging.path())?;
     staging.commit(dataset, true)?;
     Ok(ResplitSummary { routes: routes.len(), train_frames, test_frames, moved_routes })

@@ -3,7 +3,7 @@
 //! `image: {bytes: binary, path: string}`, the layout Hugging Face `datasets` uses for its
 //! `Image` feature, which pyarrow, pandas, polars and DuckDB read as a plain struct.
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -193,6 +193,72 @@ impl TableWriter {
         let (file, sha256, bytes) = sink.finish();
         file.sync_all().map_err(DatasetError::io(&path))?;
         Ok(FileEntry { sha256, bytes, rows: Some(self.rows) })
+    }
+}
+
+/// The frames table being written: one file per split in `dir` ([`super::frames_file`]), each
+/// created at its split's first row, so a split without frames has no file.
+pub struct SplitWriters {
+    dir: PathBuf,
+    writers: Vec<(Split, TableWriter)>,
+}
+
+impl SplitWriters {
+    pub fn new(dir: &Path) -> SplitWriters {
+        SplitWriters { dir: dir.to_path_buf(), writers: Vec::new() }
+    }
+
+    /// Appends a frames batch; `splits` holds the split of each row.
+    ///
+    /// # Errors
+    /// Schema mismatch, I/O failure.
+    pub fn write(&mut self, batch: &RecordBatch, splits: &[Split]) -> Result<(), DatasetError> {
+        for split in Split::ALL {
+            let keep: Vec<bool> = splits.iter().map(|s| *s == split).collect();
+            let rows = keep.iter().filter(|k| **k).count();
+            if rows == 0 {
+                continue;
+            }
+            let path = self.dir.join(super::frames_file(split));
+            let part = if rows == batch.num_rows() {
+                batch.clone()
+            } else {
+                arrow_select::filter::filter_record_batch(batch, &arrow_array::BooleanArray::from(keep))
+                    .map_err(arrow_err(&path))?
+            };
+            let index = match self.writers.iter().position(|(s, _)| *s == split) {
+                Some(i) => i,
+                None => {
+                    self.writers.push((split, TableWriter::create(&path, frames_schema())?));
+                    self.writers.len() - 1
+                }
+            };
+            self.writers[index].1.write(&part)?;
+        }
+        Ok(())
+    }
+
+    /// Appends frames and their encoded images, each to its split's file.
+    ///
+    /// # Errors
+    /// As [`SplitWriters::write`].
+    pub fn write_records(&mut self, records: &[FrameRecord], images: &[Vec<u8>]) -> Result<(), DatasetError> {
+        let path = self.dir.join(super::frames_file(records.first().map_or(Split::Train, |r| r.split)));
+        let batch = frames_batch(records, images).map_err(arrow_err(&path))?;
+        let splits: Vec<Split> = records.iter().map(|r| r.split).collect();
+        self.write(&batch, &splits)
+    }
+
+    /// Finishes every file; their manifest entries by file name.
+    ///
+    /// # Errors
+    /// I/O failure.
+    pub fn close(self) -> Result<BTreeMap<String, FileEntry>, DatasetError> {
+        let mut entries = BTreeMap::new();
+        for (split, writer) in self.writers {
+            entries.insert(super::frames_file(split), writer.close()?);
+        }
+        Ok(entries)
     }
 }
 
@@ -535,6 +601,30 @@ pub fn read_frame_records(path: &Path) -> Result<Vec<FrameRecord>, DatasetError>
         records.extend(frame_records(path, &batch)?);
     }
     Ok(records)
+}
+
+/// All frame records of a dataset directory, every split, in frame-id order.
+///
+/// # Errors
+/// As [`super::frame_parts`] and [`read_frame_records`].
+pub fn read_frame_records_in(dir: &Path) -> Result<Vec<FrameRecord>, DatasetError> {
+    let mut records = Vec::new();
+    for part in super::frame_parts(dir)? {
+        records.extend(read_frame_records(&part)?);
+    }
+    records.sort_by_key(|r| r.frame_id);
+    Ok(records)
+}
+
+/// The permutation that puts `records` (read part after part) in frame-id order, or `None`
+/// when they already are.
+pub fn frame_id_order(records: &[FrameRecord]) -> Option<Vec<usize>> {
+    if records.windows(2).all(|w| w[0].frame_id <= w[1].frame_id) {
+        return None;
+    }
+    let mut order: Vec<usize> = (0..records.len()).collect();
+    order.sort_by_key(|&i| records[i].frame_id);
+    Some(order)
 }
 
 fn list_f64(list: &ListArray, row: usize) -> Vec<f64> {

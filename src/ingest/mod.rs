@@ -23,7 +23,7 @@ use self::log::clean::{clean, CleanOptions, CleanReport};
 use self::log::csv::CsvOptions;
 use self::log::exif::image_files;
 use self::log::{LineProblem, LogFormat, LogRecord};
-use self::write::{new_manifest, relabel, write_batch};
+use self::write::{new_manifest, relabel};
 use crate::augment::Augmentation;
 use crate::camera::Camera;
 use crate::dataset::build::{encode_png, file_entries_with, Staging};
@@ -31,8 +31,7 @@ use crate::dataset::classes::{kmeans, Classes};
 use crate::dataset::manifest::{sha256_file, Counts, Manifest, ToolInfo};
 use crate::dataset::tables::{self, FRAMES_ROW_GROUP};
 use crate::dataset::{
-    DatasetError, FrameRecord, RouteRecord, Source, Split, CLASSES_FILE, FRAMES_FILE, MANIFEST_FILE, PREVIEW_FILE,
-    ROUTES_FILE,
+    DatasetError, FrameRecord, RouteRecord, Source, Split, CLASSES_FILE, MANIFEST_FILE, PREVIEW_FILE, ROUTES_FILE,
 };
 use crate::geo::{LatLon, MapPoint, OpenOptions, Orthophoto};
 
@@ -141,10 +140,7 @@ pub fn ingest(options: &IngestOptions, progress: &ProgressBar) -> Result<IngestS
 
     let staging = Staging::create(&options.out)?;
     let (old_frames, old_routes) = match &existing {
-        Some(_) => (
-            tables::read_frame_records(&options.out.join(FRAMES_FILE))?,
-            tables::read_routes(&options.out.join(ROUTES_FILE))?,
-        ),
+        Some(_) => (tables::read_frame_records_in(&options.out)?, tables::read_routes(&options.out.join(ROUTES_FILE))?),
         None => (Vec::new(), Vec::new()),
     };
     let (new_frames, route, log_sha256) =
@@ -165,10 +161,9 @@ pub fn ingest(options: &IngestOptions, progress: &ProgressBar) -> Result<IngestS
     relabel(&mut all_frames, &routes, &classes);
 
     let pngs: Vec<Vec<u8>> = converted.into_iter().map(|c| c.png).collect();
-    let frames_entry = write_frames(options, existing.is_some(), staging.path(), &all_frames, &pngs)?;
+    let known = write_frames(options, existing.is_some(), staging.path(), &all_frames, &pngs)?;
     write_side_tables(staging.path(), &track.map, &all_frames, &routes, &classes)?;
 
-    let known = BTreeMap::from([(FRAMES_FILE.to_string(), frames_entry)]);
     let files_entries = file_entries_with(staging.path(), &known)?;
     let train_frames = all_frames.iter().filter(|f| f.split == Split::Train).count() as u64;
     let total_frames = all_frames.len() as u64;
@@ -191,6 +186,8 @@ pub fn ingest(options: &IngestOptions, progress: &ProgressBar) -> Result<IngestS
     let manifest = match existing {
         Some(mut manifest) => {
             manifest.tool = ToolInfo::current();
+            // Rewritten in the current layout, whatever the dataset's was.
+            manifest.schema_version = crate::dataset::schema::SCHEMA_VERSION.to_string();
             manifest.ingested.push(ingested);
             manifest
         }
@@ -553,35 +550,38 @@ fn new_route(
     Ok((new_frames, route, log_sha256))
 }
 
-/// Stage 5: the frames table: the existing rows (streamed, relabelled) then the new ones,
-/// whose images are `pngs`.
+/// Stage 5: the frames table, one file per split: the existing rows (streamed, relabelled)
+/// then the new ones, whose images are `pngs`.
 fn write_frames(
     options: &IngestOptions,
     append: bool,
     dir: &Path,
     all_frames: &[FrameRecord],
     pngs: &[Vec<u8>],
-) -> Result<crate::dataset::manifest::FileEntry, DatasetError> {
-    let frames_path = dir.join(FRAMES_FILE);
-    let mut writer = tables::TableWriter::create(&frames_path, tables::frames_schema())?;
+) -> Result<BTreeMap<String, crate::dataset::manifest::FileEntry>, DatasetError> {
+    let mut writers = tables::SplitWriters::new(dir);
     let by_id: BTreeMap<i64, usize> = all_frames.iter().enumerate().map(|(i, f)| (f.frame_id, i)).collect();
     if append {
-        let old_path = options.out.join(FRAMES_FILE);
-        for batch in tables::open_reader(&old_path, None)? {
-            let batch = batch.map_err(|e| DatasetError::Parquet { path: old_path.clone(), reason: e.to_string() })?;
-            let records = tables::frame_records(&old_path, &batch)?;
-            let images = tables::Columns::new(&old_path, &batch).image_bytes()?;
-            let relabelled: Vec<FrameRecord> =
-                records.iter().map(|r| by_id.get(&r.frame_id).map_or(r.clone(), |&i| all_frames[i].clone())).collect();
-            let images: Vec<Vec<u8>> = (0..records.len()).map(|i| images.value(i).to_vec()).collect();
-            write_batch(&mut writer, &frames_path, &relabelled, &images)?;
+        for old_path in crate::dataset::frame_parts(&options.out)? {
+            for batch in tables::open_reader(&old_path, None)? {
+                let batch =
+                    batch.map_err(|e| DatasetError::Parquet { path: old_path.clone(), reason: e.to_string() })?;
+                let records = tables::frame_records(&old_path, &batch)?;
+                let images = tables::Columns::new(&old_path, &batch).image_bytes()?;
+                let relabelled: Vec<FrameRecord> = records
+                    .iter()
+                    .map(|r| by_id.get(&r.frame_id).map_or(r.clone(), |&i| all_frames[i].clone()))
+                    .collect();
+                let images: Vec<Vec<u8>> = (0..records.len()).map(|i| images.value(i).to_vec()).collect();
+                writers.write_records(&relabelled, &images)?;
+            }
         }
     }
     let new_start = all_frames.len() - pngs.len();
     for (records, images) in all_frames[new_start..].chunks(FRAMES_ROW_GROUP).zip(pngs.chunks(FRAMES_ROW_GROUP)) {
-        write_batch(&mut writer, &frames_path, records, images)?;
+        writers.write_records(records, images)?;
     }
-    writer.close()
+    writers.close()
 }
 
 /// Stage 6: the routes and classes tables and the route preview.

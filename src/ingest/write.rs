@@ -1,8 +1,7 @@
 //! Writing an ingested flight: relabelling every frame against the classes, streaming the
-//! frames table, and the manifest of a new dataset of flights.
+//! frames tables, and the manifest of a new dataset of flights.
 
 use std::collections::BTreeMap;
-use std::path::Path;
 
 use super::{IngestOptions, IngestedRoute};
 use crate::augment::Augmentation;
@@ -11,21 +10,9 @@ use crate::dataset::classes::Classes;
 use crate::dataset::labels::label_route;
 use crate::dataset::manifest::{sha256_file, Counts, ImageInfo, Manifest, SourceMap, ToolInfo};
 use crate::dataset::split::SplitRule;
-use crate::dataset::tables;
 use crate::dataset::{DatasetError, FrameRecord, RouteRecord};
 use crate::geo::{MapPoint, Orthophoto};
 use crate::route::Preset;
-
-pub(super) fn write_batch(
-    writer: &mut tables::TableWriter,
-    path: &Path,
-    records: &[FrameRecord],
-    images: &[Vec<u8>],
-) -> Result<(), DatasetError> {
-    let batch = tables::frames_batch(records, images)
-        .map_err(|e| DatasetError::Parquet { path: path.to_path_buf(), reason: e.to_string() })?;
-    writer.write(&batch)
-}
 
 /// Re-labels every frame of every route against `classes` (as the builder labels rendered
 /// routes: positions and headings in frame order, towards the route's end).

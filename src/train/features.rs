@@ -10,7 +10,7 @@ use indicatif::ProgressBar;
 use rayon::prelude::*;
 use sha2::{Digest, Sha256};
 
-use crate::dataset::{tables, FrameRecord, FRAMES_FILE};
+use crate::dataset::{tables, FrameRecord};
 use crate::models::backbone::Frozen;
 
 /// Errors of computing or reading features.
@@ -148,56 +148,71 @@ pub fn dataset_features(
     cache: &FeatureCache,
     progress: &ProgressBar,
 ) -> Result<DatasetFeatures, FeatureError> {
-    let path = dataset.join(FRAMES_FILE);
-    progress.set_length(tables::row_count(&path)?);
+    let parts = crate::dataset::frame_parts(dataset)?;
+    let mut rows_total = 0;
+    for part in &parts {
+        rows_total += tables::row_count(part)?;
+    }
+    progress.set_length(rows_total);
     let mut out =
         DatasetFeatures { records: Vec::new(), features: Vec::new(), width: backbone.width(), computed: 0, cached: 0 };
-    for batch in tables::open_reader(&path, None)? {
-        let batch =
-            batch.map_err(|e| crate::dataset::DatasetError::Parquet { path: path.clone(), reason: e.to_string() })?;
-        let records = tables::frame_records(&path, &batch)?;
-        let images = tables::Columns::new(&path, &batch).image_bytes()?;
-        let rows: Vec<Result<(Vec<f32>, bool), FeatureError>> = (0..records.len())
-            .into_par_iter()
-            .map(|i| {
-                let result = cache
-                    .features(backbone, images.value(i))
-                    .map_err(|reason| FeatureError::Frame { frame_id: records[i].frame_id, reason });
-                progress.inc(1);
-                result
-            })
-            .collect();
-        for row in rows {
-            let (features, hit) = row?;
-            out.features.extend(features);
-            if hit {
-                out.cached += 1;
-            } else {
-                out.computed += 1;
+    for path in &parts {
+        for batch in tables::open_reader(path, None)? {
+            let batch = batch
+                .map_err(|e| crate::dataset::DatasetError::Parquet { path: path.clone(), reason: e.to_string() })?;
+            let records = tables::frame_records(path, &batch)?;
+            let images = tables::Columns::new(path, &batch).image_bytes()?;
+            let rows: Vec<Result<(Vec<f32>, bool), FeatureError>> = (0..records.len())
+                .into_par_iter()
+                .map(|i| {
+                    let result = cache
+                        .features(backbone, images.value(i))
+                        .map_err(|reason| FeatureError::Frame { frame_id: records[i].frame_id, reason });
+                    progress.inc(1);
+                    result
+                })
+                .collect();
+            for row in rows {
+                let (features, hit) = row?;
+                out.features.extend(features);
+                if hit {
+                    out.cached += 1;
+                } else {
+                    out.computed += 1;
+                }
             }
+            out.records.extend(records);
         }
-        out.records.extend(records);
+    }
+    if let Some(order) = tables::frame_id_order(&out.records) {
+        out.records = order.iter().map(|&i| out.records[i].clone()).collect();
+        out.features = order.iter().flat_map(|&i| out.row(i).to_vec()).collect();
     }
     Ok(out)
 }
 
-/// The frames of a dataset, in frame-table order, with their encoded images (for a backbone
+/// The frames of a dataset, in frame-id order, with their encoded images (for a backbone
 /// trained with the navigator, which needs pixels rather than cached features) and features
 /// left at zero, `width` wide.
 ///
 /// # Errors
 /// An unreadable frames table.
 pub fn dataset_frames(dataset: &Path, width: usize) -> Result<(DatasetFeatures, Vec<Vec<u8>>), FeatureError> {
-    let path = dataset.join(FRAMES_FILE);
     let mut out = DatasetFeatures { records: Vec::new(), features: Vec::new(), width, computed: 0, cached: 0 };
     let mut encoded = Vec::new();
-    for batch in tables::open_reader(&path, None)? {
-        let batch =
-            batch.map_err(|e| crate::dataset::DatasetError::Parquet { path: path.clone(), reason: e.to_string() })?;
-        let records = tables::frame_records(&path, &batch)?;
-        let images = tables::Columns::new(&path, &batch).image_bytes()?;
-        encoded.extend((0..records.len()).map(|i| images.value(i).to_vec()));
-        out.records.extend(records);
+    for path in crate::dataset::frame_parts(dataset)? {
+        for batch in tables::open_reader(&path, None)? {
+            let batch = batch
+                .map_err(|e| crate::dataset::DatasetError::Parquet { path: path.clone(), reason: e.to_string() })?;
+            let records = tables::frame_records(&path, &batch)?;
+            let images = tables::Columns::new(&path, &batch).image_bytes()?;
+            encoded.extend((0..records.len()).map(|i| images.value(i).to_vec()));
+            out.records.extend(records);
+        }
+    }
+    if let Some(order) = tables::frame_id_order(&out.records) {
+        out.records = order.iter().map(|&i| out.records[i].clone()).collect();
+        encoded = order.iter().map(|&i| std::mem::take(&mut encoded[i])).collect();
     }
     out.features = vec![0.0; out.records.len() * width];
     Ok((out, encoded))

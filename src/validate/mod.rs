@@ -15,7 +15,7 @@ use sha2::{Digest, Sha256};
 
 use crate::dataset::manifest::Manifest;
 use crate::dataset::schema::Table;
-use crate::dataset::{tables, ClassRecord, DatasetError, FrameRecord, RouteRecord, FRAMES_FILE};
+use crate::dataset::{tables, ClassRecord, DatasetError, FrameRecord, RouteRecord, Split, CLASSES_FILE, ROUTES_FILE};
 
 /// How many offenders a check lists (all are counted).
 pub const MAX_LISTED: usize = 20;
@@ -83,7 +83,8 @@ pub struct Context {
     pub options: ValidateOptions,
     pub dir: PathBuf,
     pub manifest: Loaded<Manifest>,
-    pub schemas: Vec<(Table, Loaded<SchemaRef>)>,
+    /// Each table's files (the frames table: one per split) by name, with their Arrow schemas.
+    pub schemas: Vec<(Table, String, Loaded<SchemaRef>)>,
     pub frames: Loaded<Vec<FrameRecord>>,
     /// One per frame, in the order of `frames`.
     pub images: Loaded<Vec<DecodedImage>>,
@@ -97,20 +98,37 @@ pub struct Context {
     pub frame_tags: Loaded<Vec<(i64, i32, String)>>,
     /// `(route_id, augmentation)` of the routes table, likewise.
     pub route_tags: Loaded<Vec<(i32, String)>>,
+    /// Frames found in a split's frames file with another split, one line each.
+    pub misplaced_frames: Vec<String>,
 }
 
 impl Context {
     /// Reads a dataset directory; what cannot be read is recorded, not returned as an error.
     pub fn load(dir: &Path, options: &ValidateOptions, progress: &ProgressBar) -> Context {
         let manifest = Manifest::read(dir).map_err(|e| e.to_string());
-        let schemas = Table::ALL
-            .iter()
-            .map(|t| (*t, tables::file_schema(&dir.join(t.file_name())).map_err(|e| e.to_string())))
-            .collect();
-        let (frames, images, thumbnails) = match read_frames_and_images(&dir.join(FRAMES_FILE), options, progress) {
-            Ok((f, i, t)) => (Ok(f), Ok(i), Ok(t)),
-            Err(e) => (Err(e.to_string()), Err(e.to_string()), Err(e.to_string())),
-        };
+        let mut schemas = Vec::new();
+        for table in Table::ALL {
+            match table.files(dir) {
+                Ok(files) => schemas.extend(files.iter().map(|f| {
+                    let name = f.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+                    (table, name, tables::file_schema(f).map_err(|e| e.to_string()))
+                })),
+                Err(e) => schemas.push((table, format!("{} table", table.name()), Err(e.to_string()))),
+            }
+        }
+        let parts = crate::dataset::frame_parts(dir);
+        let (frames, images, thumbnails, misplaced_frames) =
+            match parts.and_then(|parts| read_frames_and_images(&parts, options, progress)) {
+                Ok((f, i, t, m)) => (Ok(f), Ok(i), Ok(t), m),
+                Err(e) => (Err(e.to_string()), Err(e.to_string()), Err(e.to_string()), Vec::new()),
+            };
+        let frame_tags = crate::dataset::frame_parts(dir).and_then(|parts| {
+            let mut rows = Vec::new();
+            for part in parts {
+                rows.extend(read_tags(&part, &["frame_id", "route_id", "augmentation"])?);
+            }
+            Ok(rows)
+        });
         Context {
             options: options.clone(),
             thumbnails,
@@ -119,12 +137,13 @@ impl Context {
             schemas,
             frames,
             images,
-            routes: tables::read_routes(&dir.join(Table::Routes.file_name())).map_err(|e| e.to_string()),
-            classes: tables::read_classes(&dir.join(Table::Classes.file_name())).map_err(|e| e.to_string()),
-            frame_tags: read_tags(&dir.join(FRAMES_FILE), &["frame_id", "route_id", "augmentation"])
+            routes: tables::read_routes(&dir.join(ROUTES_FILE)).map_err(|e| e.to_string()),
+            classes: tables::read_classes(&dir.join(CLASSES_FILE)).map_err(|e| e.to_string()),
+            frame_tags: frame_tags
                 .map(|rows| rows.into_iter().map(|(ids, tag)| (ids[0], ids[1] as i32, tag)).collect())
                 .map_err(|e| e.to_string()),
-            route_tags: read_tags(&dir.join(Table::Routes.file_name()), &["route_id", "augmentation"])
+            misplaced_frames,
+            route_tags: read_tags(&dir.join(ROUTES_FILE), &["route_id", "augmentation"])
                 .map(|rows| rows.into_iter().map(|(ids, tag)| (ids[0] as i32, tag)).collect())
                 .map_err(|e| e.to_string()),
         }
@@ -198,35 +217,48 @@ fn sample_rows(rows: usize, options: &ValidateOptions) -> Vec<bool> {
     }
 }
 
-type FramesAndImages = (Vec<FrameRecord>, Vec<DecodedImage>, Vec<Option<Thumbnail>>);
+type FramesAndImages = (Vec<FrameRecord>, Vec<DecodedImage>, Vec<Option<Thumbnail>>, Vec<String>);
 
+/// Every frame of the frames files `parts` (in their order), its image decoded, and the frames
+/// whose split is not their file's.
 fn read_frames_and_images(
-    path: &Path,
+    parts: &[PathBuf],
     options: &ValidateOptions,
     progress: &ProgressBar,
 ) -> Result<FramesAndImages, DatasetError> {
-    let rows = tables::row_count(path)?;
+    let mut rows = 0;
+    for part in parts {
+        rows += tables::row_count(part)?;
+    }
     progress.set_length(rows);
     let sampled = sample_rows(rows as usize, options);
-    let mut frames = Vec::new();
-    let mut images = Vec::new();
-    let mut thumbnails = Vec::new();
-    for batch in tables::open_reader(path, None)? {
-        let batch = batch.map_err(|e| DatasetError::Parquet { path: path.to_path_buf(), reason: e.to_string() })?;
-        let first = frames.len();
-        frames.extend(tables::frame_records(path, &batch)?);
-        let bytes = tables::Columns::new(path, &batch).image_bytes()?;
-        let decoded: Vec<(DecodedImage, Option<Thumbnail>)> = (0..bytes.len())
-            .into_par_iter()
-            .map(|i| decode(bytes.value(i), sampled.get(first + i).copied().unwrap_or(false)))
-            .collect();
-        for (image, thumb) in decoded {
-            images.push(image);
-            thumbnails.push(thumb);
+    let (mut frames, mut images, mut thumbnails, mut misplaced) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for path in parts {
+        let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let file_split = Split::ALL.into_iter().find(|s| name == crate::dataset::frames_file(*s));
+        for batch in tables::open_reader(path, None)? {
+            let batch = batch.map_err(|e| DatasetError::Parquet { path: path.to_path_buf(), reason: e.to_string() })?;
+            let first = frames.len();
+            let records = tables::frame_records(path, &batch)?;
+            if let Some(split) = file_split {
+                misplaced.extend(records.iter().filter(|f| f.split != split).map(|f| {
+                    format!("{name}: frame_id {} (route {}) has split {}", f.frame_id, f.route_id, f.split.as_str())
+                }));
+            }
+            frames.extend(records);
+            let bytes = tables::Columns::new(path, &batch).image_bytes()?;
+            let decoded: Vec<(DecodedImage, Option<Thumbnail>)> = (0..bytes.len())
+                .into_par_iter()
+                .map(|i| decode(bytes.value(i), sampled.get(first + i).copied().unwrap_or(false)))
+                .collect();
+            for (image, thumb) in decoded {
+                images.push(image);
+                thumbnails.push(thumb);
+            }
+            progress.inc(batch.num_rows() as u64);
         }
-        progress.inc(batch.num_rows() as u64);
     }
-    Ok((frames, images, thumbnails))
+    Ok((frames, images, thumbnails, misplaced))
 }
 
 /// What one check concluded.
@@ -346,7 +378,8 @@ pub fn validate_with(dir: &Path, options: &ValidateOptions, progress: &ProgressB
 
 /// Describes a frame for an offender line.
 pub fn frame_label(f: &FrameRecord) -> String {
-    format!("{FRAMES_FILE} frame_id {} (route {} frame {})", f.frame_id, f.route_id, f.frame_index)
+    let file = crate::dataset::frames_file(f.split);
+    format!("{file} frame_id {} (route {} frame {})", f.frame_id, f.route_id, f.frame_index)
 }
 
 /// `Pass` with `ok` when there are no offenders, else `Fail` with a count and `what`.

@@ -3,7 +3,7 @@
 use indicatif::ProgressBar;
 use tempfile::tempdir;
 use uavnav::dataset::schema::{differences, Table};
-use uavnav::dataset::{build_dataset, tables, DatasetError, Split, CLASSES_FILE, FRAMES_FILE, ROUTES_FILE};
+use uavnav::dataset::{build_dataset, frames_file, tables, DatasetError, Split, CLASSES_FILE, ROUTES_FILE};
 
 use crate::{build_tiny, hashes, tiny_options};
 
@@ -13,9 +13,15 @@ fn tiny_build_has_the_preset_geometry() {
     let (out, summary) = build_tiny(dir.path(), "d");
     assert_eq!(summary.routes, 8);
     assert_eq!(summary.classes, 12);
-    let frames = tables::read_frame_records(&out.join(FRAMES_FILE)).unwrap();
+    let frames = tables::read_frame_records_in(&out).unwrap();
     let routes = tables::read_routes(&out.join(ROUTES_FILE)).unwrap();
     assert_eq!(frames.len() as u64, summary.frames);
+    // One frames file per split, each holding its split's frames in frame-id order.
+    for split in Split::ALL {
+        let part = tables::read_frame_records(&out.join(frames_file(split))).unwrap();
+        let expected: Vec<_> = frames.iter().filter(|f| f.split == split).cloned().collect();
+        assert_eq!(part, expected, "{}", split.as_str());
+    }
     // Shared pair: every route joins the same start and end, about 900 m apart.
     for r in &routes {
         assert_eq!(r.start, routes[0].start);
@@ -49,8 +55,12 @@ fn writer_matches_the_published_schemas() {
     for table in Table::ALL {
         let published = table.published().unwrap();
         assert_eq!(published.table, table.name());
-        let actual = tables::file_schema(&out.join(table.file_name())).unwrap();
-        assert_eq!(differences(&published, &actual), Vec::<String>::new(), "{}", table.name());
+        let files = table.files(&out).unwrap();
+        assert_eq!(files.len(), if table == Table::Frames { 2 } else { 1 });
+        for file in files {
+            let actual = tables::file_schema(&file).unwrap();
+            assert_eq!(differences(&published, &actual), Vec::<String>::new(), "{}", file.display());
+        }
     }
 }
 
@@ -126,7 +136,7 @@ fn stale_staging_directory_of_a_dead_build_is_cleared() {
     // A build killed mid-way leaves .NAME.partial-PID; pid 4000000 cannot be alive.
     let stale = dir.path().join(".d.partial-4000000");
     std::fs::create_dir(&stale).unwrap();
-    std::fs::write(stale.join(FRAMES_FILE), b"half a table").unwrap();
+    std::fs::write(stale.join(frames_file(Split::Train)), b"half a table").unwrap();
     build_tiny(dir.path(), "d");
     assert!(!stale.exists());
 }
@@ -138,7 +148,7 @@ fn augmented_half_carries_all_five_tags_and_validates() {
     options.preset.augmented_copies = 1;
     let summary = build_dataset(&options, &ProgressBar::hidden()).unwrap();
     assert_eq!(summary.routes, 16);
-    let frames = tables::read_frame_records(&options.out.join(FRAMES_FILE)).unwrap();
+    let frames = tables::read_frame_records_in(&options.out).unwrap();
     let routes = tables::read_routes(&options.out.join(ROUTES_FILE)).unwrap();
     let mut tags: Vec<&str> = routes.iter().map(|r| r.augmentation.as_str()).collect();
     tags.sort();

@@ -9,7 +9,7 @@ use image::ImageEncoder;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tempfile::tempdir;
-use uavnav::dataset::{tables, FrameRecord, Source, FRAMES_FILE, ROUTES_FILE};
+use uavnav::dataset::{tables, FrameRecord, Source, ROUTES_FILE};
 
 use crate::{build_tiny, fixture, hashes};
 
@@ -115,15 +115,16 @@ fn geotagged_jpeg(image: &image::RgbImage, lat: f64, lon: f64, altitude: f64, ya
 
 /// Frames of one route of a dataset, in order, with their PNG bytes.
 fn route_frames(dataset: &Path, route_id: i32) -> Vec<(FrameRecord, Vec<u8>)> {
-    let path = dataset.join(FRAMES_FILE);
     let mut out = Vec::new();
-    for batch in tables::open_reader(&path, None).unwrap() {
-        let batch = batch.unwrap();
-        let records = tables::frame_records(&path, &batch).unwrap();
-        let images = tables::Columns::new(&path, &batch).image_bytes().unwrap();
-        for (i, r) in records.into_iter().enumerate() {
-            if r.route_id == route_id {
-                out.push((r, images.value(i).to_vec()));
+    for path in uavnav::dataset::frame_parts(dataset).unwrap() {
+        for batch in tables::open_reader(&path, None).unwrap() {
+            let batch = batch.unwrap();
+            let records = tables::frame_records(&path, &batch).unwrap();
+            let images = tables::Columns::new(&path, &batch).image_bytes().unwrap();
+            for (i, r) in records.into_iter().enumerate() {
+                if r.route_id == route_id {
+                    out.push((r, images.value(i).to_vec()));
+                }
             }
         }
     }

@@ -27,7 +27,7 @@ use std::path::{Path, PathBuf};
 use arrow_array::RecordBatch;
 use indicatif::ProgressBar;
 use uavnav::dataset::manifest::Manifest;
-use uavnav::dataset::{build_dataset, tables, BuildOptions, BuildSummary, SplitRule, FRAMES_FILE};
+use uavnav::dataset::{build_dataset, frames_file, tables, BuildOptions, BuildSummary, Split, SplitRule};
 use uavnav::route::Preset;
 
 pub fn fixture(name: &str) -> PathBuf {
@@ -48,6 +48,7 @@ pub fn tiny_options(out: &Path) -> BuildOptions {
         overwrite: false,
         crs_override: None,
         threads: Some(2),
+        map_licence: None,
     }
 }
 
@@ -58,13 +59,14 @@ pub fn build_tiny(dir: &Path, name: &str) -> (PathBuf, BuildSummary) {
     (out, summary)
 }
 
-/// Rewrites the frames table of a dataset through `edit`, then updates the manifest so that
-/// only the check aimed at sees the damage.
-pub fn edit_frames(dataset: &Path, edit: impl Fn(Vec<RecordBatch>) -> Vec<RecordBatch>) {
-    let path = dataset.join(FRAMES_FILE);
+/// Rewrites one split's frames file of a dataset through `edit`, then updates the manifest
+/// (and so the card) so that only the check aimed at sees the damage.
+pub fn edit_frames(dataset: &Path, split: Split, edit: impl Fn(Vec<RecordBatch>) -> Vec<RecordBatch>) {
+    let name = frames_file(split);
+    let path = dataset.join(&name);
     let batches: Vec<RecordBatch> = tables::open_reader(&path, None).unwrap().map(|b| b.unwrap()).collect();
     let edited = edit(batches);
-    let scratch = dataset.join("frames.parquet.new");
+    let scratch = dataset.join(format!("{name}.new"));
     let mut writer = tables::TableWriter::create(&scratch, tables::frames_schema()).unwrap();
     for b in &edited {
         writer.write(b).unwrap();
@@ -72,8 +74,13 @@ pub fn edit_frames(dataset: &Path, edit: impl Fn(Vec<RecordBatch>) -> Vec<Record
     let entry = writer.close().unwrap();
     std::fs::rename(&scratch, &path).unwrap();
     let mut manifest = Manifest::read(dataset).unwrap();
-    manifest.counts.frames = entry.rows.unwrap();
-    manifest.files.insert(FRAMES_FILE.to_string(), entry);
+    let rows = entry.rows.unwrap();
+    match split {
+        Split::Train => manifest.counts.train_frames = rows,
+        Split::Test => manifest.counts.test_frames = rows,
+    }
+    manifest.counts.frames = manifest.counts.train_frames + manifest.counts.test_frames;
+    manifest.files.insert(name, entry);
     manifest.write(dataset).unwrap();
 }
 

@@ -3,7 +3,7 @@
 
 use tempfile::tempdir;
 use uavnav::dataset::manifest::{sha256_file, Manifest};
-use uavnav::dataset::{tables, Split, CLASSES_FILE, FRAMES_FILE, MANIFEST_FILE, ROUTES_FILE};
+use uavnav::dataset::{frames_file, tables, Split, CLASSES_FILE, MANIFEST_FILE, ROUTES_FILE};
 
 use crate::bench::{ok, uavnav};
 use crate::{build_tiny, fixture, hashes};
@@ -19,9 +19,10 @@ fn a_release_holds_the_train_split_only_and_passes_validate() {
     assert_eq!(hashes(&dataset), before, "the full dataset is not touched");
 
     let full_routes = tables::read_routes(&dataset.join(ROUTES_FILE)).unwrap();
-    let full_frames = tables::read_frame_records(&dataset.join(FRAMES_FILE)).unwrap();
+    let full_frames = tables::read_frame_records_in(&dataset).unwrap();
     let routes = tables::read_routes(&public.join(ROUTES_FILE)).unwrap();
-    let frames = tables::read_frame_records(&public.join(FRAMES_FILE)).unwrap();
+    let frames = tables::read_frame_records(&public.join(frames_file(Split::Train))).unwrap();
+    assert!(!public.join(frames_file(Split::Test)).exists(), "a release has no test frames file");
     assert!(routes.iter().all(|r| r.split == Split::Train) && frames.iter().all(|f| f.split == Split::Train));
     let train: Vec<_> = full_routes.iter().filter(|r| r.split == Split::Train).cloned().collect();
     assert_eq!(routes, train);

@@ -90,7 +90,7 @@ fn hostile_policies_are_stopped_by_the_sandbox_with_their_reason_and_the_run_goe
     let map = manifest["source_map"]["path"].as_str().unwrap().to_string();
     let outside = dir.path().join("escaped.txt");
     let own = dir.path().join("policies").join("escaped.txt");
-    let frames = dataset.join("frames.parquet");
+    let frames = dataset.join("frames-train.parquet");
     let cases = [
         ("socket", port.as_str(), "ConnectionRefusedError"),
         ("read", frames.to_str().unwrap(), "FileNotFoundError"),
@@ -138,7 +138,7 @@ fn unconfined_the_same_policy_reads_the_dataset_and_the_results_say_so() {
     // The control of the test above: what the sandbox stops does work without it.
     let dir = tempdir().unwrap();
     let (dataset, _) = build_tiny(dir.path(), "d");
-    let model = hostile(dir.path(), "read", dataset.join("frames.parquet").to_str().unwrap());
+    let model = hostile(dir.path(), "read", dataset.join("frames-train.parquet").to_str().unwrap());
     let out = dir.path().join("free");
     ok(bench(&dataset, &model, &out, &["--no-sandbox"]));
     let results = results(&out);

@@ -5,7 +5,7 @@ use std::sync::Arc;
 use arrow_array::{Array, ArrayRef, BinaryArray, Int32Array, RecordBatch, StringArray, StructArray};
 use indicatif::ProgressBar;
 use tempfile::tempdir;
-use uavnav::dataset::FRAMES_FILE;
+use uavnav::dataset::{frames_file, Split, CARD_FILE};
 use uavnav::validate::{validate, validate_with, Status, ValidateOptions};
 
 use crate::{build_tiny, edit_frames};
@@ -23,9 +23,9 @@ fn clean_dataset_passes_every_check() {
     let (out, _) = build_tiny(dir.path(), "d");
     let report = validate(&out, &ProgressBar::hidden());
     assert!(report.passed, "{}", report.to_text());
-    assert_eq!(report.checks.len(), 11);
+    assert_eq!(report.checks.len(), 12);
     let codes: Vec<&str> = report.checks.iter().map(|c| c.code).collect();
-    assert_eq!(codes, ["V001", "V002", "V003", "V004", "V005", "V006", "V007", "V008", "V009", "V010", "V011"]);
+    assert_eq!(codes, ["V001", "V002", "V003", "V004", "V005", "V006", "V007", "V008", "V009", "V010", "V011", "V012"]);
     let pictures = report.checks.iter().find(|c| c.code == "V011").unwrap();
     assert!(pictures.message.contains("rendered 1.000"), "{}", pictures.message);
 }
@@ -34,7 +34,8 @@ fn clean_dataset_passes_every_check() {
 fn one_corrupted_image_fails_the_image_check_naming_the_frame() {
     let dir = tempdir().unwrap();
     let (out, _) = build_tiny(dir.path(), "d");
-    edit_frames(&out, |mut batches| {
+    // Route 0 is test and holds frames 0, 1, ...
+    edit_frames(&out, Split::Test, |mut batches| {
         let b = &batches[0];
         let image = b.column_by_name("image").unwrap().as_any().downcast_ref::<StructArray>().unwrap();
         let bytes = image.column(0).as_any().downcast_ref::<BinaryArray>().unwrap();
@@ -59,7 +60,7 @@ fn one_corrupted_image_fails_the_image_check_naming_the_frame() {
 fn one_flipped_class_id_fails_the_class_check() {
     let dir = tempdir().unwrap();
     let (out, _) = build_tiny(dir.path(), "d");
-    edit_frames(&out, |mut batches| {
+    edit_frames(&out, Split::Test, |mut batches| {
         let b = &batches[0];
         let class = b.column_by_name("class_id").unwrap().as_any().downcast_ref::<Int32Array>().unwrap();
         let mut values: Vec<i32> = class.values().to_vec();
@@ -78,7 +79,7 @@ fn a_route_copied_into_both_splits_fails_the_split_checks() {
     let dir = tempdir().unwrap();
     let (out, _) = build_tiny(dir.path(), "d");
     // Route 1 is train; append a copy of its frames marked test.
-    edit_frames(&out, |mut batches| {
+    edit_frames(&out, Split::Train, |mut batches| {
         let b = batches[0].clone();
         let route = b.column_by_name("route_id").unwrap().as_any().downcast_ref::<Int32Array>().unwrap();
         let rows: Vec<u32> = (0..b.num_rows() as u32).filter(|i| route.value(*i as usize) == 1).collect();
@@ -92,6 +93,10 @@ fn a_route_copied_into_both_splits_fails_the_split_checks() {
     assert!(failed.contains(&"V008") && failed.contains(&"V009"), "{}", report.to_text());
     let leak = report.checks.iter().find(|c| c.code == "V008").unwrap();
     assert!(leak.offenders[0].contains("route 1: frames in two splits"), "{:?}", leak.offenders);
+    // The copies sit in the train file: the card's train split would hold test frames.
+    let card = report.checks.iter().find(|c| c.code == "V012").unwrap();
+    assert!(card.offenders[0].starts_with("frames-train.parquet: frame_id "), "{:?}", card.offenders);
+    assert!(card.offenders[0].ends_with("has split test"), "{:?}", card.offenders);
 }
 
 /// Rows of a batch by index (a small stand-in for arrow's `take`).
@@ -123,17 +128,17 @@ fn arrow_concat(parts: &[RecordBatch]) -> RecordBatch {
 fn truncated_table_and_missing_manifest_fail_without_panicking() {
     let dir = tempdir().unwrap();
     let (out, _) = build_tiny(dir.path(), "d");
-    let frames = out.join(FRAMES_FILE);
+    let frames = out.join(frames_file(Split::Test));
     let bytes = std::fs::read(&frames).unwrap();
     std::fs::write(&frames, &bytes[..bytes.len() / 3]).unwrap();
     let report = validate(&out, &ProgressBar::hidden());
     assert!(!report.passed);
     let manifest = report.checks.iter().find(|c| c.code == "V001").unwrap();
     assert_eq!(manifest.status, Status::Fail);
-    assert!(manifest.offenders.iter().any(|o| o.starts_with("frames.parquet")), "{:?}", manifest.offenders);
+    assert!(manifest.offenders.iter().any(|o| o.starts_with("frames-test.parquet")), "{:?}", manifest.offenders);
     let images = report.checks.iter().find(|c| c.code == "V003").unwrap();
     assert_eq!(images.status, Status::Skip);
-    assert!(images.message.contains("frames.parquet"), "{}", images.message);
+    assert!(images.message.contains("frames-test.parquet"), "{}", images.message);
 
     std::fs::remove_file(out.join("manifest.json")).unwrap();
     let report = validate(&out, &ProgressBar::hidden());
@@ -147,15 +152,16 @@ fn json_report_lists_every_check() {
     let report = validate(&out, &ProgressBar::hidden());
     let json: serde_json::Value = serde_json::to_value(&report).unwrap();
     assert_eq!(json["passed"], true);
-    assert_eq!(json["checks"].as_array().unwrap().len(), 11);
+    assert_eq!(json["checks"].as_array().unwrap().len(), 12);
     assert_eq!(json["checks"][2]["name"], "images");
     assert_eq!(json["checks"][2]["status"], "pass");
 }
 
 /// Exchanges the pictures of two frames (by row), leaving every other column as it was: what a
 /// re-export that sorted the images and the metadata apart would leave.
+/// `a` and `b` index the test frames file (frame-id order).
 fn swap_pictures(dataset: &std::path::Path, a: usize, b: usize) {
-    edit_frames(dataset, |batches| {
+    edit_frames(dataset, Split::Test, |batches| {
         let all = arrow_concat(&batches);
         let image = all.column_by_name("image").unwrap().as_any().downcast_ref::<StructArray>().unwrap();
         let bytes = image.column(0).as_any().downcast_ref::<BinaryArray>().unwrap();
@@ -172,10 +178,8 @@ fn swap_pictures(dataset: &std::path::Path, a: usize, b: usize) {
 fn two_exchanged_test_pictures_of_one_route_fail_the_picture_check_only() {
     let dir = tempdir().unwrap();
     let (out, _) = build_tiny(dir.path(), "d");
-    let frames = uavnav::dataset::tables::read_frame_records(&out.join(FRAMES_FILE)).unwrap();
-    let test: Vec<usize> = (0..frames.len())
-        .filter(|&i| frames[i].split == uavnav::dataset::Split::Test && frames[i].augmentation.as_str() == "none")
-        .collect();
+    let frames = uavnav::dataset::tables::read_frame_records(&out.join(frames_file(Split::Test))).unwrap();
+    let test: Vec<usize> = (0..frames.len()).filter(|&i| frames[i].augmentation.as_str() == "none").collect();
     let route = frames[test[0]].route_id;
     let of_route: Vec<usize> = test.iter().copied().filter(|&i| frames[i].route_id == route).collect();
     // Adjacent frames (the hardest case: their views overlap most), then two far apart.
@@ -201,4 +205,29 @@ fn two_exchanged_test_pictures_of_one_route_fail_the_picture_check_only() {
     let report = validate_with(&out, &moved, &ProgressBar::hidden());
     let pictures = report.checks.iter().find(|c| c.code == "V011").unwrap();
     assert!(pictures.status == Status::Skip && pictures.message.contains("--map"), "{}", pictures.message);
+}
+
+#[test]
+fn the_card_is_checked_against_the_manifest() {
+    let dir = tempdir().unwrap();
+    let (out, _) = build_tiny(dir.path(), "d");
+    let card = out.join(CARD_FILE);
+    let text = std::fs::read_to_string(&card).unwrap();
+    assert!(text.starts_with("---\n") && text.contains("\n  - split: test\n    path: frames-test.parquet\n"));
+    // The prose under the header is the maintainer's.
+    std::fs::write(&card, format!("{text}\nCollected for a course.\n")).unwrap();
+    assert!(validate(&out, &ProgressBar::hidden()).passed);
+    // A header that claims another licence, or a card that is gone, fails V012 alone.
+    std::fs::write(&card, text.replace("license: unknown", "license: cc-by-4.0")).unwrap();
+    let report = validate(&out, &ProgressBar::hidden());
+    assert_eq!(report.failed_codes(), vec!["V012"], "{}", report.to_text());
+    let check = report.checks.iter().find(|c| c.code == "V012").unwrap();
+    assert!(
+        check.offenders[0].contains("line 3: `license: cc-by-4.0`, the manifest gives `license: unknown`"),
+        "{:?}",
+        check.offenders
+    );
+    std::fs::remove_file(&card).unwrap();
+    let report = validate(&out, &ProgressBar::hidden());
+    assert_eq!(report.failed_codes(), vec!["V012"], "{}", report.to_text());
 }

@@ -31,12 +31,11 @@ impl Check for AugmentationTagsValid {
         }
         for (frame_id, route_id, tag) in frame_tags {
             if !known(tag) {
-                offenders.push(format!(
-                    "frames.parquet frame_id {frame_id} (route {route_id}): unknown augmentation `{tag}`"
-                ));
+                offenders
+                    .push(format!("frames table frame_id {frame_id} (route {route_id}): unknown augmentation `{tag}`"));
             } else if by_route.get(route_id).is_some_and(|t| t != tag) {
                 offenders.push(format!(
-                    "frames.parquet frame_id {frame_id}: augmentation `{tag}` but route {route_id} is `{}`",
+                    "frames table frame_id {frame_id}: augmentation `{tag}` but route {route_id} is `{}`",
                     by_route[route_id]
                 ));
             }

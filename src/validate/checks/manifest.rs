@@ -1,8 +1,8 @@
 //! V001: the manifest names every file with its sha256, size and row count, and the files match.
 
 use crate::dataset::manifest::sha256_file;
-use crate::dataset::schema::{Table, SCHEMA_VERSION};
-use crate::dataset::{tables, MANIFEST_FILE};
+use crate::dataset::schema::SCHEMA_VERSION;
+use crate::dataset::{frames_file, tables, Split, CARD_FILE, CLASSES_FILE, MANIFEST_FILE, ROUTES_FILE};
 use crate::validate::{Check, Context, Outcome};
 
 pub struct ManifestMatchesFiles;
@@ -26,9 +26,26 @@ impl Check for ManifestMatchesFiles {
                 manifest.schema_version
             ));
         }
-        for table in Table::ALL {
-            if !manifest.files.contains_key(table.file_name()) {
-                offenders.push(format!("{MANIFEST_FILE}: does not list {}", table.file_name()));
+        for name in [ROUTES_FILE, CLASSES_FILE] {
+            if !manifest.files.contains_key(name) {
+                offenders.push(format!("{MANIFEST_FILE}: does not list {name}"));
+            }
+        }
+        // One frames file per split that has frames, with as many rows as the counts say.
+        for (split, count) in [(Split::Train, manifest.counts.train_frames), (Split::Test, manifest.counts.test_frames)]
+        {
+            let name = frames_file(split);
+            match manifest.files.get(&name) {
+                None if count > 0 => offenders.push(format!(
+                    "{MANIFEST_FILE}: counts.{}_frames is {count} but it does not list {name}",
+                    split.as_str()
+                )),
+                Some(entry) if entry.rows != Some(count) => offenders.push(format!(
+                    "{MANIFEST_FILE}: counts.{}_frames {count} disagrees with the {name} entry ({} rows)",
+                    split.as_str(),
+                    entry.rows.map_or("no".to_string(), |r| r.to_string())
+                )),
+                _ => {}
             }
         }
         for (name, entry) in &manifest.files {
@@ -56,16 +73,15 @@ impl Check for ManifestMatchesFiles {
             let mut extra: Vec<String> = entries
                 .flatten()
                 .map(|e| e.file_name().to_string_lossy().to_string())
-                .filter(|n| n != MANIFEST_FILE && !manifest.files.contains_key(n))
+                .filter(|n| n != MANIFEST_FILE && n != CARD_FILE && !manifest.files.contains_key(n))
                 .collect();
             extra.sort();
             offenders.extend(extra.into_iter().map(|n| format!("{n}: not listed in {MANIFEST_FILE}")));
         }
-        let frame_rows = manifest.files.get(Table::Frames.file_name()).and_then(|f| f.rows);
-        if frame_rows.is_some_and(|rows| rows != manifest.counts.frames) {
+        if manifest.counts.train_frames + manifest.counts.test_frames != manifest.counts.frames {
             offenders.push(format!(
-                "{MANIFEST_FILE}: counts.frames {} disagrees with the frames table entry",
-                manifest.counts.frames
+                "{MANIFEST_FILE}: counts.frames {} is not train {} + test {}",
+                manifest.counts.frames, manifest.counts.train_frames, manifest.counts.test_frames
             ));
         }
         let release = manifest.release_of.as_ref().map_or(String::new(), |r| {

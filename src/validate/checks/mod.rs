@@ -2,6 +2,7 @@
 
 mod angle_labels;
 mod augmentation_tags;
+mod card;
 mod classes;
 mod duplicate_images;
 mod images;
@@ -28,6 +29,7 @@ pub fn all() -> Vec<Box<dyn Check>> {
         Box::new(duplicate_images::NoDuplicateImagesAcrossSplits),
         Box::new(augmentation_tags::AugmentationTagsValid),
         Box::new(pictures::PicturesMatchPoses),
+        Box::new(card::CardMatchesManifest),
     ]
 }
 

@@ -14,7 +14,7 @@ impl Check for SchemaConformance {
     }
     fn run(&self, context: &Context) -> Outcome {
         let mut offenders = Vec::new();
-        for (table, schema) in &context.schemas {
+        for (table, file, schema) in &context.schemas {
             let published = match table.published() {
                 Ok(p) => p,
                 Err(e) => {
@@ -23,9 +23,10 @@ impl Check for SchemaConformance {
                 }
             };
             match schema {
-                Err(e) => offenders.push(format!("{}: {e}", table.file_name())),
-                Ok(schema) => offenders
-                    .extend(differences(&published, schema).into_iter().map(|d| format!("{}: {d}", table.file_name()))),
+                Err(e) => offenders.push(format!("{file}: {e}")),
+                Ok(schema) => {
+                    offenders.extend(differences(&published, schema).into_iter().map(|d| format!("{file}: {d}")))
+                }
             }
         }
         for (loaded, name) in [
@@ -40,7 +41,7 @@ impl Check for SchemaConformance {
         offenders.dedup();
         crate::validate::conclude(
             offenders,
-            format!("{} tables match schemas/v1", context.schemas.len()),
+            format!("{} table files match schemas/v1", context.schemas.len()),
             "schema problem(s)",
         )
     }
