@@ -8,8 +8,8 @@ cd "$(dirname "$0")/.."
 sudo_if_needed() { if [ "$(id -u)" -eq 0 ]; then "$@"; else sudo "$@"; fi; }
 
 # bubblewrap sandboxes process: policies (util-linux's prlimit and setpriv set its limits);
-# headless chromium renders the leaderboard page in its test.
-packages=(libgdal-dev gdal-bin pkg-config build-essential bubblewrap util-linux chromium)
+# headless chromium renders the leaderboard page in its test; ffmpeg decodes videos for `ingest --video`.
+packages=(libgdal-dev gdal-bin pkg-config build-essential bubblewrap util-linux chromium ffmpeg)
 # npm and pip may come from elsewhere than Debian (nvm, pyenv): use them where they are.
 command -v npm >/dev/null 2>&1 || packages+=(npm)
 python3 -m pip --version >/dev/null 2>&1 || packages+=(python3-pip)

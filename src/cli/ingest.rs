@@ -50,14 +50,23 @@ enum SplitArg {
 #[command(after_help = "Examples:\n  \
 uavnav ingest --log flight.csv --frames frames/ --out D            # CSV: time, lat, lon, altitude[, yaw, file]\n  \
 uavnav ingest --log DJI_0001.SRT --frames frames/ --out D --append # frames named ..._<FrameCnt>.jpg\n  \
-uavnav ingest --log photos/ --out D                               # geotagged JPEGs (EXIF GPS)")]
+uavnav ingest --log photos/ --out D                               # geotagged JPEGs (EXIF GPS)\n  \
+uavnav ingest --video DJI_0001.MP4 --out D                        # a DJI video and DJI_0001.SRT beside it")]
 pub struct IngestArgs {
     /// Flight log: a CSV file, a DJI .SRT track, or a folder of geotagged JPEGs
-    #[arg(long)]
-    log: PathBuf,
+    /// [default with --video: the .SRT beside the video]
+    #[arg(long, required_unless_present = "video")]
+    log: Option<PathBuf>,
     /// Folder of the frames (default: the log itself when it is a folder)
-    #[arg(long)]
+    #[arg(long, conflicts_with = "video")]
     frames: Option<PathBuf>,
+    /// A video (DJI MP4) whose SRT track names its frames by FrameCnt, instead of --frames
+    #[arg(long)]
+    video: Option<PathBuf>,
+    /// With --video: take one frame every this many seconds of flight
+    /// [default: the dataset's capture interval, 3 s for a new dataset]
+    #[arg(long, requires = "video")]
+    every_s: Option<f64>,
     /// Orthophoto the positions are projected into (for --append: the dataset's map)
     /// [default: maps/DC_rgb.tif in the data folder]
     #[arg(long)]
@@ -132,17 +141,26 @@ pub struct IngestArgs {
 }
 
 pub fn run_ingest(args: IngestArgs) -> Result<ExitCode> {
-    let frames = match &args.frames {
-        Some(dir) => dir.clone(),
-        None if args.log.is_dir() => args.log.clone(),
-        None => anyhow::bail!("--frames is needed unless --log is a folder of geotagged JPEGs"),
+    let log = match (&args.log, &args.video) {
+        (Some(log), _) => log.clone(),
+        (None, Some(video)) => uavnav::ingest::video::track_beside(video)
+            .with_context(|| format!("{}: no .SRT track beside it; pass it with --log", video.display()))?,
+        (None, None) => anyhow::bail!("--log is needed"),
+    };
+    let frames = match (&args.frames, &args.video) {
+        (Some(dir), _) => dir.clone(),
+        (None, Some(video)) => video.clone(),
+        (None, None) if log.is_dir() => log.clone(),
+        (None, None) => anyhow::bail!("--frames (or --video) is needed unless --log is a folder of geotagged JPEGs"),
     };
     if let Some(spacing) = args.resample_m {
         anyhow::ensure!(spacing.is_finite() && spacing > 0.0, "--resample-m must be a positive number of metres");
     }
     anyhow::ensure!(args.max_speed_mps.is_finite() && args.max_speed_mps > 0.0, "--max-speed-mps must be positive");
     let options = IngestOptions {
-        log: args.log.clone(),
+        log: log.clone(),
+        video: args.video.clone(),
+        every_s: args.every_s,
         format: args.format.map(|f| match f {
             FormatArg::Csv => LogFormat::Csv,
             FormatArg::Srt => LogFormat::Srt,
@@ -190,13 +208,14 @@ pub fn run_ingest(args: IngestArgs) -> Result<ExitCode> {
         seed: args.seed,
     };
     let progress = super::bar(0, "decode");
-    let summary = ingest(&options, &progress).with_context(|| format!("ingesting {}", args.log.display()))?;
+    let what = args.video.as_ref().unwrap_or(&log);
+    let summary = ingest(&options, &progress).with_context(|| format!("ingesting {}", what.display()))?;
     progress.finish_and_clear();
     let s = &summary;
     let c = &s.cleaning;
     println!(
         "ingested {} ({}{}) into {}: route {}, {} frames, {:.0} m",
-        args.log.display(),
+        what.display(),
         s.format.as_str(),
         s.matching
             .map_or(String::new(), |m| format!(", matched by {}", if m == Matching::Name { "name" } else { "time" })),
@@ -209,10 +228,28 @@ pub fn run_ingest(args: IngestArgs) -> Result<ExitCode> {
         "  log: {} records read, {} unparseable entries; cleaning dropped {} invalid, {} non-monotonic, {} duplicate, {} jump(s); {} off the map",
         c.input, s.log_problems, c.invalid, c.non_monotonic, c.duplicates, c.jumps, s.off_map
     );
-    println!(
-        "  frames: {} files, {} without a record, {} unreadable, {} dropped by resampling, {} turned to face the track",
-        s.frame_files, s.unmatched_frames, s.unreadable_frames, s.resampled_out, s.rotated_frames
-    );
+    match &s.video {
+        Some(v) => println!(
+            "  video: {} frames of {}x{} at {:.3} fps{}; {} taken, one every {} s; track blocks: {} missing, {} repeated, {} past the video's end; largest drift {:.3} s; {} dropped by resampling, {} turned to face the track",
+            v.video_frames,
+            v.width,
+            v.height,
+            v.fps,
+            if v.variable_rate { " (variable rate)" } else { "" },
+            v.taken.len(),
+            v.every_s,
+            v.blocks_missing,
+            v.blocks_extra,
+            v.blocks_beyond_video,
+            v.largest_drift_s,
+            s.resampled_out,
+            s.rotated_frames
+        ),
+        None => println!(
+            "  frames: {} files, {} without a record, {} unreadable, {} dropped by resampling, {} turned to face the track",
+            s.frame_files, s.unmatched_frames, s.unreadable_frames, s.resampled_out, s.rotated_frames
+        ),
+    }
     println!("  dataset: {} routes, {} frames", s.dataset_routes, s.dataset_frames);
     for problem in s.problems.iter().take(10) {
         println!("  note: {problem}");

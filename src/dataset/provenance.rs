@@ -1,5 +1,5 @@
 //! Where an ingested route came from, as the manifest records it: the log's format, what
-//! cleaning dropped, and every source file with its sha256. The flight-log parsers that fill
+//! cleaning dropped, every source file with its sha256, and for a video the frames taken. The flight-log parsers that fill
 //! these in are the `ingest` stage's.
 
 use std::path::Path;
@@ -65,6 +65,45 @@ pub struct IngestedRoute {
     /// Every source file (the log, then each frame) with its sha256, as in the routes table.
     pub sources: Vec<SourceFile>,
     pub cleaning: CleanReport,
+    /// For a flight ingested from its video: the video, what its track held, and the time of
+    /// every frame taken.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub video: Option<VideoReport>,
+}
+
+/// A track block taken, and its video frame.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct TakenFrame {
+    /// The block's `FrameCnt` (1-based); the video frame is `frame_count - 1`.
+    pub frame_count: u64,
+    /// The frame's presentation time in the video, seconds.
+    pub video_time_s: f64,
+    /// The block's time, seconds (epoch for absolute time stamps).
+    pub track_time_s: f64,
+}
+
+/// What the video and its track held, and what was taken.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct VideoReport {
+    pub video: String,
+    pub video_sha256: String,
+    pub width: u32,
+    pub height: u32,
+    pub video_frames: u64,
+    pub fps: f64,
+    pub variable_rate: bool,
+    pub every_s: f64,
+    /// Frame numbers within the track's range that no usable block names (missing from the
+    /// track, or dropped by cleaning or for lying off the map).
+    pub blocks_missing: u64,
+    /// Blocks naming a frame an earlier block already named (the first is kept).
+    pub blocks_extra: u64,
+    /// Blocks naming a frame past the video's end (a video shorter than its track).
+    pub blocks_beyond_video: u64,
+    /// Largest difference between a taken block's time and its frame's time in the video,
+    /// both counted from the first taken frame, seconds.
+    pub largest_drift_s: f64,
+    pub taken: Vec<TakenFrame>,
 }
 
 /// A source file and its sha256.

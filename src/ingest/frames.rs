@@ -127,6 +127,16 @@ pub(super) fn match_frames(
 /// (counter-clockwise) so its top faces the direction of travel. Returns the frame and the
 /// pixels that fell outside the source (black).
 pub(super) fn convert(image: &RgbImage, camera: &Camera, turn_deg: f64) -> (RgbImage, i32) {
+    let sized = fit(image, camera);
+    if turn_deg.abs() < 0.5 {
+        return (sized, 0);
+    }
+    turn(&sized, camera, turn_deg)
+}
+
+/// The first half of [`convert`]: centre-cropped to the camera's aspect and resized to its
+/// size. An image already of that size is returned as it is, so fitting twice changes nothing.
+pub(super) fn fit(image: &RgbImage, camera: &Camera) -> RgbImage {
     let (w, h) = (image.width(), image.height());
     let aspect = camera.width_px as f64 / camera.height_px as f64;
     let (cw, ch) = if w as f64 / h as f64 > aspect {
@@ -135,14 +145,15 @@ pub(super) fn convert(image: &RgbImage, camera: &Camera, turn_deg: f64) -> (RgbI
         (w, ((w as f64 / aspect).round() as u32).clamp(1, h))
     };
     let cropped = image::imageops::crop_imm(image, (w - cw) / 2, (h - ch) / 2, cw, ch).to_image();
-    let sized = if (cw, ch) == (camera.width_px, camera.height_px) {
+    if (cw, ch) == (camera.width_px, camera.height_px) {
         cropped
     } else {
         image::imageops::resize(&cropped, camera.width_px, camera.height_px, image::imageops::FilterType::CatmullRom)
-    };
-    if turn_deg.abs() < 0.5 {
-        return (sized, 0);
     }
+}
+
+/// The second half of [`convert`]: `sized` turned by `turn_deg` about its centre.
+fn turn(sized: &RgbImage, camera: &Camera, turn_deg: f64) -> (RgbImage, i32) {
     // Output offset (right, up) from the centre -> source offset, rotated by `turn_deg`.
     let (sin, cos) = turn_deg.to_radians().sin_cos();
     let (cx, cy) = ((camera.width_px as f64 - 1.0) / 2.0, (camera.height_px as f64 - 1.0) / 2.0);

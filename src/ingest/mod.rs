@@ -16,6 +16,7 @@ use serde::{Deserialize, Serialize};
 
 mod frames;
 pub mod log;
+pub mod video;
 mod write;
 
 use self::frames::{convert, match_frames, wrap_deg, Converted, Matched};
@@ -52,8 +53,13 @@ pub struct IngestOptions {
     pub log: PathBuf,
     /// `None`: from the path (folder: EXIF, `.srt`: SRT, else CSV).
     pub format: Option<LogFormat>,
-    /// The frames' folder (for EXIF folders, the log folder itself).
+    /// The frames' folder (for EXIF folders, the log folder itself; for a video, the video).
     pub frames: PathBuf,
+    /// A video whose frames the log's SRT blocks name by `FrameCnt`, instead of a folder.
+    pub video: Option<PathBuf>,
+    /// From a video: one frame every this many seconds of flight (`None`: the dataset's
+    /// capture interval).
+    pub every_s: Option<f64>,
     pub map: PathBuf,
     pub crs_override: Option<String>,
     pub out: PathBuf,
@@ -108,6 +114,8 @@ pub struct IngestSummary {
     pub length_m: f64,
     pub dataset_routes: usize,
     pub dataset_frames: u64,
+    /// From a video: what it and its track held, and the frames taken.
+    pub video: Option<video::VideoReport>,
 }
 
 fn invalid(path: &Path, reason: impl Into<String>) -> DatasetError {
@@ -133,7 +141,13 @@ pub fn ingest(options: &IngestOptions, progress: &ProgressBar) -> Result<IngestS
             ));
         }
     }
-    let frames = load_frames(options, &mut track, progress)?;
+    let every_s = options.every_s.unwrap_or_else(|| {
+        existing.as_ref().map_or(crate::route::Preset::paper().capture_interval_s, |m| m.preset.capture_interval_s)
+    });
+    let frames = match &options.video {
+        Some(path) => load_video(options, path, every_s, camera, &mut track, progress)?,
+        None => load_frames(options, &mut track, progress)?,
+    };
     let motion = Motion::of(&frames.frames);
     let converted = convert_frames(&frames.frames, &motion, camera)?;
     let rotated_frames = converted.iter().filter(|c| c.rotated).count();
@@ -182,6 +196,7 @@ pub fn ingest(options: &IngestOptions, progress: &ProgressBar) -> Result<IngestS
             .map(|(path, sha256)| SourceFile { path: path.clone(), sha256: sha256.clone() })
             .collect(),
         cleaning: track.cleaning,
+        video: frames.video.clone(),
     };
     let manifest = match existing {
         Some(mut manifest) => {
@@ -223,6 +238,7 @@ pub fn ingest(options: &IngestOptions, progress: &ProgressBar) -> Result<IngestS
         length_m,
         dataset_routes: routes.len(),
         dataset_frames: total_frames,
+        video: frames.video,
     })
 }
 
@@ -236,6 +252,14 @@ fn check_options(options: &IngestOptions) -> Result<(), DatasetError> {
     }
     if !(options.tolerance_s.is_finite() && options.tolerance_s >= 0.0) {
         return Err(invalid(&options.log, "the time tolerance must be >= 0 s"));
+    }
+    if let Some(every) = options.every_s {
+        if !(every.is_finite() && every > 0.0) {
+            return Err(invalid(&options.log, format!("--every-s {every}: must be a positive number of seconds")));
+        }
+    }
+    if options.video.is_some() && options.format.is_some_and(|f| f != LogFormat::Srt) {
+        return Err(invalid(&options.log, "a video's track must be its SRT (--format srt)"));
     }
     Ok(())
 }
@@ -329,6 +353,87 @@ struct LoadedFrames {
     unmatched: usize,
     unreadable: usize,
     resampled_out: usize,
+    video: Option<video::VideoReport>,
+}
+
+/// `matched` thinned to frames at least `spacing` metres apart; and how many were dropped.
+fn resample(matched: Vec<Matched>, spacing: Option<f64>) -> (Vec<Matched>, usize) {
+    let Some(spacing) = spacing else { return (matched, 0) };
+    let mut kept: Vec<Matched> = Vec::with_capacity(matched.len());
+    let mut dropped = 0;
+    for m in matched {
+        if kept.last().is_none_or(|last| last.position.distance_to(m.position) >= spacing) {
+            kept.push(m);
+        } else {
+            dropped += 1;
+        }
+    }
+    (kept, dropped)
+}
+
+/// Stage 2 for a video: its SRT blocks thinned to one every `every_s` seconds (and to
+/// `resample_m`), then only their frames decoded and fitted to the camera. Defects of the pair
+/// (missing, repeated or surplus blocks, a variable frame rate) are counted in the report and
+/// named in the track's problems.
+fn load_video(
+    options: &IngestOptions,
+    path: &Path,
+    every_s: f64,
+    camera: Camera,
+    track: &mut Track,
+    progress: &ProgressBar,
+) -> Result<LoadedFrames, DatasetError> {
+    if track.format != LogFormat::Srt {
+        return Err(invalid(&options.log, "a video's track must be an SRT file (one block per video frame)"));
+    }
+    let info = video::probe(path).map_err(|reason| invalid(path, reason))?;
+    let track_file = options.log.display().to_string();
+    let (taken, mut report) = video::select(&track.on_map, &info, every_s, &track_file, &mut track.problems);
+    let matched: Vec<Matched> = taken
+        .iter()
+        .map(|(i, f)| {
+            let (record, position) = track.on_map[*i].clone();
+            Matched { file: PathBuf::from(format!("{}#frame={}", path.display(), f.frame_count)), record, position }
+        })
+        .collect();
+    let (matched, resampled_out) = resample(matched, options.resample_m);
+    if matched.len() < 2 {
+        return Err(invalid(
+            path,
+            format!(
+                "{} usable frame(s) from {} video frames and {} track blocks; a route needs at least 2{}",
+                matched.len(),
+                info.frame_times_s.len(),
+                track.on_map.len(),
+                first_problems(&track.problems[track.log_problems..])
+            ),
+        ));
+    }
+    let wanted: Vec<u64> = matched.iter().map(|m| frame_number(&m.file) - 1).collect();
+    let kept: std::collections::BTreeSet<u64> = wanted.iter().map(|n| n + 1).collect();
+    report.taken.retain(|f| kept.contains(&f.frame_count));
+    progress.set_length(wanted.len() as u64);
+    let images = video::decode(path, &info, &wanted, &camera, progress).map_err(|reason| invalid(path, reason))?;
+    report.video = path.display().to_string();
+    report.video_sha256 = sha256_file(path)?.0;
+    if matched.iter().any(|m| m.record.altitude_m.is_none_or(|a| a <= 0.0)) && options.default_altitude_m().is_none() {
+        return Err(invalid(&options.log, "some blocks carry no positive altitude above ground; pass --altitude-m"));
+    }
+    Ok(LoadedFrames {
+        frames: matched.into_iter().zip(images).collect(),
+        matching: Matching::Name,
+        files: info.frame_times_s.len(),
+        unmatched: 0,
+        unreadable: 0,
+        resampled_out,
+        video: Some(report),
+    })
+}
+
+/// The frame number of a video frame's source name (`VIDEO#frame=N`).
+fn frame_number(file: &Path) -> u64 {
+    let name = file.to_string_lossy();
+    name.rsplit_once("#frame=").and_then(|(_, n)| n.parse().ok()).unwrap_or(0)
 }
 
 /// Stage 2: pair the frame files with the track's records, thin them to `resample_m`, and
@@ -346,18 +451,8 @@ fn load_frames(
     };
     let (mut matched, unmatched, nearest_gap_s) =
         match_frames(&files, &track.on_map, matching, options.tolerance_s, &mut track.problems);
-    let mut resampled_out = 0;
-    if let Some(spacing) = options.resample_m {
-        let mut kept: Vec<Matched> = Vec::with_capacity(matched.len());
-        for m in matched {
-            if kept.last().is_none_or(|last| last.position.distance_to(m.position) >= spacing) {
-                kept.push(m);
-            } else {
-                resampled_out += 1;
-            }
-        }
-        matched = kept;
-    }
+    let resampled_out;
+    (matched, resampled_out) = resample(matched, options.resample_m);
 
     progress.set_length(matched.len() as u64);
     let decoded: Vec<Result<RgbImage, String>> = matched
@@ -419,7 +514,7 @@ fn load_frames(
     {
         return Err(invalid(&options.log, "some records carry no positive altitude above ground; pass --altitude-m"));
     }
-    Ok(LoadedFrames { frames, matching, files: files.len(), unmatched, unreadable, resampled_out })
+    Ok(LoadedFrames { frames, matching, files: files.len(), unmatched, unreadable, resampled_out, video: None })
 }
 
 /// Where each frame was, when, and how it moved: the heading and speed of the leg that
@@ -524,9 +619,17 @@ fn new_route(
         source_files.push(options.log.display().to_string());
         source_sha256.push(log_sha256.clone());
     }
+    // A video's frames are named `VIDEO#frame=N`, each with the video's sha256.
+    let video_sha256 = match &options.video {
+        Some(path) => Some(sha256_file(path)?.0),
+        None => None,
+    };
     for (m, _) in frames {
         source_files.push(m.file.display().to_string());
-        source_sha256.push(sha256_file(&m.file)?.0);
+        source_sha256.push(match &video_sha256 {
+            Some(sha) => sha.clone(),
+            None => sha256_file(&m.file)?.0,
+        });
     }
     let route = RouteRecord {
         route_id,

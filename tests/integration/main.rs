@@ -21,6 +21,7 @@ mod scores;
 mod split;
 mod train;
 mod validate;
+mod video;
 
 use std::path::{Path, PathBuf};
 
