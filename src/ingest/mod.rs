@@ -409,6 +409,9 @@ fn load_video(
             ),
         ));
     }
+    if matched.iter().any(|m| m.record.altitude_m.is_none_or(|a| a <= 0.0)) && options.default_altitude_m().is_none() {
+        return Err(invalid(&options.log, "some blocks carry no positive altitude above ground; pass --altitude-m"));
+    }
     let wanted: Vec<u64> = matched.iter().map(|m| frame_number(&m.file) - 1).collect();
     let kept: std::collections::BTreeSet<u64> = wanted.iter().map(|n| n + 1).collect();
     report.taken.retain(|f| kept.contains(&f.frame_count));
@@ -416,9 +419,6 @@ fn load_video(
     let images = video::decode(path, &info, &wanted, &camera, progress).map_err(|reason| invalid(path, reason))?;
     report.video = path.display().to_string();
     report.video_sha256 = sha256_file(path)?.0;
-    if matched.iter().any(|m| m.record.altitude_m.is_none_or(|a| a <= 0.0)) && options.default_altitude_m().is_none() {
-        return Err(invalid(&options.log, "some blocks carry no positive altitude above ground; pass --altitude-m"));
-    }
     Ok(LoadedFrames {
         frames: matched.into_iter().zip(images).collect(),
         matching: Matching::Name,
