@@ -55,7 +55,7 @@ table=$(python3 - "$decoded" "$taken" $best_ingest $best_ffmpeg <<'PY'
 import sys
 decoded, taken = int(sys.argv[1]), int(sys.argv[2])
 wi, mi, wf, mf = float(sys.argv[3]), int(sys.argv[4]), float(sys.argv[5]), int(sys.argv[6])
-print("| | wall s | video frames decoded/s | frames written/s | peak memory MB |")
+print("| | wall s | video frames decoded/s | frames written/s | peak memory of its largest process, MB |")
 print("|---|---:|---:|---:|---:|")
 print(f"| `uavnav ingest --video` (to the dataset's 320x180 PNG frames, labelled, in Parquet) | {wi:.2f} | {decoded / wi:,.0f} | {taken / wi:.1f} | {mi / 1024:.0f} |")
 print(f"| `ffmpeg` extracting the same frames to full-size PNG alone | {wf:.2f} | {decoded / wf:,.0f} | {taken / wf:.1f} | {mf / 1024:.0f} |")
