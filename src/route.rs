@@ -29,7 +29,7 @@ pub enum RouteError {
     MapTooSmall { preset: String, width_m: f64, height_m: f64, reason: String },
     #[error("preset `{preset}`: {reason}")]
     InvalidPreset { preset: String, reason: String },
-    #[error("unknown preset `{0}` (known: paper, default, generalize, quick)")]
+    #[error("unknown preset `{0}` (known: paper, default, generalize, quick, nd)")]
     UnknownPreset(String),
     #[error("{path}: {reason}")]
     PresetFile { path: String, reason: String },
@@ -133,6 +133,21 @@ impl Preset {
         Preset { name: "quick".into(), base_routes: 12, ..Preset::default_map() }
     }
 
+    /// The North Dakota NAIP quarter quad of `../shared/maps/nd/` (5 m/px, 4.7 x 3.6 km), whose
+    /// two years (2010, 2015) test flights over imagery of another year than the dataset's:
+    /// same field of view, flown at 250-400 m, shared pair 3.5 km apart, 184 base routes.
+    pub fn nd() -> Preset {
+        Preset {
+            name: "nd".into(),
+            pair_distance_m: 3500.0,
+            min_pair_distance_m: 3000.0,
+            wander_m: 250.0,
+            min_route_length_m: 3500.0,
+            altitude_m: Range::new(250.0, 400.0),
+            ..Preset::paper()
+        }
+    }
+
     /// A built-in preset by name.
     ///
     /// # Errors
@@ -143,6 +158,7 @@ impl Preset {
             "default" => Ok(Preset::default_map()),
             "generalize" => Ok(Preset::generalize()),
             "quick" => Ok(Preset::quick()),
+            "nd" => Ok(Preset::nd()),
             other => Err(RouteError::UnknownPreset(other.to_string())),
         }
     }

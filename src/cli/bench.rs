@@ -90,6 +90,11 @@ pub struct BenchArgs {
     /// The dataset's map, if it is no longer where the manifest says
     #[arg(long)]
     map: Option<PathBuf>,
+    /// Fly over this orthophoto instead of the dataset's map (imagery of another year of the
+    /// same ground, in the same CRS): the flown views and candidate sets come from it; the end
+    /// frames and anything trained stay on the dataset's map
+    #[arg(long, value_name = "TIF")]
+    flight_map: Option<PathBuf>,
     /// CRS of a map that carries none (as given to `uavnav build --crs`)
     #[arg(long)]
     crs: Option<String>,
@@ -391,6 +396,9 @@ pub fn run_bench(args: BenchArgs) -> Result<ExitCode> {
     let mut world =
         World::open_split(&args.dataset, args.map.as_deref(), args.crs.clone(), Split::Test, !args.no_verify)
             .with_context(|| format!("opening {}", args.dataset.display()))?;
+    if let Some(path) = &args.flight_map {
+        world = world.with_flight_map(path)?;
+    }
     if !args.no_verify {
         // What the models read besides the routes: the classes (class centroids), and the
         // frames for the retrieval gallery. Each file is hashed once.
@@ -423,6 +431,7 @@ pub fn run_bench(args: BenchArgs) -> Result<ExitCode> {
         scenario: scenario.clone(),
         dataset_manifest_sha256: world.dataset.manifest_sha256.clone(),
         map_sha256: world.dataset.map_sha256.clone(),
+        flight_map_sha256: world.dataset.flight_map_sha256.clone(),
         shard,
     };
     let (journal, done) = if args.resume {

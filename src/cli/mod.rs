@@ -94,7 +94,7 @@ struct BuildArgs {
     /// data folder: $UAVNAV_DATA, ./data, or the repository's data/]
     #[arg(long)]
     map: Option<PathBuf>,
-    /// Built-in preset: paper, default, generalize or quick
+    /// Built-in preset: paper, default, generalize, quick or nd (the ND map of ../shared/maps/nd)
     #[arg(long, default_value = "quick", conflicts_with = "preset_file")]
     preset: String,
     /// A preset from a JSON file (the fields of the manifest's `preset`)

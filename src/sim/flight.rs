@@ -249,7 +249,7 @@ impl Flight {
         if self.step >= scenario.max_steps {
             return Err(Termination::StepLimit);
         }
-        if !world.map.georef.contains(self.position) {
+        if !world.view_map().georef.contains(self.position) {
             return Err(Termination::LeftMap);
         }
         self.started = Instant::now();
@@ -258,7 +258,7 @@ impl Flight {
             None => route.altitude_m,
         };
         let pose = Pose { position: self.position, altitude_m, heading_deg: self.heading };
-        let Ok((mut frame, _)) = world.renderer.render(&world.camera, &pose) else {
+        let Ok((mut frame, _)) = world.view_renderer().render(&world.camera, &pose) else {
             return Err(Termination::LeftMap);
         };
         let rendered = Instant::now();

@@ -49,6 +49,9 @@ pub struct RunIdentity {
     pub scenario: Scenario,
     pub dataset_manifest_sha256: String,
     pub map_sha256: String,
+    /// The map flown over instead of the dataset's (`--flight-map`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub flight_map_sha256: Option<String>,
     pub shard: Shard,
 }
 

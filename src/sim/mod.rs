@@ -35,6 +35,8 @@ pub enum SimError {
     Routes { dataset: PathBuf, reason: String },
     #[error("{path}: not the dataset's map: sha256 {found}, the manifest records {expected}")]
     MapMismatch { path: PathBuf, found: String, expected: String },
+    #[error("{path}: cannot fly over it (--flight-map): {reason}")]
+    FlightMap { path: PathBuf, reason: String },
     #[error("{path}: not as the dataset's manifest records it: {reason}")]
     Tampered { path: PathBuf, reason: String },
     #[error(

@@ -1,6 +1,8 @@
 //! The world flights happen in: the dataset's map and camera, its test-split routes with their
 //! end-point frames, and the candidate sets of matching policies (rendered once per route and
-//! shared by all its flights).
+//! shared by all its flights). With a flight map (`bench --flight-map`), the flown views and
+//! candidate sets come from another orthophoto of the same ground, in the same CRS (imagery of
+//! another year), while the end frames stay on the dataset's map.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -47,6 +49,11 @@ pub struct DatasetRef {
     /// `bench --no-verify`); the map is always checked.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub verified: Vec<String>,
+    /// The orthophoto flown over instead of the dataset's map (`--flight-map`), with its sha256.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub flight_map_path: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub flight_map_sha256: Option<String>,
 }
 
 /// Checks a dataset file against the sha256 and size its manifest records.
@@ -87,6 +94,8 @@ pub struct World {
     /// The manifest's record of each dataset file, for checking more of them later
     /// ([`World::verify_files`]) without reading the manifest again.
     manifest_files: BTreeMap<String, FileEntry>,
+    /// The map the views are flown over when it is not `map`.
+    flight: Option<(Orthophoto, Renderer)>,
 }
 
 fn render(renderer: &Renderer, camera: &Camera, pose: Pose, route_id: i32, what: &str) -> Result<RgbImage, SimError> {
@@ -202,8 +211,78 @@ impl World {
             map_path: map_path.display().to_string(),
             map_sha256: manifest.source_map.sha256,
             verified: if verify { vec![ROUTES_FILE.to_string()] } else { Vec::new() },
+            flight_map_path: None,
+            flight_map_sha256: None,
         };
-        Ok(World { map, renderer, camera, crs, routes, dataset: dataset_ref, manifest_files: manifest.files })
+        Ok(World {
+            map,
+            renderer,
+            camera,
+            crs,
+            routes,
+            dataset: dataset_ref,
+            manifest_files: manifest.files,
+            flight: None,
+        })
+    }
+
+    /// The map the views are flown over: the flight map, or the dataset's.
+    pub fn view_map(&self) -> &Orthophoto {
+        self.flight.as_ref().map_or(&self.map, |(map, _)| map)
+    }
+
+    /// The renderer of [`World::view_map`].
+    pub fn view_renderer(&self) -> &Renderer {
+        self.flight.as_ref().map_or(&self.renderer, |(_, renderer)| renderer)
+    }
+
+    /// Flies the views (and candidate sets) over `path` instead of the dataset's map; the end
+    /// frames stay the dataset map's, as anything trained on the dataset does.
+    ///
+    /// # Errors
+    /// An unreadable raster, a CRS other than the dataset map's, or a test route (its plan, or
+    /// the ground its camera sees at the route's altitude) not covered.
+    pub fn with_flight_map(mut self, path: &Path) -> Result<World, SimError> {
+        let refuse = |reason: String| SimError::FlightMap { path: path.to_path_buf(), reason };
+        if !path.exists() {
+            return Err(refuse("file not found".into()));
+        }
+        let flight = Orthophoto::open(path, &OpenOptions::default())?;
+        let (ours, theirs) = (&self.map.georef, &flight.georef);
+        let same_crs = match (&ours.crs_code, &theirs.crs_code) {
+            (Some(a), Some(b)) => a == b,
+            _ => ours.crs_wkt == theirs.crs_wkt,
+        };
+        if !same_crs {
+            let name = |g: &crate::geo::Georef| g.crs_code.clone().unwrap_or_else(|| g.crs_name.clone());
+            return Err(refuse(format!(
+                "its CRS is {}, the dataset's map's is {}: a flight map must be of the same ground in the same CRS",
+                name(theirs),
+                name(ours)
+            )));
+        }
+        for route in &self.routes {
+            let (w, h) = self.camera.footprint_m(route.altitude_m);
+            let reach = (w * w + h * h).sqrt() / 2.0;
+            let uncovered = route.plan.vertices().iter().find(|p| {
+                [(-reach, -reach), (-reach, reach), (reach, -reach), (reach, reach)]
+                    .iter()
+                    .any(|(dx, dy)| !theirs.contains(MapPoint::new(p.x_m + dx, p.y_m + dy)))
+            });
+            if let Some(p) = uncovered {
+                let b = theirs.bounds();
+                return Err(refuse(format!(
+                    "it does not cover test route {}: the view around ({:.0}, {:.0}) reaches {reach:.0} m beyond it,                      and the map spans x {:.0} to {:.0}, y {:.0} to {:.0}",
+                    route.route_id, p.x_m, p.y_m, b.min_x_m, b.max_x_m, b.min_y_m, b.max_y_m
+                )));
+            }
+        }
+        let (sha256, _) = sha256_file(path)?;
+        self.dataset.flight_map_path = Some(path.display().to_string());
+        self.dataset.flight_map_sha256 = Some(sha256);
+        let renderer = Renderer::new(&flight);
+        self.flight = Some((flight, renderer));
+        Ok(self)
     }
 
     /// Checks more files of the world's dataset (those a policy reads: the classes, the
@@ -279,9 +358,9 @@ impl World {
         for (dx, dy) in candidate_offsets(count, spacing_m) {
             let position = MapPoint::new(centre.x_m + dx, centre.y_m + dy);
             // A candidate beyond the map edge is a grey view at a known position.
-            let image = if self.map.georef.contains(position) {
+            let image = if self.view_map().georef.contains(position) {
                 let pose = Pose { position, altitude_m: route.altitude_m, heading_deg };
-                self.renderer.render(&self.camera, &pose).map(|(image, _)| image).map_err(|e| e.to_string())?
+                self.view_renderer().render(&self.camera, &pose).map(|(image, _)| image).map_err(|e| e.to_string())?
             } else {
                 RgbImage::from_pixel(self.camera.width_px, self.camera.height_px, image::Rgb([128, 128, 128]))
             };

@@ -10,6 +10,7 @@ mod cluster;
 mod datadir;
 mod docs;
 mod env;
+mod flight_map;
 mod geo_inputs;
 mod ingest;
 mod layers;
