@@ -110,10 +110,14 @@ pub fn header(manifest: &Manifest) -> String {
     y
 }
 
+/// The source map's file name (the card shows no machine's folders).
+fn map_file_name(manifest: &Manifest) -> String {
+    let path = &manifest.source_map.path;
+    Path::new(path).file_name().map_or_else(|| path.clone(), |n| n.to_string_lossy().into_owned())
+}
+
 fn pretty_name(manifest: &Manifest) -> String {
-    let map = Path::new(&manifest.source_map.path)
-        .file_name()
-        .map_or_else(|| manifest.source_map.path.clone(), |n| n.to_string_lossy().into_owned());
+    let map = map_file_name(manifest);
     let release = if manifest.release_of.is_some() { ", participants' release" } else { "" };
     format!("UAV navigation routes over {map} (preset {}{release})", manifest.preset.name)
 }
@@ -169,7 +173,7 @@ pub fn render(manifest: &Manifest) -> String {
     t += &format!("| split | {} |\n\n", split_rule(&m.split));
     t += &format!(
         "## Source map\n\n`{}`, sha256 `{}`, {} x {} px at {:.2} m/px, CRS {}. Licence: {}.\n\n",
-        Path::new(&map.path).file_name().map_or_else(|| map.path.clone(), |n| n.to_string_lossy().into_owned()),
+        map_file_name(m),
         map.sha256,
         map.width_px,
         map.height_px,

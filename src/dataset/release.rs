@@ -104,37 +104,35 @@ pub fn release_dataset(
     let (mut frames, mut withheld_frames) = (0u64, 0u64);
     let mut class_counts: BTreeMap<i32, i64> = BTreeMap::new();
     progress.set_length(manifest.counts.frames);
-    for frames_in in &parts {
-        for batch in tables::open_reader(frames_in, None)? {
-            let batch = batch.map_err(|e| DatasetError::Parquet { path: frames_in.clone(), reason: e.to_string() })?;
-            let columns = tables::Columns::new(frames_in, &batch);
-            let (route_ids, splits, class_ids) =
-                (columns.i32("route_id")?, columns.str("split")?, columns.i32("class_id")?);
-            let mut keep = Vec::with_capacity(batch.num_rows());
-            for row in 0..batch.num_rows() {
-                let route = route_ids.value(row);
-                let train = kept.contains(&route);
-                if train != (splits.value(row) == Split::Train.as_str()) {
-                    return Err(invalid(
-                        frames_in,
-                        format!("row of route {route} has split {}, its route does not", splits.value(row)),
-                    ));
-                }
-                if train {
-                    *class_counts.entry(class_ids.value(row)).or_default() += 1;
-                    frames += 1;
-                } else {
-                    withheld_frames += 1;
-                }
-                keep.push(train);
+    for item in tables::frame_batches(&parts, None) {
+        let (frames_in, batch) = item?;
+        let columns = tables::Columns::new(frames_in, &batch);
+        let (route_ids, splits, class_ids) =
+            (columns.i32("route_id")?, columns.str("split")?, columns.i32("class_id")?);
+        let mut keep = Vec::with_capacity(batch.num_rows());
+        for row in 0..batch.num_rows() {
+            let route = route_ids.value(row);
+            let train = kept.contains(&route);
+            if train != (splits.value(row) == Split::Train.as_str()) {
+                return Err(invalid(
+                    frames_in,
+                    format!("row of route {route} has split {}, its route does not", splits.value(row)),
+                ));
             }
-            let filtered = arrow_select::filter::filter_record_batch(&batch, &BooleanArray::from(keep))
-                .map_err(|e| DatasetError::Parquet { path: frames_in.clone(), reason: e.to_string() })?;
-            if filtered.num_rows() > 0 {
-                writers.write(&filtered, &vec![Split::Train; filtered.num_rows()])?;
+            if train {
+                *class_counts.entry(class_ids.value(row)).or_default() += 1;
+                frames += 1;
+            } else {
+                withheld_frames += 1;
             }
-            progress.inc(batch.num_rows() as u64);
+            keep.push(train);
         }
+        let filtered = arrow_select::filter::filter_record_batch(&batch, &BooleanArray::from(keep))
+            .map_err(|e| DatasetError::Parquet { path: frames_in.to_path_buf(), reason: e.to_string() })?;
+        if filtered.num_rows() > 0 {
+            writers.write(&filtered, &vec![Split::Train; filtered.num_rows()])?;
+        }
+        progress.inc(batch.num_rows() as u64);
     }
     let known = writers.close()?;
 

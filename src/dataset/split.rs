@@ -124,26 +124,24 @@ pub fn resplit_dataset(dataset: &Path, rule: &SplitRule) -> Result<ResplitSummar
     let mut writers = tables::SplitWriters::new(staging.path());
     let (mut train_frames, mut test_frames) = (0u64, 0u64);
     let parts = super::frame_parts(dataset)?;
-    for frames_in in &parts {
-        for batch in tables::open_reader(frames_in, None)? {
-            let batch = batch.map_err(|e| DatasetError::Parquet { path: frames_in.clone(), reason: e.to_string() })?;
-            let route_ids = tables::Columns::new(frames_in, &batch).i32("route_id")?;
-            let mut splits = Vec::with_capacity(batch.num_rows());
-            for route_id in route_ids.values() {
-                let split = route_split.get(route_id).copied().ok_or_else(|| DatasetError::Invalid {
-                    path: frames_in.clone(),
-                    reason: format!("frame of route {route_id}, which the routes table does not have"),
-                })?;
-                match split {
-                    Split::Train => train_frames += 1,
-                    Split::Test => test_frames += 1,
-                }
-                splits.push(split);
+    for item in tables::frame_batches(&parts, None) {
+        let (frames_in, batch) = item?;
+        let route_ids = tables::Columns::new(frames_in, &batch).i32("route_id")?;
+        let mut splits = Vec::with_capacity(batch.num_rows());
+        for route_id in route_ids.values() {
+            let split = route_split.get(route_id).copied().ok_or_else(|| DatasetError::Invalid {
+                path: frames_in.to_path_buf(),
+                reason: format!("frame of route {route_id}, which the routes table does not have"),
+            })?;
+            match split {
+                Split::Train => train_frames += 1,
+                Split::Test => test_frames += 1,
             }
-            let batch = tables::replace_string_column(&batch, "split", splits.iter().map(|s| s.as_str()))
-                .map_err(|e| DatasetError::Parquet { path: frames_in.clone(), reason: e.to_string() })?;
-            writers.write(&batch, &splits)?;
+            splits.push(split);
         }
+        let batch = tables::replace_string_column(&batch, "split", splits.iter().map(|s| s.as_str()))
+            .map_err(|e| DatasetError::Parquet { path: frames_in.to_path_buf(), reason: e.to_string() })?;
+        writers.write(&batch, &splits)?;
     }
     let known = writers.close()?;
     let frame_files: Vec<&std::ffi::OsStr> = parts.iter().filter_map(|p| p.file_name()).collect();

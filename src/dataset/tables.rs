@@ -603,6 +603,22 @@ pub fn read_frame_records(path: &Path) -> Result<Vec<FrameRecord>, DatasetError>
     Ok(records)
 }
 
+/// Every batch of the frames files `parts` ([`super::frame_parts`]) in order, with the file
+/// it came from; a file that cannot be opened or read yields its error in turn.
+pub fn frame_batches<'a>(
+    parts: &'a [PathBuf],
+    columns: Option<&'a [&'a str]>,
+) -> impl Iterator<Item = Result<(&'a Path, RecordBatch), DatasetError>> + 'a {
+    parts.iter().flat_map(move |path| -> Box<dyn Iterator<Item = Result<(&'a Path, RecordBatch), DatasetError>>> {
+        match open_reader(path, columns) {
+            Ok(reader) => {
+                Box::new(reader.map(move |batch| batch.map(|b| (path.as_path(), b)).map_err(arrow_err(path))))
+            }
+            Err(e) => Box::new(std::iter::once(Err(e))),
+        }
+    })
+}
+
 /// All frame records of a dataset directory, every split, in frame-id order.
 ///
 /// # Errors

@@ -356,19 +356,32 @@ struct LoadedFrames {
     video: Option<video::VideoReport>,
 }
 
-/// `matched` thinned to frames at least `spacing` metres apart; and how many were dropped.
-fn resample(matched: Vec<Matched>, spacing: Option<f64>) -> (Vec<Matched>, usize) {
-    let Some(spacing) = spacing else { return (matched, 0) };
-    let mut kept: Vec<Matched> = Vec::with_capacity(matched.len());
+/// `items` thinned to those at least `spacing` metres from the previous one kept; and how
+/// many were dropped.
+fn resample<T>(items: Vec<T>, position: impl Fn(&T) -> MapPoint, spacing: Option<f64>) -> (Vec<T>, usize) {
+    let Some(spacing) = spacing else { return (items, 0) };
+    let mut kept: Vec<T> = Vec::with_capacity(items.len());
     let mut dropped = 0;
-    for m in matched {
-        if kept.last().is_none_or(|last| last.position.distance_to(m.position) >= spacing) {
-            kept.push(m);
+    for item in items {
+        if kept.last().is_none_or(|last| position(last).distance_to(position(&item)) >= spacing) {
+            kept.push(item);
         } else {
             dropped += 1;
         }
     }
     (kept, dropped)
+}
+
+/// Refuses frames whose records carry no positive height above ground when there is no
+/// `--altitude-m` to stand in.
+fn check_altitudes<'a>(
+    options: &IngestOptions,
+    mut records: impl Iterator<Item = &'a LogRecord>,
+) -> Result<(), DatasetError> {
+    if records.any(|r| r.altitude_m.is_none_or(|a| a <= 0.0)) && options.default_altitude_m().is_none() {
+        return Err(invalid(&options.log, "some records carry no positive altitude above ground; pass --altitude-m"));
+    }
+    Ok(())
 }
 
 /// Stage 2 for a video: its SRT blocks thinned to one every `every_s` seconds (and to
@@ -389,6 +402,7 @@ fn load_video(
     let info = video::probe(path).map_err(|reason| invalid(path, reason))?;
     let track_file = options.log.display().to_string();
     let (taken, mut report) = video::select(&track.on_map, &info, every_s, &track_file, &mut track.problems);
+    let (taken, resampled_out) = resample(taken, |(i, _)| track.on_map[*i].1, options.resample_m);
     let matched: Vec<Matched> = taken
         .iter()
         .map(|(i, f)| {
@@ -396,7 +410,6 @@ fn load_video(
             Matched { file: PathBuf::from(format!("{}#frame={}", path.display(), f.frame_count)), record, position }
         })
         .collect();
-    let (matched, resampled_out) = resample(matched, options.resample_m);
     if matched.len() < 2 {
         return Err(invalid(
             path,
@@ -409,12 +422,9 @@ fn load_video(
             ),
         ));
     }
-    if matched.iter().any(|m| m.record.altitude_m.is_none_or(|a| a <= 0.0)) && options.default_altitude_m().is_none() {
-        return Err(invalid(&options.log, "some blocks carry no positive altitude above ground; pass --altitude-m"));
-    }
-    let wanted: Vec<u64> = matched.iter().map(|m| frame_number(&m.file) - 1).collect();
-    let kept: std::collections::BTreeSet<u64> = wanted.iter().map(|n| n + 1).collect();
-    report.taken.retain(|f| kept.contains(&f.frame_count));
+    check_altitudes(options, matched.iter().map(|m| &m.record))?;
+    let wanted: Vec<u64> = taken.iter().map(|(_, f)| f.frame_count - 1).collect();
+    report.taken = taken.into_iter().map(|(_, f)| f).collect();
     progress.set_length(wanted.len() as u64);
     let images = video::decode(path, &info, &wanted, &camera, progress).map_err(|reason| invalid(path, reason))?;
     report.video = path.display().to_string();
@@ -428,12 +438,6 @@ fn load_video(
         resampled_out,
         video: Some(report),
     })
-}
-
-/// The frame number of a video frame's source name (`VIDEO#frame=N`).
-fn frame_number(file: &Path) -> u64 {
-    let name = file.to_string_lossy();
-    name.rsplit_once("#frame=").and_then(|(_, n)| n.parse().ok()).unwrap_or(0)
 }
 
 /// Stage 2: pair the frame files with the track's records, thin them to `resample_m`, and
@@ -452,7 +456,7 @@ fn load_frames(
     let (mut matched, unmatched, nearest_gap_s) =
         match_frames(&files, &track.on_map, matching, options.tolerance_s, &mut track.problems);
     let resampled_out;
-    (matched, resampled_out) = resample(matched, options.resample_m);
+    (matched, resampled_out) = resample(matched, |m| m.position, options.resample_m);
 
     progress.set_length(matched.len() as u64);
     let decoded: Vec<Result<RgbImage, String>> = matched
@@ -509,11 +513,7 @@ fn load_frames(
             ),
         ));
     }
-    if frames.iter().any(|(m, _)| m.record.altitude_m.is_none_or(|a| a <= 0.0))
-        && options.default_altitude_m().is_none()
-    {
-        return Err(invalid(&options.log, "some records carry no positive altitude above ground; pass --altitude-m"));
-    }
+    check_altitudes(options, frames.iter().map(|(m, _)| &m.record))?;
     Ok(LoadedFrames { frames, matching, files: files.len(), unmatched, unreadable, resampled_out, video: None })
 }
 
@@ -665,19 +665,15 @@ fn write_frames(
     let mut writers = tables::SplitWriters::new(dir);
     let by_id: BTreeMap<i64, usize> = all_frames.iter().enumerate().map(|(i, f)| (f.frame_id, i)).collect();
     if append {
-        for old_path in crate::dataset::frame_parts(&options.out)? {
-            for batch in tables::open_reader(&old_path, None)? {
-                let batch =
-                    batch.map_err(|e| DatasetError::Parquet { path: old_path.clone(), reason: e.to_string() })?;
-                let records = tables::frame_records(&old_path, &batch)?;
-                let images = tables::Columns::new(&old_path, &batch).image_bytes()?;
-                let relabelled: Vec<FrameRecord> = records
-                    .iter()
-                    .map(|r| by_id.get(&r.frame_id).map_or(r.clone(), |&i| all_frames[i].clone()))
-                    .collect();
-                let images: Vec<Vec<u8>> = (0..records.len()).map(|i| images.value(i).to_vec()).collect();
-                writers.write_records(&relabelled, &images)?;
-            }
+        let parts = crate::dataset::frame_parts(&options.out)?;
+        for item in tables::frame_batches(&parts, None) {
+            let (old_path, batch) = item?;
+            let records = tables::frame_records(old_path, &batch)?;
+            let images = tables::Columns::new(old_path, &batch).image_bytes()?;
+            let relabelled: Vec<FrameRecord> =
+                records.iter().map(|r| by_id.get(&r.frame_id).map_or(r.clone(), |&i| all_frames[i].clone())).collect();
+            let images: Vec<Vec<u8>> = (0..records.len()).map(|i| images.value(i).to_vec()).collect();
+            writers.write_records(&relabelled, &images)?;
         }
     }
     let new_start = all_frames.len() - pngs.len();

@@ -156,33 +156,30 @@ pub fn dataset_features(
     progress.set_length(rows_total);
     let mut out =
         DatasetFeatures { records: Vec::new(), features: Vec::new(), width: backbone.width(), computed: 0, cached: 0 };
-    for path in &parts {
-        for batch in tables::open_reader(path, None)? {
-            let batch = batch
-                .map_err(|e| crate::dataset::DatasetError::Parquet { path: path.clone(), reason: e.to_string() })?;
-            let records = tables::frame_records(path, &batch)?;
-            let images = tables::Columns::new(path, &batch).image_bytes()?;
-            let rows: Vec<Result<(Vec<f32>, bool), FeatureError>> = (0..records.len())
-                .into_par_iter()
-                .map(|i| {
-                    let result = cache
-                        .features(backbone, images.value(i))
-                        .map_err(|reason| FeatureError::Frame { frame_id: records[i].frame_id, reason });
-                    progress.inc(1);
-                    result
-                })
-                .collect();
-            for row in rows {
-                let (features, hit) = row?;
-                out.features.extend(features);
-                if hit {
-                    out.cached += 1;
-                } else {
-                    out.computed += 1;
-                }
+    for item in tables::frame_batches(&parts, None) {
+        let (path, batch) = item?;
+        let records = tables::frame_records(path, &batch)?;
+        let images = tables::Columns::new(path, &batch).image_bytes()?;
+        let rows: Vec<Result<(Vec<f32>, bool), FeatureError>> = (0..records.len())
+            .into_par_iter()
+            .map(|i| {
+                let result = cache
+                    .features(backbone, images.value(i))
+                    .map_err(|reason| FeatureError::Frame { frame_id: records[i].frame_id, reason });
+                progress.inc(1);
+                result
+            })
+            .collect();
+        for row in rows {
+            let (features, hit) = row?;
+            out.features.extend(features);
+            if hit {
+                out.cached += 1;
+            } else {
+                out.computed += 1;
             }
-            out.records.extend(records);
         }
+        out.records.extend(records);
     }
     if let Some(order) = tables::frame_id_order(&out.records) {
         out.records = order.iter().map(|&i| out.records[i].clone()).collect();
@@ -200,15 +197,13 @@ pub fn dataset_features(
 pub fn dataset_frames(dataset: &Path, width: usize) -> Result<(DatasetFeatures, Vec<Vec<u8>>), FeatureError> {
     let mut out = DatasetFeatures { records: Vec::new(), features: Vec::new(), width, computed: 0, cached: 0 };
     let mut encoded = Vec::new();
-    for path in crate::dataset::frame_parts(dataset)? {
-        for batch in tables::open_reader(&path, None)? {
-            let batch = batch
-                .map_err(|e| crate::dataset::DatasetError::Parquet { path: path.clone(), reason: e.to_string() })?;
-            let records = tables::frame_records(&path, &batch)?;
-            let images = tables::Columns::new(&path, &batch).image_bytes()?;
-            encoded.extend((0..records.len()).map(|i| images.value(i).to_vec()));
-            out.records.extend(records);
-        }
+    let parts = crate::dataset::frame_parts(dataset)?;
+    for item in tables::frame_batches(&parts, None) {
+        let (path, batch) = item?;
+        let records = tables::frame_records(path, &batch)?;
+        let images = tables::Columns::new(path, &batch).image_bytes()?;
+        encoded.extend((0..records.len()).map(|i| images.value(i).to_vec()));
+        out.records.extend(records);
     }
     if let Some(order) = tables::frame_id_order(&out.records) {
         out.records = order.iter().map(|&i| out.records[i].clone()).collect();

@@ -106,26 +106,33 @@ impl Context {
     /// Reads a dataset directory; what cannot be read is recorded, not returned as an error.
     pub fn load(dir: &Path, options: &ValidateOptions, progress: &ProgressBar) -> Context {
         let manifest = Manifest::read(dir).map_err(|e| e.to_string());
+        // The frames files, listed once (from the manifest) for every reader below.
+        let parts = crate::dataset::frame_parts(dir).map_err(|e| e.to_string());
         let mut schemas = Vec::new();
         for table in Table::ALL {
-            match table.files(dir) {
+            let files = match table {
+                Table::Frames => parts.clone(),
+                _ => table.files(dir).map_err(|e| e.to_string()),
+            };
+            match files {
                 Ok(files) => schemas.extend(files.iter().map(|f| {
                     let name = f.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
                     (table, name, tables::file_schema(f).map_err(|e| e.to_string()))
                 })),
-                Err(e) => schemas.push((table, format!("{} table", table.name()), Err(e.to_string()))),
+                Err(e) => schemas.push((table, format!("{} table", table.name()), Err(e))),
             }
         }
-        let parts = crate::dataset::frame_parts(dir);
-        let (frames, images, thumbnails, misplaced_frames) =
-            match parts.and_then(|parts| read_frames_and_images(&parts, options, progress)) {
-                Ok((f, i, t, m)) => (Ok(f), Ok(i), Ok(t), m),
-                Err(e) => (Err(e.to_string()), Err(e.to_string()), Err(e.to_string()), Vec::new()),
-            };
-        let frame_tags = crate::dataset::frame_parts(dir).and_then(|parts| {
+        let (frames, images, thumbnails, misplaced_frames) = match parts
+            .clone()
+            .and_then(|parts| read_frames_and_images(&parts, options, progress).map_err(|e| e.to_string()))
+        {
+            Ok((f, i, t, m)) => (Ok(f), Ok(i), Ok(t), m),
+            Err(e) => (Err(e.clone()), Err(e.clone()), Err(e), Vec::new()),
+        };
+        let frame_tags = parts.and_then(|parts| {
             let mut rows = Vec::new();
             for part in parts {
-                rows.extend(read_tags(&part, &["frame_id", "route_id", "augmentation"])?);
+                rows.extend(read_tags(&part, &["frame_id", "route_id", "augmentation"]).map_err(|e| e.to_string())?);
             }
             Ok(rows)
         });
@@ -140,8 +147,7 @@ impl Context {
             routes: tables::read_routes(&dir.join(ROUTES_FILE)).map_err(|e| e.to_string()),
             classes: tables::read_classes(&dir.join(CLASSES_FILE)).map_err(|e| e.to_string()),
             frame_tags: frame_tags
-                .map(|rows| rows.into_iter().map(|(ids, tag)| (ids[0], ids[1] as i32, tag)).collect())
-                .map_err(|e| e.to_string()),
+                .map(|rows| rows.into_iter().map(|(ids, tag)| (ids[0], ids[1] as i32, tag)).collect()),
             misplaced_frames,
             route_tags: read_tags(&dir.join(ROUTES_FILE), &["route_id", "augmentation"])
                 .map(|rows| rows.into_iter().map(|(ids, tag)| (ids[0] as i32, tag)).collect())
@@ -233,30 +239,28 @@ fn read_frames_and_images(
     progress.set_length(rows);
     let sampled = sample_rows(rows as usize, options);
     let (mut frames, mut images, mut thumbnails, mut misplaced) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-    for path in parts {
+    for item in tables::frame_batches(parts, None) {
+        let (path, batch) = item?;
         let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
         let file_split = Split::ALL.into_iter().find(|s| name == crate::dataset::frames_file(*s));
-        for batch in tables::open_reader(path, None)? {
-            let batch = batch.map_err(|e| DatasetError::Parquet { path: path.to_path_buf(), reason: e.to_string() })?;
-            let first = frames.len();
-            let records = tables::frame_records(path, &batch)?;
-            if let Some(split) = file_split {
-                misplaced.extend(records.iter().filter(|f| f.split != split).map(|f| {
-                    format!("{name}: frame_id {} (route {}) has split {}", f.frame_id, f.route_id, f.split.as_str())
-                }));
-            }
-            frames.extend(records);
-            let bytes = tables::Columns::new(path, &batch).image_bytes()?;
-            let decoded: Vec<(DecodedImage, Option<Thumbnail>)> = (0..bytes.len())
-                .into_par_iter()
-                .map(|i| decode(bytes.value(i), sampled.get(first + i).copied().unwrap_or(false)))
-                .collect();
-            for (image, thumb) in decoded {
-                images.push(image);
-                thumbnails.push(thumb);
-            }
-            progress.inc(batch.num_rows() as u64);
+        let first = frames.len();
+        let records = tables::frame_records(path, &batch)?;
+        if let Some(split) = file_split {
+            misplaced.extend(records.iter().filter(|f| f.split != split).map(|f| {
+                format!("{name}: frame_id {} (route {}) has split {}", f.frame_id, f.route_id, f.split.as_str())
+            }));
         }
+        frames.extend(records);
+        let bytes = tables::Columns::new(path, &batch).image_bytes()?;
+        let decoded: Vec<(DecodedImage, Option<Thumbnail>)> = (0..bytes.len())
+            .into_par_iter()
+            .map(|i| decode(bytes.value(i), sampled.get(first + i).copied().unwrap_or(false)))
+            .collect();
+        for (image, thumb) in decoded {
+            images.push(image);
+            thumbnails.push(thumb);
+        }
+        progress.inc(batch.num_rows() as u64);
     }
     Ok((frames, images, thumbnails, misplaced))
 }

@@ -40,6 +40,14 @@ for line in sys.stdin:
     print(json.dumps(reply), flush=True)
 "#;
 
+/// The tiny dataset built on the 2010 map, in `dir/nd`.
+fn nd_dataset(dir: &Path) -> PathBuf {
+    let dataset = dir.join("nd");
+    let options = uavnav::dataset::BuildOptions { map: nd_map("2010"), ..tiny_options(&dataset) };
+    build_dataset(&options, &ProgressBar::hidden()).unwrap();
+    dataset
+}
+
 fn flights(out: &Path) -> Value {
     identity(results(out))["flights"].clone()
 }
@@ -47,9 +55,7 @@ fn flights(out: &Path) -> Value {
 #[test]
 fn the_other_years_views_are_flown_and_nothing_else_changes() {
     let dir = tempdir().unwrap();
-    let dataset = dir.path().join("nd");
-    let options = uavnav::dataset::BuildOptions { map: nd_map("2010"), ..tiny_options(&dataset) };
-    build_dataset(&options, &ProgressBar::hidden()).unwrap();
+    let dataset = nd_dataset(dir.path());
     let other = nd_map("2015");
     let flight_map = ["--flight-map", other.to_str().unwrap()];
 
@@ -76,9 +82,7 @@ fn the_other_years_views_are_flown_and_nothing_else_changes() {
 #[test]
 fn a_flight_map_of_another_crs_or_ground_is_refused_with_the_reason() {
     let dir = tempdir().unwrap();
-    let dataset = dir.path().join("nd");
-    let options = uavnav::dataset::BuildOptions { map: nd_map("2010"), ..tiny_options(&dataset) };
-    build_dataset(&options, &ProgressBar::hidden()).unwrap();
+    let dataset = nd_dataset(dir.path());
     // The 2015 map's north-west corner only, 1 x 1 km.
     let corner = dir.path().join("corner.tif");
     let status = Command::new("gdal_translate")
