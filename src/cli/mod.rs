@@ -31,6 +31,11 @@ pub fn default_map() -> PathBuf {
 pub struct Cli {
     #[command(subcommand)]
     command: Command,
+    /// Memory for orthophoto pixels, MiB: a map that fits is held in memory, a larger one
+    /// (a mosaic, a VRT) is read window by window through a tile cache of this size [default:
+    /// a quarter of the memory the process may use]
+    #[arg(long, global = true, value_name = "MB", value_parser = clap::value_parser!(u64).range(1..))]
+    map_cache_mb: Option<u64>,
 }
 
 #[derive(Subcommand)]
@@ -278,8 +283,18 @@ fn run_build(args: BuildArgs) -> Result<ExitCode> {
     if let Some(mb) = peak_memory_mb() {
         println!("  peak memory {mb:.0} MB");
     }
+    println!("  map: {}", map_holding(s.map_in_memory));
     println!("  preview: {}", args.out.join(uavnav::dataset::PREVIEW_FILE).display());
     Ok(ExitCode::SUCCESS)
+}
+
+/// How a map was held, for the summaries.
+pub fn map_holding(in_memory: bool) -> String {
+    if in_memory {
+        "held in memory".to_string()
+    } else {
+        format!("read by windows, tile cache up to {} MiB (--map-cache-mb)", uavnav::geo::map_memory_bytes() >> 20)
+    }
 }
 
 fn run_split(args: SplitArgs) -> Result<ExitCode> {
@@ -387,6 +402,9 @@ fn run_augment(args: AugmentArgs) -> Result<ExitCode> {
 /// Parses the command line and runs it. Exit codes: 0 success, 1 validation failed, 2 error.
 pub fn run() -> ExitCode {
     let cli = Cli::parse();
+    if let Some(mb) = cli.map_cache_mb {
+        uavnav::geo::set_map_memory_mb(mb);
+    }
     let result = match cli.command {
         Command::Build(args) => run_build(args),
         Command::Split(args) => run_split(args),

@@ -72,6 +72,8 @@ pub struct BuildSummary {
     /// Wall time from the first render to the closed frames table.
     pub frames_wall_s: f64,
     pub threads: usize,
+    /// Whether the map was held in memory (or read by windows through the tile cache).
+    pub map_in_memory: bool,
 }
 
 impl BuildSummary {
@@ -264,6 +266,7 @@ fn build_in_pool(options: &BuildOptions, progress: &ProgressBar, threads: usize)
         write_s: rendered.write_s,
         frames_wall_s: rendered.wall_s,
         threads,
+        map_in_memory: map.pixels().in_memory(),
     })
 }
 

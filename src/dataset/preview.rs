@@ -7,7 +7,7 @@ use std::path::Path;
 use image::{Rgb, RgbImage};
 
 use super::DatasetError;
-use crate::geo::{Georef, MapPoint, Orthophoto};
+use crate::geo::{GeoError, Georef, MapPoint, Orthophoto};
 
 /// Longest side of the preview, pixels.
 const PREVIEW_SIDE: usize = 1024;
@@ -22,23 +22,28 @@ pub struct MapCanvas<'a> {
 impl<'a> MapCanvas<'a> {
     /// The map reduced to at most `PREVIEW_SIDE` pixels on its long side, darkened so that
     /// lines drawn over it stand out.
-    pub fn new(map: &'a Orthophoto) -> MapCanvas<'a> {
+    ///
+    /// # Errors
+    /// A map read by windows that cannot be read.
+    pub fn new(map: &'a Orthophoto) -> Result<MapCanvas<'a>, GeoError> {
         let (w, h) = (map.width_px(), map.height_px());
         let step = w.max(h).div_ceil(PREVIEW_SIDE).max(1);
         let (cw, ch) = ((w / step).max(1), (h / step).max(1));
-        let mut image = RgbImage::new(cw as u32, ch as u32);
-        for (x, y, px) in image.enumerate_pixels_mut() {
-            let (sx, sy) = (x as usize * step, y as usize * step);
-            let i = (sy * w + sx) * 3;
-            *px = Rgb([map.rgb[i] / 10 * 7, map.rgb[i + 1] / 10 * 7, map.rgb[i + 2] / 10 * 7]);
+        let mut rgb = map.pixels().sample_grid(step, cw, ch)?;
+        for value in &mut rgb {
+            *value = *value / 10 * 7;
         }
-        MapCanvas { georef: &map.georef, factor: 1.0 / step as f64, image }
+        let image = RgbImage::from_raw(cw as u32, ch as u32, rgb).unwrap_or_default();
+        Ok(MapCanvas { georef: &map.georef, factor: 1.0 / step as f64, image })
     }
 
     /// The map reduced as in [`MapCanvas::new`], in light grey quantised to 6 levels: coloured
     /// lines stand out, and the PNG stays several times smaller than the colour canvas.
-    pub fn muted(map: &'a Orthophoto) -> MapCanvas<'a> {
-        let mut canvas = MapCanvas::new(map);
+    ///
+    /// # Errors
+    /// As [`MapCanvas::new`].
+    pub fn muted(map: &'a Orthophoto) -> Result<MapCanvas<'a>, GeoError> {
+        let mut canvas = MapCanvas::new(map)?;
         for px in canvas.image.pixels_mut() {
             let [r, g, b] = px.0;
             // Undo the darkening of `new` roughly, then grey, quantise and lift.
@@ -47,7 +52,7 @@ impl<'a> MapCanvas<'a> {
             let value = (120 + level * 20) as u8;
             *px = Rgb([value, value, value]);
         }
-        canvas
+        Ok(canvas)
     }
 
     fn to_canvas(&self, p: MapPoint) -> (f64, f64) {
@@ -112,7 +117,7 @@ pub fn write_preview(
     plans: &[Vec<MapPoint>],
     centroids: &[MapPoint],
 ) -> Result<(), DatasetError> {
-    let mut canvas = MapCanvas::new(map);
+    let mut canvas = MapCanvas::new(map)?;
     for plan in plans {
         canvas.polyline(plan, [250, 210, 40], 1);
     }

@@ -55,7 +55,7 @@ fn base64(bytes: &[u8]) -> String {
 /// Drawing or encoding failure.
 pub fn tracks_svg(results: &RunResults, map: &Orthophoto, set: &str, path: &Path) -> Result<String, ReportError> {
     let err = fail(path);
-    let canvas = MapCanvas::muted(map);
+    let canvas = MapCanvas::muted(map).map_err(|e| err(e.to_string()))?;
     let bounds = map.georef.bounds();
     let (w_m, h_m) = (bounds.max_x_m - bounds.min_x_m, bounds.max_y_m - bounds.min_y_m);
     let plot_w = 860u32;

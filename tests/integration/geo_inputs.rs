@@ -7,7 +7,7 @@ use gdal::spatial_ref::SpatialRef;
 use gdal::DriverManager;
 use tempfile::tempdir;
 use uavnav::camera::{Camera, Pose, Renderer};
-use uavnav::geo::{GeoError, LatLon, MapPoint, MetricFrame, OpenOptions, Orthophoto};
+use uavnav::geo::{GeoError, LatLon, MapPoint, MetricFrame, OpenOptions, Orthophoto, Window};
 
 use crate::fixture;
 
@@ -38,6 +38,14 @@ fn write_tiff(
     }
 }
 
+/// Every pixel of a map as interleaved RGB, however it is held.
+fn all_rgb(map: &Orthophoto) -> Vec<u8> {
+    let (width, height) = (map.width_px(), map.height_px());
+    let mut rgb = vec![0u8; width * height * 3];
+    map.pixels().read_rgb(Window { col: 0, row: 0, width, height }, &mut rgb).unwrap();
+    rgb
+}
+
 #[test]
 fn default_map_crop_is_utm_18n_and_round_trips_through_wgs84() {
     let map = Orthophoto::open(&fixture("dc_crop_320.tif"), &OpenOptions::default()).unwrap();
@@ -61,7 +69,7 @@ fn band_four_tagged_alpha_is_never_used() {
         [10, 20, 30, 0][b - 1]
     });
     let map = Orthophoto::open(&path, &OpenOptions::default()).unwrap();
-    assert!(map.rgb.chunks(3).all(|px| px == [10, 20, 30]));
+    assert!(all_rgb(&map).chunks(3).all(|px| px == [10, 20, 30]));
 }
 
 #[test]
@@ -103,7 +111,7 @@ fn png_with_world_file_needs_a_crs_and_takes_one() {
     let b = map.georef.bounds();
     assert!((b.min_x_m - 400000.0).abs() < 1e-6 && (b.width_m() - 100.0).abs() < 1e-6, "{b:?}");
     assert!((b.height_m() - 75.0).abs() < 1e-6);
-    assert_eq!(&map.rgb[..3], &[0, 0, 7]);
+    assert_eq!(&all_rgb(&map)[..3], &[0, 0, 7]);
     let bad = OpenOptions { crs_override: Some("EPSG:999999".into()) };
     assert!(matches!(Orthophoto::open(&path, &bad).unwrap_err(), GeoError::BadCrs { .. }));
 }
@@ -133,4 +141,35 @@ fn bad_rasters_are_refused_with_the_path_and_the_problem() {
     write_tiff(&no_transform, 32, 3, None, Some(32618), |_, _, _| 9);
     let err = Orthophoto::open(&no_transform, &OpenOptions::default()).unwrap_err();
     assert!(matches!(err, GeoError::NoGeotransform { .. }), "{err}");
+}
+
+#[test]
+fn float_bands_read_by_windows_stretch_over_the_whole_band_as_in_memory() {
+    // A float raster whose range lies in a corner that no single window of a view sees, with
+    // a NaN: by windows the stretch still spans the whole band, so the bytes are the same.
+    let dir = tempdir().unwrap();
+    let path = dir.path().join("float.tif");
+    let size = 600usize;
+    let driver = DriverManager::get_driver_by_name("GTiff").unwrap();
+    let mut ds = driver.create_with_band_type::<f32, _>(&path, size, size, 3).unwrap();
+    ds.set_geo_transform(&[500000.0, 2.0, 0.0, 4300000.0, 0.0, -2.0]).unwrap();
+    ds.set_spatial_ref(&SpatialRef::from_epsg(32618).unwrap()).unwrap();
+    for b in 1..=3usize {
+        let mut data: Vec<f32> = (0..size * size).map(|i| ((i % size) * b + i / size) as f32 * 0.37 - 40.0).collect();
+        data[size * size - 1] = 9000.0;
+        data[17] = f32::NAN;
+        ds.rasterband(b).unwrap().write((0, 0), (size, size), &mut Buffer::new((size, size), data)).unwrap();
+    }
+    drop(ds);
+    let held = Orthophoto::open(&path, &OpenOptions::default()).unwrap();
+    let windowed = Orthophoto::open_by_windows(&path, &OpenOptions::default()).unwrap();
+    assert!(held.pixels().in_memory() && !windowed.pixels().in_memory());
+    assert_eq!(all_rgb(&held), all_rgb(&windowed));
+    assert_eq!(all_rgb(&held)[size * size * 3 - 3..], [255, 255, 255]);
+    let (a, b) = (Renderer::new(&held), Renderer::new(&windowed));
+    let camera = Camera::paper();
+    for (x, heading) in [(100.0, 0.0), (600.0, 33.0), (1190.0, -120.0)] {
+        let pose = Pose { position: MapPoint::new(500000.0 + x, 4300000.0 - 700.0), altitude_m: 150.0, heading_deg: heading };
+        assert!(a.render(&camera, &pose).unwrap().0.as_raw() == b.render(&camera, &pose).unwrap().0.as_raw());
+    }
 }

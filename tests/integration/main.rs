@@ -14,6 +14,7 @@ mod flight_map;
 mod geo_inputs;
 mod ingest;
 mod layers;
+mod map_windows;
 mod onnx;
 mod release;
 mod report_page;

@@ -418,20 +418,17 @@ mod tests {
             pixels[3 * k + 2] = g.saturating_sub(10);
         }
         let map_from_pixel = Affine([0.0, 2.0, 0.0, 2000.0, 0.0, -2.0]);
-        Orthophoto {
-            path: "texture".into(),
-            georef: Georef {
-                crs_wkt: String::new(),
-                crs_name: "test".into(),
-                crs_code: None,
-                frame: MetricFrame::Projected { metres_per_unit: 1.0 },
-                map_from_pixel,
-                pixel_from_map: map_from_pixel.inverse().unwrap(),
-                width_px: side,
-                height_px: side,
-            },
-            rgb: pixels,
-        }
+        let georef = Georef {
+            crs_wkt: String::new(),
+            crs_name: "test".into(),
+            crs_code: None,
+            frame: MetricFrame::Projected { metres_per_unit: 1.0 },
+            map_from_pixel,
+            pixel_from_map: map_from_pixel.inverse().unwrap(),
+            width_px: side,
+            height_px: side,
+        };
+        Orthophoto::from_rgb("texture".into(), georef, pixels).unwrap()
     }
 
     /// The texture map's renderer and the paper's camera.

@@ -6,10 +6,20 @@
 //! coarser than the map by a factor of two or more, sampling happens on a box-filtered level of
 //! a mip pyramid, so sub-metre maps do not alias. Pixels whose ground point is off the map get
 //! the fill colour and are counted; a view whose centre is off the map is an error.
+//!
+//! A map held in memory gets its whole pyramid up front; a map read by windows gets it tile by
+//! tile, through a bounded cache (`tiles.rs`), and each view is sampled from the window of the
+//! level its footprint covers. Both give the same bytes.
+
+use std::borrow::Cow;
 
 use serde::{Deserialize, Serialize};
 
-use crate::geo::{Affine, Georef, MapPoint, Orthophoto};
+use crate::geo::{Affine, Georef, MapPoint, Orthophoto, Pixels, Window};
+
+mod tiles;
+
+pub use tiles::{cached_bytes, TILE_PX};
 
 /// Errors of rendering a view.
 #[derive(Debug, thiserror::Error, PartialEq)]
@@ -20,6 +30,8 @@ pub enum RenderError {
     InvalidPose { reason: String },
     #[error("output buffer holds {got} bytes, a {width}x{height} RGB view needs {need}")]
     BufferSize { got: usize, need: usize, width: u32, height: u32 },
+    #[error("reading the map failed: {reason}")]
+    Read { reason: String },
 }
 
 /// A pinhole camera looking straight down.
@@ -76,18 +88,54 @@ pub struct RenderStats {
     pub outside_pixels: u32,
 }
 
-struct Level {
+/// The size and georeferencing of one pyramid level.
+#[derive(Debug, Clone, Copy)]
+struct LevelGeom {
     width: usize,
     height: usize,
-    /// Pixels packed as `0x00BBGGRR`, so bilinear weights apply to two channels per multiply.
-    pixels: Vec<u32>,
     /// Map metres -> this level's pixel coordinates.
     pixel_from_map: Affine,
 }
 
+/// The levels of a map's pyramid: the map, then halves while both sides are at least 128 px.
+fn pyramid_geometry(georef: &Georef) -> Vec<LevelGeom> {
+    let mut levels =
+        vec![LevelGeom { width: georef.width_px, height: georef.height_px, pixel_from_map: georef.pixel_from_map }];
+    // Level pixel = source pixel / 2 (the box covers source pixels 2c and 2c+1).
+    let half = Affine([0.0, 0.5, 0.0, 0.0, 0.0, 0.5]);
+    while let Some(last) = levels.last().copied() {
+        if last.width < 128 || last.height < 128 {
+            break;
+        }
+        levels.push(LevelGeom {
+            width: last.width / 2,
+            height: last.height / 2,
+            pixel_from_map: half.compose(&last.pixel_from_map),
+        });
+    }
+    levels
+}
+
+/// Where the levels' pixels are.
+enum Levels {
+    /// Every level, packed as `0x00BBGGRR` (bilinear weights apply to two channels per
+    /// multiply), row-major.
+    Memory(Vec<Vec<u32>>),
+    /// Tiles made on demand from a map read by windows.
+    Tiled(tiles::Pyramid),
+}
+
+/// The pixels a view samples: a window of one level, `col0`/`row0` its top-left level pixel.
+struct Samples<'a> {
+    pixels: Cow<'a, [u32]>,
+    stride: usize,
+    col0: usize,
+    row0: usize,
+}
+
 const LANES: u32 = 0x00FF_00FF;
 
-fn pack(rgb: &[u8]) -> u32 {
+pub(crate) fn pack(rgb: &[u8]) -> u32 {
     rgb[0] as u32 | (rgb[1] as u32) << 8 | (rgb[2] as u32) << 16
 }
 
@@ -121,27 +169,37 @@ const FIX: f64 = 65536.0;
 /// Renders views of one orthophoto. Cheap to share between threads.
 pub struct Renderer {
     georef: Georef,
-    levels: Vec<Level>,
+    geometry: Vec<LevelGeom>,
+    levels: Levels,
     fill: [u8; 3],
 }
 
 impl Renderer {
-    /// Builds the mip pyramid of a map (about a third more memory than the map itself).
+    /// A renderer over a map: for a map in memory the whole mip pyramid is built now (about a
+    /// third more memory than the map itself); for a map read by windows it is made tile by tile
+    /// as views need it.
     pub fn new(map: &Orthophoto) -> Renderer {
-        let mut levels = vec![Level {
-            width: map.width_px(),
-            height: map.height_px(),
-            pixels: map.rgb.chunks_exact(3).map(pack).collect(),
-            pixel_from_map: map.georef.pixel_from_map,
-        }];
-        while let Some(last) = levels.last() {
-            if last.width < 128 || last.height < 128 {
-                break;
+        match map.pixels() {
+            Pixels::Memory { rgb, .. } => {
+                let geometry = pyramid_geometry(&map.georef);
+                let mut levels: Vec<Vec<u32>> = vec![rgb.chunks_exact(3).map(pack).collect()];
+                for pair in geometry.windows(2) {
+                    let (below, level) = (&pair[0], &pair[1]);
+                    let pixels = downsample_pixels(&levels[levels.len() - 1], below.width, level.width, level.height);
+                    levels.push(pixels);
+                }
+                Renderer { georef: map.georef.clone(), geometry, levels: Levels::Memory(levels), fill: [0, 0, 0] }
             }
-            let next = downsample(last);
-            levels.push(next);
+            Pixels::Windows(_) => Renderer::windowed(map),
         }
-        Renderer { georef: map.georef.clone(), levels, fill: [0, 0, 0] }
+    }
+
+    /// A renderer that makes its pyramid tile by tile whatever way the map is held, as
+    /// [`Renderer::new`] does for a map read by windows.
+    pub fn windowed(map: &Orthophoto) -> Renderer {
+        let geometry = pyramid_geometry(&map.georef);
+        let pyramid = tiles::Pyramid::new(map.pixels().clone(), geometry.clone());
+        Renderer { georef: map.georef.clone(), geometry, levels: Levels::Tiled(pyramid), fill: [0, 0, 0] }
     }
 
     /// Colour of pixels whose ground point is off the map.
@@ -180,7 +238,7 @@ impl Renderer {
         }
         let ground_per_px = camera.metres_per_pixel(pose.altitude_m);
         let level_index = self.level_for(ground_per_px);
-        let level = &self.levels[level_index];
+        let level = self.geometry[level_index];
 
         // Output pixel (u, v) centre -> map point: p0 + u * step_u + v * step_v.
         let heading = pose.heading_deg.to_radians();
@@ -203,10 +261,22 @@ impl Renderer {
         let col_v = t[1] * step_v.0 + t[2] * step_v.1;
         let row_v = t[4] * step_v.0 + t[5] * step_v.1;
 
+        let width = camera.width_px as usize;
+        let samples = match &self.levels {
+            Levels::Memory(levels) => {
+                Samples { pixels: Cow::Borrowed(&levels[level_index]), stride: level.width, col0: 0, row0: 0 }
+            }
+            Levels::Tiled(pyramid) => {
+                let rect = footprint_window(&level, origin, (col_u, row_u), (col_v, row_v), width, camera.height_px as usize);
+                let pixels = pyramid.window(level_index, rect)?;
+                Samples { pixels: Cow::Owned(pixels), stride: rect.width, col0: rect.col, row0: rect.row }
+            }
+        };
+        let (src, stride) = (&samples.pixels[..], samples.stride);
+        let (base_c, base_r) = ((samples.col0 as i64) << 16, (samples.row0 as i64) << 16);
+
         let mut outside = 0u32;
         let (lw, lh) = (level.width as f64, level.height as f64);
-        let width = camera.width_px as usize;
-        let src = &level.pixels;
         for (v, row_out) in out.chunks_exact_mut(width * 3).enumerate() {
             let vf = v as f64;
             let c_start = origin.0 + vf * col_v;
@@ -226,11 +296,12 @@ impl Renderer {
             let (c1, r1) = (c0 + steps * dc, r0 + steps * dr);
             let (last_c, last_r) = (((level.width - 1) as i64) << 16, ((level.height - 1) as i64) << 16);
             if interior && c0.min(c1) >= 0 && r0.min(r1) >= 0 && c0.max(c1) < last_c && r0.max(r1) < last_r {
-                let (mut c, mut r) = (c0, r0);
+                // Window-relative from here on: the window holds every sample square.
+                let (mut c, mut r) = (c0 - base_c, r0 - base_r);
                 for px in row_out.chunks_exact_mut(3) {
-                    let i = (r >> 16) as usize * level.width + (c >> 16) as usize;
+                    let i = (r >> 16) as usize * stride + (c >> 16) as usize;
                     let (wx, wy) = (((c >> 8) & 0xFF) as u32, ((r >> 8) & 0xFF) as u32);
-                    put(px, bilinear(src[i], src[i + 1], src[i + level.width], src[i + level.width + 1], wx, wy));
+                    put(px, bilinear(src[i], src[i + 1], src[i + stride], src[i + stride + 1], wx, wy));
                     c += dc;
                     r += dr;
                 }
@@ -252,7 +323,7 @@ impl Renderer {
                 let (c1, r1) = ((c0 + 1).min(level.width - 1), (r0 + 1).min(level.height - 1));
                 let wx = ((c - c0 as f64) * 256.0) as u32;
                 let wy = ((r - r0 as f64) * 256.0) as u32;
-                let at = |row: usize, col: usize| src[row * level.width + col];
+                let at = |row: usize, col: usize| src[(row - samples.row0) * stride + col - samples.col0];
                 put(px, bilinear(at(r0, c0), at(r0, c1), at(r1, c0), at(r1, c1), wx.min(255), wy.min(255)));
             }
         }
@@ -282,28 +353,50 @@ impl Renderer {
         if ratio < 2.0 {
             return 0;
         }
-        (ratio.log2().floor() as usize).min(self.levels.len() - 1)
+        (ratio.log2().floor() as usize).min(self.geometry.len() - 1)
     }
 }
 
-/// Halves a level with a 2x2 box filter.
-fn downsample(level: &Level) -> Level {
-    let width = level.width / 2;
-    let height = level.height / 2;
+/// The window of a level that holds every sample square of a view: the bounds of its four
+/// corner samples (sample positions are affine in the output pixel), widened by a pixel for the
+/// bilinear neighbour and the fixed-point walk's drift, and clipped to the level.
+fn footprint_window(
+    level: &LevelGeom,
+    origin: (f64, f64),
+    step_u: (f64, f64),
+    step_v: (f64, f64),
+    width: usize,
+    height: usize,
+) -> Window {
+    let (last_u, last_v) = ((width - 1) as f64, (height - 1) as f64);
+    let corners = [(0.0, 0.0), (last_u, 0.0), (0.0, last_v), (last_u, last_v)]
+        .map(|(u, v)| (origin.0 + u * step_u.0 + v * step_v.0, origin.1 + u * step_u.1 + v * step_v.1));
+    let span = |values: [f64; 4], size: usize| {
+        let lo = values.iter().copied().fold(f64::INFINITY, f64::min).floor() - 1.0;
+        let hi = values.iter().copied().fold(f64::NEG_INFINITY, f64::max).floor() + 2.0;
+        let last = (size - 1) as f64;
+        let (lo, hi) = (lo.clamp(0.0, last) as usize, hi.clamp(0.0, last) as usize);
+        (lo, hi - lo + 1)
+    };
+    let (col, cols) = span(corners.map(|p| p.0), level.width);
+    let (row, rows) = span(corners.map(|p| p.1), level.height);
+    Window { col, row, width: cols, height: rows }
+}
+
+/// Halves `width * 2` x `height * 2` (or more) packed pixels of stride `stride` with a 2x2 box
+/// filter into `width` x `height`.
+fn downsample_pixels(src: &[u32], stride: usize, width: usize, height: usize) -> Vec<u32> {
     let mut pixels = vec![0u32; width * height];
-    let stride = level.width;
     for r in 0..height {
         for c in 0..width {
             let i = 2 * r * stride + 2 * c;
-            let quad = [level.pixels[i], level.pixels[i + 1], level.pixels[i + stride], level.pixels[i + stride + 1]];
+            let quad = [src[i], src[i + 1], src[i + stride], src[i + stride + 1]];
             let rb: u32 = quad.iter().map(|p| p & LANES).sum();
             let g: u32 = quad.iter().map(|p| (p >> 8) & LANES).sum();
             pixels[r * width + c] = ((rb + 0x0002_0002) >> 2) & LANES | ((((g + 0x0002_0002) >> 2) & LANES) << 8);
         }
     }
-    // Level pixel = source pixel / 2 (the box covers source pixels 2c and 2c+1).
-    let half = Affine([0.0, 0.5, 0.0, 0.0, 0.0, 0.5]);
-    Level { width, height, pixels, pixel_from_map: half.compose(&level.pixel_from_map) }
+    pixels
 }
 
 #[cfg(test)]
@@ -323,20 +416,17 @@ mod tests {
             }
         }
         let map_from_pixel = Affine([1000.0, 1.0, 0.0, 2064.0, 0.0, -1.0]);
-        Orthophoto {
-            path: "gradient".into(),
-            georef: Georef {
-                crs_wkt: String::new(),
-                crs_name: "test".into(),
-                crs_code: None,
-                frame: MetricFrame::Projected { metres_per_unit: 1.0 },
-                map_from_pixel,
-                pixel_from_map: map_from_pixel.inverse().unwrap(),
-                width_px: w,
-                height_px: h,
-            },
-            rgb,
-        }
+        let georef = Georef {
+            crs_wkt: String::new(),
+            crs_name: "test".into(),
+            crs_code: None,
+            frame: MetricFrame::Projected { metres_per_unit: 1.0 },
+            map_from_pixel,
+            pixel_from_map: map_from_pixel.inverse().unwrap(),
+            width_px: w,
+            height_px: h,
+        };
+        Orthophoto::from_rgb("gradient".into(), georef, rgb).unwrap()
     }
 
     fn small_camera() -> Camera {
@@ -425,5 +515,74 @@ mod tests {
         let (w, h) = Camera::paper().footprint_m(80.0);
         assert!((w - 134.0).abs() < 1e-9 && (h - 75.375).abs() < 1e-9);
         assert!((Camera::paper().hfov_deg - 79.9).abs() < 0.05);
+    }
+
+    /// A 1100x700 px map at 1 m/px of seeded noise: several tiles across, four pyramid levels.
+    fn noise_map() -> Orthophoto {
+        use rand::Rng;
+        let (w, h) = (1100usize, 700usize);
+        let mut rng = crate::seeding::stream(3, crate::seeding::Purpose::Split, 0);
+        let rgb: Vec<u8> = (0..w * h * 3).map(|_| rng.random()).collect();
+        let map_from_pixel = Affine([5000.0, 1.0, 0.0, 9000.0, 0.0, -1.0]);
+        let georef = Georef {
+            crs_wkt: String::new(),
+            crs_name: "test".into(),
+            crs_code: None,
+            frame: MetricFrame::Projected { metres_per_unit: 1.0 },
+            map_from_pixel,
+            pixel_from_map: map_from_pixel.inverse().unwrap(),
+            width_px: w,
+            height_px: h,
+        };
+        Orthophoto::from_rgb("noise".into(), georef, rgb).unwrap()
+    }
+
+    #[test]
+    fn a_map_rendered_tile_by_tile_gives_the_bytes_of_the_whole_pyramid() {
+        use rand::Rng;
+        let map = noise_map();
+        let (whole, tiled) = (Renderer::new(&map), Renderer::windowed(&map));
+        assert!(matches!(whole.levels, Levels::Memory(_)) && matches!(tiled.levels, Levels::Tiled(_)));
+        assert_eq!(whole.geometry.len(), 4);
+        let camera = Camera::paper();
+        let mut rng = crate::seeding::stream(4, crate::seeding::Purpose::Split, 1);
+        let (mut seen_levels, mut outside) = (std::collections::BTreeSet::new(), 0);
+        for _ in 0..300 {
+            // Anywhere on the map (edges and corners included), at any heading, from views finer
+            // than the map to views coarser than its top level.
+            let pose = Pose {
+                position: MapPoint::new(5000.0 + rng.random_range(0.0..1100.0), 9000.0 - rng.random_range(0.0..700.0)),
+                altitude_m: 10f64.powf(rng.random_range(1.0..3.3)),
+                heading_deg: rng.random_range(-180.0..180.0),
+            };
+            seen_levels.insert(whole.level_for(camera.metres_per_pixel(pose.altitude_m)));
+            let (a, stats_a) = whole.render(&camera, &pose).unwrap();
+            let (b, stats_b) = tiled.render(&camera, &pose).unwrap();
+            assert_eq!(stats_a, stats_b, "{pose:?}");
+            assert!(a.as_raw() == b.as_raw(), "{pose:?}");
+            outside += stats_a.outside_pixels;
+        }
+        assert_eq!(seen_levels.len(), 4, "every level rendered: {seen_levels:?}");
+        assert!(outside > 0, "some views leave the map");
+    }
+
+    #[test]
+    fn the_tile_cache_evicts_the_least_recently_used_tile_first() {
+        let mut cache = tiles::TileCache::default();
+        let tile = |v: u32| std::sync::Arc::new(vec![v; 1024]);
+        let budget = 3 * 4096;
+        for i in 0..3 {
+            cache.insert((99, 0, i, 0), tile(i as u32), budget);
+        }
+        assert!(cache.get(&(99, 0, 0, 0)).is_some());
+        cache.insert((99, 0, 3, 0), tile(3), budget);
+        assert_eq!(cache.bytes, budget);
+        assert!(cache.get(&(99, 0, 1, 0)).is_none(), "the least recently used went first");
+        assert!(cache.get(&(99, 0, 0, 0)).is_some() && cache.get(&(99, 0, 3, 0)).is_some());
+        // A tile larger than the whole budget is still kept while it is the newest.
+        cache.insert((99, 1, 0, 0), std::sync::Arc::new(vec![0; 8192]), budget);
+        assert!(cache.get(&(99, 1, 0, 0)).is_some());
+        cache.forget(99);
+        assert_eq!((cache.bytes, cache.entries.len(), cache.order.len()), (0, 0, 0));
     }
 }

@@ -1,5 +1,6 @@
-//! Orthophoto input: opens any raster GDAL reads, keeps its RGB pixels in memory and converts
-//! between pixel, map-metre and WGS84 coordinates. The only module that imports `gdal`.
+//! Orthophoto input: opens any raster GDAL reads, holds its RGB pixels (in memory, or window by
+//! window for maps beyond the memory budget: `raster.rs`) and converts between pixel, map-metre
+//! and WGS84 coordinates. The only module that imports `gdal`.
 //!
 //! Coordinate frames:
 //! - *pixel*: GDAL's convention, `(col, row)` with `(0, 0)` the top-left corner of the top-left
@@ -11,11 +12,18 @@
 //! - *WGS84*: latitude and longitude in degrees (EPSG:4326), computed through GDAL/PROJ.
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
-use gdal::raster::GdalDataType;
 use gdal::spatial_ref::{AxisMappingStrategy, CoordTransform, SpatialRef};
 use gdal::Dataset;
 use serde::{Deserialize, Serialize};
+
+mod raster;
+
+pub use raster::{
+    map_memory_bytes, set_map_memory_mb, usable_memory_bytes, write_mosaic_vrt, Pixels, RasterWindows, Window,
+    IN_MEMORY_BYTES_PER_PIXEL,
+};
 
 /// Mean Earth radius (IUGG), metres; used only by the local frame of geographic rasters.
 const EARTH_RADIUS_M: f64 = 6_371_008.8;
@@ -45,6 +53,12 @@ pub enum GeoError {
     Empty { path: PathBuf, width: usize, height: usize },
     #[error("coordinate transform to WGS84 failed: {reason}")]
     Transform { reason: String },
+    #[error("{path}: cannot hold the raster in memory: its RGB alone needs {mib} MiB, more than this process can allocate; give a smaller --map-cache-mb so that it is read window by window")]
+    OutOfMemory { path: PathBuf, mib: u64 },
+    #[error("{path}: window {window:?} with a {bytes}-byte buffer does not fit the {width}x{height} px raster")]
+    BadWindow { path: PathBuf, window: Window, width: usize, height: usize, bytes: usize },
+    #[error("{path}: cannot write it: {reason}")]
+    Write { path: PathBuf, reason: String },
 }
 
 /// A point in the map frame, metres (x east, y north).
@@ -302,13 +316,12 @@ impl Georef {
     }
 }
 
-/// An RGB orthophoto held in memory, with its georeferencing.
+/// An RGB orthophoto with its georeferencing; its pixels in memory or read by windows.
 #[derive(Debug, Clone)]
 pub struct Orthophoto {
     pub path: PathBuf,
     pub georef: Georef,
-    /// Interleaved RGB, row-major, `width_px * height_px * 3` bytes.
-    pub rgb: Vec<u8>,
+    pixels: Pixels,
 }
 
 /// Options for opening an orthophoto.
@@ -321,12 +334,28 @@ pub struct OpenOptions {
 
 impl Orthophoto {
     /// Opens a raster and reads bands 1-3 as RGB. A fourth band is ignored whatever its colour
-    /// interpretation says (the default map tags its near-infrared band as alpha).
+    /// interpretation says (the default map tags its near-infrared band as alpha). The raster is
+    /// read into memory when it fits the map memory budget ([`map_memory_bytes`]), and is
+    /// otherwise read window by window as views need it.
     ///
     /// # Errors
     /// Missing or unreadable file, fewer than 3 bands, no CRS, no or degenerate geotransform,
-    /// unsupported sample type.
+    /// unsupported sample type, a raster the budget says fits but memory does not hold.
     pub fn open(path: &Path, options: &OpenOptions) -> Result<Orthophoto, GeoError> {
+        Orthophoto::open_as(path, options, None)
+    }
+
+    /// As [`Orthophoto::open`], read window by window whatever its size.
+    ///
+    /// # Errors
+    /// As [`Orthophoto::open`].
+    pub fn open_by_windows(path: &Path, options: &OpenOptions) -> Result<Orthophoto, GeoError> {
+        Orthophoto::open_as(path, options, Some(true))
+    }
+
+    /// Opens by windows when `by_windows` says so, or (`None`) when the budget says the raster
+    /// does not fit in memory.
+    fn open_as(path: &Path, options: &OpenOptions, by_windows: Option<bool>) -> Result<Orthophoto, GeoError> {
         if !path.exists() {
             return Err(GeoError::NotFound { path: path.to_path_buf() });
         }
@@ -340,9 +369,27 @@ impl Orthophoto {
         if bands < 3 {
             return Err(GeoError::TooFewBands { path: path.to_path_buf(), bands });
         }
+        let in_memory_bytes = (width_px * height_px) as f64 * IN_MEMORY_BYTES_PER_PIXEL;
+        let by_windows = by_windows.unwrap_or(in_memory_bytes > map_memory_bytes() as f64);
         let georef = read_georef(path, &dataset, options)?;
-        let rgb = read_rgb(path, &dataset, width_px, height_px)?;
-        Ok(Orthophoto { path: path.to_path_buf(), georef, rgb })
+        let pixels = if by_windows {
+            Pixels::Windows(Arc::new(RasterWindows::new(path, dataset, width_px, height_px)?))
+        } else {
+            let rgb = raster::read_whole(path, &dataset, width_px, height_px)?;
+            Pixels::Memory { path: path.to_path_buf(), width: width_px, height: height_px, rgb: Arc::new(rgb) }
+        };
+        Ok(Orthophoto { path: path.to_path_buf(), georef, pixels })
+    }
+
+    /// An orthophoto of pixels already in memory (interleaved RGB, row-major), or `None` when
+    /// `rgb` does not hold `width_px * height_px` pixels.
+    pub fn from_rgb(path: PathBuf, georef: Georef, rgb: Vec<u8>) -> Option<Orthophoto> {
+        let (width, height) = (georef.width_px, georef.height_px);
+        (rgb.len() == width * height * 3).then(|| Orthophoto {
+            pixels: Pixels::Memory { path: path.clone(), width, height, rgb: Arc::new(rgb) },
+            path,
+            georef,
+        })
     }
 
     pub fn width_px(&self) -> usize {
@@ -351,6 +398,11 @@ impl Orthophoto {
 
     pub fn height_px(&self) -> usize {
         self.georef.height_px
+    }
+
+    /// Where the pixels are, to read windows of them.
+    pub fn pixels(&self) -> &Pixels {
+        &self.pixels
     }
 }
 
@@ -415,53 +467,6 @@ fn read_georef(path: &Path, dataset: &Dataset, options: &OpenOptions) -> Result<
     let pixel_from_map =
         map_from_pixel.inverse().ok_or(GeoError::DegenerateTransform { path: path.to_path_buf(), transform })?;
     Ok(Georef { crs_wkt, crs_name, crs_code, frame, map_from_pixel, pixel_from_map, width_px, height_px })
-}
-
-fn read_rgb(path: &Path, dataset: &Dataset, width: usize, height: usize) -> Result<Vec<u8>, GeoError> {
-    let pixels = width * height;
-    let mut rgb = vec![0u8; pixels * 3];
-    for band_index in 1..=3 {
-        let read_err = |e: gdal::errors::GdalError| GeoError::ReadBand {
-            path: path.to_path_buf(),
-            band: band_index,
-            reason: e.to_string(),
-        };
-        let band = dataset.rasterband(band_index).map_err(read_err)?;
-        let plane: Vec<u8> = match band.band_type() {
-            GdalDataType::UInt8 => {
-                let mut plane = vec![0u8; pixels];
-                band.read_into_slice::<u8>((0, 0), (width, height), (width, height), &mut plane, None)
-                    .map_err(read_err)?;
-                plane
-            }
-            GdalDataType::UInt16 | GdalDataType::Int16 | GdalDataType::Float32 | GdalDataType::Float64 => {
-                // Linear stretch of the band's range to 0-255, the usual display of such data.
-                let mut plane = vec![0f32; pixels];
-                band.read_into_slice::<f32>((0, 0), (width, height), (width, height), &mut plane, None)
-                    .map_err(read_err)?;
-                let (lo, hi) = plane
-                    .iter()
-                    .filter(|v| v.is_finite())
-                    .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
-                let scale = if hi > lo { 255.0 / (hi - lo) } else { 0.0 };
-                plane
-                    .iter()
-                    .map(|&v| if v.is_finite() { ((v - lo) * scale).round().clamp(0.0, 255.0) as u8 } else { 0 })
-                    .collect()
-            }
-            other => {
-                return Err(GeoError::UnsupportedDataType {
-                    path: path.to_path_buf(),
-                    band: band_index,
-                    data_type: format!("{other:?}"),
-                })
-            }
-        };
-        for (i, value) in plane.into_iter().enumerate() {
-            rgb[i * 3 + band_index - 1] = value;
-        }
-    }
-    Ok(rgb)
 }
 
 #[cfg(test)]
