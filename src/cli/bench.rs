@@ -514,6 +514,7 @@ pub fn run_bench(args: BenchArgs) -> Result<ExitCode> {
     } else {
         println!("  checked against the manifest before flying: {}, and the map", results.dataset.verified.join(", "));
     }
+    println!("  map: {}", super::map_holding(world.view_map().pixels().in_memory()));
     if let Some(containment) = &results.containment {
         match containment.limits {
             Some(l) => println!(

@@ -1,5 +1,5 @@
 //! Maps read window by window (`--map-cache-mb`): the same bytes as a map held in memory, and
-//! a mosaic larger than the process's memory limit built and validated by windows.
+//! a mosaic larger than the process's memory limit built, validated and flown by windows.
 
 use std::os::unix::process::CommandExt as _;
 use std::path::{Path, PathBuf};
@@ -68,7 +68,7 @@ fn a_map_read_by_windows_builds_the_bytes_of_the_map_held_in_memory() {
 }
 
 #[test]
-fn a_mosaic_larger_than_the_memory_limit_is_built_and_validated_by_windows() {
+fn a_mosaic_larger_than_the_memory_limit_is_built_validated_and_flown_by_windows() {
     let dir = tempdir().unwrap();
     // The default map 20 x 20: 30820 x 38260 px, 3.5 GB as RGB, under a 2 GiB limit.
     let mosaic = dir.path().join("mosaic.vrt");
@@ -79,6 +79,17 @@ fn a_mosaic_larger_than_the_memory_limit_is_built_and_validated_by_windows() {
     assert!(text(&run).contains("map: read by windows, tile cache up to 512 MiB"), "{}", text(&run));
     let run = uavnav(Some(2048)).arg("validate").arg(&out).output().unwrap();
     assert_eq!(run.status.code(), Some(0), "{}", text(&run));
+    // Flown with end-frame homing, which renders and registers views of the map too.
+    let results = dir.path().join("bench");
+    let run = uavnav(Some(2048))
+        .args(["bench", "--model", "dead-reckoning", "--homing", "--scenario", "paper", "--track", "full", "--shard", "0/20", "--dataset"])
+        .arg(&out)
+        .arg("--out")
+        .arg(&results)
+        .output()
+        .unwrap();
+    assert!(run.status.success() && text(&run).contains("map: read by windows"), "{}", text(&run));
+    assert!(results.join("results.json").exists());
 
     // Held in memory (a budget that says it fits), the same mosaic does not: refused, named,
     // and nothing written.
