@@ -501,7 +501,7 @@ pub fn run_bench(args: BenchArgs) -> Result<ExitCode> {
     print!("{}", table::markdown(std::slice::from_ref(&summary)));
     println!(
         "benched {} on {} ({} track, shard {}) over {} test routes of {}",
-        results.model,
+        results.label(),
         results.scenario.name,
         results.scenario.track.name(),
         results.shard,
@@ -564,7 +564,7 @@ pub fn run_report(args: ReportArgs) -> Result<ExitCode> {
     print!("{markdown}");
     println!("merged {shards} result file(s) into {} run(s)", merged.len());
     for run in &merged {
-        print!("{} on {}:", run.model, run.scenario.name);
+        print!("{} on {}:", run.label(), run.scenario.name);
         print_timing(&run.timing, &run.scenario, run.flights.len());
     }
     if let Some(out) = args.out.as_ref().or(args.html.as_ref()) {
@@ -596,7 +596,7 @@ pub fn run_report(args: ReportArgs) -> Result<ExitCode> {
                 if map.is_none() {
                     eprintln!("note: {}: map not readable, track plots skipped", map_path.display());
                 }
-                let folder = safe_name(&format!("{}__{}", run.model, run.scenario.name));
+                let folder = safe_name(&format!("{}__{}", run.label(), run.scenario.name));
                 run.write(&staging.join(&folder), false, map.as_ref())?;
                 plots.push((folder, map.is_some()));
             }

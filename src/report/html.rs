@@ -159,7 +159,7 @@ pub fn page(runs: &[RunResults], summaries: &[Summary], comparisons: &Comparison
 
     for (i, (run, summary)) in runs.iter().zip(summaries).enumerate() {
         let (folder, tracks) = plots.get(i).map_or((".", false), |(f, t)| (f.as_str(), *t));
-        let _ = writeln!(out, "<h2 id=\"run{i}\">{}</h2>", escape(&run.model));
+        let _ = writeln!(out, "<h2 id=\"run{i}\">{}</h2>", escape(&run.label()));
         let _ = writeln!(
             out,
             "<p>{} flights over {} test routes; runtime {}; files in <a href=\"{}/\">{}</a>.</p>",
@@ -182,7 +182,7 @@ pub fn page(runs: &[RunResults], summaries: &[Summary], comparisons: &Comparison
             "<figure style=\"width:100%\"><img src=\"{}/{ROUTE_ERROR_PLOT}\" alt=\"distance from the route, {}\">\
              <figcaption>Distance from the ideal route along it, per set.</figcaption></figure>",
             escape(folder),
-            escape(&run.model)
+            escape(&run.label())
         );
         for set in &run.scenario.sets {
             let file = format!("{folder}/tracks_{}.svg", set.name);
@@ -192,7 +192,7 @@ pub fn page(runs: &[RunResults], summaries: &[Summary], comparisons: &Comparison
                     "<figure><img src=\"{}\" alt=\"tracks of {} in {}\" loading=\"eager\"><figcaption>{}: the flown \
                      tracks over the map.</figcaption></figure>",
                     escape(&file),
-                    escape(&run.model),
+                    escape(&run.label()),
                     escape(&set.name),
                     escape(&set.name)
                 );

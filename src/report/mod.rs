@@ -153,6 +153,20 @@ pub struct Summary {
 }
 
 impl RunResults {
+    /// The name a run goes by in tables, plots and pages: its model, and the map it flew over
+    /// when that was not the dataset's (`bench --flight-map`), so both runs of one model stay
+    /// apart.
+    pub fn label(&self) -> String {
+        match &self.dataset.flight_map_path {
+            Some(path) => {
+                let name =
+                    Path::new(path).file_name().map_or_else(|| path.clone(), |n| n.to_string_lossy().into_owned());
+                format!("{} over {name}", self.model)
+            }
+            None => self.model.clone(),
+        }
+    }
+
     /// Reads a results file, or `results.json` inside a results directory.
     ///
     /// # Errors
@@ -189,7 +203,7 @@ impl RunResults {
         let pick =
             |name: &str, keep: &dyn Fn(&FlightRecord) -> bool| summarise(name, &self.flights, &routes, seed, keep);
         Summary {
-            model: self.model.clone(),
+            model: self.label(),
             ideal: pick("w/o", &|f| ideal_sets.contains(&f.set.as_str())),
             disturbed: pick("w/", &|f| !ideal_sets.contains(&f.set.as_str())),
             sets: self.scenario.sets.iter().map(|s| pick(&s.name, &|f| f.set == s.name)).collect(),
@@ -324,6 +338,7 @@ pub fn merge(runs: Vec<RunResults>) -> Result<Vec<RunResults>, ReportError> {
                 && first.containment == run.containment
                 && first.scenario == run.scenario
                 && first.dataset.manifest_sha256 == run.dataset.manifest_sha256
+                && first.dataset.flight_map_sha256 == run.dataset.flight_map_sha256
         };
         match groups.iter_mut().find(|g| same(g)) {
             Some(group) => group.push(run),
@@ -419,7 +434,7 @@ pub fn compare_all(runs: &[RunResults]) -> Comparisons {
         for b in &runs[i + 1..] {
             match paired(a, b) {
                 Ok(rows) => out.differences.extend(rows),
-                Err(reason) => out.not_compared.push(format!("{} vs {}: {reason}", a.model, b.model)),
+                Err(reason) => out.not_compared.push(format!("{} vs {}: {reason}", a.label(), b.label())),
             }
         }
     }
@@ -471,8 +486,8 @@ fn paired(a: &RunResults, b: &RunResults) -> Result<Vec<Difference>, String> {
             let rate_a = pairs.iter().map(|p| p.1[k]).sum::<f64>() / n;
             let rate_b = pairs.iter().map(|p| p.2[k]).sum::<f64>() / n;
             rows.push(Difference {
-                a: a.model.clone(),
-                b: b.model.clone(),
+                a: a.label(),
+                b: b.label(),
                 set: label.into(),
                 rate: rate.into(),
                 flights: pairs.len(),

@@ -70,7 +70,7 @@ pub fn tracks_svg(results: &RunResults, map: &Orthophoto, set: &str, path: &Path
         let root = SVGBackend::with_string(&mut svg, size).into_drawing_area();
         root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
         let mut chart = ChartBuilder::on(&root)
-            .caption(format!("{} / {set}: {done} of {} arrived", results.model, flights.len()), (FONT, 18))
+            .caption(format!("{} / {set}: {done} of {} arrived", results.label(), flights.len()), (FONT, 18))
             .margin_right(right)
             .x_label_area_size(bottom)
             .y_label_area_size(left)

@@ -77,6 +77,26 @@ fn the_other_years_views_are_flown_and_nothing_else_changes() {
     ok(bench(&dataset, &model, &dir.path().join("p15b"), &flight_map));
     assert_ne!(flights(&dir.path().join("p10")), flights(&dir.path().join("p15")));
     assert_eq!(flights(&dir.path().join("p15")), flights(&dir.path().join("p15b")));
+
+    // Side by side in a report, the two runs of one model are two rows, the other year's named
+    // by its map, and paired flight for flight (not merged as shards of one run).
+    let merged = dir.path().join("report");
+    let run = Command::new(env!("CARGO_BIN_EXE_uavnav"))
+        .arg("report")
+        .args([dir.path().join("p10"), dir.path().join("p15")])
+        .arg("--out")
+        .arg(&merged)
+        .output()
+        .unwrap();
+    let printed = ok(run);
+    let name = results(&dir.path().join("p10"))["model"].as_str().unwrap().to_string();
+    let over = format!("{name} over naip_nd_2015-09-26.tif");
+    let table = std::fs::read_to_string(merged.join("table.md")).unwrap();
+    assert!(table.lines().any(|l| l.starts_with(&format!("| {over} |"))), "{table}");
+    assert!(table.lines().any(|l| l.starts_with(&format!("| {name} |"))), "{table}");
+    assert!(printed.contains(&over), "{printed}");
+    let comparisons = std::fs::read_to_string(merged.join("comparisons.csv")).unwrap();
+    assert!(comparisons.lines().skip(1).any(|l| l.contains(&over)), "{comparisons}");
 }
 
 #[test]
