@@ -3,6 +3,9 @@
 //!
 //! Usage: `mosaic_vrt OUT.vrt [NX NY [SOURCE]]` (default 20 x 20 of the default map).
 
+// A command that reports what it wrote.
+#![allow(clippy::print_stdout)]
+
 use std::path::PathBuf;
 use std::process::ExitCode;
 

@@ -267,7 +267,8 @@ impl Renderer {
                 Samples { pixels: Cow::Borrowed(&levels[level_index]), stride: level.width, col0: 0, row0: 0 }
             }
             Levels::Tiled(pyramid) => {
-                let rect = footprint_window(&level, origin, (col_u, row_u), (col_v, row_v), width, camera.height_px as usize);
+                let rect =
+                    footprint_window(&level, origin, (col_u, row_u), (col_v, row_v), width, camera.height_px as usize);
                 let pixels = pyramid.window(level_index, rect)?;
                 Samples { pixels: Cow::Owned(pixels), stride: rect.width, col0: rect.col, row0: rect.row }
             }

@@ -69,7 +69,7 @@ pub fn usable_memory_bytes() -> u64 {
 fn configure_gdal_cache() {
     GDAL_CACHE.call_once(|| {
         if std::env::var_os("GDAL_CACHEMAX").is_none() {
-            let mib = (map_memory_bytes() / 8 >> 20).clamp(16, 256);
+            let mib = ((map_memory_bytes() / 8) >> 20).clamp(16, 256);
             // A refused option leaves GDAL's default, which only costs memory.
             let _ = gdal::config::set_config_option("GDAL_CACHEMAX", &mib.to_string());
         }
@@ -177,10 +177,8 @@ pub(super) fn read_whole(path: &Path, dataset: &Dataset, width: usize, height: u
     configure_gdal_cache();
     let pixels = width * height;
     let mut rgb = Vec::new();
-    rgb.try_reserve_exact(pixels * 3).map_err(|_| GeoError::OutOfMemory {
-        path: path.to_path_buf(),
-        mib: (pixels * 3) as u64 >> 20,
-    })?;
+    rgb.try_reserve_exact(pixels * 3)
+        .map_err(|_| GeoError::OutOfMemory { path: path.to_path_buf(), mib: (pixels * 3) as u64 >> 20 })?;
     rgb.resize(pixels * 3, 0);
     let whole = Window { col: 0, row: 0, width, height };
     for band_index in 1..=3 {
@@ -194,9 +192,9 @@ pub(super) fn read_whole(path: &Path, dataset: &Dataset, width: usize, height: u
         } else {
             // The range is the whole band's, as the windowed path scans it.
             let mut plane = vec![0f32; pixels];
-            band.read_into_slice::<f32>((0, 0), (width, height), (width, height), &mut plane, None).map_err(
-                |e| GeoError::ReadBand { path: path.to_path_buf(), band: band_index, reason: e.to_string() },
-            )?;
+            band.read_into_slice::<f32>((0, 0), (width, height), (width, height), &mut plane, None).map_err(|e| {
+                GeoError::ReadBand { path: path.to_path_buf(), band: band_index, reason: e.to_string() }
+            })?;
             let (lo, hi) = finite_range(&plane, (f32::INFINITY, f32::NEG_INFINITY));
             Samples::stretch(lo, hi)
         };
@@ -368,11 +366,12 @@ pub fn write_mosaic_vrt(source: &Path, nx: usize, ny: usize, out: &Path) -> Resu
     let dataset = Dataset::open(source).map_err(open_err)?;
     let (width, height) = dataset.raster_size();
     let transform = dataset.geo_transform().map_err(|_| GeoError::NoGeotransform { path: source.to_path_buf() })?;
-    let wkt = dataset.spatial_ref().and_then(|srs| srs.to_wkt()).map_err(|_| GeoError::NoCrs { path: source.to_path_buf() })?;
-    let absolute = std::fs::canonicalize(source).map_err(|e| GeoError::Open {
-        path: source.to_path_buf(),
-        reason: e.to_string(),
-    })?;
+    let wkt = dataset
+        .spatial_ref()
+        .and_then(|srs| srs.to_wkt())
+        .map_err(|_| GeoError::NoCrs { path: source.to_path_buf() })?;
+    let absolute = std::fs::canonicalize(source)
+        .map_err(|e| GeoError::Open { path: source.to_path_buf(), reason: e.to_string() })?;
     let escape = |s: &str| s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;").replace('"', "&quot;");
     let file = escape(&absolute.to_string_lossy());
     let mut xml = format!(

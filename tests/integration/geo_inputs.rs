@@ -169,7 +169,8 @@ fn float_bands_read_by_windows_stretch_over_the_whole_band_as_in_memory() {
     let (a, b) = (Renderer::new(&held), Renderer::new(&windowed));
     let camera = Camera::paper();
     for (x, heading) in [(100.0, 0.0), (600.0, 33.0), (1190.0, -120.0)] {
-        let pose = Pose { position: MapPoint::new(500000.0 + x, 4300000.0 - 700.0), altitude_m: 150.0, heading_deg: heading };
+        let pose =
+            Pose { position: MapPoint::new(500000.0 + x, 4300000.0 - 700.0), altitude_m: 150.0, heading_deg: heading };
         assert!(a.render(&camera, &pose).unwrap().0.as_raw() == b.render(&camera, &pose).unwrap().0.as_raw());
     }
 }

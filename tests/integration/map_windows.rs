@@ -82,7 +82,19 @@ fn a_mosaic_larger_than_the_memory_limit_is_built_validated_and_flown_by_windows
     // Flown with end-frame homing, which renders and registers views of the map too.
     let results = dir.path().join("bench");
     let run = uavnav(Some(2048))
-        .args(["bench", "--model", "dead-reckoning", "--homing", "--scenario", "paper", "--track", "full", "--shard", "0/20", "--dataset"])
+        .args([
+            "bench",
+            "--model",
+            "dead-reckoning",
+            "--homing",
+            "--scenario",
+            "paper",
+            "--track",
+            "full",
+            "--shard",
+            "0/20",
+            "--dataset",
+        ])
         .arg(&out)
         .arg("--out")
         .arg(&results)
