@@ -403,7 +403,6 @@ fn downsample_pixels(src: &[u32], stride: usize, width: usize, height: usize) ->
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::geo::MetricFrame;
 
     /// A 64x64 map at 1 m/px whose red channel is the column and green the row.
     fn gradient_map() -> Orthophoto {
@@ -417,17 +416,7 @@ mod tests {
             }
         }
         let map_from_pixel = Affine([1000.0, 1.0, 0.0, 2064.0, 0.0, -1.0]);
-        let georef = Georef {
-            crs_wkt: String::new(),
-            crs_name: "test".into(),
-            crs_code: None,
-            frame: MetricFrame::Projected { metres_per_unit: 1.0 },
-            map_from_pixel,
-            pixel_from_map: map_from_pixel.inverse().unwrap(),
-            width_px: w,
-            height_px: h,
-        };
-        Orthophoto::from_rgb("gradient".into(), georef, rgb).unwrap()
+        Orthophoto::synthetic("gradient", map_from_pixel, w, h, rgb).unwrap()
     }
 
     fn small_camera() -> Camera {
@@ -525,17 +514,7 @@ mod tests {
         let mut rng = crate::seeding::stream(3, crate::seeding::Purpose::Split, 0);
         let rgb: Vec<u8> = (0..w * h * 3).map(|_| rng.random()).collect();
         let map_from_pixel = Affine([5000.0, 1.0, 0.0, 9000.0, 0.0, -1.0]);
-        let georef = Georef {
-            crs_wkt: String::new(),
-            crs_name: "test".into(),
-            crs_code: None,
-            frame: MetricFrame::Projected { metres_per_unit: 1.0 },
-            map_from_pixel,
-            pixel_from_map: map_from_pixel.inverse().unwrap(),
-            width_px: w,
-            height_px: h,
-        };
-        Orthophoto::from_rgb("noise".into(), georef, rgb).unwrap()
+        Orthophoto::synthetic("noise", map_from_pixel, w, h, rgb).unwrap()
     }
 
     #[test]

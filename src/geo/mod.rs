@@ -381,10 +381,27 @@ impl Orthophoto {
         Ok(Orthophoto { path: path.to_path_buf(), georef, pixels })
     }
 
-    /// An orthophoto of pixels already in memory (interleaved RGB, row-major), or `None` when
-    /// `rgb` does not hold `width_px * height_px` pixels.
-    pub fn from_rgb(path: PathBuf, georef: Georef, rgb: Vec<u8>) -> Option<Orthophoto> {
-        let (width, height) = (georef.width_px, georef.height_px);
+    /// A map of pixels made in memory (interleaved RGB, row-major) in a metric CRS with no name,
+    /// for synthetic scenes and tests; `None` when `rgb` does not hold `width * height` pixels or
+    /// the transform is degenerate.
+    pub fn synthetic(
+        name: &str,
+        map_from_pixel: Affine,
+        width: usize,
+        height: usize,
+        rgb: Vec<u8>,
+    ) -> Option<Orthophoto> {
+        let georef = Georef {
+            crs_wkt: String::new(),
+            crs_name: name.to_string(),
+            crs_code: None,
+            frame: MetricFrame::Projected { metres_per_unit: 1.0 },
+            map_from_pixel,
+            pixel_from_map: map_from_pixel.inverse()?,
+            width_px: width,
+            height_px: height,
+        };
+        let path = PathBuf::from(name);
         (rgb.len() == width * height * 3).then(|| Orthophoto {
             pixels: Pixels::Memory { path: path.clone(), width, height, rgb: Arc::new(rgb) },
             path,

@@ -384,7 +384,7 @@ impl EndTarget {
 mod tests {
     use super::*;
     use crate::camera::{Camera, Pose, Renderer};
-    use crate::geo::{Affine, Georef, MapPoint, MetricFrame, Orthophoto};
+    use crate::geo::{Affine, MapPoint, Orthophoto};
 
     /// A 2 km square map at 2 m/px of seeded value noise (white noise, box-smoothed over
     /// 5 px, at two scales), so any view is distinctive.
@@ -418,17 +418,7 @@ mod tests {
             pixels[3 * k + 2] = g.saturating_sub(10);
         }
         let map_from_pixel = Affine([0.0, 2.0, 0.0, 2000.0, 0.0, -2.0]);
-        let georef = Georef {
-            crs_wkt: String::new(),
-            crs_name: "test".into(),
-            crs_code: None,
-            frame: MetricFrame::Projected { metres_per_unit: 1.0 },
-            map_from_pixel,
-            pixel_from_map: map_from_pixel.inverse().unwrap(),
-            width_px: side,
-            height_px: side,
-        };
-        Orthophoto::from_rgb("texture".into(), georef, pixels).unwrap()
+        Orthophoto::synthetic("texture", map_from_pixel, side, side, pixels).unwrap()
     }
 
     /// The texture map's renderer and the paper's camera.
