@@ -156,7 +156,8 @@ pub struct ReportArgs {
     /// Replace the output directory if it exists
     #[arg(long)]
     overwrite: bool,
-    /// The map for track plots, if it is no longer where the results say
+    /// The map for track plots, if it is no longer where the results say (the flight map for
+    /// runs flown with --flight-map)
     #[arg(long)]
     map: Option<PathBuf>,
 }
@@ -584,13 +585,19 @@ pub fn run_report(args: ReportArgs) -> Result<ExitCode> {
             std::fs::write(staging.join(report::COMPARISONS_CSV), table::comparisons_csv(&comparisons))?;
             let mut plots = Vec::new();
             for run in &merged {
+                // The tracks are drawn over the imagery they were flown over: the flight map of a
+                // `--flight-map` run, the dataset's map otherwise.
+                let (flown_path, flown_sha256) = match (&run.dataset.flight_map_path, &run.dataset.flight_map_sha256) {
+                    (Some(path), Some(sha256)) => (path, sha256),
+                    _ => (&run.dataset.map_path, &run.dataset.map_sha256),
+                };
                 let map_path = args
                     .map
                     .clone()
                     .filter(|p| p.exists())
-                    .or_else(|| Some(PathBuf::from(&run.dataset.map_path)).filter(|p| p.exists()))
-                    .or_else(|| uavnav::dataset::manifest::find_by_sha256("maps", &run.dataset.map_sha256, None))
-                    .unwrap_or_else(|| PathBuf::from(&run.dataset.map_path));
+                    .or_else(|| Some(PathBuf::from(flown_path)).filter(|p| p.exists()))
+                    .or_else(|| uavnav::dataset::manifest::find_by_sha256("maps", flown_sha256, None))
+                    .unwrap_or_else(|| PathBuf::from(flown_path));
                 let map =
                     if map_path.exists() { Orthophoto::open(&map_path, &OpenOptions::default()).ok() } else { None };
                 if map.is_none() {

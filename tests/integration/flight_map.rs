@@ -97,6 +97,18 @@ fn the_other_years_views_are_flown_and_nothing_else_changes() {
     assert!(printed.contains(&over), "{printed}");
     let comparisons = std::fs::read_to_string(merged.join("comparisons.csv")).unwrap();
     assert!(comparisons.lines().skip(1).any(|l| l.contains(&over)), "{comparisons}");
+    // Each run's tracks are drawn over the year it flew over.
+    let embedded_map = |label: &str| {
+        // The report's folder of a run: its label and scenario, other characters as `_`.
+        let folder: String = format!("{label}__tiny")
+            .chars()
+            .map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' })
+            .collect();
+        let svg = std::fs::read_to_string(merged.join(folder).join("tracks_ideal.svg")).unwrap();
+        let start = svg.find("data:image/png;base64,").expect("a map under the tracks");
+        svg[start..].split('"').next().unwrap().to_string()
+    };
+    assert_ne!(embedded_map(&over), embedded_map(&name));
 }
 
 #[test]
