@@ -491,6 +491,19 @@ mod tests {
     use super::*;
 
     #[test]
+    fn a_sample_grid_takes_every_step_th_pixel_up_to_the_last_column_and_row() {
+        // 10 x 7 px, every pixel's value its index: a step of 3 takes columns 0, 3, 6, 9.
+        let rgb: Vec<u8> = (0..70u8).flat_map(|i| [i, i, 200 - i]).collect();
+        let map = Orthophoto::synthetic("grid", Affine([0.0, 1.0, 0.0, 7.0, 0.0, -1.0]), 10, 7, rgb).unwrap();
+        let grid = map.pixels().sample_grid(3, 4, 3).unwrap();
+        let want: Vec<u8> =
+            [0usize, 3, 6].iter().flat_map(|r| [0usize, 3, 6, 9].map(move |c| (r * 10 + c) as u8)).collect();
+        assert_eq!(grid.chunks(3).map(|px| px[0]).collect::<Vec<_>>(), want);
+        assert!(grid.chunks(3).all(|px| px[1] == px[0] && px[2] == 200 - px[0]));
+        assert!(matches!(map.pixels().sample_grid(3, 5, 3), Err(GeoError::BadWindow { .. })));
+    }
+
+    #[test]
     fn affine_inverse_round_trips() {
         let a = Affine([326356.0, 4.0013, 0.2, 4318980.0, 0.1, -4.0016]);
         let inv = a.inverse().unwrap();

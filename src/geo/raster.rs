@@ -135,7 +135,17 @@ impl Window {
     }
 }
 
-/// Reads one band's window into an interleaved RGB buffer at channel `channel`.
+/// Writes one band's samples, made 8-bit, into channel `channel` of an interleaved RGB buffer.
+fn put_channel<T: Copy + Into<f64>>(out: &mut [u8], channel: usize, plane: &[T], samples: Samples) {
+    for (px, value) in out.chunks_exact_mut(3).zip(plane) {
+        px[channel] = match samples {
+            Samples::Bytes => (*value).into() as u8,
+            Samples::Stretched { .. } => samples.to_byte((*value).into() as f32),
+        };
+    }
+}
+
+/// Reads one band's window into its channel (`band_index - 1`) of an interleaved RGB buffer.
 fn read_band_window(
     path: &Path,
     band: &RasterBand,
@@ -151,21 +161,16 @@ fn read_band_window(
     };
     let offset = (window.col as isize, window.row as isize);
     let size = (window.width, window.height);
-    let channel = band_index - 1;
     match samples {
         Samples::Bytes => {
             let mut plane = vec![0u8; window.area()];
             band.read_into_slice::<u8>(offset, size, size, &mut plane, None).map_err(read_err)?;
-            for (px, value) in out.chunks_exact_mut(3).zip(plane) {
-                px[channel] = value;
-            }
+            put_channel(out, band_index - 1, &plane, samples);
         }
         Samples::Stretched { .. } => {
             let mut plane = vec![0f32; window.area()];
             band.read_into_slice::<f32>(offset, size, size, &mut plane, None).map_err(read_err)?;
-            for (px, value) in out.chunks_exact_mut(3).zip(plane) {
-                px[channel] = samples.to_byte(value);
-            }
+            put_channel(out, band_index - 1, &plane, samples);
         }
     }
     Ok(())
@@ -187,18 +192,17 @@ pub(super) fn read_whole(path: &Path, dataset: &Dataset, width: usize, height: u
             band: band_index,
             reason: e.to_string(),
         })?;
-        let samples = if band_kind(path, band_index, &band)? {
-            Samples::Bytes
+        if band_kind(path, band_index, &band)? {
+            read_band_window(path, &band, band_index, Samples::Bytes, whole, &mut rgb)?;
         } else {
-            // The range is the whole band's, as the windowed path scans it.
+            // Stretched over the whole band's range, as the windowed path scans it.
             let mut plane = vec![0f32; pixels];
             band.read_into_slice::<f32>((0, 0), (width, height), (width, height), &mut plane, None).map_err(|e| {
                 GeoError::ReadBand { path: path.to_path_buf(), band: band_index, reason: e.to_string() }
             })?;
             let (lo, hi) = finite_range(&plane, (f32::INFINITY, f32::NEG_INFINITY));
-            Samples::stretch(lo, hi)
-        };
-        read_band_window(path, &band, band_index, samples, whole, &mut rgb)?;
+            put_channel(&mut rgb, band_index - 1, &plane, Samples::stretch(lo, hi));
+        }
     }
     Ok(rgb)
 }
@@ -331,23 +335,34 @@ impl Pixels {
     /// # Errors
     /// A grid that leaves the raster, or a failed read.
     pub fn sample_grid(&self, step: usize, cols: usize, rows: usize) -> Result<Vec<u8>, GeoError> {
-        let (width, _) = self.size();
+        let (width, height) = self.size();
+        let last = |n: usize| n.saturating_sub(1) * step;
+        if step == 0 || cols == 0 || rows == 0 || last(cols) >= width || last(rows) >= height {
+            return Err(GeoError::BadWindow {
+                path: self.path().to_path_buf(),
+                window: Window { col: 0, row: 0, width: last(cols) + 1, height: last(rows) + 1 },
+                width,
+                height,
+                bytes: cols * rows * 3,
+            });
+        }
         let mut out = vec![0u8; cols * rows * 3];
         let mut line = vec![0u8; width * 3];
         for (y, dst) in out.chunks_exact_mut(cols * 3).enumerate() {
             self.read_rgb(Window { col: 0, row: y * step, width, height: 1 }, &mut line)?;
-            for (x, px) in dst.chunks_exact_mut(3).enumerate() {
-                let i = x * step * 3;
-                px.copy_from_slice(line.get(i..i + 3).ok_or_else(|| GeoError::BadWindow {
-                    path: PathBuf::from("sample grid"),
-                    window: Window { col: x * step, row: y * step, width: 1, height: 1 },
-                    width,
-                    height: self.size().1,
-                    bytes: 3,
-                })?);
+            for (px, source) in dst.chunks_exact_mut(3).zip(line.chunks(3 * step)) {
+                px.copy_from_slice(&source[..3]);
             }
         }
         Ok(out)
+    }
+
+    /// The raster's file.
+    pub fn path(&self) -> &Path {
+        match self {
+            Pixels::Memory { path, .. } => path,
+            Pixels::Windows(raster) => &raster.path,
+        }
     }
 }
 
