@@ -19,8 +19,6 @@ use crate::geo::{Affine, Georef, MapPoint, Orthophoto, Pixels, Window};
 
 mod tiles;
 
-pub use tiles::{cached_bytes, TILE_PX};
-
 /// Errors of rendering a view.
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum RenderError {
@@ -135,7 +133,7 @@ struct Samples<'a> {
 
 const LANES: u32 = 0x00FF_00FF;
 
-pub(crate) fn pack(rgb: &[u8]) -> u32 {
+fn pack(rgb: &[u8]) -> u32 {
     rgb[0] as u32 | (rgb[1] as u32) << 8 | (rgb[2] as u32) << 16
 }
 

@@ -15,7 +15,7 @@ use super::{downsample_pixels, pack, LevelGeom, RenderError};
 use crate::geo::{map_memory_bytes, Pixels, Window};
 
 /// Side of a tile, pixels, at every level. Even, so that a tile's parent region is whole tiles.
-pub const TILE_PX: usize = 256;
+const TILE_PX: usize = 256;
 
 /// A tile: packed pixels (`0x00BBGGRR`), row-major, its own width as stride.
 type Tile = Arc<Vec<u32>>;
@@ -83,11 +83,6 @@ impl TileCache {
 
 fn tile_bytes(tile: &Tile) -> u64 {
     (tile.len() * std::mem::size_of::<u32>()) as u64
-}
-
-/// Bytes the tile cache holds now, over every windowed map of the process.
-pub fn cached_bytes() -> u64 {
-    cache().bytes
 }
 
 /// The pyramid of one windowed map.
