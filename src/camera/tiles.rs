@@ -106,22 +106,27 @@ impl Pyramid {
     /// The packed pixels of `rect` at `level`, assembled from its tiles (row-major, stride
     /// `rect.width`). `rect` lies within the level.
     pub(super) fn window(&self, level: usize, rect: Window) -> Result<Vec<u32>, RenderError> {
-        let mut out = vec![0u32; rect.width * rect.height];
+        // Row by row, each row the concatenation of its tiles' spans: every pixel written once,
+        // so the buffer needs no zeroing first.
+        let mut out = Vec::with_capacity(rect.width * rect.height);
         let (tx0, ty0) = (rect.col / TILE_PX, rect.row / TILE_PX);
         let (tx1, ty1) = ((rect.col + rect.width - 1) / TILE_PX, (rect.row + rect.height - 1) / TILE_PX);
         for ty in ty0..=ty1 {
-            for tx in tx0..=tx1 {
-                let tile = self.tile(level, tx, ty)?;
-                let tile_width = self.tile_size(level, tx, ty).0;
-                // The part of the tile inside rect, in level pixels.
-                let c0 = rect.col.max(tx * TILE_PX);
-                let c1 = (rect.col + rect.width).min(tx * TILE_PX + tile_width);
-                let r0 = rect.row.max(ty * TILE_PX);
-                let r1 = (rect.row + rect.height).min((ty + 1) * TILE_PX);
-                for r in r0..r1 {
-                    let src = (r - ty * TILE_PX) * tile_width + (c0 - tx * TILE_PX);
-                    let dst = (r - rect.row) * rect.width + (c0 - rect.col);
-                    out[dst..dst + (c1 - c0)].copy_from_slice(&tile[src..src + (c1 - c0)]);
+            // This band of tiles, with each one's columns inside rect (tile-relative) and width.
+            let band = (tx0..=tx1)
+                .map(|tx| {
+                    let tile_width = self.tile_size(level, tx, ty).0;
+                    let c0 = rect.col.max(tx * TILE_PX) - tx * TILE_PX;
+                    let c1 = (rect.col + rect.width).min(tx * TILE_PX + tile_width) - tx * TILE_PX;
+                    Ok((self.tile(level, tx, ty)?, c0, c1, tile_width))
+                })
+                .collect::<Result<Vec<_>, RenderError>>()?;
+            let r0 = rect.row.max(ty * TILE_PX);
+            let r1 = (rect.row + rect.height).min((ty + 1) * TILE_PX);
+            for r in r0..r1 {
+                let row_in_tile = r - ty * TILE_PX;
+                for (tile, c0, c1, tile_width) in &band {
+                    out.extend_from_slice(&tile[row_in_tile * tile_width + c0..row_in_tile * tile_width + c1]);
                 }
             }
         }
