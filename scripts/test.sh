@@ -13,6 +13,9 @@ RUSTDOCFLAGS="-D warnings" cargo doc --no-deps --release --quiet
 
 out=$(mktemp -d)
 trap 'rm -rf "$out"' EXIT
+# Hugging Face `datasets` converts every folder it loads into Arrow files under ~/.cache, about
+# half a gigabyte per run of these checks; they go in the temporary folder instead.
+export HF_DATASETS_CACHE="$out/hf-datasets"
 ./target/release/uavnav build --preset quick --out "$out/quick"
 ./target/release/uavnav validate "$out/quick"
 python3 scripts/check_readers.py "$out/quick"
