@@ -5,10 +5,10 @@ use std::sync::Arc;
 use arrow_array::{Array, ArrayRef, BinaryArray, Int32Array, RecordBatch, StringArray, StructArray};
 use indicatif::ProgressBar;
 use tempfile::tempdir;
-use uavnav::dataset::{frames_file, Split, CARD_FILE};
+use uavnav::dataset::{build_dataset, frames_file, Split, CARD_FILE};
 use uavnav::validate::{validate, validate_with, Status, ValidateOptions};
 
-use crate::{build_tiny, edit_frames};
+use crate::{build_tiny, edit_frames, tiny_options};
 
 fn replace(batch: &RecordBatch, name: &str, column: ArrayRef) -> RecordBatch {
     let index = batch.schema().index_of(name).unwrap();
@@ -159,9 +159,9 @@ fn json_report_lists_every_check() {
 
 /// Exchanges the pictures of two frames (by row), leaving every other column as it was: what a
 /// re-export that sorted the images and the metadata apart would leave.
-/// `a` and `b` index the test frames file (frame-id order).
-fn swap_pictures(dataset: &std::path::Path, a: usize, b: usize) {
-    edit_frames(dataset, Split::Test, |batches| {
+/// `a` and `b` index the split's frames file (frame-id order).
+fn swap_pictures(dataset: &std::path::Path, split: Split, a: usize, b: usize) {
+    edit_frames(dataset, split, |batches| {
         let all = arrow_concat(&batches);
         let image = all.column_by_name("image").unwrap().as_any().downcast_ref::<StructArray>().unwrap();
         let bytes = image.column(0).as_any().downcast_ref::<BinaryArray>().unwrap();
@@ -185,7 +185,7 @@ fn two_exchanged_test_pictures_of_one_route_fail_the_picture_check_only() {
     // Adjacent frames (the hardest case: their views overlap most), then two far apart.
     for (a, b) in [(of_route[2], of_route[3]), (of_route[1], of_route[of_route.len() - 2])] {
         let (copy, _) = build_tiny(dir.path(), &format!("swap-{a}-{b}"));
-        swap_pictures(&copy, a, b);
+        swap_pictures(&copy, Split::Test, a, b);
         let report = validate(&copy, &ProgressBar::hidden());
         assert_eq!(report.failed_codes(), vec!["V011"], "{}", report.to_text());
         let pictures = report.checks.iter().find(|c| c.code == "V011").unwrap();
@@ -205,6 +205,32 @@ fn two_exchanged_test_pictures_of_one_route_fail_the_picture_check_only() {
     let report = validate_with(&out, &moved, &ProgressBar::hidden());
     let pictures = report.checks.iter().find(|c| c.code == "V011").unwrap();
     assert!(pictures.status == Status::Skip && pictures.message.contains("--map"), "{}", pictures.message);
+}
+
+#[test]
+fn a_snow_copy_exchanged_with_a_picture_of_elsewhere_fails_the_picture_check() {
+    // A snow copy's floor allows for snow burying the scene; a picture of another place is
+    // not passed for that.
+    let dir = tempdir().unwrap();
+    let mut options = tiny_options(&dir.path().join("d"));
+    options.preset.augmented_copies = 1;
+    build_dataset(&options, &ProgressBar::hidden()).unwrap();
+    let train = uavnav::dataset::tables::read_frame_records(&options.out.join(frames_file(Split::Train))).unwrap();
+    let snow = (0..train.len()).find(|&i| train[i].augmentation.as_str() == "snow").unwrap();
+    let away = (0..train.len())
+        .find(|&i| {
+            train[i].route_id != train[snow].route_id && train[i].position.distance_to(train[snow].position) > 300.0
+        })
+        .unwrap();
+    swap_pictures(&options.out, Split::Train, snow, away);
+    let report = validate(&options.out, &ProgressBar::hidden());
+    assert_eq!(report.failed_codes(), vec!["V011"], "{}", report.to_text());
+    let pictures = report.checks.iter().find(|c| c.code == "V011").unwrap();
+    assert_eq!(pictures.offender_count, 2, "{:?}", pictures.offenders);
+    for i in [snow, away] {
+        let label = format!("frame_id {} ", train[i].frame_id);
+        assert!(pictures.offenders.iter().any(|o| o.contains(&label)), "{label}: {:?}", pictures.offenders);
+    }
 }
 
 #[test]
