@@ -64,7 +64,7 @@ pub struct BenchArgs {
     /// --threads)
     #[arg(long, default_value_t = 1)]
     model_threads: usize,
-    /// Built-in scenario (paper, default, hard, quick) or a TOML file
+    /// Built-in scenario (paper, default, hard, temporal, quick) or a TOML file
     #[arg(long, default_value = "quick")]
     scenario: String,
     /// Output results directory

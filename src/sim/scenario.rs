@@ -128,11 +128,12 @@ impl ImageDisturbance {
     }
 }
 
-const BUILT_IN: [(&str, &str); 4] = [
+const BUILT_IN: [(&str, &str); 5] = [
     ("paper", include_str!("../../benchmark/scenarios/paper.toml")),
     ("default", include_str!("../../benchmark/scenarios/default.toml")),
     ("quick", include_str!("../../benchmark/scenarios/quick.toml")),
     ("hard", include_str!("../../benchmark/scenarios/hard.toml")),
+    ("temporal", include_str!("../../benchmark/scenarios/temporal.toml")),
 ];
 
 impl Scenario {
@@ -254,6 +255,9 @@ mod tests {
         let hard = Scenario::load("hard").unwrap();
         assert_eq!(hard.total_flights(), 160);
         assert!(hard.sets.iter().all(|s| matches!(s.wind, Some(Wind::OneWay { .. }))));
+        let temporal = Scenario::load("temporal").unwrap();
+        assert_eq!(temporal.total_flights(), 80);
+        assert_eq!(temporal.sets.iter().filter(|s| s.is_ideal()).map(|s| s.flights).sum::<usize>(), 40);
     }
 
     #[test]
