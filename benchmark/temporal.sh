@@ -67,9 +67,26 @@ over all flights and per set, then the mean drop over the training seeds."""
 import csv, statistics, sys
 
 comparisons, summary, other = sys.argv[1:4]
-rows = list(csv.DictReader(open(comparisons)))
 suffix = f" over {other}"
-pairs = [r for r in rows if r["rate"] == "sr25" and r["a"] == r["b"] + suffix]
+pairs = []
+for r in csv.DictReader(open(comparisons)):
+    if r["rate"] != "SR@25":
+        continue
+    # Either order: A - B is turned into other year - same year.
+    if r["a"] == r["b"] + suffix:
+        sign, same = 1.0, r["b"]
+    elif r["b"] == r["a"] + suffix:
+        sign, same = -1.0, r["a"]
+    else:
+        continue
+    lo, hi = (sign * float(r["ci_lo"]), sign * float(r["ci_hi"])) if r["ci_lo"] else (None, None)
+    pairs.append({
+        "b": same, "set": r["set"], "flights": r["flights"], "p_holm": r["p_holm"],
+        "rate_b": r["rate_b"] if sign > 0 else r["rate_a"],
+        "rate_a": r["rate_a"] if sign > 0 else r["rate_b"],
+        "difference": sign * float(r["difference"]),
+        "ci_lo": "" if lo is None else min(lo, hi), "ci_hi": "" if hi is None else max(lo, hi),
+    })
 if not pairs:
     sys.exit(f"{comparisons}: no run over {other} paired with its run over the dataset's map")
 sets = []
