@@ -12,6 +12,7 @@
 
 pub mod builtin;
 pub mod candle;
+pub mod gallery;
 pub mod homing;
 pub mod matching;
 pub mod onnx;

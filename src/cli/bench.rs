@@ -9,6 +9,7 @@ use anyhow::{bail, Context as _, Result};
 use clap::Args;
 
 use uavnav::adapter::builtin::{DeadReckoningFactory, OracleFactory};
+use uavnav::adapter::gallery::{Gallery, GalleryFixFactory, GalleryOptions};
 use uavnav::adapter::homing::{HomingFactory, HomingOptions};
 use uavnav::adapter::matching::ReferenceMatcherFactory;
 use uavnav::adapter::onnx::engine::{locate_ort_library, RuntimeKind};
@@ -43,7 +44,7 @@ pub struct BenchArgs {
     /// Dataset directory (its test-split routes are flown)
     #[arg(long)]
     dataset: PathBuf,
-    /// oracle, dead-reckoning, matcher, retrieval, candle:DIR, onnx:FILE, or process:COMMAND
+    /// oracle, dead-reckoning, gallery-fix, matcher, retrieval, candle:DIR, onnx:FILE, or process:COMMAND
     #[arg(long)]
     model: String,
     /// MobileNetV2 weights of the built-in matcher and retrieval models [default:
@@ -233,6 +234,14 @@ fn factory(args: &BenchArgs, world: &World, work_dir: &Path) -> Result<Box<dyn P
             Box::new(ReferenceMatcherFactory::candidates(frozen_mobilenet_v2(&args.backbone_weights)?, count))
         }
         "retrieval" => Box::new(retrieval(args)?),
+        "gallery-fix" => {
+            let progress = super::bar(0, "gallery");
+            let gallery = Gallery::load(&args.dataset, &world.camera, GalleryOptions::default().every, &progress)
+                .with_context(|| format!("gallery-fix: reading the train frames of {}", args.dataset.display()))?;
+            progress.finish_and_clear();
+            eprintln!("gallery-fix: a gallery of {} unaugmented train frames", gallery.len());
+            Box::new(GalleryFixFactory::new(gallery, GalleryOptions::default()))
+        }
         model if model.starts_with("candle:") => {
             let dir = Path::new(&model["candle:".len()..]);
             uavnav::adapter::candle::open(dir, None)
@@ -267,7 +276,7 @@ fn factory(args: &BenchArgs, world: &World, work_dir: &Path) -> Result<Box<dyn P
                 })?)
             }
             None => bail!(
-                "unknown model {model:?}: expected oracle, dead-reckoning, matcher, retrieval, candle:DIR, onnx:FILE or process:COMMAND"
+                "unknown model {model:?}: expected oracle, dead-reckoning, gallery-fix, matcher, retrieval, candle:DIR, onnx:FILE or process:COMMAND"
             ),
         },
     };
@@ -402,9 +411,9 @@ pub fn run_bench(args: BenchArgs) -> Result<ExitCode> {
     }
     if !args.no_verify {
         // What the models read besides the routes: the classes (class centroids), and the
-        // frames for the retrieval gallery. Each file is hashed once.
+        // frames for the retrieval and gallery-fix galleries. Each file is hashed once.
         let mut files = vec![CLASSES_FILE.to_string()];
-        if args.model == "retrieval" {
+        if args.model == "retrieval" || args.model == "gallery-fix" {
             let parts = uavnav::dataset::frame_parts(&args.dataset)?;
             files.extend(parts.iter().filter_map(|p| p.file_name()).map(|n| n.to_string_lossy().into_owned()));
         }

@@ -381,14 +381,14 @@ impl EndTarget {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::camera::{Camera, Pose, Renderer};
     use crate::geo::{Affine, MapPoint, Orthophoto};
 
     /// A 2 km square map at 2 m/px of seeded value noise (white noise, box-smoothed over
     /// 5 px, at two scales), so any view is distinctive.
-    fn texture_map() -> Orthophoto {
+    pub(crate) fn texture_map() -> Orthophoto {
         use rand::Rng;
         let side = 1000usize;
         let mut rng = crate::seeding::stream(7, crate::seeding::Purpose::Split, 0);
