@@ -94,12 +94,14 @@ for r in pairs:
     if r["set"] not in sets:
         sets.append(r["set"])
 pct = lambda v: f"{100 * float(v):.1f}"
+# As the report writes a bootstrap p-value: below the resolution of its 2000 draws, "< 0.0005".
+p_text = lambda p: "< 0.0005" if p < 0.0005 else f"{p:.4f}"
 print("| Model | Set | Flights | SR@25 same year | SR@25 other year | other - same | 95% interval | p (Holm) |")
 print("|---|---|---|---|---|---|---|---|")
 for r in pairs:
     ci = f"[{100 * float(r['ci_lo']):+.1f}, {100 * float(r['ci_hi']):+.1f}]" if r["ci_lo"] else "-"
     print(f"| {r['b']} | {r['set']} | {r['flights']} | {pct(r['rate_b'])} % | {pct(r['rate_a'])} % | "
-          f"{100 * float(r['difference']):+.1f} | {ci} | {float(r['p_holm']):.4f} |")
+          f"{100 * float(r['difference']):+.1f} | {ci} | {p_text(float(r['p_holm']))} |")
 print()
 seeds = sorted({r["b"] for r in pairs if "nd-angle-robust-s" in r["b"]})
 if seeds:
