@@ -5,7 +5,7 @@ use std::fmt::Write as _;
 
 use super::intervals::{Interval, ALPHA, CONFIDENCE, RESAMPLES};
 use super::{Comparisons, RunResults, SetSummary, Summary};
-use crate::metrics::{closest_approach_m, route_adherence, Termination, CORRIDOR_M};
+use crate::metrics::{closest_approach_m, route_adherence, Metrics, Termination, CORRIDOR_M};
 
 fn percent(share: f64) -> String {
     format!("{:.1}%", 100.0 * share)
@@ -31,11 +31,19 @@ fn millis(value: Option<f64>) -> String {
 /// w/, ms/step, storage), each rate written by `rate` with its interval.
 pub(crate) fn table1_cells(s: &Summary, rate: &dyn Fn(f64, Option<Interval>) -> String) -> Vec<String> {
     let (a, b) = (&s.ideal.metrics, &s.disturbed.metrics);
+    // A scenario without an ideal set (`hard`), or without disturbed ones, has no rate there.
+    let rate_of = |m: &Metrics, share: f64, ci: Option<Interval>| {
+        if m.flights == 0 {
+            "-".to_string()
+        } else {
+            rate(share, ci)
+        }
+    };
     vec![
-        rate(a.sr25, s.ideal.sr25_ci),
-        rate(b.sr25, s.disturbed.sr25_ci),
-        rate(a.sr50, s.ideal.sr50_ci),
-        rate(b.sr50, s.disturbed.sr50_ci),
+        rate_of(a, a.sr25, s.ideal.sr25_ci),
+        rate_of(b, b.sr25, s.disturbed.sr25_ci),
+        rate_of(a, a.sr50, s.ideal.sr50_ci),
+        rate_of(b, b.sr50, s.disturbed.sr50_ci),
         metres(a.mepe_m),
         metres(b.mepe_m),
         metres(a.mre_m),
@@ -302,4 +310,37 @@ pub fn flights_csv(results: &RunResults) -> String {
         );
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn set(name: &str, flights: usize, sr25: f64) -> SetSummary {
+        let mut metrics = crate::metrics::compute(&[], 0.0);
+        metrics.flights = flights;
+        metrics.sr25 = sr25;
+        metrics.sr50 = sr25;
+        let ci = (flights > 0).then_some(Interval { lo: sr25 - 0.1, hi: sr25 + 0.1 });
+        SetSummary {
+            set: name.into(),
+            metrics,
+            routes: flights,
+            sr25_ci: ci,
+            sr50_ci: ci,
+            repeats: None,
+            arrived: 0,
+            step_limit: 0,
+            left_map: 0,
+            policy_failed: 0,
+        }
+    }
+
+    #[test]
+    fn a_scenario_without_an_ideal_set_has_no_rate_under_w_o() {
+        let s =
+            Summary { model: "m".into(), ideal: set("w/o", 0, 0.0), disturbed: set("w/", 40, 0.5), sets: Vec::new() };
+        let cells = table1_cells(&s, &rate);
+        assert_eq!(&cells[..4], ["-", "50.0% [40.0, 60.0]", "-", "50.0% [40.0, 60.0]"]);
+    }
 }
