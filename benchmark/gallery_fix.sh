@@ -48,26 +48,27 @@ verdict=$(python3 - "$OUT" <<'PY'
 """gallery-fix+homing minus dead-reckoning+homing, SR@25, from each report's paired comparisons."""
 import csv, sys
 
+sys.path.insert(0, "benchmark")
+from paired import oriented
+
 out = sys.argv[1]
 A, B = "gallery-fix+homing", "dead-reckoning+homing"
-lines, failed = [], False
+lines = []
 for case, sets, need in (("hard", ["w/"], 0.30), ("generalize", ["w/o", "w/"], 0.0)):
     rows = {r["set"]: r for r in csv.DictReader(open(f"{out}/{case}-report/comparisons.csv")) if r["rate"] == "SR@25"}
     for s in sets:
         r = rows.get(s)
         if r is None:
             sys.exit(f"{case}: no SR@25 comparison for set {s}")
-        sign = 1.0 if (r["a"], r["b"]) == (A, B) else -1.0 if (r["a"], r["b"]) == (B, A) else None
-        if sign is None:
+        o = oriented(r, A, B)
+        if o is None:
             sys.exit(f"{case}: comparison of {r['a']} and {r['b']}, not of {A} and {B}")
-        gf, dr = (float(r["rate_a"]), float(r["rate_b"])) if sign > 0 else (float(r["rate_b"]), float(r["rate_a"]))
-        d = sign * float(r["difference"])
-        lo, hi = sorted((sign * float(r["ci_lo"]), sign * float(r["ci_hi"]))) if r["ci_lo"] else (float("nan"),) * 2
+        d = o["difference"]
+        lo, hi = o["interval"] or (float("nan"),) * 2
         met = d >= need - 1e-12
-        failed |= not met
         target = f"at least +{100 * need:.0f}" if need > 0 else "at least its equal"
-        lines.append(f"- `{case}`, {s} ({r['flights']} flights): {A} {100 * gf:.1f} %, {B} {100 * dr:.1f} %, "
-                     f"difference {100 * d:+.1f} points [{100 * lo:+.1f}, {100 * hi:+.1f}] "
+        lines.append(f"- `{case}`, {s} ({r['flights']} flights): {A} {100 * o['first']:.1f} %, "
+                     f"{B} {100 * o['second']:.1f} %, difference {100 * d:+.1f} points [{100 * lo:+.1f}, {100 * hi:+.1f}] "
                      f"(target {target}: {'met' if met else 'MISSED'}).")
 print("\n".join(lines))
 PY

@@ -66,27 +66,21 @@ drops=$(python3 - "$OUT/report/comparisons.csv" "$OUT/report/summary.csv" "$(bas
 over all flights and per set, then the mean drop over the training seeds."""
 import csv, statistics, sys
 
+sys.path.insert(0, "benchmark")
+from paired import oriented
+
 comparisons, summary, other = sys.argv[1:4]
 suffix = f" over {other}"
 pairs = []
 for r in csv.DictReader(open(comparisons)):
-    if r["rate"] != "SR@25":
+    same = r["b"] if r["a"] == r["b"] + suffix else r["a"]
+    o = oriented(r, same + suffix, same) if r["rate"] == "SR@25" else None
+    if o is None:
         continue
-    # Either order: A - B is turned into other year - same year.
-    if r["a"] == r["b"] + suffix:
-        sign, same = 1.0, r["b"]
-    elif r["b"] == r["a"] + suffix:
-        sign, same = -1.0, r["a"]
-    else:
-        continue
-    lo, hi = (sign * float(r["ci_lo"]), sign * float(r["ci_hi"])) if r["ci_lo"] else (None, None)
-    pairs.append({
-        "b": same, "set": r["set"], "flights": r["flights"], "p_holm": r["p_holm"],
-        "rate_b": r["rate_b"] if sign > 0 else r["rate_a"],
-        "rate_a": r["rate_a"] if sign > 0 else r["rate_b"],
-        "difference": sign * float(r["difference"]),
-        "ci_lo": "" if lo is None else min(lo, hi), "ci_hi": "" if hi is None else max(lo, hi),
-    })
+    # other year - same year
+    pairs.append({"b": same, "set": r["set"], "flights": r["flights"], "p_holm": r["p_holm"],
+                  "rate_b": o["second"], "rate_a": o["first"], "difference": o["difference"],
+                  "interval": o["interval"]})
 if not pairs:
     sys.exit(f"{comparisons}: no run over {other} paired with its run over the dataset's map")
 sets = []
@@ -99,7 +93,7 @@ p_text = lambda p: "< 0.0005" if p < 0.0005 else f"{p:.4f}"
 print("| Model | Set | Flights | SR@25 same year | SR@25 other year | other - same | 95% interval | p (Holm) |")
 print("|---|---|---|---|---|---|---|---|")
 for r in pairs:
-    ci = f"[{100 * float(r['ci_lo']):+.1f}, {100 * float(r['ci_hi']):+.1f}]" if r["ci_lo"] else "-"
+    ci = f"[{100 * r['interval'][0]:+.1f}, {100 * r['interval'][1]:+.1f}]" if r["interval"] else "-"
     print(f"| {r['b']} | {r['set']} | {r['flights']} | {pct(r['rate_b'])} % | {pct(r['rate_a'])} % | "
           f"{100 * float(r['difference']):+.1f} | {ci} | {p_text(float(r['p_holm']))} |")
 print()
