@@ -11,17 +11,16 @@
 
 #![allow(clippy::print_stdout, clippy::unwrap_used, clippy::expect_used)]
 
+#[path = "onnx_models.rs"]
+mod onnx_models;
 #[path = "timing.rs"]
 mod timing;
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::time::Instant;
 
-use prost::Message;
-use timing::median_ms;
-use tract_onnx::pb;
-use uavnav::adapter::onnx::contract::{self, Contract};
+use onnx_models::{bare_run_ms, bare_runner, mobilenet_v2_224, open, test_image};
+use timing::{interleaved_ms, median_ms};
 use uavnav::adapter::onnx::engine::{
     locate_ort_library, EngineFactory, InputTensor, OrtFactory, RuntimeKind, TractFactory,
 };
@@ -30,56 +29,6 @@ use uavnav::adapter::{Briefing, Observation, PolicyFactory, SeenFrame, Track};
 use uavnav::camera::Camera;
 use uavnav::geo::MapPoint;
 use uavnav::models::mobilenet_v2::{CandleMobileNetV2, MobileNetV2};
-
-/// The matcher fixture with its input declared 224x224: the same fully convolutional
-/// MobileNetV2 features, global mean, L2 norm.
-fn mobilenet_v2_224(fixtures: &Path, out: &Path) -> PathBuf {
-    use pb::tensor_shape_proto::dimension::Value;
-    let bytes = std::fs::read(fixtures.join("matcher_mnv2_imagenet.onnx")).unwrap();
-    let mut model = pb::ModelProto::decode(bytes.as_slice()).unwrap();
-    let graph = model.graph.as_mut().unwrap();
-    let input = graph.input.iter_mut().find(|i| i.name == "image").unwrap();
-    if let Some(pb::type_proto::Value::TensorType(t)) = input.r#type.as_mut().and_then(|t| t.value.as_mut()) {
-        let dims = &mut t.shape.as_mut().unwrap().dim;
-        dims[2].value = Some(Value::DimValue(224));
-        dims[3].value = Some(Value::DimValue(224));
-    }
-    graph.value_info.clear(); // intermediate shapes were those of 180x320
-    let path = out.join("mobilenet_v2_224.onnx");
-    std::fs::write(&path, model.encode_to_vec()).unwrap();
-    path
-}
-
-fn open(path: &Path) -> (Contract, pb::ModelProto, Vec<u8>) {
-    let bytes = contract::read_model_bytes(path).unwrap();
-    let model = contract::decode(path, &bytes).unwrap();
-    let contract = contract::inspect(path, &model, 100, (320, 180)).unwrap();
-    (contract, model, bytes)
-}
-
-fn test_image(width: u32, height: u32) -> image::RgbImage {
-    image::RgbImage::from_fn(width, height, |x, y| {
-        image::Rgb([(x % 251) as u8, (y % 241) as u8, ((x * y) % 239) as u8])
-    })
-}
-
-/// Median ms of a bare run of the model on prepared tensors.
-fn bare_run_ms(contract: &Contract, engines: &dyn EngineFactory, runs: usize) -> f64 {
-    let mut bare = bare_runner(contract, engines);
-    median_ms(runs, &mut bare)
-}
-
-fn bare_runner<'a>(contract: &'a Contract, engines: &dyn EngineFactory) -> impl FnMut() + 'a {
-    let mut engine = engines.create().unwrap();
-    let shapes = contract.input_shapes();
-    let data: Vec<Vec<f32>> = shapes.iter().map(|(_, s)| vec![100.0f32; s.iter().product()]).collect();
-    let output = contract.output.tensor_name();
-    move || {
-        let inputs: Vec<InputTensor> =
-            shapes.iter().zip(&data).map(|((name, shape), d)| InputTensor { name, shape, data: d }).collect();
-        engine.run(&inputs, output).unwrap();
-    }
-}
 
 /// A policy step of the `onnx:` backend on a 320x180 frame.
 fn policy_stepper(path: &Path, runtime: RuntimeKind, threads: usize) -> impl FnMut() {
@@ -121,23 +70,6 @@ fn policy_stepper(path: &Path, runtime: RuntimeKind, threads: usize) -> impl FnM
         policy.step(&observation).unwrap();
         step += 1;
     }
-}
-
-/// Medians of A and B timed in alternation, so that drifts of the machine hit both alike.
-fn interleaved_ms(runs: usize, mut a: impl FnMut(), mut b: impl FnMut()) -> (f64, f64) {
-    let time = |f: &mut dyn FnMut()| {
-        let t = Instant::now();
-        f();
-        1e3 * t.elapsed().as_secs_f64()
-    };
-    for _ in 0..2 {
-        a();
-        b();
-    }
-    let (mut ta, mut tb): (Vec<f64>, Vec<f64>) = (0..runs).map(|_| (time(&mut a), time(&mut b))).unzip();
-    ta.sort_by(f64::total_cmp);
-    tb.sort_by(f64::total_cmp);
-    (ta[runs / 2], tb[runs / 2])
 }
 
 fn main() {

@@ -1,8 +1,9 @@
 //! Fast CPU kernels for convnet inference, batch 1, channels-last (NHWC) f32 with batch-norm
 //! folded into weights and bias: 1x1 convolutions as one GEMM each (the `gemm` crate, which
-//! picks AVX2/FMA or AVX-512 at run time), 3x3 depthwise convolutions vectorised across
-//! channels (with an AVX2+FMA build of the same loop chosen at run time), dense 3x3
-//! convolutions through im2col + GEMM, ReLU6 and residual adds fused into the writes.
+//! picks AVX2/FMA or AVX-512 at run time) followed by one parallel pass that adds the bias,
+//! the activation and the residual; 3x3 depthwise convolutions with AVX2+FMA (chosen at run
+//! time) eight channels at a time, the activation applied in registers; dense 3x3
+//! convolutions through im2col + GEMM.
 //!
 //! Stock candle runs grouped convolutions one group at a time, which is what makes
 //! MobileNet-style networks slow there; these kernels exist for that.
@@ -51,49 +52,96 @@ fn activate(values: &mut [f32], activation: Activation) {
     }
 }
 
-/// `dst = dst + lhs (m x k) * rhs (k x n)`, all row-major and densely packed.
-fn gemm_accumulate(m: usize, n: usize, k: usize, dst: &mut [f32], lhs: &[f32], rhs: &[f32]) {
-    assert!(dst.len() == m * n && lhs.len() == m * k && rhs.len() == k * n, "gemm operand sizes");
+/// `lhs (m x k) * rhs (k x n)`, all row-major and densely packed, as a new `m x n` matrix.
+fn product(m: usize, n: usize, k: usize, lhs: &[f32], rhs: &[f32]) -> Vec<f32> {
+    assert!(lhs.len() == m * k && rhs.len() == k * n, "gemm operand sizes");
+    let mut dst = Vec::<f32>::with_capacity(m * n);
     let threads = rayon::current_num_threads();
     let parallelism =
         if threads > 1 && m * n * k > 1 << 18 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
-    // SAFETY: the three slices hold exactly m x n, m x k and k x n elements (checked above) and
-    // the strides describe dense row-major matrices of those shapes, so every element gemm
-    // reads or writes is inside its slice; `dst` is borrowed mutably and aliases nothing.
+    // SAFETY: `dst` has room for m x n elements and the operands hold m x k and k x n (checked
+    // above); the strides describe dense row-major matrices of those shapes, so every element
+    // gemm reads or writes is inside its buffer, and `dst` aliases nothing. With `read_dst`
+    // false gemm never reads `dst` and writes each of its m x n elements, so they are all
+    // initialised when the length is set.
     unsafe {
         gemm::gemm(
             m,
             n,
             k,
-            dst.as_mut_ptr(),
+            dst.spare_capacity_mut().as_mut_ptr().cast::<f32>(),
             1,
             n as isize,
-            true,
+            false,
             lhs.as_ptr(),
             1,
             k as isize,
             rhs.as_ptr(),
             1,
             n as isize,
-            1.0,
+            0.0,
             1.0,
             false,
             false,
             false,
             parallelism,
         );
+        dst.set_len(m * n);
+    }
+    dst
+}
+
+/// What is applied to each product row as it is written: bias, activation, residual.
+#[derive(Clone, Copy)]
+struct Epilogue<'a> {
+    bias: &'a [f32],
+    activation: Activation,
+    residual: Option<&'a [f32]>,
+}
+
+impl Epilogue<'_> {
+    /// Finishes `rows`, the product rows that start at row `first` (row length = the bias's).
+    fn apply(&self, rows: &mut [f32], first: usize) {
+        let n = self.bias.len();
+        let relu6 = self.activation == Activation::Relu6;
+        for (i, row) in rows.chunks_exact_mut(n).enumerate() {
+            if relu6 {
+                for (o, b) in row.iter_mut().zip(self.bias) {
+                    *o = (*o + b).max(0.0).min(6.0);
+                }
+            } else {
+                for (o, b) in row.iter_mut().zip(self.bias) {
+                    *o += b;
+                }
+            }
+            if let Some(residual) = self.residual {
+                let r = &residual[(first + i) * n..(first + i + 1) * n];
+                for (o, r) in row.iter_mut().zip(r) {
+                    *o += r;
+                }
+            }
+        }
     }
 }
 
-/// `bias + lhs x weight` as a `height x width x bias.len()` map: `lhs` holds one row of `k`
-/// values per output pixel, `weight` is `k x bias.len()`.
-fn biased_product(height: usize, width: usize, bias: &[f32], lhs: &[f32], k: usize, weight: &[f32]) -> FeatureMap {
-    let cout = bias.len();
-    let mut out = FeatureMap::zeros(height, width, cout);
-    for row in out.data.chunks_exact_mut(cout) {
-        row.copy_from_slice(bias);
-    }
-    gemm_accumulate(height * width, cout, k, &mut out.data, lhs, weight);
+/// Output rows per task of the epilogue.
+const BLOCK_ROWS: usize = 256;
+
+/// `lhs x weight`, finished by `epilogue`, as a `height x width x bias.len()` map: `lhs`
+/// holds one row of `k` values per output pixel, `weight` is `k x bias.len()`. One product
+/// (gemm shares it out over the threads itself), then the epilogue over blocks of rows in
+/// parallel; neither depends on the thread count for its result.
+fn finished_product(
+    height: usize,
+    width: usize,
+    lhs: &[f32],
+    k: usize,
+    weight: &[f32],
+    epilogue: Epilogue,
+) -> FeatureMap {
+    let (m, n) = (height * width, epilogue.bias.len());
+    let mut out = FeatureMap { height, width, channels: n, data: product(m, n, k, lhs, weight) };
+    out.data.par_chunks_mut(BLOCK_ROWS * n).enumerate().for_each(|(b, rows)| epilogue.apply(rows, b * BLOCK_ROWS));
     out
 }
 
@@ -106,20 +154,13 @@ pub fn pointwise(
     activation: Activation,
     residual: Option<&FeatureMap>,
 ) -> FeatureMap {
-    let mut out = biased_product(input.height, input.width, bias, &input.data, input.channels, weight);
-    activate(&mut out.data, activation);
-    if let Some(residual) = residual {
-        for (o, r) in out.data.iter_mut().zip(&residual.data) {
-            *o += *r;
-        }
-    }
-    out
+    let epilogue = Epilogue { bias, activation, residual: residual.map(|r| r.data.as_slice()) };
+    finished_product(input.height, input.width, &input.data, input.channels, weight, epilogue)
 }
 
-/// One output row of a 3x3 depthwise convolution (pad 1). Inlined into a baseline and an
-/// AVX2+FMA build; `FMA` picks `mul_add`, which is only fast when the CPU has it.
-#[inline(always)]
-fn depthwise_row<const FMA: bool>(
+/// One output row of a 3x3 depthwise convolution (pad 1), portable: for channel counts that
+/// are not a multiple of 8, and CPUs without AVX2 and FMA.
+fn depthwise_row(
     input: &FeatureMap,
     weight: &[f32],
     bias: &[f32],
@@ -146,13 +187,17 @@ fn depthwise_row<const FMA: bool>(
                 let pixel = &input.data[start..start + c];
                 let taps = &weight[(ky * 3 + kx) * c..(ky * 3 + kx + 1) * c];
                 for ((o, p), w) in out.iter_mut().zip(pixel).zip(taps) {
-                    *o = if FMA { p.mul_add(*w, *o) } else { *o + p * w };
+                    *o += p * w;
                 }
             }
         }
     }
 }
 
+/// One output row of a 3x3 depthwise convolution (pad 1) with AVX2 and FMA, activation
+/// included, for a channel count that is a multiple of 8. Eight channels at a time: their nine
+/// taps and bias stay in registers while the row is swept, so each multiply-add loads one
+/// input vector. The taps are summed in the same order as [`depthwise_row`]'s.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn depthwise_row_avx2(
@@ -162,9 +207,52 @@ unsafe fn depthwise_row_avx2(
     stride: usize,
     y: usize,
     out_width: usize,
+    activation: Activation,
     row: &mut [f32],
 ) {
-    depthwise_row::<true>(input, weight, bias, stride, y, out_width, row);
+    use std::arch::x86_64::*;
+    let c = input.channels;
+    debug_assert!(c % 8 == 0 && row.len() == out_width * c && weight.len() == 9 * c && bias.len() == c);
+    // The input rows this output row reads (ky = 0, 1, 2 at iy = y * stride + ky - 1).
+    let mut rows = [0usize; 3];
+    let mut valid = [false; 3];
+    for ky in 0..3 {
+        let iy = (y * stride + ky) as isize - 1;
+        valid[ky] = iy >= 0 && (iy as usize) < input.height;
+        rows[ky] = iy.max(0) as usize;
+    }
+    let (lo, hi) = (_mm256_setzero_ps(), _mm256_set1_ps(6.0));
+    let clamp = activation == Activation::Relu6;
+    let data = input.data.as_ptr();
+    let (wp, bp, out) = (weight.as_ptr(), bias.as_ptr(), row.as_mut_ptr());
+    for x in 0..out_width {
+        let centre = x * stride;
+        let (left, right) = (centre >= 1, centre + 1 < input.width);
+        for c0 in (0..c).step_by(8) {
+            // SAFETY (all loads and stores here): c0 + 8 <= c, every tap index is below 9,
+            // every input pixel read is inside the map (rows checked above, columns by
+            // `left` and `right`), and `row` holds out_width * c values.
+            let mut acc = _mm256_loadu_ps(bp.add(c0));
+            for ky in 0..3 {
+                if !valid[ky] {
+                    continue;
+                }
+                let line = data.add((rows[ky] * input.width + centre) * c + c0);
+                let w = wp.add(ky * 3 * c + c0);
+                if left {
+                    acc = _mm256_fmadd_ps(_mm256_loadu_ps(line.sub(c)), _mm256_loadu_ps(w), acc);
+                }
+                acc = _mm256_fmadd_ps(_mm256_loadu_ps(line), _mm256_loadu_ps(w.add(c)), acc);
+                if right {
+                    acc = _mm256_fmadd_ps(_mm256_loadu_ps(line.add(c)), _mm256_loadu_ps(w.add(2 * c)), acc);
+                }
+            }
+            if clamp {
+                acc = _mm256_min_ps(_mm256_max_ps(acc, lo), hi);
+            }
+            _mm256_storeu_ps(out.add(x * c + c0), acc);
+        }
+    }
 }
 
 /// 3x3 depthwise convolution, pad 1: `weight` is `[9 taps][channels]`.
@@ -176,19 +264,20 @@ pub fn depthwise3x3(
     activation: Activation,
 ) -> FeatureMap {
     let (out_h, out_w) = ((input.height - 1) / stride + 1, (input.width - 1) / stride + 1);
-    let mut out = FeatureMap::zeros(out_h, out_w, input.channels);
+    let c = input.channels;
+    assert!(weight.len() == 9 * c && bias.len() == c, "depthwise operand sizes");
+    let mut out = FeatureMap::zeros(out_h, out_w, c);
     #[cfg(target_arch = "x86_64")]
-    let fast = is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma");
-    let row_len = out_w * input.channels;
-    out.data.par_chunks_mut(row_len).enumerate().for_each(|(y, row)| {
+    let fast = c % 8 == 0 && is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma");
+    out.data.par_chunks_mut(out_w * c).enumerate().for_each(|(y, row)| {
         #[cfg(target_arch = "x86_64")]
         if fast {
-            // SAFETY: the CPU was checked for AVX2 and FMA just above.
-            unsafe { depthwise_row_avx2(input, weight, bias, stride, y, out_w, row) };
-            activate(row, activation);
+            // SAFETY: the CPU was checked for AVX2 and FMA, the channels are a multiple of 8,
+            // and the operand sizes were asserted above.
+            unsafe { depthwise_row_avx2(input, weight, bias, stride, y, out_w, activation, row) };
             return;
         }
-        depthwise_row::<false>(input, weight, bias, stride, y, out_w, row);
+        depthwise_row(input, weight, bias, stride, y, out_w, row);
         activate(row, activation);
     });
     out
@@ -217,9 +306,7 @@ pub fn conv3x3(input: &FeatureMap, weight: &[f32], bias: &[f32], stride: usize, 
             }
         }
     });
-    let mut out = biased_product(out_h, out_w, bias, &columns, patch, weight);
-    activate(&mut out.data, activation);
-    out
+    finished_product(out_h, out_w, &columns, patch, weight, Epilogue { bias, activation, residual: None })
 }
 
 #[cfg(test)]
@@ -294,6 +381,21 @@ mod tests {
             let got = conv3x3(&input, &w, &[0.0; 6], stride, Activation::Linear);
             assert_close(&got, &reference(&input, |co, ci, ky, kx| torch(co, ci, ky, kx, 5), cout, 3, stride, false));
         }
+        // Sixteen channels take the AVX2 path where the CPU has it: both strides, odd and even
+        // sides, with ReLU6 applied in registers.
+        for (h, w) in [(9, 7), (8, 10)] {
+            let input = FeatureMap { height: h, width: w, channels: 16, data: (0..h * w * 16).map(pseudo).collect() };
+            let wt: Vec<f32> = (0..9).flat_map(|t| (0..16).map(move |c| torch(c, 0, t / 3, t % 3, 1) * 4.0)).collect();
+            let bias: Vec<f32> = (0..16).map(|c| pseudo(c + 500)).collect();
+            for stride in [1, 2] {
+                let got = depthwise3x3(&input, &wt, &bias, stride, Activation::Relu6);
+                let mut want = reference(&input, |co, ci, ky, kx| torch(co, ci, ky, kx, 1) * 4.0, 16, 3, stride, true);
+                for (i, v) in want.data.iter_mut().enumerate() {
+                    *v = (*v + bias[i % 16]).clamp(0.0, 6.0);
+                }
+                assert_close(&got, &want);
+            }
+        }
         // Pointwise with bias, ReLU6 and a residual.
         let w: Vec<f32> = (0..5 * 5).map(|i| pseudo(i + 77) * 3.0).collect();
         let got = pointwise(&input, &w, &[0.5; 5], Activation::Relu6, Some(&input));
@@ -302,5 +404,24 @@ mod tests {
             *v = (*v + 0.5).clamp(0.0, 6.0) + r;
         }
         assert_close(&got, &want);
+    }
+
+    /// gemm shares a large product out over the threads: the bytes must not change with their
+    /// number, nor those of the depthwise rows.
+    #[test]
+    fn results_do_not_depend_on_the_thread_count() {
+        let input = FeatureMap { height: 40, width: 41, channels: 32, data: (0..40 * 41 * 32).map(pseudo).collect() };
+        let w: Vec<f32> = (0..32 * 48).map(|i| pseudo(i + 9)).collect();
+        let dw: Vec<f32> = (0..9 * 32).map(|i| pseudo(i + 3)).collect();
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            pool.install(|| {
+                let hidden = pointwise(&input, &w, &[0.25; 48], Activation::Relu6, None);
+                let d = depthwise3x3(&input, &dw, &[0.0; 32], 2, Activation::Relu6);
+                (hidden.data, d.data)
+            })
+        };
+        let one = run(1);
+        assert!(one == run(2) && one == run(3));
     }
 }
