@@ -1,7 +1,8 @@
-//! One training step of each backbone as `uavnav train --fine-tune` runs it: the forward pass
-//! with batch-norm in training mode over a batch of 320x180 frames, then the backward pass,
-//! median of a few runs; and, for scale, the frozen forward of one frame. Threads:
-//! RAYON_NUM_THREADS (default all cores).
+//! One training step of each backbone as `uavnav train --fine-tune` runs it (with its memory
+//! policy, `keep_freed_memory`): the forward pass with batch-norm in training mode over a
+//! batch of 320x180 frames, then the backward pass, each the median of five runs, and the
+//! backward's time as a multiple of the forward's; and, for scale, the frozen forward of one
+//! frame. Threads: RAYON_NUM_THREADS (default all cores).
 //!
 //! cargo run --release --example backbone_training [-- IMAGES [WEIGHTS]]
 
@@ -10,7 +11,7 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use uavnav::models::backbone::{input_batch, BackboneKind, Trainable};
+use uavnav::models::backbone::{input_batch, keep_freed_memory, BackboneKind, Trainable};
 
 fn median_s(runs: usize, mut f: impl FnMut()) -> f64 {
     let mut times: Vec<f64> = (0..runs)
@@ -24,6 +25,11 @@ fn median_s(runs: usize, mut f: impl FnMut()) -> f64 {
     times[runs / 2]
 }
 
+fn median(mut values: Vec<f64>) -> f64 {
+    values.sort_by(f64::total_cmp);
+    values[values.len() / 2]
+}
+
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     let images: usize = args.get(1).map_or(48, |a| a.parse().expect("IMAGES: a count"));
@@ -33,25 +39,34 @@ fn main() {
         .collect();
     let x = input_batch(&frames).unwrap();
     println!("batch of {images} frames, 320x180, {} threads", rayon::current_num_threads());
+    keep_freed_memory();
     for (kind, path) in [(BackboneKind::MobilenetV3Small, None), (BackboneKind::MobilenetV2, Some(weights.as_path()))] {
         let backbone = Trainable::new(kind, path, 0).unwrap();
-        let forward = median_s(3, || {
-            backbone.forward(&x, true).unwrap();
-        });
-        let step = median_s(3, || {
+        // One warm-up step, then the forward and backward passes of each step timed apart.
+        let (mut forwards, mut backwards) = (Vec::new(), Vec::new());
+        for run in 0..6 {
+            let t = Instant::now();
             let loss = backbone.forward(&x, true).unwrap().sqr().unwrap().mean_all().unwrap();
+            let forward = t.elapsed().as_secs_f64();
+            let t = Instant::now();
             loss.backward().unwrap();
-        });
+            if run > 0 {
+                forwards.push(forward);
+                backwards.push(t.elapsed().as_secs_f64());
+            }
+        }
+        let (forward, backward) = (median(forwards), median(backwards));
         let frozen = backbone.frozen().unwrap();
         let one = median_s(5, || {
             frozen.features(&frames[0]).unwrap();
         });
         println!(
-            "{:<18} forward (training mode) {:>7.2} s, forward + backward {:>7.2} s = {:>6.1} ms per frame; frozen forward of one frame {:>6.1} ms",
+            "{:<18} forward (training mode) {:>6.3} s, backward {:>6.3} s = {:>4.2}x the forward; {:>6.1} ms per frame; frozen forward of one frame {:>5.1} ms",
             kind.title(),
             forward,
-            step,
-            1000.0 * step / images as f64,
+            backward,
+            backward / forward,
+            1000.0 * (forward + backward) / images as f64,
             1000.0 * one
         );
     }

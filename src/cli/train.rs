@@ -156,6 +156,9 @@ pub fn run_train(args: TrainArgs) -> Result<ExitCode> {
             ..RolloutOptions::default()
         },
     };
+    if args.fine_tune {
+        uavnav::models::backbone::keep_freed_memory();
+    }
     let pool = rayon::ThreadPoolBuilder::new().num_threads(args.threads.unwrap_or(0)).build()?;
     let started = Instant::now();
     let progress = super::bar(0, "features");

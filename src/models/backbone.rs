@@ -170,6 +170,23 @@ pub struct Trainable {
     net: Net,
 }
 
+/// Makes this process keep the memory it frees for its next allocations (glibc on Linux), for
+/// fine-tuning: a training step allocates and frees activation buffers of tens of megabytes at
+/// every layer, and glibc hands each buffer above its mmap threshold (at most 32 MB) back to
+/// the kernel when freed, so the next one comes back as fresh pages that the kernel zeroes on
+/// first touch. Measured on MobileNetV2 (`benchmark/backbone.sh`), that costs about a third of
+/// the backward pass. The price is memory that stays with the process until it exits.
+pub fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets glibc's allocation policy (no mmap for large blocks, and no
+    // trimming of the heap's top below 2 GiB); it takes the allocator's lock and changes no
+    // memory that is in use.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_MAX, 0);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+    }
+}
+
 fn is_running_statistic(name: &str) -> bool {
     name.ends_with("running_mean") || name.ends_with("running_var")
 }

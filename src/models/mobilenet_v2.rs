@@ -277,8 +277,11 @@ impl CandleConv {
 impl CandleLayer {
     fn forward(&self, x: &Tensor, train: bool) -> candle_core::Result<Tensor> {
         match self {
+            CandleLayer::ConvBn { conv, bn, relu6 } if train => {
+                crate::nn::norm::batch_norm_train(&conv.forward(x)?, bn, *relu6)
+            }
             CandleLayer::ConvBn { conv, bn, relu6 } => {
-                let y = bn.forward_t(&conv.forward(x)?, train)?;
+                let y = bn.forward_t(&conv.forward(x)?, false)?;
                 if *relu6 {
                     y.clamp(0f32, 6f32)
                 } else {

@@ -86,7 +86,12 @@ impl ConvBn {
     }
 
     fn forward(&self, x: &Tensor, train: bool) -> candle_core::Result<Tensor> {
-        let y = self.bn.forward_t(&conv2d(x, &self.weight, self.stride, self.groups)?, train)?;
+        let y = conv2d(x, &self.weight, self.stride, self.groups)?;
+        let y = if train {
+            crate::nn::norm::batch_norm_train(&y, &self.bn, false)?
+        } else {
+            self.bn.forward_t(&y, false)?
+        };
         match self.act {
             Some(Act::Relu) => y.relu(),
             Some(Act::Hardswish) => hardswish(&y),

@@ -6,8 +6,9 @@
 //! stride-2 layer whose height and width differ in parity (320x180 frames reach 45x80). Here:
 //! - a 1x1 convolution is a batched matrix product;
 //! - a depthwise k x k convolution is a custom op with its own forward and backward kernels
-//!   (plain loops over channel planes, parallel over planes, each sum in a fixed order, so the
-//!   result does not depend on the thread count);
+//!   (loops over channel planes, parallel over planes; each tap sweeps the run of outputs
+//!   whose input is inside the image as one slice, which vectorises at stride 1; each sum in
+//!   a fixed order, so the result does not depend on the thread count);
 //! - a dense k x k convolution (the stem) gathers k^2 shifted slices of the padded input into
 //!   columns (stride 2 reads its polyphase components) and multiplies them by the weights.
 //!
@@ -67,6 +68,31 @@ impl Depthwise {
     fn source(&self, o: usize, t: usize, side: usize) -> Option<usize> {
         (o * self.stride + t).checked_sub(self.pad).filter(|&i| i < side)
     }
+
+    /// The outputs `lo..hi` (of `outputs`) whose tap `t` reads inside an input of `side`: those
+    /// with `0 <= o * stride + t - pad < side`.
+    fn inside(&self, t: usize, side: usize, outputs: usize) -> (usize, usize) {
+        let s = self.stride;
+        let lo = self.pad.saturating_sub(t).div_ceil(s);
+        let hi = if side + self.pad > t { ((side + self.pad - t - 1) / s + 1).min(outputs) } else { 0 };
+        (lo, hi.max(lo))
+    }
+}
+
+/// The dot product of `a` with the start of `b`, in eight interleaved partial sums (so that it
+/// vectorises) added in a fixed order.
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let b = &b[..a.len()];
+    let mut partial = [0f32; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let (ta, tb) = (ca.remainder(), cb.remainder());
+    for (x, y) in ca.zip(cb) {
+        for l in 0..8 {
+            partial[l] += x[l] * y[l];
+        }
+    }
+    let tail: f32 = ta.iter().zip(tb).map(|(x, y)| x * y).sum();
+    partial.iter().sum::<f32>() + tail
 }
 
 fn contiguous_f32<'a>(storage: &'a CpuStorage, layout: &Layout, what: &str) -> Result<&'a [f32]> {
@@ -96,18 +122,23 @@ impl CustomOp2 for Depthwise {
         out.par_chunks_mut(ho * wo).enumerate().for_each(|(plane, y)| {
             let input = &x[plane * h * w..(plane + 1) * h * w];
             let taps = &weight[(plane % c) * k * k..(plane % c + 1) * k * k];
-            for oy in 0..ho {
+            for (oy, out) in y.chunks_exact_mut(wo).enumerate() {
                 for i in 0..k {
                     let Some(iy) = self.source(oy, i, h) else { continue };
                     let row = &input[iy * w..(iy + 1) * w];
-                    for ox in 0..wo {
-                        let mut acc = 0f32;
-                        for j in 0..k {
-                            if let Some(ix) = self.source(ox, j, w) {
-                                acc += row[ix] * taps[i * k + j];
+                    for j in 0..k {
+                        let (lo, hi) = self.inside(j, w, wo);
+                        let t = taps[i * k + j];
+                        let first = lo * self.stride + j - self.pad;
+                        if self.stride == 1 {
+                            for (o, v) in out[lo..hi].iter_mut().zip(&row[first..]) {
+                                *o += v * t;
+                            }
+                        } else {
+                            for (o, v) in out[lo..hi].iter_mut().zip(row[first..].iter().step_by(self.stride)) {
+                                *o += v * t;
                             }
                         }
-                        y[oy * wo + ox] += acc;
                     }
                 }
             }
@@ -143,14 +174,21 @@ impl CustomOp2 for InputGradient {
         out.par_chunks_mut(h * w).enumerate().for_each(|(plane, gx)| {
             let g = &grad[plane * ho * wo..(plane + 1) * ho * wo];
             let taps = &weight[(plane % c) * k * k..(plane % c + 1) * k * k];
-            for oy in 0..ho {
+            for (oy, g_row) in g.chunks_exact(wo).enumerate() {
                 for i in 0..k {
                     let Some(iy) = d.source(oy, i, h) else { continue };
-                    for ox in 0..wo {
-                        let go = g[oy * wo + ox];
-                        for j in 0..k {
-                            if let Some(ix) = d.source(ox, j, w) {
-                                gx[iy * w + ix] += go * taps[i * k + j];
+                    let row = &mut gx[iy * w..(iy + 1) * w];
+                    for j in 0..k {
+                        let (lo, hi) = d.inside(j, w, wo);
+                        let t = taps[i * k + j];
+                        let first = lo * d.stride + j - d.pad;
+                        if d.stride == 1 {
+                            for (o, go) in row[first..].iter_mut().zip(&g_row[lo..hi]) {
+                                *o += go * t;
+                            }
+                        } else {
+                            for (o, go) in row[first..].iter_mut().step_by(d.stride).zip(&g_row[lo..hi]) {
+                                *o += go * t;
                             }
                         }
                     }
@@ -186,14 +224,17 @@ impl CustomOp2 for WeightGradient {
                 let g = &grad[plane * ho * wo..(plane + 1) * ho * wo];
                 for i in 0..k {
                     for j in 0..k {
+                        let (lo, hi) = d.inside(j, w, wo);
+                        let first = lo * d.stride + j - d.pad;
                         let mut acc = 0f32;
-                        for oy in 0..ho {
+                        for (oy, g_row) in g.chunks_exact(wo).enumerate() {
                             let Some(iy) = d.source(oy, i, h) else { continue };
-                            for ox in 0..wo {
-                                if let Some(ix) = d.source(ox, j, w) {
-                                    acc += g[oy * wo + ox] * input[iy * w + ix];
-                                }
-                            }
+                            let row = &input[iy * w + first..(iy + 1) * w];
+                            acc += if d.stride == 1 {
+                                dot(&g_row[lo..hi], row)
+                            } else {
+                                g_row[lo..hi].iter().zip(row.iter().step_by(d.stride)).map(|(a, b)| a * b).sum()
+                            };
                         }
                         gw[i * k + j] += acc;
                     }
@@ -321,37 +362,36 @@ mod tests {
         }
     }
 
-    /// Gradients against central differences, on a stride-2 depthwise layer of odd height.
+    /// Gradients against central differences, on depthwise layers of stride 1 and 2, kernels 3
+    /// and 5, odd and even sides.
     #[test]
     fn gradients_match_finite_differences() {
-        let x = candle_core::Var::from_tensor(&random(&[1, 2, 5, 6], 1)).unwrap();
-        let weight = candle_core::Var::from_tensor(&random(&[2, 1, 3, 3], 2)).unwrap();
-        let loss = |x: &Tensor, w: &Tensor| conv2d(x, w, 2, 2).unwrap().sqr().unwrap().sum_all().unwrap();
-        let grads = loss(x.as_tensor(), weight.as_tensor()).backward().unwrap();
-        let analytic = grads.get(weight.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        let base = weight.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        let eps = 1e-2f32;
-        for (i, &g) in analytic.iter().enumerate() {
-            let shifted = |delta: f32| {
-                let mut v = base.clone();
-                v[i] += delta;
-                let w = Tensor::from_vec(v, (2, 1, 3, 3), &Device::Cpu).unwrap();
-                loss(x.as_tensor(), &w).to_dtype(DType::F64).unwrap().to_scalar::<f64>().unwrap()
-            };
-            let numeric = ((shifted(eps) - shifted(-eps)) / (2.0 * eps as f64)) as f32;
-            assert!((numeric - g).abs() < 2e-2 * (1.0 + g.abs()), "weight {i}: {g} vs {numeric}");
-        }
-        let input_grad = grads.get(x.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        let input = x.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        for (i, &g) in input_grad.iter().enumerate() {
-            let shifted = |delta: f32| {
-                let mut v = input.clone();
-                v[i] += delta;
-                let x = Tensor::from_vec(v, (1, 2, 5, 6), &Device::Cpu).unwrap();
-                loss(&x, weight.as_tensor()).to_dtype(DType::F64).unwrap().to_scalar::<f64>().unwrap()
-            };
-            let numeric = ((shifted(eps) - shifted(-eps)) / (2.0 * eps as f64)) as f32;
-            assert!((numeric - g).abs() < 2e-2 * (1.0 + g.abs()), "input {i}: {g} vs {numeric}");
+        for (case, &(stride, k, h, w)) in [(2, 3, 5, 6), (1, 3, 5, 6), (1, 5, 7, 6), (2, 5, 6, 9)].iter().enumerate() {
+            let seed = 10 * case as u64;
+            let x = candle_core::Var::from_tensor(&random(&[1, 2, h, w], seed + 1)).unwrap();
+            let weight = candle_core::Var::from_tensor(&random(&[2, 1, k, k], seed + 2)).unwrap();
+            let loss = |x: &Tensor, wt: &Tensor| conv2d(x, wt, stride, 2).unwrap().sqr().unwrap().sum_all().unwrap();
+            let grads = loss(x.as_tensor(), weight.as_tensor()).backward().unwrap();
+            let eps = 1e-2f32;
+            for (var, is_weight) in [(&weight, true), (&x, false)] {
+                let analytic = grads.get(var.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                let base = var.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                for (i, &g) in analytic.iter().enumerate() {
+                    let shifted = |delta: f32| {
+                        let mut v = base.clone();
+                        v[i] += delta;
+                        let t = Tensor::from_vec(v, var.as_tensor().shape(), &Device::Cpu).unwrap();
+                        let l = if is_weight { loss(x.as_tensor(), &t) } else { loss(&t, weight.as_tensor()) };
+                        l.to_dtype(DType::F64).unwrap().to_scalar::<f64>().unwrap()
+                    };
+                    let numeric = ((shifted(eps) - shifted(-eps)) / (2.0 * eps as f64)) as f32;
+                    let what = if is_weight { "weight" } else { "input" };
+                    assert!(
+                        (numeric - g).abs() < 2e-2 * (1.0 + g.abs()),
+                        "stride {stride}, k {k}: {what} {i}: {g} vs {numeric}"
+                    );
+                }
+            }
         }
     }
 }

@@ -107,7 +107,7 @@ impl Epilogue<'_> {
         for (i, row) in rows.chunks_exact_mut(n).enumerate() {
             if relu6 {
                 for (o, b) in row.iter_mut().zip(self.bias) {
-                    *o = (*o + b).max(0.0).min(6.0);
+                    *o = (*o + b).clamp(0.0, 6.0);
                 }
             } else {
                 for (o, b) in row.iter_mut().zip(self.bias) {
@@ -206,12 +206,12 @@ unsafe fn depthwise_row_avx2(
     bias: &[f32],
     stride: usize,
     y: usize,
-    out_width: usize,
     activation: Activation,
     row: &mut [f32],
 ) {
     use std::arch::x86_64::*;
     let c = input.channels;
+    let out_width = row.len() / c;
     debug_assert!(c % 8 == 0 && row.len() == out_width * c && weight.len() == 9 * c && bias.len() == c);
     // The input rows this output row reads (ky = 0, 1, 2 at iy = y * stride + ky - 1).
     let mut rows = [0usize; 3];
@@ -274,7 +274,7 @@ pub fn depthwise3x3(
         if fast {
             // SAFETY: the CPU was checked for AVX2 and FMA, the channels are a multiple of 8,
             // and the operand sizes were asserted above.
-            unsafe { depthwise_row_avx2(input, weight, bias, stride, y, out_w, activation, row) };
+            unsafe { depthwise_row_avx2(input, weight, bias, stride, y, activation, row) };
             return;
         }
         depthwise_row(input, weight, bias, stride, y, out_w, row);

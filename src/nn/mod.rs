@@ -5,4 +5,5 @@
 
 pub mod conv;
 pub mod kernels;
+pub mod norm;
 pub mod torch_legacy;
