@@ -95,13 +95,17 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
     partial.iter().sum::<f32>() + tail
 }
 
-fn contiguous_f32<'a>(storage: &'a CpuStorage, layout: &Layout, what: &str) -> Result<&'a [f32]> {
+/// The depthwise op's name in its errors.
+const DEPTHWISE: &str = "depthwise convolution";
+
+/// The values of a contiguous f32 operand of the custom op `op`, or an error naming both.
+pub(crate) fn contiguous_f32<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str, what: &str) -> Result<&'a [f32]> {
     let (start, end) = layout
         .contiguous_offsets()
-        .ok_or_else(|| candle_core::Error::Msg(format!("depthwise convolution: {what} is not contiguous")))?;
+        .ok_or_else(|| candle_core::Error::Msg(format!("{op}: {what} is not contiguous")))?;
     match storage {
         CpuStorage::F32(values) => Ok(&values[start..end]),
-        _ => candle_core::bail!("depthwise convolution: {what} is not f32"),
+        _ => candle_core::bail!("{op}: {what} is not f32"),
     }
 }
 
@@ -112,8 +116,8 @@ impl CustomOp2 for Depthwise {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous_f32(s1, l1, "the input")?;
-        let weight = contiguous_f32(s2, l2, "the weight")?;
+        let x = contiguous_f32(s1, l1, DEPTHWISE, "the input")?;
+        let weight = contiguous_f32(s2, l2, DEPTHWISE, "the weight")?;
         let (h, w) = self.input;
         let (ho, wo) = self.output;
         let (k, c) = (self.k, self.channels);
@@ -164,8 +168,8 @@ impl CustomOp2 for InputGradient {
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
         let d = &self.0;
-        let grad = contiguous_f32(s1, l1, "the gradient")?;
-        let weight = contiguous_f32(s2, l2, "the weight")?;
+        let grad = contiguous_f32(s1, l1, DEPTHWISE, "the gradient")?;
+        let weight = contiguous_f32(s2, l2, DEPTHWISE, "the weight")?;
         let (h, w) = d.input;
         let (ho, wo) = d.output;
         let (k, c) = (d.k, d.channels);
@@ -210,8 +214,8 @@ impl CustomOp2 for WeightGradient {
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
         let d = &self.0;
-        let x = contiguous_f32(s1, l1, "the input")?;
-        let grad = contiguous_f32(s2, l2, "the gradient")?;
+        let x = contiguous_f32(s1, l1, DEPTHWISE, "the input")?;
+        let grad = contiguous_f32(s2, l2, DEPTHWISE, "the gradient")?;
         let (h, w) = d.input;
         let (ho, wo) = d.output;
         let (k, c) = (d.k, d.channels);

@@ -17,6 +17,8 @@ use candle_core::{CpuStorage, CustomOp3, InplaceOp1, Layout, Result, Shape, Tens
 use candle_nn::BatchNorm;
 use rayon::prelude::*;
 
+use crate::nn::conv::contiguous_f32;
+
 /// A channel's statistics over the batch, as the forward pass found them.
 #[derive(Debug, Clone, Copy)]
 struct Moments {
@@ -53,14 +55,9 @@ fn sum8(values: &[f32], f: impl Fn(usize, f32) -> f64) -> f64 {
     partial.iter().sum()
 }
 
+/// The values of a contiguous f32 operand of the op.
 fn slice<'a>(storage: &'a CpuStorage, layout: &Layout, what: &str) -> Result<&'a [f32]> {
-    let (start, end) = layout
-        .contiguous_offsets()
-        .ok_or_else(|| candle_core::Error::Msg(format!("batch-norm: {what} is not contiguous")))?;
-    match storage {
-        CpuStorage::F32(values) => Ok(&values[start..end]),
-        _ => candle_core::bail!("batch-norm: {what} is not f32"),
-    }
+    contiguous_f32(storage, layout, "batch-norm", what)
 }
 
 /// `[n, c, h, w]` as (n, c, h * w), with `gamma` and `beta` of `c` values.
