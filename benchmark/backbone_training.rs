@@ -1,5 +1,5 @@
-//! One training step of each backbone as `uavnav train --fine-tune` runs it (with its memory
-//! policy, `keep_freed_memory`): the forward pass with batch-norm in training mode over a
+//! One training step of each backbone as `uavnav train --fine-tune` runs it (through mimalloc,
+//! with its memory policy, `keep_freed_memory`): the forward pass with batch-norm in training mode over a
 //! batch of 320x180 frames, then the backward pass, each the median of five runs, and the
 //! backward's time as a multiple of the forward's; and, for scale, the frozen forward of one
 //! frame. Threads: RAYON_NUM_THREADS (default all cores).
@@ -12,6 +12,10 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use uavnav::models::backbone::{input_batch, keep_freed_memory, BackboneKind, Trainable};
+
+// The allocator of the `uavnav` binary, so that the step costs what it costs in `train`.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 fn median_s(runs: usize, mut f: impl FnMut()) -> f64 {
     let mut times: Vec<f64> = (0..runs)

@@ -170,21 +170,26 @@ pub struct Trainable {
     net: Net,
 }
 
-/// Makes this process keep the memory it frees for its next allocations (glibc on Linux), for
-/// fine-tuning: a training step allocates and frees activation buffers of tens of megabytes at
-/// every layer, and glibc hands each buffer above its mmap threshold (at most 32 MB) back to
-/// the kernel when freed, so the next one comes back as fresh pages that the kernel zeroes on
-/// first touch. Measured on MobileNetV2 (`benchmark/backbone.sh`), that costs about a third of
-/// the backward pass. The price is memory that stays with the process until it exits.
+/// Makes mimalloc, the allocator of the `uavnav` binary and of the Python module, keep the
+/// memory this process frees for its next allocations, for fine-tuning. A training step
+/// allocates and frees activation buffers of tens of megabytes at every layer; by default
+/// mimalloc hands freed memory back to the kernel 10 ms later (its purge delay), so the next
+/// buffer comes back as fresh pages that the kernel zeroes on first touch. Measured on
+/// MobileNetV2 (`benchmark/backbone.sh`), that costs about a third of the backward pass. The
+/// price is memory that stays with the process until it exits. Call it before other threads
+/// allocate: mimalloc's option setter is not thread-safe. In a process that allocates through
+/// another allocator it changes nothing.
 pub fn keep_freed_memory() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    // SAFETY: mallopt only sets glibc's allocation policy (no mmap for large blocks, and no
-    // trimming of the heap's top below 2 GiB); it takes the allocator's lock and changes no
-    // memory that is in use.
-    unsafe {
-        libc::mallopt(libc::M_MMAP_MAX, 0);
-        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+    /// `mi_option_purge_delay` in mimalloc.h, the same in its v2 and v3 (the crate builds v3).
+    const PURGE_DELAY: std::ffi::c_int = 15;
+    extern "C" {
+        // From the static mimalloc that libmimalloc-sys builds and links into this crate.
+        fn mi_option_set(option: std::ffi::c_int, value: std::ffi::c_long);
     }
+    // SAFETY: mi_option_set only stores an option value (-1: never purge); the signature is
+    // mimalloc.h's `void mi_option_set(mi_option_t option, long value)`, with the enum passed as
+    // an int.
+    unsafe { mi_option_set(PURGE_DELAY, -1) }
 }
 
 fn is_running_statistic(name: &str) -> bool {
