@@ -70,7 +70,9 @@ impl Depthwise {
     }
 
     /// The outputs `lo..hi` (of `outputs`) whose tap `t` reads inside an input of `side`: those
-    /// with `0 <= o * stride + t - pad < side`.
+    /// with `0 <= o * stride + t - pad < side`. Empty (`lo == hi`) when the tap reads outside
+    /// for every output, as the outer taps of a kernel wider than a small map do; the first
+    /// input column, `lo * stride + t - pad`, is then not inside the map and must not be used.
     fn inside(&self, t: usize, side: usize, outputs: usize) -> (usize, usize) {
         let s = self.stride;
         let lo = self.pad.saturating_sub(t).div_ceil(s);
@@ -132,6 +134,9 @@ impl CustomOp2 for Depthwise {
                     let row = &input[iy * w..(iy + 1) * w];
                     for j in 0..k {
                         let (lo, hi) = self.inside(j, w, wo);
+                        if lo == hi {
+                            continue;
+                        }
                         let t = taps[i * k + j];
                         let first = lo * self.stride + j - self.pad;
                         if self.stride == 1 {
@@ -184,6 +189,9 @@ impl CustomOp2 for InputGradient {
                     let row = &mut gx[iy * w..(iy + 1) * w];
                     for j in 0..k {
                         let (lo, hi) = d.inside(j, w, wo);
+                        if lo == hi {
+                            continue;
+                        }
                         let t = taps[i * k + j];
                         let first = lo * d.stride + j - d.pad;
                         if d.stride == 1 {
@@ -229,6 +237,9 @@ impl CustomOp2 for WeightGradient {
                 for i in 0..k {
                     for j in 0..k {
                         let (lo, hi) = d.inside(j, w, wo);
+                        if lo == hi {
+                            continue;
+                        }
                         let first = lo * d.stride + j - d.pad;
                         let mut acc = 0f32;
                         for (oy, g_row) in g.chunks_exact(wo).enumerate() {
@@ -355,6 +366,9 @@ mod tests {
             (5, 5, 5, 1, 5, 8, 8),
             (3, 16, 3, 2, 1, 45, 80),
             (3, 4, 3, 1, 1, 7, 5),
+            // A map one or two pixels wide: the outer taps of a 5x5 read outside everywhere.
+            (4, 4, 5, 1, 4, 3, 1),
+            (4, 4, 5, 2, 4, 2, 2),
         ];
         for (n, &(cin, cout, k, stride, groups, h, w)) in cases.iter().enumerate() {
             let x = random(&[2, cin, h, w], n as u64);
