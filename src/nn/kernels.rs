@@ -103,17 +103,11 @@ impl Epilogue<'_> {
     /// Finishes `rows`, the product rows that start at row `first` (row length = the bias's).
     fn apply(&self, rows: &mut [f32], first: usize) {
         let n = self.bias.len();
-        let relu6 = self.activation == Activation::Relu6;
         for (i, row) in rows.chunks_exact_mut(n).enumerate() {
-            if relu6 {
-                for (o, b) in row.iter_mut().zip(self.bias) {
-                    *o = (*o + b).clamp(0.0, 6.0);
-                }
-            } else {
-                for (o, b) in row.iter_mut().zip(self.bias) {
-                    *o += b;
-                }
+            for (o, b) in row.iter_mut().zip(self.bias) {
+                *o += b;
             }
+            activate(row, self.activation);
             if let Some(residual) = self.residual {
                 let r = &residual[(first + i) * n..(first + i + 1) * n];
                 for (o, r) in row.iter_mut().zip(r) {
@@ -195,9 +189,10 @@ fn depthwise_row(
 }
 
 /// One output row of a 3x3 depthwise convolution (pad 1) with AVX2 and FMA, activation
-/// included, for a channel count that is a multiple of 8. Eight channels at a time: their nine
-/// taps and bias stay in registers while the row is swept, so each multiply-add loads one
-/// input vector. The taps are summed in the same order as [`depthwise_row`]'s.
+/// included, for a channel count that is a multiple of 8. Pixel by pixel, eight channels at a
+/// time: their sum stays in one register over the nine taps (input and taps read in channel
+/// order, so the loads stream) and is clamped there before its one store. The taps are summed
+/// in the same order as [`depthwise_row`]'s.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn depthwise_row_avx2(

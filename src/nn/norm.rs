@@ -39,20 +39,24 @@ struct TrainingNorm {
 /// The sum of `f` over `values` in eight interleaved f64 partial sums, then those summed in
 /// order: vectorisable, and the same bits at any thread count.
 #[inline]
-fn sum8(values: &[f32], f: impl Fn(usize, f32) -> f64) -> f64 {
+fn sum8(values: &[f32], f: impl Fn(f32) -> f64) -> f64 {
     let mut partial = [0f64; 8];
     let chunks = values.chunks_exact(8);
     let tail = chunks.remainder();
-    for (c, chunk) in chunks.enumerate() {
-        for (i, (p, v)) in partial.iter_mut().zip(chunk).enumerate() {
-            *p += f(c * 8 + i, *v);
+    for chunk in chunks {
+        for (p, v) in partial.iter_mut().zip(chunk) {
+            *p += f(*v);
         }
     }
-    let base = values.len() - tail.len();
-    for (i, v) in tail.iter().enumerate() {
-        partial[i] += f(base + i, *v);
+    for (p, v) in partial.iter_mut().zip(tail) {
+        *p += f(*v);
     }
     partial.iter().sum()
+}
+
+/// The statistics the forward pass left for the backward pass and the running statistics.
+fn lock(moments: &Mutex<Vec<Moments>>) -> Result<std::sync::MutexGuard<'_, Vec<Moments>>> {
+    moments.lock().map_err(|_| candle_core::Error::Msg("batch-norm: statistics lock".into()))
 }
 
 /// The values of a contiguous f32 operand of the op.
@@ -95,9 +99,9 @@ impl CustomOp3 for TrainingNorm {
         let moments: Vec<Moments> = (0..c)
             .into_par_iter()
             .map(|ch| {
-                let mean = planes(x, n, c, hw, ch).map(|p| sum8(p, |_, v| f64::from(v))).sum::<f64>() / count;
+                let mean = planes(x, n, c, hw, ch).map(|p| sum8(p, f64::from)).sum::<f64>() / count;
                 let variance =
-                    planes(x, n, c, hw, ch).map(|p| sum8(p, |_, v| (f64::from(v) - mean).powi(2))).sum::<f64>() / count;
+                    planes(x, n, c, hw, ch).map(|p| sum8(p, |v| (f64::from(v) - mean).powi(2))).sum::<f64>() / count;
                 Moments { mean, variance }
             })
             .collect();
@@ -122,7 +126,7 @@ impl CustomOp3 for TrainingNorm {
                 }
             }
         });
-        *self.moments.lock().map_err(|_| candle_core::Error::Msg("batch-norm: statistics lock".into()))? = moments;
+        *lock(&self.moments)? = moments;
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 
@@ -134,8 +138,7 @@ impl CustomOp3 for TrainingNorm {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let moments =
-            self.moments.lock().map_err(|_| candle_core::Error::Msg("batch-norm: statistics lock".into()))?.clone();
+        let moments = lock(&self.moments)?.clone();
         let grad = grad.contiguous()?;
         let (grad_x, grad_gamma, grad_beta) = {
             let (xs, xl) = x.storage_and_layout();
@@ -293,7 +296,7 @@ pub fn batch_norm_train(x: &Tensor, bn: &BatchNorm, relu6: bool) -> Result<Tenso
     let y = x.contiguous()?.apply_op3(gamma, beta, op)?;
     let (n, _, h, w) = x.dims4()?;
     let count = (n * h * w) as f64;
-    let moments = moments.lock().map_err(|_| candle_core::Error::Msg("batch-norm: statistics lock".into()))?;
+    let moments = lock(&moments)?;
     let momentum = bn.momentum() as f32;
     let mean = moments.iter().map(|m| m.mean as f32).collect();
     let variance = moments.iter().map(|m| (m.variance * count / (count - 1.0)) as f32).collect();
