@@ -101,13 +101,22 @@ struct Epilogue<'a> {
 
 impl Epilogue<'_> {
     /// Finishes `rows`, the product rows that start at row `first` (row length = the bias's).
+    /// Bias and clamp go in one loop rather than through [`activate`]: with a second pass over
+    /// each row, our time rose by 0.06-0.17 of ONNX Runtime's in three alternated runs of
+    /// `benchmark/backbone_speed.rs`.
     fn apply(&self, rows: &mut [f32], first: usize) {
         let n = self.bias.len();
+        let relu6 = self.activation == Activation::Relu6;
         for (i, row) in rows.chunks_exact_mut(n).enumerate() {
-            for (o, b) in row.iter_mut().zip(self.bias) {
-                *o += b;
+            if relu6 {
+                for (o, b) in row.iter_mut().zip(self.bias) {
+                    *o = (*o + b).clamp(0.0, 6.0);
+                }
+            } else {
+                for (o, b) in row.iter_mut().zip(self.bias) {
+                    *o += b;
+                }
             }
-            activate(row, self.activation);
             if let Some(residual) = self.residual {
                 let r = &residual[(first + i) * n..(first + i + 1) * n];
                 for (o, r) in row.iter_mut().zip(r) {
