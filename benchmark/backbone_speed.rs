@@ -18,7 +18,7 @@ mod timing;
 use std::path::PathBuf;
 
 use onnx_models::{bare_runner, mobilenet_v2_224, open, test_image};
-use timing::median_ms;
+use timing::{median, median_ms};
 
 use candle_core::{Device, Tensor};
 use uavnav::adapter::onnx::engine::{locate_ort_library, OrtFactory, ORT_VERSION};
@@ -27,12 +27,6 @@ use uavnav::nn::kernels::{depthwise3x3, Activation, FeatureMap};
 
 const ROUNDS: usize = 5;
 const PAUSE: std::time::Duration = std::time::Duration::from_millis(200);
-
-fn median(values: &[f64]) -> f64 {
-    let mut sorted = values.to_vec();
-    sorted.sort_by(f64::total_cmp);
-    sorted[sorted.len() / 2]
-}
 
 fn main() {
     let mut args = std::env::args().skip(1);

@@ -1,38 +1,26 @@
 //! One training step of each backbone as `uavnav train --fine-tune` runs it (through mimalloc,
-//! with its memory policy, `keep_freed_memory`): the forward pass with batch-norm in training mode over a
-//! batch of 320x180 frames, then the backward pass, each the median of five runs, and the
-//! backward's time as a multiple of the forward's; and, for scale, the frozen forward of one
-//! frame. Threads: RAYON_NUM_THREADS (default all cores).
+//! with its memory policy, `keep_freed_memory`): the forward pass with batch-norm in training
+//! mode over a batch of 320x180 frames, then the backward pass, each the median of five runs
+//! after a warm-up step, and the backward's time as a multiple of the forward's; and, for
+//! scale, the frozen forward of one frame (median of five after two warm-up runs). Threads:
+//! RAYON_NUM_THREADS (default all cores).
 //!
 //! cargo run --release --example backbone_training [-- IMAGES [WEIGHTS]]
 
 #![allow(clippy::print_stdout, clippy::unwrap_used, clippy::expect_used)]
 
+#[path = "timing.rs"]
+mod timing;
+
 use std::path::PathBuf;
 use std::time::Instant;
 
+use timing::{median, median_ms};
 use uavnav::models::backbone::{input_batch, keep_freed_memory, BackboneKind, Trainable};
 
 // The allocator of the `uavnav` binary, so that the step costs what it costs in `train`.
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
-
-fn median_s(runs: usize, mut f: impl FnMut()) -> f64 {
-    let mut times: Vec<f64> = (0..runs)
-        .map(|_| {
-            let t = Instant::now();
-            f();
-            t.elapsed().as_secs_f64()
-        })
-        .collect();
-    times.sort_by(f64::total_cmp);
-    times[runs / 2]
-}
-
-fn median(mut values: Vec<f64>) -> f64 {
-    values.sort_by(f64::total_cmp);
-    values[values.len() / 2]
-}
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
@@ -59,9 +47,9 @@ fn main() {
                 backwards.push(t.elapsed().as_secs_f64());
             }
         }
-        let (forward, backward) = (median(forwards), median(backwards));
+        let (forward, backward) = (median(&forwards), median(&backwards));
         let frozen = backbone.frozen().unwrap();
-        let one = median_s(5, || {
+        let one_ms = median_ms(5, || {
             frozen.features(&frames[0]).unwrap();
         });
         println!(
@@ -71,7 +59,7 @@ fn main() {
             backward,
             backward / forward,
             1000.0 * (forward + backward) / images as f64,
-            1000.0 * one
+            one_ms
         );
     }
 }

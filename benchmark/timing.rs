@@ -5,19 +5,25 @@
 
 use std::time::Instant;
 
+/// The median of `values` (the upper one of an even count).
+pub fn median(values: &[f64]) -> f64 {
+    let mut sorted = values.to_vec();
+    sorted.sort_by(f64::total_cmp);
+    sorted[sorted.len() / 2]
+}
+
 /// Median milliseconds of `runs` calls of `f`, after two warm-up calls.
 pub fn median_ms(runs: usize, mut f: impl FnMut()) -> f64 {
     f();
     f();
-    let mut times: Vec<f64> = (0..runs)
+    let times: Vec<f64> = (0..runs)
         .map(|_| {
             let t = Instant::now();
             f();
             1e3 * t.elapsed().as_secs_f64()
         })
         .collect();
-    times.sort_by(f64::total_cmp);
-    times[times.len() / 2]
+    median(&times)
 }
 
 /// Medians of A and B timed in alternation, so that drifts of the machine hit both alike.
@@ -31,8 +37,6 @@ pub fn interleaved_ms(runs: usize, mut a: impl FnMut(), mut b: impl FnMut()) -> 
         a();
         b();
     }
-    let (mut ta, mut tb): (Vec<f64>, Vec<f64>) = (0..runs).map(|_| (time(&mut a), time(&mut b))).unzip();
-    ta.sort_by(f64::total_cmp);
-    tb.sort_by(f64::total_cmp);
-    (ta[runs / 2], tb[runs / 2])
+    let (ta, tb): (Vec<f64>, Vec<f64>) = (0..runs).map(|_| (time(&mut a), time(&mut b))).unzip();
+    (median(&ta), median(&tb))
 }
