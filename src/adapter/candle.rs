@@ -4,7 +4,6 @@
 //! reference model (the frame's predicted class's centroid is the position estimate). The
 //! directory's `config.json` says which.
 
-use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -16,7 +15,7 @@ use crate::geo::MapPoint;
 use crate::models::angle_robust::AngleRobust;
 use crate::models::backbone::{BackboneKind, Frozen};
 use crate::models::classifier::{self, Classifier, CLASSIFIER_FORMAT};
-use crate::models::saved::{displacement_guidance, load, ModelConfig, BACKBONE_FILE};
+use crate::models::saved::{load, ModelConfig, StepWindow, BACKBONE_FILE};
 
 struct Shared {
     name: String,
@@ -109,14 +108,14 @@ impl PolicyFactory for NavigatorFactory {
         Needs::default()
     }
     fn create(&self) -> Result<Box<dyn Policy>, PolicyError> {
-        Ok(Box::new(Navigator { shared: self.shared.clone(), frames: VecDeque::new(), end: Vec::new() }))
+        Ok(Box::new(Navigator { shared: self.shared.clone(), frames: StepWindow::default(), end: Vec::new() }))
     }
 }
 
 struct Navigator {
     shared: Arc<Shared>,
-    /// Features and dead-reckoned positions of the last K frames, oldest first.
-    frames: VecDeque<(Vec<f32>, MapPoint)>,
+    /// Features and dead-reckoned positions of the last K frames.
+    frames: StepWindow,
     end: Vec<f32>,
 }
 
@@ -133,30 +132,11 @@ impl Policy for Navigator {
 
     fn step(&mut self, observation: &Observation) -> Result<Answer, PolicyError> {
         let current = observation.current().ok_or_else(|| PolicyError::Io("no frame".into()))?;
-        let k = self.shared.config.config.frames;
         let features = self.shared.backbone.features(&current.image).map_err(model_error)?;
-        self.frames.push_back((features, current.position_dr));
-        while self.frames.len() > k {
-            self.frames.pop_front();
-        }
-        // Pad a short history with its first frame, as training pads route starts.
-        let window: Vec<&(Vec<f32>, MapPoint)> =
-            (0..k).map(|j| &self.frames[(j + self.frames.len()).saturating_sub(k)]).collect();
-        let width = self.shared.backbone.width();
-        let mut tokens = Vec::with_capacity((k + 1) * width);
-        for (f, _) in &window {
-            tokens.extend_from_slice(f);
-        }
-        tokens.extend_from_slice(&self.end);
-        let positions: Vec<(f64, f64)> = window.iter().map(|(_, p)| (p.x_m, p.y_m)).collect();
-        let moves: Vec<f32> = displacement_guidance(&positions).into_iter().flatten().collect();
-        let device = Device::Cpu;
-        let x = Tensor::from_vec(tokens, (1, k + 1, width), &device).map_err(model_error)?;
-        let d = Tensor::from_vec(moves, (1, k + 1, 2), &device).map_err(model_error)?;
-        let out = self.shared.model.forward(&x, &d, None).map_err(model_error)?;
-        let angle = out.angle.to_vec2::<f32>().map_err(model_error)?;
-        let (sin, cos) = (angle[0][0] as f64, angle[0][1] as f64);
-        Ok(Answer::Heading { heading_deg: sin.atan2(cos).to_degrees() })
+        let p = current.position_dr;
+        self.frames.push(features, (p.x_m, p.y_m), self.shared.config.config.frames);
+        let heading_deg = self.frames.heading(&self.shared.model, &self.end).map_err(model_error)?;
+        Ok(Answer::Heading { heading_deg })
     }
 }
 

@@ -87,6 +87,29 @@ pub struct TrainArgs {
     /// Largest wind per step of the rollouts, metres
     #[arg(long, default_value_t = 5.0)]
     rollout_wind_m: f64,
+    /// Views beyond the end: a rollout that reaches the end flies on for 1 to N steps (uniform)
+    /// before it turns back, labelled toward the end (0: it stops there)
+    #[arg(long, default_value_t = 0)]
+    overshoot_steps: u32,
+    /// DAgger: fly this trained navigator (a model directory of `train`, same backbone) over the
+    /// train routes, steering by its own headings, and train on the views it visits, labelled
+    /// with the oracle's heading; repeat to aggregate earlier iterations' navigators
+    #[arg(long = "dagger", value_name = "MODEL")]
+    dagger: Vec<PathBuf>,
+    /// Flights per train route of each --dagger navigator (wind, altitude and weather drawn as
+    /// for the expert rollouts)
+    #[arg(long, default_value_t = 1)]
+    dagger_rollouts: usize,
+    /// Share of the --dagger flights' steps on which the oracle's heading is flown instead
+    #[arg(long, default_value_t = 0.0)]
+    dagger_beta: f64,
+    /// A --dagger flight ends this far from the planned route (past the end: from the end), metres
+    #[arg(long, default_value_t = 300.0)]
+    dagger_corridor_m: f64,
+    /// Start from this trained navigator's weights (same configuration and backbone) instead of
+    /// a seeded initialisation
+    #[arg(long, value_name = "MODEL")]
+    init: Option<PathBuf>,
     /// The orthophoto the rollouts render from (default: the dataset's recorded map path;
     /// its sha256 must match the manifest's)
     #[arg(long)]
@@ -126,10 +149,17 @@ pub fn run_train(args: TrainArgs) -> Result<ExitCode> {
              or --fine-tune to train it from scratch"
         ),
     };
-    if args.fine_tune && args.rollouts > 0 {
+    if args.fine_tune && (args.rollouts > 0 || !args.dagger.is_empty() || args.init.is_some()) {
         anyhow::bail!(
-            "--rollouts needs a frozen backbone (their frames' features are cached); drop --fine-tune or --rollouts"
+            "--rollouts, --dagger and --init need a frozen backbone (rollout frames' features are cached); \
+             drop --fine-tune or them"
         );
+    }
+    if !(0.0..=1.0).contains(&args.dagger_beta) {
+        anyhow::bail!("--dagger-beta must lie in [0, 1], got {}", args.dagger_beta);
+    }
+    if !args.dagger.is_empty() && args.dagger_rollouts == 0 {
+        anyhow::bail!("--dagger-rollouts must be at least 1 with --dagger");
     }
     let cache = args.cache.clone().unwrap_or_else(|| default_cache(&backbone.name().replace('-', "_")));
     if args.out.join("config.json").exists() && !args.resume {
@@ -153,8 +183,14 @@ pub fn run_train(args: TrainArgs) -> Result<ExitCode> {
             heading_noise_deg: args.rollout_noise_deg,
             wind_m_per_step: args.rollout_wind_m,
             map: args.map.as_ref().map(|p| p.display().to_string()),
+            overshoot_steps: args.overshoot_steps,
+            dagger: args.dagger.iter().map(|p| p.display().to_string()).collect(),
+            dagger_per_route: args.dagger_rollouts,
+            dagger_beta: args.dagger_beta,
+            dagger_corridor_m: args.dagger_corridor_m,
             ..RolloutOptions::default()
         },
+        init: args.init.as_ref().map(|p| p.display().to_string()),
     };
     if args.fine_tune {
         uavnav::models::backbone::keep_freed_memory();
@@ -179,7 +215,7 @@ pub fn run_train(args: TrainArgs) -> Result<ExitCode> {
         })
         .with_context(|| format!("training on {}", args.dataset.display()))?;
     let rollouts = if config.rollout_frames > 0 {
-        format!(", with {} frames of expert rollouts", config.rollout_frames)
+        format!(", with {} frames of rollouts", config.rollout_frames)
     } else {
         String::new()
     };
@@ -201,8 +237,14 @@ pub fn run_train(args: TrainArgs) -> Result<ExitCode> {
 
 /// `uavnav train --model classifier`: the classification reference model.
 fn run_train_classifier(args: &TrainArgs) -> Result<ExitCode> {
-    if args.backbone != "mobilenet-v2" || args.fine_tune || args.rollouts > 0 || args.resume {
-        anyhow::bail!("--model classifier trains a head over frozen mobilenet-v2 features: no --backbone, --fine-tune, --rollouts or --resume");
+    if args.backbone != "mobilenet-v2"
+        || args.fine_tune
+        || args.rollouts > 0
+        || !args.dagger.is_empty()
+        || args.init.is_some()
+        || args.resume
+    {
+        anyhow::bail!("--model classifier trains a head over frozen mobilenet-v2 features: no --backbone, --fine-tune, --rollouts, --dagger, --init or --resume");
     }
     if args.out.join("config.json").exists() {
         anyhow::bail!("{}: a model exists; choose another --out", args.out.display());

@@ -60,6 +60,10 @@ pub struct TrainOptions {
     /// Noisy-expert rollouts over the train routes, rendered by the simulator (none by default).
     #[serde(default)]
     pub rollouts: RolloutOptions,
+    /// A trained navigator of the same configuration whose weights training starts from
+    /// (instead of a seeded initialisation), as a DAgger iteration continues the last model.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init: Option<String>,
 }
 
 /// How the expert flies.
@@ -83,6 +87,33 @@ pub struct RolloutOptions {
     /// The orthophoto, when the dataset's recorded map path does not resolve from here.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub map: Option<String>,
+    /// Views beyond the end: a flight that reaches the end keeps its heading for a uniform
+    /// draw of 1 to this many steps before it turns back (0: it stops there).
+    #[serde(default)]
+    pub overshoot_steps: u32,
+    /// DAgger: trained navigators (model directories) flown over the train routes, their own
+    /// headings steering, every visited view labelled with the oracle's heading.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub dagger: Vec<String>,
+    /// Flights per train route of each DAgger navigator.
+    #[serde(default = "one")]
+    pub dagger_per_route: usize,
+    /// Share of a DAgger flight's steps on which the oracle's heading is flown instead of the
+    /// navigator's (DAgger's beta; 0: the navigator alone).
+    #[serde(default)]
+    pub dagger_beta: f64,
+    /// A DAgger flight ends once it is this far from the planned route (past the end: from the
+    /// end), where a label toward the route would teach little.
+    #[serde(default = "corridor")]
+    pub dagger_corridor_m: f64,
+}
+
+fn corridor() -> f64 {
+    300.0
+}
+
+fn one() -> usize {
+    1
 }
 
 impl Default for RolloutOptions {
@@ -97,6 +128,11 @@ impl Default for RolloutOptions {
             start_jitter_m: 25.0,
             max_steps: 250,
             map: None,
+            overshoot_steps: 0,
+            dagger: Vec::new(),
+            dagger_per_route: 1,
+            dagger_beta: 0.0,
+            dagger_corridor_m: corridor(),
         }
     }
 }
@@ -145,6 +181,53 @@ pub fn displacement_guidance(positions: &[(f64, f64)]) -> Vec<[f32; 2]> {
     }
     out[k] = sum;
     out
+}
+
+/// The last K frames a navigator has seen in flight (features and dead-reckoned positions,
+/// oldest first), turned into its inputs for one step exactly as training builds a window: a
+/// short history padded with its first frame, then the end frame's token.
+#[derive(Debug, Clone, Default)]
+pub struct StepWindow {
+    frames: std::collections::VecDeque<(Vec<f32>, (f64, f64))>,
+}
+
+impl StepWindow {
+    pub fn clear(&mut self) {
+        self.frames.clear();
+    }
+
+    /// Adds the step's frame, dropping frames older than the last `k`.
+    pub fn push(&mut self, features: Vec<f32>, position: (f64, f64), k: usize) {
+        self.frames.push_back((features, position));
+        while self.frames.len() > k.max(1) {
+            self.frames.pop_front();
+        }
+    }
+
+    /// The heading (degrees, clockwise from north) `model` commands for this window and `end`.
+    ///
+    /// # Errors
+    /// An empty window, or a candle error (features of the wrong width).
+    pub fn heading(&self, model: &AngleRobust, end: &[f32]) -> candle_core::Result<f64> {
+        if self.frames.is_empty() {
+            return Err(candle_core::Error::Msg("a step window without frames".into()));
+        }
+        let k = model.config.frames;
+        let n = self.frames.len();
+        let window: Vec<&(Vec<f32>, (f64, f64))> = (0..k).map(|j| &self.frames[(j + n).saturating_sub(k)]).collect();
+        let width = end.len();
+        let mut tokens = Vec::with_capacity((k + 1) * width);
+        for (f, _) in &window {
+            tokens.extend_from_slice(f);
+        }
+        tokens.extend_from_slice(end);
+        let positions: Vec<(f64, f64)> = window.iter().map(|(_, p)| *p).collect();
+        let moves: Vec<f32> = displacement_guidance(&positions).into_iter().flatten().collect();
+        let x = candle_core::Tensor::from_vec(tokens, (1, k + 1, width), &Device::Cpu)?;
+        let d = candle_core::Tensor::from_vec(moves, (1, k + 1, 2), &Device::Cpu)?;
+        let angle = model.forward(&x, &d, None)?.angle.to_vec2::<f32>()?;
+        Ok((angle[0][0] as f64).atan2(angle[0][1] as f64).to_degrees())
+    }
 }
 
 /// Loads a trained navigator from its directory.

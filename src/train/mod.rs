@@ -25,7 +25,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use self::features::{dataset_frames, DatasetFeatures, FeatureCache};
-use self::rollouts::expert_rollouts;
+use self::rollouts::Pilot;
 use crate::augment::Augmentation;
 use crate::dataset::manifest::{sha256_file, Manifest};
 use crate::dataset::{tables, Split, ROUTES_FILE};
@@ -161,14 +161,21 @@ fn batch(
 /// Route ids of rollouts start here, far above any dataset's.
 const ROLLOUT_ROUTE_BASE: i32 = 100_000_000;
 
-/// Flies the expert rollouts of `options.rollouts` over the train routes and appends their
-/// frames to `data` as train-split routes of their own (positions dead-reckoned, labels the
-/// oracle's headings), each ending on its base route's end frame.
+/// Stream bases of the rollouts' seeds: the expert's at 0, the n-th DAgger navigator's at
+/// (n + 1) times this, far above any route's block of 1,000 streams.
+const PILOT_STREAMS: u64 = 1 << 40;
+
+/// Flies the rollouts of `options.rollouts` over the train routes (the noisy expert's, then each
+/// DAgger navigator's) and appends their frames to `data` as train-split routes of their own
+/// (positions dead-reckoned, labels the oracle's headings), each ending on its base route's end
+/// frame.
+#[allow(clippy::too_many_arguments)]
 fn add_rollouts(
     dataset: &Path,
     data: &mut DatasetFeatures,
     end_of_route: &mut BTreeMap<i32, usize>,
     backbone: &Frozen,
+    navigators: &[AngleRobust],
     cache: &FeatureCache,
     options: &TrainOptions,
     progress: &indicatif::ProgressBar,
@@ -182,11 +189,39 @@ fn add_rollouts(
             .map(|c| c.centroid)
             .collect(),
     };
-    progress.reset();
-    progress.set_message("expert rollouts");
-    let rollouts = expert_rollouts(&world, &classes, backbone, cache, &options.rollouts, options.seed, progress)
-        .map_err(|e| TrainError::Invalid(format!("rollouts: {e}")))?;
-    progress.finish_and_clear();
+    let mut rollouts = Vec::new();
+    {
+        let data = &*data;
+        let end_features = |route_id: i32| end_of_route.get(&route_id).map(|&i| data.row(i).to_vec());
+        let rollout_options = &options.rollouts;
+        let fly = |pilot: Pilot<'_>, per_route: usize, base: u64, what: String| {
+            progress.reset();
+            progress.set_message(what.clone());
+            let flown = rollouts::rollouts(
+                &world,
+                &classes,
+                backbone,
+                cache,
+                rollout_options,
+                pilot,
+                per_route,
+                &end_features,
+                (options.seed, base),
+                progress,
+            )
+            .map_err(|e| TrainError::Invalid(format!("{what}: {e}")))?;
+            progress.finish_and_clear();
+            Ok::<_, TrainError>(flown)
+        };
+        if rollout_options.per_route > 0 {
+            rollouts.extend(fly(Pilot::Expert, rollout_options.per_route, 0, "expert rollouts".into())?);
+        }
+        for (n, (dir, model)) in rollout_options.dagger.iter().zip(navigators).enumerate() {
+            let pilot = Pilot::Navigator { model, beta: rollout_options.dagger_beta };
+            let base = (n as u64 + 1) * PILOT_STREAMS;
+            rollouts.extend(fly(pilot, rollout_options.dagger_per_route, base, format!("DAgger rollouts of {dir}"))?);
+        }
+    }
     let template_of: BTreeMap<i32, usize> =
         data.records.iter().enumerate().rev().map(|(i, r)| (r.route_id, i)).collect();
     let mut next_frame_id = -1i64;
@@ -218,6 +253,34 @@ fn add_rollouts(
         }
     }
     Ok(())
+}
+
+/// A navigator to fly for DAgger rollouts: it must read the features this training caches
+/// (the same frozen backbone weights, the same width).
+fn dagger_navigator(dir: &Path, backbone_sha256: &str, width: usize) -> Result<AngleRobust, TrainError> {
+    let (model, saved) = crate::models::saved::load(dir)
+        .map_err(|e| TrainError::Invalid(format!("DAgger navigator {}: {e}", dir.display())))?;
+    if saved.backbone_trained || saved.backbone_sha256 != backbone_sha256 || saved.config.feature_dim != width {
+        return Err(TrainError::Invalid(format!(
+            "DAgger navigator {}: trained on other backbone features than this training's frozen backbone",
+            dir.display()
+        )));
+    }
+    Ok(model)
+}
+
+/// The weights file of the navigator `--init` names, once it is known to be of `config` over
+/// the same frozen backbone.
+fn init_weights(dir: &Path, config: &Config, backbone_sha256: &str) -> Result<PathBuf, TrainError> {
+    let (_, saved) =
+        crate::models::saved::load(dir).map_err(|e| TrainError::Invalid(format!("--init {}: {e}", dir.display())))?;
+    if saved.config != *config || saved.backbone_sha256 != backbone_sha256 || saved.backbone_trained {
+        return Err(TrainError::Invalid(format!(
+            "--init {}: a navigator of another configuration or backbone than this training's",
+            dir.display()
+        )));
+    }
+    Ok(dir.join(WEIGHTS_FILE))
 }
 
 /// The frames a set of windows reads (their frames and end frames), each once, in order of
@@ -369,9 +432,12 @@ pub fn train(
     let classes = manifest.counts.classes.max(1) as usize;
     let kind = options.backbone;
     let weights = options.backbone_weights.as_ref().map(PathBuf::from);
-    if options.fine_tune && options.rollouts.per_route > 0 {
+    if options.fine_tune
+        && (options.rollouts.per_route > 0 || !options.rollouts.dagger.is_empty() || options.init.is_some())
+    {
         return Err(TrainError::Invalid(
-            "rollouts are rendered with a frozen backbone's cached features; they cannot be combined with fine-tuning"
+            "rollouts are rendered with a frozen backbone's cached features, and --init continues a navigator over \
+             one; they cannot be combined with fine-tuning"
                 .into(),
         ));
     }
@@ -385,6 +451,18 @@ pub fn train(
         Some(path) => sha256_file(path)?.0,
         None => String::new(),
     };
+    let config = match kind {
+        BackboneKind::MobilenetV2 => Config::paper(options.variant, classes),
+        BackboneKind::MobilenetV3Small => Config::paper_mobilenet_v3_small(options.variant, classes),
+    };
+    // The models this training reads are checked before any work.
+    let navigators = options
+        .rollouts
+        .dagger
+        .iter()
+        .map(|dir| dagger_navigator(Path::new(dir), &backbone_sha256, config.feature_dim))
+        .collect::<Result<Vec<_>, _>>()?;
+    let init = options.init.as_ref().map(|dir| init_weights(Path::new(dir), &config, &backbone_sha256)).transpose()?;
     // The starting backbone, frozen: it gives the cached features (all of training when the
     // backbone is frozen, the input statistics when it is fine-tuned).
     let frozen = weights.as_deref().map(|path| Frozen::open(kind, path)).transpose()?;
@@ -421,15 +499,12 @@ pub fn train(
 
     let mut end_of_route = end_of_route;
     let dataset_frames = data.records.len();
-    if let (true, Some(frozen), Some(cache)) = (options.rollouts.per_route > 0, &frozen, &cache) {
-        add_rollouts(dataset, &mut data, &mut end_of_route, frozen, cache, options, progress)?;
+    let any_rollouts = options.rollouts.per_route > 0 || !options.rollouts.dagger.is_empty();
+    if let (true, Some(frozen), Some(cache)) = (any_rollouts, &frozen, &cache) {
+        add_rollouts(dataset, &mut data, &mut end_of_route, frozen, &navigators, cache, options, progress)?;
     }
     let rollout_frames = data.records.len() - dataset_frames;
 
-    let config = match kind {
-        BackboneKind::MobilenetV2 => Config::paper(options.variant, classes),
-        BackboneKind::MobilenetV3Small => Config::paper_mobilenet_v3_small(options.variant, classes),
-    };
     let train_windows = windows(&data, &end_of_route, config.frames, Split::Train);
     let test_windows = windows(&data, &end_of_route, config.frames, Split::Test);
     if train_windows.is_empty() {
@@ -455,6 +530,9 @@ pub fn train(
             backbone.load(&weight_tensors(kind, &out.join(BACKBONE_FILE))?)?;
         }
         epochs_done = saved.epochs_done;
+    } else if let Some(init) = &init {
+        // Input statistics included: they are part of the weights.
+        varmap.load(init)?;
     } else if frozen.is_some() {
         // A backbone trained from scratch has no features to measure: its inputs stay unscaled.
         let rows = data.records.iter().enumerate().filter(|(_, r)| r.split == Split::Train).map(|(i, _)| data.row(i));
@@ -566,6 +644,7 @@ mod tests {
             fine_tune: false,
             displacement_noise_deg: 0.0,
             rollouts: RolloutOptions::default(),
+            init: None,
         };
         assert!((cosine_lr(&options, 0.0) - 1e-3).abs() < 1e-12);
         assert!((cosine_lr(&options, 2.5) - 5e-4).abs() < 1e-12);

@@ -1,12 +1,19 @@
-//! Expert rollouts: training views from where a flying navigator actually ends up.
+//! Rollouts: training views from where a flying navigator actually ends up.
 //!
 //! Route frames are all on the route, heading along it, so a model trained on them alone has
 //! never seen a view from beside the route, and in closed loop its first error compounds. Here
-//! the simulator flies each train-split route with the oracle's heading plus correlated noise
-//! and wind (DART, Laskey et al. 2017: perturb the expert while it demonstrates), renders
-//! every step's frame as the benchmark would, and labels it with the heading the oracle
-//! would command from the true position. The positions a window's displacement guidance is
-//! built from are dead-reckoned, as in flight.
+//! the simulator flies each train-split route and renders every step's frame as the benchmark
+//! would, labelled with the heading the oracle would command from the true position. Two
+//! pilots fly:
+//! - the expert: the oracle's heading plus correlated noise and wind (DART, Laskey et al.
+//!   2017: perturb the expert while it demonstrates);
+//! - a trained navigator, steering by its own headings (DAgger, Ross et al. 2011: label the
+//!   states the learner visits), so the views come from its own mistakes, including the ones
+//!   past the end that it flies by.
+//!
+//! With `overshoot_steps`, a flight that reaches the end keeps going for a few steps before it
+//! turns back, so training also sees views beyond the end, labelled toward it. The positions a
+//! window's displacement guidance is built from are dead-reckoned, as in flight.
 
 use indicatif::ProgressBar;
 use rand::Rng;
@@ -18,8 +25,10 @@ use crate::augment::Effect;
 use crate::camera::Pose;
 use crate::dataset::classes::Classes;
 use crate::geo::MapPoint;
+use crate::models::angle_robust::AngleRobust;
 use crate::models::backbone::Frozen;
 pub use crate::models::saved::RolloutOptions;
+use crate::models::saved::StepWindow;
 use crate::seeding::{standard_normal, stream, Purpose};
 use crate::sim::scenario::Wind;
 use crate::sim::world::{FlightRoute, World};
@@ -36,96 +45,158 @@ pub struct ExpertFrame {
     pub next_class_id: i32,
 }
 
-/// One expert flight over a train route.
+/// Who steers a rollout.
+#[derive(Clone, Copy)]
+pub enum Pilot<'a> {
+    /// The oracle with AR(1) heading noise.
+    Expert,
+    /// A trained navigator; on a share `beta` of the steps the oracle's heading is flown instead.
+    Navigator { model: &'a AngleRobust, beta: f64 },
+}
+
+/// One flight over a train route.
 pub struct Rollout {
     pub route_id: i32,
     pub frames: Vec<ExpertFrame>,
 }
 
-/// Flies `options.per_route` noisy expert rollouts over every route of `world`, in parallel,
-/// each from its own seeded stream, and returns them in (route, rollout) order.
+/// Flies `per_route` rollouts of `pilot` over every route of `world`, in parallel, each from
+/// its own seeded stream (`stream_base` keeps different pilots' streams apart), and returns
+/// them in (route, rollout) order. `end_features` holds each route's end-frame token, which a
+/// navigator pilot needs.
 ///
 /// # Errors
-/// A backbone or feature-cache failure (a frame off the map ends its rollout instead).
-pub fn expert_rollouts(
+/// A backbone, feature-cache or model failure (a frame off the map ends its rollout instead).
+#[allow(clippy::too_many_arguments)]
+pub fn rollouts(
     world: &World,
     classes: &Classes,
     backbone: &Frozen,
     cache: &FeatureCache,
     options: &RolloutOptions,
-    seed: u64,
+    pilot: Pilot<'_>,
+    per_route: usize,
+    end_features: &(dyn Fn(i32) -> Option<Vec<f32>> + Sync),
+    (seed, stream_base): (u64, u64),
     progress: &ProgressBar,
 ) -> Result<Vec<Rollout>, String> {
-    let jobs: Vec<(usize, usize)> =
-        (0..world.routes.len()).flat_map(|r| (0..options.per_route).map(move |j| (r, j))).collect();
+    let jobs: Vec<(usize, usize)> = (0..world.routes.len()).flat_map(|r| (0..per_route).map(move |j| (r, j))).collect();
     progress.set_length(jobs.len() as u64);
     jobs.par_iter()
         .map(|&(r, j)| {
             let route = &world.routes[r];
-            let id = route.route_id as u64 * 1_000 + j as u64;
-            let rollout =
-                fly_expert(world, route, classes, backbone, cache, options, stream(seed, Purpose::Rollout, id));
+            let id = stream_base + route.route_id as u64 * 1_000 + j as u64;
+            let flight = Flight { world, route, classes, backbone, cache, options };
+            let rollout = flight.fly(pilot, end_features, stream(seed, Purpose::Rollout, id));
             progress.inc(1);
             rollout
         })
         .collect()
 }
 
-fn fly_expert(
-    world: &World,
-    route: &FlightRoute,
-    classes: &Classes,
-    backbone: &Frozen,
-    cache: &FeatureCache,
-    options: &RolloutOptions,
-    mut rng: rand_chacha::ChaCha8Rng,
-) -> Result<Rollout, String> {
-    let jitter = options.start_jitter_m;
-    let mut truth = MapPoint::new(
-        route.start.x_m + rng.random_range(-jitter..=jitter),
-        route.start.y_m + rng.random_range(-jitter..=jitter),
-    );
-    let mut position_dr = route.start;
-    let one_way = rng.random_bool(0.5);
-    let signs = [if rng.random_bool(0.5) { 1.0 } else { -1.0 }, if rng.random_bool(0.5) { 1.0 } else { -1.0 }];
-    let w = options.wind_m_per_step * rng.random_range(0.0..=1.0);
-    let wind = if one_way { Wind::OneWay { max_m_per_step: w } } else { Wind::Random { max_m_per_step: w } };
-    let effect = if rng.random_bool(options.effect_share.clamp(0.0, 1.0)) {
-        let kinds = ["cutout", "rain", "snow", "fog", "bright"];
-        Some(Effect::default_for(kinds[rng.random_range(0..kinds.len())]).map_err(|e| e.to_string())?)
-    } else {
-        None
-    };
-    let sigma = options.heading_noise_deg.max(0.0) * 0.6;
-    let mut drift = 0.0;
-    let mut heading = route.plan.at(0.0).1;
-    let mut frames = Vec::new();
-    for _ in 0..options.max_steps {
-        if truth.distance_to(route.end) <= options.step_m || !world.map.georef.contains(truth) {
-            break;
+/// What one rollout flies over and with.
+struct Flight<'a> {
+    world: &'a World,
+    route: &'a FlightRoute,
+    classes: &'a Classes,
+    backbone: &'a Frozen,
+    cache: &'a FeatureCache,
+    options: &'a RolloutOptions,
+}
+
+impl Flight<'_> {
+    fn fly(
+        &self,
+        pilot: Pilot<'_>,
+        end_features: &(dyn Fn(i32) -> Option<Vec<f32>> + Sync),
+        mut rng: rand_chacha::ChaCha8Rng,
+    ) -> Result<Rollout, String> {
+        let (world, route, options) = (self.world, self.route, self.options);
+        let jitter = options.start_jitter_m;
+        let mut truth = MapPoint::new(
+            route.start.x_m + rng.random_range(-jitter..=jitter),
+            route.start.y_m + rng.random_range(-jitter..=jitter),
+        );
+        let mut position_dr = route.start;
+        let one_way = rng.random_bool(0.5);
+        let signs = [if rng.random_bool(0.5) { 1.0 } else { -1.0 }, if rng.random_bool(0.5) { 1.0 } else { -1.0 }];
+        let w = options.wind_m_per_step * rng.random_range(0.0..=1.0);
+        let wind = if one_way { Wind::OneWay { max_m_per_step: w } } else { Wind::Random { max_m_per_step: w } };
+        let effect = if rng.random_bool(options.effect_share.clamp(0.0, 1.0)) {
+            let kinds = ["cutout", "rain", "snow", "fog", "bright"];
+            Some(Effect::default_for(kinds[rng.random_range(0..kinds.len())]).map_err(|e| e.to_string())?)
+        } else {
+            None
+        };
+        let mut overshoot = if options.overshoot_steps > 0 { rng.random_range(1..=options.overshoot_steps) } else { 0 };
+        let navigator = match pilot {
+            Pilot::Expert => None,
+            Pilot::Navigator { model, beta } => {
+                let end = end_features(route.route_id)
+                    .ok_or_else(|| format!("route {}: no end frame to fly a navigator to", route.route_id))?;
+                Some((model, beta, end))
+            }
+        };
+        let mut window = StepWindow::default();
+        let sigma = options.heading_noise_deg.max(0.0) * 0.6;
+        let mut drift = 0.0;
+        let mut coasting = 0;
+        let mut heading = route.plan.at(0.0).1;
+        let mut frames = Vec::new();
+        for _ in 0..options.max_steps {
+            if !world.map.georef.contains(truth) {
+                break;
+            }
+            if navigator.is_some() && route.plan.project(truth).0 > options.dagger_corridor_m {
+                break;
+            }
+            if coasting == 0 && truth.distance_to(route.end) <= options.step_m {
+                if overshoot == 0 {
+                    break;
+                }
+                // Past the end on the heading that brought it there, then back.
+                coasting = std::mem::take(&mut overshoot);
+            }
+            let altitude_m =
+                route.altitude_m * (1.0 + rng.random_range(-options.altitude_fraction..=options.altitude_fraction));
+            let pose = Pose { position: truth, altitude_m, heading_deg: heading };
+            let Ok((mut image, _)) = world.renderer.render(&world.camera, &pose) else { break };
+            if let Some(effect) = &effect {
+                effect.apply(&mut image, &mut rng).map_err(|e| e.to_string())?;
+            }
+            let expert = steer_along(&route.plan, route.end, truth, options.step_m);
+            let features = self.cache.features_of_pixels(self.backbone, &image)?;
+            if let Some((model, _, _)) = &navigator {
+                window.push(features.clone(), (position_dr.x_m, position_dr.y_m), model.config.frames);
+            }
+            let flown = if coasting > 0 {
+                coasting -= 1;
+                heading
+            } else if let Some((model, beta, end)) = &navigator {
+                let own = window.heading(model, end).map_err(|e| format!("navigator: {e}"))?;
+                if rng.random_bool(beta.clamp(0.0, 1.0)) {
+                    expert
+                } else {
+                    own
+                }
+            } else {
+                drift = 0.8 * drift + sigma * standard_normal(&mut rng);
+                crate::sim::flight::wrap_deg(expert + drift)
+            };
+            frames.push(ExpertFrame {
+                features,
+                position_dr,
+                truth,
+                expert_heading_deg: expert,
+                class_id: self.classes.nearest(truth) as i32,
+                next_class_id: self.classes.nearest(truth.offset(expert, options.step_m)) as i32,
+            });
+            heading = flown;
+            let (wind_x, wind_y) = wind.step(signs, &mut rng);
+            let moved = truth.offset(heading, options.step_m);
+            truth = MapPoint::new(moved.x_m + wind_x, moved.y_m + wind_y);
+            position_dr = position_dr.offset(heading, options.step_m);
         }
-        let altitude_m =
-            route.altitude_m * (1.0 + rng.random_range(-options.altitude_fraction..=options.altitude_fraction));
-        let pose = Pose { position: truth, altitude_m, heading_deg: heading };
-        let Ok((mut image, _)) = world.renderer.render(&world.camera, &pose) else { break };
-        if let Some(effect) = &effect {
-            effect.apply(&mut image, &mut rng).map_err(|e| e.to_string())?;
-        }
-        let expert = steer_along(&route.plan, route.end, truth, options.step_m);
-        frames.push(ExpertFrame {
-            features: cache.features_of_pixels(backbone, &image)?,
-            position_dr,
-            truth,
-            expert_heading_deg: expert,
-            class_id: classes.nearest(truth) as i32,
-            next_class_id: classes.nearest(truth.offset(expert, options.step_m)) as i32,
-        });
-        drift = 0.8 * drift + sigma * standard_normal(&mut rng);
-        heading = crate::sim::flight::wrap_deg(expert + drift);
-        let (wind_x, wind_y) = wind.step(signs, &mut rng);
-        let moved = truth.offset(heading, options.step_m);
-        truth = MapPoint::new(moved.x_m + wind_x, moved.y_m + wind_y);
-        position_dr = position_dr.offset(heading, options.step_m);
+        Ok(Rollout { route_id: route.route_id, frames })
     }
-    Ok(Rollout { route_id: route.route_id, frames })
 }

@@ -112,7 +112,7 @@ fn expert_rollouts_add_frames_deterministically_at_any_thread_count() {
         .unwrap_or_else(|| panic!("no rollout count in {text}"));
     assert!(frames > 0, "{text}");
     let text_b = train(&dataset, &b, &cache, "1", &["--rollouts", "1", "--threads", "2"]);
-    assert!(text_b.contains(&format!("with {frames} frames of expert rollouts")), "{text_b}");
+    assert!(text_b.contains(&format!("with {frames} frames of rollouts")), "{text_b}");
     let weights_of = |d: &Path| std::fs::read(d.join("model.safetensors")).unwrap();
     assert_eq!(weights_of(&a), weights_of(&b), "same seed, same rollouts, same weights");
 
@@ -136,6 +136,83 @@ fn expert_rollouts_add_frames_deterministically_at_any_thread_count() {
     assert_eq!(run.status.code(), Some(2), "{stderr}");
     assert!(stderr.contains("rollouts") && stderr.contains("tiny_scenario.toml"), "{stderr}");
     assert!(!c.exists(), "nothing written for a refused run");
+}
+
+/// The rollout frame count a `train` summary line reports (0 without rollouts).
+fn rollout_frames(text: &str) -> usize {
+    text.split("with ").nth(1).and_then(|t| t.split(' ').next()).and_then(|n| n.parse().ok()).unwrap_or(0)
+}
+
+#[test]
+fn dagger_flies_the_last_navigator_and_continues_its_weights() {
+    let dir = tempdir().unwrap();
+    let (dataset, _) = build_tiny(dir.path(), "d");
+    let cache = dir.path().join("cache");
+    let first = dir.path().join("i0");
+    train(&dataset, &first, &cache, "1", &[]);
+    let weights_of = |d: &Path| std::fs::read(d.join("model.safetensors")).unwrap();
+
+    // --init starts from the given weights: at a learning rate of 0 they come out unchanged.
+    let same = dir.path().join("same");
+    let init = first.display().to_string();
+    train(&dataset, &same, &cache, "1", &["--init", &init, "--lr", "0", "--weight-decay", "0"]);
+    assert_eq!(weights_of(&first), weights_of(&same), "--init loads the weights");
+
+    // The navigator flies the train routes; its views are trained on, the same at any thread count.
+    let dagger = ["--init", &init, "--dagger", &init, "--dagger-rollouts", "2"];
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    let text = train(&dataset, &a, &cache, "1", &[&dagger[..], &["--threads", "1"]].concat());
+    let frames = rollout_frames(&text);
+    assert!(frames > 0, "{text}");
+    let text_b = train(&dataset, &b, &cache, "1", &[&dagger[..], &["--threads", "2"]].concat());
+    assert_eq!(rollout_frames(&text_b), frames, "{text_b}");
+    assert_eq!(weights_of(&a), weights_of(&b), "same seed, same flights, same weights");
+    assert_ne!(weights_of(&a), weights_of(&first), "the DAgger iteration trained");
+    let config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(a.join("config.json")).unwrap()).unwrap();
+    assert_eq!(config["options"]["rollouts"]["dagger"][0], init.as_str(), "{config}");
+    assert_eq!(config["rollout_frames"], frames, "{config}");
+
+    // Views beyond the end: expert flights that reach it fly on first, so they add frames.
+    let plain = rollout_frames(&train(&dataset, &dir.path().join("e"), &cache, "1", &["--rollouts", "1"]));
+    let beyond = rollout_frames(&train(
+        &dataset,
+        &dir.path().join("f"),
+        &cache,
+        "1",
+        &["--rollouts", "1", "--overshoot-steps", "4"],
+    ));
+    assert!(plain > 0 && beyond > plain, "{plain} frames without overshoot, {beyond} with");
+
+    // Refused by name before anything is written: a navigator directory that is not one, and
+    // an --init model of another configuration.
+    let other = dir.path().join("other");
+    train(&dataset, &other, &cache, "1", &["--model", "no-heads"]);
+    let missing = dir.path().join("nothing-here").display().to_string();
+    let other = other.display().to_string();
+    for (extra, needle) in [
+        (vec!["--dagger", missing.as_str()], "nothing-here"),
+        (vec!["--init", other.as_str()], "other"),
+        (vec!["--dagger", init.as_str(), "--dagger-beta", "1.5"], "--dagger-beta"),
+    ] {
+        let out = dir.path().join("refused");
+        let run = uavnav()
+            .args(["train", "--dataset"])
+            .arg(&dataset)
+            .arg("--out")
+            .arg(&out)
+            .args(["--epochs", "1", "--cache"])
+            .arg(&cache)
+            .arg("--backbone-weights")
+            .arg(weights())
+            .args(&extra)
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&run.stderr);
+        assert_eq!(run.status.code(), Some(2), "{extra:?}: {stderr}");
+        assert!(stderr.contains(needle), "{extra:?}: {stderr}");
+        assert!(!out.join("model.safetensors").exists(), "{extra:?}: no weights written for a refused run");
+    }
 }
 
 #[test]
