@@ -1,0 +1,118 @@
+#!/usr/bin/env bash
+# DAgger for the angle-robust navigator (issue 19, item 1): a navigator that arrives without
+# homing, on the `paper` track. Iteration 0 is the navigator of benchmark/navigator_table.sh
+# (EPOCHS0 epochs on the dataset, MobileNetV2 features frozen). Iteration i flies every model of
+# the iterations before it over the train routes (`train --dagger`, ROLLOUTS flights per route
+# each, wind, altitude and weather drawn per flight), labels every view they visit with the
+# oracle's heading (views past the end included, labelled back toward it), and trains on the
+# dataset plus those views, starting from iteration i-1's weights (`--init`) for EPOCHS more
+# epochs. Every iteration is flown alone (no homing) through SCENARIO; `uavnav report` puts
+# them side by side with 95 % intervals over routes and paired differences, and the table,
+# the per-set rows and the training logs are published to docs/results/dagger-$PRESET-$SCENARIO.md.
+#
+#   PRESET=default SCENARIO=default ITERATIONS=2 bash benchmark/dagger.sh
+#   SEEDS="0 1 2" ... bash benchmark/dagger.sh        # one chain of iterations per training seed
+#
+# A model directory with a finished training is reused (delete it to retrain); REUSE=1 keeps
+# the bench runs that already finished. On 2 cores and `default`: iteration 0 trains about
+# 30 min, each later iteration's rollouts and epoch 20-30 min, and each run of the scenario
+# 15-20 min.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+source benchmark/publish.sh
+PRESET=${PRESET:-quick}
+SCENARIO=${SCENARIO:-quick}
+ITERATIONS=${ITERATIONS:-2}
+SEEDS=${SEEDS:-0}
+EPOCHS0=${EPOCHS0:-3}
+T0=${T0:-3}
+EPOCHS=${EPOCHS:-1}
+LR=${LR:-5e-4}
+ROLLOUTS=${ROLLOUTS:-1}
+REUSE=${REUSE:-0}
+DATA=${DATA:-out/$PRESET}
+OUT=${OUT:-out/dagger/$PRESET-$SCENARIO}
+publish_command="PRESET=$PRESET SCENARIO=$SCENARIO ITERATIONS=$ITERATIONS SEEDS='$SEEDS' EPOCHS0=$EPOCHS0 T0=$T0 EPOCHS=$EPOCHS LR=$LR ROLLOUTS=$ROLLOUTS REUSE=$REUSE bash benchmark/dagger.sh"
+uavnav=./target/release/uavnav
+cargo build --release --quiet --bin uavnav
+if [ ! -f "$DATA/manifest.json" ]; then
+    $uavnav build --preset "$PRESET" --out "$DATA" >/dev/null
+fi
+mkdir -p "$OUT"
+finished() {  # finished DIR N: DIR holds a training of N epochs
+    [ -f "$1/log.csv" ] && [ "$(tail -n +2 "$1/log.csv" | wc -l)" -ge "$2" ]
+}
+runs=()
+walls=()
+training=()
+fly() {  # fly MODEL_DIR: the scenario flown by the model alone, unless REUSE=1 finds it done
+    local dir=$1 name start=$SECONDS
+    name=$(basename "$dir")
+    runs+=("$OUT/$name")
+    if [ "$REUSE" = 1 ] && [ -f "$OUT/$name/results.json" ]; then
+        echo "== $name: reusing $OUT/$name" >&2
+        return
+    fi
+    echo "== flying $name through $SCENARIO" >&2
+    $uavnav bench --dataset "$DATA" --model "candle:$dir" --scenario "$SCENARIO" --out "$OUT/$name" --overwrite \
+        | sed -n '/^benched/p' >&2
+    walls+=("$name: $((SECONDS - start)) s")
+}
+for seed in $SEEDS; do
+    suffix=""
+    [ "$seed" = 0 ] || suffix="-s$seed"
+    previous=("out/models/$PRESET-angle-robust-e$EPOCHS0-t$T0$suffix")
+    if ! finished "${previous[0]}" "$EPOCHS0"; then
+        rm -rf "${previous[0]}"
+        echo "== training iteration 0, seed $seed ($EPOCHS0 epochs)" >&2
+        start=$SECONDS
+        $uavnav train --dataset "$DATA" --model angle-robust --out "${previous[0]}" --epochs "$EPOCHS0" --t0 "$T0" \
+            --seed "$seed" | tail -n 1 >&2
+        echo "$((SECONDS - start))" >"${previous[0]}/training_wall_s"
+    fi
+    training+=("0|$seed|${previous[0]}")
+    fly "${previous[0]}"
+    for i in $(seq 1 "$ITERATIONS"); do
+        dir="out/models/$PRESET-dagger-s$seed-i$i"
+        if ! finished "$dir" "$EPOCHS"; then
+            rm -rf "$dir"
+            dagger=()
+            for p in "${previous[@]}"; do dagger+=(--dagger "$p"); done
+            echo "== training iteration $i, seed $seed: DAgger over ${previous[*]}" >&2
+            start=$SECONDS
+            $uavnav train --dataset "$DATA" --model angle-robust --out "$dir" --epochs "$EPOCHS" --t0 "$EPOCHS" \
+                --lr "$LR" --seed "$seed" --init "${previous[-1]}" "${dagger[@]}" --dagger-rollouts "$ROLLOUTS" \
+                | tail -n 1 >&2
+            echo "$((SECONDS - start))" >"$dir/training_wall_s"
+        fi
+        training+=("$i|$seed|$dir")
+        fly "$dir"
+        previous+=("$dir")
+    done
+done
+$uavnav report "${runs[@]}" --out "$OUT/report" --overwrite >/dev/null
+
+{
+    frames=$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["counts"]["frames"])' "$DATA/manifest.json")
+    echo "Dataset \`$DATA\` (preset \`$PRESET\`, $frames frames), scenario \`$SCENARIO\`, every model flown alone (no"
+    echo "homing, the \`paper\` track's inputs). Iteration 0: \`train --model angle-robust --epochs $EPOCHS0 --t0 $T0\`"
+    echo "(MobileNetV2 features frozen). Iteration i: \`train --init <iteration i-1> --dagger <iteration 0> ..."
+    echo "--dagger <iteration i-1> --dagger-rollouts $ROLLOUTS --epochs $EPOCHS --t0 $EPOCHS --lr $LR\`, on the dataset plus"
+    echo "the views the earlier iterations' models visited, labelled with the oracle's heading. Wall time of each"
+    echo "run on 2 threads: $(IFS=';'; echo "${walls[*]:-reused}" | sed 's/;/, /g')."
+    echo
+    cat "$OUT/report/table.md"
+    echo
+    echo "## Training"
+    for note in "${training[@]}"; do
+        IFS='|' read -r i seed dir <<<"$note"
+        wall=$(cat "$dir/training_wall_s" 2>/dev/null || echo "?")
+        frames=$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1])).get("rollout_frames", 0))' "$dir/config.json")
+        echo
+        echo "Iteration $i, seed $seed (\`$dir\`): $frames rollout frames, training wall time $wall s:"
+        echo
+        echo "| epoch | lr | loss | test angle error (deg) | test class accuracy | seconds |"
+        echo "|---|---|---|---|---|---|"
+        tail -n +2 "$dir/log.csv" | awk -F, '{acc = ($5 == "") ? "(no head)" : sprintf("%.1f%%", 100 * $5); printf "| %s | %.2e | %.3f | %.1f | %s | %.0f |\n", $1, $2, $3, $4, acc, $6}'
+    done
+} | publish "dagger-$PRESET-$SCENARIO" "DAgger iterations: \`$PRESET\` dataset, \`$SCENARIO\` scenario"
