@@ -15,8 +15,9 @@
 #
 # A model directory with a finished training is reused (delete it to retrain); REUSE=1 keeps
 # the bench runs that already finished. On 2 cores and `default`: iteration 0 trains about
-# 30 min, each later iteration's rollouts and epoch 20-30 min, and each run of the scenario
-# 15-20 min.
+# 40 min; iteration i flies its rollouts (the earlier iterations' flights come back from the
+# feature cache) and trains one epoch over the dataset and every rollout frame so far, 20 min
+# and more as the frames add up; each run of the scenario takes about 20 min.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source benchmark/publish.sh
