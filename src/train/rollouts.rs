@@ -128,7 +128,6 @@ impl Flight<'_> {
         } else {
             None
         };
-        let mut overshoot = if options.overshoot_steps > 0 { rng.random_range(1..=options.overshoot_steps) } else { 0 };
         let navigator = match pilot {
             Pilot::Expert => None,
             Pilot::Navigator { model, beta } => {
@@ -140,7 +139,7 @@ impl Flight<'_> {
         let mut window = StepWindow::default();
         let sigma = options.heading_noise_deg.max(0.0) * 0.6;
         let mut drift = 0.0;
-        let mut coasting = 0;
+        let (mut coasting, mut overshot) = (0, false);
         let mut heading = route.plan.at(0.0).1;
         let mut frames = Vec::new();
         for _ in 0..options.max_steps {
@@ -151,11 +150,13 @@ impl Flight<'_> {
                 break;
             }
             if coasting == 0 && truth.distance_to(route.end) <= options.step_m {
-                if overshoot == 0 {
+                if overshot || options.overshoot_steps == 0 {
                     break;
                 }
-                // Past the end on the heading that brought it there, then back.
-                coasting = std::mem::take(&mut overshoot);
+                // Past the end on the heading that brought it there, then back. Drawn here, so
+                // the flight up to the end is the one it would be without overshooting.
+                overshot = true;
+                coasting = rng.random_range(1..=options.overshoot_steps);
             }
             let altitude_m =
                 route.altitude_m * (1.0 + rng.random_range(-options.altitude_fraction..=options.altitude_fraction));

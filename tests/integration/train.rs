@@ -173,7 +173,8 @@ fn dagger_flies_the_last_navigator_and_continues_its_weights() {
     assert_eq!(config["options"]["rollouts"]["dagger"][0], init.as_str(), "{config}");
     assert_eq!(config["rollout_frames"], frames, "{config}");
 
-    // Views beyond the end: expert flights that reach it fly on first, so they add frames.
+    // Views beyond the end: expert flights fly the same way up to the end, then those that
+    // reach it fly on, so they add frames.
     let plain = rollout_frames(&train(&dataset, &dir.path().join("e"), &cache, "1", &["--rollouts", "1"]));
     let beyond = rollout_frames(&train(
         &dataset,
