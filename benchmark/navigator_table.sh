@@ -79,8 +79,6 @@ $uavnav report "${runs[@]}" --out "$OUT/report" --overwrite
         echo
         echo "\`$model\` (\`$dir\`), training wall time $wall s:"
         echo
-        echo "| epoch | lr | loss | test angle error (deg) | test class accuracy | seconds |"
-        echo "|---|---|---|---|---|---|"
-        tail -n +2 "$dir/log.csv" | awk -F, '{acc = ($5 == "") ? "(no head)" : sprintf("%.1f%%", 100 * $5); printf "| %s | %.2e | %.3f | %.1f | %s | %.0f |\n", $1, $2, $3, $4, acc, $6}'
+        training_log_table "$dir"
     done
 } | publish "navigator-$PRESET-$SCENARIO" "Navigator table: \`$PRESET\` dataset, \`$SCENARIO\` scenario"

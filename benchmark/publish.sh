@@ -40,3 +40,11 @@ publish() {
     mv "$tmp" "$dest"
     echo "published $dest" >&2
 }
+
+# `training_log_table DIR` prints a model directory's log.csv (uavnav train's per-epoch lines)
+# as a Markdown table.
+training_log_table() {
+    echo "| epoch | lr | loss | test angle error (deg) | test class accuracy | seconds |"
+    echo "|---|---|---|---|---|---|"
+    tail -n +2 "$1/log.csv" | awk -F, '{acc = ($5 == "") ? "(no head)" : sprintf("%.1f%%", 100 * $5); printf "| %s | %.2e | %.3f | %.1f | %s | %.0f |\n", $1, $2, $3, $4, acc, $6}'
+}
