@@ -6,12 +6,16 @@
 # each, wind, altitude and weather drawn per flight), labels every view they visit with the
 # oracle's heading (views past the end included, labelled back toward it), and trains on the
 # dataset plus those views, starting from iteration i-1's weights (`--init`) for EPOCHS more
-# epochs. Every iteration is flown alone (no homing) through SCENARIO; `uavnav report` puts
-# them side by side with 95 % intervals over routes and paired differences, and the table,
-# the per-set rows and the training logs are published to docs/results/dagger-$PRESET-$SCENARIO.md.
+# epochs. Every iteration is flown alone (no homing) through SCENARIO; per training seed,
+# `uavnav report` puts its iterations side by side with 95 % intervals over routes and paired
+# differences, and the table, the per-set rows and the training logs are published to
+# docs/results/dagger-$PRESET-$SCENARIO-s$SEED.md. Then benchmark/dagger_seeds.py reads every
+# seed's page there (whichever day or machine it came from) and publishes the mean and range over
+# the seeds to docs/results/dagger-$PRESET-$SCENARIO.md.
 #
 #   PRESET=default SCENARIO=default ITERATIONS=2 bash benchmark/dagger.sh
-#   SEEDS="0 1 2" ... bash benchmark/dagger.sh        # one chain of iterations per training seed
+#   SEEDS="1 2" ... bash benchmark/dagger.sh          # one chain of iterations per training seed
+#   SUMMARY_ONLY=1 PRESET=default SCENARIO=default bash benchmark/dagger.sh   # the summary alone
 #
 # A model directory with a finished training is reused (delete it to retrain); REUSE=1 keeps
 # the bench runs that already finished. On 2 cores and `default`: iteration 0 trains about
@@ -31,9 +35,19 @@ EPOCHS=${EPOCHS:-1}
 LR=${LR:-5e-4}
 ROLLOUTS=${ROLLOUTS:-1}
 REUSE=${REUSE:-0}
+SUMMARY_ONLY=${SUMMARY_ONLY:-0}
 DATA=${DATA:-out/$PRESET}
 OUT=${OUT:-out/dagger/$PRESET-$SCENARIO}
-publish_command="PRESET=$PRESET SCENARIO=$SCENARIO ITERATIONS=$ITERATIONS SEEDS='$SEEDS' EPOCHS0=$EPOCHS0 T0=$T0 EPOCHS=$EPOCHS LR=$LR ROLLOUTS=$ROLLOUTS REUSE=$REUSE bash benchmark/dagger.sh"
+summary() {  # the mean over every seed's page of this preset and scenario
+    publish_command="SUMMARY_ONLY=1 PRESET=$PRESET SCENARIO=$SCENARIO bash benchmark/dagger.sh"
+    local table  # read first, so that a failure publishes nothing
+    table=$(python3 benchmark/dagger_seeds.py "docs/results/dagger-$PRESET-$SCENARIO")
+    echo "$table" | publish "dagger-$PRESET-$SCENARIO" "DAgger iterations over training seeds: \`$PRESET\` dataset, \`$SCENARIO\` scenario"
+}
+if [ "$SUMMARY_ONLY" = 1 ]; then
+    summary
+    exit
+fi
 uavnav=./target/release/uavnav
 cargo build --release --quiet --bin uavnav
 if [ ! -f "$DATA/manifest.json" ]; then
@@ -43,9 +57,6 @@ mkdir -p "$OUT"
 finished() {  # finished DIR N: DIR holds a training of N epochs
     [ -f "$1/log.csv" ] && [ "$(tail -n +2 "$1/log.csv" | wc -l)" -ge "$2" ]
 }
-runs=()
-walls=()
-training=()
 fly() {  # fly MODEL_DIR: the scenario flown by the model alone, unless REUSE=1 finds it done
     local dir=$1 name start=$SECONDS
     name=$(basename "$dir")
@@ -59,7 +70,37 @@ fly() {  # fly MODEL_DIR: the scenario flown by the model alone, unless REUSE=1 
         | sed -n '/^benched/p' >&2
     walls+=("$name: $((SECONDS - start)) s")
 }
+publish_seed() {  # publish_seed SEED: the report of that seed's chain, and its trainings
+    local seed=$1
+    publish_command="PRESET=$PRESET SCENARIO=$SCENARIO ITERATIONS=$ITERATIONS SEEDS='$seed' EPOCHS0=$EPOCHS0 T0=$T0 EPOCHS=$EPOCHS LR=$LR ROLLOUTS=$ROLLOUTS REUSE=$REUSE bash benchmark/dagger.sh"
+    {
+        frames=$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["counts"]["frames"])' "$DATA/manifest.json")
+        echo "Dataset \`$DATA\` (preset \`$PRESET\`, $frames frames), scenario \`$SCENARIO\`, every model flown alone (no"
+        echo "homing, the \`paper\` track's inputs). Iteration 0: \`train --model angle-robust --epochs $EPOCHS0 --t0 $T0\`"
+        echo "(MobileNetV2 features frozen). Iteration i: \`train --init <iteration i-1> --dagger <iteration 0> ..."
+        echo "--dagger <iteration i-1> --dagger-rollouts $ROLLOUTS --epochs $EPOCHS --t0 $EPOCHS --lr $LR\`, on the dataset plus"
+        echo "the views the earlier iterations' models visited, labelled with the oracle's heading. Wall time of each"
+        echo "run on 2 threads: $(IFS=';'; echo "${walls[*]:-reused}" | sed 's/;/, /g')."
+        echo
+        cat "$OUT/report-s$seed/table.md"
+        echo
+        echo "## Training"
+        local note i s dir wall frames
+        for note in "${training[@]}"; do
+            IFS='|' read -r i s dir <<<"$note"
+            wall=$(cat "$dir/training_wall_s" 2>/dev/null || echo "?")
+            frames=$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1])).get("rollout_frames", 0))' "$dir/config.json")
+            echo
+            echo "Iteration $i, seed $s (\`$dir\`): $frames rollout frames, training wall time $wall s:"
+            echo
+            training_log_table "$dir"
+        done
+    } | publish "dagger-$PRESET-$SCENARIO-s$seed" "DAgger iterations: \`$PRESET\` dataset, \`$SCENARIO\` scenario"
+}
 for seed in $SEEDS; do
+    runs=()
+    walls=()
+    training=()
     suffix=""
     [ "$seed" = 0 ] || suffix="-s$seed"
     previous=("out/models/$PRESET-angle-robust-e$EPOCHS0-t$T0$suffix")
@@ -90,28 +131,7 @@ for seed in $SEEDS; do
         fly "$dir"
         previous+=("$dir")
     done
+    $uavnav report "${runs[@]}" --out "$OUT/report-s$seed" --overwrite >/dev/null
+    publish_seed "$seed"
 done
-$uavnav report "${runs[@]}" --out "$OUT/report" --overwrite >/dev/null
-
-{
-    frames=$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["counts"]["frames"])' "$DATA/manifest.json")
-    echo "Dataset \`$DATA\` (preset \`$PRESET\`, $frames frames), scenario \`$SCENARIO\`, every model flown alone (no"
-    echo "homing, the \`paper\` track's inputs). Iteration 0: \`train --model angle-robust --epochs $EPOCHS0 --t0 $T0\`"
-    echo "(MobileNetV2 features frozen). Iteration i: \`train --init <iteration i-1> --dagger <iteration 0> ..."
-    echo "--dagger <iteration i-1> --dagger-rollouts $ROLLOUTS --epochs $EPOCHS --t0 $EPOCHS --lr $LR\`, on the dataset plus"
-    echo "the views the earlier iterations' models visited, labelled with the oracle's heading. Wall time of each"
-    echo "run on 2 threads: $(IFS=';'; echo "${walls[*]:-reused}" | sed 's/;/, /g')."
-    echo
-    cat "$OUT/report/table.md"
-    echo
-    echo "## Training"
-    for note in "${training[@]}"; do
-        IFS='|' read -r i seed dir <<<"$note"
-        wall=$(cat "$dir/training_wall_s" 2>/dev/null || echo "?")
-        frames=$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1])).get("rollout_frames", 0))' "$dir/config.json")
-        echo
-        echo "Iteration $i, seed $seed (\`$dir\`): $frames rollout frames, training wall time $wall s:"
-        echo
-        training_log_table "$dir"
-    done
-} | publish "dagger-$PRESET-$SCENARIO" "DAgger iterations: \`$PRESET\` dataset, \`$SCENARIO\` scenario"
+summary

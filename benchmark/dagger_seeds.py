@@ -1,0 +1,146 @@
+"""The DAgger iterations over training seeds, read from the per-seed pages that
+benchmark/dagger.sh publishes (docs/results/dagger-PRESET-SCENARIO-sSEED.md).
+
+Each seed's chain is published on its own page, so seeds trained on different days (or
+machines) add up without rerunning the others. This reads every page of the prefix, takes each
+model's rates from the page's first table (the report's Table 1 layout) and its per-set table,
+and prints Markdown: the mean over seeds with the range, one row per iteration and seed with
+its route-bootstrap intervals, and the per-set SR@25 means.
+
+    python3 benchmark/dagger_seeds.py docs/results/dagger-default-default
+"""
+import glob
+import re
+import statistics
+import sys
+
+# The issue's targets for the navigator alone on `default` (the paper's figures).
+TARGET_IDEAL = 90.0
+TARGET_DISTURBED = 67.5
+
+RATE = re.compile(r"^(\d+(?:\.\d+)?)%(?: \[(\d+(?:\.\d+)?), (\d+(?:\.\d+)?)\])?$")
+
+
+def tables(path):
+    """The Markdown tables of a page, each as (header cells, rows of cells)."""
+    found, current = [], None
+    for line in open(path, encoding="utf-8"):
+        line = line.rstrip("\n")
+        if line.startswith("|"):
+            cells = [c.strip() for c in line.strip("|").split("|")]
+            if current is None:
+                current = (cells, [])
+                found.append(current)
+            elif not all(set(c) <= set("-:") for c in cells):
+                current[1].append(cells)
+        else:
+            current = None
+    return found
+
+
+def rate(cell, where):
+    m = RATE.match(cell)
+    if not m:
+        sys.exit(f"{where}: {cell!r} is not a rate")
+    return float(m.group(1)), (m.group(2) and (float(m.group(2)), float(m.group(3))))
+
+
+def iteration(model):
+    m = re.search(r"-i(\d+)$", model)
+    return int(m.group(1)) if m else 0
+
+
+def page(path):
+    seed = int(re.search(r"-s(\d+)\.md$", path).group(1))
+    commit = next((l.split("`")[1] for l in open(path, encoding="utf-8") if l.startswith("- commit: `")), "?")
+    found = tables(path)
+    main = next((t for t in found if t[0][:3] == ["Model", "SR@25 w/o", "SR@25 w/"]), None)
+    sets = next((t for t in found if t[0][:3] == ["Model", "Set", "Flights"]), None)
+    if main is None or sets is None:
+        sys.exit(f"{path}: no Table 1 or per-set table")
+    h = main[0]
+    rows = {}
+    for cells in main[1]:
+        row = dict(zip(h, cells))
+        where = f"{path}, {row['Model']}"
+        rows[iteration(row["Model"])] = {
+            "model": row["Model"],
+            **{k: rate(row[k], where) for k in ("SR@25 w/o", "SR@25 w/", "SR@50 w/o", "SR@50 w/")},
+            "MRD w/o": float(row["MRD w/o (m)"]),
+            "sets": {},
+        }
+    for cells in sets[1]:
+        row = dict(zip(sets[0], cells))
+        i = iteration(row["Model"])
+        if i in rows:
+            rows[i]["sets"][row["Set"]] = rate(row["SR@25"], f"{path}, {row['Model']}, {row['Set']}")[0]
+    return seed, commit, rows
+
+
+def spread(values, digits=1):
+    if len(values) == 1:
+        return f"{values[0]:.{digits}f}"
+    return f"{statistics.mean(values):.{digits}f} ({min(values):.{digits}f}-{max(values):.{digits}f})"
+
+
+def with_interval(r):
+    value, ci = r
+    return f"{value:.1f} [{ci[0]:.1f}, {ci[1]:.1f}]" if ci else f"{value:.1f}"
+
+
+def main(prefix):
+    paths = sorted(glob.glob(f"{prefix}-s*.md"), key=lambda p: int(re.search(r"-s(\d+)\.md$", p).group(1)))
+    if not paths:
+        sys.exit(f"{prefix}-s*.md: no per-seed page")
+    pages = [page(p) for p in paths]
+    iterations = sorted({i for _, _, rows in pages for i in rows})
+    seeds = [s for s, _, _ in pages]
+    print(f"{len(pages)} training seed(s): " + ", ".join(
+        f"seed {s} ([page]({p.split('/')[-1]}), commit `{c}`)" for (s, c, _), p in zip(pages, paths)) + ".")
+    print()
+    print("Mean over the seeds that reached each iteration, and in brackets the range (% SR@25 and SR@50;")
+    print("ideal is w/o, the disturbed sets pooled are w/; MRD in m). The issue's targets for the navigator alone:")
+    print(f"SR@25 >= {TARGET_IDEAL:g} % ideal and >= {TARGET_DISTURBED:g} % disturbed.")
+    print()
+    print("| iteration | seeds | SR@25 w/o | SR@25 w/ | SR@50 w/o | SR@50 w/ | MRD w/o | seeds meeting both targets |")
+    print("|---|---|---|---|---|---|---|---|")
+    for i in iterations:
+        of = [rows[i] for _, _, rows in pages if i in rows]
+        met = sum(r["SR@25 w/o"][0] >= TARGET_IDEAL and r["SR@25 w/"][0] >= TARGET_DISTURBED for r in of)
+        cols = [spread([r[k][0] for r in of]) for k in ("SR@25 w/o", "SR@25 w/", "SR@50 w/o", "SR@50 w/")]
+        print(f"| {i} | {len(of)} | " + " | ".join(cols) + f" | {spread([r['MRD w/o'] for r in of], 0)} | {met} of {len(of)} |")
+    print()
+    print("Each seed's rows, with the 95 % interval of a bootstrap over test routes (from its page):")
+    print()
+    print("| iteration | seed | model | SR@25 w/o | SR@25 w/ | SR@50 w/o | SR@50 w/ |")
+    print("|---|---|---|---|---|---|---|")
+    for i in iterations:
+        for s, _, rows in pages:
+            if i in rows:
+                r = rows[i]
+                cols = [with_interval(r[k]) for k in ("SR@25 w/o", "SR@25 w/", "SR@50 w/o", "SR@50 w/")]
+                print(f"| {i} | {s} | {r['model']} | " + " | ".join(cols) + " |")
+    print()
+    names = []
+    for _, _, rows in pages:
+        for r in rows.values():
+            names += [n for n in r["sets"] if n not in names]
+    print("SR@25 by set (%), mean over seeds (range):")
+    print()
+    print("| set | " + " | ".join(f"iteration {i}" for i in iterations) + " |")
+    print("|---|" + "---|" * len(iterations))
+    for n in names:
+        cols = []
+        for i in iterations:
+            v = [rows[i]["sets"][n] for _, _, rows in pages if i in rows and n in rows[i]["sets"]]
+            cols.append(spread(v) if v else "-")
+        print(f"| {n} | " + " | ".join(cols) + " |")
+    if len(seeds) < 3:
+        print()
+        print(f"Fewer than three seeds ({len(seeds)}): the means above are not yet the issue's three-seed figures.")
+
+
+if __name__ == "__main__":
+    if len(sys.argv) != 2:
+        sys.exit(__doc__)
+    main(sys.argv[1])
