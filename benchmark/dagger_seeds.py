@@ -77,15 +77,15 @@ def page(path):
     return seed, commit, rows
 
 
-def spread(values, digits=1):
+def spread(values, digits=1, unit="%"):
     if len(values) == 1:
-        return f"{values[0]:.{digits}f}"
-    return f"{statistics.mean(values):.{digits}f} ({min(values):.{digits}f}-{max(values):.{digits}f})"
+        return f"{values[0]:.{digits}f}{unit}"
+    return f"{statistics.mean(values):.{digits}f}{unit} ({min(values):.{digits}f}-{max(values):.{digits}f})"
 
 
 def with_interval(r):
     value, ci = r
-    return f"{value:.1f} [{ci[0]:.1f}, {ci[1]:.1f}]" if ci else f"{value:.1f}"
+    return f"{value:.1f}% [{ci[0]:.1f}, {ci[1]:.1f}]" if ci else f"{value:.1f}%"
 
 
 def main(prefix):
@@ -98,17 +98,17 @@ def main(prefix):
     print(f"{len(pages)} training seed(s): " + ", ".join(
         f"seed {s} ([page]({p.split('/')[-1]}), commit `{c}`)" for (s, c, _), p in zip(pages, paths)) + ".")
     print()
-    print("Mean over the seeds that reached each iteration, and in brackets the range (% SR@25 and SR@50;")
-    print("ideal is w/o, the disturbed sets pooled are w/; MRD in m). The issue's targets for the navigator alone:")
+    print("Mean over the seeds that reached each iteration, and in brackets the range (ideal is w/o, the")
+    print("disturbed sets pooled are w/). The issue's targets for the navigator alone:")
     print(f"SR@25 >= {TARGET_IDEAL:g} % ideal and >= {TARGET_DISTURBED:g} % disturbed.")
     print()
-    print("| iteration | seeds | SR@25 w/o | SR@25 w/ | SR@50 w/o | SR@50 w/ | MRD w/o | seeds meeting both targets |")
+    print("| iteration | seeds | SR@25 w/o | SR@25 w/ | SR@50 w/o | SR@50 w/ | MRD w/o (m) | seeds meeting both targets |")
     print("|---|---|---|---|---|---|---|---|")
     for i in iterations:
         of = [rows[i] for _, _, rows in pages if i in rows]
         met = sum(r["SR@25 w/o"][0] >= TARGET_IDEAL and r["SR@25 w/"][0] >= TARGET_DISTURBED for r in of)
         cols = [spread([r[k][0] for r in of]) for k in ("SR@25 w/o", "SR@25 w/", "SR@50 w/o", "SR@50 w/")]
-        print(f"| {i} | {len(of)} | " + " | ".join(cols) + f" | {spread([r['MRD w/o'] for r in of], 0)} | {met} of {len(of)} |")
+        print(f"| {i} | {len(of)} | " + " | ".join(cols) + f" | {spread([r['MRD w/o'] for r in of], 0, '')} | {met} of {len(of)} |")
     print()
     print("Each seed's rows, with the 95 % interval of a bootstrap over test routes (from its page):")
     print()
@@ -125,7 +125,7 @@ def main(prefix):
     for _, _, rows in pages:
         for r in rows.values():
             names += [n for n in r["sets"] if n not in names]
-    print("SR@25 by set (%), mean over seeds (range):")
+    print("SR@25 by set, mean over seeds (range):")
     print()
     print("| set | " + " | ".join(f"iteration {i}" for i in iterations) + " |")
     print("|---|" + "---|" * len(iterations))
