@@ -23,6 +23,7 @@
 # feature cache) and trains one epoch over the dataset and every rollout frame so far, 20 min
 # and more as the frames add up; each run of the scenario takes about 20 min.
 set -euo pipefail
+shopt -s inherit_errexit  # a failing step inside $(...) stops the script too
 cd "$(dirname "$0")/.."
 source benchmark/publish.sh
 PRESET=${PRESET:-quick}
@@ -70,9 +71,8 @@ fly() {  # fly MODEL_DIR: the scenario flown by the model alone, unless REUSE=1 
         | sed -n '/^benched/p' >&2
     walls+=("$name: $((SECONDS - start)) s")
 }
-publish_seed() {  # publish_seed SEED: the report of that seed's chain, and its trainings
+seed_page() {  # seed_page SEED: the report of that seed's chain, and its trainings
     local seed=$1
-    publish_command="PRESET=$PRESET SCENARIO=$SCENARIO ITERATIONS=$ITERATIONS SEEDS='$seed' EPOCHS0=$EPOCHS0 T0=$T0 EPOCHS=$EPOCHS LR=$LR ROLLOUTS=$ROLLOUTS REUSE=$REUSE bash benchmark/dagger.sh"
     {
         frames=$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["counts"]["frames"])' "$DATA/manifest.json")
         echo "Dataset \`$DATA\` (preset \`$PRESET\`, $frames frames), scenario \`$SCENARIO\`, every model flown alone (no"
@@ -95,7 +95,7 @@ publish_seed() {  # publish_seed SEED: the report of that seed's chain, and its 
             echo
             training_log_table "$dir"
         done
-    } | publish "dagger-$PRESET-$SCENARIO-s$seed" "DAgger iterations: \`$PRESET\` dataset, \`$SCENARIO\` scenario"
+    }
 }
 for seed in $SEEDS; do
     runs=()
@@ -132,6 +132,8 @@ for seed in $SEEDS; do
         previous+=("$dir")
     done
     $uavnav report "${runs[@]}" --out "$OUT/report-s$seed" --overwrite >/dev/null
-    publish_seed "$seed"
+    page=$(seed_page "$seed")  # read first, so that a failure publishes nothing
+    publish_command="PRESET=$PRESET SCENARIO=$SCENARIO ITERATIONS=$ITERATIONS SEEDS='$seed' EPOCHS0=$EPOCHS0 T0=$T0 EPOCHS=$EPOCHS LR=$LR ROLLOUTS=$ROLLOUTS REUSE=$REUSE bash benchmark/dagger.sh"
+    echo "$page" | publish "dagger-$PRESET-$SCENARIO-s$seed" "DAgger iterations: \`$PRESET\` dataset, \`$SCENARIO\` scenario"
 done
 summary
