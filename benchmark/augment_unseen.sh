@@ -46,6 +46,7 @@ status=0
 python3 "$shared/tools/augment_stats.py" check --reference "$work/reference.json" --inputs "$work/inputs" \
     --outputs "$work/uavnav" >"$work/check.txt" 2>&1 || status=$?
 cat "$work/check.txt"
+page=$(set -e  # built first, so that a failing step publishes nothing
 {
     echo "Six 320x180 views cut from the default map; imgaug 0.4.0 at seeds 1000-1099 makes the"
     echo "reference, uavnav at seeds 0-29 is checked against it (\`augment_stats.py check\`, exit $status):"
@@ -53,5 +54,6 @@ cat "$work/check.txt"
     echo '```'
     cat "$work/check.txt"
     echo '```'
-} | publish augment-unseen "Augmentation parity on views the fixtures do not hold"
+})
+publish augment-unseen "Augmentation parity on views the fixtures do not hold" <<<"$page"
 exit "$status"

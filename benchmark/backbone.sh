@@ -14,6 +14,7 @@ inference=$(RAYON_NUM_THREADS=2 ./target/release/examples/backbone_speed "${SHAR
 echo "$inference"
 training=$(RAYON_NUM_THREADS=1 ./target/release/examples/backbone_training 8)
 echo "$training"
+page=$(set -e  # built first, so that a failing step publishes nothing
 {
     echo "## Inference"
     echo
@@ -24,4 +25,5 @@ echo "$training"
     echo '```'
     echo "$training"
     echo '```'
-} | publish backbone "Backbone speed: inference and one fine-tuning step on CPU"
+})
+publish backbone "Backbone speed: inference and one fine-tuning step on CPU" <<<"$page"

@@ -23,7 +23,6 @@
 # feature cache) and trains one epoch over the dataset and every rollout frame so far, 20 min
 # and more as the frames add up; each run of the scenario takes about 20 min.
 set -euo pipefail
-shopt -s inherit_errexit  # a failing step inside $(...) stops the script too
 cd "$(dirname "$0")/.."
 source benchmark/publish.sh
 PRESET=${PRESET:-quick}
@@ -132,7 +131,7 @@ for seed in $SEEDS; do
         previous+=("$dir")
     done
     $uavnav report "${runs[@]}" --out "$OUT/report-s$seed" --overwrite >/dev/null
-    page=$(seed_page "$seed")  # read first, so that a failure publishes nothing
+    page=$(set -e; seed_page "$seed")  # built first, so that a failing step publishes nothing
     publish_command="PRESET=$PRESET SCENARIO=$SCENARIO ITERATIONS=$ITERATIONS SEEDS='$seed' EPOCHS0=$EPOCHS0 T0=$T0 EPOCHS=$EPOCHS LR=$LR ROLLOUTS=$ROLLOUTS REUSE=$REUSE bash benchmark/dagger.sh"
     echo "$page" | publish "dagger-$PRESET-$SCENARIO-s$seed" "DAgger iterations: \`$PRESET\` dataset, \`$SCENARIO\` scenario"
 done

@@ -29,6 +29,7 @@ ours, ref = float(sys.argv[1]), float(sys.argv[2])
 print(f"\nsummary: uavnav {ours:.0f} frames/s on 2 threads vs PIL {ref:.1f} frames/s on 1 core: {ours / ref:.1f}x "
       f"({ours / (2 * ref):.1f}x per core); target 1500 frames/s: {'met' if ours >= 1500 else 'MISSED'}")
 PY
+page=$(set -e  # built first, so that a failing step publishes nothing
 {
     echo "\`uavnav build --preset default --augmented-copies 0 --threads 2\` (the 184 base routes):"
     echo
@@ -47,4 +48,5 @@ PY
     cat "$out/png.txt"
     echo
     sed -n 's/^summary: //p' "$out/summary.txt"
-} | publish dataset-build "Dataset build throughput: \`default\` preset against Python/PIL"
+})
+publish dataset-build "Dataset build throughput: \`default\` preset against Python/PIL" <<<"$page"

@@ -74,6 +74,7 @@ print("\n".join(lines))
 PY
 )
 echo "$verdict"
+page=$(set -e  # built first, so that a failing step publishes nothing
 {
     echo "\`gallery-fix\` registers each view on the train split's unaugmented frames (every 4th of a route, at"
     echo "half size) and steers from the fixed position; both models fly with end-frame homing on the \`full\`"
@@ -90,4 +91,5 @@ echo "$verdict"
     echo "## \`default\` scenario, generalize dataset"
     echo
     cat "$OUT/generalize-report/table.md"
-} | publish "gallery-fix" "gallery-fix: vision that corrects dead reckoning, against dead reckoning with homing"
+})
+publish "gallery-fix" "gallery-fix: vision that corrects dead reckoning, against dead reckoning with homing" <<<"$page"

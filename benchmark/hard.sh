@@ -40,6 +40,7 @@ PY
 )
 table=$(cat "$OUT/report/table.md")
 echo "$table"
+page=$(set -e  # built first, so that a failing step publishes nothing
 {
     frames=$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["counts"]["frames"])' "$DATA/manifest.json")
     echo "Dataset \`$DATA\` (preset \`$PRESET\`, $frames frames), scenario \`hard\` (benchmark/scenarios/hard.toml) on"
@@ -55,4 +56,5 @@ rate, lo, hi, flights = (float(v) for v in sys.argv[1:5])
 print(f"dead-reckoning+homing: SR@25 {100 * rate:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}] over {flights:.0f} flights "
       f"(target: at most 30 %: {'met' if rate <= 0.30 else 'MISSED'}).")
 PY
-} | publish "hard-$PRESET" "The \`hard\` scenario: what dead reckoning and homing reach without learned vision"
+})
+publish "hard-$PRESET" "The \`hard\` scenario: what dead reckoning and homing reach without learned vision" <<<"$page"

@@ -14,10 +14,12 @@ if [ ! -f "$DATA/manifest.json" ]; then
 fi
 output=$(./target/release/examples/homing_calibrate "$DATA")
 echo "$output"
+page=$(set -e  # built first, so that a failing step publishes nothing
 {
     echo "Views rendered around the ends of the train-split routes of \`$DATA\`:"
     echo
     echo '```'
     echo "$output"
     echo '```'
-} | publish homing-calibrate "End-frame homing: registration on train-split views"
+})
+publish homing-calibrate "End-frame homing: registration on train-split views" <<<"$page"

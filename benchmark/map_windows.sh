@@ -79,11 +79,13 @@ print(f"The mosaic builds at {mosaic[0] / ref:.0%} of the in-memory build's fram
 PY
 )
 echo "$table"
+page=$(set -e  # built first, so that a failing step publishes nothing
 {
     echo "\`uavnav build --threads 2 --augmented-copies 0\`, frames per second of the frame stage as the build prints it;"
     echo "peak memory is the build's maximum resident set (\`/usr/bin/time\`). The in-memory and mosaic builds are the"
     echo "fastest of $ROUNDS alternating rounds; the other two ran once."
     echo
     echo "$table"
-} | publish map-windows "Maps larger than memory: building from a 20 x 20 mosaic read by windows"
+})
+publish map-windows "Maps larger than memory: building from a 20 x 20 mosaic read by windows" <<<"$page"
 [ "$identical" = yes ]

@@ -65,6 +65,7 @@ for name in oracle dead-reckoning dead-reckoning+homing; do
 done
 $uavnav report "${runs[@]}" --out "$OUT/report" --overwrite
 
+page=$(set -e  # built first, so that a failing step publishes nothing
 {
     frames=$(python3 -c 'import json,sys; c=json.load(open(sys.argv[1]))["counts"]; print(c.get("frames", "?"))' "$DATA/manifest.json" 2>/dev/null || echo "?")
     echo "Dataset \`$DATA\` (preset \`$PRESET\`, $frames frames), scenario \`$SCENARIO\`. Each model trained"
@@ -81,4 +82,5 @@ $uavnav report "${runs[@]}" --out "$OUT/report" --overwrite
         echo
         training_log_table "$dir"
     done
-} | publish "navigator-$PRESET-$SCENARIO" "Navigator table: \`$PRESET\` dataset, \`$SCENARIO\` scenario"
+})
+publish "navigator-$PRESET-$SCENARIO" "Navigator table: \`$PRESET\` dataset, \`$SCENARIO\` scenario" <<<"$page"

@@ -59,9 +59,11 @@ rust=$(./target/release/examples/onnx_speed "$fixtures" "$work" "$threads")
 table=$(echo "$rust" | sed "s/^| onnx: with tract/| ONNX Runtime 1.32.0 in Python (onnxruntime.InferenceSession) | $python |\n&/")
 ratio=$(python3 -c "print(f'{$ort_median / $python:.2f}')")
 ratio_best=$(python3 -c "print(f'{$ort_best / $python_best:.2f}')")
+page=$(set -e  # built first, so that a failing step publishes nothing
 {
     echo "$table"
     echo
     echo "Five alternated rounds of 50 runs, MobileNetV2-224: ONNX Runtime in Python ${py_rounds[*]} ms; onnx: with ort ${ort_rounds[*]} ms."
     echo "onnx: with ort takes ${ratio_best}x ONNX Runtime's own time in Python in the least disturbed round of each (${ort_best} ms against ${python_best} ms), ${ratio}x median round to median round (${ort_median} ms against ${python} ms)."
-} | tee /dev/stderr | publish onnx-speed "ONNX submissions: inference speed and the backend's overhead"
+} | tee /dev/stderr)
+publish onnx-speed "ONNX submissions: inference speed and the backend's overhead" <<<"$page"

@@ -7,9 +7,14 @@
 # destination and renamed into place, so a failed run never leaves half a table. The README
 # and docs/ quote these files only (tests/integration/docs.rs checks the quoted blocks).
 #
+# Build the page first and publish it after, so that a step that fails publishes nothing (a
+# pipe into publish would rename a truncated page into place; `set -e` is needed again inside
+# $(...), where bash clears it):
+#
 #   source benchmark/publish.sh
 #   publish_command="PRESET=default bash benchmark/navigator_table.sh"
-#   some_table | publish navigator-default "Navigator table, default dataset"
+#   page=$(set -e; some_table)
+#   publish navigator-default "Navigator table, default dataset" <<<"$page"
 
 publish() {
     local name=$1 title=$2

@@ -35,6 +35,7 @@ print(json.dumps(r, sort_keys=True))' "$1"
 }
 cmp <(deterministic_part "$OUT/oracle_t1/results.json") <(deterministic_part "$OUT/oracle_t2/results.json") \
     && same="identical" || same="DIFFERENT"
+page=$(set -e  # built first, so that a failing step publishes nothing
 {
     echo "The \`default\` scenario flown over \`$DATA\` (the default preset's base routes)."
     for threads in 2 1; do
@@ -49,4 +50,5 @@ cmp <(deterministic_part "$OUT/oracle_t1/results.json") <(deterministic_part "$O
     echo "\`results.json\` at 1 and 2 threads, latencies and timing aside: $same."
     echo
     cat "$OUT/report/table.md"
-} | publish sim-speed "Simulator speed: \`oracle\` and \`dead-reckoning\` on the \`default\` scenario"
+})
+publish sim-speed "Simulator speed: \`oracle\` and \`dead-reckoning\` on the \`default\` scenario" <<<"$page"

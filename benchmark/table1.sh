@@ -114,6 +114,7 @@ if paired >= 0:
     print(text[paired:].strip())
 PY
 )
+page=$(set -e  # built first, so that a failing step publishes nothing
 {
     frames=$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["counts"]["frames"])' "$DATA/manifest.json")
     echo "Dataset \`$DATA\` (preset \`$PRESET\`, $frames frames), scenario \`$SCENARIO\`, matching with $CANDIDATES candidates"
@@ -125,5 +126,6 @@ PY
     echo "| step | wall time (s) |"
     echo "|---|---|"
     for step in "${steps[@]}"; do echo "| ${step%%|*} | ${step#*|} |"; done
-} | publish "table1-$PRESET-$SCENARIO" "The paper's Table 1: \`$PRESET\` dataset, \`$SCENARIO\` scenario"
+})
+publish "table1-$PRESET-$SCENARIO" "The paper's Table 1: \`$PRESET\` dataset, \`$SCENARIO\` scenario" <<<"$page"
 cat "docs/results/table1-$PRESET-$SCENARIO.md"

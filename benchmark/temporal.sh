@@ -114,6 +114,7 @@ if seeds:
 PY
 )
 echo "$drops"
+page=$(set -e  # built first, so that a failing step publishes nothing
 {
     frames=$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["counts"]["frames"])' "$DATA/manifest.json")
     echo "Dataset \`$DATA\` (preset \`nd\`, $frames frames, built from \`$(basename "$BASE_MAP")\`), scenario"
@@ -142,4 +143,5 @@ echo "$drops"
         echo "|---|---|---|---|---|"
         tail -n +2 "$dir/log.csv" | awk -F, '{printf "| %s | %.3f | %.1f | %.1f%% | %.0f |\n", $1, $3, $4, 100 * $5, $6}'
     done
-} | publish "temporal-nd" "Temporal shift: the same models over 2010 and 2015 imagery of one North Dakota quad"
+})
+publish "temporal-nd" "Temporal shift: the same models over 2010 and 2015 imagery of one North Dakota quad" <<<"$page"

@@ -64,9 +64,11 @@ print(f"ingest takes {wi / wf:.2f}x the time of ffmpeg's extraction alone ({wf /
 PY
 )
 echo "$table"
+page=$(set -e  # built first, so that a failing step publishes nothing
 {
     echo "A ${LENGTH_S} s clip of 1920x1080 at 30 fps (H.264, $decoded frames) rendered from the default map by"
     echo "\`benchmark/video_clip.rs\`; $taken frames taken, one every $EVERY_S s. Fastest of $ROUNDS alternating rounds."
     echo
     echo "$table"
-} | publish video-ingest "Video ingest: \`uavnav ingest --video\` against \`ffmpeg\` extracting the same frames"
+})
+publish video-ingest "Video ingest: \`uavnav ingest --video\` against \`ffmpeg\` extracting the same frames" <<<"$page"
