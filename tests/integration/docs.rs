@@ -188,3 +188,50 @@ fn a_stale_quote_is_caught() {
     assert_eq!((found[0].body_start, found[0].body_end, found[0].n), (2, 3, 2));
     assert!(quotes("<!-- results x.md table 1 -->\n| a |\n").is_err());
 }
+
+/// A page's body: what follows the header `publish` writes (up to its `- wall time` line).
+fn body(page: &str) -> Option<&str> {
+    let start = page.find("\n- wall time: ")?;
+    let end = page[start + 1..].find("\n\n")? + start + 3;
+    Some(&page[end..])
+}
+
+/// The DAgger summaries are computed from the per-seed pages beside them
+/// (`benchmark/dagger_seeds.py`); a seed's page republished without its summary would leave the
+/// README quoting stale means, so the summary must be what the script prints from those pages now.
+#[test]
+fn each_dagger_summary_is_computed_from_the_seed_pages_beside_it() {
+    let dir = root().join("docs/results");
+    let mut summaries: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| {
+            let name = p.file_name().unwrap().to_string_lossy().into_owned();
+            name.starts_with("dagger-")
+                && name.ends_with(".md")
+                && !name.trim_end_matches(".md").rsplit('-').next().is_some_and(|last| {
+                    last.len() > 1 && last.starts_with('s') && last[1..].bytes().all(|b| b.is_ascii_digit())
+                })
+        })
+        .collect();
+    summaries.sort();
+    assert!(!summaries.is_empty(), "no DAgger summary in docs/results");
+    for summary in summaries {
+        let prefix = summary.with_extension("");
+        let output = std::process::Command::new("python3")
+            .arg(root().join("benchmark/dagger_seeds.py"))
+            .arg(&prefix)
+            .output()
+            .unwrap();
+        assert!(output.status.success(), "{}: {}", relative(&summary), String::from_utf8_lossy(&output.stderr));
+        let printed = String::from_utf8(output.stdout).unwrap();
+        let page = std::fs::read_to_string(&summary).unwrap();
+        assert_eq!(
+            body(&page),
+            Some(format!("{}\n", printed.trim_end()).as_str()),
+            "{}: differs from what benchmark/dagger_seeds.py computes from its seed pages; rerun \
+             SUMMARY_ONLY=1 bash benchmark/dagger.sh with its PRESET and SCENARIO",
+            relative(&summary)
+        );
+    }
+}
