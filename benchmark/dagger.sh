@@ -71,30 +71,27 @@ fly() {  # fly MODEL_DIR: the scenario flown by the model alone, unless REUSE=1 
     walls+=("$name: $((SECONDS - start)) s")
 }
 seed_page() {  # seed_page SEED: the report of that seed's chain, and its trainings
-    local seed=$1
-    {
-        frames=$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["counts"]["frames"])' "$DATA/manifest.json")
-        echo "Dataset \`$DATA\` (preset \`$PRESET\`, $frames frames), scenario \`$SCENARIO\`, every model flown alone (no"
-        echo "homing, the \`paper\` track's inputs). Iteration 0: \`train --model angle-robust --epochs $EPOCHS0 --t0 $T0\`"
-        echo "(MobileNetV2 features frozen). Iteration i: \`train --init <iteration i-1> --dagger <iteration 0> ..."
-        echo "--dagger <iteration i-1> --dagger-rollouts $ROLLOUTS --epochs $EPOCHS --t0 $EPOCHS --lr $LR\`, on the dataset plus"
-        echo "the views the earlier iterations' models visited, labelled with the oracle's heading. Wall time of each"
-        echo "run on 2 threads: $(IFS=';'; echo "${walls[*]:-reused}" | sed 's/;/, /g')."
+    local seed=$1 frames note i s dir wall
+    frames=$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["counts"]["frames"])' "$DATA/manifest.json")
+    echo "Dataset \`$DATA\` (preset \`$PRESET\`, $frames frames), scenario \`$SCENARIO\`, every model flown alone (no"
+    echo "homing, the \`paper\` track's inputs). Iteration 0: \`train --model angle-robust --epochs $EPOCHS0 --t0 $T0\`"
+    echo "(MobileNetV2 features frozen). Iteration i: \`train --init <iteration i-1> --dagger <iteration 0> ..."
+    echo "--dagger <iteration i-1> --dagger-rollouts $ROLLOUTS --epochs $EPOCHS --t0 $EPOCHS --lr $LR\`, on the dataset plus"
+    echo "the views the earlier iterations' models visited, labelled with the oracle's heading. Wall time of each"
+    echo "run on 2 threads: $(IFS=';'; echo "${walls[*]:-reused}" | sed 's/;/, /g')."
+    echo
+    cat "$OUT/report-s$seed/table.md"
+    echo
+    echo "## Training"
+    for note in "${training[@]}"; do
+        IFS='|' read -r i s dir <<<"$note"
+        wall=$(cat "$dir/training_wall_s" 2>/dev/null || echo "?")
+        frames=$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1])).get("rollout_frames", 0))' "$dir/config.json")
         echo
-        cat "$OUT/report-s$seed/table.md"
+        echo "Iteration $i, seed $s (\`$dir\`): $frames rollout frames, training wall time $wall s:"
         echo
-        echo "## Training"
-        local note i s dir wall frames
-        for note in "${training[@]}"; do
-            IFS='|' read -r i s dir <<<"$note"
-            wall=$(cat "$dir/training_wall_s" 2>/dev/null || echo "?")
-            frames=$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1])).get("rollout_frames", 0))' "$dir/config.json")
-            echo
-            echo "Iteration $i, seed $s (\`$dir\`): $frames rollout frames, training wall time $wall s:"
-            echo
-            training_log_table "$dir"
-        done
-    }
+        training_log_table "$dir"
+    done
 }
 for seed in $SEEDS; do
     runs=()

@@ -50,8 +50,12 @@ def iteration(model):
     return int(m.group(1)) if m else 0
 
 
+def seed_of(path):
+    return int(re.search(r"-s(\d+)\.md$", path).group(1))
+
+
 def page(path):
-    seed = int(re.search(r"-s(\d+)\.md$", path).group(1))
+    seed = seed_of(path)
     commit = next((l.split("`")[1] for l in open(path, encoding="utf-8") if l.startswith("- commit: `")), "?")
     found = tables(path)
     main = next((t for t in found if t[0][:3] == ["Model", "SR@25 w/o", "SR@25 w/"]), None)
@@ -89,12 +93,11 @@ def with_interval(r):
 
 
 def main(prefix):
-    paths = sorted(glob.glob(f"{prefix}-s*.md"), key=lambda p: int(re.search(r"-s(\d+)\.md$", p).group(1)))
+    paths = sorted(glob.glob(f"{prefix}-s*.md"), key=seed_of)
     if not paths:
         sys.exit(f"{prefix}-s*.md: no per-seed page")
     pages = [page(p) for p in paths]
     iterations = sorted({i for _, _, rows in pages for i in rows})
-    seeds = [s for s, _, _ in pages]
     print(f"{len(pages)} training seed(s): " + ", ".join(
         f"seed {s} ([page]({p.split('/')[-1]}), commit `{c}`)" for (s, c, _), p in zip(pages, paths)) + ".")
     print()
@@ -135,9 +138,9 @@ def main(prefix):
             v = [rows[i]["sets"][n] for _, _, rows in pages if i in rows and n in rows[i]["sets"]]
             cols.append(spread(v) if v else "-")
         print(f"| {n} | " + " | ".join(cols) + " |")
-    if len(seeds) < 3:
+    if len(pages) < 3:
         print()
-        print(f"Fewer than three seeds ({len(seeds)}): the means above are not yet the issue's three-seed figures.")
+        print(f"Fewer than three seeds ({len(pages)}): the means above are not yet the issue's three-seed figures.")
 
 
 if __name__ == "__main__":

@@ -206,12 +206,8 @@ fn each_dagger_summary_is_computed_from_the_seed_pages_beside_it() {
         .unwrap()
         .map(|e| e.unwrap().path())
         .filter(|p| {
-            let name = p.file_name().unwrap().to_string_lossy().into_owned();
-            name.starts_with("dagger-")
-                && name.ends_with(".md")
-                && !name.trim_end_matches(".md").rsplit('-').next().is_some_and(|last| {
-                    last.len() > 1 && last.starts_with('s') && last[1..].bytes().all(|b| b.is_ascii_digit())
-                })
+            p.extension().is_some_and(|e| e == "md")
+                && std::fs::read_to_string(p).unwrap().contains("- command: `SUMMARY_ONLY=1 ")
         })
         .collect();
     summaries.sort();
