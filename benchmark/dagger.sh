@@ -13,7 +13,7 @@
 # seed's page there (whichever day or machine it came from) and publishes the mean and range over
 # the seeds to docs/results/dagger-$PRESET-$SCENARIO.md.
 #
-#   PRESET=default SCENARIO=default ITERATIONS=2 bash benchmark/dagger.sh
+#   PRESET=default SCENARIO=default ITERATIONS=3 bash benchmark/dagger.sh
 #   SEEDS="1 2" ... bash benchmark/dagger.sh          # one chain of iterations per training seed
 #   SUMMARY_ONLY=1 PRESET=default SCENARIO=default bash benchmark/dagger.sh   # the summary alone
 #
@@ -27,7 +27,7 @@ cd "$(dirname "$0")/.."
 source benchmark/publish.sh
 PRESET=${PRESET:-quick}
 SCENARIO=${SCENARIO:-quick}
-ITERATIONS=${ITERATIONS:-2}
+ITERATIONS=${ITERATIONS:-3}  # on `default`, two met the targets on seed 0, seed 1 needed three
 SEEDS=${SEEDS:-0}
 EPOCHS0=${EPOCHS0:-3}
 T0=${T0:-3}
