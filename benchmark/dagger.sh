@@ -58,7 +58,7 @@ finished() {  # finished DIR N: DIR holds a training of N epochs
     [ -f "$1/log.csv" ] && [ "$(tail -n +2 "$1/log.csv" | wc -l)" -ge "$2" ]
 }
 fly() {  # fly MODEL_DIR: the scenario flown by the model alone, unless REUSE=1 finds it done
-    local dir=$1 name start=$SECONDS
+    local dir=$1 name
     name=$(basename "$dir")
     runs+=("$OUT/$name")
     if [ "$REUSE" = 1 ] && [ -f "$OUT/$name/results.json" ]; then
@@ -68,17 +68,26 @@ fly() {  # fly MODEL_DIR: the scenario flown by the model alone, unless REUSE=1 
     echo "== flying $name through $SCENARIO" >&2
     $uavnav bench --dataset "$DATA" --model "candle:$dir" --scenario "$SCENARIO" --out "$OUT/$name" --overwrite \
         | sed -n '/^benched/p' >&2
-    walls+=("$name: $((SECONDS - start)) s")
+}
+run_walls() {  # run_walls RUN_DIR...: each bench run's wall time and threads, from its results.json
+    python3 -c '
+import json, os, sys
+parts = []
+for path in sys.argv[1:]:
+    timing = json.load(open(os.path.join(path, "results.json")))["timing"]
+    parts.append("%s: %.0f s on %d threads" % (os.path.basename(path), timing["wall_s"], timing["threads"]))
+print(", ".join(parts))' "$@"
 }
 seed_page() {  # seed_page SEED: the report of that seed's chain, and its trainings
-    local seed=$1 frames note i s dir wall
+    local seed=$1 frames walls note i s dir wall
     frames=$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["counts"]["frames"])' "$DATA/manifest.json")
+    walls=$(run_walls "${runs[@]}")
     echo "Dataset \`$DATA\` (preset \`$PRESET\`, $frames frames), scenario \`$SCENARIO\`, every model flown alone (no"
     echo "homing, the \`paper\` track's inputs). Iteration 0: \`train --model angle-robust --epochs $EPOCHS0 --t0 $T0\`"
     echo "(MobileNetV2 features frozen). Iteration i: \`train --init <iteration i-1> --dagger <iteration 0> ..."
     echo "--dagger <iteration i-1> --dagger-rollouts $ROLLOUTS --epochs $EPOCHS --t0 $EPOCHS --lr $LR\`, on the dataset plus"
     echo "the views the earlier iterations' models visited, labelled with the oracle's heading. Wall time of each"
-    echo "run on 2 threads: $(IFS=';'; echo "${walls[*]:-reused}" | sed 's/;/, /g')."
+    echo "run, as its results.json records it (reused runs included): $walls."
     echo
     cat "$OUT/report-s$seed/table.md"
     echo
@@ -95,7 +104,6 @@ seed_page() {  # seed_page SEED: the report of that seed's chain, and its traini
 }
 for seed in $SEEDS; do
     runs=()
-    walls=()
     training=()
     suffix=""
     [ "$seed" = 0 ] || suffix="-s$seed"
