@@ -4,21 +4,23 @@
 //! reference model (the frame's predicted class's centroid is the position estimate). The
 //! directory's `config.json` says which.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use candle_core::{Device, Tensor};
 
-use super::{class_centroid, Answer, Briefing, Needs, Observation, Policy, PolicyError, PolicyFactory};
+use super::{class_centroid, file_digests, Answer, Briefing, Needs, Observation, Policy, PolicyError, PolicyFactory};
 use crate::dataset::manifest::sha256_file;
 use crate::geo::MapPoint;
 use crate::models::angle_robust::AngleRobust;
 use crate::models::backbone::{BackboneKind, Frozen};
 use crate::models::classifier::{self, Classifier, CLASSIFIER_FORMAT};
-use crate::models::saved::{load, ModelConfig, StepWindow, BACKBONE_FILE};
+use crate::models::saved::{load, ModelConfig, StepWindow, BACKBONE_FILE, CONFIG_FILE, WEIGHTS_FILE};
 
 struct Shared {
     name: String,
+    files: BTreeMap<String, String>,
     backbone: Frozen,
     model: AngleRobust,
     config: ModelConfig,
@@ -48,6 +50,13 @@ fn verified_backbone(kind: BackboneKind, weights: &Path, sha256: &str, dir: &Pat
         )));
     }
     Frozen::open(kind, weights).map_err(|e| PolicyError::Start(e.to_string()))
+}
+
+/// The digests of the files of `dir` a model was loaded from. Frozen backbone weights outside
+/// the directory are covered by `config.json`, which holds their sha256 (checked on loading).
+fn dir_digests(dir: &Path, names: &[&str]) -> Result<BTreeMap<String, String>, PolicyError> {
+    let paths: Vec<(String, PathBuf)> = names.iter().map(|n| (n.to_string(), dir.join(n))).collect();
+    file_digests(paths.iter().map(|(n, p)| (n.clone(), p.as_path())))
 }
 
 fn leaf_name(dir: &Path) -> String {
@@ -96,7 +105,12 @@ impl NavigatorFactory {
             )));
         }
         let name = format!("candle:{}", leaf_name(dir));
-        Ok(NavigatorFactory { shared: Arc::new(Shared { name, backbone, model, config }) })
+        let mut names = vec![CONFIG_FILE, WEIGHTS_FILE];
+        if config.backbone_trained {
+            names.push(BACKBONE_FILE);
+        }
+        let files = dir_digests(dir, &names)?;
+        Ok(NavigatorFactory { shared: Arc::new(Shared { name, files, backbone, model, config }) })
     }
 }
 
@@ -106,6 +120,9 @@ impl PolicyFactory for NavigatorFactory {
     }
     fn needs(&self) -> Needs {
         Needs::default()
+    }
+    fn model_files(&self) -> BTreeMap<String, String> {
+        self.shared.files.clone()
     }
     fn create(&self) -> Result<Box<dyn Policy>, PolicyError> {
         Ok(Box::new(Navigator { shared: self.shared.clone(), frames: StepWindow::default(), end: Vec::new() }))
@@ -142,6 +159,7 @@ impl Policy for Navigator {
 
 struct ClassifierShared {
     name: String,
+    files: BTreeMap<String, String>,
     backbone: Frozen,
     model: Classifier,
     centroids: Vec<MapPoint>,
@@ -171,7 +189,8 @@ impl ClassifierFactory {
         }
         let centroids = saved.centroids.iter().map(|c| MapPoint::new(c[0], c[1])).collect();
         let name = format!("candle:{}", leaf_name(dir));
-        Ok(ClassifierFactory { shared: Arc::new(ClassifierShared { name, backbone, model, centroids }) })
+        let files = dir_digests(dir, &[CONFIG_FILE, WEIGHTS_FILE])?;
+        Ok(ClassifierFactory { shared: Arc::new(ClassifierShared { name, files, backbone, model, centroids }) })
     }
 }
 
@@ -181,6 +200,9 @@ impl PolicyFactory for ClassifierFactory {
     }
     fn needs(&self) -> Needs {
         Needs::default()
+    }
+    fn model_files(&self) -> BTreeMap<String, String> {
+        self.shared.files.clone()
     }
     fn create(&self) -> Result<Box<dyn Policy>, PolicyError> {
         Ok(Box::new(ClassifierPolicy { shared: self.shared.clone() }))

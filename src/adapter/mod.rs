@@ -19,6 +19,8 @@ pub mod onnx;
 pub mod process;
 pub mod sandbox;
 
+use std::collections::BTreeMap;
+use std::path::Path;
 use std::sync::Arc;
 
 use image::RgbImage;
@@ -218,9 +220,33 @@ pub trait PolicyFactory: Sync {
     fn containment(&self) -> Option<sandbox::Containment> {
         None
     }
+    /// The sha256 of each file the model was read from, by name: a `candle:` directory's
+    /// files, an `onnx:` file, the files a `process:` command names. A name says which model
+    /// ran; these say which bytes, so results identify them and a run resumes only over the
+    /// same ones. Empty for the built-in models, which are functions of the code and dataset.
+    fn model_files(&self) -> BTreeMap<String, String> {
+        BTreeMap::new()
+    }
     /// # Errors
     /// The policy cannot be started.
     fn create(&self) -> Result<Box<dyn Policy>, PolicyError>;
+}
+
+/// The sha256 of each file, keyed by `name` (for [`PolicyFactory::model_files`]).
+///
+/// # Errors
+/// A file that cannot be read, named with the reason.
+pub fn file_digests<'a>(
+    files: impl IntoIterator<Item = (String, &'a Path)>,
+) -> Result<BTreeMap<String, String>, PolicyError> {
+    files
+        .into_iter()
+        .map(|(name, path)| {
+            crate::dataset::manifest::sha256_file(path)
+                .map(|(sha, _)| (name, sha))
+                .map_err(|e| PolicyError::Start(format!("hashing the model file {}: {e}", path.display())))
+        })
+        .collect()
 }
 
 /// The position estimate of a classification model: the centroid of the class with the

@@ -21,6 +21,7 @@
 //! that exits, a line that is not JSON or an answer of the wrong shape fails the flight with
 //! that reason; the process is killed and a fresh one serves the next flight.
 
+use std::collections::BTreeMap;
 use std::io::{BufRead, BufReader, Write};
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
@@ -33,7 +34,7 @@ use image::RgbImage;
 use serde_json::{json, Value};
 
 use super::sandbox::{sandbox_uid, Containment, Sandbox};
-use super::{Answer, Briefing, Needs, Observation, Policy, PolicyError, PolicyFactory};
+use super::{file_digests, Answer, Briefing, Needs, Observation, Policy, PolicyError, PolicyFactory};
 use crate::geo::MapPoint;
 
 /// How to run an external policy.
@@ -55,6 +56,8 @@ pub struct ProcessConfig {
 /// Starts one process per worker, and a fresh one after a failure.
 pub struct ProcessFactory {
     config: ProcessConfig,
+    /// The sha256 of each command word that names a file, by the word.
+    files: BTreeMap<String, String>,
     started: AtomicU32,
 }
 
@@ -83,7 +86,12 @@ impl ProcessFactory {
             .work_dir
             .canonicalize()
             .map_err(|e| PolicyError::Start(format!("{}: {e}", config.work_dir.display())))?;
-        Ok(ProcessFactory { config, started: AtomicU32::new(0) })
+        // The command's words that name files (a script, its weights): what results can say
+        // of the program's bytes. What the program reads besides them is not covered.
+        let files = file_digests(
+            config.command.iter().filter(|w| Path::new(w.as_str()).is_file()).map(|w| (w.clone(), Path::new(w.as_str()))),
+        )?;
+        Ok(ProcessFactory { config, files, started: AtomicU32::new(0) })
     }
 
     /// Processes started so far.
@@ -107,6 +115,10 @@ impl PolicyFactory for ProcessFactory {
 
     fn needs(&self) -> Needs {
         Needs { candidates: self.config.candidates, ..Needs::default() }
+    }
+
+    fn model_files(&self) -> BTreeMap<String, String> {
+        self.files.clone()
     }
 
     fn containment(&self) -> Option<Containment> {

@@ -91,6 +91,9 @@ pub struct RunResults {
     pub format: String,
     pub tool: ToolInfo,
     pub model: String,
+    /// The sha256 of each file the model was read from, by name; absent for built-in models.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub model_files: BTreeMap<String, String>,
     pub needs: Needs,
     /// The runtime and version that ran the model (`onnx:` models), else absent.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -327,7 +330,8 @@ fn summarise(
 /// models stay side by side (in the order first seen).
 ///
 /// # Errors
-/// Shards that disagree on their shard count, repeat a shard, or leave one out.
+/// Shards that flew different model files under one name, disagree on their shard count,
+/// repeat a shard, or leave one out.
 pub fn merge(runs: Vec<RunResults>) -> Result<Vec<RunResults>, ReportError> {
     let mut groups: Vec<Vec<RunResults>> = Vec::new();
     for run in runs {
@@ -355,6 +359,20 @@ fn merge_group(mut group: Vec<RunResults>) -> Result<RunResults, ReportError> {
         scenario: first.scenario.name.clone(),
         reason,
     };
+    if let Some(other) = group.iter().find(|r| r.model_files != first.model_files) {
+        let names: std::collections::BTreeSet<&String> = first.model_files.keys().chain(other.model_files.keys()).collect();
+        let differing: Vec<&str> = names
+            .into_iter()
+            .filter(|n| first.model_files.get(*n) != other.model_files.get(*n))
+            .map(String::as_str)
+            .collect();
+        return Err(fail(format!(
+            "shards {} and {} flew different bytes under this name ({} differ)",
+            first.shard,
+            other.shard,
+            differing.join(", ")
+        )));
+    }
     let count = first.shard.count;
     if group.iter().any(|r| r.shard.count != count) {
         return Err(fail("the runs were sharded differently".into()));

@@ -6,6 +6,7 @@
 //! A line cut short by the crash is the flight that was being written: it is dropped and that
 //! flight flown again. Any other unreadable line is corruption, and refused.
 
+use std::collections::BTreeMap;
 use std::fs::{File, OpenOptions};
 use std::io::{BufRead, BufReader, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
@@ -41,6 +42,10 @@ pub struct RunIdentity {
     /// `uavnav X.Y.Z`.
     pub tool: String,
     pub model: String,
+    /// The sha256 of each file the model was read from: a journal of other bytes under the
+    /// same name does not resume.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub model_files: BTreeMap<String, String>,
     pub needs: Needs,
     #[serde(default)]
     pub runtime: Option<String>,

@@ -145,6 +145,16 @@ fn oracle_results_are_identical_at_any_thread_count_and_shards_merge_to_the_same
     let run = uavnav().arg("report").args(&shards[..2]).output().unwrap();
     assert_eq!(run.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&run.stderr).contains("missing shard(s) 2/3"));
+
+    // Shards that flew other bytes under one name are refused, naming the file.
+    let file = shards[1].join("results.json");
+    let mut edited = results(&shards[1]);
+    edited["model_files"] = serde_json::json!({ "model.onnx": "ab".repeat(32) });
+    std::fs::write(&file, serde_json::to_string(&edited).unwrap()).unwrap();
+    let run = uavnav().arg("report").args(&shards).output().unwrap();
+    assert_eq!(run.status.code(), Some(2));
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert!(stderr.contains("flew different bytes") && stderr.contains("model.onnx"), "{stderr}");
 }
 
 #[test]

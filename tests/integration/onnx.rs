@@ -193,6 +193,8 @@ fn every_fixture_flies_the_closed_loop_and_the_results_name_the_runtime() {
             let results: Value =
                 serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap();
             assert_eq!(results["model"], format!("onnx:{name}"));
+            let (sha, _) = uavnav::dataset::manifest::sha256_file(&model).unwrap();
+            assert_eq!(results["model_files"][format!("{name}.onnx")], sha.as_str(), "{name}");
             let recorded = results["runtime"].as_str().unwrap();
             assert!(
                 recorded.starts_with(if *runtime == "tract" { "tract-onnx" } else { "onnxruntime 1.32" }),

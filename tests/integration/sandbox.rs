@@ -207,10 +207,13 @@ fn kill_after_flights(dataset: &Path, model: &str, out: &Path, count: usize) -> 
 fn a_run_killed_at_any_point_resumes_to_the_results_of_an_uninterrupted_one() {
     let dir = tempdir().unwrap();
     let (dataset, _) = build_tiny(dir.path(), "d");
-    let model = format!("process:python3 {}", write_policy(dir.path(), "slow.py", SLOW).display());
+    let script = write_policy(dir.path(), "slow.py", SLOW);
+    let model = format!("process:python3 {}", script.display());
     let whole = dir.path().join("whole");
     ok(bench(&dataset, &model, &whole, &["--threads", "2"]));
     let reference = identity(results(&whole));
+    let (sha, _) = uavnav::dataset::manifest::sha256_file(&script).unwrap();
+    assert_eq!(results(&whole)["model_files"][script.display().to_string()], sha.as_str());
 
     for kill_after in [1, 4, 8] {
         let out = dir.path().join(format!("killed{kill_after}"));
@@ -229,6 +232,15 @@ fn a_run_killed_at_any_point_resumes_to_the_results_of_an_uninterrupted_one() {
                 let stderr = String::from_utf8_lossy(&output.stderr);
                 assert!(stderr.contains("another run") && stderr.contains(named), "{stderr}");
             }
+            // The same command over a changed script is another model: refused, and the
+            // journal is kept for the original script.
+            let original = std::fs::read(&script).unwrap();
+            std::fs::write(&script, [original.as_slice(), b"\n# edited\n"].concat()).unwrap();
+            let output = bench(&dataset, &model, &out, &["--threads", "2", "--resume"]);
+            assert_eq!(output.status.code(), Some(2));
+            let stderr = String::from_utf8_lossy(&output.stderr);
+            assert!(stderr.contains("another run") && stderr.contains("model_files"), "{stderr}");
+            std::fs::write(&script, original).unwrap();
             // Without --resume the journal is not thrown away silently.
             let output = bench(&dataset, &model, &out, &["--threads", "2"]);
             assert!(String::from_utf8_lossy(&output.stderr).contains("pass --resume"));

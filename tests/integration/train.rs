@@ -5,6 +5,7 @@ use std::path::Path;
 use std::process::Command;
 
 use tempfile::tempdir;
+use uavnav::dataset::manifest::sha256_file;
 
 use crate::{build_tiny, fixture};
 
@@ -95,6 +96,13 @@ fn fly(dataset: &Path, model: &Path, out: &Path) {
         text.contains(&format!("| candle:{name} | ideal | 4 |")) && !text.contains("failed by the policy"),
         "{text}"
     );
+    // The results name the bytes flown, not only the directory's name.
+    let results: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap();
+    for file in ["config.json", "model.safetensors"] {
+        let (sha, _) = sha256_file(&model.join(file)).unwrap();
+        assert_eq!(results["model_files"][file], sha.as_str(), "{file}: {}", results["model_files"]);
+    }
 }
 
 #[test]

@@ -73,6 +73,9 @@ impl PolicyFactory for HomingFactory {
     fn containment(&self) -> Option<crate::adapter::sandbox::Containment> {
         self.inner.containment()
     }
+    fn model_files(&self) -> std::collections::BTreeMap<String, String> {
+        self.inner.model_files()
+    }
     fn create(&self) -> Result<Box<dyn Policy>, PolicyError> {
         Ok(Box::new(Homing { inner: self.inner.create()?, options: self.options, flight: None }))
     }

@@ -12,11 +12,12 @@
 pub mod contract;
 pub mod engine;
 
-use std::collections::VecDeque;
+use std::collections::{BTreeMap, VecDeque};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use image::RgbImage;
+use sha2::{Digest, Sha256};
 
 use self::contract::{Contract, ContractError, Input, Output, PixelConvention};
 use self::engine::{Engine, EngineError, EngineFactory, InputTensor, OrtFactory, RuntimeKind, TractFactory};
@@ -67,6 +68,8 @@ pub struct OnnxFactory {
     shared: Arc<Shared>,
     runtime: RuntimeKind,
     candidates: Option<usize>,
+    /// The file's name and the sha256 of the bytes read and loaded.
+    files: BTreeMap<String, String>,
 }
 
 impl OnnxFactory {
@@ -77,6 +80,8 @@ impl OnnxFactory {
     /// (or not) against the model's family.
     pub fn open(path: &Path, options: &OnnxOptions) -> Result<OnnxFactory, OnnxError> {
         let bytes = contract::read_model_bytes(path)?;
+        let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let files = BTreeMap::from([(name, crate::dataset::manifest::hex(&Sha256::digest(&bytes)))]);
         let model = contract::decode(path, &bytes)?;
         let contract = contract::inspect(path, &model, options.class_centroids.len(), options.frame_size)?;
         match (contract.output, options.candidates) {
@@ -104,6 +109,7 @@ impl OnnxFactory {
             }),
             runtime: options.runtime,
             candidates: options.candidates,
+            files,
         })
     }
 
@@ -121,6 +127,9 @@ impl PolicyFactory for OnnxFactory {
     }
     fn runtime(&self) -> Option<String> {
         Some(self.runtime.describe())
+    }
+    fn model_files(&self) -> BTreeMap<String, String> {
+        self.files.clone()
     }
     fn create(&self) -> Result<Box<dyn Policy>, PolicyError> {
         let engine = self.shared.engines.create().map_err(|e| PolicyError::Start(e.to_string()))?;
