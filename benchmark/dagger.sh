@@ -17,11 +17,12 @@
 #   SEEDS="1 2" ... bash benchmark/dagger.sh          # one chain of iterations per training seed
 #   SUMMARY_ONLY=1 PRESET=default SCENARIO=default bash benchmark/dagger.sh   # the summary alone
 #
-# A model directory with a finished training is reused (delete it to retrain); REUSE=1 keeps
-# the bench runs that already finished. On 2 cores and `default`: iteration 0 trains about
-# 40 min; iteration i flies its rollouts (the earlier iterations' flights come back from the
-# feature cache) and trains one epoch over the dataset and every rollout frame so far, 20 min
-# and more as the frames add up; each run of the scenario takes about 20 min.
+# A model directory with a finished training is reused (delete it to retrain; a model trained
+# again loses its runs too). REUSE=1 keeps the bench runs that finished and finishes an
+# interrupted one (`bench --resume`). On 2 cores and `default`: iteration 0 trains about 40 min;
+# iteration i flies its rollouts (the earlier iterations' flights come back from the feature
+# cache) and trains one epoch over the dataset and every rollout frame so far, 20 to 40 min as
+# the frames add up; each run of the scenario takes 15 to 25 min.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source benchmark/publish.sh
@@ -58,16 +59,23 @@ finished() {  # finished DIR N: DIR holds a training of N epochs
     [ -f "$1/log.csv" ] && [ "$(tail -n +2 "$1/log.csv" | wc -l)" -ge "$2" ]
 }
 fly() {  # fly MODEL_DIR: the scenario flown by the model alone, unless REUSE=1 finds it done
-    local dir=$1 name
+    local dir=$1 name mode=--overwrite
     name=$(basename "$dir")
     runs+=("$OUT/$name")
     if [ "$REUSE" = 1 ] && [ -f "$OUT/$name/results.json" ]; then
         echo "== $name: reusing $OUT/$name" >&2
         return
     fi
-    echo "== flying $name through $SCENARIO" >&2
-    $uavnav bench --dataset "$DATA" --model "candle:$dir" --scenario "$SCENARIO" --out "$OUT/$name" --overwrite \
+    if [ "$REUSE" = 1 ] && [ -f "$OUT/.$name.staging/journal.jsonl" ]; then
+        # An interrupted run: bench finishes it, and refuses a journal of other weights.
+        mode=--resume
+    fi
+    echo "== flying $name through $SCENARIO ($mode)" >&2
+    $uavnav bench --dataset "$DATA" --model "candle:$dir" --scenario "$SCENARIO" --out "$OUT/$name" $mode \
         | sed -n '/^benched/p' >&2
+}
+forget() {  # forget MODEL_DIR: the model and its runs, before it is trained again
+    rm -rf "$1" "$OUT/$(basename "$1")" "$OUT/.$(basename "$1").staging"
 }
 run_walls() {  # run_walls RUN_DIR...: each bench run's wall time and threads, from its results.json
     python3 -c '
@@ -109,7 +117,7 @@ for seed in $SEEDS; do
     [ "$seed" = 0 ] || suffix="-s$seed"
     previous=("out/models/$PRESET-angle-robust-e$EPOCHS0-t$T0$suffix")
     if ! finished "${previous[0]}" "$EPOCHS0"; then
-        rm -rf "${previous[0]}"
+        forget "${previous[0]}"
         echo "== training iteration 0, seed $seed ($EPOCHS0 epochs)" >&2
         start=$SECONDS
         $uavnav train --dataset "$DATA" --model angle-robust --out "${previous[0]}" --epochs "$EPOCHS0" --t0 "$T0" \
@@ -121,7 +129,7 @@ for seed in $SEEDS; do
     for i in $(seq 1 "$ITERATIONS"); do
         dir="out/models/$PRESET-dagger-s$seed-i$i"
         if ! finished "$dir" "$EPOCHS"; then
-            rm -rf "$dir"
+            forget "$dir"
             dagger=()
             for p in "${previous[@]}"; do dagger+=(--dagger "$p"); done
             echo "== training iteration $i, seed $seed: DAgger over ${previous[*]}" >&2
