@@ -55,8 +55,7 @@ fn verified_backbone(kind: BackboneKind, weights: &Path, sha256: &str, dir: &Pat
 /// The digests of the files of `dir` a model was loaded from. Frozen backbone weights outside
 /// the directory are covered by `config.json`, which holds their sha256 (checked on loading).
 fn dir_digests(dir: &Path, names: &[&str]) -> Result<BTreeMap<String, String>, PolicyError> {
-    let paths: Vec<(String, PathBuf)> = names.iter().map(|n| (n.to_string(), dir.join(n))).collect();
-    file_digests(paths.iter().map(|(n, p)| (n.clone(), p.as_path())))
+    file_digests(names.iter().map(|n| (n.to_string(), dir.join(n))))
 }
 
 fn leaf_name(dir: &Path) -> String {

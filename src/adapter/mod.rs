@@ -20,7 +20,7 @@ pub mod process;
 pub mod sandbox;
 
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::path::PathBuf;
 use std::sync::Arc;
 
 use image::RgbImage;
@@ -236,13 +236,13 @@ pub trait PolicyFactory: Sync {
 ///
 /// # Errors
 /// A file that cannot be read, named with the reason.
-pub fn file_digests<'a>(
-    files: impl IntoIterator<Item = (String, &'a Path)>,
+pub fn file_digests(
+    files: impl IntoIterator<Item = (String, PathBuf)>,
 ) -> Result<BTreeMap<String, String>, PolicyError> {
     files
         .into_iter()
         .map(|(name, path)| {
-            crate::dataset::manifest::sha256_file(path)
+            crate::dataset::manifest::sha256_file(&path)
                 .map(|(sha, _)| (name, sha))
                 .map_err(|e| PolicyError::Start(format!("hashing the model file {}: {e}", path.display())))
         })

@@ -88,9 +88,8 @@ impl ProcessFactory {
             .map_err(|e| PolicyError::Start(format!("{}: {e}", config.work_dir.display())))?;
         // The command's words that name files (a script, its weights): what results can say
         // of the program's bytes. What the program reads besides them is not covered.
-        let files = file_digests(
-            config.command.iter().filter(|w| Path::new(w.as_str()).is_file()).map(|w| (w.clone(), Path::new(w.as_str()))),
-        )?;
+        let named = config.command.iter().filter(|w| Path::new(w.as_str()).is_file());
+        let files = file_digests(named.map(|w| (w.clone(), PathBuf::from(w))))?;
         Ok(ProcessFactory { config, files, started: AtomicU32::new(0) })
     }
 

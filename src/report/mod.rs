@@ -360,7 +360,8 @@ fn merge_group(mut group: Vec<RunResults>) -> Result<RunResults, ReportError> {
         reason,
     };
     if let Some(other) = group.iter().find(|r| r.model_files != first.model_files) {
-        let names: std::collections::BTreeSet<&String> = first.model_files.keys().chain(other.model_files.keys()).collect();
+        let names: std::collections::BTreeSet<&String> =
+            first.model_files.keys().chain(other.model_files.keys()).collect();
         let differing: Vec<&str> = names
             .into_iter()
             .filter(|n| first.model_files.get(*n) != other.model_files.get(*n))
