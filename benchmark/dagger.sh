@@ -83,7 +83,10 @@ import json, os, sys
 parts = []
 for path in sys.argv[1:]:
     timing = json.load(open(os.path.join(path, "results.json")))["timing"]
-    parts.append("%s: %.0f s on %d threads" % (os.path.basename(path), timing["wall_s"], timing["threads"]))
+    part = "%s: %.0f s on %d threads" % (os.path.basename(path), timing["wall_s"], timing["threads"])
+    if timing.get("resumed_flights"):  # the wall time of a resumed run is its last session only
+        part += " (after resuming %d journaled flights)" % timing["resumed_flights"]
+    parts.append(part)
 print(", ".join(parts))' "$@"
 }
 seed_page() {  # seed_page SEED: the report of that seed's chain, and its trainings
