@@ -13,7 +13,7 @@ use uavnav::models::backbone::BackboneKind;
 use uavnav::models::classifier::ClassifierOptions;
 use uavnav::train::classifier::train_classifier;
 use uavnav::train::RolloutOptions;
-use uavnav::train::{train, TrainOptions};
+use uavnav::train::{train, Control, TrainOptions};
 
 /// Where MobileNetV2's features are cached unless `--cache` says otherwise.
 /// The feature cache of a backbone: `feature-cache/NAME` in the data folder.
@@ -114,9 +114,18 @@ pub struct TrainArgs {
     /// its sha256 must match the manifest's)
     #[arg(long)]
     map: Option<PathBuf>,
-    /// Continue from the checkpoint in --out
+    /// Continue the training in --out: exactly (the same weights as a training never stopped)
+    /// from its resume.safetensors, or from its last epoch's weights if it predates those
     #[arg(long)]
     resume: bool,
+    /// Leave a resume point inside an epoch at least every this many minutes (0: only at the
+    /// end of each epoch), so that a killed training loses at most that much
+    #[arg(long, default_value_t = 10.0, value_name = "MINUTES")]
+    checkpoint_minutes: f64,
+    /// Stop after this many batches, leaving a resume point that --resume continues exactly
+    /// (to train in slices on a shared machine or in time-limited jobs)
+    #[arg(long, value_name = "N")]
+    max_batches: Option<usize>,
     /// Worker threads (default: all cores)
     #[arg(long)]
     threads: Option<usize>,
@@ -162,9 +171,25 @@ pub fn run_train(args: TrainArgs) -> Result<ExitCode> {
         anyhow::bail!("--dagger-rollouts must be at least 1 with --dagger");
     }
     let cache = args.cache.clone().unwrap_or_else(|| default_cache(&backbone.name().replace('-', "_")));
-    if args.out.join("config.json").exists() && !args.resume {
-        anyhow::bail!("{}: a model exists; pass --resume to continue it, or choose another --out", args.out.display());
+    let started_before = ["config.json", uavnav::train::resume::RESUME_FILE].iter().any(|f| args.out.join(f).exists());
+    if started_before && !args.resume {
+        anyhow::bail!(
+            "{}: a training is there; pass --resume to continue it, or choose another --out",
+            args.out.display()
+        );
     }
+    if !(args.checkpoint_minutes >= 0.0 && args.checkpoint_minutes.is_finite()) {
+        anyhow::bail!("--checkpoint-minutes must be a number of minutes >= 0, got {}", args.checkpoint_minutes);
+    }
+    if args.max_batches == Some(0) {
+        anyhow::bail!("--max-batches must be at least 1");
+    }
+    let control = Control {
+        resume: args.resume,
+        checkpoint_every: (args.checkpoint_minutes > 0.0)
+            .then(|| std::time::Duration::from_secs_f64(args.checkpoint_minutes * 60.0)),
+        max_batches: args.max_batches,
+    };
     let options = TrainOptions {
         variant,
         epochs: args.epochs,
@@ -199,9 +224,9 @@ pub fn run_train(args: TrainArgs) -> Result<ExitCode> {
     let started = Instant::now();
     let progress = super::bar(0, "features");
     println!("epoch,lr,loss,test_angle_error_deg,test_class_accuracy,seconds");
-    let config = pool
+    let trained = pool
         .install(|| {
-            train(&args.dataset, &args.out, &options, args.resume, &cache, &progress, &mut |r| {
+            train(&args.dataset, &args.out, &options, &control, &cache, &progress, &mut |r| {
                 println!(
                     "{},{:.2e},{:.4},{:.2},{},{:.1}",
                     r.epoch,
@@ -214,6 +239,32 @@ pub fn run_train(args: TrainArgs) -> Result<ExitCode> {
             })
         })
         .with_context(|| format!("training on {}", args.dataset.display()))?;
+    match trained.resumed {
+        Some((point, true)) => println!(
+            "resumed exactly at epoch {}, batch {} of {} (weights, optimiser state and random stream restored)",
+            point.epoch + 1,
+            point.batch,
+            point.batches
+        ),
+        Some((point, false)) => println!(
+            "resumed after epoch {} from its weights with fresh optimiser moments: this model predates resume \
+             points, so the result differs from a training never stopped",
+            point.epoch
+        ),
+        None => {}
+    }
+    if let Some(point) = trained.stopped {
+        println!(
+            "stopped after {} batches at epoch {}, batch {} of {}, in {:.1} s; --resume continues it exactly",
+            args.max_batches.unwrap_or(0),
+            point.epoch + 1,
+            point.batch,
+            point.batches,
+            started.elapsed().as_secs_f64()
+        );
+        return Ok(ExitCode::SUCCESS);
+    }
+    let config = trained.config;
     let rollouts = if config.rollout_frames > 0 {
         format!(", with {} frames of rollouts", config.rollout_frames)
     } else {
@@ -243,8 +294,9 @@ fn run_train_classifier(args: &TrainArgs) -> Result<ExitCode> {
         || !args.dagger.is_empty()
         || args.init.is_some()
         || args.resume
+        || args.max_batches.is_some()
     {
-        anyhow::bail!("--model classifier trains a head over frozen mobilenet-v2 features: no --backbone, --fine-tune, --rollouts, --dagger, --init or --resume");
+        anyhow::bail!("--model classifier trains a head over frozen mobilenet-v2 features: no --backbone, --fine-tune, --rollouts, --dagger, --init, --resume or --max-batches");
     }
     if args.out.join("config.json").exists() {
         anyhow::bail!("{}: a model exists; choose another --out", args.out.display());

@@ -175,7 +175,7 @@ pub fn train_classifier(
             "{},{:.6e},{:.6},{:.4},{:.1},{:.2}",
             report.epoch, report.lr, report.loss, report.test_accuracy, report.test_median_error_m, report.seconds
         );
-        save_checkpoint(out, &varmap, &saved, &line)?;
+        save_checkpoint(out, &varmap, &saved, epoch + 1, &line)?;
         on_epoch(&report);
     }
     Ok(saved)

@@ -3,18 +3,19 @@
 //! backbone trains with it on the frames' pixels (see [`crate::models::backbone`]). Windows are K
 //! consecutive frames of a route (the first ones padded with the route's first frame) plus the route's end frame;
 //! displacement guidance comes from the frames' positions. AdamW with cosine warm restarts;
-//! a line per epoch (loss, angle error, class accuracy on the test split), a CSV log, and a
-//! checkpoint (safetensors plus a JSON config, [`crate::models::saved`]) after every epoch, from
-//! which training resumes.
+//! a line per epoch (loss, angle error, class accuracy on the test split), a CSV log, and the
+//! model (safetensors plus a JSON config, [`crate::models::saved`]) after every epoch. A
+//! resume point ([`resume`]) at every epoch's end and every few minutes inside one lets a
+//! stopped training continue to the same bytes.
 
 pub mod classifier;
 pub mod features;
+pub mod resume;
 pub mod rollouts;
 
 use std::collections::BTreeMap;
-use std::io::Write as _;
 use std::path::{Path, PathBuf};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use candle_core::{Device, Tensor};
 use candle_nn::{Optimizer, ParamsAdamW};
@@ -37,8 +38,10 @@ use crate::models::saved::{
     displacement_guidance, ModelConfig, BACKBONE_FILE, CONFIG_FILE, MODEL_FORMAT, WEIGHTS_FILE,
 };
 pub use crate::models::saved::{RolloutOptions, TrainOptions};
+use crate::nn::adamw::AdamW;
 
 pub const LOG_FILE: &str = "log.csv";
+const LOG_HEADER: &str = "epoch,lr,loss,test_angle_error_deg,test_class_accuracy,seconds\n";
 /// Mixed into the seed of a trained backbone's starting weights, so they do not share the
 /// navigator's stream.
 const BACKBONE_SEED: u64 = 0xB4C4_B0E5;
@@ -76,6 +79,39 @@ pub struct EpochReport {
     /// Share of test windows whose current class is right (`None` without that head).
     pub test_class_accuracy: Option<f64>,
     pub seconds: f64,
+}
+
+/// How one invocation of [`train`] runs, beside the recipe: whether it continues the training in
+/// its directory, how often it leaves an exact resume point, and when it stops early.
+#[derive(Debug, Clone, Default)]
+pub struct Control {
+    /// Continue from `resume.safetensors` (exactly) or, for a model trained before those were
+    /// written, from the last epoch's weights with fresh optimiser moments.
+    pub resume: bool,
+    /// Leave a resume point inside an epoch at least this often (one is always written at the
+    /// end of every epoch).
+    pub checkpoint_every: Option<Duration>,
+    /// Stop after this many batches of this invocation, leaving a resume point.
+    pub max_batches: Option<usize>,
+}
+
+/// A point in a training: `batch` batches of epoch `epoch` (from 0) done, of `batches`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Point {
+    pub epoch: usize,
+    pub batch: usize,
+    pub batches: usize,
+}
+
+/// What an invocation of [`train`] did.
+#[derive(Debug, Clone)]
+pub struct Trained {
+    pub config: ModelConfig,
+    /// Where it continued from, and whether exactly (optimiser state and random stream
+    /// restored) or from an older checkpoint's weights alone.
+    pub resumed: Option<(Point, bool)>,
+    /// Where it stopped, if `max_batches` ended it before the last epoch did.
+    pub stopped: Option<Point>,
 }
 
 /// A training window: frame indices (into the features table) oldest first, then the end.
@@ -393,6 +429,7 @@ fn save_checkpoint(
     out: &Path,
     varmap: &candle_nn::VarMap,
     config: &impl Serialize,
+    epoch: usize,
     log_line: &str,
 ) -> Result<(), TrainError> {
     let partial = out.join("model.partial.safetensors");
@@ -400,9 +437,22 @@ fn save_checkpoint(
     std::fs::rename(&partial, out.join(WEIGHTS_FILE)).map_err(io(out))?;
     let text = serde_json::to_string_pretty(config).map_err(|e| TrainError::Invalid(e.to_string()))?;
     write_atomic(&out.join(CONFIG_FILE), text.as_bytes())?;
+    // The log (its header written when the training started) keeps the lines of the epochs
+    // before this one: an epoch trained again after an interruption replaces its line rather
+    // than adding a second.
     let log_path = out.join(LOG_FILE);
-    let mut log = std::fs::OpenOptions::new().append(true).open(&log_path).map_err(io(&log_path))?;
-    writeln!(log, "{log_line}").map_err(io(&log_path))
+    let old = std::fs::read_to_string(&log_path).map_err(io(&log_path))?;
+    let mut lines = old.lines();
+    let mut text = lines.next().map_or(String::new(), |header| format!("{header}\n"));
+    for line in lines {
+        if line.split(',').next().and_then(|e| e.parse::<usize>().ok()).is_some_and(|e| e < epoch) {
+            text.push_str(line);
+            text.push('\n');
+        }
+    }
+    text.push_str(log_line);
+    text.push('\n');
+    write_atomic(&log_path, text.as_bytes())
 }
 
 /// Writes `bytes` to `path` through a temporary name.
@@ -415,16 +465,17 @@ fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), TrainError> {
 /// Trains (or resumes) a navigator into `out`, calling `on_epoch` after each epoch.
 ///
 /// # Errors
-/// Unreadable dataset or weights; candle errors; I/O.
+/// Unreadable dataset or weights; a resume point of another recipe or inputs; candle errors;
+/// I/O.
 pub fn train(
     dataset: &Path,
     out: &Path,
     options: &TrainOptions,
-    resume: bool,
+    control: &Control,
     cache_dir: &Path,
     progress: &indicatif::ProgressBar,
     on_epoch: &mut dyn FnMut(&EpochReport),
-) -> Result<ModelConfig, TrainError> {
+) -> Result<Trained, TrainError> {
     if options.batch == 0 || options.epochs == 0 {
         return Err(TrainError::Invalid("epochs and batch must be at least 1".into()));
     }
@@ -517,8 +568,30 @@ pub fn train(
         true => Some(Trainable::new(kind, weights.as_deref(), options.seed ^ BACKBONE_SEED)?),
         false => None,
     };
+    let batches_per_epoch = train_windows.len().div_ceil(options.batch);
+    let (manifest_sha256, _) = sha256_file(&dataset.join(crate::dataset::MANIFEST_FILE))?;
+    // The files whose bytes the batches depend on, beyond the recipe's own values.
+    let mut inputs = BTreeMap::from([("dataset manifest".to_string(), manifest_sha256.clone())]);
+    if !backbone_sha256.is_empty() {
+        inputs.insert("backbone weights".into(), backbone_sha256.clone());
+    }
+    if let Some(init) = &init {
+        inputs.insert("--init weights".into(), sha256_file(init)?.0);
+    }
+    for dir in &options.rollouts.dagger {
+        inputs.insert(format!("--dagger {dir} weights"), sha256_file(&Path::new(dir).join(WEIGHTS_FILE))?.0);
+    }
+    let checkpoint = if control.resume { resume::read(out)? } else { None };
     let mut epochs_done = 0;
-    if resume && out.join(WEIGHTS_FILE).exists() {
+    let mut resumed = None;
+    if let Some(checkpoint) = &checkpoint {
+        checkpoint.state.check(options, &inputs)?;
+        resume::load_variables(&varmap, &checkpoint.model)?;
+        if let Some(backbone) = trained_backbone.as_mut() {
+            backbone.load(&checkpoint.backbone)?;
+        }
+        epochs_done = checkpoint.state.epoch;
+    } else if control.resume && out.join(WEIGHTS_FILE).exists() {
         let text = std::fs::read_to_string(out.join(CONFIG_FILE)).map_err(io(&out.join(CONFIG_FILE)))?;
         let saved: ModelConfig = serde_json::from_str(&text)
             .map_err(|e| TrainError::Invalid(format!("{}: {e}", out.join(CONFIG_FILE).display())))?;
@@ -530,6 +603,7 @@ pub fn train(
             backbone.load(&weight_tensors(kind, &out.join(BACKBONE_FILE))?)?;
         }
         epochs_done = saved.epochs_done;
+        resumed = Some((Point { epoch: epochs_done, batch: 0, batches: batches_per_epoch }, false));
     } else if let Some(init) = &init {
         // Input statistics included: they are part of the weights.
         varmap.load(init)?;
@@ -538,7 +612,6 @@ pub fn train(
         let rows = data.records.iter().enumerate().filter(|(_, r)| r.split == Split::Train).map(|(i, _)| data.row(i));
         set_input_statistics(&varmap, rows, data.width)?;
     }
-    let (manifest_sha256, _) = sha256_file(&dataset.join(crate::dataset::MANIFEST_FILE))?;
     let mut model_config = ModelConfig {
         format: MODEL_FORMAT.into(),
         config: config.clone(),
@@ -558,26 +631,49 @@ pub fn train(
         variables.extend(backbone.trainable()?);
     }
     let test_frames = frames_of(&test_windows.iter().collect::<Vec<_>>());
-    let mut optimiser = candle_nn::AdamW::new(
+    let mut optimiser = AdamW::new(
         variables,
         ParamsAdamW { lr: options.lr, weight_decay: options.weight_decay, ..Default::default() },
     )?;
+    // Inside an epoch: batches done, stream position, loss sum, seconds spent.
+    let mut within = None;
+    if let Some(checkpoint) = checkpoint {
+        let state = &checkpoint.state;
+        if state.batches_done >= batches_per_epoch.max(1) {
+            return Err(TrainError::Invalid(format!(
+                "{}: {} batches done of an epoch of {batches_per_epoch}",
+                out.join(resume::RESUME_FILE).display(),
+                state.batches_done
+            )));
+        }
+        optimiser.restore(&checkpoint.optimiser, state.optimiser_steps)?;
+        resumed = Some((Point { epoch: state.epoch, batch: state.batches_done, batches: batches_per_epoch }, true));
+        if state.batches_done > 0 {
+            within = Some((state.batches_done, state.word_pos()?, state.loss_sum(), state.epoch_seconds));
+        }
+    }
     let log_path = out.join(LOG_FILE);
     if epochs_done == 0 || !log_path.exists() {
-        write_atomic(&log_path, b"epoch,lr,loss,test_angle_error_deg,test_class_accuracy,seconds\n")?;
+        write_atomic(&log_path, LOG_HEADER.as_bytes())?;
     }
-    let batches_per_epoch = train_windows.len().div_ceil(options.batch);
+    let (mut batches_run, mut last_checkpoint) = (0usize, Instant::now());
+    let stop_now = |run: usize| control.max_batches.is_some_and(|n| run >= n);
     for epoch in epochs_done..options.epochs {
         let started = Instant::now();
         let mut order: Vec<&Window> = train_windows.iter().collect();
         let mut rng = ChaCha8Rng::seed_from_u64(options.seed ^ (epoch as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
         order.shuffle(&mut rng);
-        let (mut loss_sum, mut steps) = (0.0, 0usize);
+        let (mut loss_sum, mut done, mut earlier_s) = (0.0, 0usize, 0.0);
+        if let Some((batches_done, word_pos, sum, seconds)) = within.take() {
+            rng.set_word_pos(word_pos);
+            (loss_sum, done, earlier_s) = (sum, batches_done, seconds);
+        }
         let mut lr = options.lr;
         progress.reset();
         progress.set_length(batches_per_epoch as u64);
+        progress.set_position(done as u64);
         progress.set_message(format!("epoch {}/{}", epoch + 1, options.epochs));
-        for (i, chunk) in order.chunks(options.batch).enumerate() {
+        for (i, chunk) in order.chunks(options.batch).enumerate().skip(done) {
             lr = cosine_lr(options, epoch as f64 + i as f64 / batches_per_epoch as f64);
             optimiser.set_learning_rate(lr);
             let mut b = batch(&data, chunk, classes, Some((&mut rng, options.displacement_noise_deg)))?;
@@ -588,8 +684,30 @@ pub fn train(
             let (loss, _) = model.loss(&outputs, &b.angle, &b.current, &b.next)?;
             optimiser.backward_step(&loss)?;
             loss_sum += loss.to_scalar::<f32>()? as f64;
-            steps += 1;
+            done = i + 1;
+            batches_run += 1;
             progress.inc(1);
+            let due = control.checkpoint_every.is_some_and(|every| last_checkpoint.elapsed() >= every);
+            if done < batches_per_epoch && (due || stop_now(batches_run)) {
+                let seconds = earlier_s + started.elapsed().as_secs_f64();
+                let state = resume::State::new(
+                    options,
+                    &inputs,
+                    epoch,
+                    done,
+                    rng.get_word_pos(),
+                    loss_sum,
+                    optimiser.steps(),
+                    seconds,
+                );
+                resume::write(out, &state, &varmap, trained_backbone.as_ref(), &optimiser)?;
+                last_checkpoint = Instant::now();
+                if stop_now(batches_run) {
+                    progress.finish_and_clear();
+                    let stopped = Point { epoch, batch: done, batches: batches_per_epoch };
+                    return Ok(Trained { config: model_config, resumed, stopped: Some(stopped) });
+                }
+            }
         }
         progress.finish_and_clear();
         if let (Some(backbone), Some(images)) = (&trained_backbone, &images) {
@@ -599,10 +717,10 @@ pub fn train(
         let report = EpochReport {
             epoch: epoch + 1,
             lr,
-            loss: loss_sum / steps.max(1) as f64,
+            loss: loss_sum / done.max(1) as f64,
             test_angle_error_deg: angle_error,
             test_class_accuracy: accuracy,
-            seconds: started.elapsed().as_secs_f64(),
+            seconds: earlier_s + started.elapsed().as_secs_f64(),
         };
         // Checkpoint: weights, then the config that names them, each through a temporary file.
         if let Some(backbone) = &trained_backbone {
@@ -618,10 +736,20 @@ pub fn train(
             report.test_class_accuracy.map_or(String::new(), |a| format!("{a:.4}")),
             report.seconds
         );
-        save_checkpoint(out, &varmap, &model_config, &line)?;
+        save_checkpoint(out, &varmap, &model_config, epoch + 1, &line)?;
+        // Then the resume point at the epoch's end, so that the next epoch starts as it would
+        // have without a stop. (Stopped between the two writes, a resume trains the epoch again
+        // from the older point and replaces the model and its log line with the same ones.)
+        let state = resume::State::new(options, &inputs, epoch + 1, 0, 0, 0.0, optimiser.steps(), 0.0);
+        resume::write(out, &state, &varmap, trained_backbone.as_ref(), &optimiser)?;
+        last_checkpoint = Instant::now();
         on_epoch(&report);
+        if stop_now(batches_run) && epoch + 1 < options.epochs {
+            let stopped = Point { epoch: epoch + 1, batch: 0, batches: batches_per_epoch };
+            return Ok(Trained { config: model_config, resumed, stopped: Some(stopped) });
+        }
     }
-    Ok(model_config)
+    Ok(Trained { config: model_config, resumed, stopped: None })
 }
 
 #[cfg(test)]

@@ -49,15 +49,18 @@ fn train_resume_and_fly_the_navigator() {
         "{text}"
     );
     // Same seed, same weights; the second run reads every feature from the cache.
-    train(&dataset, &b, &cache, "1", &[]);
-    let text = train(&dataset, &b, &cache, "2", &["--resume"]);
-    assert!(text.contains("for 2 epochs"), "{text}");
-    let log = std::fs::read_to_string(b.join("log.csv")).unwrap();
-    assert_eq!(log.lines().count(), 3, "{log}");
-    let weights_of = |d: &Path| std::fs::read(d.join("model.safetensors")).unwrap();
+    let weights_of = |d: &Path| sha256_file(&d.join("model.safetensors")).unwrap().0;
     let fresh = dir.path().join("c");
     train(&dataset, &fresh, &cache, "2", &[]);
     assert_eq!(weights_of(&a), weights_of(&fresh), "same seed, same weights");
+    // Resumed at an epoch's end: the bytes of a training never stopped.
+    train(&dataset, &b, &cache, "1", &[]);
+    let text = train(&dataset, &b, &cache, "2", &["--resume"]);
+    assert!(text.contains("for 2 epochs") && text.contains("resumed exactly at epoch 2, batch 0 of"), "{text}");
+    let log = std::fs::read_to_string(b.join("log.csv")).unwrap();
+    assert_eq!(log.lines().count(), 3, "{log}");
+    assert_eq!(weights_of(&a), weights_of(&b), "resumed at an epoch's end");
+    resume_in_slices(&dataset, &cache, &a, dir.path());
 
     // Refused without --resume; an unknown variant is named.
     let run = uavnav().args(["train", "--dataset"]).arg(&dataset).arg("--out").arg(&a).output().unwrap();
@@ -73,6 +76,65 @@ fn train_resume_and_fly_the_navigator() {
     assert!(String::from_utf8_lossy(&run.stderr).contains("no-heads"));
 
     fly(&dataset, &a, &dir.path().join("bench"));
+}
+
+/// Trains `reference`'s two epochs again in three invocations, stopped with --max-batches and
+/// continued with --resume: one batch; on through the first epoch's end to the second epoch's
+/// first batch; the rest. The same weights and log figures. Then a resume
+/// with another recipe, and one from a damaged resume file, are refused without touching the
+/// model.
+fn resume_in_slices(dataset: &Path, cache: &Path, reference: &Path, dir: &Path) {
+    let sliced = dir.join("sliced");
+    let mut text = train(dataset, &sliced, cache, "2", &["--max-batches", "1"]);
+    let batches: usize = text
+        .split("stopped after 1 batches at epoch 1, batch 1 of ")
+        .nth(1)
+        .and_then(|t| t.split(',').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no stop in {text}"));
+    assert!(batches >= 2, "the tiny dataset needs two batches an epoch for a stop inside one: {text}");
+    assert!(!sliced.join("model.safetensors").exists(), "no model before an epoch is done");
+    let n = batches.to_string();
+    text = train(dataset, &sliced, cache, "2", &["--resume", "--max-batches", &n]);
+    assert!(
+        text.contains("resumed exactly at epoch 1, batch 1 of")
+            && text.contains(&format!("stopped after {n} batches at epoch 2, batch 1 of {n}")),
+        "{text}"
+    );
+    text = train(dataset, &sliced, cache, "2", &["--resume"]);
+    assert!(text.contains("resumed exactly at epoch 2, batch 1 of") && text.contains("trained angle-robust"), "{text}");
+    let weights_of = |d: &Path| sha256_file(&d.join("model.safetensors")).unwrap().0;
+    assert_eq!(weights_of(reference), weights_of(&sliced), "trained in slices");
+    let figures = |d: &Path| -> Vec<String> {
+        let log = std::fs::read_to_string(d.join("log.csv")).unwrap();
+        // All but the seconds.
+        log.lines().map(|l| l.rsplit_once(',').unwrap().0.to_string()).collect()
+    };
+    assert_eq!(figures(reference), figures(&sliced));
+
+    let refused = |extra: &[&str]| {
+        let run = uavnav()
+            .args(["train", "--dataset"])
+            .arg(dataset)
+            .arg("--out")
+            .arg(&sliced)
+            .args(["--epochs", "3", "--batch", "64", "--resume", "--cache"])
+            .arg(cache)
+            .arg("--backbone-weights")
+            .arg(weights())
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(!run.status.success());
+        assert_eq!(weights_of(reference), weights_of(&sliced), "nothing lost");
+        String::from_utf8_lossy(&run.stderr).into_owned()
+    };
+    let err = refused(&["--lr", "0.002"]);
+    assert!(err.contains("resume.safetensors") && err.contains("lr 0.002"), "{err}");
+    let state = std::fs::read(sliced.join("resume.safetensors")).unwrap();
+    std::fs::write(sliced.join("resume.safetensors"), &state[..state.len() / 2]).unwrap();
+    let err = refused(&[]);
+    assert!(err.contains("resume.safetensors: not a readable resume checkpoint"), "{err}");
 }
 
 /// Flies a trained model through the tiny scenario; every ideal flight must be flown and no
