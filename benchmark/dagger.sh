@@ -18,11 +18,13 @@
 #   SUMMARY_ONLY=1 PRESET=default SCENARIO=default bash benchmark/dagger.sh   # the summary alone
 #
 # A model directory with a finished training is reused (delete it to retrain; a model trained
-# again loses its runs too). REUSE=1 keeps the bench runs that finished and finishes an
-# interrupted one (`bench --resume`). On 2 cores and `default`: iteration 0 trains about 40 min;
-# iteration i flies its rollouts (the earlier iterations' flights come back from the feature
-# cache) and trains one epoch over the dataset and every rollout frame so far, 20 to 40 min as
-# the frames add up; each run of the scenario takes 15 to 25 min.
+# again loses its runs too). An interrupted training continues exactly from its resume point
+# (`train --resume`, which refuses one of another recipe or inputs). REUSE=1 keeps the bench
+# runs that finished and finishes an interrupted one (`bench --resume`). On 2 cores and
+# `default`: iteration 0 trains about 40 min; iteration i flies its rollouts (the earlier
+# iterations' flights come back from the feature cache) and trains one epoch over the dataset
+# and every rollout frame so far, 20 to 40 min as the frames add up; each run of the scenario
+# takes 15 to 25 min.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source benchmark/publish.sh
@@ -74,6 +76,24 @@ fly() {  # fly MODEL_DIR: the scenario flown by the model alone, unless REUSE=1 
     $uavnav bench --dataset "$DATA" --model "candle:$dir" --scenario "$SCENARIO" --out "$OUT/$name" $mode \
         | sed -n '/^benched/p' >&2
 }
+train_model() {  # train_model DIR EPOCHS TRAIN_ARGS...: DIR trained, unless it is already
+    local dir=$1 epochs=$2 start output resume=()
+    shift 2
+    finished "$dir" "$epochs" && return
+    if [ -f "$dir/resume.safetensors" ]; then
+        resume=(--resume)
+        echo "== training $dir: continuing from its resume point" >&2
+    else
+        forget "$dir"
+        echo "== training $dir" >&2
+    fi
+    start=$SECONDS
+    output=$($uavnav train --dataset "$DATA" --model angle-robust --out "$dir" --epochs "$epochs" "${resume[@]}" "$@")
+    echo "$output" | tail -n 1 >&2
+    echo "$((SECONDS - start))" >"$dir/training_wall_s"
+    # The wall time is then the last session's; the page says where that session began.
+    echo "$output" | sed -n 's/^\(resumed exactly at epoch [0-9]*, batch [0-9]* of [0-9]*\).*/\1/p' >"$dir/training_resumed"
+}
 forget() {  # forget MODEL_DIR: the model and its runs, before it is trained again
     rm -rf "$1" "$OUT/$(basename "$1")" "$OUT/.$(basename "$1").staging"
 }
@@ -105,10 +125,13 @@ seed_page() {  # seed_page SEED: the report of that seed's chain, and its traini
     echo "## Training"
     for note in "${training[@]}"; do
         IFS='|' read -r i s dir <<<"$note"
-        wall=$(cat "$dir/training_wall_s" 2>/dev/null || echo "?")
+        wall="$(cat "$dir/training_wall_s" 2>/dev/null || echo "?") s"
+        if [ -s "$dir/training_resumed" ]; then
+            wall="$wall in its last session (it $(cat "$dir/training_resumed"))"
+        fi
         frames=$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1])).get("rollout_frames", 0))' "$dir/config.json")
         echo
-        echo "Iteration $i, seed $s (\`$dir\`): $frames rollout frames, training wall time $wall s:"
+        echo "Iteration $i, seed $s (\`$dir\`): $frames rollout frames, training wall time $wall:"
         echo
         training_log_table "$dir"
     done
@@ -119,29 +142,15 @@ for seed in $SEEDS; do
     suffix=""
     [ "$seed" = 0 ] || suffix="-s$seed"
     previous=("out/models/$PRESET-angle-robust-e$EPOCHS0-t$T0$suffix")
-    if ! finished "${previous[0]}" "$EPOCHS0"; then
-        forget "${previous[0]}"
-        echo "== training iteration 0, seed $seed ($EPOCHS0 epochs)" >&2
-        start=$SECONDS
-        $uavnav train --dataset "$DATA" --model angle-robust --out "${previous[0]}" --epochs "$EPOCHS0" --t0 "$T0" \
-            --seed "$seed" | tail -n 1 >&2
-        echo "$((SECONDS - start))" >"${previous[0]}/training_wall_s"
-    fi
+    train_model "${previous[0]}" "$EPOCHS0" --t0 "$T0" --seed "$seed"
     training+=("0|$seed|${previous[0]}")
     fly "${previous[0]}"
     for i in $(seq 1 "$ITERATIONS"); do
         dir="out/models/$PRESET-dagger-s$seed-i$i"
-        if ! finished "$dir" "$EPOCHS"; then
-            forget "$dir"
-            dagger=()
-            for p in "${previous[@]}"; do dagger+=(--dagger "$p"); done
-            echo "== training iteration $i, seed $seed: DAgger over ${previous[*]}" >&2
-            start=$SECONDS
-            $uavnav train --dataset "$DATA" --model angle-robust --out "$dir" --epochs "$EPOCHS" --t0 "$EPOCHS" \
-                --lr "$LR" --seed "$seed" --init "${previous[-1]}" "${dagger[@]}" --dagger-rollouts "$ROLLOUTS" \
-                | tail -n 1 >&2
-            echo "$((SECONDS - start))" >"$dir/training_wall_s"
-        fi
+        dagger=()
+        for p in "${previous[@]}"; do dagger+=(--dagger "$p"); done
+        train_model "$dir" "$EPOCHS" --t0 "$EPOCHS" --lr "$LR" --seed "$seed" --init "${previous[-1]}" "${dagger[@]}" \
+            --dagger-rollouts "$ROLLOUTS"
         training+=("$i|$seed|$dir")
         fly "$dir"
         previous+=("$dir")
