@@ -514,6 +514,23 @@ pub fn train(
         .map(|dir| dagger_navigator(Path::new(dir), &backbone_sha256, config.feature_dim))
         .collect::<Result<Vec<_>, _>>()?;
     let init = options.init.as_ref().map(|dir| init_weights(Path::new(dir), &config, &backbone_sha256)).transpose()?;
+    let (manifest_sha256, _) = sha256_file(&dataset.join(crate::dataset::MANIFEST_FILE))?;
+    // The files whose bytes the batches depend on, beyond the recipe's own values; a resume
+    // point of another recipe or inputs is refused here, before the features and rollouts.
+    let mut inputs = BTreeMap::from([("dataset manifest".to_string(), manifest_sha256.clone())]);
+    if !backbone_sha256.is_empty() {
+        inputs.insert("backbone weights".into(), backbone_sha256.clone());
+    }
+    if let Some(init) = &init {
+        inputs.insert("--init weights".into(), sha256_file(init)?.0);
+    }
+    for dir in &options.rollouts.dagger {
+        inputs.insert(format!("--dagger {dir} weights"), sha256_file(&Path::new(dir).join(WEIGHTS_FILE))?.0);
+    }
+    let checkpoint = if control.resume { resume::read(out)? } else { None };
+    if let Some(checkpoint) = &checkpoint {
+        checkpoint.state.check(options, &inputs)?;
+    }
     // The starting backbone, frozen: it gives the cached features (all of training when the
     // backbone is frozen, the input statistics when it is fine-tuned).
     let frozen = weights.as_deref().map(|path| Frozen::open(kind, path)).transpose()?;
@@ -569,23 +586,9 @@ pub fn train(
         false => None,
     };
     let batches_per_epoch = train_windows.len().div_ceil(options.batch);
-    let (manifest_sha256, _) = sha256_file(&dataset.join(crate::dataset::MANIFEST_FILE))?;
-    // The files whose bytes the batches depend on, beyond the recipe's own values.
-    let mut inputs = BTreeMap::from([("dataset manifest".to_string(), manifest_sha256.clone())]);
-    if !backbone_sha256.is_empty() {
-        inputs.insert("backbone weights".into(), backbone_sha256.clone());
-    }
-    if let Some(init) = &init {
-        inputs.insert("--init weights".into(), sha256_file(init)?.0);
-    }
-    for dir in &options.rollouts.dagger {
-        inputs.insert(format!("--dagger {dir} weights"), sha256_file(&Path::new(dir).join(WEIGHTS_FILE))?.0);
-    }
-    let checkpoint = if control.resume { resume::read(out)? } else { None };
     let mut epochs_done = 0;
     let mut resumed = None;
     if let Some(checkpoint) = &checkpoint {
-        checkpoint.state.check(options, &inputs)?;
         resume::load_variables(&varmap, &checkpoint.model)?;
         if let Some(backbone) = trained_backbone.as_mut() {
             backbone.load(&checkpoint.backbone)?;

@@ -102,21 +102,14 @@ impl State {
         };
         let (saved, asked) = (recipe(&self.options)?, recipe(options)?);
         let mut differences = Vec::new();
-        if let (Some(saved), Some(asked)) = (saved.as_object(), asked.as_object()) {
-            for (key, value) in asked {
-                if saved.get(key) != Some(value) {
-                    differences.push(format!(
-                        "{key} {} (the checkpoint's: {})",
-                        value,
-                        saved.get(key).map_or("none".into(), ToString::to_string)
-                    ));
-                }
-            }
-        }
+        differ("", &asked, &saved, &mut differences);
         let roles: std::collections::BTreeSet<&String> = self.inputs.keys().chain(inputs.keys()).collect();
         for role in roles {
-            if self.inputs.get(role) != inputs.get(role) {
-                differences.push(format!("{role} has other bytes than the checkpoint's"));
+            match (self.inputs.get(role), inputs.get(role)) {
+                (Some(a), Some(b)) if a == b => {}
+                (Some(_), Some(_)) => differences.push(format!("{role} has other bytes than the checkpoint's")),
+                (None, _) => differences.push(format!("{role} is not among the checkpoint's inputs")),
+                (_, None) => differences.push(format!("the checkpoint's {role} is not among this training's inputs")),
             }
         }
         if differences.is_empty() {
@@ -128,6 +121,25 @@ impl State {
                 differences.join("; ")
             )))
         }
+    }
+}
+
+/// The leaves where `asked` and `saved` differ, as `path value (the checkpoint's: value)`.
+fn differ(path: &str, asked: &serde_json::Value, saved: &serde_json::Value, out: &mut Vec<String>) {
+    match (asked, saved) {
+        (serde_json::Value::Object(a), serde_json::Value::Object(s)) => {
+            let keys: std::collections::BTreeSet<&String> = a.keys().chain(s.keys()).collect();
+            let null = serde_json::Value::Null;
+            for key in keys {
+                let inner = if path.is_empty() { key.clone() } else { format!("{path}.{key}") };
+                differ(&inner, a.get(key).unwrap_or(&null), s.get(key).unwrap_or(&null), out);
+            }
+        }
+        (a, s) if a != s => {
+            let shown = |v: &serde_json::Value| if v.is_null() { "none".to_string() } else { v.to_string() };
+            out.push(format!("{path} {} (the checkpoint's: {})", shown(a), shown(s)));
+        }
+        _ => {}
     }
 }
 
@@ -274,13 +286,18 @@ mod tests {
         other.seed = 3;
         other.rollouts.dagger = vec!["i0".into()];
         let err = state.check(&other, &inputs).err().unwrap().to_string();
-        assert!(err.contains("seed 3 (the checkpoint's: 2)") && err.contains("rollouts"), "{err}");
+        assert!(
+            err.contains("seed 3 (the checkpoint's: 2)")
+                && err.contains(r#"rollouts.dagger ["i0"] (the checkpoint's: none)"#),
+            "{err}"
+        );
         let mut changed = inputs.clone();
         changed.insert("dataset manifest".into(), "bb".into());
         changed.insert("--init weights".into(), "cc".into());
         let err = state.check(&options(), &changed).err().unwrap().to_string();
         assert!(
-            err.contains("dataset manifest has other bytes") && err.contains("--init weights has other bytes"),
+            err.contains("dataset manifest has other bytes")
+                && err.contains("--init weights is not among the checkpoint's inputs"),
             "{err}"
         );
     }
