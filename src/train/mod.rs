@@ -675,7 +675,8 @@ pub fn train(
         progress.reset();
         progress.set_length(batches_per_epoch as u64);
         progress.set_position(done as u64);
-        progress.set_message(format!("epoch {}/{}", epoch + 1, options.epochs));
+        let resumed_at = if done > 0 { format!(", resumed after batch {done}") } else { String::new() };
+        progress.set_message(format!("epoch {}/{}{resumed_at}", epoch + 1, options.epochs));
         for (i, chunk) in order.chunks(options.batch).enumerate().skip(done) {
             lr = cosine_lr(options, epoch as f64 + i as f64 / batches_per_epoch as f64);
             optimiser.set_learning_rate(lr);

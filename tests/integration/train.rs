@@ -80,17 +80,12 @@ fn train_resume_and_fly_the_navigator() {
 
 /// Trains `reference`'s two epochs again in three invocations, stopped with --max-batches and
 /// continued with --resume: one batch; on through the first epoch's end to the second epoch's
-/// first batch; the rest. The same weights and log figures. Then a resume
-/// with another recipe, and one from a damaged resume file, are refused without touching the
-/// model.
+/// first batch; the rest. The same weights and log figures. Then a resume with another recipe,
+/// and one from a damaged resume file, are refused without touching the model.
 fn resume_in_slices(dataset: &Path, cache: &Path, reference: &Path, dir: &Path) {
     let sliced = dir.join("sliced");
     let mut text = train(dataset, &sliced, cache, "2", &["--max-batches", "1"]);
-    let batches: usize = text
-        .split("stopped after 1 batches at epoch 1, batch 1 of ")
-        .nth(1)
-        .and_then(|t| t.split(',').next())
-        .and_then(|n| n.parse().ok())
+    let batches = number_after(&text, "stopped after 1 batches at epoch 1, batch 1 of ")
         .unwrap_or_else(|| panic!("no stop in {text}"));
     assert!(batches >= 2, "the tiny dataset needs two batches an epoch for a stop inside one: {text}");
     assert!(!sliced.join("model.safetensors").exists(), "no model before an epoch is done");
@@ -174,12 +169,7 @@ fn expert_rollouts_add_frames_deterministically_at_any_thread_count() {
     let cache = dir.path().join("cache");
     let (a, b) = (dir.path().join("a"), dir.path().join("b"));
     let text = train(&dataset, &a, &cache, "1", &["--rollouts", "1", "--threads", "1"]);
-    let frames: usize = text
-        .split("with ")
-        .nth(1)
-        .and_then(|t| t.split(' ').next())
-        .and_then(|n| n.parse().ok())
-        .unwrap_or_else(|| panic!("no rollout count in {text}"));
+    let frames = rollout_frames(&text);
     assert!(frames > 0, "{text}");
     let text_b = train(&dataset, &b, &cache, "1", &["--rollouts", "1", "--threads", "2"]);
     assert!(text_b.contains(&format!("with {frames} frames of rollouts")), "{text_b}");
@@ -210,7 +200,13 @@ fn expert_rollouts_add_frames_deterministically_at_any_thread_count() {
 
 /// The rollout frame count a `train` summary line reports (0 without rollouts).
 fn rollout_frames(text: &str) -> usize {
-    text.split("with ").nth(1).and_then(|t| t.split(' ').next()).and_then(|n| n.parse().ok()).unwrap_or(0)
+    number_after(text, "with ").unwrap_or(0)
+}
+
+/// The number that follows the first `marker` in `text`.
+fn number_after(text: &str, marker: &str) -> Option<usize> {
+    let rest = text.split(marker).nth(1)?;
+    rest[..rest.find(|c: char| !c.is_ascii_digit()).unwrap_or(rest.len())].parse().ok()
 }
 
 #[test]
@@ -296,17 +292,18 @@ fn mobilenet_v3_small_trains_from_scratch_with_the_navigator_and_flies() {
     options.preset.augmented_copies = 0;
     uavnav::dataset::build_dataset(&options, &indicatif::ProgressBar::hidden()).unwrap();
     let model = dir.path().join("m");
-    let run = |extra: &[&str]| {
+    let run_into = |out: &Path, extra: &[&str]| {
         uavnav()
             .args(["train", "--dataset"])
             .arg(&dataset)
             .arg("--out")
-            .arg(&model)
+            .arg(out)
             .args(["--backbone", "mobilenet-v3-small", "--epochs", "1", "--batch", "8"])
             .args(extra)
             .output()
             .unwrap()
     };
+    let run = |extra: &[&str]| run_into(&model, extra);
 
     // Refused before anything is written: no weights to freeze, rollouts with a trained
     // backbone, weights that are not safetensors.
@@ -328,6 +325,17 @@ fn mobilenet_v3_small_trains_from_scratch_with_the_navigator_and_flies() {
     assert!(output.status.success(), "{text}\n{}", String::from_utf8_lossy(&output.stderr));
     assert!(text.contains("MobileNetV3-Small trained with it, 927008 parameters more"), "{text}");
     assert!(model.join("backbone.safetensors").exists());
+
+    // Stopped after two batches and resumed: the backbone's weights and batch-norm statistics
+    // and its optimiser moments come back too, so both weight files are the same bytes.
+    let sliced = dir.path().join("sliced");
+    let first = run_into(&sliced, &["--fine-tune", "--max-batches", "2"]);
+    assert!(String::from_utf8_lossy(&first.stdout).contains("stopped after 2 batches at epoch 1, batch 2 of"));
+    let rest = run_into(&sliced, &["--fine-tune", "--resume"]);
+    assert!(rest.status.success(), "{}", String::from_utf8_lossy(&rest.stderr));
+    for file in ["model.safetensors", "backbone.safetensors"] {
+        assert_eq!(sha256_file(&model.join(file)).unwrap(), sha256_file(&sliced.join(file)).unwrap(), "{file}");
+    }
 
     fly(&dataset, &model, &dir.path().join("bench"));
 }
