@@ -19,8 +19,9 @@ fn weights() -> std::path::PathBuf {
     path
 }
 
-fn train(dataset: &Path, out: &Path, cache: &Path, epochs: &str, extra: &[&str]) -> String {
-    let run = uavnav()
+/// `uavnav train` on the tiny dataset with batches of 64 and the setup's backbone weights.
+fn train_output(dataset: &Path, out: &Path, cache: &Path, epochs: &str, extra: &[&str]) -> std::process::Output {
+    uavnav()
         .args(["train", "--dataset"])
         .arg(dataset)
         .arg("--out")
@@ -31,7 +32,12 @@ fn train(dataset: &Path, out: &Path, cache: &Path, epochs: &str, extra: &[&str])
         .arg(weights())
         .args(extra)
         .output()
-        .unwrap();
+        .unwrap()
+}
+
+/// [`train_output`] of a training that must succeed: its standard output.
+fn train(dataset: &Path, out: &Path, cache: &Path, epochs: &str, extra: &[&str]) -> String {
+    let run = train_output(dataset, out, cache, epochs, extra);
     let text = String::from_utf8_lossy(&run.stdout).into_owned();
     assert!(run.status.success(), "{text}\n{}", String::from_utf8_lossy(&run.stderr));
     text
@@ -108,18 +114,7 @@ fn resume_in_slices(dataset: &Path, cache: &Path, reference: &Path, dir: &Path) 
     assert_eq!(figures(reference), figures(&sliced));
 
     let refused = |extra: &[&str]| {
-        let run = uavnav()
-            .args(["train", "--dataset"])
-            .arg(dataset)
-            .arg("--out")
-            .arg(&sliced)
-            .args(["--epochs", "3", "--batch", "64", "--resume", "--cache"])
-            .arg(cache)
-            .arg("--backbone-weights")
-            .arg(weights())
-            .args(extra)
-            .output()
-            .unwrap();
+        let run = train_output(dataset, &sliced, cache, "3", &[&["--resume"], extra].concat());
         assert!(!run.status.success());
         assert_eq!(weights_of(reference), weights_of(&sliced), "nothing lost");
         String::from_utf8_lossy(&run.stderr).into_owned()
