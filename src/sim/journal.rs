@@ -64,7 +64,8 @@ impl RunIdentity {
     /// What differs between a journal's identity (`self`) and this run's, field by field
     /// (one level into objects, so a scenario's seed is named as `scenario.seed`).
     pub fn differences(&self, run: &RunIdentity) -> Vec<String> {
-        let (Ok(Value::Object(old)), Ok(Value::Object(new))) = (serde_json::to_value(self), serde_json::to_value(run))
+        let (Ok(old @ Value::Object(_)), Ok(new @ Value::Object(_))) =
+            (serde_json::to_value(self), serde_json::to_value(run))
         else {
             return vec!["unserialisable identity".into()];
         };
@@ -76,25 +77,48 @@ impl RunIdentity {
                 text
             }
         };
-        let mut differences = Vec::new();
-        let keys: std::collections::BTreeSet<&String> = old.keys().chain(new.keys()).collect();
-        for key in keys {
-            let (a, b) = (old.get(key), new.get(key));
-            if a == b {
-                continue;
-            }
-            match (a, b) {
-                (Some(Value::Object(a)), Some(Value::Object(b))) => {
-                    let inner: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
-                    for k in inner.into_iter().filter(|k| a.get(*k) != b.get(*k)) {
-                        differences.push(format!("{key}.{k}: journal {}, this run {}", show(a.get(k)), show(b.get(k))));
-                    }
-                }
-                _ => differences.push(format!("{key}: journal {}, this run {}", show(a), show(b))),
-            }
-        }
-        differences
+        json_differences(&old, &new, 2)
+            .into_iter()
+            .map(|d| format!("{}: journal {}, this run {}", d.path, show(d.old), show(d.new)))
+            .collect()
     }
+}
+
+/// One place where two JSON values differ: a dotted path of keys, and each side's value there
+/// (`None` where that side lacks the key).
+pub struct JsonDifference<'a> {
+    pub path: String,
+    pub old: Option<&'a Value>,
+    pub new: Option<&'a Value>,
+}
+
+/// Where `old` and `new` differ, descending into objects present on both sides at most
+/// `depth` levels.
+pub fn json_differences<'a>(old: &'a Value, new: &'a Value, depth: usize) -> Vec<JsonDifference<'a>> {
+    fn walk<'a>(
+        path: &str,
+        old: Option<&'a Value>,
+        new: Option<&'a Value>,
+        depth: usize,
+        out: &mut Vec<JsonDifference<'a>>,
+    ) {
+        if old == new {
+            return;
+        }
+        match (old, new) {
+            (Some(Value::Object(a)), Some(Value::Object(b))) if depth > 0 => {
+                let keys: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
+                for key in keys {
+                    let inner = if path.is_empty() { key.clone() } else { format!("{path}.{key}") };
+                    walk(&inner, a.get(key), b.get(key), depth - 1, out);
+                }
+            }
+            _ => out.push(JsonDifference { path: path.to_string(), old, new }),
+        }
+    }
+    let mut out = Vec::new();
+    walk("", Some(old), Some(new), depth, &mut out);
+    out
 }
 
 /// One journaled flight.

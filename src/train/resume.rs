@@ -101,8 +101,12 @@ impl State {
             serde_json::to_value(o).map_err(|e| TrainError::Invalid(e.to_string()))
         };
         let (saved, asked) = (recipe(&self.options)?, recipe(options)?);
-        let mut differences = Vec::new();
-        differ("", &asked, &saved, &mut differences);
+        let shown =
+            |v: Option<&serde_json::Value>| v.filter(|v| !v.is_null()).map_or("none".into(), ToString::to_string);
+        let mut differences: Vec<String> = crate::sim::journal::json_differences(&saved, &asked, usize::MAX)
+            .into_iter()
+            .map(|d| format!("{} {} (the checkpoint's: {})", d.path, shown(d.new), shown(d.old)))
+            .collect();
         let roles: std::collections::BTreeSet<&String> = self.inputs.keys().chain(inputs.keys()).collect();
         for role in roles {
             match (self.inputs.get(role), inputs.get(role)) {
@@ -121,25 +125,6 @@ impl State {
                 differences.join("; ")
             )))
         }
-    }
-}
-
-/// The leaves where `asked` and `saved` differ, as `path value (the checkpoint's: value)`.
-fn differ(path: &str, asked: &serde_json::Value, saved: &serde_json::Value, out: &mut Vec<String>) {
-    match (asked, saved) {
-        (serde_json::Value::Object(a), serde_json::Value::Object(s)) => {
-            let keys: std::collections::BTreeSet<&String> = a.keys().chain(s.keys()).collect();
-            let null = serde_json::Value::Null;
-            for key in keys {
-                let inner = if path.is_empty() { key.clone() } else { format!("{path}.{key}") };
-                differ(&inner, a.get(key).unwrap_or(&null), s.get(key).unwrap_or(&null), out);
-            }
-        }
-        (a, s) if a != s => {
-            let shown = |v: &serde_json::Value| if v.is_null() { "none".to_string() } else { v.to_string() };
-            out.push(format!("{path} {} (the checkpoint's: {})", shown(a), shown(s)));
-        }
-        _ => {}
     }
 }
 
