@@ -14,6 +14,7 @@ use rayon::prelude::*;
 
 use uavnav::adapter::process::briefing_message;
 use uavnav::adapter::{Answer, Observation, Track};
+use uavnav::dataset::Split;
 use uavnav::geo::MapPoint;
 use uavnav::sim::env::{Env, EnvError, EnvOptions, EnvShared, EnvStep};
 
@@ -41,6 +42,7 @@ struct Options {
     track: Option<String>,
     candidates: Option<usize>,
     map: Option<PathBuf>,
+    routes: String,
     verify: bool,
     arrival_bonus: f64,
 }
@@ -52,6 +54,9 @@ impl Options {
             Some(t) => Some(Track::parse(&t).map_err(PyValueError::new_err)?),
             None => None,
         };
+        let routes = Split::parse(&self.routes).ok_or_else(|| {
+            PyValueError::new_err(format!("routes {:?}: expected \"test\" or \"train\"", self.routes))
+        })?;
         let options = EnvOptions {
             dataset: self.dataset,
             scenario: self.scenario,
@@ -60,6 +65,7 @@ impl Options {
             track,
             candidates: self.candidates,
             map: self.map,
+            routes,
             verify: self.verify,
             arrival_bonus: self.arrival_bonus,
         };

@@ -94,7 +94,24 @@ class Env(unittest.TestCase):
             for key in IDENTITY:
                 self.assertEqual(info["record"].get(key), record.get(key), f"flight {flight_id}: {key}")
 
+    def test_train_routes_are_benchs_train_routes(self):
+        with tempfile.TemporaryDirectory() as tmp:
+            out = Path(tmp) / "bench"
+            subprocess.run([str(BINARY), "bench", "--dataset", str(DATASET), "--scenario", "quick", "--routes", "train",
+                            "--model", "oracle", "--out", str(out)], check=True, stdout=subprocess.DEVNULL)
+            results = json.loads((out / "results.json").read_text())
+        self.assertEqual(results["dataset"]["routes"], "train")
+        train = uavnav.make_env(DATASET, "quick", routes="train")
+        test = uavnav.make_env(DATASET, "quick")
+        for bench in results["flights"]:
+            _, info = train.reset(seed=results["scenario"]["seed"], options={"flight": bench["flight_id"]})
+            self.assertEqual(info["briefing"]["end"], bench["end"], f"flight {bench['flight_id']}")
+        ends = lambda env: {tuple(env.reset(options={"flight": i})[1]["briefing"]["end"]) for i in env.flight_ids()}
+        self.assertFalse(ends(train) & ends(test), "no test route among the train routes")
+
     def test_bad_input_is_refused_with_the_reason(self):
+        with self.assertRaisesRegex(ValueError, 'routes "validation"'):
+            uavnav.make_env(DATASET, "quick", routes="validation")
         with self.assertRaisesRegex(ValueError, 'no set "nope"'):
             uavnav.make_env(DATASET, "quick", set="nope")
         with self.assertRaisesRegex(RuntimeError, "manifest"):

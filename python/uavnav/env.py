@@ -84,11 +84,11 @@ def _spaces(scenario: dict, frame_shape: tuple, candidates: Optional[int], actio
     return spaces.Dict(obs), act
 
 
-def _options(dataset, scenario, set, seed, track, candidates, map, verify, arrival_bonus) -> dict:
+def _options(dataset, scenario, set, seed, track, candidates, map, routes, verify, arrival_bonus) -> dict:
     """What the native module opens an environment from."""
     return {"dataset": str(dataset), "scenario": scenario, "set": set, "seed": seed, "track": track,
-            "candidates": candidates, "map": None if map is None else str(map), "verify": verify,
-            "arrival_bonus": arrival_bonus}
+            "candidates": candidates, "map": None if map is None else str(map), "routes": routes,
+            "verify": verify, "arrival_bonus": arrival_bonus}
 
 
 def _assemble(frames, ends, small, n, k, shape, start, end, candidates):
@@ -157,7 +157,9 @@ def _action(action) -> list:
 
 
 class FlightEnv(gym.Env):
-    """One flight at a time of a scenario over a dataset's test routes (see the module doc).
+    """One flight at a time of a scenario over a dataset's test routes (see the module doc), or
+    with ``routes="train"`` over its train routes (``bench --routes train``: what a participants'
+    release holds).
 
     ``reset(seed=s)`` flies with scenario seed ``s`` (as ``bench --seed s``) and starts again
     from the first flight; ``reset(options={"flight": i})`` flies ``bench``'s flight ``i``; a
@@ -167,9 +169,9 @@ class FlightEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"]}
 
     def __init__(self, dataset, scenario="default", *, set=None, seed=None, track=None, action="heading",
-                 candidates=None, map=None, verify=True, arrival_bonus=10.0, render_mode=None):
+                 candidates=None, map=None, routes="test", verify=True, arrival_bonus=10.0, render_mode=None):
         self._native = _native.NativeEnv(
-            _options(dataset, scenario, set, seed, track, candidates, map, verify, arrival_bonus))
+            _options(dataset, scenario, set, seed, track, candidates, map, routes, verify, arrival_bonus))
         self.scenario = json.loads(self._native.scenario_json())
         self._shape = self._native.frame_shape()
         self._kind = action
@@ -246,9 +248,11 @@ class FlightVectorEnv(VectorEnv):
     metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
 
     def __init__(self, dataset, scenario="default", num_envs=2, *, set=None, seed=None, track=None,
-                 action="heading", candidates=None, map=None, verify=True, arrival_bonus=10.0, threads=None):
+                 action="heading", candidates=None, map=None, routes="test", verify=True, arrival_bonus=10.0,
+                 threads=None):
         self._native = _native.NativeVecEnv(
-            _options(dataset, scenario, set, seed, track, candidates, map, verify, arrival_bonus), num_envs, threads)
+            _options(dataset, scenario, set, seed, track, candidates, map, routes, verify, arrival_bonus), num_envs,
+            threads)
         self.num_envs = num_envs
         self.scenario = json.loads(self._native.scenario_json())
         self._shape = self._native.frame_shape()

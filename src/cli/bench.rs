@@ -41,9 +41,13 @@ uavnav bench --dataset out/quick --model 'process:python3 benchmark/policies/exa
 uavnav bench --dataset out/quick --model onnx:../shared/fixtures/onnx/angle_tiny.onnx --scenario quick --out out/bench-onnx"
 )]
 pub struct BenchArgs {
-    /// Dataset directory (its test-split routes are flown)
+    /// Dataset directory (its test-split routes are flown, unless --routes train)
     #[arg(long)]
     dataset: PathBuf,
+    /// Which split's routes to fly: test (the score), or train (a participants' release holds
+    /// only these; and the routes a model may be selected on without seeing the test routes)
+    #[arg(long, default_value = "test", value_parser = parse_split)]
+    routes: Split,
     /// oracle, dead-reckoning, gallery-fix, matcher, retrieval, candle:DIR, onnx:FILE, or process:COMMAND
     #[arg(long)]
     model: String,
@@ -164,6 +168,10 @@ pub struct ReportArgs {
 }
 
 /// A size in bytes: a number, optionally with K, M, G or T (powers of 1024) and a B.
+fn parse_split(text: &str) -> Result<Split, String> {
+    Split::parse(text).ok_or_else(|| format!("{text:?}: expected test or train"))
+}
+
 fn parse_bytes(text: &str) -> Result<u64, String> {
     let t = text.trim().trim_end_matches(['B', 'b']).trim_end_matches('i');
     let (digits, unit) = match t.char_indices().last() {
@@ -404,7 +412,7 @@ pub fn run_bench(args: BenchArgs) -> Result<ExitCode> {
         bail!("{}: output exists; pass --overwrite to replace it", args.out.display());
     }
     let mut world =
-        World::open_split(&args.dataset, args.map.as_deref(), args.crs.clone(), Split::Test, !args.no_verify)
+        World::open_split(&args.dataset, args.map.as_deref(), args.crs.clone(), args.routes, !args.no_verify)
             .with_context(|| format!("opening {}", args.dataset.display()))?;
     if let Some(path) = &args.flight_map {
         world = world.with_flight_map(path)?;
@@ -443,6 +451,7 @@ pub fn run_bench(args: BenchArgs) -> Result<ExitCode> {
         dataset_manifest_sha256: world.dataset.manifest_sha256.clone(),
         map_sha256: world.dataset.map_sha256.clone(),
         flight_map_sha256: world.dataset.flight_map_sha256.clone(),
+        routes: args.routes,
         shard,
     };
     let (journal, done) = if args.resume {
@@ -512,12 +521,13 @@ pub fn run_bench(args: BenchArgs) -> Result<ExitCode> {
     let summary = results.summary();
     print!("{}", table::markdown(std::slice::from_ref(&summary)));
     println!(
-        "benched {} on {} ({} track, shard {}) over {} test routes of {}",
+        "benched {} on {} ({} track, shard {}) over {} {} routes of {}",
         results.label(),
         results.scenario.name,
         results.scenario.track.name(),
         results.shard,
         world.routes.len(),
+        args.routes.as_str(),
         args.dataset.display()
     );
     print_timing(&results.timing, &results.scenario, results.flights.len());

@@ -97,7 +97,7 @@ pub fn page(runs: &[RunResults], summaries: &[Summary], comparisons: &Comparison
     }
     let _ = writeln!(
         out,
-        "<p>Ranked by SR@25 under disturbance (w/). Brackets: {:.0} % interval, a bootstrap over test routes \
+        "<p>Ranked by SR@25 under disturbance (w/). Brackets: {:.0} % interval, a bootstrap over the routes flown \
          ({RESAMPLES} draws; for 0 or 100 %, the exact binomial bound over the routes). w/o = the ideal sets, \
          w/ = all disturbed sets. Written by uavnav {}.</p>",
         100.0 * CONFIDENCE,
@@ -162,9 +162,10 @@ pub fn page(runs: &[RunResults], summaries: &[Summary], comparisons: &Comparison
         let _ = writeln!(out, "<h2 id=\"run{i}\">{}</h2>", escape(&run.label()));
         let _ = writeln!(
             out,
-            "<p>{} flights over {} test routes; runtime {}; files in <a href=\"{}/\">{}</a>.</p>",
+            "<p>{} flights over {} {} routes; runtime {}; files in <a href=\"{}/\">{}</a>.</p>",
             run.flights.len(),
             run.routes.len(),
+            run.dataset.routes.as_str(),
             escape(run.runtime.as_deref().unwrap_or("built in")),
             escape(folder),
             escape(folder)

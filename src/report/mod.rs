@@ -15,6 +15,7 @@ use serde::{Deserialize, Serialize};
 use crate::adapter::sandbox::Containment;
 use crate::adapter::Needs;
 use crate::dataset::manifest::ToolInfo;
+use crate::dataset::Split;
 use crate::geo::MapPoint;
 use crate::metrics::{self, closest_approach_m, FlightTrack, Metrics, Termination};
 use crate::route::Polyline;
@@ -160,14 +161,18 @@ impl RunResults {
     /// when that was not the dataset's (`bench --flight-map`), so both runs of one model stay
     /// apart.
     pub fn label(&self) -> String {
-        match &self.dataset.flight_map_path {
+        let mut label = match &self.dataset.flight_map_path {
             Some(path) => {
                 let name =
                     Path::new(path).file_name().map_or_else(|| path.clone(), |n| n.to_string_lossy().into_owned());
                 format!("{} over {name}", self.model)
             }
             None => self.model.clone(),
+        };
+        if self.dataset.routes != Split::Test {
+            label.push_str(&format!(" on {} routes", self.dataset.routes.as_str()));
         }
+        label
     }
 
     /// Reads a results file, or `results.json` inside a results directory.
@@ -343,6 +348,7 @@ pub fn merge(runs: Vec<RunResults>) -> Result<Vec<RunResults>, ReportError> {
                 && first.scenario == run.scenario
                 && first.dataset.manifest_sha256 == run.dataset.manifest_sha256
                 && first.dataset.flight_map_sha256 == run.dataset.flight_map_sha256
+                && first.dataset.routes == run.dataset.routes
         };
         match groups.iter_mut().find(|g| same(g)) {
             Some(group) => group.push(run),
@@ -476,6 +482,13 @@ fn paired(a: &RunResults, b: &RunResults) -> Result<Vec<Difference>, String> {
     }
     if a.dataset.manifest_sha256 != b.dataset.manifest_sha256 {
         return Err("different datasets".into());
+    }
+    if a.dataset.routes != b.dataset.routes {
+        return Err(format!(
+            "different routes ({} and {} split)",
+            a.dataset.routes.as_str(),
+            b.dataset.routes.as_str()
+        ));
     }
     let flights_b: BTreeMap<u32, &FlightRecord> = b.flights.iter().map(|f| (f.flight_id, f)).collect();
     if a.flights.len() != flights_b.len()

@@ -58,7 +58,7 @@ pub(crate) fn table1_cells(s: &Summary, rate: &dyn Fn(f64, Option<Interval>) -> 
 /// What the brackets of the tables are.
 pub fn interval_note() -> String {
     format!(
-        "Rates in brackets: {:.0} % interval, bootstrap over test routes ({RESAMPLES} draws, seeded by the scenario; \
+        "Rates in brackets: {:.0} % interval, bootstrap over the routes flown ({RESAMPLES} draws, seeded by the scenario; \
          for a rate of 0 or 100 %, the exact binomial bound over the routes).\n",
         100.0 * CONFIDENCE
     )

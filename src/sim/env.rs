@@ -53,6 +53,9 @@ pub struct EnvOptions {
     pub candidates: Option<usize>,
     /// The dataset's map, when the manifest's path and the data folders do not have it.
     pub map: Option<PathBuf>,
+    /// Which split's routes are flown: the test split, as `bench`, or the train split (what a
+    /// participants' release holds; `bench --routes train`).
+    pub routes: Split,
     /// Check the routes table against the manifest before the first flight.
     pub verify: bool,
     /// Reward added on the step that arrives.
@@ -69,6 +72,7 @@ impl EnvOptions {
             track: None,
             candidates: None,
             map: None,
+            routes: Split::Test,
             verify: true,
             arrival_bonus: 10.0,
         }
@@ -123,7 +127,7 @@ impl EnvShared {
             .iter()
             .map(|set| set.image.as_ref().map_or(Ok(Vec::new()), |image| image.build(&set.name)))
             .collect::<Result<_, _>>()?;
-        let world = World::open_split(&options.dataset, options.map.as_deref(), None, Split::Test, options.verify)?;
+        let world = World::open_split(&options.dataset, options.map.as_deref(), None, options.routes, options.verify)?;
         let needs = Needs { candidates: options.candidates, truth: false, track: Track::Paper };
         Ok(EnvShared { world, scenario, effects, needs, set_filter, arrival_bonus: options.arrival_bonus })
     }

@@ -57,6 +57,9 @@ pub struct RunIdentity {
     /// The map flown over instead of the dataset's (`--flight-map`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub flight_map_sha256: Option<String>,
+    /// The split whose routes are flown (`bench --routes`); absent for the test split.
+    #[serde(default = "crate::sim::world::test_split", skip_serializing_if = "crate::sim::world::is_test_split")]
+    pub routes: crate::dataset::Split,
     pub shard: Shard,
 }
 

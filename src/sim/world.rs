@@ -1,4 +1,5 @@
-//! The world flights happen in: the dataset's map and camera, its test-split routes with their
+//! The world flights happen in: the dataset's map and camera, its test-split routes (or, for
+//! scoring on a participants' release or for model selection, its train-split ones) with their
 //! end-point frames, and the candidate sets of matching policies (rendered once per route and
 //! shared by all its flights). With a flight map (`bench --flight-map`), the flown views and
 //! candidate sets come from another orthophoto of the same ground, in the same CRS (imagery of
@@ -23,7 +24,7 @@ use crate::route::Polyline;
 /// A candidate set rendered on first use (or why it could not be).
 type LazySet = OnceLock<Result<Arc<CandidateSet>, String>>;
 
-/// A test route as flights use it.
+/// A route as flights use it.
 pub struct FlightRoute {
     pub route_id: i32,
     pub plan: Arc<Polyline>,
@@ -54,6 +55,20 @@ pub struct DatasetRef {
     pub flight_map_path: Option<String>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub flight_map_sha256: Option<String>,
+    /// The split whose routes were flown: the test split unless `bench --routes train` (results
+    /// written before this field existed are all of the test split).
+    #[serde(default = "test_split", skip_serializing_if = "is_test_split")]
+    pub routes: Split,
+}
+
+/// The split flown when none is named.
+pub fn test_split() -> Split {
+    Split::Test
+}
+
+/// Whether `split` is the test split (which is left out of results files, as before).
+pub fn is_test_split(split: &Split) -> bool {
+    *split == Split::Test
 }
 
 /// Checks a dataset file against the sha256 and size its manifest records.
@@ -160,7 +175,7 @@ impl World {
         if records.is_empty() {
             let release = if manifest.release_of.is_some() && split == Split::Test {
                 " (it is a participants' release, made by `uavnav release`, which holds the train split only; \
-                 fly the full dataset it was made from)"
+                 fly its train routes with `--routes train`, or the full dataset it was made from)"
             } else {
                 ""
             };
@@ -213,6 +228,7 @@ impl World {
             verified: if verify { vec![ROUTES_FILE.to_string()] } else { Vec::new() },
             flight_map_path: None,
             flight_map_sha256: None,
+            routes: split,
         };
         Ok(World {
             map,

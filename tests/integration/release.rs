@@ -5,7 +5,7 @@ use tempfile::tempdir;
 use uavnav::dataset::manifest::{sha256_file, Manifest};
 use uavnav::dataset::{frames_file, tables, Split, CLASSES_FILE, MANIFEST_FILE, ROUTES_FILE};
 
-use crate::bench::{ok, uavnav};
+use crate::bench::{bench, identity, ok, results, uavnav};
 use crate::{build_tiny, fixture, hashes};
 
 #[test]
@@ -56,7 +56,8 @@ fn a_release_holds_the_train_split_only_and_passes_validate() {
         .arg(dir.path().join("r"))
         .output()
         .unwrap();
-    assert!(String::from_utf8_lossy(&bench.stderr).contains("participants' release"), "{bench:?}");
+    let err = String::from_utf8_lossy(&bench.stderr);
+    assert!(err.contains("participants' release") && err.contains("--routes train"), "{bench:?}");
     let again = uavnav().arg("release").arg(&public).arg("--out").arg(dir.path().join("p2")).output().unwrap();
     assert!(String::from_utf8_lossy(&again.stderr).contains("already a release"));
     let inside = uavnav().arg("release").arg(&dataset).arg("--out").arg(dataset.join("pub")).output().unwrap();
@@ -75,4 +76,46 @@ fn a_release_holds_the_train_split_only_and_passes_validate() {
     let err = String::from_utf8_lossy(&run.stderr);
     assert!(err.contains("routes.parquet") && err.contains("changed after the build"), "{err}");
     assert!(!out.exists());
+}
+
+/// A participant holds the release only: `bench --routes train` flies its train routes, as the
+/// full dataset's own train-route run flies them, and a report keeps such a run apart from the
+/// test routes' runs.
+#[test]
+fn a_release_is_flown_on_its_train_routes() {
+    let dir = tempdir().unwrap();
+    let (dataset, _) = build_tiny(dir.path(), "d");
+    let public = dir.path().join("public");
+    ok(uavnav().arg("release").arg(&dataset).arg("--out").arg(&public).output().unwrap());
+    let on_release = dir.path().join("release-train");
+    let text = ok(bench(&public, "oracle", &on_release, &["--routes", "train"]));
+    assert!(text.contains("train routes of"), "{text}");
+    let full_train = dir.path().join("full-train");
+    ok(bench(&dataset, "oracle", &full_train, &["--routes", "train"]));
+    let full_test = dir.path().join("full-test");
+    ok(bench(&dataset, "oracle", &full_test, &[]));
+
+    let train_ids: Vec<i32> = tables::read_routes(&public.join(ROUTES_FILE))
+        .unwrap()
+        .iter()
+        .filter(|r| r.augmentation == uavnav::augment::Augmentation::None)
+        .map(|r| r.route_id)
+        .collect();
+    let flown = |run: &serde_json::Value| -> Vec<i32> {
+        run["flights"].as_array().unwrap().iter().map(|f| f["route_id"].as_i64().unwrap() as i32).collect()
+    };
+    let (release_run, train_run, test_run) = (results(&on_release), results(&full_train), results(&full_test));
+    assert_eq!(release_run["dataset"]["routes"], "train");
+    assert!(test_run["dataset"].get("routes").is_none(), "a test-route run is written as before");
+    assert!(flown(&release_run).iter().all(|id| train_ids.contains(id)), "{:?}", flown(&release_run));
+    assert!(flown(&test_run).iter().all(|id| !train_ids.contains(id)));
+    // The same flights, bit for bit, from the release as from the dataset it was made from.
+    assert_eq!(identity(release_run.clone())["flights"], identity(train_run.clone())["flights"]);
+
+    let report = ok(uavnav().arg("report").arg(&full_test).arg(&full_train).output().unwrap());
+    assert!(report.contains("| oracle on train routes |"), "{report}");
+    assert!(report.contains("not compared:") && report.contains("different routes (test and train split)"), "{report}");
+    let bad = bench(&dataset, "oracle", &dir.path().join("bad"), &["--routes", "validation"]);
+    assert_eq!(bad.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("expected test or train"), "{bad:?}");
 }
