@@ -13,9 +13,16 @@
 # seed's page there (whichever day or machine it came from) and publishes the mean and range over
 # the seeds to docs/results/dagger-$PRESET-$SCENARIO.md.
 #
+# Which iteration to keep is chosen without the test routes (Ross et al. return the best of the
+# iterations' policies on validation): every iteration is also flown alone over the train routes
+# (`bench --routes train`) through SELECT (benchmark/dagger_select.toml: 100 ideal flights and 60
+# with wind, altitude and weather at once), and the one with the highest mean of its ideal and
+# disturbed SR@25 there is the chain's result (the earlier of equals). SELECT= (empty) skips it.
+#
 #   PRESET=default SCENARIO=default ITERATIONS=3 bash benchmark/dagger.sh
 #   SEEDS="1 2" ... bash benchmark/dagger.sh          # one chain of iterations per training seed
 #   SUMMARY_ONLY=1 PRESET=default SCENARIO=default bash benchmark/dagger.sh   # the summary alone
+#   UAVNAV=/path/to/uavnav ... bash benchmark/dagger.sh   # that binary, not this tree's build
 #
 # A model directory with a finished training is reused (delete it to retrain; a model trained
 # again loses its runs too). An interrupted training continues exactly from its resume point
@@ -24,7 +31,7 @@
 # `default`: iteration 0 trains about 40 min; iteration i flies its rollouts (the earlier
 # iterations' flights come back from the feature cache) and trains one epoch over the dataset
 # and every rollout frame so far, 20 to 40 min as the frames add up; each run of the scenario
-# takes 15 to 25 min.
+# takes 15 to 25 min, a flight of SELECT about half that.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source benchmark/publish.sh
@@ -38,6 +45,7 @@ EPOCHS=${EPOCHS:-1}
 LR=${LR:-5e-4}
 ROLLOUTS=${ROLLOUTS:-1}
 REUSE=${REUSE:-0}
+SELECT=${SELECT-benchmark/dagger_select.toml}
 SUMMARY_ONLY=${SUMMARY_ONLY:-0}
 DATA=${DATA:-out/$PRESET}
 OUT=${OUT:-out/dagger/$PRESET-$SCENARIO}
@@ -51,8 +59,12 @@ if [ "$SUMMARY_ONLY" = 1 ]; then
     summary
     exit
 fi
-uavnav=./target/release/uavnav
-cargo build --release --quiet --bin uavnav
+if [ -n "${UAVNAV:-}" ]; then  # a binary of its own: a chain of hours keeps one while the tree moves on
+    uavnav=$UAVNAV
+else
+    uavnav=./target/release/uavnav
+    cargo build --release --quiet --bin uavnav
+fi
 if [ ! -f "$DATA/manifest.json" ]; then
     $uavnav build --preset "$PRESET" --out "$DATA" >/dev/null
 fi
@@ -60,21 +72,43 @@ mkdir -p "$OUT"
 finished() {  # finished DIR N: DIR holds a training of N epochs
     [ -f "$1/log.csv" ] && [ "$(tail -n +2 "$1/log.csv" | wc -l)" -ge "$2" ]
 }
-fly() {  # fly MODEL_DIR: the scenario flown by the model alone, unless REUSE=1 finds it done
-    local dir=$1 name mode=--overwrite
-    name=$(basename "$dir")
+fly() {  # fly MODEL_DIR: the scenario flown by the model alone over the test routes
+    local name
+    name=$(basename "$1")
     runs+=("$OUT/$name")
-    if [ "$REUSE" = 1 ] && [ -f "$OUT/$name/results.json" ]; then
-        echo "== $name: reusing $OUT/$name" >&2
+    bench_run "$1" "$SCENARIO" "$OUT/$name"
+}
+fly_select() {  # fly_select MODEL_DIR: SELECT flown by the model alone over the train routes
+    local name
+    name=$(basename "$1")
+    select_runs+=("$OUT/select/$name")
+    bench_run "$1" "$SELECT" "$OUT/select/$name" --routes train
+}
+bench_run() {  # bench_run MODEL_DIR SCENARIO RUN_DIR [BENCH_ARGS...]: unless REUSE=1 finds it done
+    local dir=$1 scenario=$2 run=$3 mode=--overwrite
+    shift 3
+    if [ "$REUSE" = 1 ] && [ -f "$run/results.json" ]; then
+        echo "== reusing $run" >&2
         return
     fi
-    if [ "$REUSE" = 1 ] && [ -f "$OUT/.$name.staging/journal.jsonl" ]; then
+    if [ "$REUSE" = 1 ] && [ -f "$(dirname "$run")/.$(basename "$run").staging/journal.jsonl" ]; then
         # An interrupted run: bench finishes it, and refuses a journal of other weights.
         mode=--resume
     fi
-    echo "== flying $name through $SCENARIO ($mode)" >&2
-    $uavnav bench --dataset "$DATA" --model "candle:$dir" --scenario "$SCENARIO" --out "$OUT/$name" $mode \
+    echo "== flying $(basename "$dir") through $scenario $* ($mode)" >&2
+    mkdir -p "$(dirname "$run")"
+    $uavnav bench --dataset "$DATA" --model "candle:$dir" --scenario "$scenario" --out "$run" $mode "$@" \
         | sed -n '/^benched/p' >&2
+}
+chosen() {  # chosen RUN_DIR...: "index ideal disturbed" of the run with the highest mean SR@25 (the first of equals)
+    python3 -c '
+import json, os, sys
+scores = []
+for path in sys.argv[1:]:
+    summary = json.load(open(os.path.join(path, "results.json")))["summary"]
+    scores.append((100 * summary["ideal"]["metrics"]["sr25"], 100 * summary["disturbed"]["metrics"]["sr25"]))
+best = max(range(len(scores)), key=lambda i: (sum(scores[i]) / 2, -i))
+print(best, "%.1f" % scores[best][0], "%.1f" % scores[best][1])' "$@"
 }
 train_model() {  # train_model DIR EPOCHS TRAIN_ARGS...: DIR trained, unless it is already
     local dir=$1 epochs=$2 start output resume=()
@@ -95,7 +129,9 @@ train_model() {  # train_model DIR EPOCHS TRAIN_ARGS...: DIR trained, unless it 
     echo "$output" | sed -n 's/^\(resumed exactly at epoch [0-9]*, batch [0-9]* of [0-9]*\).*/\1/p' >"$dir/training_resumed"
 }
 forget() {  # forget MODEL_DIR: the model and its runs, before it is trained again
-    rm -rf "$1" "$OUT/$(basename "$1")" "$OUT/.$(basename "$1").staging"
+    local name
+    name=$(basename "$1")
+    rm -rf "$1" "$OUT/$name" "$OUT/.$name.staging" "$OUT/select/$name" "$OUT/select/.$name.staging"
 }
 run_walls() {  # run_walls RUN_DIR...: each bench run's wall time and threads, from its results.json
     python3 -c '
@@ -122,6 +158,21 @@ seed_page() {  # seed_page SEED: the report of that seed's chain, and its traini
     echo
     cat "$OUT/report-s$seed/table.md"
     echo
+    if [ -n "$SELECT" ]; then
+        local choice pick ideal disturbed
+        choice=$(chosen "${select_runs[@]}")
+        read -r pick ideal disturbed <<<"$choice"
+        echo "## The iteration chosen on the train routes"
+        echo
+        echo "Each iteration flown alone through \`$SELECT\` over $(python3 -c 'import json,sys; print(len(json.load(open(sys.argv[1]))["routes"]))' "${select_runs[0]}/results.json") of the train routes"
+        echo "(\`bench --routes train\`; the test routes play no part). w/o is its ideal set, w/ its disturbed one:"
+        echo
+        # Table 1 of that report, without its notes and per-set rows.
+        awk '/^\|/ {p = 1; print; next} p {exit}' "$OUT/select-s$seed/table.md"
+        echo
+        echo "Selected by the train routes: iteration $pick ($(basename "${select_runs[$pick]}"), SR@25 $ideal % ideal and $disturbed % disturbed there)."
+        echo
+    fi
     echo "## Training"
     for note in "${training[@]}"; do
         IFS='|' read -r i s dir <<<"$note"
@@ -138,6 +189,7 @@ seed_page() {  # seed_page SEED: the report of that seed's chain, and its traini
 }
 for seed in $SEEDS; do
     runs=()
+    select_runs=()
     training=()
     suffix=""
     [ "$seed" = 0 ] || suffix="-s$seed"
@@ -145,6 +197,7 @@ for seed in $SEEDS; do
     train_model "${previous[0]}" "$EPOCHS0" --t0 "$T0" --seed "$seed"
     training+=("0|$seed|${previous[0]}")
     fly "${previous[0]}"
+    [ -z "$SELECT" ] || fly_select "${previous[0]}"
     for i in $(seq 1 "$ITERATIONS"); do
         dir="out/models/$PRESET-dagger-s$seed-i$i"
         dagger=()
@@ -153,11 +206,13 @@ for seed in $SEEDS; do
             --dagger-rollouts "$ROLLOUTS"
         training+=("$i|$seed|$dir")
         fly "$dir"
+        [ -z "$SELECT" ] || fly_select "$dir"
         previous+=("$dir")
     done
     $uavnav report "${runs[@]}" --out "$OUT/report-s$seed" --overwrite >/dev/null
+    [ -z "$SELECT" ] || $uavnav report "${select_runs[@]}" --out "$OUT/select-s$seed" --overwrite >/dev/null
     page=$(set -e; seed_page "$seed")  # built first, so that a failing step publishes nothing
-    publish_command="PRESET=$PRESET SCENARIO=$SCENARIO ITERATIONS=$ITERATIONS SEEDS='$seed' EPOCHS0=$EPOCHS0 T0=$T0 EPOCHS=$EPOCHS LR=$LR ROLLOUTS=$ROLLOUTS REUSE=$REUSE bash benchmark/dagger.sh"
+    publish_command="PRESET=$PRESET SCENARIO=$SCENARIO ITERATIONS=$ITERATIONS SEEDS='$seed' EPOCHS0=$EPOCHS0 T0=$T0 EPOCHS=$EPOCHS LR=$LR ROLLOUTS=$ROLLOUTS REUSE=$REUSE SELECT=$SELECT bash benchmark/dagger.sh"
     echo "$page" | publish "dagger-$PRESET-$SCENARIO-s$seed" "DAgger iterations: \`$PRESET\` dataset, \`$SCENARIO\` scenario"
 done
 summary

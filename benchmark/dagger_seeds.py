@@ -5,7 +5,9 @@ Each seed's chain is published on its own page, so seeds trained on different da
 machines) add up without rerunning the others. This reads every page of the prefix, takes each
 model's rates from the page's first table (the report's Table 1 layout) and its per-set table,
 and prints Markdown: the mean over seeds with the range, one row per iteration and seed with
-its route-bootstrap intervals, and the per-set SR@25 means.
+its route-bootstrap intervals, and the per-set SR@25 means. A page that says which iteration
+its train-route flights chose ("Selected by the train routes: iteration K") adds that seed to
+the row of the chosen iterations.
 
     python3 benchmark/dagger_seeds.py docs/results/dagger-default-default
 """
@@ -18,6 +20,7 @@ import sys
 TARGET_IDEAL = 90.0
 TARGET_DISTURBED = 67.5
 
+CHOSEN = re.compile(r"^Selected by the train routes: iteration (\d+) ")
 RATE = re.compile(r"^(\d+(?:\.\d+)?)%(?: \[(\d+(?:\.\d+)?), (\d+(?:\.\d+)?)\])?$")
 
 
@@ -57,6 +60,7 @@ def seed_of(path):
 def page(path):
     seed = seed_of(path)
     commit = next((l.split("`")[1] for l in open(path, encoding="utf-8") if l.startswith("- commit: `")), "?")
+    chosen = next((int(m.group(1)) for m in map(CHOSEN.match, open(path, encoding="utf-8")) if m), None)
     found = tables(path)
     main = next((t for t in found if t[0][:3] == ["Model", "SR@25 w/o", "SR@25 w/"]), None)
     sets = next((t for t in found if t[0][:3] == ["Model", "Set", "Flights"]), None)
@@ -66,6 +70,8 @@ def page(path):
     rows = {}
     for cells in main[1]:
         row = dict(zip(h, cells))
+        if row["Model"].endswith(" on train routes"):
+            continue
         where = f"{path}, {row['Model']}"
         rows[iteration(row["Model"])] = {
             "model": row["Model"],
@@ -78,7 +84,9 @@ def page(path):
         i = iteration(row["Model"])
         if i in rows:
             rows[i]["sets"][row["Set"]] = rate(row["SR@25"], f"{path}, {row['Model']}, {row['Set']}")[0]
-    return seed, commit, rows
+    if chosen is not None and chosen not in rows:
+        sys.exit(f"{path}: iteration {chosen} is chosen but has no row")
+    return seed, commit, rows, chosen
 
 
 def spread(values, digits=1, unit="%"):
@@ -97,9 +105,10 @@ def main(prefix):
     if not paths:
         sys.exit(f"{prefix}-s*.md: no per-seed page")
     pages = [page(p) for p in paths]
-    iterations = sorted({i for _, _, rows in pages for i in rows})
+    chosen = [(s, rows[c]) for s, _, rows, c in pages if c is not None]
+    iterations = sorted({i for _, _, rows, _ in pages for i in rows})
     print(f"{len(pages)} training seed(s): " + ", ".join(
-        f"seed {s} ([page]({p.split('/')[-1]}), commit `{c}`)" for (s, c, _), p in zip(pages, paths)) + ".")
+        f"seed {s} ([page]({p.split('/')[-1]}), commit `{c}`)" for (s, c, _, _), p in zip(pages, paths)) + ".")
     print()
     print("Mean over the seeds that reached each iteration, and in brackets the range (ideal is w/o, the")
     print("disturbed sets pooled are w/). The issue's targets for the navigator alone:")
@@ -107,25 +116,33 @@ def main(prefix):
     print()
     print("| iteration | seeds | SR@25 w/o | SR@25 w/ | SR@50 w/o | SR@50 w/ | MRD w/o (m) | seeds meeting both targets |")
     print("|---|---|---|---|---|---|---|---|")
-    for i in iterations:
-        of = [rows[i] for _, _, rows in pages if i in rows]
+    def row(name, of):
         met = sum(r["SR@25 w/o"][0] >= TARGET_IDEAL and r["SR@25 w/"][0] >= TARGET_DISTURBED for r in of)
         cols = [spread([r[k][0] for r in of]) for k in ("SR@25 w/o", "SR@25 w/", "SR@50 w/o", "SR@50 w/")]
-        print(f"| {i} | {len(of)} | " + " | ".join(cols) + f" | {spread([r['MRD w/o'] for r in of], 0, '')} | {met} of {len(of)} |")
+        print(f"| {name} | {len(of)} | " + " | ".join(cols) + f" | {spread([r['MRD w/o'] for r in of], 0, '')} | {met} of {len(of)} |")
+
+    for i in iterations:
+        row(i, [rows[i] for _, _, rows, _ in pages if i in rows])
+    if chosen:
+        row("chosen on the train routes", [r for _, r in chosen])
     print()
     print("Each seed's rows, with the 95 % interval of a bootstrap over test routes (from its page):")
     print()
     print("| iteration | seed | model | SR@25 w/o | SR@25 w/ | SR@50 w/o | SR@50 w/ |")
     print("|---|---|---|---|---|---|---|")
     for i in iterations:
-        for s, _, rows in pages:
+        for s, _, rows, _ in pages:
             if i in rows:
                 r = rows[i]
                 cols = [with_interval(r[k]) for k in ("SR@25 w/o", "SR@25 w/", "SR@50 w/o", "SR@50 w/")]
                 print(f"| {i} | {s} | {r['model']} | " + " | ".join(cols) + " |")
+    if chosen:
+        print()
+        print("The iteration each seed's train-route flights chose: " + ", ".join(
+            f"seed {s}: iteration {iteration(r['model'])}" for s, r in chosen) + ".")
     print()
     names = []
-    for _, _, rows in pages:
+    for _, _, rows, _ in pages:
         for r in rows.values():
             names += [n for n in r["sets"] if n not in names]
     print("SR@25 by set, mean over seeds (range):")
@@ -135,7 +152,7 @@ def main(prefix):
     for n in names:
         cols = []
         for i in iterations:
-            v = [rows[i]["sets"][n] for _, _, rows in pages if i in rows and n in rows[i]["sets"]]
+            v = [rows[i]["sets"][n] for _, _, rows, _ in pages if i in rows and n in rows[i]["sets"]]
             cols.append(spread(v) if v else "-")
         print(f"| {n} | " + " | ".join(cols) + " |")
     if len(pages) < 3:
