@@ -105,9 +105,11 @@ class Env(unittest.TestCase):
         test = uavnav.make_env(DATASET, "quick")
         for bench in results["flights"]:
             _, info = train.reset(seed=results["scenario"]["seed"], options={"flight": bench["flight_id"]})
-            self.assertEqual(info["briefing"]["end"], bench["end"], f"flight {bench['flight_id']}")
-        ends = lambda env: {tuple(env.reset(options={"flight": i})[1]["briefing"]["end"]) for i in env.flight_ids()}
-        self.assertFalse(ends(train) & ends(test), "no test route among the train routes")
+            briefing = info["briefing"]
+            self.assertEqual((briefing["route_id"], briefing["end"]), (bench["route_id"], bench["end"]),
+                             f"flight {bench['flight_id']}")
+        routes = lambda env: {env.reset(options={"flight": i})[1]["briefing"]["route_id"] for i in env.flight_ids()}
+        self.assertFalse(routes(train) & routes(test), "no test route among the train routes")
 
     def test_bad_input_is_refused_with_the_reason(self):
         with self.assertRaisesRegex(ValueError, 'routes "validation"'):
