@@ -16,7 +16,7 @@ use crate::geo::MapPoint;
 use crate::models::angle_robust::AngleRobust;
 use crate::models::backbone::{BackboneKind, Frozen};
 use crate::models::classifier::{self, Classifier, CLASSIFIER_FORMAT};
-use crate::models::saved::{load, ModelConfig, StepWindow, BACKBONE_FILE, CONFIG_FILE, WEIGHTS_FILE};
+use crate::models::saved::{load, Loaded, ModelConfig, StepWindow, BACKBONE_FILE};
 
 struct Shared {
     name: String,
@@ -52,12 +52,6 @@ fn verified_backbone(kind: BackboneKind, weights: &Path, sha256: &str, dir: &Pat
     Frozen::open(kind, weights).map_err(|e| PolicyError::Start(e.to_string()))
 }
 
-/// The digests of the files of `dir` a model was loaded from. Frozen backbone weights outside
-/// the directory are covered by `config.json`, which holds their sha256 (checked on loading).
-fn dir_digests(dir: &Path, names: &[&str]) -> Result<BTreeMap<String, String>, PolicyError> {
-    file_digests(names.iter().map(|n| (n.to_string(), dir.join(n))))
-}
-
 fn leaf_name(dir: &Path) -> String {
     dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()
 }
@@ -72,27 +66,28 @@ impl NavigatorFactory {
     /// A model directory that cannot be loaded, or backbone weights that are missing or not
     /// the ones it was trained with.
     pub fn open(dir: &Path, backbone_override: Option<&Path>) -> Result<NavigatorFactory, PolicyError> {
-        let (model, config) = load(dir).map_err(|e| PolicyError::Start(e.to_string()))?;
+        let Loaded { model, config, files } = load(dir).map_err(|e| PolicyError::Start(e.to_string()))?;
         let kind = BackboneKind::parse(&config.backbone)
             .ok_or_else(|| PolicyError::Start(format!("{}: unknown backbone {:?}", dir.display(), config.backbone)))?;
         if config.backbone_trained {
             // Trained with the navigator: its weights are the model's own.
             let backbone =
                 Frozen::open(kind, &dir.join(BACKBONE_FILE)).map_err(|e| PolicyError::Start(e.to_string()))?;
-            return NavigatorFactory::with_backbone(dir, model, config, backbone);
+            return NavigatorFactory::with_backbone(dir, model, config, files, backbone);
         }
         let weights = backbone_override
             .map(Path::to_path_buf)
             .or_else(|| config.options.backbone_weights.as_ref().map(PathBuf::from))
             .ok_or_else(|| PolicyError::Start(format!("{}: the model names no backbone weights", dir.display())))?;
         let backbone = verified_backbone(kind, &weights, &config.backbone_sha256, dir)?;
-        NavigatorFactory::with_backbone(dir, model, config, backbone)
+        NavigatorFactory::with_backbone(dir, model, config, files, backbone)
     }
 
     fn with_backbone(
         dir: &Path,
         model: AngleRobust,
         config: ModelConfig,
+        mut files: BTreeMap<String, String>,
         backbone: Frozen,
     ) -> Result<NavigatorFactory, PolicyError> {
         if backbone.width() != config.config.feature_dim {
@@ -104,11 +99,13 @@ impl NavigatorFactory {
             )));
         }
         let name = format!("candle:{}", leaf_name(dir));
-        let mut names = vec![CONFIG_FILE, WEIGHTS_FILE];
+        // `files` holds the digests of the bytes `config.json` and the weights were loaded
+        // from. Frozen backbone weights outside the directory are covered by `config.json`,
+        // which holds their sha256 (checked above); a trained backbone's weights are read by
+        // the backbone's own loader, and hashed after it.
         if config.backbone_trained {
-            names.push(BACKBONE_FILE);
+            files.extend(file_digests([(BACKBONE_FILE.to_string(), dir.join(BACKBONE_FILE))])?);
         }
-        let files = dir_digests(dir, &names)?;
         Ok(NavigatorFactory { shared: Arc::new(Shared { name, files, backbone, model, config }) })
     }
 }
@@ -174,7 +171,7 @@ impl ClassifierFactory {
     /// A directory that cannot be loaded, or backbone weights that are missing or not the
     /// ones it was trained with.
     pub fn open(dir: &Path, backbone_override: Option<&Path>) -> Result<ClassifierFactory, PolicyError> {
-        let (model, saved) = classifier::load(dir).map_err(|e| PolicyError::Start(e.to_string()))?;
+        let (model, saved, files) = classifier::load(dir).map_err(|e| PolicyError::Start(e.to_string()))?;
         let weights =
             backbone_override.map_or_else(|| PathBuf::from(&saved.options.backbone_weights), Path::to_path_buf);
         let backbone = verified_backbone(BackboneKind::MobilenetV2, &weights, &saved.backbone_sha256, dir)?;
@@ -188,7 +185,6 @@ impl ClassifierFactory {
         }
         let centroids = saved.centroids.iter().map(|c| MapPoint::new(c[0], c[1])).collect();
         let name = format!("candle:{}", leaf_name(dir));
-        let files = dir_digests(dir, &[CONFIG_FILE, WEIGHTS_FILE])?;
         Ok(ClassifierFactory { shared: Arc::new(ClassifierShared { name, files, backbone, model, centroids }) })
     }
 }

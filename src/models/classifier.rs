@@ -6,12 +6,14 @@
 //! centroids it was trained on, so it flies without the dataset's tables) and
 //! `model.safetensors`.
 
+use std::collections::BTreeMap;
+
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{Linear, Module, VarBuilder, VarMap};
 use serde::{Deserialize, Serialize};
 
 use super::angle_robust::{INPUT_MEAN, INPUT_SCALE};
-use super::saved::{SavedError, CONFIG_FILE, WEIGHTS_FILE};
+use super::saved::{assign, read_bounded, read_weights, SavedError, CONFIG_FILE, WEIGHTS_FILE};
 
 /// The format tag of a saved classifier's `config.json`.
 pub const CLASSIFIER_FORMAT: &str = "uavnav-classifier/1";
@@ -121,16 +123,16 @@ pub fn saved_format(dir: &std::path::Path) -> Result<String, SavedError> {
         .map_err(|e| SavedError::Io { path, reason: format!("no format tag: {e}") })
 }
 
-/// Loads a saved classifier.
+/// Loads a saved classifier, reading each file once; with the sha256 of `config.json` and
+/// `model.safetensors` by file name.
 ///
 /// # Errors
 /// A missing or malformed config or weights, or another model's directory.
-pub fn load(dir: &std::path::Path) -> Result<(Classifier, ClassifierSaved), SavedError> {
+pub fn load(dir: &std::path::Path) -> Result<(Classifier, ClassifierSaved, BTreeMap<String, String>), SavedError> {
     let path = dir.join(CONFIG_FILE);
-    let text =
-        std::fs::read_to_string(&path).map_err(|e| SavedError::Io { path: path.clone(), reason: e.to_string() })?;
+    let (bytes, config_sha256) = read_bounded(&path)?;
     let saved: ClassifierSaved =
-        serde_json::from_str(&text).map_err(|e| SavedError::Io { path: path.clone(), reason: e.to_string() })?;
+        serde_json::from_slice(&bytes).map_err(|e| SavedError::Io { path: path.clone(), reason: e.to_string() })?;
     if saved.format != CLASSIFIER_FORMAT {
         return Err(SavedError::Invalid(format!(
             "{}: format {:?}, expected {CLASSIFIER_FORMAT}",
@@ -146,10 +148,13 @@ pub fn load(dir: &std::path::Path) -> Result<(Classifier, ClassifierSaved), Save
             saved.config.classes
         )));
     }
-    let mut varmap = VarMap::new();
+    let weights = dir.join(WEIGHTS_FILE);
+    let (tensors, weights_sha256) = read_weights(&weights)?;
+    let varmap = VarMap::new();
     let model = Classifier::new(saved.config, VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))?;
-    varmap.load(dir.join(WEIGHTS_FILE))?;
-    Ok((model, saved))
+    assign(&varmap, &tensors).map_err(|reason| SavedError::Invalid(format!("{}: {reason}", weights.display())))?;
+    let files = BTreeMap::from([(CONFIG_FILE.to_string(), config_sha256), (WEIGHTS_FILE.to_string(), weights_sha256)]);
+    Ok((model, saved, files))
 }
 
 #[cfg(test)]

@@ -4,11 +4,14 @@
 //! when the backbone was trained too. Also the displacement guidance both training and flight
 //! compute from positions, so the two cannot drift apart.
 
-use std::path::PathBuf;
+use std::collections::{BTreeMap, HashMap};
+use std::io::Read;
+use std::path::{Path, PathBuf};
 
-use candle_core::{DType, Device};
+use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
 
 use super::angle_robust::{AngleRobust, Config, Variant};
 use super::backbone::BackboneKind;
@@ -230,16 +233,69 @@ impl StepWindow {
     }
 }
 
-/// Loads a trained navigator from its directory.
+/// The largest model file read (a navigator's weights are 42 MB, MobileNetV2's 14 MB).
+pub const MAX_MODEL_FILE_BYTES: u64 = 2 << 30;
+
+/// Reads a model file whole, at most [`MAX_MODEL_FILE_BYTES`], with the sha256 of those bytes:
+/// what a run or a training records as the model it read is what it loaded.
 ///
 /// # Errors
-/// Missing or malformed config or weights.
-pub fn load(dir: &std::path::Path) -> Result<(AngleRobust, ModelConfig), SavedError> {
+/// A file that cannot be read, or one larger than the bound.
+pub fn read_bounded(path: &Path) -> Result<(Vec<u8>, String), SavedError> {
+    read_at_most(path, MAX_MODEL_FILE_BYTES)
+}
+
+fn read_at_most(path: &Path, limit: u64) -> Result<(Vec<u8>, String), SavedError> {
+    let io = |e: std::io::Error| SavedError::Io { path: path.to_path_buf(), reason: e.to_string() };
+    let mut bytes = Vec::new();
+    std::fs::File::open(path).map_err(io)?.take(limit + 1).read_to_end(&mut bytes).map_err(io)?;
+    if bytes.len() as u64 > limit {
+        return Err(SavedError::Io {
+            path: path.to_path_buf(),
+            reason: format!("larger than the {limit} bytes a model file may have"),
+        });
+    }
+    let sha256 = crate::dataset::manifest::hex(&Sha256::digest(&bytes));
+    Ok((bytes, sha256))
+}
+
+/// The tensors of a safetensors weights file, read once, and the file's sha256.
+///
+/// # Errors
+/// As [`read_bounded`], or bytes that are not safetensors.
+pub fn read_weights(path: &Path) -> Result<(HashMap<String, Tensor>, String), SavedError> {
+    let (bytes, sha256) = read_bounded(path)?;
+    let tensors = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)
+        .map_err(|e| SavedError::Invalid(format!("{}: {e}", path.display())))?;
+    Ok((tensors, sha256))
+}
+
+/// Sets every variable of `varmap` from the tensor of its name in `tensors` (others are
+/// ignored), as `VarMap::load` does from a file.
+///
+/// # Errors
+/// A variable with no tensor, or with one of another shape or type: the reason.
+pub fn assign(varmap: &VarMap, tensors: &HashMap<String, Tensor>) -> Result<(), String> {
+    let data = varmap.data().lock().map_err(|_| "variable map lock poisoned".to_string())?;
+    for (name, var) in data.iter() {
+        let tensor = tensors.get(name).ok_or_else(|| format!("no variable {name}"))?;
+        if tensor.dims() != var.dims() {
+            return Err(format!("{name} has shape {:?}, the network's is {:?}", tensor.dims(), var.dims()));
+        }
+        var.set(tensor).map_err(|e| format!("{name}: {e}"))?;
+    }
+    Ok(())
+}
+
+/// A navigator's `config.json`, checked to be of this version's format, and its sha256.
+///
+/// # Errors
+/// Missing, unreadable, malformed, or of another format.
+pub fn read_config(dir: &Path) -> Result<(ModelConfig, String), SavedError> {
     let path = dir.join(CONFIG_FILE);
-    let text =
-        std::fs::read_to_string(&path).map_err(|e| SavedError::Io { path: path.clone(), reason: e.to_string() })?;
+    let (bytes, sha256) = read_bounded(&path)?;
     let saved: ModelConfig =
-        serde_json::from_str(&text).map_err(|e| SavedError::Invalid(format!("{}: {e}", path.display())))?;
+        serde_json::from_slice(&bytes).map_err(|e| SavedError::Invalid(format!("{}: {e}", path.display())))?;
     if saved.format != MODEL_FORMAT {
         return Err(SavedError::Invalid(format!(
             "{}: format {:?}, expected {MODEL_FORMAT:?} (retrain the model with this version)",
@@ -247,15 +303,63 @@ pub fn load(dir: &std::path::Path) -> Result<(AngleRobust, ModelConfig), SavedEr
             saved.format
         )));
     }
-    let mut varmap = VarMap::new();
-    let model = AngleRobust::new(saved.config.clone(), VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))?;
-    varmap.load(dir.join(WEIGHTS_FILE))?;
-    Ok((model, saved))
+    Ok((saved, sha256))
+}
+
+/// A trained navigator as loaded from its directory.
+pub struct Loaded {
+    pub model: AngleRobust,
+    pub config: ModelConfig,
+    /// The sha256 of `config.json` and `model.safetensors`, of the bytes the model was built
+    /// from, by file name.
+    pub files: BTreeMap<String, String>,
+}
+
+/// Loads a trained navigator from its directory, reading each file once.
+///
+/// # Errors
+/// Missing or malformed config or weights.
+pub fn load(dir: &Path) -> Result<Loaded, SavedError> {
+    let (config, config_sha256) = read_config(dir)?;
+    let path = dir.join(WEIGHTS_FILE);
+    let (tensors, weights_sha256) = read_weights(&path)?;
+    let varmap = VarMap::new();
+    let model = AngleRobust::new(config.config.clone(), VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))?;
+    assign(&varmap, &tensors).map_err(|reason| SavedError::Invalid(format!("{}: {reason}", path.display())))?;
+    let files = BTreeMap::from([(CONFIG_FILE.to_string(), config_sha256), (WEIGHTS_FILE.to_string(), weights_sha256)]);
+    Ok(Loaded { model, config, files })
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_model_file_is_read_once_within_its_bound_and_hashed_as_read() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("w");
+        std::fs::write(&path, b"0123456789").unwrap();
+        let (bytes, sha256) = read_at_most(&path, 10).unwrap();
+        assert_eq!(bytes, b"0123456789");
+        assert_eq!(sha256, crate::dataset::manifest::sha256_file(&path).unwrap().0);
+        let err = read_at_most(&path, 9).err().unwrap().to_string();
+        assert!(err.contains("larger than the 9 bytes") && err.contains(&path.display().to_string()), "{err}");
+        assert!(read_weights(&path).err().unwrap().to_string().contains(&path.display().to_string()));
+    }
+
+    #[test]
+    fn assign_names_a_missing_or_misshapen_variable() {
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+        vb.get_with_hints(3, "x", candle_nn::Init::Const(0.0)).unwrap();
+        let ones = |n: usize| Tensor::ones(n, DType::F32, &Device::Cpu).unwrap();
+        assert_eq!(assign(&varmap, &HashMap::new()).unwrap_err(), "no variable x");
+        let err = assign(&varmap, &HashMap::from([("x".to_string(), ones(2))])).unwrap_err();
+        assert!(err.contains("x has shape [2], the network's is [3]"), "{err}");
+        assign(&varmap, &HashMap::from([("x".to_string(), ones(3)), ("y".to_string(), ones(1))])).unwrap();
+        let x = varmap.data().lock().unwrap()["x"].as_tensor().to_vec1::<f32>().unwrap();
+        assert_eq!(x, vec![1.0; 3]);
+    }
 
     #[test]
     fn displacement_guidance_is_a_running_sum_of_unit_moves() {

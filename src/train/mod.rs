@@ -13,7 +13,7 @@ pub mod features;
 pub mod resume;
 pub mod rollouts;
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
@@ -291,32 +291,39 @@ fn add_rollouts(
     Ok(())
 }
 
-/// A navigator to fly for DAgger rollouts: it must read the features this training caches
-/// (the same frozen backbone weights, the same width).
-fn dagger_navigator(dir: &Path, backbone_sha256: &str, width: usize) -> Result<AngleRobust, TrainError> {
-    let (model, saved) = crate::models::saved::load(dir)
+/// A navigator to fly for DAgger rollouts, and the sha256 of the weights it was loaded from:
+/// it must read the features this training caches (the same frozen backbone weights, the
+/// same width).
+fn dagger_navigator(dir: &Path, backbone_sha256: &str, width: usize) -> Result<(AngleRobust, String), TrainError> {
+    let loaded = crate::models::saved::load(dir)
         .map_err(|e| TrainError::Invalid(format!("DAgger navigator {}: {e}", dir.display())))?;
+    let saved = &loaded.config;
     if saved.backbone_trained || saved.backbone_sha256 != backbone_sha256 || saved.config.feature_dim != width {
         return Err(TrainError::Invalid(format!(
             "DAgger navigator {}: trained on other backbone features than this training's frozen backbone",
             dir.display()
         )));
     }
-    Ok(model)
+    let sha256 = loaded.files.get(WEIGHTS_FILE).cloned().unwrap_or_default();
+    Ok((loaded.model, sha256))
 }
 
-/// The weights file of the navigator `--init` names, once it is known to be of `config` over
-/// the same frozen backbone.
-fn init_weights(dir: &Path, config: &Config, backbone_sha256: &str) -> Result<PathBuf, TrainError> {
-    let (_, saved) =
-        crate::models::saved::load(dir).map_err(|e| TrainError::Invalid(format!("--init {}: {e}", dir.display())))?;
+/// The weights of the navigator `--init` names, read once, and their sha256, once it is known
+/// to be of `config` over the same frozen backbone.
+fn init_weights(
+    dir: &Path,
+    config: &Config,
+    backbone_sha256: &str,
+) -> Result<(HashMap<String, Tensor>, String), TrainError> {
+    let invalid = |e: crate::models::saved::SavedError| TrainError::Invalid(format!("--init {}: {e}", dir.display()));
+    let (saved, _) = crate::models::saved::read_config(dir).map_err(invalid)?;
     if saved.config != *config || saved.backbone_sha256 != backbone_sha256 || saved.backbone_trained {
         return Err(TrainError::Invalid(format!(
             "--init {}: a navigator of another configuration or backbone than this training's",
             dir.display()
         )));
     }
-    Ok(dir.join(WEIGHTS_FILE))
+    crate::models::saved::read_weights(&dir.join(WEIGHTS_FILE)).map_err(invalid)
 }
 
 /// The frames a set of windows reads (their frames and end frames), each once, in order of
@@ -507,12 +514,14 @@ pub fn train(
         BackboneKind::MobilenetV3Small => Config::paper_mobilenet_v3_small(options.variant, classes),
     };
     // The models this training reads are checked before any work.
-    let navigators = options
+    let (navigators, dagger_sha256): (Vec<_>, Vec<_>) = options
         .rollouts
         .dagger
         .iter()
         .map(|dir| dagger_navigator(Path::new(dir), &backbone_sha256, config.feature_dim))
-        .collect::<Result<Vec<_>, _>>()?;
+        .collect::<Result<Vec<_>, _>>()?
+        .into_iter()
+        .unzip();
     let init = options.init.as_ref().map(|dir| init_weights(Path::new(dir), &config, &backbone_sha256)).transpose()?;
     let (manifest_sha256, _) = sha256_file(&dataset.join(crate::dataset::MANIFEST_FILE))?;
     // The files whose bytes the batches depend on, beyond the recipe's own values; a resume
@@ -521,11 +530,11 @@ pub fn train(
     if !backbone_sha256.is_empty() {
         inputs.insert("backbone weights".into(), backbone_sha256.clone());
     }
-    if let Some(init) = &init {
-        inputs.insert("--init weights".into(), sha256_file(init)?.0);
+    if let Some((_, sha256)) = &init {
+        inputs.insert("--init weights".into(), sha256.clone());
     }
-    for dir in &options.rollouts.dagger {
-        inputs.insert(format!("--dagger {dir} weights"), sha256_file(&Path::new(dir).join(WEIGHTS_FILE))?.0);
+    for (dir, sha256) in options.rollouts.dagger.iter().zip(dagger_sha256) {
+        inputs.insert(format!("--dagger {dir} weights"), sha256);
     }
     let checkpoint = if control.resume { resume::read(out)? } else { None };
     if let Some(checkpoint) = &checkpoint {
@@ -589,7 +598,8 @@ pub fn train(
     let mut epochs_done = 0;
     let mut resumed = None;
     if let Some(checkpoint) = &checkpoint {
-        resume::load_variables(&varmap, &checkpoint.model)?;
+        crate::models::saved::assign(&varmap, &checkpoint.model)
+            .map_err(|reason| TrainError::Invalid(format!("{}: {reason}", resume::RESUME_FILE)))?;
         if let Some(backbone) = trained_backbone.as_mut() {
             backbone.load(&checkpoint.backbone)?;
         }
@@ -607,9 +617,10 @@ pub fn train(
         }
         epochs_done = saved.epochs_done;
         resumed = Some((Point { epoch: epochs_done, batch: 0, batches: batches_per_epoch }, false));
-    } else if let Some(init) = &init {
+    } else if let Some((tensors, _)) = &init {
         // Input statistics included: they are part of the weights.
-        varmap.load(init)?;
+        crate::models::saved::assign(&varmap, tensors)
+            .map_err(|reason| TrainError::Invalid(format!("--init weights: {reason}")))?;
     } else if frozen.is_some() {
         // A backbone trained from scratch has no features to measure: its inputs stay unscaled.
         let rows = data.records.iter().enumerate().filter(|(_, r)| r.split == Split::Train).map(|(i, _)| data.row(i));

@@ -210,27 +210,6 @@ pub fn read(out: &Path) -> Result<Option<Checkpoint>, TrainError> {
     Ok(Some(checkpoint))
 }
 
-/// Sets every variable of `varmap` from `tensors`.
-///
-/// # Errors
-/// A variable with no tensor, or one of another shape.
-pub fn load_variables(varmap: &VarMap, tensors: &HashMap<String, Tensor>) -> Result<(), TrainError> {
-    let data = varmap.data().lock().map_err(|_| TrainError::Invalid("variable map lock poisoned".into()))?;
-    for (name, var) in data.iter() {
-        let tensor =
-            tensors.get(name).ok_or_else(|| TrainError::Invalid(format!("{RESUME_FILE}: no variable {name}")))?;
-        if tensor.dims() != var.dims() {
-            return Err(TrainError::Invalid(format!(
-                "{RESUME_FILE}: {name} has shape {:?}, the network's is {:?}",
-                tensor.dims(),
-                var.dims()
-            )));
-        }
-        var.set(tensor)?;
-    }
-    Ok(())
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
