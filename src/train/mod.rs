@@ -705,16 +705,15 @@ pub fn train(
             let due = control.checkpoint_every.is_some_and(|every| last_checkpoint.elapsed() >= every);
             if done < batches_per_epoch && (due || stop_now(batches_run)) {
                 let seconds = earlier_s + started.elapsed().as_secs_f64();
-                let state = resume::State::new(
-                    options,
-                    &inputs,
+                let at = resume::Progress {
                     epoch,
-                    done,
-                    rng.get_word_pos(),
+                    batches_done: done,
+                    rng_word_pos: rng.get_word_pos(),
                     loss_sum,
-                    optimiser.steps(),
-                    seconds,
-                );
+                    optimiser_steps: optimiser.steps(),
+                    epoch_seconds: seconds,
+                };
+                let state = resume::State::new(options, &inputs, at);
                 resume::write(out, &state, &varmap, trained_backbone.as_ref(), &optimiser)?;
                 last_checkpoint = Instant::now();
                 if stop_now(batches_run) {
@@ -755,7 +754,15 @@ pub fn train(
         // Then the resume point at the epoch's end, so that the next epoch starts as it would
         // have without a stop. (Stopped between the two writes, a resume trains the epoch again
         // from the older point and replaces the model and its log line with the same ones.)
-        let state = resume::State::new(options, &inputs, epoch + 1, 0, 0, 0.0, optimiser.steps(), 0.0);
+        let next = resume::Progress {
+            epoch: epoch + 1,
+            batches_done: 0,
+            rng_word_pos: 0,
+            loss_sum: 0.0,
+            optimiser_steps: optimiser.steps(),
+            epoch_seconds: 0.0,
+        };
+        let state = resume::State::new(options, &inputs, next);
         resume::write(out, &state, &varmap, trained_backbone.as_ref(), &optimiser)?;
         last_checkpoint = Instant::now();
         on_epoch(&report);

@@ -51,28 +51,34 @@ pub struct State {
     pub epoch_seconds: f64,
 }
 
+/// How far a training has gone: what a resume point records besides the recipe and inputs.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Progress {
+    /// The epoch under way, counted from 0.
+    pub epoch: usize,
+    /// Batches of that epoch already taken.
+    pub batches_done: usize,
+    /// Word position of the epoch's random stream.
+    pub rng_word_pos: u128,
+    /// The epoch's loss sum so far.
+    pub loss_sum: f64,
+    pub optimiser_steps: usize,
+    /// Seconds spent on this epoch so far.
+    pub epoch_seconds: f64,
+}
+
 impl State {
-    #[allow(clippy::too_many_arguments)]
-    pub fn new(
-        options: &TrainOptions,
-        inputs: &BTreeMap<String, String>,
-        epoch: usize,
-        batches_done: usize,
-        rng_word_pos: u128,
-        loss_sum: f64,
-        optimiser_steps: usize,
-        epoch_seconds: f64,
-    ) -> State {
+    pub fn new(options: &TrainOptions, inputs: &BTreeMap<String, String>, progress: Progress) -> State {
         State {
             format: FORMAT.into(),
             options: options.clone(),
             inputs: inputs.clone(),
-            epoch,
-            batches_done,
-            rng_word_pos: rng_word_pos.to_string(),
-            loss_sum_bits: loss_sum.to_bits(),
-            optimiser_steps,
-            epoch_seconds,
+            epoch: progress.epoch,
+            batches_done: progress.batches_done,
+            rng_word_pos: progress.rng_word_pos.to_string(),
+            loss_sum_bits: progress.loss_sum.to_bits(),
+            optimiser_steps: progress.optimiser_steps,
+            epoch_seconds: progress.epoch_seconds,
         }
     }
 
@@ -239,7 +245,15 @@ mod tests {
     #[test]
     fn only_the_epoch_count_may_change_on_resume() {
         let inputs = BTreeMap::from([("dataset manifest".to_string(), "aa".to_string())]);
-        let state = State::new(&options(), &inputs, 1, 7, 1 << 70, 0.1 + 0.2, 9, 3.5);
+        let progress = Progress {
+            epoch: 1,
+            batches_done: 7,
+            rng_word_pos: 1 << 70,
+            loss_sum: 0.1 + 0.2,
+            optimiser_steps: 9,
+            epoch_seconds: 3.5,
+        };
+        let state = State::new(&options(), &inputs, progress);
         assert_eq!(state.word_pos().unwrap(), 1 << 70);
         assert_eq!(state.loss_sum(), 0.1 + 0.2, "the sum comes back to the bit");
         let mut more = options();
