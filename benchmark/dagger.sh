@@ -25,13 +25,14 @@
 #   UAVNAV=/path/to/uavnav ... bash benchmark/dagger.sh   # that binary, not this tree's build
 #
 # A model directory with a finished training is reused (delete it to retrain; a model trained
-# again loses its runs too). An interrupted training continues exactly from its resume point
-# (`train --resume`, which refuses one of another recipe or inputs). REUSE=1 keeps the bench
-# runs that finished and finishes an interrupted one (`bench --resume`). On 2 cores and
-# `default`: iteration 0 trains about 40 min; iteration i flies its rollouts (the earlier
-# iterations' flights come back from the feature cache) and trains one epoch over the dataset
-# and every rollout frame so far, 20 to 40 min as the frames add up; each run of the scenario
-# takes 15 to 25 min, a flight of SELECT about half that.
+# again loses its runs too), unless the models it was trained from have changed since: an
+# iteration after one that was trained again is trained again too. An interrupted training
+# continues exactly from its resume point (`train --resume`, which refuses one of another
+# recipe or inputs). REUSE=1 keeps the bench runs that finished and finishes an interrupted
+# one (`bench --resume`). On 2 cores and `default`: iteration 0 trains about 40 min; iteration
+# i flies its rollouts (the earlier iterations' flights come back from the feature cache) and
+# trains one epoch over the dataset and every rollout frame so far, 20 to 40 min as the frames
+# add up; each run of the scenario takes 15 to 25 min, a run of SELECT about half that.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source benchmark/publish.sh
@@ -110,9 +111,25 @@ for path in sys.argv[1:]:
 best = max(range(len(scores)), key=lambda i: (sum(scores[i]) / 2, -i))
 print(best, "%.1f" % scores[best][0], "%.1f" % scores[best][1])' "$@"
 }
-train_model() {  # train_model DIR EPOCHS TRAIN_ARGS...: DIR trained, unless it is already
-    local dir=$1 epochs=$2 start output resume=()
+trained_from() {  # trained_from TRAIN_ARGS...: the sha256 of the weights of each model --init and --dagger name
+    local arg previous=""
+    for arg in "$@"; do
+        if [ "$previous" = --init ] || [ "$previous" = --dagger ]; then
+            echo "$previous $arg $(sha256sum "$arg/model.safetensors" | cut -d' ' -f1)"
+        fi
+        previous=$arg
+    done
+}
+train_model() {  # train_model DIR EPOCHS TRAIN_ARGS...: DIR trained, unless it is already (from the same models)
+    local dir=$1 epochs=$2 start output from resume=()
     shift 2
+    from=$(trained_from "$@")
+    if [ -f "$dir/trained_from" ] && [ "$(cat "$dir/trained_from")" != "$from" ]; then
+        # An iteration before it was trained again: its weights are not the ones this was
+        # trained from. (train --resume would refuse to continue it, for the same reason.)
+        echo "== $dir: trained from other --init or --dagger weights than these; training it again" >&2
+        forget "$dir"
+    fi
     finished "$dir" "$epochs" && return
     if [ -f "$dir/resume.safetensors" ]; then
         resume=(--resume)
@@ -121,6 +138,8 @@ train_model() {  # train_model DIR EPOCHS TRAIN_ARGS...: DIR trained, unless it 
         forget "$dir"
         echo "== training $dir" >&2
     fi
+    mkdir -p "$dir"
+    echo "$from" >"$dir/trained_from"
     start=$SECONDS
     output=$($uavnav train --dataset "$DATA" --model angle-robust --out "$dir" --epochs "$epochs" "${resume[@]}" "$@")
     echo "$output" | tail -n 1 >&2
