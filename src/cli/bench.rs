@@ -167,11 +167,12 @@ pub struct ReportArgs {
     map: Option<PathBuf>,
 }
 
-/// A size in bytes: a number, optionally with K, M, G or T (powers of 1024) and a B.
+/// A split's name, as `--routes` takes it.
 fn parse_split(text: &str) -> Result<Split, String> {
     Split::parse(text).ok_or_else(|| format!("{text:?}: expected test or train"))
 }
 
+/// A size in bytes: a number, optionally with K, M, G or T (powers of 1024) and a B.
 fn parse_bytes(text: &str) -> Result<u64, String> {
     let t = text.trim().trim_end_matches(['B', 'b']).trim_end_matches('i');
     let (digits, unit) = match t.char_indices().last() {

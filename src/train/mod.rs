@@ -619,8 +619,9 @@ pub fn train(
         resumed = Some((Point { epoch: epochs_done, batch: 0, batches: batches_per_epoch }, false));
     } else if let Some((tensors, _)) = &init {
         // Input statistics included: they are part of the weights.
-        crate::models::saved::assign(&varmap, tensors)
-            .map_err(|reason| TrainError::Invalid(format!("--init weights: {reason}")))?;
+        crate::models::saved::assign(&varmap, tensors).map_err(|reason| {
+            TrainError::Invalid(format!("--init {}: {reason}", options.init.as_deref().unwrap_or_default()))
+        })?;
     } else if frozen.is_some() {
         // A backbone trained from scratch has no features to measure: its inputs stay unscaled.
         let rows = data.records.iter().enumerate().filter(|(_, r)| r.split == Split::Train).map(|(i, _)| data.row(i));
