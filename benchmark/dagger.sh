@@ -101,15 +101,17 @@ bench_run() {  # bench_run MODEL_DIR SCENARIO RUN_DIR [BENCH_ARGS...]: unless RE
     $uavnav bench --dataset "$DATA" --model "candle:$dir" --scenario "$scenario" --out "$run" $mode "$@" \
         | sed -n '/^benched/p' >&2
 }
-chosen() {  # chosen RUN_DIR...: "index ideal disturbed" of the run with the highest mean SR@25 (the first of equals)
+chosen() {  # chosen RUN_DIR...: "index ideal disturbed routes" of the run with the highest mean SR@25 (the first of equals)
     python3 -c '
 import json, os, sys
 scores = []
 for path in sys.argv[1:]:
-    summary = json.load(open(os.path.join(path, "results.json")))["summary"]
-    scores.append((100 * summary["ideal"]["metrics"]["sr25"], 100 * summary["disturbed"]["metrics"]["sr25"]))
-best = max(range(len(scores)), key=lambda i: (sum(scores[i]) / 2, -i))
-print(best, "%.1f" % scores[best][0], "%.1f" % scores[best][1])' "$@"
+    run = json.load(open(os.path.join(path, "results.json")))
+    summary = run["summary"]
+    scores.append((100 * summary["ideal"]["metrics"]["sr25"], 100 * summary["disturbed"]["metrics"]["sr25"],
+                   len(run["routes"])))
+best = max(range(len(scores)), key=lambda i: (sum(scores[i][:2]) / 2, -i))
+print(best, "%.1f" % scores[best][0], "%.1f" % scores[best][1], scores[best][2])' "$@"
 }
 trained_from() {  # trained_from TRAIN_ARGS...: the sha256 of the weights of each model --init and --dagger name
     local arg previous=""
@@ -178,12 +180,12 @@ seed_page() {  # seed_page SEED: the report of that seed's chain, and its traini
     cat "$OUT/report-s$seed/table.md"
     echo
     if [ -n "$SELECT" ]; then
-        local choice pick ideal disturbed
+        local choice pick ideal disturbed routes
         choice=$(chosen "${select_runs[@]}")
-        read -r pick ideal disturbed <<<"$choice"
+        read -r pick ideal disturbed routes <<<"$choice"
         echo "## The iteration chosen on the train routes"
         echo
-        echo "Each iteration flown alone through \`$SELECT\` over $(python3 -c 'import json,sys; print(len(json.load(open(sys.argv[1]))["routes"]))' "${select_runs[0]}/results.json") of the train routes"
+        echo "Each iteration flown alone through \`$SELECT\` over $routes of the train routes"
         echo "(\`bench --routes train\`; the test routes play no part). w/o is its ideal set, w/ its disturbed one:"
         echo
         # Table 1 of that report, without its notes and per-set rows.

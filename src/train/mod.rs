@@ -323,7 +323,17 @@ fn init_weights(
             dir.display()
         )));
     }
-    crate::models::saved::read_weights(&dir.join(WEIGHTS_FILE)).map_err(invalid)
+    let (tensors, sha256) = crate::models::saved::read_weights(&dir.join(WEIGHTS_FILE)).map_err(invalid)?;
+    // That the tensors fit the network is checked here too, before any work, on a network
+    // thrown away after.
+    let check = candle_nn::VarMap::new();
+    AngleRobust::new(
+        config.clone(),
+        candle_nn::VarBuilder::from_varmap(&check, candle_core::DType::F32, &Device::Cpu),
+    )?;
+    crate::models::saved::assign(&check, &tensors)
+        .map_err(|reason| TrainError::Invalid(format!("--init {}: {reason}", dir.display())))?;
+    Ok((tensors, sha256))
 }
 
 /// The frames a set of windows reads (their frames and end frames), each once, in order of
