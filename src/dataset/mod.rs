@@ -133,6 +133,17 @@ impl Split {
             _ => None,
         }
     }
+
+    /// The split a benchmark flies when none is named (a serde default: files written before
+    /// `bench --routes` existed are all of it).
+    pub fn test() -> Split {
+        Split::Test
+    }
+
+    /// Whether this is the test split (which a results file leaves unsaid, as it did before).
+    pub fn is_test(&self) -> bool {
+        *self == Split::Test
+    }
 }
 
 /// Where a route's frames come from.

@@ -19,6 +19,7 @@ use super::runner::Shard;
 use super::scenario::Scenario;
 use crate::adapter::sandbox::Containment;
 use crate::adapter::Needs;
+use crate::dataset::Split;
 
 /// The journal's format; a journal of another format is refused.
 pub const JOURNAL_FORMAT: &str = "uavnav-journal/1";
@@ -58,8 +59,8 @@ pub struct RunIdentity {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub flight_map_sha256: Option<String>,
     /// The split whose routes are flown (`bench --routes`); absent for the test split.
-    #[serde(default = "crate::sim::world::test_split", skip_serializing_if = "crate::sim::world::is_test_split")]
-    pub routes: crate::dataset::Split,
+    #[serde(default = "Split::test", skip_serializing_if = "Split::is_test")]
+    pub routes: Split,
     pub shard: Shard,
 }
 

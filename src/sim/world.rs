@@ -57,18 +57,8 @@ pub struct DatasetRef {
     pub flight_map_sha256: Option<String>,
     /// The split whose routes were flown: the test split unless `bench --routes train` (results
     /// written before this field existed are all of the test split).
-    #[serde(default = "test_split", skip_serializing_if = "is_test_split")]
+    #[serde(default = "Split::test", skip_serializing_if = "Split::is_test")]
     pub routes: Split,
-}
-
-/// The split flown when none is named.
-pub fn test_split() -> Split {
-    Split::Test
-}
-
-/// Whether `split` is the test split (which is left out of results files, as before).
-pub fn is_test_split(split: &Split) -> bool {
-    *split == Split::Test
 }
 
 /// Checks a dataset file against the sha256 and size its manifest records.
