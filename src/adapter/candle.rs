@@ -10,13 +10,15 @@ use std::sync::Arc;
 
 use candle_core::{Device, Tensor};
 
-use super::{class_centroid, file_digests, Answer, Briefing, Needs, Observation, Policy, PolicyError, PolicyFactory};
+use super::{class_centroid, Answer, Briefing, Needs, Observation, Policy, PolicyError, PolicyFactory};
 use crate::dataset::manifest::sha256_file;
 use crate::geo::MapPoint;
 use crate::models::angle_robust::AngleRobust;
 use crate::models::backbone::{BackboneKind, Frozen};
 use crate::models::classifier::{self, Classifier, CLASSIFIER_FORMAT};
-use crate::models::saved::{load, Loaded, ModelConfig, StepWindow, BACKBONE_FILE};
+use crate::models::saved::{
+    load_config_file, read_weights, ConfigFile, Loaded, ModelConfig, SavedError, StepWindow, BACKBONE_FILE,
+};
 
 struct Shared {
     name: String,
@@ -31,11 +33,12 @@ struct Shared {
 /// # Errors
 /// As [`NavigatorFactory::open`] or [`ClassifierFactory::open`].
 pub fn open(dir: &Path, backbone_override: Option<&Path>) -> Result<Box<dyn PolicyFactory>, PolicyError> {
-    let format = classifier::saved_format(dir).map_err(|e| PolicyError::Start(e.to_string()))?;
-    if format == CLASSIFIER_FORMAT {
-        Ok(Box::new(ClassifierFactory::open(dir, backbone_override)?))
+    // Read once (within the bound a submitted file gets): its format says which model it is.
+    let config = ConfigFile::read(dir).map_err(|e| PolicyError::Start(e.to_string()))?;
+    if config.format == CLASSIFIER_FORMAT {
+        Ok(Box::new(ClassifierFactory::open(dir, &config, backbone_override)?))
     } else {
-        Ok(Box::new(NavigatorFactory::open(dir, backbone_override)?))
+        Ok(Box::new(NavigatorFactory::open(dir, &config, backbone_override)?))
     }
 }
 
@@ -65,14 +68,23 @@ impl NavigatorFactory {
     /// # Errors
     /// A model directory that cannot be loaded, or backbone weights that are missing or not
     /// the ones it was trained with.
-    pub fn open(dir: &Path, backbone_override: Option<&Path>) -> Result<NavigatorFactory, PolicyError> {
-        let Loaded { model, config, files } = load(dir).map_err(|e| PolicyError::Start(e.to_string()))?;
+    pub fn open(
+        dir: &Path,
+        file: &ConfigFile,
+        backbone_override: Option<&Path>,
+    ) -> Result<NavigatorFactory, PolicyError> {
+        let start = |e: SavedError| PolicyError::Start(e.to_string());
+        let Loaded { model, config, mut files } = load_config_file(dir, file).map_err(start)?;
         let kind = BackboneKind::parse(&config.backbone)
             .ok_or_else(|| PolicyError::Start(format!("{}: unknown backbone {:?}", dir.display(), config.backbone)))?;
         if config.backbone_trained {
-            // Trained with the navigator: its weights are the model's own.
-            let backbone =
-                Frozen::open(kind, &dir.join(BACKBONE_FILE)).map_err(|e| PolicyError::Start(e.to_string()))?;
+            // Trained with the navigator: its weights are the model's own, read once within
+            // the bound and hashed as read, as the navigator's are.
+            let path = dir.join(BACKBONE_FILE);
+            let (tensors, sha256) = read_weights(&path).map_err(start)?;
+            let backbone = Frozen::from_tensors(kind, tensors)
+                .map_err(|e| PolicyError::Start(format!("{}: {e}", path.display())))?;
+            files.insert(BACKBONE_FILE.to_string(), sha256);
             return NavigatorFactory::with_backbone(dir, model, config, files, backbone);
         }
         let weights = backbone_override
@@ -87,7 +99,7 @@ impl NavigatorFactory {
         dir: &Path,
         model: AngleRobust,
         config: ModelConfig,
-        mut files: BTreeMap<String, String>,
+        files: BTreeMap<String, String>,
         backbone: Frozen,
     ) -> Result<NavigatorFactory, PolicyError> {
         if backbone.width() != config.config.feature_dim {
@@ -99,13 +111,9 @@ impl NavigatorFactory {
             )));
         }
         let name = format!("candle:{}", leaf_name(dir));
-        // `files` holds the digests of the bytes `config.json` and the weights were loaded
-        // from. Frozen backbone weights outside the directory are covered by `config.json`,
-        // which holds their sha256 (checked above); a trained backbone's weights are read by
-        // the backbone's own loader, and hashed after it.
-        if config.backbone_trained {
-            files.extend(file_digests([(BACKBONE_FILE.to_string(), dir.join(BACKBONE_FILE))])?);
-        }
+        // `files` holds the digests of the bytes the model's own files were loaded from.
+        // Frozen backbone weights outside the directory are covered by `config.json`, which
+        // holds their sha256 (checked above).
         Ok(NavigatorFactory { shared: Arc::new(Shared { name, files, backbone, model, config }) })
     }
 }
@@ -170,8 +178,12 @@ impl ClassifierFactory {
     /// # Errors
     /// A directory that cannot be loaded, or backbone weights that are missing or not the
     /// ones it was trained with.
-    pub fn open(dir: &Path, backbone_override: Option<&Path>) -> Result<ClassifierFactory, PolicyError> {
-        let (model, saved, files) = classifier::load(dir).map_err(|e| PolicyError::Start(e.to_string()))?;
+    pub fn open(
+        dir: &Path,
+        file: &ConfigFile,
+        backbone_override: Option<&Path>,
+    ) -> Result<ClassifierFactory, PolicyError> {
+        let (model, saved, files) = classifier::load(dir, file).map_err(|e| PolicyError::Start(e.to_string()))?;
         let weights =
             backbone_override.map_or_else(|| PathBuf::from(&saved.options.backbone_weights), Path::to_path_buf);
         let backbone = verified_backbone(BackboneKind::MobilenetV2, &weights, &saved.backbone_sha256, dir)?;

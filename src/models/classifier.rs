@@ -13,7 +13,7 @@ use candle_nn::{Linear, Module, VarBuilder, VarMap};
 use serde::{Deserialize, Serialize};
 
 use super::angle_robust::{INPUT_MEAN, INPUT_SCALE};
-use super::saved::{assign, read_bounded, read_weights, SavedError, CONFIG_FILE, WEIGHTS_FILE};
+use super::saved::{ConfigFile, SavedError, CONFIG_FILE};
 
 /// The format tag of a saved classifier's `config.json`.
 pub const CLASSIFIER_FORMAT: &str = "uavnav-classifier/1";
@@ -106,54 +106,25 @@ pub fn fresh(config: ClassifierConfig, seed: u64) -> candle_core::Result<(Classi
     Ok((model, varmap))
 }
 
-/// Reads the format tag of a model directory's `config.json`.
+/// Loads a saved classifier whose `config.json` has been read, reading its weights once; with
+/// the sha256 of `config.json` and `model.safetensors` by file name.
 ///
 /// # Errors
-/// A missing or unreadable config.
-pub fn saved_format(dir: &std::path::Path) -> Result<String, SavedError> {
-    let path = dir.join(CONFIG_FILE);
-    let text =
-        std::fs::read_to_string(&path).map_err(|e| SavedError::Io { path: path.clone(), reason: e.to_string() })?;
-    #[derive(Deserialize)]
-    struct Tagged {
-        format: String,
-    }
-    serde_json::from_str::<Tagged>(&text)
-        .map(|t| t.format)
-        .map_err(|e| SavedError::Io { path, reason: format!("no format tag: {e}") })
-}
-
-/// Loads a saved classifier, reading each file once; with the sha256 of `config.json` and
-/// `model.safetensors` by file name.
-///
-/// # Errors
-/// A missing or malformed config or weights, or another model's directory.
-pub fn load(dir: &std::path::Path) -> Result<(Classifier, ClassifierSaved, BTreeMap<String, String>), SavedError> {
-    let path = dir.join(CONFIG_FILE);
-    let (bytes, config_sha256) = read_bounded(&path)?;
-    let saved: ClassifierSaved =
-        serde_json::from_slice(&bytes).map_err(|e| SavedError::Io { path: path.clone(), reason: e.to_string() })?;
-    if saved.format != CLASSIFIER_FORMAT {
-        return Err(SavedError::Invalid(format!(
-            "{}: format {:?}, expected {CLASSIFIER_FORMAT}",
-            path.display(),
-            saved.format
-        )));
-    }
+/// A malformed config, missing or malformed weights, or another model's directory.
+pub fn load(
+    dir: &std::path::Path,
+    file: &ConfigFile,
+) -> Result<(Classifier, ClassifierSaved, BTreeMap<String, String>), SavedError> {
+    let saved: ClassifierSaved = file.parse(CLASSIFIER_FORMAT)?;
     if saved.centroids.len() != saved.config.classes {
         return Err(SavedError::Invalid(format!(
             "{}: {} centroids for {} classes",
-            path.display(),
+            dir.join(CONFIG_FILE).display(),
             saved.centroids.len(),
             saved.config.classes
         )));
     }
-    let weights = dir.join(WEIGHTS_FILE);
-    let (tensors, weights_sha256) = read_weights(&weights)?;
-    let varmap = VarMap::new();
-    let model = Classifier::new(saved.config, VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))?;
-    assign(&varmap, &tensors).map_err(|reason| SavedError::Invalid(format!("{}: {reason}", weights.display())))?;
-    let files = BTreeMap::from([(CONFIG_FILE.to_string(), config_sha256), (WEIGHTS_FILE.to_string(), weights_sha256)]);
+    let (model, files) = file.build_with_weights(dir, |vb| Classifier::new(saved.config, vb))?;
     Ok((model, saved, files))
 }
 

@@ -287,23 +287,77 @@ pub fn assign(varmap: &VarMap, tensors: &HashMap<String, Tensor>) -> Result<(), 
     Ok(())
 }
 
+/// A model directory's `config.json`, read once within the bound: its bytes, their sha256,
+/// and the format tag they carry (which kind of model the directory holds).
+pub struct ConfigFile {
+    path: PathBuf,
+    bytes: Vec<u8>,
+    pub sha256: String,
+    pub format: String,
+}
+
+impl ConfigFile {
+    /// # Errors
+    /// A missing or unreadable file, one larger than the bound, or one without a format tag.
+    pub fn read(dir: &Path) -> Result<ConfigFile, SavedError> {
+        #[derive(Deserialize)]
+        struct Tagged {
+            format: String,
+        }
+        let path = dir.join(CONFIG_FILE);
+        let (bytes, sha256) = read_bounded(&path)?;
+        let format = serde_json::from_slice::<Tagged>(&bytes)
+            .map_err(|e| SavedError::Invalid(format!("{}: no format tag: {e}", path.display())))?
+            .format;
+        Ok(ConfigFile { path, bytes, sha256, format })
+    }
+
+    /// The config, once it is known to be of format `expected`.
+    ///
+    /// # Errors
+    /// Another format (a model of another kind or version), or malformed JSON.
+    pub fn parse<T: serde::de::DeserializeOwned>(&self, expected: &str) -> Result<T, SavedError> {
+        if self.format != expected {
+            return Err(SavedError::Invalid(format!(
+                "{}: format {:?}, expected {expected:?} (retrain the model with this version)",
+                self.path.display(),
+                self.format
+            )));
+        }
+        serde_json::from_slice(&self.bytes).map_err(|e| SavedError::Invalid(format!("{}: {e}", self.path.display())))
+    }
+
+    /// Builds a network with `build` and sets its variables from the directory's
+    /// `model.safetensors`, read once; with the sha256 of this config and of those weights, by
+    /// file name.
+    ///
+    /// # Errors
+    /// Unreadable weights, or weights that do not fit the network.
+    pub fn build_with_weights<T>(
+        &self,
+        dir: &Path,
+        build: impl FnOnce(VarBuilder) -> candle_core::Result<T>,
+    ) -> Result<(T, BTreeMap<String, String>), SavedError> {
+        let path = dir.join(WEIGHTS_FILE);
+        let (tensors, weights_sha256) = read_weights(&path)?;
+        let varmap = VarMap::new();
+        let model = build(VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))?;
+        assign(&varmap, &tensors).map_err(|reason| SavedError::Invalid(format!("{}: {reason}", path.display())))?;
+        let files = BTreeMap::from([
+            (CONFIG_FILE.to_string(), self.sha256.clone()),
+            (WEIGHTS_FILE.to_string(), weights_sha256),
+        ]);
+        Ok((model, files))
+    }
+}
+
 /// A navigator's `config.json`, checked to be of this version's format, and its sha256.
 ///
 /// # Errors
 /// Missing, unreadable, malformed, or of another format.
 pub fn read_config(dir: &Path) -> Result<(ModelConfig, String), SavedError> {
-    let path = dir.join(CONFIG_FILE);
-    let (bytes, sha256) = read_bounded(&path)?;
-    let saved: ModelConfig =
-        serde_json::from_slice(&bytes).map_err(|e| SavedError::Invalid(format!("{}: {e}", path.display())))?;
-    if saved.format != MODEL_FORMAT {
-        return Err(SavedError::Invalid(format!(
-            "{}: format {:?}, expected {MODEL_FORMAT:?} (retrain the model with this version)",
-            path.display(),
-            saved.format
-        )));
-    }
-    Ok((saved, sha256))
+    let file = ConfigFile::read(dir)?;
+    Ok((file.parse(MODEL_FORMAT)?, file.sha256))
 }
 
 /// A trained navigator as loaded from its directory.
@@ -320,13 +374,16 @@ pub struct Loaded {
 /// # Errors
 /// Missing or malformed config or weights.
 pub fn load(dir: &Path) -> Result<Loaded, SavedError> {
-    let (config, config_sha256) = read_config(dir)?;
-    let path = dir.join(WEIGHTS_FILE);
-    let (tensors, weights_sha256) = read_weights(&path)?;
-    let varmap = VarMap::new();
-    let model = AngleRobust::new(config.config.clone(), VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))?;
-    assign(&varmap, &tensors).map_err(|reason| SavedError::Invalid(format!("{}: {reason}", path.display())))?;
-    let files = BTreeMap::from([(CONFIG_FILE.to_string(), config_sha256), (WEIGHTS_FILE.to_string(), weights_sha256)]);
+    load_config_file(dir, &ConfigFile::read(dir)?)
+}
+
+/// As [`load`], with the directory's `config.json` already read.
+///
+/// # Errors
+/// As [`load`].
+pub fn load_config_file(dir: &Path, file: &ConfigFile) -> Result<Loaded, SavedError> {
+    let config: ModelConfig = file.parse(MODEL_FORMAT)?;
+    let (model, files) = file.build_with_weights(dir, |vb| AngleRobust::new(config.config.clone(), vb))?;
     Ok(Loaded { model, config, files })
 }
 
@@ -359,6 +416,25 @@ mod tests {
         assign(&varmap, &HashMap::from([("x".to_string(), ones(3)), ("y".to_string(), ones(1))])).unwrap();
         let x = varmap.data().lock().unwrap()["x"].as_tensor().to_vec1::<f32>().unwrap();
         assert_eq!(x, vec![1.0; 3]);
+    }
+
+    #[test]
+    fn a_config_says_its_kind_and_one_of_another_kind_or_version_is_refused_by_name() {
+        let dir = tempfile::tempdir().unwrap();
+        let config = dir.path().join(CONFIG_FILE);
+        std::fs::write(&config, br#"{"format": "uavnav-navigator/1", "config": {}}"#).unwrap();
+        let file = ConfigFile::read(dir.path()).unwrap();
+        assert_eq!(file.format, "uavnav-navigator/1");
+        assert_eq!(file.sha256, crate::dataset::manifest::sha256_file(&config).unwrap().0);
+        let err = load_config_file(dir.path(), &file).err().unwrap().to_string();
+        assert!(err.contains(r#"format "uavnav-navigator/1", expected "uavnav-navigator/2""#), "{err}");
+        assert!(err.contains(&config.display().to_string()), "{err}");
+        std::fs::write(&config, br#"{"config": {}}"#).unwrap();
+        let err = ConfigFile::read(dir.path()).err().unwrap().to_string();
+        assert!(err.contains("no format tag") && err.contains(&config.display().to_string()), "{err}");
+        std::fs::write(&config, br#"{"format": "uavnav-navigator/2", "config": 3}"#).unwrap();
+        let err = load(dir.path()).err().unwrap().to_string();
+        assert!(err.contains(&config.display().to_string()) && err.contains("invalid type"), "{err}");
     }
 
     #[test]
