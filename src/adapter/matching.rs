@@ -42,6 +42,97 @@ pub fn most_similar(query: &[f32], rows: &[f32]) -> Option<usize> {
     best.map(|(_, i)| i)
 }
 
+/// How many rows [`SearchRows`] scores at once: one 256-bit vector of `f32`.
+const LANES: usize = 8;
+
+/// Normalised rows laid out so that a search scores eight at a time. Each block of eight rows
+/// is stored column by column (value `j` of the eight rows side by side), so that one vector
+/// lane accumulates one row and adds its products in the same order as [`most_similar`]
+/// does: the scores are the same bits, and so is the answer (ties included). Scoring a row
+/// alone is bound by the latency of its chain of additions; eight independent chains are
+/// bound by memory. A gallery is read once per search, so the layout pays for itself.
+pub struct SearchRows {
+    width: usize,
+    rows: usize,
+    /// `rows` rounded up to a multiple of [`LANES`]; the padding rows are zero and never win.
+    blocks: Vec<f32>,
+}
+
+impl SearchRows {
+    /// `rows`: one row of `width` values after another, each [`normalised`] here (as it is
+    /// copied, so that a large gallery is not held twice).
+    ///
+    /// # Errors
+    /// A width of zero, or values that are not a whole number of rows.
+    pub fn new(rows: &[f32], width: usize) -> Result<SearchRows, String> {
+        if width == 0 || rows.len() % width != 0 {
+            return Err(format!("{} values are not rows of {width}", rows.len()));
+        }
+        let count = rows.len() / width;
+        let mut blocks = vec![0.0; count.div_ceil(LANES) * LANES * width];
+        for (i, row) in rows.chunks_exact(width).enumerate() {
+            let block = &mut blocks[(i / LANES) * LANES * width..][..LANES * width];
+            for (j, value) in normalised(row.to_vec()).into_iter().enumerate() {
+                block[j * LANES + i % LANES] = value;
+            }
+        }
+        Ok(SearchRows { width, rows: count, blocks })
+    }
+
+    pub fn len(&self) -> usize {
+        self.rows
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.rows == 0
+    }
+
+    /// As [`most_similar`] over the rows: the index of the row most similar to `query`.
+    pub fn most_similar(&self, query: &[f32]) -> Option<usize> {
+        if query.len() != self.width {
+            return None;
+        }
+        #[cfg(target_arch = "x86_64")]
+        let avx2 = is_x86_feature_detected!("avx2");
+        let mut best: Option<(f32, usize)> = None;
+        for (b, block) in self.blocks.chunks_exact(LANES * self.width).enumerate() {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: the CPU was checked for AVX2; the function only indexes slices.
+            let scores = if avx2 { unsafe { block_scores_avx2(block, query) } } else { block_scores(block, query) };
+            #[cfg(not(target_arch = "x86_64"))]
+            let scores = block_scores(block, query);
+            for (lane, &similarity) in scores.iter().enumerate().take(self.rows - b * LANES) {
+                if best.is_none_or(|(s, _)| similarity > s) {
+                    best = Some((similarity, b * LANES + lane));
+                }
+            }
+        }
+        best.map(|(_, i)| i)
+    }
+}
+
+/// The eight rows' dot products with `query`, each summed in column order. Multiplications
+/// and additions stay separate (no fused multiply-add), so the sums round as
+/// [`most_similar`]'s do.
+#[inline(always)]
+fn block_scores(block: &[f32], query: &[f32]) -> [f32; LANES] {
+    // -0.0, as `Iterator::sum` of floats starts from.
+    let mut sums = [-0.0f32; LANES];
+    for (column, &q) in block.chunks_exact(LANES).zip(query) {
+        for (sum, &value) in sums.iter_mut().zip(column) {
+            *sum += value * q;
+        }
+    }
+    sums
+}
+
+/// [`block_scores`] compiled for AVX2 (eight lanes in one register); the same bits.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn block_scores_avx2(block: &[f32], query: &[f32]) -> [f32; LANES] {
+    block_scores(block, query)
+}
+
 /// A candidate set's embeddings, one normalised row per candidate.
 type Rows = Arc<Vec<f32>>;
 
@@ -102,9 +193,9 @@ enum Reference {
         count: usize,
         embeddings: CandidateEmbeddings,
     },
-    /// Normalised gallery embeddings (rows) and their positions.
+    /// Normalised gallery embeddings and their positions.
     Gallery {
-        rows: Vec<f32>,
+        rows: SearchRows,
         positions: Vec<MapPoint>,
     },
 }
@@ -146,8 +237,7 @@ impl ReferenceMatcherFactory {
                 features.len()
             ));
         }
-        let rows: Vec<f32> = features.chunks_exact(width).flat_map(|row| normalised(row.to_vec())).collect();
-        let reference = Reference::Gallery { rows, positions };
+        let reference = Reference::Gallery { rows: SearchRows::new(features, width)?, positions };
         Ok(ReferenceMatcherFactory { shared: Arc::new(Shared { name: "retrieval".into(), backbone, reference }) })
     }
 }
@@ -186,7 +276,7 @@ impl Policy for ReferenceMatcher {
                 embeddings.nearest(set, &query, |image| backbone.features(image).map_err(backbone_error))?
             }
             Reference::Gallery { rows, positions } => {
-                let index = most_similar(&query, rows).ok_or_else(|| PolicyError::Io("empty gallery".into()))?;
+                let index = rows.most_similar(&query).ok_or_else(|| PolicyError::Io("empty gallery".into()))?;
                 positions[index]
             }
         };
@@ -207,5 +297,40 @@ mod tests {
         assert_eq!(most_similar(&[], &rows), None);
         assert_eq!(normalised(vec![3.0, 4.0]), vec![0.6, 0.8]);
         assert_eq!(normalised(vec![0.0, 0.0]), vec![0.0, 0.0]);
+    }
+
+    #[test]
+    fn the_eight_lane_search_gives_the_answer_of_the_row_by_row_one() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let width = 37;
+        for count in [1, 7, 8, 9, 16, 203] {
+            let mut rows: Vec<f32> = (0..count * width).map(|_| rng.random_range(-1.0..1.0)).collect();
+            // Ties: a later copy of a row, and a row all of zeros.
+            if count > 2 {
+                let first = rows[..width].to_vec();
+                rows[(count - 1) * width..].copy_from_slice(&first);
+                rows[width..2 * width].fill(0.0);
+            }
+            let normalised_rows: Vec<f32> = rows.chunks_exact(width).flat_map(|row| normalised(row.to_vec())).collect();
+            let search = SearchRows::new(&rows, width).unwrap();
+            assert_eq!(search.len(), count);
+            for q in 0..50 {
+                let query = if q < count {
+                    normalised_rows[q * width..][..width].to_vec()
+                } else {
+                    normalised((0..width).map(|_| rng.random_range(-1.0..1.0)).collect())
+                };
+                assert_eq!(
+                    search.most_similar(&query),
+                    most_similar(&query, &normalised_rows),
+                    "{count} rows, query {q}"
+                );
+            }
+            assert_eq!(search.most_similar(&vec![0.0; width]), Some(0), "all scores zero: the first row");
+            assert_eq!(search.most_similar(&[1.0]), None, "a query of another width");
+        }
+        assert!(SearchRows::new(&[1.0; 10], 3).is_err());
+        assert!(SearchRows::new(&[], 0).is_err());
     }
 }
