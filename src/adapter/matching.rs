@@ -50,7 +50,8 @@ const LANES: usize = 8;
 /// lane accumulates one row and adds its products in the same order as [`most_similar`]
 /// does: the scores are the same bits, and so is the answer (ties included). Scoring a row
 /// alone is bound by the latency of its chain of additions; eight independent chains are
-/// bound by memory. A gallery is read once per search, so the layout pays for itself.
+/// bound by memory bandwidth (`benchmark/search_speed.rs`). The layout is made once, when the
+/// model is loaded.
 pub struct SearchRows {
     width: usize,
     rows: usize,
