@@ -13,7 +13,7 @@ use candle_nn::{Linear, Module, VarBuilder, VarMap};
 use serde::{Deserialize, Serialize};
 
 use super::angle_robust::{INPUT_MEAN, INPUT_SCALE};
-use super::saved::{ConfigFile, SavedError, CONFIG_FILE};
+use super::saved::{ConfigFile, SavedError};
 
 /// The format tag of a saved classifier's `config.json`.
 pub const CLASSIFIER_FORMAT: &str = "uavnav-classifier/1";
@@ -119,7 +119,7 @@ pub fn load(
     if saved.centroids.len() != saved.config.classes {
         return Err(SavedError::Invalid(format!(
             "{}: {} centroids for {} classes",
-            dir.join(CONFIG_FILE).display(),
+            file.path().display(),
             saved.centroids.len(),
             saved.config.classes
         )));

@@ -312,6 +312,11 @@ impl ConfigFile {
         Ok(ConfigFile { path, bytes, sha256, format })
     }
 
+    /// Where the config was read from, for errors about its contents.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
     /// The config, once it is known to be of format `expected`.
     ///
     /// # Errors
