@@ -17,7 +17,7 @@ use std::path::Path;
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{BatchNorm, Conv2d, Conv2dConfig, ModuleT, VarBuilder};
 
-use crate::nn::kernels::{conv3x3, depthwise3x3, pointwise, Activation, FeatureMap};
+use crate::nn::kernels::{conv3x3, depthwise3x3, pointwise, Activation, FeatureMap, PackedWeight};
 use crate::nn::torch_legacy::{read_state_dict, NamedTensor};
 
 /// Errors of building the network.
@@ -105,6 +105,21 @@ struct Folded {
     bias: Vec<f32>,
 }
 
+/// A folded 1x1 or dense 3x3 convolution, its `[inputs][outputs]` weight packed for the
+/// kernels' product.
+struct Dense {
+    weight: PackedWeight,
+    bias: Vec<f32>,
+}
+
+impl From<Folded> for Dense {
+    fn from(folded: Folded) -> Dense {
+        let n = folded.bias.len();
+        let weight = PackedWeight::new(&folded.weight, folded.weight.len() / n.max(1), n);
+        Dense { weight, bias: folded.bias }
+    }
+}
+
 /// Folds the batch-norm after a convolution: `w * gamma / sqrt(var + eps)`, bias
 /// `beta - mean * gamma / sqrt(var + eps)`; `reorder` maps (out, rest) to the kernel layout.
 fn fold(conv: &NamedTensor, bn: &[&NamedTensor], reorder: impl Fn(&[f32], usize, usize) -> Vec<f32>) -> Folded {
@@ -153,18 +168,18 @@ fn dense_layout(w: &[f32], cout: usize, per_out: usize) -> Vec<f32> {
 }
 
 struct Block {
-    expand: Option<Folded>,
+    expand: Option<Dense>,
     depthwise: Folded,
     stride: usize,
-    project: Folded,
+    project: Dense,
     residual: bool,
 }
 
 /// MobileNetV2 features on the fast kernels.
 pub struct MobileNetV2 {
-    stem: Folded,
+    stem: Dense,
     blocks: Vec<Block>,
-    head: Folded,
+    head: Dense,
 }
 
 impl MobileNetV2 {
@@ -189,20 +204,20 @@ impl MobileNetV2 {
             at += 6;
             fold(conv, &bn, reorder)
         };
-        let stem = next(dense_layout);
+        let stem = next(dense_layout).into();
         let mut blocks = Vec::new();
         let mut inp = 32;
         for (t, c, n, s) in SETTINGS {
             for i in 0..n {
                 let stride = if i == 0 { s } else { 1 };
-                let expand = (t != 1).then(|| next(pointwise_layout));
+                let expand = (t != 1).then(|| next(pointwise_layout).into());
                 let depthwise = next(depthwise_layout);
-                let project = next(pointwise_layout);
+                let project = next(pointwise_layout).into();
                 blocks.push(Block { expand, depthwise, stride, project, residual: stride == 1 && inp == c });
                 inp = c;
             }
         }
-        let head = next(pointwise_layout);
+        let head = next(pointwise_layout).into();
         Ok(MobileNetV2 { stem, blocks, head })
     }
 
