@@ -25,7 +25,9 @@ use uavnav::adapter::onnx::engine::{locate_ort_library, OrtFactory, ORT_VERSION}
 use uavnav::models::mobilenet_v2::{CandleMobileNetV2, MobileNetV2};
 use uavnav::nn::kernels::{depthwise3x3, Activation, FeatureMap};
 
-const ROUNDS: usize = 5;
+// Nine rounds: on this shared 2-core machine single rounds of either runtime range over 2x, and
+// with five the verdict turned on one noisy round.
+const ROUNDS: usize = 9;
 const PAUSE: std::time::Duration = std::time::Duration::from_millis(200);
 
 fn main() {
