@@ -157,19 +157,27 @@ impl Output {
 unsafe impl Send for Output {}
 unsafe impl Sync for Output {}
 
-/// Stores a tile's sums, finished, for the columns of the panel at `j0` that exist; `row` and
-/// the epilogue's residual count from the block's first row.
-///
-/// # Safety
-/// `out` must have room for rows `row..row + R`, and no other task may write those columns of
-/// those rows.
-unsafe fn store_tile<const R: usize>(
-    sums: &[[f32; PANEL]; R],
+/// One tile of a block's product: rows `row..row + R` of the block's `lhs` (rows of `k`
+/// values) by panel `panel` of `weight`, finished into `out`. `row` and the epilogue's
+/// residual count from the block's first row.
+#[derive(Clone, Copy)]
+struct Tile<'a> {
+    lhs: &'a [f32],
+    weight: &'a PackedWeight,
+    panel: usize,
     out: Output,
     row: usize,
-    j0: usize,
-    epilogue: &Epilogue,
-) {
+    epilogue: &'a Epilogue<'a>,
+}
+
+/// Stores a tile's sums, finished, for the columns of its panel that exist.
+///
+/// # Safety
+/// `out` must have room for the tile's rows, and no other task may write those columns of
+/// those rows.
+unsafe fn store_tile<const R: usize>(sums: &[[f32; PANEL]; R], tile: Tile) {
+    let Tile { out, row, epilogue, .. } = tile;
+    let j0 = tile.panel * PANEL;
     let width = PANEL.min(out.n - j0);
     for (r, values) in sums.iter().enumerate() {
         for (c, v) in values[..width].iter().enumerate() {
@@ -186,19 +194,12 @@ unsafe fn store_tile<const R: usize>(
 /// go through [`store_tile`].
 ///
 /// # Safety
-/// The CPU has AVX2 and FMA; `lhs` holds rows `row..row + R` of `k` values; the rest as
-/// [`store_tile`].
+/// The CPU has AVX2 and FMA; `lhs` holds the tile's rows; the rest as [`store_tile`].
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn tile_avx2<const R: usize, const H: usize>(
-    lhs: &[f32],
-    weight: &PackedWeight,
-    panel: usize,
-    out: Output,
-    row: usize,
-    epilogue: &Epilogue,
-) {
+unsafe fn tile_avx2<const R: usize, const H: usize>(tile: Tile) {
     use std::arch::x86_64::*;
+    let Tile { lhs, weight, panel, out, row, epilogue } = tile;
     let k = weight.k;
     let j0 = panel * PANEL;
     let a = lhs[row * k..(row + R) * k].as_ptr();
@@ -227,7 +228,7 @@ unsafe fn tile_avx2<const R: usize, const H: usize>(
             }
         }
         // SAFETY: passed on from the caller.
-        unsafe { store_tile(&values, out, row, j0, epilogue) };
+        unsafe { store_tile(&values, tile) };
         return;
     }
     let (lo, hi) = (_mm256_setzero_ps(), _mm256_set1_ps(6.0));
@@ -257,32 +258,24 @@ unsafe fn tile_avx2<const R: usize, const H: usize>(
 ///
 /// # Safety
 /// As [`tile_avx2`] (`fast` only where the CPU has AVX2 and FMA).
-unsafe fn tile<const R: usize>(
-    fast: bool,
-    lhs: &[f32],
-    weight: &PackedWeight,
-    panel: usize,
-    out: Output,
-    row: usize,
-    epilogue: &Epilogue,
-) {
+unsafe fn tile<const R: usize>(fast: bool, tile: Tile) {
     #[cfg(target_arch = "x86_64")]
     if fast {
         // SAFETY: passed on from the caller.
         unsafe {
-            if out.n - panel * PANEL <= 8 {
-                tile_avx2::<R, 1>(lhs, weight, panel, out, row, epilogue);
+            if tile.out.n - tile.panel * PANEL <= 8 {
+                tile_avx2::<R, 1>(tile);
             } else {
-                tile_avx2::<R, 2>(lhs, weight, panel, out, row, epilogue);
+                tile_avx2::<R, 2>(tile);
             }
         }
         return;
     }
     let _ = fast;
-    let k = weight.k;
-    let sums = tile_sums::<R>(&lhs[row * k..(row + R) * k], k, weight.panel(panel));
+    let k = tile.weight.k;
+    let sums = tile_sums::<R>(&tile.lhs[tile.row * k..(tile.row + R) * k], k, tile.weight.panel(tile.panel));
     // SAFETY: passed on from the caller.
-    unsafe { store_tile(&sums, out, row, panel * PANEL, epilogue) };
+    unsafe { store_tile(&sums, tile) };
 }
 
 /// Whether this CPU runs the AVX2 and FMA kernels.
@@ -313,15 +306,16 @@ unsafe fn block_product(
         let mut row = 0;
         while row < rows {
             let count = TILE.min(rows - row);
+            let t = Tile { lhs, weight, panel, out, row, epilogue };
             // SAFETY: rows row..row + count are in the block; the rest is the caller's.
             unsafe {
                 match count {
-                    6 => tile::<6>(fast, lhs, weight, panel, out, row, epilogue),
-                    5 => tile::<5>(fast, lhs, weight, panel, out, row, epilogue),
-                    4 => tile::<4>(fast, lhs, weight, panel, out, row, epilogue),
-                    3 => tile::<3>(fast, lhs, weight, panel, out, row, epilogue),
-                    2 => tile::<2>(fast, lhs, weight, panel, out, row, epilogue),
-                    _ => tile::<1>(fast, lhs, weight, panel, out, row, epilogue),
+                    6 => tile::<6>(fast, t),
+                    5 => tile::<5>(fast, t),
+                    4 => tile::<4>(fast, t),
+                    3 => tile::<3>(fast, t),
+                    2 => tile::<2>(fast, t),
+                    _ => tile::<1>(fast, t),
                 }
             }
             row += count;
