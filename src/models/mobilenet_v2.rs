@@ -242,7 +242,11 @@ impl MobileNetV2 {
     /// # Errors
     /// An image smaller than 32x32.
     pub fn features(&self, image: &image::RgbImage) -> Result<Vec<f32>, ModelError> {
-        Ok(self.forward_map(&normalise(image)?).global_average())
+        let input = normalise(image)?;
+        // The layers run from inside the thread pool: called from outside it, each of the 52
+        // parallel layers would put this thread to sleep and wake it again. Lower medians in
+        // 11 of 16 alternated runs here, about a tenth.
+        Ok(rayon::scope(|_| self.forward_map(&input)).global_average())
     }
 }
 
