@@ -615,9 +615,8 @@ pub fn train(
         }
         epochs_done = checkpoint.state.epoch;
     } else if control.resume && out.join(WEIGHTS_FILE).exists() {
-        let text = std::fs::read_to_string(out.join(CONFIG_FILE)).map_err(io(&out.join(CONFIG_FILE)))?;
-        let saved: ModelConfig = serde_json::from_str(&text)
-            .map_err(|e| TrainError::Invalid(format!("{}: {e}", out.join(CONFIG_FILE).display())))?;
+        // Read within the bound and checked for this version's format, as a loaded model is.
+        let (saved, _) = crate::models::saved::read_config(out)?;
         if saved.config != config || saved.options.backbone != kind || saved.backbone_trained != options.fine_tune {
             return Err(TrainError::Invalid("the checkpoint in --out was trained with another configuration".into()));
         }

@@ -66,6 +66,23 @@ fn train_resume_and_fly_the_navigator() {
     let log = std::fs::read_to_string(b.join("log.csv")).unwrap();
     assert_eq!(log.lines().count(), 3, "{log}");
     assert_eq!(weights_of(&a), weights_of(&b), "resumed at an epoch's end");
+    // A finished model without its resume file (one that predates them) resumes from its
+    // config and weights; with its config.json cut short, --resume refuses it, naming the
+    // file, and leaves the weights as they were.
+    let old = dir.path().join("old");
+    train(&dataset, &old, &cache, "1", &[]);
+    std::fs::remove_file(old.join("resume.safetensors")).unwrap();
+    let before = weights_of(&old);
+    let config = old.join("config.json");
+    let intact = std::fs::read(&config).unwrap();
+    std::fs::write(&config, &intact[..intact.len() / 2]).unwrap();
+    let run = train_output(&dataset, &old, &cache, "2", &["--resume"]);
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(!run.status.success() && err.contains("config.json"), "{err}");
+    assert_eq!(before, weights_of(&old), "nothing lost");
+    std::fs::write(&config, &intact).unwrap();
+    let text = train(&dataset, &old, &cache, "2", &["--resume"]);
+    assert!(text.contains("resumed after epoch 1 from its weights"), "{text}");
     resume_in_slices(&dataset, &cache, &a, dir.path());
 
     // Refused without --resume; an unknown variant is named.
