@@ -82,7 +82,8 @@ impl PackedWeight {
         assert_eq!(weight.len(), k * n, "weight of {k} x {n}");
         let count = n.div_ceil(PANEL);
         let mut panels = vec![0.0; count * k * PANEL];
-        for (j0, panel) in (0..n).step_by(PANEL).zip(panels.chunks_exact_mut(k * PANEL)) {
+        // (With no inputs there is nothing to pack, and chunks must not be empty.)
+        for (j0, panel) in (0..n).step_by(PANEL).zip(panels.chunks_exact_mut((k * PANEL).max(1))) {
             let width = PANEL.min(n - j0);
             for (p, row) in panel.chunks_exact_mut(PANEL).enumerate() {
                 row[..width].copy_from_slice(&weight[p * n + j0..p * n + j0 + width]);
@@ -286,7 +287,7 @@ fn simd() -> bool {
     false
 }
 
-/// The product of a block of rows, `lhs` (rows of `k` values), by the panels `panels` of
+/// The product of a block of `rows` rows, `lhs` (rows of `k` values), by the panels `panels` of
 /// `weight`, finished into `out`: panel by panel, each over all the block's tiles, so that a
 /// panel is read once per block. The epilogue's residual counts from the block's first row.
 ///
@@ -295,13 +296,14 @@ fn simd() -> bool {
 /// `fast` only where the CPU has AVX2 and FMA.
 unsafe fn block_product(
     lhs: &[f32],
+    rows: usize,
     weight: &PackedWeight,
     panels: std::ops::Range<usize>,
     epilogue: &Epilogue,
     out: Output,
     fast: bool,
 ) {
-    let rows = lhs.len() / weight.k.max(1);
+    debug_assert_eq!(lhs.len(), rows * weight.k);
     for panel in panels {
         let mut row = 0;
         while row < rows {
@@ -365,7 +367,7 @@ fn finished_product(
         unsafe {
             let out = out.skip(rows.start * n);
             let panels = group * group_panels..((group + 1) * group_panels).min(panels);
-            block_product(&lhs[rows.start * k..rows.end * k], weight, panels, &epilogue, out, fast);
+            block_product(&lhs[rows.start * k..rows.end * k], rows.len(), weight, panels, &epilogue, out, fast);
         }
     });
     // SAFETY: the tasks above wrote every element: the blocks cover rows 0..m, the groups
@@ -591,7 +593,7 @@ pub fn conv3x3(
         // them; `fast` was checked on this CPU.
         unsafe {
             let out = Output { ptr: row.as_mut_ptr().cast::<f32>(), n };
-            block_product(&columns, weight, 0..n.div_ceil(PANEL), &epilogue, out, fast);
+            block_product(&columns, out_w, weight, 0..n.div_ceil(PANEL), &epilogue, out, fast);
         }
     });
     // SAFETY: every output row was written whole: its tiles cover its out_w pixels, each for
@@ -709,7 +711,8 @@ mod tests {
     /// each sum is one chain of fused multiply-adds in input order.
     #[test]
     fn the_product_is_exact_on_every_tile_shape_and_path() {
-        for (m, k, n) in [(1, 3, 5), (5, 17, 24), (13, 40, 40), (49, 96, 16), (64, 7, 33)] {
+        // No inputs at all (k = 0) leaves the bias alone, and writes every value still.
+        for (m, k, n) in [(1, 3, 5), (5, 17, 24), (13, 40, 40), (49, 96, 16), (64, 7, 33), (4, 0, 20)] {
             let lhs: Vec<f32> = (0..m * k).map(|i| pseudo(i + 11)).collect();
             let raw: Vec<f32> = (0..k * n).map(|i| pseudo(i + 5)).collect();
             let residual: Vec<f32> = (0..m * n).map(|i| pseudo(i + 3)).collect();
