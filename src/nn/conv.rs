@@ -19,7 +19,7 @@ use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 /// Output side of a convolution.
-fn output_side(n: usize, k: usize, stride: usize) -> usize {
+pub(crate) fn output_side(n: usize, k: usize, stride: usize) -> usize {
     (n + 2 * ((k - 1) / 2) - k) / stride + 1
 }
 

@@ -15,6 +15,8 @@
 
 use rayon::prelude::*;
 
+use super::conv::output_side;
+
 /// A feature map, channels last: `data[(y * width + x) * channels + c]`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FeatureMap {
@@ -495,11 +497,6 @@ unsafe fn depthwise_row_avx2(
     }
 }
 
-/// Output side of a 3x3 convolution, pad 1.
-fn strided(side: usize, stride: usize) -> usize {
-    (side - 1) / stride + 1
-}
-
 /// 3x3 depthwise convolution, pad 1: `weight` is `[9 taps][channels]`.
 pub fn depthwise3x3(
     input: &FeatureMap,
@@ -508,7 +505,7 @@ pub fn depthwise3x3(
     stride: usize,
     activation: Activation,
 ) -> FeatureMap {
-    let (out_h, out_w) = (strided(input.height, stride), strided(input.width, stride));
+    let (out_h, out_w) = (output_side(input.height, 3, stride), output_side(input.width, 3, stride));
     let c = input.channels;
     assert!(weight.len() == 9 * c && bias.len() == c, "depthwise operand sizes");
     let fast = simd();
@@ -547,7 +544,7 @@ pub fn conv3x3(
     stride: usize,
     activation: Activation,
 ) -> FeatureMap {
-    let (out_h, out_w) = (strided(input.height, stride), strided(input.width, stride));
+    let (out_h, out_w) = (output_side(input.height, 3, stride), output_side(input.width, 3, stride));
     let cin = input.channels;
     let patch = 9 * cin;
     assert_eq!(weight.k, patch, "3x3 convolution input channels");
