@@ -37,6 +37,8 @@ pub enum PolicyError {
     Start(String),
     #[error("no answer within {seconds} s")]
     Timeout { seconds: f64 },
+    #[error("not ready within {seconds} s of starting")]
+    StartTimeout { seconds: f64 },
     #[error("policy process exited: {0}")]
     Exited(String),
     #[error("unparseable answer {line:?}: {reason}")]

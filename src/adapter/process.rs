@@ -17,7 +17,9 @@
 //! counter-clockwise from east. On the `paper` track the reset carries no `start`, `end`,
 //! `route` or `crs`, and `position_dr` is relative to the start (the moves alone). `frames` holds the last K frames, oldest first, the current one
 //! last; `candidates` appears only when the run asks for candidate sets. Frames are PNG files
-//! that stay readable until the next step. A step that takes longer than the timeout, a process
+//! that stay readable until the next step. A freshly started process has the start timeout to
+//! answer its first reset (an interpreter, its imports and its weights load in that time);
+//! every later answer has the step timeout. A step that takes longer than the timeout, a process
 //! that exits, a line that is not JSON or an answer of the wrong shape fails the flight with
 //! that reason; the process is killed and a fresh one serves the next flight.
 
@@ -44,8 +46,11 @@ pub struct ProcessConfig {
     pub command: Vec<String>,
     /// Where frame files are written (one folder per process).
     pub work_dir: PathBuf,
-    /// Longest wait for any answer.
+    /// Longest wait for an answer.
     pub timeout: Duration,
+    /// Longest wait for a freshly started process's first answer (the reset of its first
+    /// flight), which includes the program's start-up.
+    pub start_timeout: Duration,
     /// Candidate images per step, for matching policies.
     pub candidates: Option<usize>,
     /// The sandbox each flight's process runs in; `None` runs it unconfined, one process per
@@ -189,6 +194,7 @@ pub struct ProcessPolicy {
     /// The process serving the current flight; in the sandbox, none between flights.
     running: Option<Running>,
     timeout: Duration,
+    start_timeout: Duration,
     dir: PathBuf,
     stderr_path: PathBuf,
     candidate_dir: PathBuf,
@@ -202,6 +208,8 @@ struct Running {
     child: Child,
     stdin: Option<ChildStdin>,
     lines: Receiver<Line>,
+    /// No answer read yet: the next wait is the start timeout's.
+    starting: bool,
 }
 
 impl Running {
@@ -227,6 +235,7 @@ impl ProcessPolicy {
             sandbox: config.sandbox.clone(),
             running: None,
             timeout: config.timeout,
+            start_timeout: config.start_timeout,
             stderr_path: dir.join("stderr.log"),
             dir,
             candidate_dir,
@@ -280,7 +289,7 @@ impl ProcessPolicy {
             }
             let _ = sender.send(Line::Closed);
         });
-        self.running = Some(Running { child, stdin, lines });
+        self.running = Some(Running { child, stdin, lines, starting: true });
         Ok(())
     }
 
@@ -339,7 +348,13 @@ impl ProcessPolicy {
         if written.is_err() {
             return Err(self.exit_reason());
         }
-        match running.lines.recv_timeout(self.timeout) {
+        let (wait, timed_out) = if running.starting {
+            (self.start_timeout, PolicyError::StartTimeout { seconds: self.start_timeout.as_secs_f64() })
+        } else {
+            (self.timeout, PolicyError::Timeout { seconds: self.timeout.as_secs_f64() })
+        };
+        running.starting = false;
+        match running.lines.recv_timeout(wait) {
             Ok(Line::Text(line)) => serde_json::from_str(&line)
                 .map_err(|e| PolicyError::Garbage { line: truncate(&line), reason: e.to_string() }),
             Ok(Line::TooLong) => {
@@ -349,7 +364,7 @@ impl ProcessPolicy {
             Ok(Line::Closed) | Err(RecvTimeoutError::Disconnected) => Err(self.exit_reason()),
             Err(RecvTimeoutError::Timeout) => {
                 running.kill();
-                Err(PolicyError::Timeout { seconds: self.timeout.as_secs_f64() })
+                Err(timed_out)
             }
         }
     }

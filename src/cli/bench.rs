@@ -109,6 +109,10 @@ pub struct BenchArgs {
     /// Longest wait for an external policy's answer, seconds
     #[arg(long, default_value_t = 10.0)]
     step_timeout: f64,
+    /// Longest wait for a freshly started external policy to answer its first reset, seconds:
+    /// its start-up (interpreter, imports, weights) counts here, not against --step-timeout
+    #[arg(long, default_value_t = 60.0)]
+    start_timeout: f64,
     /// Run a process: policy in a bubblewrap sandbox, a fresh one per flight (the default when
     /// bwrap is installed): no network, nothing of the host but the system, its own folders and
     /// its frames, limited memory, processes and CPU time
@@ -271,15 +275,15 @@ fn factory(args: &BenchArgs, world: &World, work_dir: &Path) -> Result<Box<dyn P
         }
         model => match model.strip_prefix("process:") {
             Some(command) => {
-                if !(args.step_timeout.is_finite() && args.step_timeout > 0.0) {
-                    bail!("--step-timeout must be a positive number of seconds");
-                }
+                let timeout = positive_seconds("--step-timeout", args.step_timeout)?;
+                let start_timeout = positive_seconds("--start-timeout", args.start_timeout)?;
                 let mut command: Vec<String> = command.split_whitespace().map(str::to_string).collect();
                 let sandbox = sandbox(args, &mut command, world)?;
                 Box::new(ProcessFactory::new(ProcessConfig {
                     command,
                     work_dir: work_dir.to_path_buf(),
-                    timeout: Duration::from_secs_f64(args.step_timeout),
+                    timeout,
+                    start_timeout,
                     candidates: args.candidates,
                     sandbox,
                 })?)
@@ -290,6 +294,14 @@ fn factory(args: &BenchArgs, world: &World, work_dir: &Path) -> Result<Box<dyn P
         },
     };
     Ok(if args.homing { Box::new(HomingFactory::new(inner, HomingOptions::default())) } else { inner })
+}
+
+/// A wait given in seconds on the command line, refused unless positive and representable.
+fn positive_seconds(flag: &str, seconds: f64) -> Result<Duration> {
+    match Duration::try_from_secs_f64(seconds) {
+        Ok(wait) if seconds > 0.0 => Ok(wait),
+        _ => bail!("{flag} must be a positive number of seconds, not {seconds}"),
+    }
 }
 
 fn frozen_mobilenet_v2(weights: &Path) -> Result<Frozen> {

@@ -180,15 +180,19 @@ fn the_documented_example_policy_scores_through_the_process_protocol() {
     assert!(leftovers.iter().all(|n| !n.to_string_lossy().starts_with('.')), "{leftovers:?}");
 }
 
-/// A policy that behaves by flight: 0 mod 4 flies, 1 crashes, 2 hangs, 3 prints garbage;
-/// `shape` answers a wrong shape on flight 5.
+/// A policy that starts slower than a step may take (as one loading its weights does), then
+/// behaves by flight: 0 mod 4 flies, 1 crashes, 2 hangs at a step, 3 prints garbage; flight 4
+/// never gets ready, flight 8 answers a wrong shape.
 const FLAKY: &str = r#"
 import json, math, sys, time
+time.sleep(2.2)
 flight = None
 for line in sys.stdin:
     m = json.loads(line)
     if m["type"] == "reset":
         flight, end = m["flight_id"], m["end"]
+        if flight == 4:
+            time.sleep(30)
         print(json.dumps({"type": "ready"}), flush=True)
     elif m["type"] == "step":
         if flight % 4 == 1 and m["step"] == 2:
@@ -214,15 +218,21 @@ fn misbehaving_policies_fail_their_flights_with_the_reason_and_the_run_goes_on()
     let script = write_policy(dir.path(), "flaky.py", FLAKY);
     let out = dir.path().join("flaky");
     let model = format!("process:python3 {}", script.display());
-    let text = ok(bench(&dataset, &model, &out, &["--step-timeout", "1", "--threads", "2"]));
+    let text = ok(bench(
+        &dataset,
+        &model,
+        &out,
+        &["--sandbox", "--step-timeout", "2", "--start-timeout", "8", "--threads", "2"],
+    ));
     assert!(text.contains("failed by the policy"), "{text}");
     let flights = terminations(&results(&out));
     assert_eq!(flights.len(), 9);
     for (id, termination) in &flights {
         let expected = match id {
+            4 => "reset: not ready within 8 s of starting",
             8 => "wrong answer shape",
             id if id % 4 == 1 => "exited",
-            id if id % 4 == 2 => "no answer within 1 s",
+            id if id % 4 == 2 => "no answer within 2 s",
             id if id % 4 == 3 => "unparseable answer",
             _ => "",
         };
@@ -337,6 +347,8 @@ fn bad_benchmark_inputs_are_refused_naming_the_problem() {
             "not the dataset's map",
         ),
         (vec!["--model".into(), "oracle".into(), "--candidates".into(), "9".into()], "--candidates"),
+        (vec!["--model".into(), "process:python3".into(), "--start-timeout".into(), "1e30".into()], "--start-timeout"),
+        (vec!["--model".into(), "process:python3".into(), "--step-timeout".into(), "0".into()], "--step-timeout"),
     ];
     for (args, expected) in cases {
         let run =
