@@ -16,7 +16,9 @@ so one policy runs unchanged in the environment (training, rollouts) and as a su
         Straight().run()
 
 This module needs only numpy and Pillow: it does not load the simulator, so it starts fast
-inside the benchmark's sandbox.
+inside the benchmark's sandbox. Each sandboxed flight starts a fresh process; what the script
+does before its first answer (imports, loading weights) counts against ``bench
+--start-timeout`` (60 s by default), each later answer against ``--step-timeout`` (10 s).
 """
 
 from __future__ import annotations
