@@ -80,6 +80,14 @@ fn train_resume_and_fly_the_navigator() {
     let err = String::from_utf8_lossy(&run.stderr);
     assert!(!run.status.success() && err.contains("config.json"), "{err}");
     assert_eq!(before, weights_of(&old), "nothing lost");
+    // Of another format (a later version's), it is refused by its tag, not misread.
+    let text = String::from_utf8(intact.clone()).unwrap();
+    assert!(text.contains(uavnav::models::saved::MODEL_FORMAT), "{text}");
+    std::fs::write(&config, text.replace(uavnav::models::saved::MODEL_FORMAT, "uavnav-navigator/99")).unwrap();
+    let run = train_output(&dataset, &old, &cache, "2", &["--resume"]);
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(!run.status.success() && err.contains("config.json") && err.contains("uavnav-navigator/99"), "{err}");
+    assert_eq!(before, weights_of(&old), "nothing lost");
     std::fs::write(&config, &intact).unwrap();
     let text = train(&dataset, &old, &cache, "2", &["--resume"]);
     assert!(text.contains("resumed after epoch 1 from its weights"), "{text}");
