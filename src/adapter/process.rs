@@ -348,12 +348,8 @@ impl ProcessPolicy {
         if written.is_err() {
             return Err(self.exit_reason());
         }
-        let (wait, timed_out) = if running.starting {
-            (self.start_timeout, PolicyError::StartTimeout { seconds: self.start_timeout.as_secs_f64() })
-        } else {
-            (self.timeout, PolicyError::Timeout { seconds: self.timeout.as_secs_f64() })
-        };
-        running.starting = false;
+        let starting = std::mem::take(&mut running.starting);
+        let wait = if starting { self.start_timeout } else { self.timeout };
         match running.lines.recv_timeout(wait) {
             Ok(Line::Text(line)) => serde_json::from_str(&line)
                 .map_err(|e| PolicyError::Garbage { line: truncate(&line), reason: e.to_string() }),
@@ -364,7 +360,8 @@ impl ProcessPolicy {
             Ok(Line::Closed) | Err(RecvTimeoutError::Disconnected) => Err(self.exit_reason()),
             Err(RecvTimeoutError::Timeout) => {
                 running.kill();
-                Err(timed_out)
+                let seconds = wait.as_secs_f64();
+                Err(if starting { PolicyError::StartTimeout { seconds } } else { PolicyError::Timeout { seconds } })
             }
         }
     }

@@ -3,7 +3,7 @@
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use anyhow::{bail, Context as _, Result};
 use clap::Args;
@@ -275,8 +275,8 @@ fn factory(args: &BenchArgs, world: &World, work_dir: &Path) -> Result<Box<dyn P
         }
         model => match model.strip_prefix("process:") {
             Some(command) => {
-                let timeout = positive_seconds("--step-timeout", args.step_timeout)?;
-                let start_timeout = positive_seconds("--start-timeout", args.start_timeout)?;
+                let timeout = super::wait("--step-timeout", args.step_timeout, 1.0)?;
+                let start_timeout = super::wait("--start-timeout", args.start_timeout, 1.0)?;
                 let mut command: Vec<String> = command.split_whitespace().map(str::to_string).collect();
                 let sandbox = sandbox(args, &mut command, world)?;
                 Box::new(ProcessFactory::new(ProcessConfig {
@@ -294,14 +294,6 @@ fn factory(args: &BenchArgs, world: &World, work_dir: &Path) -> Result<Box<dyn P
         },
     };
     Ok(if args.homing { Box::new(HomingFactory::new(inner, HomingOptions::default())) } else { inner })
-}
-
-/// A wait given in seconds on the command line, refused unless positive and representable.
-fn positive_seconds(flag: &str, seconds: f64) -> Result<Duration> {
-    match Duration::try_from_secs_f64(seconds) {
-        Ok(wait) if seconds > 0.0 => Ok(wait),
-        _ => bail!("{flag} must be a positive number of seconds, not {seconds}"),
-    }
 }
 
 fn frozen_mobilenet_v2(weights: &Path) -> Result<Frozen> {

@@ -212,6 +212,15 @@ struct AugmentArgs {
     files: Vec<PathBuf>,
 }
 
+/// A wait given on the command line as `value` units of `unit_s` seconds, refused unless
+/// positive and within what a `Duration` holds (`Duration::from_secs_f64` would panic).
+pub(crate) fn wait(flag: &str, value: f64, unit_s: f64) -> Result<Duration> {
+    match Duration::try_from_secs_f64(value * unit_s) {
+        Ok(wait) if value > 0.0 => Ok(wait),
+        _ => anyhow::bail!("{flag} must be a positive number that a duration can hold, not {value}"),
+    }
+}
+
 pub(crate) fn bar(length: u64, what: &str) -> ProgressBar {
     let bar = ProgressBar::new(length);
     let style = ProgressStyle::with_template("{prefix} [{bar:40}] {pos}/{len} {per_sec} eta {eta}")

@@ -186,8 +186,11 @@ pub fn run_train(args: TrainArgs) -> Result<ExitCode> {
     }
     let control = Control {
         resume: args.resume,
-        checkpoint_every: (args.checkpoint_minutes > 0.0)
-            .then(|| std::time::Duration::from_secs_f64(args.checkpoint_minutes * 60.0)),
+        checkpoint_every: if args.checkpoint_minutes > 0.0 {
+            Some(super::wait("--checkpoint-minutes", args.checkpoint_minutes, 60.0)?)
+        } else {
+            None
+        },
         max_batches: args.max_batches,
     };
     let options = TrainOptions {

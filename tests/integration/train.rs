@@ -67,27 +67,25 @@ fn train_resume_and_fly_the_navigator() {
     assert_eq!(log.lines().count(), 3, "{log}");
     assert_eq!(weights_of(&a), weights_of(&b), "resumed at an epoch's end");
     // A finished model without its resume file (one that predates them) resumes from its
-    // config and weights; with its config.json cut short, --resume refuses it, naming the
-    // file, and leaves the weights as they were.
+    // config and weights. With its config.json cut short, or of another format (a later
+    // version's, refused by its tag, not misread), --resume refuses it, naming the file, and
+    // leaves the weights as they were.
     let old = dir.path().join("old");
     train(&dataset, &old, &cache, "1", &[]);
     std::fs::remove_file(old.join("resume.safetensors")).unwrap();
     let before = weights_of(&old);
     let config = old.join("config.json");
     let intact = std::fs::read(&config).unwrap();
-    std::fs::write(&config, &intact[..intact.len() / 2]).unwrap();
-    let run = train_output(&dataset, &old, &cache, "2", &["--resume"]);
-    let err = String::from_utf8_lossy(&run.stderr);
-    assert!(!run.status.success() && err.contains("config.json"), "{err}");
-    assert_eq!(before, weights_of(&old), "nothing lost");
-    // Of another format (a later version's), it is refused by its tag, not misread.
     let text = String::from_utf8(intact.clone()).unwrap();
     assert!(text.contains(uavnav::models::saved::MODEL_FORMAT), "{text}");
-    std::fs::write(&config, text.replace(uavnav::models::saved::MODEL_FORMAT, "uavnav-navigator/99")).unwrap();
-    let run = train_output(&dataset, &old, &cache, "2", &["--resume"]);
-    let err = String::from_utf8_lossy(&run.stderr);
-    assert!(!run.status.success() && err.contains("config.json") && err.contains("uavnav-navigator/99"), "{err}");
-    assert_eq!(before, weights_of(&old), "nothing lost");
+    let retagged = text.replace(uavnav::models::saved::MODEL_FORMAT, "uavnav-navigator/99");
+    for (bad, named) in [(&intact[..intact.len() / 2], "config.json"), (retagged.as_bytes(), "uavnav-navigator/99")] {
+        std::fs::write(&config, bad).unwrap();
+        let run = train_output(&dataset, &old, &cache, "2", &["--resume"]);
+        let err = String::from_utf8_lossy(&run.stderr);
+        assert!(!run.status.success() && err.contains("config.json") && err.contains(named), "{err}");
+        assert_eq!(before, weights_of(&old), "nothing lost");
+    }
     std::fs::write(&config, &intact).unwrap();
     let text = train(&dataset, &old, &cache, "2", &["--resume"]);
     assert!(text.contains("resumed after epoch 1 from its weights"), "{text}");
@@ -105,6 +103,17 @@ fn train_resume_and_fly_the_navigator() {
         .output()
         .unwrap();
     assert!(String::from_utf8_lossy(&run.stderr).contains("no-heads"));
+    // A checkpoint interval too long for a duration is refused by name, not a panic.
+    let run = uavnav()
+        .args(["train", "--dataset"])
+        .arg(&dataset)
+        .arg("--out")
+        .arg(dir.path().join("x"))
+        .args(["--checkpoint-minutes", "1e300"])
+        .output()
+        .unwrap();
+    assert_eq!(run.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&run.stderr).contains("--checkpoint-minutes"));
 
     fly(&dataset, &a, &dir.path().join("bench"));
 }
