@@ -288,7 +288,10 @@ impl AngleRobust {
             let qkv = layer.qkv.forward(&h)?.reshape((batch, tokens, 3, heads, head_dim))?.permute((2, 0, 3, 1, 4))?;
             let (q, k, v) = (qkv.get(0)?.contiguous()?, qkv.get(1)?.contiguous()?, qkv.get(2)?.contiguous()?);
             let scores = (q.matmul(&k.t()?)? / (head_dim as f64).sqrt())?.broadcast_add(&mask)?;
-            let attention = candle_nn::ops::softmax_last_dim(&scores)?;
+            // candle-nn's fused `softmax_last_dim` has no backward pass (`apply_op1_no_bwd`), so
+            // with it queries and keys never trained; this softmax is built from
+            // differentiable ops.
+            let attention = candle_nn::ops::softmax(&scores, D::Minus1)?;
             let attention = self.dropout.forward(&attention, rng.as_deref_mut())?;
             let mixed = attention.matmul(&v)?.permute((0, 2, 1, 3))?.reshape((batch, tokens, w))?;
             let mixed = self.dropout.forward(&layer.out.forward(&mixed)?, rng.as_deref_mut())?;
@@ -529,6 +532,12 @@ mod tests {
         let (loss, _) = model.loss(&out, &angle, &classes, &classes).unwrap();
         let grads = loss.backward().unwrap();
         let data = varmap.data().lock().unwrap();
+        // The queries' and keys' rows of qkv: their gradient passes through the softmax.
+        let qkv = grads.get(data["layers.0.qkv.weight"].as_tensor()).unwrap().narrow(0, 0, 32).unwrap();
+        assert!(
+            qkv.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 0.0,
+            "no gradient through attention"
+        );
         for name in [
             "image_proj.weight",
             "displacement_proj.weight",
