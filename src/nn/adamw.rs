@@ -110,6 +110,104 @@ impl Optimizer for AdamW {
     }
 }
 
+/// The same AdamW on variables packed end to end in one buffer, updated in one parallel pass
+/// over memory. Each element takes the operations of [`AdamW::step`] in its order and at its
+/// precision (candle's scalar ops are `x * a + b` in f32), so both give the same bits.
+pub struct FlatAdamW {
+    /// Length of each variable, in packing order: the `i` of the moments `m.{i}` and `v.{i}`.
+    lengths: Vec<usize>,
+    m: Vec<f32>,
+    v: Vec<f32>,
+    step_t: usize,
+    params: ParamsAdamW,
+}
+
+impl FlatAdamW {
+    /// An optimiser for variables of `lengths` values, packed in that order.
+    pub fn new(lengths: Vec<usize>, params: ParamsAdamW) -> FlatAdamW {
+        let total = lengths.iter().sum();
+        FlatAdamW { lengths, m: vec![0.0; total], v: vec![0.0; total], step_t: 0, params }
+    }
+
+    pub fn steps(&self) -> usize {
+        self.step_t
+    }
+
+    pub fn set_learning_rate(&mut self, lr: f64) {
+        self.params.lr = lr;
+    }
+
+    /// One step of `values` by `grads` (both packed as the lengths say).
+    ///
+    /// # Panics
+    /// Buffers of another length than the variables': a caller's bug.
+    pub fn step(&mut self, values: &mut [f32], grads: &[f32]) {
+        assert!(values.len() == self.m.len() && grads.len() == self.m.len(), "FlatAdamW: buffers of another size");
+        use rayon::prelude::*;
+        self.step_t += 1;
+        let ParamsAdamW { lr, beta1, beta2, eps, weight_decay } = self.params;
+        let correct_m = (1f64 / (1f64 - beta1.powi(self.step_t as i32))) as f32;
+        let correct_v = (1f64 / (1f64 - beta2.powi(self.step_t as i32))) as f32;
+        let (b1, rest1, b2, rest2) = (beta1 as f32, (1.0 - beta1) as f32, beta2 as f32, (1.0 - beta2) as f32);
+        let (eps, decay, lr) = (eps as f32, (1f64 - lr * weight_decay) as f32, lr as f32);
+        const BLOCK: usize = 1 << 14;
+        values
+            .par_chunks_mut(BLOCK)
+            .zip(grads.par_chunks(BLOCK))
+            .zip(self.m.par_chunks_mut(BLOCK))
+            .zip(self.v.par_chunks_mut(BLOCK))
+            .for_each(|(((x, g), m), v)| {
+                for (((x, &g), m), v) in x.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+                    *m = (*m * b1 + 0.0) + (g * rest1 + 0.0);
+                    *v = (*v * b2 + 0.0) + ((g * g) * rest2 + 0.0);
+                    let step = (*m * correct_m + 0.0) / ((*v * correct_v + 0.0).sqrt() * 1.0 + eps);
+                    *x = (*x * decay + 0.0) - (step * lr + 0.0);
+                }
+            });
+    }
+
+    /// The moments as tensors named as [`AdamW::state`] names them.
+    ///
+    /// # Errors
+    /// Candle errors.
+    pub fn state(&self) -> Result<HashMap<String, Tensor>> {
+        let mut out = HashMap::new();
+        let mut start = 0;
+        for (i, &n) in self.lengths.iter().enumerate() {
+            let cpu = &candle_core::Device::Cpu;
+            out.insert(format!("m.{i}"), Tensor::from_slice(&self.m[start..start + n], n, cpu)?);
+            out.insert(format!("v.{i}"), Tensor::from_slice(&self.v[start..start + n], n, cpu)?);
+            start += n;
+        }
+        Ok(out)
+    }
+
+    /// Restores moments saved by either optimiser, and the step count.
+    ///
+    /// # Errors
+    /// A missing moment or one of another size than its variable.
+    pub fn restore(&mut self, state: &HashMap<String, Tensor>, steps: usize) -> Result<()> {
+        let mut start = 0;
+        for (i, &n) in self.lengths.iter().enumerate() {
+            for (name, moment) in [(format!("m.{i}"), &mut self.m), (format!("v.{i}"), &mut self.v)] {
+                let tensor =
+                    state.get(&name).ok_or_else(|| candle_core::Error::Msg(format!("no optimiser moment {name}")))?;
+                if tensor.elem_count() != n {
+                    return Err(candle_core::Error::Msg(format!(
+                        "optimiser moment {name} has shape {:?}, its variable {n} values",
+                        tensor.dims()
+                    )));
+                }
+                let values = tensor.flatten_all()?.to_dtype(candle_core::DType::F32)?.to_vec1::<f32>()?;
+                moment[start..start + n].copy_from_slice(&values);
+            }
+            start += n;
+        }
+        self.step_t = steps;
+        Ok(())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use candle_core::{DType, Device, Tensor};
@@ -206,5 +304,44 @@ mod tests {
         assert!(err.contains("v.1") && err.contains("[4]"), "{err}");
         state.remove("v.1");
         assert!(a.restore(&state, 3).err().unwrap().to_string().contains("no optimiser moment v.1"));
+    }
+
+    #[test]
+    fn the_packed_optimiser_steps_like_the_tensor_one_bit_for_bit() {
+        let ours = vars(11);
+        let mut a = AdamW::new(ours.clone(), PARAMS).unwrap();
+        let lengths: Vec<usize> = ours.iter().map(|v| v.elem_count()).collect();
+        let mut flat = FlatAdamW::new(lengths, PARAMS);
+        let mut values: Vec<f32> =
+            ours.iter().flat_map(|v| v.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap()).collect();
+        for step in 0..6 {
+            let lr = 0.05 / (1.0 + step as f64);
+            a.set_learning_rate(lr);
+            flat.set_learning_rate(lr);
+            // The gradients at the flat copy's values, taken through candle on a scratch copy.
+            let scratch = vars(11);
+            let mut start = 0;
+            for v in &scratch {
+                let n = v.elem_count();
+                v.set(&Tensor::from_slice(&values[start..start + n], v.shape(), &Device::Cpu).unwrap()).unwrap();
+                start += n;
+            }
+            let grads = loss(&scratch, step).backward().unwrap();
+            let g: Vec<f32> = scratch
+                .iter()
+                .flat_map(|v| grads.get(v).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap())
+                .collect();
+            flat.step(&mut values, &g);
+            a.backward_step(&loss(&ours, step)).unwrap();
+        }
+        let want: Vec<u32> = bits(&ours);
+        assert_eq!(values.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), want);
+        // The moments cross over: the tensor optimiser's state restores the flat one.
+        let mut again = FlatAdamW::new(ours.iter().map(|v| v.elem_count()).collect(), PARAMS);
+        again.restore(&a.state().unwrap(), a.steps()).unwrap();
+        let (s1, s2) = (again.state().unwrap(), flat.state().unwrap());
+        for (name, t) in &s1 {
+            assert_eq!(t.to_vec1::<f32>().unwrap(), s2[name].to_vec1::<f32>().unwrap(), "{name}");
+        }
     }
 }
