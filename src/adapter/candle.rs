@@ -13,9 +13,9 @@ use candle_core::{Device, Tensor};
 use super::{class_centroid, Answer, Briefing, Needs, Observation, Policy, PolicyError, PolicyFactory};
 use crate::dataset::manifest::sha256_file;
 use crate::geo::MapPoint;
-use crate::models::angle_robust::AngleRobust;
 use crate::models::backbone::{BackboneKind, Frozen};
 use crate::models::classifier::{self, Classifier, CLASSIFIER_FORMAT};
+use crate::models::head::{PackedHead, Workspace};
 use crate::models::saved::{
     load_config_file, read_weights, ConfigFile, Loaded, ModelConfig, SavedError, StepWindow, BACKBONE_FILE,
 };
@@ -24,7 +24,7 @@ struct Shared {
     name: String,
     files: BTreeMap<String, String>,
     backbone: Frozen,
-    model: AngleRobust,
+    head: PackedHead,
     config: ModelConfig,
 }
 
@@ -74,7 +74,7 @@ impl NavigatorFactory {
         backbone_override: Option<&Path>,
     ) -> Result<NavigatorFactory, PolicyError> {
         let start = |e: SavedError| PolicyError::Start(e.to_string());
-        let Loaded { model, config, mut files } = load_config_file(dir, file).map_err(start)?;
+        let Loaded { head, config, mut files, .. } = load_config_file(dir, file).map_err(start)?;
         let kind = BackboneKind::parse(&config.backbone)
             .ok_or_else(|| PolicyError::Start(format!("{}: unknown backbone {:?}", dir.display(), config.backbone)))?;
         if config.backbone_trained {
@@ -85,19 +85,19 @@ impl NavigatorFactory {
             let backbone = Frozen::from_tensors(kind, tensors)
                 .map_err(|e| PolicyError::Start(format!("{}: {e}", path.display())))?;
             files.insert(BACKBONE_FILE.to_string(), sha256);
-            return NavigatorFactory::with_backbone(dir, model, config, files, backbone);
+            return NavigatorFactory::with_backbone(dir, head, config, files, backbone);
         }
         let weights = backbone_override
             .map(Path::to_path_buf)
             .or_else(|| config.options.backbone_weights.as_ref().map(PathBuf::from))
             .ok_or_else(|| PolicyError::Start(format!("{}: the model names no backbone weights", dir.display())))?;
         let backbone = verified_backbone(kind, &weights, &config.backbone_sha256, dir)?;
-        NavigatorFactory::with_backbone(dir, model, config, files, backbone)
+        NavigatorFactory::with_backbone(dir, head, config, files, backbone)
     }
 
     fn with_backbone(
         dir: &Path,
-        model: AngleRobust,
+        head: PackedHead,
         config: ModelConfig,
         files: BTreeMap<String, String>,
         backbone: Frozen,
@@ -114,7 +114,7 @@ impl NavigatorFactory {
         // `files` holds the digests of the bytes the model's own files were loaded from.
         // Frozen backbone weights outside the directory are covered by `config.json`, which
         // holds their sha256 (checked above).
-        Ok(NavigatorFactory { shared: Arc::new(Shared { name, files, backbone, model, config }) })
+        Ok(NavigatorFactory { shared: Arc::new(Shared { name, files, backbone, head, config }) })
     }
 }
 
@@ -129,7 +129,12 @@ impl PolicyFactory for NavigatorFactory {
         self.shared.files.clone()
     }
     fn create(&self) -> Result<Box<dyn Policy>, PolicyError> {
-        Ok(Box::new(Navigator { shared: self.shared.clone(), frames: StepWindow::default(), end: Vec::new() }))
+        Ok(Box::new(Navigator {
+            shared: self.shared.clone(),
+            frames: StepWindow::default(),
+            end: Vec::new(),
+            workspace: Workspace::default(),
+        }))
     }
 }
 
@@ -138,6 +143,7 @@ struct Navigator {
     /// Features and dead-reckoned positions of the last K frames.
     frames: StepWindow,
     end: Vec<f32>,
+    workspace: Workspace,
 }
 
 fn model_error(e: impl std::fmt::Display) -> PolicyError {
@@ -156,7 +162,8 @@ impl Policy for Navigator {
         let features = self.shared.backbone.features(&current.image).map_err(model_error)?;
         let p = current.position_dr;
         self.frames.push(features, (p.x_m, p.y_m), self.shared.config.config.frames);
-        let heading_deg = self.frames.heading(&self.shared.model, &self.end).map_err(model_error)?;
+        let heading_deg =
+            self.frames.heading(&self.shared.head, &mut self.workspace, &self.end).map_err(model_error)?;
         Ok(Answer::Heading { heading_deg })
     }
 }

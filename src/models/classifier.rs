@@ -124,7 +124,7 @@ pub fn load(
             saved.config.classes
         )));
     }
-    let (model, files) = file.build_with_weights(dir, |vb| Classifier::new(saved.config, vb))?;
+    let (model, files, _) = file.build_with_weights(dir, |vb| Classifier::new(saved.config, vb))?;
     Ok((model, saved, files))
 }
 

@@ -15,6 +15,7 @@ use sha2::{Digest, Sha256};
 
 use super::angle_robust::{AngleRobust, Config, Variant};
 use super::backbone::BackboneKind;
+use super::head::{Input, PackedHead, Workspace};
 
 pub const CONFIG_FILE: &str = "config.json";
 pub const WEIGHTS_FILE: &str = "model.safetensors";
@@ -207,29 +208,38 @@ impl StepWindow {
         }
     }
 
-    /// The heading (degrees, clockwise from north) `model` commands for this window and `end`.
+    /// The heading (degrees, clockwise from north) `head` commands for this window and `end`,
+    /// computed in `workspace` (kept by the caller from step to step).
     ///
     /// # Errors
-    /// An empty window, or a candle error (features of the wrong width).
-    pub fn heading(&self, model: &AngleRobust, end: &[f32]) -> candle_core::Result<f64> {
+    /// An empty window, or features of another width than the navigator's.
+    pub fn heading(&self, head: &PackedHead, workspace: &mut Workspace, end: &[f32]) -> Result<f64, String> {
         if self.frames.is_empty() {
-            return Err(candle_core::Error::Msg("a step window without frames".into()));
+            return Err("a step window without frames".into());
         }
-        let k = model.config.frames;
+        let k = head.config.frames;
+        let width = head.config.feature_dim;
+        if end.len() != width || self.frames.iter().any(|(f, _)| f.len() != width) {
+            return Err(format!("features of another width than the navigator's {width}"));
+        }
         let n = self.frames.len();
-        let window: Vec<&(Vec<f32>, (f64, f64))> = (0..k).map(|j| &self.frames[(j + n).saturating_sub(k)]).collect();
-        let width = end.len();
-        let mut tokens = Vec::with_capacity((k + 1) * width);
-        for (f, _) in &window {
-            tokens.extend_from_slice(f);
+        // The window's frames (the first repeated while the history is short), then the end;
+        // a frame repeated is one row of features.
+        let first = n.saturating_sub(k);
+        let mut features = Vec::with_capacity((n - first + 1) * width);
+        for (f, _) in self.frames.iter().skip(first) {
+            features.extend_from_slice(f);
         }
-        tokens.extend_from_slice(end);
-        let positions: Vec<(f64, f64)> = window.iter().map(|(_, p)| *p).collect();
+        features.extend_from_slice(end);
+        let slots: Vec<u32> = (0..k)
+            .map(|j| ((j + n).saturating_sub(k) - first) as u32)
+            .chain(std::iter::once((n - first) as u32))
+            .collect();
+        let positions: Vec<(f64, f64)> = (0..k).map(|j| self.frames[(j + n).saturating_sub(k)].1).collect();
         let moves: Vec<f32> = displacement_guidance(&positions).into_iter().flatten().collect();
-        let x = candle_core::Tensor::from_vec(tokens, (1, k + 1, width), &Device::Cpu)?;
-        let d = candle_core::Tensor::from_vec(moves, (1, k + 1, 2), &Device::Cpu)?;
-        let angle = model.forward(&x, &d, None)?.angle.to_vec2::<f32>()?;
-        Ok((angle[0][0] as f64).atan2(angle[0][1] as f64).to_degrees())
+        head.forward(workspace, &Input { features: &features, slots: &slots, displacements: &moves }, None);
+        let angle = workspace.angle();
+        Ok((angle[0] as f64).atan2(angle[1] as f64).to_degrees())
     }
 }
 
@@ -342,7 +352,7 @@ impl ConfigFile {
         &self,
         dir: &Path,
         build: impl FnOnce(VarBuilder) -> candle_core::Result<T>,
-    ) -> Result<(T, BTreeMap<String, String>), SavedError> {
+    ) -> Result<(T, BTreeMap<String, String>, VarMap), SavedError> {
         let path = dir.join(WEIGHTS_FILE);
         let (tensors, weights_sha256) = read_weights(&path)?;
         let varmap = VarMap::new();
@@ -352,7 +362,7 @@ impl ConfigFile {
             (CONFIG_FILE.to_string(), self.sha256.clone()),
             (WEIGHTS_FILE.to_string(), weights_sha256),
         ]);
-        Ok((model, files))
+        Ok((model, files, varmap))
     }
 }
 
@@ -368,6 +378,8 @@ pub fn read_config(dir: &Path) -> Result<(ModelConfig, String), SavedError> {
 /// A trained navigator as loaded from its directory.
 pub struct Loaded {
     pub model: AngleRobust,
+    /// The same weights packed, for flying: a step is one [`PackedHead::forward`].
+    pub head: PackedHead,
     pub config: ModelConfig,
     /// The sha256 of `config.json` and `model.safetensors`, of the bytes the model was built
     /// from, by file name.
@@ -388,8 +400,10 @@ pub fn load(dir: &Path) -> Result<Loaded, SavedError> {
 /// As [`load`].
 pub fn load_config_file(dir: &Path, file: &ConfigFile) -> Result<Loaded, SavedError> {
     let config: ModelConfig = file.parse(MODEL_FORMAT)?;
-    let (model, files) = file.build_with_weights(dir, |vb| AngleRobust::new(config.config.clone(), vb))?;
-    Ok(Loaded { model, config, files })
+    let (model, files, varmap) = file.build_with_weights(dir, |vb| AngleRobust::new(config.config.clone(), vb))?;
+    let head = PackedHead::from_varmap(&config.config, &varmap)
+        .map_err(|e| SavedError::Invalid(format!("{}: {e}", dir.join(WEIGHTS_FILE).display())))?;
+    Ok(Loaded { model, head, config, files })
 }
 
 #[cfg(test)]

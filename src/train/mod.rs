@@ -34,11 +34,12 @@ use crate::models::angle_robust::{
     fresh, parameter_count, set_input_statistics, trainable, AngleRobust, Config, Variant,
 };
 use crate::models::backbone::{input_batch, weight_tensors, BackboneKind, Frozen, Trainable};
+use crate::models::head::{HeadError, Input, PackedHead, Targets, Workspace};
 use crate::models::saved::{
     displacement_guidance, ModelConfig, BACKBONE_FILE, CONFIG_FILE, MODEL_FORMAT, WEIGHTS_FILE,
 };
 pub use crate::models::saved::{RolloutOptions, TrainOptions};
-use crate::nn::adamw::AdamW;
+use crate::nn::adamw::{AdamW, FlatAdamW};
 
 pub const LOG_FILE: &str = "log.csv";
 const LOG_HEADER: &str = "epoch,lr,loss,test_angle_error_deg,test_class_accuracy,seconds\n";
@@ -59,6 +60,8 @@ pub enum TrainError {
     Saved(#[from] crate::models::saved::SavedError),
     #[error("candle: {0}")]
     Candle(#[from] candle_core::Error),
+    #[error(transparent)]
+    Head(#[from] HeadError),
     #[error("{path}: {reason}")]
     Io { path: PathBuf, reason: String },
     #[error("{0}")]
@@ -142,56 +145,106 @@ fn windows(data: &DatasetFeatures, end_of_base: &BTreeMap<i32, usize>, k: usize,
     out
 }
 
+/// A batch as the packed head reads it: each distinct frame's features once, each token's slot
+/// among them, the displacement guidance and the targets. Its buffers are kept from batch to
+/// batch.
+#[derive(Default)]
+struct WindowBatch {
+    /// Per feature row: its slot in this batch, or `u32::MAX` (reset after every batch).
+    slot_of: Vec<u32>,
+    frames: Vec<usize>,
+    features: Vec<f32>,
+    slots: Vec<u32>,
+    displacements: Vec<f32>,
+    angle: Vec<f32>,
+    current: Vec<u32>,
+    next: Vec<u32>,
+}
+
+impl WindowBatch {
+    /// Fills the batch from `windows`; with `noise`, each window's moves are turned by one
+    /// random angle within +-`noise_deg` (the targets stay those of the true positions), so the
+    /// model cannot simply continue its own past moves: in closed loop those moves are its own,
+    /// possibly wrong, output.
+    fn fill(
+        &mut self,
+        data: &DatasetFeatures,
+        windows: &[&Window],
+        classes: usize,
+        mut noise: Option<(&mut ChaCha8Rng, f64)>,
+    ) {
+        self.slot_of.resize(data.records.len(), u32::MAX);
+        for &f in &self.frames {
+            self.slot_of[f] = u32::MAX;
+        }
+        self.frames.clear();
+        self.features.clear();
+        self.slots.clear();
+        self.displacements.clear();
+        self.angle.clear();
+        self.current.clear();
+        self.next.clear();
+        for w in windows {
+            for &f in w.frames.iter().chain(std::iter::once(&w.end)) {
+                if self.slot_of[f] == u32::MAX {
+                    self.slot_of[f] = self.frames.len() as u32;
+                    self.frames.push(f);
+                    self.features.extend_from_slice(data.row(f));
+                }
+                self.slots.push(self.slot_of[f]);
+            }
+            let positions: Vec<(f64, f64)> =
+                w.frames.iter().map(|&f| (data.records[f].position.x_m, data.records[f].position.y_m)).collect();
+            let turn = match noise.as_mut() {
+                Some((rng, noise_deg)) if *noise_deg > 0.0 => rng.random_range(-*noise_deg..=*noise_deg).to_radians(),
+                _ => 0.0,
+            };
+            let (sin, cos) = (turn.sin() as f32, turn.cos() as f32);
+            for [x, y] in displacement_guidance(&positions) {
+                self.displacements.extend([x * cos - y * sin, x * sin + y * cos]);
+            }
+            let r = &data.records[w.target];
+            self.angle.extend([r.angle_sin as f32, r.angle_cos as f32]);
+            self.current.push((r.class_id.max(0) as u32).min(classes as u32 - 1));
+            self.next.push((r.next_class_id.max(0) as u32).min(classes as u32 - 1));
+        }
+    }
+
+    fn input(&self) -> Input<'_> {
+        Input { features: &self.features, slots: &self.slots, displacements: &self.displacements }
+    }
+
+    fn targets(&self) -> Targets<'_> {
+        Targets { angle: &self.angle, current: &self.current, next: &self.next }
+    }
+
+    /// The batch as the candle model reads it (the fine-tuned backbone's path): features
+    /// `[windows, K + 1, width]`, one row per token.
+    fn tensors(&self, width: usize) -> Result<Batch, TrainError> {
+        let b = self.current.len();
+        let tokens = self.slots.len() / b.max(1);
+        let features: Vec<f32> = self
+            .slots
+            .iter()
+            .flat_map(|&s| self.features[s as usize * width..(s as usize + 1) * width].iter().copied())
+            .collect();
+        let device = Device::Cpu;
+        Ok(Batch {
+            features: Tensor::from_vec(features, (b, tokens, width), &device)?,
+            displacements: Tensor::from_vec(self.displacements.clone(), (b, tokens, 2), &device)?,
+            angle: Tensor::from_vec(self.angle.clone(), (b, 2), &device)?,
+            current: Tensor::from_vec(self.current.clone(), b, &device)?,
+            next: Tensor::from_vec(self.next.clone(), b, &device)?,
+        })
+    }
+}
+
 struct Batch {
     features: Tensor,
     displacements: Tensor,
     angle: Tensor,
     current: Tensor,
     next: Tensor,
-}
-
-/// Builds a batch; with `noise`, each window's moves are turned by one random angle within
-/// +-`noise_deg` (the targets stay those of the true positions), so the model cannot simply
-/// continue its own past moves: in closed loop those moves are its own, possibly wrong, output.
-fn batch(
-    data: &DatasetFeatures,
-    windows: &[&Window],
-    classes: usize,
-    mut noise: Option<(&mut ChaCha8Rng, f64)>,
-) -> Result<Batch, TrainError> {
-    let b = windows.len();
-    let tokens = windows[0].frames.len() + 1;
-    let mut features = Vec::with_capacity(b * tokens * data.width);
-    let mut displacements = Vec::with_capacity(b * tokens * 2);
-    let (mut angle, mut current, mut next) = (Vec::with_capacity(2 * b), Vec::with_capacity(b), Vec::with_capacity(b));
-    for w in windows {
-        for &f in &w.frames {
-            features.extend_from_slice(data.row(f));
-        }
-        features.extend_from_slice(data.row(w.end));
-        let positions: Vec<(f64, f64)> =
-            w.frames.iter().map(|&f| (data.records[f].position.x_m, data.records[f].position.y_m)).collect();
-        let turn = match noise.as_mut() {
-            Some((rng, noise_deg)) if *noise_deg > 0.0 => rng.random_range(-*noise_deg..=*noise_deg).to_radians(),
-            _ => 0.0,
-        };
-        let (sin, cos) = (turn.sin() as f32, turn.cos() as f32);
-        for [x, y] in displacement_guidance(&positions) {
-            displacements.extend([x * cos - y * sin, x * sin + y * cos]);
-        }
-        let r = &data.records[w.target];
-        angle.extend([r.angle_sin as f32, r.angle_cos as f32]);
-        current.push((r.class_id.max(0) as u32).min(classes as u32 - 1));
-        next.push((r.next_class_id.max(0) as u32).min(classes as u32 - 1));
-    }
-    let device = Device::Cpu;
-    Ok(Batch {
-        features: Tensor::from_vec(features, (b, tokens, data.width), &device)?,
-        displacements: Tensor::from_vec(displacements, (b, tokens, 2), &device)?,
-        angle: Tensor::from_vec(angle, (b, 2), &device)?,
-        current: Tensor::from_vec(current, b, &device)?,
-        next: Tensor::from_vec(next, b, &device)?,
-    })
 }
 
 /// Route ids of rollouts start here, far above any dataset's.
@@ -211,7 +264,7 @@ fn add_rollouts(
     data: &mut DatasetFeatures,
     end_of_route: &mut BTreeMap<i32, usize>,
     backbone: &Frozen,
-    navigators: &[AngleRobust],
+    navigators: &[PackedHead],
     cache: &FeatureCache,
     options: &TrainOptions,
     progress: &indicatif::ProgressBar,
@@ -294,7 +347,7 @@ fn add_rollouts(
 /// A navigator to fly for DAgger rollouts, and the sha256 of the weights it was loaded from:
 /// it must read the features this training caches (the same frozen backbone weights, the
 /// same width).
-fn dagger_navigator(dir: &Path, backbone_sha256: &str, width: usize) -> Result<(AngleRobust, String), TrainError> {
+fn dagger_navigator(dir: &Path, backbone_sha256: &str, width: usize) -> Result<(PackedHead, String), TrainError> {
     let loaded = crate::models::saved::load(dir)
         .map_err(|e| TrainError::Invalid(format!("DAgger navigator {}: {e}", dir.display())))?;
     let saved = &loaded.config;
@@ -305,7 +358,7 @@ fn dagger_navigator(dir: &Path, backbone_sha256: &str, width: usize) -> Result<(
         )));
     }
     let sha256 = loaded.files.get(WEIGHTS_FILE).cloned().unwrap_or_default();
-    Ok((loaded.model, sha256))
+    Ok((loaded.head, sha256))
 }
 
 /// The weights of the navigator `--init` names, read once, and their sha256, once it is known
@@ -405,33 +458,80 @@ fn cosine_lr(options: &TrainOptions, epoch_position: f64) -> f64 {
     0.5 * options.lr * (1.0 + (std::f64::consts::PI * t).cos())
 }
 
-/// Mean angle error (degrees) and current-class accuracy of a model on windows.
-fn evaluate(
-    model: &AngleRobust,
-    data: &DatasetFeatures,
-    windows: &[Window],
-    classes: usize,
-) -> Result<(f64, Option<f64>), TrainError> {
+/// How a batch moves the navigator's weights: on the packed head with hand-written gradients
+/// (features from the frozen backbone's cache, the usual training), or through candle's graph,
+/// which also reaches a fine-tuned backbone.
+// One per training, so the packed variant's size costs nothing worth a box.
+#[allow(clippy::large_enum_variant)]
+enum Stepper {
+    Packed { head: PackedHead, workspace: Workspace, grads: Vec<f32>, optimiser: FlatAdamW },
+    Graph(AdamW),
+}
+
+impl Stepper {
+    fn set_learning_rate(&mut self, lr: f64) {
+        match self {
+            Stepper::Packed { optimiser, .. } => optimiser.set_learning_rate(lr),
+            Stepper::Graph(optimiser) => optimiser.set_learning_rate(lr),
+        }
+    }
+
+    fn steps(&self) -> usize {
+        match self {
+            Stepper::Packed { optimiser, .. } => optimiser.steps(),
+            Stepper::Graph(optimiser) => optimiser.steps(),
+        }
+    }
+
+    fn state(&self) -> Result<HashMap<String, Tensor>, TrainError> {
+        Ok(match self {
+            Stepper::Packed { optimiser, .. } => optimiser.state()?,
+            Stepper::Graph(optimiser) => optimiser.state()?,
+        })
+    }
+
+    fn restore(&mut self, state: &HashMap<String, Tensor>, steps: usize) -> Result<(), TrainError> {
+        match self {
+            Stepper::Packed { optimiser, .. } => optimiser.restore(state, steps)?,
+            Stepper::Graph(optimiser) => optimiser.restore(state, steps)?,
+        }
+        Ok(())
+    }
+
+    /// Makes the variable map hold the weights as they stand (the graph steps them in place).
+    fn sync(&self, varmap: &candle_nn::VarMap) -> Result<(), TrainError> {
+        if let Stepper::Packed { head, .. } = self {
+            head.write_to(varmap)?;
+        }
+        Ok(())
+    }
+}
+
+/// Mean angle error (degrees) and current-class accuracy of a navigator on windows, on the
+/// packed head (each chunk's frames projected once).
+fn evaluate(head: &PackedHead, data: &DatasetFeatures, windows: &[Window], classes: usize) -> (f64, Option<f64>) {
     let (mut error_sum, mut correct, mut n) = (0.0, 0usize, 0usize);
+    let (mut ws, mut batch) = (Workspace::default(), WindowBatch::default());
     for chunk in windows.chunks(256) {
         let refs: Vec<&Window> = chunk.iter().collect();
-        let b = batch(data, &refs, classes, None)?;
-        let out = model.forward(&b.features, &b.displacements, None)?;
-        let predicted = out.angle.to_vec2::<f32>()?;
-        let truth = b.angle.to_vec2::<f32>()?;
-        for (p, t) in predicted.iter().zip(&truth) {
+        batch.fill(data, &refs, classes, None);
+        head.forward(&mut ws, &batch.input(), None);
+        for (p, t) in ws.angle().chunks_exact(2).zip(batch.angle.chunks_exact(2)) {
             let d = (p[0] as f64).atan2(p[1] as f64) - (t[0] as f64).atan2(t[1] as f64);
             error_sum += d.sin().atan2(d.cos()).abs().to_degrees();
         }
-        if let Some(logits) = &out.current {
-            let best = logits.argmax(1)?.to_vec1::<u32>()?;
-            let want = b.current.to_vec1::<u32>()?;
-            correct += best.iter().zip(&want).filter(|(a, b)| a == b).count();
+        let logits = ws.current_logits();
+        if !logits.is_empty() {
+            for (row, &want) in logits.chunks_exact(classes).zip(&batch.current) {
+                // The first of equal maxima, as argmax takes it.
+                let best = row.iter().enumerate().fold(0, |best, (j, v)| if *v > row[best] { j } else { best });
+                correct += usize::from(best == want as usize);
+            }
         }
         n += chunk.len();
     }
     let n = n.max(1) as f64;
-    Ok((error_sum / n, model.config.variant_has_current().then_some(correct as f64 / n)))
+    (error_sum / n, head.config.variant_has_current().then_some(correct as f64 / n))
 }
 
 impl Config {
@@ -650,15 +750,20 @@ pub fn train(
         parameters: parameter_count(&varmap),
         rollout_frames,
     };
-    let mut variables = trainable(&varmap)?;
-    if let Some(backbone) = &trained_backbone {
-        variables.extend(backbone.trainable()?);
-    }
+    let params = ParamsAdamW { lr: options.lr, weight_decay: options.weight_decay, ..Default::default() };
+    let mut stepper = match &trained_backbone {
+        None => {
+            let head = PackedHead::from_varmap(&config, &varmap)?;
+            let optimiser = FlatAdamW::new(head.lengths(), params);
+            Stepper::Packed { grads: vec![0.0; head.values.len()], head, workspace: Workspace::default(), optimiser }
+        }
+        Some(backbone) => {
+            let mut variables = trainable(&varmap)?;
+            variables.extend(backbone.trainable()?);
+            Stepper::Graph(AdamW::new(variables, params)?)
+        }
+    };
     let test_frames = frames_of(&test_windows.iter().collect::<Vec<_>>());
-    let mut optimiser = AdamW::new(
-        variables,
-        ParamsAdamW { lr: options.lr, weight_decay: options.weight_decay, ..Default::default() },
-    )?;
     // Inside an epoch: batches done, stream position, loss sum, seconds spent.
     let mut within = None;
     if let Some(checkpoint) = checkpoint {
@@ -670,7 +775,7 @@ pub fn train(
                 state.batches_done
             )));
         }
-        optimiser.restore(&checkpoint.optimiser, state.optimiser_steps)?;
+        stepper.restore(&checkpoint.optimiser, state.optimiser_steps)?;
         resumed = Some((Point { epoch: state.epoch, batch: state.batches_done, batches: batches_per_epoch }, true));
         if state.batches_done > 0 {
             within = Some((state.batches_done, state.word_pos()?, state.loss_sum(), state.epoch_seconds));
@@ -681,6 +786,7 @@ pub fn train(
         write_atomic(&log_path, LOG_HEADER.as_bytes())?;
     }
     let (mut batches_run, mut last_checkpoint) = (0usize, Instant::now());
+    let mut windows_batch = WindowBatch::default();
     let stop_now = |run: usize| control.max_batches.is_some_and(|n| run >= n);
     for epoch in epochs_done..options.epochs {
         let started = Instant::now();
@@ -700,15 +806,26 @@ pub fn train(
         progress.set_message(format!("epoch {}/{}{resumed_at}", epoch + 1, options.epochs));
         for (i, chunk) in order.chunks(options.batch).enumerate().skip(done) {
             lr = cosine_lr(options, epoch as f64 + i as f64 / batches_per_epoch as f64);
-            optimiser.set_learning_rate(lr);
-            let mut b = batch(&data, chunk, classes, Some((&mut rng, options.displacement_noise_deg)))?;
-            if let (Some(backbone), Some(images)) = (&trained_backbone, &images) {
-                b.features = backbone_tokens(backbone, &data, images, chunk, true)?;
-            }
-            let outputs = model.forward(&b.features, &b.displacements, Some(&mut rng))?;
-            let (loss, _) = model.loss(&outputs, &b.angle, &b.current, &b.next)?;
-            optimiser.backward_step(&loss)?;
-            loss_sum += loss.to_scalar::<f32>()? as f64;
+            stepper.set_learning_rate(lr);
+            windows_batch.fill(&data, chunk, classes, Some((&mut rng, options.displacement_noise_deg)));
+            loss_sum += match &mut stepper {
+                Stepper::Packed { head, workspace, grads, optimiser } => {
+                    head.forward(workspace, &windows_batch.input(), Some(&mut rng));
+                    let losses = head.backward(workspace, &windows_batch.input(), &windows_batch.targets(), grads);
+                    optimiser.step(&mut head.values, grads);
+                    losses.total as f64
+                }
+                Stepper::Graph(optimiser) => {
+                    let mut b = windows_batch.tensors(data.width)?;
+                    if let (Some(backbone), Some(images)) = (&trained_backbone, &images) {
+                        b.features = backbone_tokens(backbone, &data, images, chunk, true)?;
+                    }
+                    let outputs = model.forward(&b.features, &b.displacements, Some(&mut rng))?;
+                    let (loss, _) = model.loss(&outputs, &b.angle, &b.current, &b.next)?;
+                    optimiser.backward_step(&loss)?;
+                    loss.to_scalar::<f32>()? as f64
+                }
+            };
             done = i + 1;
             batches_run += 1;
             progress.inc(1);
@@ -720,11 +837,12 @@ pub fn train(
                     batches_done: done,
                     rng_word_pos: rng.get_word_pos(),
                     loss_sum,
-                    optimiser_steps: optimiser.steps(),
+                    optimiser_steps: stepper.steps(),
                     epoch_seconds: seconds,
                 };
                 let state = resume::State::new(options, &inputs, at);
-                resume::write(out, &state, &varmap, trained_backbone.as_ref(), &optimiser)?;
+                stepper.sync(&varmap)?;
+                resume::write(out, &state, &varmap, trained_backbone.as_ref(), &stepper.state()?)?;
                 last_checkpoint = Instant::now();
                 if stop_now(batches_run) {
                     progress.finish_and_clear();
@@ -737,7 +855,11 @@ pub fn train(
         if let (Some(backbone), Some(images)) = (&trained_backbone, &images) {
             refresh_features(&mut data, images, &test_frames, &backbone.frozen()?)?;
         }
-        let (angle_error, accuracy) = evaluate(&model, &data, &test_windows, classes)?;
+        stepper.sync(&varmap)?;
+        let (angle_error, accuracy) = match &stepper {
+            Stepper::Packed { head, .. } => evaluate(head, &data, &test_windows, classes),
+            Stepper::Graph(_) => evaluate(&PackedHead::from_varmap(&config, &varmap)?, &data, &test_windows, classes),
+        };
         let report = EpochReport {
             epoch: epoch + 1,
             lr,
@@ -769,11 +891,11 @@ pub fn train(
             batches_done: 0,
             rng_word_pos: 0,
             loss_sum: 0.0,
-            optimiser_steps: optimiser.steps(),
+            optimiser_steps: stepper.steps(),
             epoch_seconds: 0.0,
         };
         let state = resume::State::new(options, &inputs, next);
-        resume::write(out, &state, &varmap, trained_backbone.as_ref(), &optimiser)?;
+        resume::write(out, &state, &varmap, trained_backbone.as_ref(), &stepper.state()?)?;
         last_checkpoint = Instant::now();
         on_epoch(&report);
         if stop_now(batches_run) && epoch + 1 < options.epochs {

@@ -20,10 +20,11 @@ use serde::{Deserialize, Serialize};
 
 use super::{TrainError, TrainOptions};
 use crate::models::backbone::Trainable;
-use crate::nn::adamw::AdamW;
 
 pub const RESUME_FILE: &str = "resume.safetensors";
-const FORMAT: &str = "uavnav-train-resume/1";
+/// Version 2: the navigator trains on the packed head (`models::head`), whose steps are not the
+/// bits of version 1's candle graph, so a version-1 point cannot be continued exactly.
+const FORMAT: &str = "uavnav-train-resume/2";
 /// The tensor holding [`State`] as JSON bytes.
 const STATE_TENSOR: &str = "state";
 const MODEL: &str = "model.";
@@ -151,7 +152,7 @@ pub fn write(
     state: &State,
     varmap: &VarMap,
     backbone: Option<&Trainable>,
-    optimiser: &AdamW,
+    optimiser: &HashMap<String, Tensor>,
 ) -> Result<(), TrainError> {
     let mut tensors: HashMap<String, Tensor> = HashMap::new();
     {
@@ -165,8 +166,8 @@ pub fn write(
             tensors.insert(format!("{BACKBONE}{name}"), tensor);
         }
     }
-    for (name, tensor) in optimiser.state()? {
-        tensors.insert(format!("{OPTIMISER}{name}"), tensor);
+    for (name, tensor) in optimiser {
+        tensors.insert(format!("{OPTIMISER}{name}"), tensor.clone());
     }
     let json = serde_json::to_vec(state).map_err(|e| TrainError::Invalid(e.to_string()))?;
     let len = json.len();

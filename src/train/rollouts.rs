@@ -25,8 +25,8 @@ use crate::augment::Effect;
 use crate::camera::Pose;
 use crate::dataset::classes::Classes;
 use crate::geo::MapPoint;
-use crate::models::angle_robust::AngleRobust;
 use crate::models::backbone::Frozen;
+use crate::models::head::{PackedHead, Workspace};
 pub use crate::models::saved::RolloutOptions;
 use crate::models::saved::StepWindow;
 use crate::seeding::{standard_normal, stream, Purpose};
@@ -51,7 +51,7 @@ pub enum Pilot<'a> {
     /// The oracle with AR(1) heading noise.
     Expert,
     /// A trained navigator; on a share `beta` of the steps the oracle's heading is flown instead.
-    Navigator { model: &'a AngleRobust, beta: f64 },
+    Navigator { model: &'a PackedHead, beta: f64 },
 }
 
 /// One flight over a train route.
@@ -136,7 +136,7 @@ impl Flight<'_> {
                 Some((model, beta, end))
             }
         };
-        let mut window = StepWindow::default();
+        let (mut window, mut workspace) = (StepWindow::default(), Workspace::default());
         let sigma = options.heading_noise_deg.max(0.0) * 0.6;
         let mut drift = 0.0;
         let (mut coasting, mut overshot) = (0, false);
@@ -174,7 +174,7 @@ impl Flight<'_> {
                 coasting -= 1;
                 heading
             } else if let Some((model, beta, end)) = &navigator {
-                let own = window.heading(model, end).map_err(|e| format!("navigator: {e}"))?;
+                let own = window.heading(model, &mut workspace, end).map_err(|e| format!("navigator: {e}"))?;
                 if rng.random_bool(beta.clamp(0.0, 1.0)) {
                     expert
                 } else {
