@@ -465,4 +465,49 @@ mod tests {
         assert_eq!(d[0], [0.0, 0.0]);
         assert_eq!(d[1], [1.0, 0.0]);
     }
+
+    #[test]
+    fn a_step_window_steers_as_the_candle_model_does_on_the_same_tokens() {
+        use crate::models::angle_robust::fresh;
+        let config = Config {
+            frames: 4,
+            feature_dim: 10,
+            width: 16,
+            depth: 2,
+            heads: 2,
+            ffn: 32,
+            dropout: 0.1,
+            classes: 3,
+            ..Config::paper(Variant::AngleRobust, 3)
+        };
+        let (model, varmap) = fresh(config.clone(), 4).unwrap();
+        let head = PackedHead::from_varmap(&config, &varmap).unwrap();
+        let mut workspace = Workspace::default();
+        let feature = |i: usize| (0..10).map(|j| ((i * 7 + j * 3) % 11) as f32 / 5.0).collect::<Vec<f32>>();
+        let end = feature(99);
+        let mut window = StepWindow::default();
+        // Two frames (a short history, padded with the first), then six (the window slides).
+        for n in 1..=6 {
+            window.push(feature(n), (3.0 * n as f64, -2.0 * (n * n) as f64), config.frames);
+            if n != 2 && n != 6 {
+                continue;
+            }
+            let k = config.frames;
+            let len = window.frames.len();
+            let rows: Vec<&(Vec<f32>, (f64, f64))> =
+                (0..k).map(|j| &window.frames[(j + len).saturating_sub(k)]).collect();
+            let tokens: Vec<f32> = rows.iter().flat_map(|(f, _)| f.clone()).chain(end.clone()).collect();
+            let moves: Vec<f32> = displacement_guidance(&rows.iter().map(|(_, p)| *p).collect::<Vec<_>>())
+                .into_iter()
+                .flatten()
+                .collect();
+            let x = Tensor::from_vec(tokens, (1, k + 1, 10), &Device::Cpu).unwrap();
+            let d = Tensor::from_vec(moves, (1, k + 1, 2), &Device::Cpu).unwrap();
+            let a = model.forward(&x, &d, None).unwrap().angle.to_vec2::<f32>().unwrap();
+            let want = (a[0][0] as f64).atan2(a[0][1] as f64).to_degrees();
+            let got = window.heading(&head, &mut workspace, &end).unwrap();
+            assert!((got - want).abs() < 1e-3, "after {n} frames: {got} against {want}");
+        }
+        assert!(window.heading(&head, &mut workspace, &end[..9]).unwrap_err().contains("width"));
+    }
 }
