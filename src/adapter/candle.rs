@@ -15,7 +15,7 @@ use crate::dataset::manifest::sha256_file;
 use crate::geo::MapPoint;
 use crate::models::backbone::{BackboneKind, Frozen};
 use crate::models::classifier::{self, Classifier, CLASSIFIER_FORMAT};
-use crate::models::head::{PackedHead, Workspace};
+use crate::models::head::FlyingHead;
 use crate::models::saved::{
     load_config_file, read_weights, ConfigFile, Loaded, ModelConfig, SavedError, StepWindow, BACKBONE_FILE,
 };
@@ -24,7 +24,7 @@ struct Shared {
     name: String,
     files: BTreeMap<String, String>,
     backbone: Frozen,
-    head: PackedHead,
+    head: FlyingHead,
     config: ModelConfig,
 }
 
@@ -74,7 +74,7 @@ impl NavigatorFactory {
         backbone_override: Option<&Path>,
     ) -> Result<NavigatorFactory, PolicyError> {
         let start = |e: SavedError| PolicyError::Start(e.to_string());
-        let Loaded { head, config, mut files, .. } = load_config_file(dir, file).map_err(start)?;
+        let Loaded { flying: head, config, mut files, .. } = load_config_file(dir, file).map_err(start)?;
         let kind = BackboneKind::parse(&config.backbone)
             .ok_or_else(|| PolicyError::Start(format!("{}: unknown backbone {:?}", dir.display(), config.backbone)))?;
         if config.backbone_trained {
@@ -97,7 +97,7 @@ impl NavigatorFactory {
 
     fn with_backbone(
         dir: &Path,
-        head: PackedHead,
+        head: FlyingHead,
         config: ModelConfig,
         files: BTreeMap<String, String>,
         backbone: Frozen,
@@ -129,12 +129,7 @@ impl PolicyFactory for NavigatorFactory {
         self.shared.files.clone()
     }
     fn create(&self) -> Result<Box<dyn Policy>, PolicyError> {
-        Ok(Box::new(Navigator {
-            shared: self.shared.clone(),
-            frames: StepWindow::default(),
-            end: Vec::new(),
-            workspace: Workspace::default(),
-        }))
+        Ok(Box::new(Navigator { shared: self.shared.clone(), frames: StepWindow::default(), end: Vec::new() }))
     }
 }
 
@@ -142,8 +137,8 @@ struct Navigator {
     shared: Arc<Shared>,
     /// Features and dead-reckoned positions of the last K frames.
     frames: StepWindow,
+    /// The end frame's part of the first layer's tokens.
     end: Vec<f32>,
-    workspace: Workspace,
 }
 
 fn model_error(e: impl std::fmt::Display) -> PolicyError {
@@ -153,7 +148,8 @@ fn model_error(e: impl std::fmt::Display) -> PolicyError {
 impl Policy for Navigator {
     fn reset(&mut self, briefing: &Briefing) -> Result<(), PolicyError> {
         self.frames.clear();
-        self.end = self.shared.backbone.features(&briefing.end_frame).map_err(model_error)?;
+        let end = self.shared.backbone.features(&briefing.end_frame).map_err(model_error)?;
+        self.end = self.shared.head.frame_parts(&end);
         Ok(())
     }
 
@@ -161,9 +157,8 @@ impl Policy for Navigator {
         let current = observation.current().ok_or_else(|| PolicyError::Io("no frame".into()))?;
         let features = self.shared.backbone.features(&current.image).map_err(model_error)?;
         let p = current.position_dr;
-        self.frames.push(features, (p.x_m, p.y_m), self.shared.config.config.frames);
-        let heading_deg =
-            self.frames.heading(&self.shared.head, &mut self.workspace, &self.end).map_err(model_error)?;
+        self.frames.push(self.shared.head.frame_parts(&features), (p.x_m, p.y_m), self.shared.config.config.frames);
+        let heading_deg = self.frames.heading(&self.shared.head, &self.end).map_err(model_error)?;
         Ok(Answer::Heading { heading_deg })
     }
 }

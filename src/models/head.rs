@@ -27,6 +27,7 @@ use rayon::prelude::*;
 
 use super::angle_robust::{Config, INPUT_MEAN, INPUT_SCALE};
 use crate::nn::dense::{self, View, ViewMut};
+use crate::nn::kernels::{self, PackedWeight};
 
 /// Errors of packing a navigator's weights.
 #[derive(Debug, thiserror::Error)]
@@ -1199,6 +1200,225 @@ impl Offsets {
     }
 }
 
+/// A linear layer on weights packed for [`kernels::linear_rows`].
+#[derive(Debug, Clone)]
+struct FlyingLinear {
+    weight: PackedWeight,
+    bias: Vec<f32>,
+}
+
+impl FlyingLinear {
+    /// From weights as PyTorch stores them (`outputs x inputs`, rows `stride` apart).
+    fn new(w: &[f32], bias: &[f32], inputs: usize, stride: usize) -> FlyingLinear {
+        let outputs = bias.len();
+        let mut transposed = vec![0f32; inputs * outputs];
+        for j in 0..outputs {
+            for p in 0..inputs {
+                transposed[p * outputs + j] = w[j * stride + p];
+            }
+        }
+        FlyingLinear { weight: PackedWeight::new(&transposed, inputs, outputs), bias: bias.to_vec() }
+    }
+
+    fn apply(&self, x: &[f32], rows: usize) -> Vec<f32> {
+        kernels::linear_rows(x, rows, &self.weight, &self.bias)
+    }
+}
+
+#[derive(Debug, Clone)]
+struct FlyingLayer {
+    ln1: (Vec<f32>, Vec<f32>),
+    q: FlyingLinear,
+    kv: FlyingLinear,
+    out: FlyingLinear,
+    ln2: (Vec<f32>, Vec<f32>),
+    up: FlyingLinear,
+    down: FlyingLinear,
+}
+
+/// The navigator for flights: the packed head's weights packed once more for
+/// [`crate::nn::kernels`]' products, whose every output value is one fixed chain of
+/// multiply-adds. A window's heading therefore has the same bytes whichever other windows share
+/// its call (the steps of other flights) and at any thread count. A flight keeps each frame's
+/// share of the first layer's tokens ([`FlyingHead::frame_parts`]), so a step projects its new
+/// frame alone.
+#[derive(Debug, Clone)]
+pub struct FlyingHead {
+    pub config: Config,
+    input_mean: Vec<f32>,
+    input_scale: Vec<f32>,
+    image: FlyingLinear,
+    token_image: FlyingLinear,
+    fold: Option<Vec<f32>>,
+    offset: Vec<f32>,
+    positions: Vec<f32>,
+    layers: Vec<FlyingLayer>,
+    angle_ln: (Vec<f32>, Vec<f32>),
+    ram: Option<FlyingLinear>,
+    ffn1: FlyingLinear,
+    ffn2: FlyingLinear,
+}
+
+impl PackedHead {
+    /// The same weights for flights.
+    pub fn flying(&self) -> FlyingHead {
+        let c = &self.config;
+        let w = c.width;
+        let linear = |at: &LinearAt| {
+            let bias = self.v(&at.b);
+            let inputs = self.v(&at.w).len() / bias.len();
+            FlyingLinear::new(self.v(&at.w), bias, inputs, inputs)
+        };
+        let norm = |at: &NormAt| (self.v(&at.w).to_vec(), self.v(&at.b).to_vec());
+        let token_in = self.v(&self.at.token.w).len() / w;
+        let (fold, offset) = self.displacement_fold();
+        FlyingHead {
+            config: c.clone(),
+            input_mean: self.input_mean.clone(),
+            input_scale: self.input_scale.clone(),
+            image: linear(&self.at.image),
+            token_image: FlyingLinear::new(self.v(&self.at.token.w), &vec![0.0; w], w, token_in),
+            fold,
+            offset,
+            positions: self.v(&self.at.positions).to_vec(),
+            layers: self
+                .at
+                .layers
+                .iter()
+                .map(|at| {
+                    let (qkv_w, qkv_b) = (self.v(&at.qkv.w), self.v(&at.qkv.b));
+                    FlyingLayer {
+                        ln1: norm(&at.ln1),
+                        q: FlyingLinear::new(&qkv_w[..w * w], &qkv_b[..w], w, w),
+                        kv: FlyingLinear::new(&qkv_w[w * w..], &qkv_b[w..], w, w),
+                        out: linear(&at.out),
+                        ln2: norm(&at.ln2),
+                        up: linear(&at.up),
+                        down: linear(&at.down),
+                    }
+                })
+                .collect(),
+            angle_ln: norm(&self.at.angle_ln),
+            ram: self.at.ram.as_ref().map(linear),
+            ffn1: linear(&self.at.ffn1),
+            ffn2: linear(&self.at.ffn2),
+        }
+    }
+}
+
+impl FlyingHead {
+    /// Each frame's share of the first layer's tokens: its features (`frames x feature_dim`)
+    /// standardised, projected, and through the image half of the token layer
+    /// (`frames x width`).
+    pub fn frame_parts(&self, features: &[f32]) -> Vec<f32> {
+        let d = self.config.feature_dim;
+        let frames = features.len() / d.max(1);
+        let standard: Vec<f32> = features
+            .chunks_exact(d)
+            .flat_map(|f| f.iter().zip(&self.input_mean).zip(&self.input_scale).map(|((f, m), k)| (f - m) * k))
+            .collect();
+        let image = self.image.apply(&standard, frames);
+        self.token_image.apply(&image, frames)
+    }
+
+    /// The (sin, cos) the angle head gives each window (`windows x 2`): `parts` holds each
+    /// token's frame part (`windows x tokens x width`: the K frames oldest first, then the end
+    /// frame), `displacements` its guidance (`windows x tokens x 2`).
+    ///
+    /// # Panics
+    /// Inputs of other sizes than the configuration's: a caller's bug.
+    pub fn angles(&self, parts: &[f32], displacements: &[f32]) -> Vec<f32> {
+        let c = &self.config;
+        let (w, t, heads) = (c.width, c.tokens(), c.heads);
+        let rows = parts.len() / w;
+        let windows = rows / t;
+        assert!(rows == windows * t && displacements.len() == rows * 2, "flying head: input sizes");
+        let head_dim = w / heads;
+        let scale = 1.0 / (head_dim as f32).sqrt();
+        let mut x: Vec<f32> = parts.to_vec();
+        for (r, row) in x.chunks_exact_mut(w).enumerate() {
+            let position = &self.positions[(r % t) * w..(r % t + 1) * w];
+            let (d0, d1) = (displacements[2 * r], displacements[2 * r + 1]);
+            for j in 0..w {
+                let moved = self.fold.as_ref().map_or(0.0, |m| m[2 * j] * d0 + m[2 * j + 1] * d1);
+                row[j] += moved + self.offset[j] + position[j];
+            }
+        }
+        for (l, layer) in self.layers.iter().enumerate() {
+            let query_tokens = if l + 1 == self.layers.len() { 1 } else { t };
+            let query_rows = windows * query_tokens;
+            let mut h1 = vec![0f32; rows * w];
+            let mut stats = vec![[0f32; 2]; rows];
+            dense::layer_norm(&mut h1, &mut stats, &x, &layer.ln1.0, &layer.ln1.1);
+            let kv = layer.kv.apply(&h1, rows);
+            let query_of = |r: usize| token_row(r / query_tokens, r % query_tokens, query_tokens, t);
+            let h1_query: Vec<f32> =
+                (0..query_rows).flat_map(|r| h1[query_of(r) * w..(query_of(r) + 1) * w].to_vec()).collect();
+            let q = layer.q.apply(&h1_query, query_rows);
+            let mut ctx = vec![0f32; query_rows * w];
+            ctx.par_chunks_mut(query_tokens * w).enumerate().for_each(|(b, ctx)| {
+                let mut p = vec![0f32; t];
+                for h in 0..heads {
+                    for i in 0..query_tokens {
+                        let token = t - query_tokens + i;
+                        let query = &q[(b * query_tokens + i) * w + h * head_dim..][..head_dim];
+                        let mut max = f32::NEG_INFINITY;
+                        for (j, p) in p.iter_mut().enumerate().take(token + 1) {
+                            let key = &kv[(b * t + j) * 2 * w + h * head_dim..][..head_dim];
+                            *p = query.iter().zip(key).map(|(a, k)| a * k).sum::<f32>() * scale;
+                            max = max.max(*p);
+                        }
+                        let mut sum = 0f32;
+                        for p in p[..=token].iter_mut() {
+                            *p = (*p - max).exp();
+                            sum += *p;
+                        }
+                        let out = &mut ctx[i * w + h * head_dim..][..head_dim];
+                        for (j, p) in p[..=token].iter().enumerate() {
+                            let weight = p / sum;
+                            let value = &kv[(b * t + j) * 2 * w + w + h * head_dim..][..head_dim];
+                            for (o, v) in out.iter_mut().zip(value) {
+                                *o += weight * v;
+                            }
+                        }
+                    }
+                }
+            });
+            let mut mid = layer.out.apply(&ctx, query_rows);
+            for (r, row) in mid.chunks_exact_mut(w).enumerate() {
+                for (m, v) in row.iter_mut().zip(&x[query_of(r) * w..(query_of(r) + 1) * w]) {
+                    *m += v;
+                }
+            }
+            let mut h2 = vec![0f32; query_rows * w];
+            let mut stats2 = vec![[0f32; 2]; query_rows];
+            dense::layer_norm(&mut h2, &mut stats2, &mid, &layer.ln2.0, &layer.ln2.1);
+            let up = layer.up.apply(&h2, query_rows);
+            let (mut activated, mut cdf) = (vec![0f32; up.len()], vec![0f32; up.len()]);
+            dense::gelu(&mut activated, &mut cdf, &up);
+            let mut next = layer.down.apply(&activated, query_rows);
+            for (n, m) in next.iter_mut().zip(&mid) {
+                *n += m;
+            }
+            x = next;
+        }
+        if self.layers.is_empty() {
+            x = (0..windows).flat_map(|b| x[(b * t + t - 1) * w..(b * t + t) * w].to_vec()).collect();
+        }
+        let mut a = vec![0f32; windows * w];
+        let mut stats = vec![[0f32; 2]; windows];
+        dense::layer_norm(&mut a, &mut stats, &x, &self.angle_ln.0, &self.angle_ln.1);
+        if let Some(ram) = &self.ram {
+            let clamped: Vec<f32> = a.iter().map(|v| v.clamp(-1.0, 1.0)).collect();
+            a = ram.apply(&clamped, windows).into_iter().map(|v| v.clamp(-1.0, 1.0)).collect();
+        }
+        let hidden = self.ffn1.apply(&a, windows);
+        let (mut activated, mut cdf) = (vec![0f32; hidden.len()], vec![0f32; hidden.len()]);
+        dense::gelu(&mut activated, &mut cdf, &hidden);
+        self.ffn2.apply(&activated, windows)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use candle_core::{Device, Tensor};
@@ -1366,5 +1586,36 @@ mod tests {
         assert_eq!(one.0, two.0);
         assert!(one.1 == two.1, "gradients differ between 1 and 2 threads");
         assert!(one.1.iter().any(|&b| b != 0));
+    }
+
+    #[test]
+    fn the_flying_head_gives_the_packed_heads_angles_whatever_shares_its_call() {
+        for variant in Variant::ALL {
+            let c = Config { dropout: 0.0, ..config(variant) };
+            let (_, varmap) = fresh(c.clone(), 9).unwrap();
+            let head = PackedHead::from_varmap(&c, &varmap).unwrap();
+            let flying = head.flying();
+            let k = case(&c);
+            let (batch, t, w) = (k.current.len(), c.tokens(), c.width);
+            let mut ws = Workspace::default();
+            head.forward(
+                &mut ws,
+                &Input { features: &k.features, slots: &k.slots, displacements: &k.displacements },
+                None,
+            );
+            let parts = flying.frame_parts(&k.features);
+            let tokens: Vec<f32> =
+                k.slots.iter().flat_map(|&s| parts[s as usize * w..(s as usize + 1) * w].to_vec()).collect();
+            let together = flying.angles(&tokens, &k.displacements);
+            for (a, b) in together.iter().zip(ws.angle()) {
+                assert!((a - b).abs() < 1e-4, "{variant:?}: {a} against {b}");
+            }
+            // Each window alone: the same bytes as in the batch.
+            for b in 0..batch {
+                let alone =
+                    flying.angles(&tokens[b * t * w..(b + 1) * t * w], &k.displacements[b * t * 2..(b + 1) * t * 2]);
+                assert_eq!(alone, together[2 * b..2 * b + 2].to_vec(), "{variant:?}: window {b}");
+            }
+        }
     }
 }

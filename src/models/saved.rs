@@ -15,7 +15,7 @@ use sha2::{Digest, Sha256};
 
 use super::angle_robust::{AngleRobust, Config, Variant};
 use super::backbone::BackboneKind;
-use super::head::{Input, PackedHead, Workspace};
+use super::head::{FlyingHead, PackedHead};
 
 pub const CONFIG_FILE: &str = "config.json";
 pub const WEIGHTS_FILE: &str = "model.safetensors";
@@ -208,38 +208,40 @@ impl StepWindow {
         }
     }
 
-    /// The heading (degrees, clockwise from north) `head` commands for this window and `end`,
-    /// computed in `workspace` (kept by the caller from step to step).
+    /// The heading (degrees, clockwise from north) `head` commands for this window and `end`;
+    /// the window holds each frame's part ([`FlyingHead::frame_parts`]), `end` the end frame's.
     ///
     /// # Errors
-    /// An empty window, or features of another width than the navigator's.
-    pub fn heading(&self, head: &PackedHead, workspace: &mut Workspace, end: &[f32]) -> Result<f64, String> {
+    /// An empty window, or parts of another width than the navigator's.
+    pub fn heading(&self, head: &FlyingHead, end: &[f32]) -> Result<f64, String> {
+        let (parts, moves) = self.tokens(head, end)?;
+        let angle = head.angles(&parts, &moves);
+        Ok((angle[0] as f64).atan2(angle[1] as f64).to_degrees())
+    }
+
+    /// The window's tokens as [`FlyingHead::angles`] reads them: each token's frame part (a
+    /// short history repeats its first frame), then the end's, and their displacement guidance.
+    ///
+    /// # Errors
+    /// As [`StepWindow::heading`].
+    pub fn tokens(&self, head: &FlyingHead, end: &[f32]) -> Result<(Vec<f32>, Vec<f32>), String> {
         if self.frames.is_empty() {
             return Err("a step window without frames".into());
         }
         let k = head.config.frames;
-        let width = head.config.feature_dim;
+        let width = head.config.width;
         if end.len() != width || self.frames.iter().any(|(f, _)| f.len() != width) {
-            return Err(format!("features of another width than the navigator's {width}"));
+            return Err(format!("frame parts of another width than the navigator's {width}"));
         }
         let n = self.frames.len();
-        // The window's frames (the first repeated while the history is short), then the end;
-        // a frame repeated is one row of features.
-        let first = n.saturating_sub(k);
-        let mut features = Vec::with_capacity((n - first + 1) * width);
-        for (f, _) in self.frames.iter().skip(first) {
-            features.extend_from_slice(f);
+        let window: Vec<&(Vec<f32>, (f64, f64))> = (0..k).map(|j| &self.frames[(j + n).saturating_sub(k)]).collect();
+        let mut parts = Vec::with_capacity((k + 1) * width);
+        for (f, _) in &window {
+            parts.extend_from_slice(f);
         }
-        features.extend_from_slice(end);
-        let slots: Vec<u32> = (0..k)
-            .map(|j| ((j + n).saturating_sub(k) - first) as u32)
-            .chain(std::iter::once((n - first) as u32))
-            .collect();
-        let positions: Vec<(f64, f64)> = (0..k).map(|j| self.frames[(j + n).saturating_sub(k)].1).collect();
-        let moves: Vec<f32> = displacement_guidance(&positions).into_iter().flatten().collect();
-        head.forward(workspace, &Input { features: &features, slots: &slots, displacements: &moves }, None);
-        let angle = workspace.angle();
-        Ok((angle[0] as f64).atan2(angle[1] as f64).to_degrees())
+        parts.extend_from_slice(end);
+        let positions: Vec<(f64, f64)> = window.iter().map(|(_, p)| *p).collect();
+        Ok((parts, displacement_guidance(&positions).into_iter().flatten().collect()))
     }
 }
 
@@ -378,8 +380,8 @@ pub fn read_config(dir: &Path) -> Result<(ModelConfig, String), SavedError> {
 /// A trained navigator as loaded from its directory.
 pub struct Loaded {
     pub model: AngleRobust,
-    /// The same weights packed, for flying: a step is one [`PackedHead::forward`].
-    pub head: PackedHead,
+    /// The same weights packed for flights.
+    pub flying: FlyingHead,
     pub config: ModelConfig,
     /// The sha256 of `config.json` and `model.safetensors`, of the bytes the model was built
     /// from, by file name.
@@ -401,9 +403,10 @@ pub fn load(dir: &Path) -> Result<Loaded, SavedError> {
 pub fn load_config_file(dir: &Path, file: &ConfigFile) -> Result<Loaded, SavedError> {
     let config: ModelConfig = file.parse(MODEL_FORMAT)?;
     let (model, files, varmap) = file.build_with_weights(dir, |vb| AngleRobust::new(config.config.clone(), vb))?;
-    let head = PackedHead::from_varmap(&config.config, &varmap)
-        .map_err(|e| SavedError::Invalid(format!("{}: {e}", dir.join(WEIGHTS_FILE).display())))?;
-    Ok(Loaded { model, head, config, files })
+    let flying = PackedHead::from_varmap(&config.config, &varmap)
+        .map_err(|e| SavedError::Invalid(format!("{}: {e}", dir.join(WEIGHTS_FILE).display())))?
+        .flying();
+    Ok(Loaded { model, flying, config, files })
 }
 
 #[cfg(test)]
@@ -481,21 +484,21 @@ mod tests {
             ..Config::paper(Variant::AngleRobust, 3)
         };
         let (model, varmap) = fresh(config.clone(), 4).unwrap();
-        let head = PackedHead::from_varmap(&config, &varmap).unwrap();
-        let mut workspace = Workspace::default();
+        let flying = PackedHead::from_varmap(&config, &varmap).unwrap().flying();
         let feature = |i: usize| (0..10).map(|j| ((i * 7 + j * 3) % 11) as f32 / 5.0).collect::<Vec<f32>>();
         let end = feature(99);
-        let mut window = StepWindow::default();
+        let (mut features, mut window) = (Vec::new(), StepWindow::default());
         // Two frames (a short history, padded with the first), then six (the window slides).
         for n in 1..=6 {
-            window.push(feature(n), (3.0 * n as f64, -2.0 * (n * n) as f64), config.frames);
+            let position = (3.0 * n as f64, -2.0 * (n * n) as f64);
+            features.push((feature(n), position));
+            window.push(flying.frame_parts(&feature(n)), position, config.frames);
             if n != 2 && n != 6 {
                 continue;
             }
             let k = config.frames;
-            let len = window.frames.len();
             let rows: Vec<&(Vec<f32>, (f64, f64))> =
-                (0..k).map(|j| &window.frames[(j + len).saturating_sub(k)]).collect();
+                (0..k).map(|j| &features[(j + features.len()).saturating_sub(k)]).collect();
             let tokens: Vec<f32> = rows.iter().flat_map(|(f, _)| f.clone()).chain(end.clone()).collect();
             let moves: Vec<f32> = displacement_guidance(&rows.iter().map(|(_, p)| *p).collect::<Vec<_>>())
                 .into_iter()
@@ -505,9 +508,9 @@ mod tests {
             let d = Tensor::from_vec(moves, (1, k + 1, 2), &Device::Cpu).unwrap();
             let a = model.forward(&x, &d, None).unwrap().angle.to_vec2::<f32>().unwrap();
             let want = (a[0][0] as f64).atan2(a[0][1] as f64).to_degrees();
-            let got = window.heading(&head, &mut workspace, &end).unwrap();
+            let got = window.heading(&flying, &flying.frame_parts(&end)).unwrap();
             assert!((got - want).abs() < 1e-3, "after {n} frames: {got} against {want}");
         }
-        assert!(window.heading(&head, &mut workspace, &end[..9]).unwrap_err().contains("width"));
+        assert!(window.heading(&flying, &end[..9]).unwrap_err().contains("width"));
     }
 }

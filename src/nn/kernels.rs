@@ -392,6 +392,14 @@ pub fn pointwise(
     finished_product(input.height, input.width, &input.data, weight, epilogue, simd())
 }
 
+/// `lhs x weight + bias` over `rows` rows of `weight.k` values each (a linear layer on packed
+/// weights): each output value one chain of multiply-adds, so a row's result does not depend
+/// on the other rows in the call.
+pub fn linear_rows(lhs: &[f32], rows: usize, weight: &PackedWeight, bias: &[f32]) -> Vec<f32> {
+    let epilogue = Epilogue { bias, activation: Activation::Linear, residual: None };
+    finished_product(1, rows, lhs, weight, epilogue, simd()).data
+}
+
 /// One output row of a 3x3 depthwise convolution (pad 1), portable: for channel counts that
 /// are not a multiple of 8, and CPUs without AVX2 and FMA. Fused multiply-adds over the taps
 /// in [`depthwise_row_avx2`]'s order, so both give the same bytes.

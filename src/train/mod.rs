@@ -34,7 +34,7 @@ use crate::models::angle_robust::{
     fresh, parameter_count, set_input_statistics, trainable, AngleRobust, Config, Variant,
 };
 use crate::models::backbone::{input_batch, weight_tensors, BackboneKind, Frozen, Trainable};
-use crate::models::head::{HeadError, Input, PackedHead, Targets, Workspace};
+use crate::models::head::{FlyingHead, HeadError, Input, PackedHead, Targets, Workspace};
 use crate::models::saved::{
     displacement_guidance, ModelConfig, BACKBONE_FILE, CONFIG_FILE, MODEL_FORMAT, WEIGHTS_FILE,
 };
@@ -264,7 +264,7 @@ fn add_rollouts(
     data: &mut DatasetFeatures,
     end_of_route: &mut BTreeMap<i32, usize>,
     backbone: &Frozen,
-    navigators: &[PackedHead],
+    navigators: &[FlyingHead],
     cache: &FeatureCache,
     options: &TrainOptions,
     progress: &indicatif::ProgressBar,
@@ -347,7 +347,7 @@ fn add_rollouts(
 /// A navigator to fly for DAgger rollouts, and the sha256 of the weights it was loaded from:
 /// it must read the features this training caches (the same frozen backbone weights, the
 /// same width).
-fn dagger_navigator(dir: &Path, backbone_sha256: &str, width: usize) -> Result<(PackedHead, String), TrainError> {
+fn dagger_navigator(dir: &Path, backbone_sha256: &str, width: usize) -> Result<(FlyingHead, String), TrainError> {
     let loaded = crate::models::saved::load(dir)
         .map_err(|e| TrainError::Invalid(format!("DAgger navigator {}: {e}", dir.display())))?;
     let saved = &loaded.config;
@@ -358,7 +358,7 @@ fn dagger_navigator(dir: &Path, backbone_sha256: &str, width: usize) -> Result<(
         )));
     }
     let sha256 = loaded.files.get(WEIGHTS_FILE).cloned().unwrap_or_default();
-    Ok((loaded.head, sha256))
+    Ok((loaded.flying, sha256))
 }
 
 /// The weights of the navigator `--init` names, read once, and their sha256, once it is known

@@ -26,7 +26,7 @@ use crate::camera::Pose;
 use crate::dataset::classes::Classes;
 use crate::geo::MapPoint;
 use crate::models::backbone::Frozen;
-use crate::models::head::{PackedHead, Workspace};
+use crate::models::head::FlyingHead;
 pub use crate::models::saved::RolloutOptions;
 use crate::models::saved::StepWindow;
 use crate::seeding::{standard_normal, stream, Purpose};
@@ -51,7 +51,7 @@ pub enum Pilot<'a> {
     /// The oracle with AR(1) heading noise.
     Expert,
     /// A trained navigator; on a share `beta` of the steps the oracle's heading is flown instead.
-    Navigator { model: &'a PackedHead, beta: f64 },
+    Navigator { model: &'a FlyingHead, beta: f64 },
 }
 
 /// One flight over a train route.
@@ -133,10 +133,10 @@ impl Flight<'_> {
             Pilot::Navigator { model, beta } => {
                 let end = end_features(route.route_id)
                     .ok_or_else(|| format!("route {}: no end frame to fly a navigator to", route.route_id))?;
-                Some((model, beta, end))
+                Some((model, beta, model.frame_parts(&end)))
             }
         };
-        let (mut window, mut workspace) = (StepWindow::default(), Workspace::default());
+        let mut window = StepWindow::default();
         let sigma = options.heading_noise_deg.max(0.0) * 0.6;
         let mut drift = 0.0;
         let (mut coasting, mut overshot) = (0, false);
@@ -168,13 +168,13 @@ impl Flight<'_> {
             let expert = steer_along(&route.plan, route.end, truth, options.step_m);
             let features = self.cache.features_of_pixels(self.backbone, &image)?;
             if let Some((model, _, _)) = &navigator {
-                window.push(features.clone(), (position_dr.x_m, position_dr.y_m), model.config.frames);
+                window.push(model.frame_parts(&features), (position_dr.x_m, position_dr.y_m), model.config.frames);
             }
             let flown = if coasting > 0 {
                 coasting -= 1;
                 heading
             } else if let Some((model, beta, end)) = &navigator {
-                let own = window.heading(model, &mut workspace, end).map_err(|e| format!("navigator: {e}"))?;
+                let own = window.heading(model, end).map_err(|e| format!("navigator: {e}"))?;
                 if rng.random_bool(beta.clamp(0.0, 1.0)) {
                     expert
                 } else {
