@@ -42,8 +42,10 @@ latencies = [v for f in r["flights"] for v in f["latencies_ms"]]
 print(f'{t["wall_s"]:.1f} {steps} {steps / t["wall_s"]:.0f} {1e3 * t["wall_s"] / steps:.2f} {statistics.median(latencies):.2f} {len(r["flights"])}')
 PY
 }
+# results.json without what is measured: the timing, the flights' latencies and the summary
+# (whose latency figures come from them).
 deterministic_part() {
-    python3 -c 'import json, sys; r = json.load(open(sys.argv[1])); r.pop("timing", None)
+    python3 -c 'import json, sys; r = json.load(open(sys.argv[1])); r.pop("timing", None); r.pop("summary", None)
 for f in r["flights"]: f.pop("latencies_ms", None)
 print(json.dumps(r, sort_keys=True))' "$1/results.json"
 }
@@ -79,7 +81,7 @@ page=$(set -e
     done
     echo
     echo "Target: on 2 threads, wall per step at most 1.5x ONNX Runtime's batch-1 latency (${ort_ms:-not measured} ms here)."
-    echo "The \`quick\` runs on 1 and 2 threads give $same results (results.json without timing and latencies)."
+    echo "The \`quick\` runs on 1 and 2 threads give $same results (results.json without timing, latencies and the summary made from them)."
     echo
     sed -n '/^rounds:/p' <<<"$parts"
 )
