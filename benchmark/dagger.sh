@@ -48,6 +48,7 @@ ROLLOUTS=${ROLLOUTS:-1}
 REUSE=${REUSE:-0}
 SELECT=${SELECT-benchmark/dagger_select.toml}
 SUMMARY_ONLY=${SUMMARY_ONLY:-0}
+TOGETHER=${TOGETHER:-8}  # flights stepped together: the same results, about 1.3x the throughput
 DATA=${DATA:-out/$PRESET}
 OUT=${OUT:-out/dagger/$PRESET-$SCENARIO}
 summary() {  # the mean over every seed's page of this preset and scenario
@@ -98,8 +99,8 @@ bench_run() {  # bench_run MODEL_DIR SCENARIO RUN_DIR [BENCH_ARGS...]: unless RE
     fi
     echo "== flying $(basename "$dir") through $scenario $* ($mode)" >&2
     mkdir -p "$(dirname "$run")"
-    $uavnav bench --dataset "$DATA" --model "candle:$dir" --scenario "$scenario" --out "$run" $mode "$@" \
-        | sed -n '/^benched/p' >&2
+    $uavnav bench --dataset "$DATA" --model "candle:$dir" --scenario "$scenario" --out "$run" $mode \
+        --flights-together "$TOGETHER" "$@" | sed -n '/^benched/p' >&2
 }
 chosen() {  # chosen RUN_DIR...: "index ideal disturbed routes" of the run with the highest mean SR@25 (the first of equals)
     python3 -c '

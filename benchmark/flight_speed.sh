@@ -3,7 +3,8 @@
 # on the same 320x180 frame (benchmark/flight_speed.rs), then whole runs of `bench` with it:
 # the run's wall time per step (the issue's target: at most 1.5x ONNX Runtime's batch-1
 # latency, measured in the same run), steps per second, and the latency one flight sees (ms/step
-# of the tables). The `quick` run is flown on 1 and on 2 threads, and their results compared
+# of the tables). The `quick` run is flown on 1 and 2 threads and with 1, 4 and 8 flights
+# stepped together (`--flights-together`), and their results compared
 # without their measured parts. With DEFAULT_MODEL set, that navigator also flies the `default`
 # scenario over DEFAULT_DATA (default out/default): a DAgger round's fly time.
 #
@@ -50,16 +51,23 @@ for f in r["flights"]: f.pop("latencies_ms", None)
 print(json.dumps(r, sort_keys=True))' "$1/results.json"
 }
 rows=()
-for threads in 2 1; do
+for run in "2 1" "1 1" "2 4" "2 8"; do
+    read -r threads together <<<"$run"
+    name=quick_t${threads}_f$together
     $uavnav bench --dataset "$DATA" --model "candle:$MODEL" --scenario quick --threads "$threads" \
-        --out "$OUT/quick_t$threads" --overwrite | sed -n '/^benched/,$p'
-    rows+=("quick $threads $(run_line "$OUT/quick_t$threads")")
+        --flights-together "$together" --out "$OUT/$name" --overwrite | sed -n '/^benched/,$p'
+    rows+=("quick $threads $together $(run_line "$OUT/$name")")
 done
-cmp -s <(deterministic_part "$OUT/quick_t1") <(deterministic_part "$OUT/quick_t2") && same="identical" || same="DIFFERENT"
+same="identical"
+for name in quick_t1_f1 quick_t2_f4 quick_t2_f8; do
+    cmp -s <(deterministic_part "$OUT/quick_t2_f1") <(deterministic_part "$OUT/$name") || same="DIFFERENT"
+done
 if [ -n "${DEFAULT_MODEL:-}" ]; then
-    $uavnav bench --dataset "$DEFAULT_DATA" --model "candle:$DEFAULT_MODEL" --scenario default --threads 2 \
-        --out "$OUT/default_t2" --overwrite | sed -n '/^benched/,$p'
-    rows+=("default 2 $(run_line "$OUT/default_t2")")
+    for together in 1 8; do
+        $uavnav bench --dataset "$DEFAULT_DATA" --model "candle:$DEFAULT_MODEL" --scenario default --threads 2 \
+            --flights-together "$together" --out "$OUT/default_t2_f$together" --overwrite | sed -n '/^benched/,$p'
+        rows+=("default 2 $together $(run_line "$OUT/default_t2_f$together")")
+    done
 fi
 
 page=$(set -e
@@ -68,20 +76,22 @@ page=$(set -e
     echo
     sed -n '/^|/p' <<<"$parts"
     echo
-    echo "Whole runs of \`uavnav bench --model candle:...\` (bench flies one flight per thread, each on"
-    echo "one thread). Wall per step is the run's wall time over its steps; ms/step (the tables'"
-    echo "column) is the median latency one flight sees per step."
+    echo "Whole runs of \`uavnav bench --model candle:...\`. With one flight at a time (\`--flights-together 1\`,"
+    echo "the default) bench flies one flight per thread, each on one thread; with N, N flights step"
+    echo "together: their frames' backbone passes spread over the threads, one head pass for all."
+    echo "Wall per step is the run's wall time over its steps; ms/step (the tables' column) is the"
+    echo "median latency one flight sees per step, the whole call's when flights step together."
     echo
-    echo "| scenario | threads | flights | steps | wall (s) | steps/s | wall per step (ms) | ms/step, one flight | wall per step / ONNX Runtime |"
-    echo "|---|---|---|---|---|---|---|---|---|"
+    echo "| scenario | threads | flights together | flights | steps | wall (s) | steps/s | wall per step (ms) | ms/step, one flight | wall per step / ONNX Runtime |"
+    echo "|---|---|---|---|---|---|---|---|---|---|"
     for row in "${rows[@]}"; do
-        read -r scenario threads wall steps rate per_step latency flights <<<"$row"
+        read -r scenario threads together wall steps rate per_step latency flights <<<"$row"
         ratio=$( [ -n "$ort_ms" ] && echo "$(echo "scale=2; $per_step / $ort_ms" | bc | sed 's/^\./0./')x" || echo "n/a")
-        echo "| $scenario | $threads | $flights | $steps | $wall | $rate | $per_step | $latency | $ratio |"
+        echo "| $scenario | $threads | $together | $flights | $steps | $wall | $rate | $per_step | $latency | $ratio |"
     done
     echo
     echo "Target: on 2 threads, wall per step at most 1.5x ONNX Runtime's batch-1 latency (${ort_ms:-not measured} ms here)."
-    echo "The \`quick\` runs on 1 and 2 threads give $same results (results.json without timing, latencies and the summary made from them)."
+    echo "The \`quick\` runs (1 and 2 threads, 1, 4 and 8 flights together) give $same results (results.json without timing, latencies and the summary made from them)."
     echo
     sed -n '/^rounds:/p' <<<"$parts"
 )

@@ -10,7 +10,7 @@ use std::sync::Arc;
 
 use candle_core::{Device, Tensor};
 
-use super::{class_centroid, Answer, Briefing, Needs, Observation, Policy, PolicyError, PolicyFactory};
+use super::{class_centroid, Answer, BatchPolicy, Briefing, Needs, Observation, Policy, PolicyError, PolicyFactory};
 use crate::dataset::manifest::sha256_file;
 use crate::geo::MapPoint;
 use crate::models::backbone::{BackboneKind, Frozen};
@@ -128,6 +128,10 @@ impl PolicyFactory for NavigatorFactory {
     fn model_files(&self) -> BTreeMap<String, String> {
         self.shared.files.clone()
     }
+    fn create_batch(&self, slots: usize) -> Option<Result<Box<dyn BatchPolicy>, PolicyError>> {
+        let flights = (0..slots).map(|_| (StepWindow::default(), Vec::new())).collect();
+        Some(Ok(Box::new(Navigators { shared: self.shared.clone(), flights })))
+    }
     fn create(&self) -> Result<Box<dyn Policy>, PolicyError> {
         Ok(Box::new(Navigator { shared: self.shared.clone(), frames: StepWindow::default(), end: Vec::new() }))
     }
@@ -160,6 +164,67 @@ impl Policy for Navigator {
         self.frames.push(self.shared.head.frame_parts(&features), (p.x_m, p.y_m), self.shared.config.config.frames);
         let heading_deg = self.frames.heading(&self.shared.head, &self.end).map_err(model_error)?;
         Ok(Answer::Heading { heading_deg })
+    }
+}
+
+/// The navigator for flights stepped together: each slot's window and end frame part; a step
+/// runs the new frames' backbone passes in parallel, then one pass of the head over every
+/// window ([`FlyingHead::angles`], whose rows do not depend on each other).
+struct Navigators {
+    shared: Arc<Shared>,
+    flights: Vec<(StepWindow, Vec<f32>)>,
+}
+
+impl BatchPolicy for Navigators {
+    fn reset(&mut self, slot: usize, briefing: &Briefing) -> Result<(), PolicyError> {
+        let (window, end) =
+            self.flights.get_mut(slot).ok_or_else(|| PolicyError::Io(format!("no flight slot {slot}")))?;
+        window.clear();
+        let features = self.shared.backbone.features(&briefing.end_frame).map_err(model_error)?;
+        *end = self.shared.head.frame_parts(&features);
+        Ok(())
+    }
+
+    fn step(&mut self, steps: &[(usize, Observation<'_>)]) -> Vec<Result<Answer, PolicyError>> {
+        use rayon::prelude::*;
+        let shared = &self.shared;
+        let frames: Vec<Result<Vec<f32>, PolicyError>> = steps
+            .par_iter()
+            .map(|(_, observation)| {
+                let current = observation.current().ok_or_else(|| PolicyError::Io("no frame".into()))?;
+                let features = shared.backbone.features(&current.image).map_err(model_error)?;
+                Ok(shared.head.frame_parts(&features))
+            })
+            .collect();
+        let k = shared.config.config.frames;
+        let mut answers: Vec<Result<Answer, PolicyError>> = Vec::with_capacity(steps.len());
+        let (mut parts, mut moves, mut asked) = (Vec::new(), Vec::new(), Vec::new());
+        for ((slot, observation), part) in steps.iter().zip(frames) {
+            let tokens = part.and_then(|part| {
+                let (window, end) =
+                    self.flights.get_mut(*slot).ok_or_else(|| PolicyError::Io(format!("no flight slot {slot}")))?;
+                let p = observation.current().map_or((0.0, 0.0), |c| (c.position_dr.x_m, c.position_dr.y_m));
+                window.push(part, p, k);
+                window.tokens(&shared.head, end).map_err(model_error)
+            });
+            match tokens {
+                Ok((p, m)) => {
+                    parts.extend(p);
+                    moves.extend(m);
+                    asked.push(answers.len());
+                    answers.push(Ok(Answer::Heading { heading_deg: f64::NAN }));
+                }
+                Err(e) => answers.push(Err(e)),
+            }
+        }
+        if !asked.is_empty() {
+            let angles = shared.head.angles(&parts, &moves);
+            for (&at, angle) in asked.iter().zip(angles.chunks_exact(2)) {
+                answers[at] =
+                    Ok(Answer::Heading { heading_deg: (angle[0] as f64).atan2(angle[1] as f64).to_degrees() });
+            }
+        }
+        answers
     }
 }
 

@@ -209,6 +209,20 @@ pub trait Policy: Send {
     fn end_flight(&mut self) {}
 }
 
+/// A policy that answers the steps of several flights in one call, each flight in a slot of
+/// its own: what each flight needs alone (its frame's backbone pass) is spread over the
+/// threads, and the network's pass over every flight's window is one call, whose weights are
+/// read once for all of them. Its answers must not depend on which flights share a call.
+pub trait BatchPolicy: Send {
+    /// Starts the flight in `slot`.
+    ///
+    /// # Errors
+    /// The policy failed; that flight fails with the reason.
+    fn reset(&mut self, slot: usize, briefing: &Briefing) -> Result<(), PolicyError>;
+    /// One step of each listed flight, by slot: an answer per entry, in order.
+    fn step(&mut self, steps: &[(usize, Observation<'_>)]) -> Vec<Result<Answer, PolicyError>>;
+}
+
 /// Makes policies: one per worker thread, a fresh one after a policy failed.
 pub trait PolicyFactory: Sync {
     /// The model's name in reports.
@@ -232,6 +246,11 @@ pub trait PolicyFactory: Sync {
     /// # Errors
     /// The policy cannot be started.
     fn create(&self) -> Result<Box<dyn Policy>, PolicyError>;
+    /// A policy for `slots` flights stepped together, for models that gain from it; `None`
+    /// (the default) flies each flight alone through [`PolicyFactory::create`].
+    fn create_batch(&self, _slots: usize) -> Option<Result<Box<dyn BatchPolicy>, PolicyError>> {
+        None
+    }
 }
 
 /// The sha256 of each file, keyed by `name` (for [`PolicyFactory::model_files`]).

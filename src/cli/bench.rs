@@ -92,6 +92,12 @@ pub struct BenchArgs {
     /// Worker threads (default: all cores)
     #[arg(long)]
     threads: Option<usize>,
+    /// Flights stepped together, for models that answer many flights' steps in one call
+    /// (`candle:` navigators): more raise the run's throughput and each flight's step latency
+    /// (ms/step); the results are the same either way. 1, the default, flies each flight alone,
+    /// so that ms/step is a batch-1 latency as for every other model
+    #[arg(long, value_name = "N", default_value_t = 1)]
+    flights_together: usize,
     /// The dataset's map, if it is no longer where the manifest says
     #[arg(long)]
     map: Option<PathBuf>,
@@ -477,7 +483,9 @@ pub fn run_bench(args: BenchArgs) -> Result<ExitCode> {
         Ok(mut journal) => journal.append(record, timing).map_err(SimError::from),
         Err(_) => Err(SimError::Worker("a worker died holding the journal".into())),
     };
-    let flown = pool.install(|| run_flights(&world, &scenario, factory.as_ref(), &flights, &progress, &append));
+    let together = args.flights_together.max(1);
+    let flown =
+        pool.install(|| run_flights(&world, &scenario, factory.as_ref(), &flights, together, &progress, &append));
     let wall_s = started.elapsed().as_secs_f64();
     progress.finish_and_clear();
     let _ = std::fs::remove_dir_all(&work_dir);
@@ -516,7 +524,7 @@ pub fn run_bench(args: BenchArgs) -> Result<ExitCode> {
         shard,
         routes,
         flights: records,
-        timing: RunTiming { wall_s, threads, steps, per_set, resumed_flights },
+        timing: RunTiming { wall_s, threads, flights_together: together, steps, per_set, resumed_flights },
     };
     results
         .write(&args.out, args.overwrite || args.resume, Some(&world.map))

@@ -71,6 +71,10 @@ impl RouteSummary {
 pub struct RunTiming {
     pub wall_s: f64,
     pub threads: usize,
+    /// Flights stepped together (`bench --flights-together`; 1, or absent in runs made before
+    /// it existed: each flight alone). The latencies are per flight either way.
+    #[serde(default, skip_serializing_if = "is_one_or_less")]
+    pub flights_together: usize,
     /// All sets together.
     pub steps: StepTiming,
     pub per_set: BTreeMap<String, StepTiming>,
@@ -82,6 +86,10 @@ pub struct RunTiming {
 
 fn is_zero(n: &usize) -> bool {
     *n == 0
+}
+
+fn is_one_or_less(n: &usize) -> bool {
+    *n <= 1
 }
 
 /// Everything a run produced. The `timing` section and the flights' `latencies_ms` are

@@ -11,11 +11,11 @@ use indicatif::ProgressBar;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::flight::{fly, FlightRecord, StepTiming};
+use super::flight::{fly, Flight, FlightRecord, StepTiming};
 use super::scenario::Scenario;
 use super::world::World;
 use super::SimError;
-use crate::adapter::{Policy, PolicyFactory};
+use crate::adapter::{BatchPolicy, Policy, PolicyError, PolicyFactory};
 use crate::augment::Effect;
 use crate::metrics::Termination;
 
@@ -106,11 +106,16 @@ pub type OnFlight<'a> = dyn Fn(&FlightRecord, &StepTiming) -> Result<(), SimErro
 /// # Errors
 /// A scenario whose image effects cannot be built, a policy that cannot be started at all
 /// (checked once before any flight), or an error of `on_flight`.
+///
+/// With `together` above 1, a factory that steps many flights in one call
+/// ([`PolicyFactory::create_batch`]) flies up to that many at once, in lockstep
+/// ([`run_lockstep`]); its results are those of flying them one by one.
 pub fn run_flights(
     world: &World,
     scenario: &Scenario,
     factory: &dyn PolicyFactory,
     flights: &[FlightSpec],
+    together: usize,
     progress: &ProgressBar,
     on_flight: &OnFlight,
 ) -> Result<Vec<(FlightRecord, StepTiming)>, SimError> {
@@ -122,6 +127,13 @@ pub fn run_flights(
     let needs = factory.needs();
     if needs.track > scenario.track {
         return Err(SimError::Track { model: factory.name(), needs: needs.track, track: scenario.track });
+    }
+    if together > 1 {
+        if let Some(batch) = factory.create_batch(together.min(flights.len().max(1))) {
+            let batch = batch.map_err(SimError::Policy)?;
+            progress.set_length(flights.len() as u64);
+            return run_lockstep(world, scenario, &effects, needs, batch, flights, together, progress, on_flight);
+        }
     }
     // Start one policy up front: a command that cannot run is an error, not 280 failed flights.
     let first = factory.create().map_err(SimError::Policy)?;
@@ -202,6 +214,90 @@ pub fn run_flights(
     };
     if let Some(e) = stopped.into_inner().ok().flatten() {
         return Err(e);
+    }
+    results.sort_by_key(|(record, _)| record.flight_id);
+    Ok(results)
+}
+
+/// Flies up to `together` flights at once, step by step: every active flight observes (in
+/// parallel), the policy answers all their steps in one call, every flight acts; a finished
+/// flight's slot takes the next flight at the next step. A flight's step latency is then the
+/// time from its observation to its answer, the whole call's. The answers do not depend on
+/// which flights share a call ([`BatchPolicy`]), and each flight draws from its own streams, so
+/// the records are those of flights flown one by one; they are sorted by flight id.
+///
+/// # Errors
+/// An error of `on_flight`, which stops the run.
+#[allow(clippy::too_many_arguments)]
+pub fn run_lockstep(
+    world: &World,
+    scenario: &Scenario,
+    effects: &[Vec<Effect>],
+    needs: crate::adapter::Needs,
+    mut policy: Box<dyn BatchPolicy>,
+    flights: &[FlightSpec],
+    together: usize,
+    progress: &ProgressBar,
+    on_flight: &OnFlight,
+) -> Result<Vec<(FlightRecord, StepTiming)>, SimError> {
+    let slots = together.clamp(1, flights.len().max(1));
+    let mut queue = flights.iter();
+    let mut active: Vec<Option<Flight>> = (0..slots).map(|_| None).collect();
+    let mut results = Vec::with_capacity(flights.len());
+    let land = |flown: (FlightRecord, StepTiming), results: &mut Vec<(FlightRecord, StepTiming)>| {
+        let outcome = on_flight(&flown.0, &flown.1);
+        progress.inc(1);
+        results.push(flown);
+        outcome
+    };
+    loop {
+        for (slot, place) in active.iter_mut().enumerate() {
+            while place.is_none() {
+                let Some(spec) = queue.next() else { break };
+                let (flight, briefing) = Flight::start(world, scenario, spec, &effects[spec.set_index]);
+                match policy.reset(slot, &briefing) {
+                    Ok(()) => *place = Some(flight),
+                    Err(e) => {
+                        land(flight.finish(Termination::PolicyFailed { reason: format!("reset: {e}") }), &mut results)?
+                    }
+                }
+            }
+        }
+        if active.iter().all(Option::is_none) {
+            break;
+        }
+        let ended: Vec<Option<Termination>> = active
+            .par_iter_mut()
+            .map(|place| place.as_mut().and_then(|flight| flight.observe(world, scenario, needs).err()))
+            .collect();
+        for (place, end) in active.iter_mut().zip(ended) {
+            if let Some(termination) = end {
+                if let Some(flight) = place.take() {
+                    land(flight.finish(termination), &mut results)?;
+                }
+            }
+        }
+        let steps: Vec<(usize, crate::adapter::Observation<'_>)> = active
+            .iter()
+            .enumerate()
+            .filter_map(|(slot, place)| place.as_ref().map(|flight| (slot, flight.observation())))
+            .collect();
+        if steps.is_empty() {
+            continue;
+        }
+        let answers = policy.step(&steps);
+        let slots_asked: Vec<usize> = steps.iter().map(|(slot, _)| *slot).collect();
+        drop(steps);
+        let mut answers = answers.into_iter();
+        for slot in slots_asked {
+            let answer = answers.next().unwrap_or_else(|| Err(PolicyError::Io("no answer for this flight".into())));
+            let Some(flight) = active[slot].as_mut() else { continue };
+            if let Err(termination) = flight.act(world, scenario, answer) {
+                if let Some(flight) = active[slot].take() {
+                    land(flight.finish(termination), &mut results)?;
+                }
+            }
+        }
     }
     results.sort_by_key(|(record, _)| record.flight_id);
     Ok(results)

@@ -115,7 +115,18 @@ fn train_resume_and_fly_the_navigator() {
     assert_eq!(run.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&run.stderr).contains("--checkpoint-minutes"));
 
-    fly(&dataset, &a, &dir.path().join("bench"));
+    // Flights stepped together give the results of flights flown alone, at any thread count.
+    let flown = |name: &str, extra: &[&str]| {
+        let out = dir.path().join(name);
+        fly(&dataset, &a, &out, extra);
+        let results: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap();
+        (results["timing"]["flights_together"].as_u64(), crate::bench::identity(results))
+    };
+    let (none, alone) = flown("bench", &[]);
+    assert_eq!(none, None, "one flight at a time is the default, and not written");
+    assert_eq!(alone, flown("one-thread", &["--threads", "1"]).1);
+    assert_eq!((Some(3), alone), flown("together", &["--flights-together", "3", "--threads", "2"]));
 }
 
 /// Trains `reference`'s two epochs again in three invocations, stopped with --max-batches and
@@ -163,7 +174,7 @@ fn resume_in_slices(dataset: &Path, cache: &Path, reference: &Path, dir: &Path) 
 
 /// Flies a trained model through the tiny scenario; every ideal flight must be flown and no
 /// step refused by the policy.
-fn fly(dataset: &Path, model: &Path, out: &Path) {
+fn fly(dataset: &Path, model: &Path, out: &Path, extra: &[&str]) {
     let run = uavnav()
         .args(["bench", "--dataset"])
         .arg(dataset)
@@ -173,6 +184,7 @@ fn fly(dataset: &Path, model: &Path, out: &Path) {
         .arg(fixture("tiny_scenario.toml"))
         .arg("--out")
         .arg(out)
+        .args(extra)
         .output()
         .unwrap();
     let text = String::from_utf8_lossy(&run.stdout);
@@ -366,7 +378,7 @@ fn mobilenet_v3_small_trains_from_scratch_with_the_navigator_and_flies() {
         assert_eq!(sha256_file(&model.join(file)).unwrap(), sha256_file(&sliced.join(file)).unwrap(), "{file}");
     }
 
-    fly(&dataset, &model, &dir.path().join("bench"));
+    fly(&dataset, &model, &dir.path().join("bench"), &[]);
 }
 
 #[test]
@@ -395,7 +407,7 @@ fn the_classifier_trains_deterministically_and_flies_as_candle() {
         .unwrap();
     assert_eq!(run.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&run.stderr).contains("frozen mobilenet-v2"));
-    fly(&dataset, &a, &dir.path().join("bench"));
+    fly(&dataset, &a, &dir.path().join("bench"), &[]);
 }
 
 fn bench_builtin(dataset: &Path, model: &str, out: &Path, extra: &[&str]) -> std::process::Output {
