@@ -300,6 +300,21 @@ impl PackedHead {
         &self.values[range.clone()]
     }
 
+    /// Backward of the linear layer at `at` over `rows` rows: its weight and bias gradients
+    /// into `grads`, and the input's gradient into `dx` when asked.
+    fn linear_backward(
+        &self,
+        grads: &mut [f32],
+        at: &LinearAt,
+        dx: Option<(&mut [f32], bool)>,
+        dy: &[f32],
+        x: &[f32],
+        rows: usize,
+    ) {
+        let (dw, dbias) = split_grads(grads, at);
+        dense::linear_backward(dense::LinearGrad { dw, dbias }, dx, dy, x, self.v(&at.w), rows);
+    }
+
     /// The forward pass: fills `ws` with every activation the backward pass needs; the outputs
     /// are [`Workspace::angle`] and [`Workspace::current_logits`]. With `rng`, dropout is on,
     /// drawing its masks in the candle model's order.
@@ -685,31 +700,10 @@ impl PackedHead {
         let ffn_in_width = self.v(&self.at.ffn1.w).len() / hidden;
         resize(&mut buf.d_hidden, batch * hidden);
         let ffn_in: &[f32] = if self.at.ram.is_some() { &buf.ram_out } else { &buf.normed };
-        let (ffn2_w, ffn1_w) = (self.v(&self.at.ffn2.w), self.v(&self.at.ffn1.w));
-        {
-            let (dw, db) = split_grads(grads, &self.at.ffn2);
-            dense::linear_backward(
-                dense::LinearGrad { dw, dbias: db },
-                Some((&mut buf.d_hidden, false)),
-                &buf.d_out,
-                &buf.gelu,
-                ffn2_w,
-                batch,
-            );
-        }
+        self.linear_backward(grads, &self.at.ffn2, Some((&mut buf.d_hidden, false)), &buf.d_out, &buf.gelu, batch);
         dense::gelu_backward(&mut buf.d_hidden, &buf.hidden, &buf.cdf);
         resize(&mut buf.d_in, batch * ffn_in_width);
-        {
-            let (dw, db) = split_grads(grads, &self.at.ffn1);
-            dense::linear_backward(
-                dense::LinearGrad { dw, dbias: db },
-                Some((&mut buf.d_in, false)),
-                &buf.d_hidden,
-                ffn_in,
-                ffn1_w,
-                batch,
-            );
-        }
+        self.linear_backward(grads, &self.at.ffn1, Some((&mut buf.d_in, false)), &buf.d_hidden, ffn_in, batch);
         if let Some(ram) = &self.at.ram {
             // clamp(-1, 1) passes the gradient inside, none outside, half at the bounds (as
             // candle's maximum and minimum split a tie).
@@ -717,16 +711,7 @@ impl PackedHead {
                 *d *= clamp_slope(v);
             }
             resize(&mut buf.d_ram, batch * w);
-            let ram_w = self.v(&ram.w);
-            let (dw, db) = split_grads(grads, ram);
-            dense::linear_backward(
-                dense::LinearGrad { dw, dbias: db },
-                Some((&mut buf.d_ram, false)),
-                &buf.d_in,
-                &buf.clamped,
-                ram_w,
-                batch,
-            );
+            self.linear_backward(grads, ram, Some((&mut buf.d_ram, false)), &buf.d_in, &buf.clamped, batch);
             for (d, &v) in buf.d_ram.iter_mut().zip(&buf.normed) {
                 *d *= clamp_slope(v);
             }
@@ -749,31 +734,10 @@ impl PackedHead {
         let w = self.config.width;
         let hidden = at.ffn1.b.len();
         resize(&mut buf.d_hidden, batch * hidden);
-        let (ffn2_w, ffn1_w) = (self.v(&at.ffn2.w), self.v(&at.ffn1.w));
-        {
-            let (dw, db) = split_grads(grads, &at.ffn2);
-            dense::linear_backward(
-                dense::LinearGrad { dw, dbias: db },
-                Some((&mut buf.d_hidden, false)),
-                &buf.d_out,
-                &buf.gelu,
-                ffn2_w,
-                batch,
-            );
-        }
+        self.linear_backward(grads, &at.ffn2, Some((&mut buf.d_hidden, false)), &buf.d_out, &buf.gelu, batch);
         dense::gelu_backward(&mut buf.d_hidden, &buf.hidden, &buf.cdf);
         resize(&mut buf.d_in, batch * w);
-        {
-            let (dw, db) = split_grads(grads, &at.ffn1);
-            dense::linear_backward(
-                dense::LinearGrad { dw, dbias: db },
-                Some((&mut buf.d_in, false)),
-                &buf.d_hidden,
-                &buf.normed,
-                ffn1_w,
-                batch,
-            );
-        }
+        self.linear_backward(grads, &at.ffn1, Some((&mut buf.d_in, false)), &buf.d_hidden, &buf.normed, batch);
         let gamma = self.v(&at.ln.w);
         let (dg, db) = split_norm_grads(grads, &at.ln);
         dense::layer_norm_backward(d_last, true, dg, db, &buf.d_in, last, &buf.stats, gamma);
@@ -791,38 +755,19 @@ impl PackedHead {
         // FFN: output = mid + mask * (gelu(up(ln2(mid))) W_down + b).
         resize(s.d_mid, query_rows * w);
         s.d_mid.copy_from_slice(&s.d_rows[..query_rows * w]);
-        let d_out = &mut s.d_rows[..query_rows * w];
-        d_out.par_chunks_mut(w).enumerate().for_each(|(r, d)| {
-            let row = token_row(r / query_tokens, r % query_tokens, query_tokens, t);
-            for (d, m) in d.iter_mut().zip(&buf.ffn_mask[row * w..(row + 1) * w]) {
-                *d *= m;
-            }
-        });
+        mask_query_rows(&mut s.d_rows[..query_rows * w], &buf.ffn_mask, query_tokens, t, w);
         resize(s.d_ffn, query_rows * f);
-        {
-            let (dw, db) = split_grads(grads, &at.down);
-            dense::linear_backward(
-                dense::LinearGrad { dw, dbias: db },
-                Some((s.d_ffn, false)),
-                &s.d_rows[..query_rows * w],
-                &buf.gelu,
-                &values[at.down.w.clone()],
-                query_rows,
-            );
-        }
+        self.linear_backward(
+            grads,
+            &at.down,
+            Some((s.d_ffn, false)),
+            &s.d_rows[..query_rows * w],
+            &buf.gelu,
+            query_rows,
+        );
         dense::gelu_backward(s.d_ffn, &buf.up, &buf.cdf);
         resize(s.d_h, rows * w);
-        {
-            let (dw, db) = split_grads(grads, &at.up);
-            dense::linear_backward(
-                dense::LinearGrad { dw, dbias: db },
-                Some((&mut s.d_h[..query_rows * w], false)),
-                s.d_ffn,
-                &buf.h2,
-                &values[at.up.w.clone()],
-                query_rows,
-            );
-        }
+        self.linear_backward(grads, &at.up, Some((&mut s.d_h[..query_rows * w], false)), s.d_ffn, &buf.h2, query_rows);
         {
             let (dg, db) = split_norm_grads(grads, &at.ln2);
             dense::layer_norm_backward(
@@ -840,24 +785,9 @@ impl PackedHead {
         // Attention: mid = input + mask * (ctx W_out + b).
         let d_o = &mut s.d_rows[..query_rows * w];
         d_o.copy_from_slice(s.d_mid);
-        d_o.par_chunks_mut(w).enumerate().for_each(|(r, d)| {
-            let row = token_row(r / query_tokens, r % query_tokens, query_tokens, t);
-            for (d, m) in d.iter_mut().zip(&buf.out_mask[row * w..(row + 1) * w]) {
-                *d *= m;
-            }
-        });
+        mask_query_rows(d_o, &buf.out_mask, query_tokens, t, w);
         resize(s.d_ctx, query_rows * w);
-        {
-            let (dw, db) = split_grads(grads, &at.out);
-            dense::linear_backward(
-                dense::LinearGrad { dw, dbias: db },
-                Some((s.d_ctx, false)),
-                &s.d_rows[..query_rows * w],
-                &buf.ctx,
-                &values[at.out.w.clone()],
-                query_rows,
-            );
-        }
+        self.linear_backward(grads, &at.out, Some((s.d_ctx, false)), &s.d_rows[..query_rows * w], &buf.ctx, query_rows);
         resize(s.d_q, query_rows * w);
         resize(s.d_kv, rows * 2 * w);
         let scale = 1.0 / (head_dim as f32).sqrt();
@@ -1056,15 +986,7 @@ impl PackedHead {
             View::strided(token_w, w, w, token_in),
             false,
         );
-        let (dw, db) = split_grads(grads, &self.at.image);
-        dense::linear_backward(
-            dense::LinearGrad { dw, dbias: db },
-            None,
-            &ws.d_image,
-            &ws.standard,
-            &self.values[self.at.image.w.clone()],
-            frames,
-        );
+        self.linear_backward(grads, &self.at.image, None, &ws.d_image, &ws.standard, frames);
         debug_assert_eq!(ws.standard.len(), frames * d);
     }
 }
@@ -1078,6 +1000,17 @@ struct WorkBuffers<'a> {
     d_ctx: &'a mut Vec<f32>,
     d_q: &'a mut Vec<f32>,
     d_kv: &'a mut Vec<f32>,
+}
+
+/// Multiplies each query row of `d` (`query_tokens` per window of `tokens`) by the dropout
+/// mask of its token's row.
+fn mask_query_rows(d: &mut [f32], mask: &[f32], query_tokens: usize, tokens: usize, width: usize) {
+    d.par_chunks_mut(width).enumerate().for_each(|(r, d)| {
+        let row = token_row(r / query_tokens, r % query_tokens, query_tokens, tokens);
+        for (d, m) in d.iter_mut().zip(&mask[row * width..(row + 1) * width]) {
+            *d *= m;
+        }
+    });
 }
 
 /// Where the query rows start in a `rows x width` buffer and how far apart they are.
