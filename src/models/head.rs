@@ -4,7 +4,7 @@
 //! graph (a fresh buffer and a full pass over memory per op, forward and backward).
 //!
 //! What it does that the graph cannot:
-//! - every trainable value lives in one buffer in the order of [`trainable`], its gradient in
+//! - every trainable value lives in one buffer in the order of [`trainable`](super::angle_robust::trainable), its gradient in
 //!   another, so AdamW is one pass ([`crate::nn::adamw::FlatAdamW`]);
 //! - a frame's 1280 -> 512 projection, and its share of the token layer, are computed once per
 //!   batch, however many windows the frame is in (up to six);
