@@ -17,7 +17,7 @@ use crate::models::backbone::{BackboneKind, Frozen};
 use crate::models::classifier::{self, Classifier, CLASSIFIER_FORMAT};
 use crate::models::head::FlyingHead;
 use crate::models::saved::{
-    load_config_file, read_weights, ConfigFile, Loaded, ModelConfig, SavedError, StepWindow, BACKBONE_FILE,
+    heading_deg, load_config_file, read_weights, ConfigFile, Loaded, ModelConfig, SavedError, StepWindow, BACKBONE_FILE,
 };
 
 struct Shared {
@@ -26,6 +26,15 @@ struct Shared {
     backbone: Frozen,
     head: FlyingHead,
     config: ModelConfig,
+}
+
+impl Shared {
+    /// A frame's share of the navigator's first-layer tokens: its backbone pass, then
+    /// [`FlyingHead::frame_parts`].
+    fn part_of(&self, image: &image::RgbImage) -> Result<Vec<f32>, PolicyError> {
+        let features = self.backbone.features(image).map_err(model_error)?;
+        Ok(self.head.frame_parts(&features))
+    }
 }
 
 /// Opens a model directory of `uavnav train`, whichever model it holds.
@@ -152,16 +161,14 @@ fn model_error(e: impl std::fmt::Display) -> PolicyError {
 impl Policy for Navigator {
     fn reset(&mut self, briefing: &Briefing) -> Result<(), PolicyError> {
         self.frames.clear();
-        let end = self.shared.backbone.features(&briefing.end_frame).map_err(model_error)?;
-        self.end = self.shared.head.frame_parts(&end);
+        self.end = self.shared.part_of(&briefing.end_frame)?;
         Ok(())
     }
 
     fn step(&mut self, observation: &Observation) -> Result<Answer, PolicyError> {
         let current = observation.current().ok_or_else(|| PolicyError::Io("no frame".into()))?;
-        let features = self.shared.backbone.features(&current.image).map_err(model_error)?;
         let p = current.position_dr;
-        self.frames.push(self.shared.head.frame_parts(&features), (p.x_m, p.y_m), self.shared.config.config.frames);
+        self.frames.push(self.shared.part_of(&current.image)?, (p.x_m, p.y_m), self.shared.config.config.frames);
         let heading_deg = self.frames.heading(&self.shared.head, &self.end).map_err(model_error)?;
         Ok(Answer::Heading { heading_deg })
     }
@@ -180,31 +187,29 @@ impl BatchPolicy for Navigators {
         let (window, end) =
             self.flights.get_mut(slot).ok_or_else(|| PolicyError::Io(format!("no flight slot {slot}")))?;
         window.clear();
-        let features = self.shared.backbone.features(&briefing.end_frame).map_err(model_error)?;
-        *end = self.shared.head.frame_parts(&features);
+        *end = self.shared.part_of(&briefing.end_frame)?;
         Ok(())
     }
 
     fn step(&mut self, steps: &[(usize, Observation<'_>)]) -> Vec<Result<Answer, PolicyError>> {
         use rayon::prelude::*;
         let shared = &self.shared;
-        let frames: Vec<Result<Vec<f32>, PolicyError>> = steps
+        // Each flight's new frame part and its dead-reckoned position.
+        let frames: Vec<Result<_, PolicyError>> = steps
             .par_iter()
             .map(|(_, observation)| {
                 let current = observation.current().ok_or_else(|| PolicyError::Io("no frame".into()))?;
-                let features = shared.backbone.features(&current.image).map_err(model_error)?;
-                Ok(shared.head.frame_parts(&features))
+                Ok((shared.part_of(&current.image)?, (current.position_dr.x_m, current.position_dr.y_m)))
             })
             .collect();
         let k = shared.config.config.frames;
         let mut answers: Vec<Result<Answer, PolicyError>> = Vec::with_capacity(steps.len());
         let (mut parts, mut moves, mut asked) = (Vec::new(), Vec::new(), Vec::new());
-        for ((slot, observation), part) in steps.iter().zip(frames) {
-            let tokens = part.and_then(|part| {
+        for ((slot, _), frame) in steps.iter().zip(frames) {
+            let tokens = frame.and_then(|(part, position)| {
                 let (window, end) =
                     self.flights.get_mut(*slot).ok_or_else(|| PolicyError::Io(format!("no flight slot {slot}")))?;
-                let p = observation.current().map_or((0.0, 0.0), |c| (c.position_dr.x_m, c.position_dr.y_m));
-                window.push(part, p, k);
+                window.push(part, position, k);
                 window.tokens(&shared.head, end).map_err(model_error)
             });
             match tokens {
@@ -220,8 +225,7 @@ impl BatchPolicy for Navigators {
         if !asked.is_empty() {
             let angles = shared.head.angles(&parts, &moves);
             for (&at, angle) in asked.iter().zip(angles.chunks_exact(2)) {
-                answers[at] =
-                    Ok(Answer::Heading { heading_deg: (angle[0] as f64).atan2(angle[1] as f64).to_degrees() });
+                answers[at] = Ok(Answer::Heading { heading_deg: heading_deg(angle) });
             }
         }
         answers

@@ -215,8 +215,7 @@ impl StepWindow {
     /// An empty window, or parts of another width than the navigator's.
     pub fn heading(&self, head: &FlyingHead, end: &[f32]) -> Result<f64, String> {
         let (parts, moves) = self.tokens(head, end)?;
-        let angle = head.angles(&parts, &moves);
-        Ok((angle[0] as f64).atan2(angle[1] as f64).to_degrees())
+        Ok(heading_deg(&head.angles(&parts, &moves)))
     }
 
     /// The window's tokens as [`FlyingHead::angles`] reads them: each token's frame part (a
@@ -243,6 +242,11 @@ impl StepWindow {
         let positions: Vec<(f64, f64)> = window.iter().map(|(_, p)| *p).collect();
         Ok((parts, displacement_guidance(&positions).into_iter().flatten().collect()))
     }
+}
+
+/// The heading (degrees, clockwise from north) of one window's (sin, cos).
+pub fn heading_deg(angle: &[f32]) -> f64 {
+    (angle[0] as f64).atan2(angle[1] as f64).to_degrees()
 }
 
 /// The largest model file read (a navigator's weights are 42 MB, MobileNetV2's 14 MB).
