@@ -18,6 +18,10 @@
 # (`bench --routes train`) through SELECT (benchmark/dagger_select.toml: 100 ideal flights and 60
 # with wind, altitude and weather at once), and the one with the highest mean of its ideal and
 # disturbed SR@25 there is the chain's result (the earlier of equals). SELECT= (empty) skips it.
+# Only the chosen iteration is then flown through SCENARIO over the test routes (the test routes
+# are looked at once); TESTS=all flies every iteration there too, for the progression (it costs
+# one run of SCENARIO per iteration), and SELECT= implies it. The page records the chain's wall
+# time: the sum of its trainings (rollouts included), train-route runs and test runs.
 #
 #   PRESET=default SCENARIO=default ITERATIONS=3 bash benchmark/dagger.sh
 #   SEEDS="1 2" ... bash benchmark/dagger.sh          # one chain of iterations per training seed
@@ -48,6 +52,9 @@ ROLLOUTS=${ROLLOUTS:-1}
 REUSE=${REUSE:-0}
 SELECT=${SELECT-benchmark/dagger_select.toml}
 SUMMARY_ONLY=${SUMMARY_ONLY:-0}
+TESTS=${TESTS:-chosen}
+[ -n "$SELECT" ] || TESTS=all  # nothing to choose by: every iteration is flown over the test routes
+case "$TESTS" in chosen | all) ;; *) echo "dagger.sh: TESTS must be chosen or all, not '$TESTS'" >&2; exit 2 ;; esac
 TOGETHER=${TOGETHER:-8}  # flights stepped together: the same results, about 1.3x the throughput
 DATA=${DATA:-out/$PRESET}
 OUT=${OUT:-out/dagger/$PRESET-$SCENARIO}
@@ -71,6 +78,13 @@ if [ ! -f "$DATA/manifest.json" ]; then
     $uavnav build --preset "$PRESET" --out "$DATA" >/dev/null
 fi
 mkdir -p "$OUT"
+# The backbone's features of every dataset frame, cached before the chain (a cache shared by every
+# seed and iteration; a warm cache makes this a read): a one-batch training that computes them.
+rm -rf "$OUT/.features"
+start=$SECONDS
+$uavnav train --dataset "$DATA" --model angle-robust --out "$OUT/.features" --epochs 1 --max-batches 1 >"$OUT/features.log"
+echo "features cached in $((SECONDS - start)) s" >>"$OUT/features.log"
+rm -rf "$OUT/.features"
 finished() {  # finished DIR N: DIR holds a training of N epochs
     [ -f "$1/log.csv" ] && [ "$(tail -n +2 "$1/log.csv" | wc -l)" -ge "$2" ]
 }
@@ -167,16 +181,41 @@ for path in sys.argv[1:]:
     parts.append(part)
 print(", ".join(parts))' "$@"
 }
+chain_wall() {  # chain_wall: the chain's wall time, summed over its trainings and bench runs
+    python3 -c '
+import json, os, sys
+trainings, runs = [], {"select": [], "test": []}
+for arg in sys.argv[1:]:
+    kind, path = arg.split(":", 1)
+    if kind == "training":
+        trainings.append(float(open(os.path.join(path, "training_wall_s")).read()))
+    else:
+        runs[kind].append(json.load(open(os.path.join(path, "results.json")))["timing"]["wall_s"])
+total = sum(trainings) + sum(runs["select"]) + sum(runs["test"])
+print("%.0f s (%.1f min): %d trainings with their rollouts %.0f s, %d runs over the train routes %.0f s, %d over the test routes %.0f s"
+      % (total, total / 60, len(trainings), sum(trainings), len(runs["select"]), sum(runs["select"]),
+         len(runs["test"]), sum(runs["test"])))' "$@"
+}
 seed_page() {  # seed_page SEED: the report of that seed's chain, and its trainings
-    local seed=$1 frames walls note i s dir wall
+    local seed=$1 frames walls note i s dir wall parts=()
     frames=$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["counts"]["frames"])' "$DATA/manifest.json")
     walls=$(run_walls "${runs[@]}")
+    for note in "${training[@]}"; do parts+=("training:${note##*|}"); done
+    for dir in "${select_runs[@]}"; do parts+=("select:$dir"); done
+    for dir in "${runs[@]}"; do parts+=("test:$dir"); done
     echo "Dataset \`$DATA\` (preset \`$PRESET\`, $frames frames), scenario \`$SCENARIO\`, every model flown alone (no"
     echo "homing, the \`paper\` track's inputs). Iteration 0: \`train --model angle-robust --epochs $EPOCHS0 --t0 $T0\`"
     echo "(MobileNetV2 features frozen). Iteration i: \`train --init <iteration i-1> --dagger <iteration 0> ..."
     echo "--dagger <iteration i-1> --dagger-rollouts $ROLLOUTS --epochs $EPOCHS --t0 $EPOCHS --lr $LR\`, on the dataset plus"
     echo "the views the earlier iterations' models visited, labelled with the oracle's heading. Wall time of each"
     echo "run, as its results.json records it (reused runs included): $walls."
+    if [ "$TESTS" = chosen ]; then
+        echo "Over the test routes only the iteration chosen on the train routes is flown (\`TESTS=chosen\`)."
+    fi
+    echo
+    echo "Chain wall time (train, fly, choose): $(chain_wall "${parts[@]}")."
+    echo "A training resumed in another session counts its last session only; the features of the"
+    echo "dataset's frames were cached before the chain (\`out/dagger/$PRESET-$SCENARIO/features.log\`)."
     echo
     cat "$OUT/report-s$seed/table.md"
     echo
@@ -218,7 +257,7 @@ for seed in $SEEDS; do
     previous=("out/models/$PRESET-angle-robust-e$EPOCHS0-t$T0$suffix")
     train_model "${previous[0]}" "$EPOCHS0" --t0 "$T0" --seed "$seed"
     training+=("0|$seed|${previous[0]}")
-    fly "${previous[0]}"
+    [ "$TESTS" = chosen ] || fly "${previous[0]}"
     [ -z "$SELECT" ] || fly_select "${previous[0]}"
     for i in $(seq 1 "$ITERATIONS"); do
         dir="out/models/$PRESET-dagger-s$seed-i$i"
@@ -227,14 +266,18 @@ for seed in $SEEDS; do
         train_model "$dir" "$EPOCHS" --t0 "$EPOCHS" --lr "$LR" --seed "$seed" --init "${previous[-1]}" "${dagger[@]}" \
             --dagger-rollouts "$ROLLOUTS"
         training+=("$i|$seed|$dir")
-        fly "$dir"
+        [ "$TESTS" = chosen ] || fly "$dir"
         [ -z "$SELECT" ] || fly_select "$dir"
         previous+=("$dir")
     done
+    if [ "$TESTS" = chosen ]; then
+        read -r pick _ <<<"$(chosen "${select_runs[@]}")"
+        fly "${previous[$pick]}"
+    fi
     $uavnav report "${runs[@]}" --out "$OUT/report-s$seed" --overwrite >/dev/null
     [ -z "$SELECT" ] || $uavnav report "${select_runs[@]}" --out "$OUT/select-s$seed" --overwrite >/dev/null
     page=$(set -e; seed_page "$seed")  # built first, so that a failing step publishes nothing
-    publish_command="PRESET=$PRESET SCENARIO=$SCENARIO ITERATIONS=$ITERATIONS SEEDS='$seed' EPOCHS0=$EPOCHS0 T0=$T0 EPOCHS=$EPOCHS LR=$LR ROLLOUTS=$ROLLOUTS REUSE=$REUSE SELECT=$SELECT bash benchmark/dagger.sh"
+    publish_command="PRESET=$PRESET SCENARIO=$SCENARIO ITERATIONS=$ITERATIONS SEEDS='$seed' EPOCHS0=$EPOCHS0 T0=$T0 EPOCHS=$EPOCHS LR=$LR ROLLOUTS=$ROLLOUTS REUSE=$REUSE SELECT=$SELECT TESTS=$TESTS bash benchmark/dagger.sh"
     echo "$page" | publish "dagger-$PRESET-$SCENARIO-s$seed" "DAgger iterations: \`$PRESET\` dataset, \`$SCENARIO\` scenario"
 done
 summary
