@@ -26,6 +26,7 @@
 #   PRESET=default SCENARIO=default ITERATIONS=3 bash benchmark/dagger.sh
 #   SEEDS="1 2" ... bash benchmark/dagger.sh          # one chain of iterations per training seed
 #   SUMMARY_ONLY=1 PRESET=default SCENARIO=default bash benchmark/dagger.sh   # the summary alone
+#   (from the pages of the newest page's commit; COMMIT=<sha prefix> names another)
 #   UAVNAV=/path/to/uavnav ... bash benchmark/dagger.sh   # that binary, not this tree's build
 #
 # A model directory with a finished training is reused (delete it to retrain; a model trained
@@ -58,10 +59,10 @@ case "$TESTS" in chosen | all) ;; *) echo "dagger.sh: TESTS must be chosen or al
 TOGETHER=${TOGETHER:-8}  # flights stepped together: the same results, about 1.3x the throughput
 DATA=${DATA:-out/$PRESET}
 OUT=${OUT:-out/dagger/$PRESET-$SCENARIO}
-summary() {  # the mean over every seed's page of this preset and scenario
-    publish_command="SUMMARY_ONLY=1 PRESET=$PRESET SCENARIO=$SCENARIO bash benchmark/dagger.sh"
+summary() {  # the mean over the seeds' pages of this preset and scenario made at one commit
+    publish_command="SUMMARY_ONLY=1 PRESET=$PRESET SCENARIO=$SCENARIO${COMMIT:+ COMMIT=$COMMIT} bash benchmark/dagger.sh"
     local table  # read first, so that a failure publishes nothing
-    table=$(python3 benchmark/dagger_seeds.py "docs/results/dagger-$PRESET-$SCENARIO")
+    table=$(python3 benchmark/dagger_seeds.py "docs/results/dagger-$PRESET-$SCENARIO" ${COMMIT:+--commit "$COMMIT"})
     echo "$table" | publish "dagger-$PRESET-$SCENARIO" "DAgger iterations over training seeds: \`$PRESET\` dataset, \`$SCENARIO\` scenario"
 }
 if [ "$SUMMARY_ONLY" = 1 ]; then

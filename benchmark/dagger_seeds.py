@@ -9,7 +9,11 @@ its route-bootstrap intervals, and the per-set SR@25 means. A page that says whi
 its train-route flights chose ("Selected by the train routes: iteration K") adds that seed to
 the row of the chosen iterations.
 
-    python3 benchmark/dagger_seeds.py docs/results/dagger-default-default
+A summary is made from the pages of one commit only: the commit of the newest page (by its
+date line), or the one --commit names (a prefix is enough). Pages of other commits are named
+as left out, with their commits, and play no part in the figures.
+
+    python3 benchmark/dagger_seeds.py docs/results/dagger-default-default [--commit C]
 """
 import glob
 import re
@@ -57,9 +61,18 @@ def seed_of(path):
     return int(re.search(r"-s(\d+)\.md$", path).group(1))
 
 
+def header(path, field):
+    """The value of a page's `- FIELD: ...` line (the first backquoted span, if any)."""
+    for line in open(path, encoding="utf-8"):
+        if line.startswith(f"- {field}: "):
+            value = line[len(f"- {field}: "):].strip()
+            return value.split("`")[1] if value.startswith("`") else value
+    sys.exit(f"{path}: no '- {field}:' line")
+
+
 def page(path):
     seed = seed_of(path)
-    commit = next((l.split("`")[1] for l in open(path, encoding="utf-8") if l.startswith("- commit: `")), "?")
+    commit = header(path, "commit")
     chosen = next((int(m.group(1)) for m in map(CHOSEN.match, open(path, encoding="utf-8")) if m), None)
     found = tables(path)
     main = next((t for t in found if t[0][:3] == ["Model", "SR@25 w/o", "SR@25 w/"]), None)
@@ -100,11 +113,24 @@ def with_interval(r):
     return f"{value:.1f}% [{ci[0]:.1f}, {ci[1]:.1f}]" if ci else f"{value:.1f}%"
 
 
-def main(prefix):
-    paths = sorted(glob.glob(f"{prefix}-s*.md"), key=seed_of)
-    if not paths:
+def main(prefix, commit=None):
+    every = sorted(glob.glob(f"{prefix}-s*.md"), key=seed_of)
+    if not every:
         sys.exit(f"{prefix}-s*.md: no per-seed page")
+    if commit is None:
+        commit = header(max(every, key=lambda p: header(p, "date")), "commit")
+    paths = [p for p in every if header(p, "commit").startswith(commit)]
+    left_out = [p for p in every if p not in paths]
+    if not paths:
+        sys.exit(f"{prefix}-s*.md: no page of commit {commit}")
+    commit = header(paths[0], "commit")
     pages = [page(p) for p in paths]
+    print(f"From the pages of commit `{commit}` only.", end="")
+    if left_out:
+        print(" Left out, made at other commits: " + ", ".join(
+            f"seed {seed_of(p)} ([page]({p.split('/')[-1]}), commit `{header(p, 'commit')}`)" for p in left_out) + ".")
+    else:
+        print()
     chosen = [(s, rows[c]) for s, _, rows, c in pages if c is not None]
     iterations = sorted({i for _, _, rows, _ in pages for i in rows})
     print(f"{len(pages)} training seed(s): " + ", ".join(
@@ -161,6 +187,10 @@ def main(prefix):
 
 
 if __name__ == "__main__":
-    if len(sys.argv) != 2:
+    args = sys.argv[1:]
+    if len(args) == 3 and args[1] == "--commit":
+        main(args[0], args[2])
+    elif len(args) == 1:
+        main(args[0])
+    else:
         sys.exit(__doc__)
-    main(sys.argv[1])
