@@ -228,6 +228,9 @@ pub fn run_ingest(args: IngestArgs) -> Result<ExitCode> {
         "  log: {} records read, {} unparseable entries; cleaning dropped {} invalid, {} non-monotonic, {} duplicate, {} jump(s); {} off the map",
         c.input, s.log_problems, c.invalid, c.non_monotonic, c.duplicates, c.jumps, s.off_map
     );
+    if let Some(note) = &s.order_note {
+        println!("  order: {note}");
+    }
     match &s.video {
         Some(v) => println!(
             "  video: {} frames of {}x{} at {:.3} fps{}; {} taken, one every {} s; track blocks: {} missing, {} repeated, {} past the video's end; largest drift {:.3} s; {} dropped by resampling, {} turned to face the track",

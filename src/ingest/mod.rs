@@ -116,6 +116,9 @@ pub struct IngestSummary {
     pub dataset_frames: u64,
     /// From a video: what it and its track held, and the frames taken.
     pub video: Option<video::VideoReport>,
+    /// How the latitude/longitude order was decided, when the log's text did not say.
+    #[serde(default)]
+    pub order_note: Option<String>,
 }
 
 fn invalid(path: &Path, reason: impl Into<String>) -> DatasetError {
@@ -239,6 +242,7 @@ pub fn ingest(options: &IngestOptions, progress: &ProgressBar) -> Result<IngestS
         dataset_routes: routes.len(),
         dataset_frames: total_frames,
         video: frames.video,
+        order_note: track.order_note,
     })
 }
 
@@ -277,6 +281,8 @@ struct Track {
     log_problems: usize,
     /// The CSV column the times came from.
     time_column: Option<String>,
+    /// How an unsure latitude/longitude order was decided.
+    order_note: Option<String>,
 }
 
 /// Stage 1: read, clean and project the log.
@@ -292,6 +298,7 @@ fn read_track(options: &IngestOptions) -> Result<Track, DatasetError> {
         LogFormat::Exif => log::exif::read(&options.log),
     }
     .map_err(|e| invalid(&options.log, e.to_string()))?;
+    let order_unsure = parsed.order_unsure;
     let problems = parsed.problems;
     let time_column = parsed.time_column;
     let log_problems = problems.len();
@@ -303,8 +310,34 @@ fn read_track(options: &IngestOptions) -> Result<Track, DatasetError> {
     }
 
     let map = Orthophoto::open(&options.map, &OpenOptions { crs_override: options.crs_override.clone() })?;
-    let lat_lons: Vec<LatLon> = records.iter().map(|r| LatLon { lat_deg: r.lat_deg, lon_deg: r.lon_deg }).collect();
-    let positions = map.georef.from_wgs84(&lat_lons)?;
+    let project = |records: &[LogRecord]| -> Result<Vec<MapPoint>, DatasetError> {
+        let lat_lons: Vec<LatLon> = records.iter().map(|r| LatLon { lat_deg: r.lat_deg, lon_deg: r.lon_deg }).collect();
+        Ok(map.georef.from_wgs84(&lat_lons)?)
+    };
+    let landing =
+        |positions: &[MapPoint]| positions.iter().filter(|p| p.is_finite() && map.georef.contains(**p)).count();
+    let mut positions = project(&records)?;
+    let mut order_note = None;
+    if order_unsure && !records.is_empty() {
+        // The text does not say which value is the latitude: the order that lands on the map.
+        let swapped: Vec<LogRecord> = records.iter().map(LogRecord::swapped).collect();
+        let swapped_positions = project(&swapped)?;
+        let (as_read, other) = (landing(&positions), landing(&swapped_positions));
+        let n = records.len();
+        let chosen = if other > as_read {
+            records = swapped;
+            positions = swapped_positions;
+            "exchanged"
+        } else {
+            "as the form writes them"
+        };
+        order_note = Some(format!(
+            "the log's GPS(...) pairs do not say which value is the latitude: read {chosen}, the order that puts \
+             the track on the map ({} of {n} fixes on it that way, {} the other way)",
+            as_read.max(other),
+            as_read.min(other)
+        ));
+    }
     let mut on_map: Vec<(LogRecord, MapPoint)> = Vec::with_capacity(records.len());
     let mut off_map = 0;
     for (record, position) in records.into_iter().zip(positions) {
@@ -325,7 +358,7 @@ fn read_track(options: &IngestOptions) -> Result<Track, DatasetError> {
             ),
         ));
     }
-    Ok(Track { format, map, on_map, off_map, cleaning, problems, log_problems, time_column })
+    Ok(Track { format, map, on_map, off_map, cleaning, problems, log_problems, time_column, order_note })
 }
 
 /// How many entries could not be read, and the first few with their reasons, for an error

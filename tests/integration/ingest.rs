@@ -264,6 +264,96 @@ fn a_rendered_route_round_trips_through_exif_csv_and_srt() {
     assert_eq!(run.status.code(), Some(0), "{}", String::from_utf8_lossy(&run.stdout));
 }
 
+/// The route's track as each DJI firmware family writes its SRT (name, text, what the ingest's
+/// summary must say of the latitude/longitude order). Values to six decimals, heights to 0.1 m.
+fn firmware_tracks(frames: &[(FrameRecord, Vec<u8>)]) -> Vec<(&'static str, String, Option<&'static str>)> {
+    let mut older = String::new();
+    let (mut phantom, mut metres, mut lat_first) = (String::new(), String::new(), String::new());
+    let home = &frames[0].0.lat_lon;
+    for (i, (record, _)) in frames.iter().enumerate() {
+        let (lat, lon, h) = (record.lat_lon.lat_deg, record.lat_lon.lon_deg, record.altitude_m);
+        let n = i + 1;
+        let cue = format!("{n}\n00:00:{s:02},000 --> 00:00:{s:02},033\n", s = (3 * i) % 60);
+        let seconds = 36_000 + 3 * i;
+        let (hh, mm, ss) = (seconds / 3600, seconds / 60 % 60, seconds % 60);
+        // `SrtCnt : N`, spaced colons, `longtitude`, milliseconds then microseconds; the height in
+        // `[altitude: ...]` (taken as above ground; sea-level heights are not told apart yet).
+        older.push_str(&format!(
+            "{cue}<font size=\"36\">SrtCnt : {n}, DiffTime : 3000ms\n2024-01-01 {hh:02}:{mm:02}:{ss:02},000,{micro:03}\n\
+             [iso : 110] [shutter : 1/200.0] [fnum : 280] [ev : 0] [ct : 5064] [color_md : default] [focal_len : 240] \
+             [latitude: {lat:.6}] [longtitude: {lon:.6}] [altitude: {h:.6}] </font>\n\n",
+            micro = i % 1000,
+        ));
+        let home_line = |a: f64, b: f64| format!("HOME({a:.6},{b:.6}) 2024.01.01 {hh:02}:{mm:02}:{ss:02}\n");
+        phantom.push_str(&format!(
+            "{cue}{}GPS({lon:.6},{lat:.6},19) BAROMETER:{h:.1}\nISO:100 Shutter:60 EV: Fnum:F2.2\n\n",
+            home_line(home.lon_deg, home.lat_deg)
+        ));
+        metres.push_str(&format!(
+            "{cue}{}GPS({lat:.6},{lon:.6},0.0M) BAROMETER:{h:.1}M\n\n",
+            home_line(home.lat_deg, home.lon_deg)
+        ));
+        // A Phantom-style track written latitude first without the `M`: only the map can tell.
+        lat_first.push_str(&format!(
+            "{cue}{}GPS({lat:.6},{lon:.6},19) BAROMETER:{h:.1}\n\n",
+            home_line(home.lat_deg, home.lon_deg)
+        ));
+    }
+    vec![
+        ("older", older, None),
+        ("phantom", phantom, Some("read as the form writes them")),
+        ("metres", metres, Some("read as the form writes them")),
+        ("lat-first", lat_first, Some("read exchanged")),
+    ]
+}
+
+#[test]
+fn srt_tracks_of_every_firmware_family_give_the_route_back() {
+    let dir = tempdir().unwrap();
+    let (dataset, _) = build_tiny(dir.path(), "d");
+    let original = route_frames(&dataset, 1);
+    let (jpegs, _, _) = write_flight(dir.path(), &original);
+    let map = fixture("dc_crop_320.tif");
+    for (name, track, order) in firmware_tracks(&original) {
+        let srt = dir.path().join(format!("{name}.SRT"));
+        std::fs::write(&srt, track).unwrap();
+        let target = dir.path().join(format!("with-{name}"));
+        copy_dir(&dataset, &target);
+        let text = ok(uavnav()
+            .args(["ingest", "--log"])
+            .arg(&srt)
+            .arg("--frames")
+            .arg(&jpegs)
+            .arg("--map")
+            .arg(&map)
+            .arg("--out")
+            .arg(&target)
+            .arg("--append")
+            .output()
+            .unwrap());
+        assert!(text.contains(&format!("{} frames", original.len())), "{name}: {text}");
+        assert!(text.contains("0 unparseable entries"), "{name}: {text}");
+        match order {
+            Some(said) => assert!(text.contains("order: ") && text.contains(said), "{name}: {text}"),
+            None => assert!(!text.contains("order: "), "{name}: {text}"),
+        }
+        let routes = tables::read_routes(&target.join(ROUTES_FILE)).unwrap();
+        let flight = routes.iter().find(|r| r.source == Source::Flight).unwrap();
+        let ingested = route_frames(&target, flight.route_id);
+        assert_eq!(ingested.len(), original.len(), "{name}");
+        let (mut worst_m, mut worst_h) = (0.0f64, 0.0f64);
+        for ((a, _), (b, _)) in original.iter().zip(&ingested) {
+            worst_m = worst_m.max(a.position.distance_to(b.position));
+            worst_h = worst_h.max((a.altitude_m - b.altitude_m).abs());
+        }
+        eprintln!("{name}: worst position error {worst_m:.3} m, worst height error {worst_h:.3} m");
+        assert!(worst_m < 0.5, "{name}: a frame {worst_m:.3} m off");
+        assert!(worst_h < 1.5, "{name}: a height {worst_h:.3} m off");
+        let run = uavnav().arg("validate").arg(&target).output().unwrap();
+        assert_eq!(run.status.code(), Some(0), "{name}: {}", String::from_utf8_lossy(&run.stdout));
+    }
+}
+
 #[test]
 fn bad_lines_stray_frames_and_unreadable_images_are_reported_and_the_rest_kept() {
     let dir = tempdir().unwrap();

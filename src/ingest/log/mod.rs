@@ -74,6 +74,16 @@ pub struct ParsedLog {
     pub problems: Vec<LineProblem>,
     /// The column the times came from (CSV logs).
     pub time_column: Option<String>,
+    /// Which value of a pair is the latitude is only the form's convention (SRT `GPS(a,b,...)`
+    /// with both within +-90 degrees): the ingest keeps the order that puts the track on the map.
+    pub order_unsure: bool,
+}
+
+impl LogRecord {
+    /// The record with latitude and longitude exchanged.
+    pub fn swapped(&self) -> LogRecord {
+        LogRecord { lat_deg: self.lon_deg, lon_deg: self.lat_deg, ..self.clone() }
+    }
 }
 
 pub use crate::dataset::provenance::LogFormat;

@@ -19,13 +19,15 @@ fn number<T: std::str::FromStr>(text: &str) -> Option<T> {
     text.parse().ok()
 }
 
-/// Parses `YYYY-MM-DD[T ]HH:MM:SS[.fff][Z|+hh:mm|-hh:mm]`, also with `:` or `/` as the date
-/// separator (EXIF, some DJI logs) and `,` as the decimal mark. Without a zone, UTC.
+/// Parses `YYYY-MM-DD[T ]HH:MM:SS[.fff][Z|+hh:mm|-hh:mm]`, also with `:`, `/` or `.` as the
+/// date separator (EXIF, DJI logs, Phantom SRT tracks' `2017.08.05`) and `,` as the decimal
+/// mark. Older DJI firmwares split the fraction once more, milliseconds then microseconds
+/// (`01:22:35,118,697` is 35.118697 s). Without a zone, UTC.
 pub fn parse_datetime(text: &str) -> Option<f64> {
     let text = text.trim();
     let (date, rest) = text.split_at_checked(10)?;
     let sep = date.as_bytes().get(4).copied()?;
-    if !matches!(sep, b'-' | b':' | b'/') || date.as_bytes().get(7).copied() != Some(sep) {
+    if !matches!(sep, b'-' | b':' | b'/' | b'.') || date.as_bytes().get(7).copied() != Some(sep) {
         return None;
     }
     let year: i64 = number(&date[0..4])?;
@@ -39,11 +41,17 @@ pub fn parse_datetime(text: &str) -> Option<f64> {
     let mut parts = clock.splitn(3, ':');
     let hour: u32 = number(parts.next()?)?;
     let minute: u32 = number(parts.next()?)?;
-    let seconds_text = parts.next()?.replace(',', ".");
-    let (whole, fraction) = seconds_text.split_once('.').unwrap_or((&seconds_text, ""));
+    let seconds_text = parts.next()?;
+    let (whole, fraction) = seconds_text.split_once(['.', ',']).unwrap_or((seconds_text, ""));
+    // `118,697`: milliseconds, then microseconds, each three digits.
+    let fraction = match fraction.split_once(',') {
+        Some((millis, micros)) if millis.len() == 3 && micros.len() == 3 => format!("{millis}{micros}"),
+        Some(_) => return None,
+        None => fraction.to_string(),
+    };
     let second: u32 = number(whole)?;
     let fraction: f64 =
-        if fraction.is_empty() { 0.0 } else { number::<u64>(fraction)? as f64 / 10f64.powi(fraction.len() as i32) };
+        if fraction.is_empty() { 0.0 } else { number::<u64>(&fraction)? as f64 / 10f64.powi(fraction.len() as i32) };
     if hour > 23 || minute > 59 || second > 60 {
         return None;
     }
@@ -94,9 +102,21 @@ mod tests {
         assert_eq!(parse_datetime("2023-05-01T14:00:00+02:00"), Some(1_682_942_400.0));
         let t = parse_datetime("2023-05-01 12:00:00,250").unwrap();
         assert!((t - 1_682_942_400.25).abs() < 1e-6);
-        for bad in
-            ["", "2023-13-01 00:00:00", "2023-05-01", "yesterday", "2023-05-01 25:00:00", "2023-05-01 12:00:00+2"]
-        {
+        // Phantom tracks' dotted date; older firmwares' milliseconds,microseconds.
+        assert_eq!(parse_datetime("2017.08.05 14:11:51"), Some(1_501_942_311.0));
+        let t = parse_datetime("2019-09-25 01:22:35,118,697").unwrap();
+        assert!((t - 1_569_374_555.118_697).abs() < 1e-6, "{t}");
+        for bad in [
+            "",
+            "2023-13-01 00:00:00",
+            "2023-05-01",
+            "yesterday",
+            "2023-05-01 25:00:00",
+            "2023-05-01 12:00:00+2",
+            "2023.05-01 12:00:00",
+            "2019-09-25 01:22:35,118,69",
+            "2019-09-25 01:22:35,11,697",
+        ] {
             assert_eq!(parse_datetime(bad), None, "{bad}");
         }
         assert_eq!(parse_cue_time("00:01:02,500"), Some(62.5));
