@@ -34,10 +34,15 @@
 # iteration after one that was trained again is trained again too. An interrupted training
 # continues exactly from its resume point (`train --resume`, which refuses one of another
 # recipe or inputs). REUSE=1 keeps the bench runs that finished and finishes an interrupted
-# one (`bench --resume`). On 2 cores and `default`: iteration 0 trains about 40 min; iteration
-# i flies its rollouts (the earlier iterations' flights come back from the feature cache) and
-# trains one epoch over the dataset and every rollout frame so far, 20 to 40 min as the frames
-# add up; each run of the scenario takes 15 to 25 min, a run of SELECT about half that.
+# one (`bench --resume`). Iteration i flies its rollouts (the earlier iterations' flights come
+# back from the feature cache) and trains one epoch over the dataset and every rollout frame so
+# far. Cost on 2 cores and `default`, estimated from the parts' measured speeds: on the machine
+# of docs/results/head-training.md (an epoch 149 s, the 280 test flights 535 s) iteration 0
+# trains in about 8 min, each later iteration flies its rollouts and trains in 5 to 10 min, a
+# run of SELECT takes about 5 min and the one test run about 9: a chain of about an hour.
+# Caching the dataset's features first (once per machine) adds a backbone pass over its frames.
+# On a machine with a third of that floating-point speed (seen 2026-12-22: an epoch 504 s, and
+# numpy's 2-thread sgemm at 38 GFLOP/s) everything takes about 3.4 times as long.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source benchmark/publish.sh

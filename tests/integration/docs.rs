@@ -214,14 +214,17 @@ fn each_dagger_summary_is_computed_from_the_seed_pages_beside_it() {
     assert!(!summaries.is_empty(), "no DAgger summary in docs/results");
     for summary in summaries {
         let prefix = summary.with_extension("");
+        let page = std::fs::read_to_string(&summary).unwrap();
+        // A summary of a named commit's pages (`COMMIT=...` in its command) is recomputed from those.
+        let commit = page.split(" COMMIT=").nth(1).and_then(|rest| rest.split_whitespace().next());
         let output = std::process::Command::new("python3")
             .arg(root().join("benchmark/dagger_seeds.py"))
             .arg(&prefix)
+            .args(commit.map(|c| ["--commit", c]).into_iter().flatten())
             .output()
             .unwrap();
         assert!(output.status.success(), "{}: {}", relative(&summary), String::from_utf8_lossy(&output.stderr));
         let printed = String::from_utf8(output.stdout).unwrap();
-        let page = std::fs::read_to_string(&summary).unwrap();
         assert_eq!(
             body(&page),
             Some(format!("{}\n", printed.trim_end()).as_str()),
