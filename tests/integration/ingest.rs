@@ -9,7 +9,7 @@ use image::ImageEncoder;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tempfile::tempdir;
-use uavnav::dataset::{tables, FrameRecord, Source, ROUTES_FILE};
+use uavnav::dataset::{tables, FrameRecord, RouteRecord, Source, ROUTES_FILE};
 
 use crate::{build_tiny, fixture, hashes};
 
@@ -178,6 +178,31 @@ fn copy_dir(from: &Path, to: &Path) {
     }
 }
 
+/// `uavnav ingest ARGS --map MAP --out TARGET --append`, TARGET a copy of `dataset`: the ingest's
+/// summary, the flight's route and that route's frames.
+fn append_to_copy(
+    dataset: &Path,
+    target: &Path,
+    args: &[&std::ffi::OsStr],
+    map: &Path,
+) -> (String, RouteRecord, Vec<(FrameRecord, Vec<u8>)>) {
+    copy_dir(dataset, target);
+    let text = ok(uavnav()
+        .arg("ingest")
+        .args(args)
+        .arg("--map")
+        .arg(map)
+        .arg("--out")
+        .arg(target)
+        .arg("--append")
+        .output()
+        .unwrap());
+    let routes = tables::read_routes(&target.join(ROUTES_FILE)).unwrap();
+    let flight = routes.into_iter().find(|r| r.source == Source::Flight).unwrap();
+    let frames = route_frames(target, flight.route_id);
+    (text, flight, frames)
+}
+
 #[test]
 fn a_rendered_route_round_trips_through_exif_csv_and_srt() {
     let dir = tempdir().unwrap();
@@ -205,27 +230,14 @@ fn a_rendered_route_round_trips_through_exif_csv_and_srt() {
     ];
     for (name, args) in runs {
         let target = dir.path().join(format!("mixed-{name}"));
-        copy_dir(&dataset, &target);
-        let text = ok(uavnav()
-            .arg("ingest")
-            .args(&args)
-            .arg("--map")
-            .arg(&map)
-            .arg("--out")
-            .arg(&target)
-            .arg("--append")
-            .output()
-            .unwrap());
+        let (text, flight, ingested) = append_to_copy(&dataset, &target, &args, &map);
         assert!(text.contains(&format!("{} frames", original.len())), "{name}: {text}");
         assert!(text.contains("0 without a record"), "{name}: {text}");
 
-        let routes = tables::read_routes(&target.join(ROUTES_FILE)).unwrap();
-        let flight = routes.iter().find(|r| r.source == Source::Flight).unwrap();
         assert_eq!(flight.mode, "flight");
         assert_eq!(flight.source_files.len(), flight.source_sha256.len());
         assert!(flight.source_sha256.iter().all(|h| h.len() == 64));
         let rendered = route_frames(&target, 1);
-        let ingested = route_frames(&target, flight.route_id);
         assert_eq!(ingested.len(), rendered.len(), "{name}");
         let worst = rendered
             .iter()
@@ -318,28 +330,14 @@ fn srt_tracks_of_every_firmware_family_give_the_route_back() {
         let srt = dir.path().join(format!("{name}.SRT"));
         std::fs::write(&srt, track).unwrap();
         let target = dir.path().join(format!("with-{name}"));
-        copy_dir(&dataset, &target);
-        let text = ok(uavnav()
-            .args(["ingest", "--log"])
-            .arg(&srt)
-            .arg("--frames")
-            .arg(&jpegs)
-            .arg("--map")
-            .arg(&map)
-            .arg("--out")
-            .arg(&target)
-            .arg("--append")
-            .output()
-            .unwrap());
+        let args = ["--log".as_ref(), srt.as_os_str(), "--frames".as_ref(), jpegs.as_os_str()];
+        let (text, _, ingested) = append_to_copy(&dataset, &target, &args, &map);
         assert!(text.contains(&format!("{} frames", original.len())), "{name}: {text}");
         assert!(text.contains("0 unparseable entries"), "{name}: {text}");
         match order {
             Some(said) => assert!(text.contains("order: ") && text.contains(said), "{name}: {text}"),
             None => assert!(!text.contains("order: "), "{name}: {text}"),
         }
-        let routes = tables::read_routes(&target.join(ROUTES_FILE)).unwrap();
-        let flight = routes.iter().find(|r| r.source == Source::Flight).unwrap();
-        let ingested = route_frames(&target, flight.route_id);
         assert_eq!(ingested.len(), original.len(), "{name}");
         let (mut worst_m, mut worst_h) = (0.0f64, 0.0f64);
         for ((a, _), (b, _)) in original.iter().zip(&ingested) {
