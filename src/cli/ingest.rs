@@ -129,6 +129,15 @@ pub struct IngestArgs {
     /// Altitude above ground for logs that carry none, metres
     #[arg(long)]
     altitude_m: Option<f64>,
+    /// The ground's height above sea level, metres: turns a log's sea-level heights (EXIF
+    /// GPSAltitude, SRT abs_alt or [altitude: ...]) into heights above ground where it has no
+    /// height above take-off
+    #[arg(long, allow_negative_numbers = true)]
+    ground_elevation_m: Option<f64>,
+    /// The frames' horizontal field of view, degrees (default: from EXIF FocalLengthIn35mmFilm,
+    /// or FocalLength and FocalPlaneXResolution, else the dataset camera's)
+    #[arg(long)]
+    hfov_deg: Option<f64>,
     /// Split of the ingested route
     #[arg(long, value_enum, default_value = "train")]
     split: SplitArg,
@@ -199,6 +208,8 @@ pub fn run_ingest(args: IngestArgs) -> Result<ExitCode> {
         clean: CleanOptions { max_speed_mps: args.max_speed_mps },
         resample_m: args.resample_m,
         altitude_m: args.altitude_m,
+        ground_elevation_m: args.ground_elevation_m,
+        hfov_deg: args.hfov_deg,
         split: match args.split {
             SplitArg::Train => Split::Train,
             SplitArg::Test => Split::Test,
@@ -230,6 +241,22 @@ pub fn run_ingest(args: IngestArgs) -> Result<ExitCode> {
     );
     if let Some(note) = &s.order_note {
         println!("  order: {note}");
+    }
+    if let Some(note) = &s.height_note {
+        println!("  heights: {note}");
+    }
+    if let Some(lens) = &s.lens {
+        let range = if lens.hfov_deg_max - lens.hfov_deg_min < 0.05 {
+            format!("{:.1} deg", lens.hfov_deg_min)
+        } else {
+            format!("{:.1}-{:.1} deg", lens.hfov_deg_min, lens.hfov_deg_max)
+        };
+        println!(
+            "  lens: {range} wide ({}); {} oblique frame(s) dropped, {} not holding the dataset camera's footprint",
+            lens.source.describe(),
+            s.oblique_frames,
+            s.uncovered_frames
+        );
     }
     match &s.video {
         Some(v) => println!(

@@ -69,6 +69,9 @@ pub struct IngestedRoute {
     /// every frame taken.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub video: Option<VideoReport>,
+    /// The lens the frames were sized by (routes ingested before lenses were read have none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lens: Option<LensUsed>,
 }
 
 /// A track block taken, and its video frame.
@@ -104,6 +107,41 @@ pub struct VideoReport {
     /// both counted from the first taken frame, seconds.
     pub largest_drift_s: f64,
     pub taken: Vec<TakenFrame>,
+}
+
+/// Where a frame's field of view came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LensSource {
+    /// `--hfov-deg`.
+    Flag,
+    /// EXIF `FocalLengthIn35mmFilm`.
+    Exif35mm,
+    /// EXIF `FocalLength` and the sensor width from `FocalPlaneXResolution`.
+    ExifFocalPlane,
+    /// Nothing said: taken to be the dataset camera's.
+    Assumed,
+}
+
+impl LensSource {
+    pub fn describe(&self) -> &'static str {
+        match self {
+            LensSource::Flag => "--hfov-deg",
+            LensSource::Exif35mm => "EXIF FocalLengthIn35mmFilm",
+            LensSource::ExifFocalPlane => "EXIF FocalLength and FocalPlaneXResolution",
+            LensSource::Assumed => "none found: taken to be the dataset camera's (pass --hfov-deg)",
+        }
+    }
+}
+
+/// The lens an ingested route's frames were sized by: the range of their horizontal fields of
+/// view, and where the first frame's came from.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LensUsed {
+    pub hfov_deg_min: f64,
+    pub hfov_deg_max: f64,
+    pub source: LensSource,
 }
 
 /// A source file and its sha256.

@@ -1,12 +1,13 @@
 //! The frames of a flight: pairing each image file with its log record (by name or by EXIF
-//! time), and turning each image into a dataset frame (centre-cropped to the camera's aspect,
-//! resized, turned to face the direction of travel).
+//! time), and turning each image into a dataset frame (the dataset camera's footprint, by the
+//! lens, turned to face the direction of travel).
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
 use image::RgbImage;
 
+use super::lens::{scaled_size, Uncovered};
 use super::log::exif::{capture_time, read_exif};
 use super::log::{FrameKey, LineProblem, LogRecord};
 use super::Matching;
@@ -123,47 +124,61 @@ pub(super) fn match_frames(
     (matched, unmatched, nearest_gap)
 }
 
-/// Centre-crops to the camera's aspect, resizes to its size, and turns the view by `turn_deg`
-/// (counter-clockwise) so its top faces the direction of travel. Returns the frame and the
-/// pixels that fell outside the source (black).
-pub(super) fn convert(image: &RgbImage, camera: &Camera, turn_deg: f64) -> (RgbImage, i32) {
-    let sized = fit(image, camera);
+/// The part of `image` the dataset's camera sees from the same pose (see [`super::lens`]),
+/// turned by `turn_deg` (counter-clockwise) so its top faces the direction of travel. Returns
+/// the frame and the pixels that fell outside the photo (black).
+///
+/// # Errors
+/// The photo does not hold the footprint: what each sees at `altitude_m`.
+pub(super) fn convert(
+    image: &RgbImage,
+    camera: &Camera,
+    lens_hfov_deg: f64,
+    altitude_m: f64,
+    turn_deg: f64,
+) -> Result<(RgbImage, i32), Uncovered> {
+    let scaled = fit(image, camera, lens_hfov_deg, altitude_m)?;
+    Ok(window(&scaled, camera, turn_deg))
+}
+
+/// The first half of [`convert`]: the photo scaled so the footprint is the camera's frame
+/// width. A photo already at that scale is returned as it is, so fitting twice changes nothing.
+///
+/// # Errors
+/// As [`convert`].
+pub(super) fn fit(
+    image: &RgbImage,
+    camera: &Camera,
+    lens_hfov_deg: f64,
+    altitude_m: f64,
+) -> Result<RgbImage, Uncovered> {
+    let (w, h) = scaled_size(image.width(), image.height(), lens_hfov_deg, camera, altitude_m)?;
+    Ok(if (w, h) == image.dimensions() {
+        image.clone()
+    } else {
+        image::imageops::resize(image, w, h, image::imageops::FilterType::CatmullRom)
+    })
+}
+
+/// The second half of [`convert`]: the camera's frame from the centre of `scaled`, turned by
+/// `turn_deg` about it.
+fn window(scaled: &RgbImage, camera: &Camera, turn_deg: f64) -> (RgbImage, i32) {
+    let (sw, sh) = scaled.dimensions();
     if turn_deg.abs() < 0.5 {
-        return (sized, 0);
+        let (x, y) = ((sw - camera.width_px.min(sw)) / 2, (sh - camera.height_px.min(sh)) / 2);
+        return (image::imageops::crop_imm(scaled, x, y, camera.width_px, camera.height_px).to_image(), 0);
     }
-    turn(&sized, camera, turn_deg)
-}
-
-/// The first half of [`convert`]: centre-cropped to the camera's aspect and resized to its
-/// size. An image already of that size is returned as it is, so fitting twice changes nothing.
-pub(super) fn fit(image: &RgbImage, camera: &Camera) -> RgbImage {
-    let (w, h) = (image.width(), image.height());
-    let aspect = camera.width_px as f64 / camera.height_px as f64;
-    let (cw, ch) = if w as f64 / h as f64 > aspect {
-        (((h as f64 * aspect).round() as u32).clamp(1, w), h)
-    } else {
-        (w, ((w as f64 / aspect).round() as u32).clamp(1, h))
-    };
-    let cropped = image::imageops::crop_imm(image, (w - cw) / 2, (h - ch) / 2, cw, ch).to_image();
-    if (cw, ch) == (camera.width_px, camera.height_px) {
-        cropped
-    } else {
-        image::imageops::resize(&cropped, camera.width_px, camera.height_px, image::imageops::FilterType::CatmullRom)
-    }
-}
-
-/// The second half of [`convert`]: `sized` turned by `turn_deg` about its centre.
-fn turn(sized: &RgbImage, camera: &Camera, turn_deg: f64) -> (RgbImage, i32) {
     // Output offset (right, up) from the centre -> source offset, rotated by `turn_deg`.
     let (sin, cos) = turn_deg.to_radians().sin_cos();
     let (cx, cy) = ((camera.width_px as f64 - 1.0) / 2.0, (camera.height_px as f64 - 1.0) / 2.0);
+    let (scx, scy) = ((sw as f64 - 1.0) / 2.0, (sh as f64 - 1.0) / 2.0);
+    let (max_x, max_y) = ((sw - 1) as f64, (sh - 1) as f64);
     let mut out = RgbImage::new(camera.width_px, camera.height_px);
     let mut outside = 0;
     for (x, y, px) in out.enumerate_pixels_mut() {
         let (right, up) = (x as f64 - cx, cy - y as f64);
         let (sr, su) = (right * cos - up * sin, right * sin + up * cos);
-        let (sx, sy) = (cx + sr, cy - su);
-        let (max_x, max_y) = ((camera.width_px - 1) as f64, (camera.height_px - 1) as f64);
+        let (sx, sy) = (scx + sr, scy - su);
         // A hair of slack, so an exact half turn does not lose its edges to rounding.
         if sx < -1e-6 || sy < -1e-6 || sx > max_x + 1e-6 || sy > max_y + 1e-6 {
             outside += 1;
@@ -171,9 +186,9 @@ fn turn(sized: &RgbImage, camera: &Camera, turn_deg: f64) -> (RgbImage, i32) {
         }
         let (sx, sy) = (sx.clamp(0.0, max_x), sy.clamp(0.0, max_y));
         let (x0, y0) = (sx.floor() as u32, sy.floor() as u32);
-        let (x1, y1) = ((x0 + 1).min(camera.width_px - 1), (y0 + 1).min(camera.height_px - 1));
+        let (x1, y1) = ((x0 + 1).min(sw - 1), (y0 + 1).min(sh - 1));
         let (fx, fy) = (sx - x0 as f64, sy - y0 as f64);
-        let sample = |xx, yy| sized.get_pixel(xx, yy).0;
+        let sample = |xx, yy| scaled.get_pixel(xx, yy).0;
         let (a, b, c, d) = (sample(x0, y0), sample(x1, y0), sample(x0, y1), sample(x1, y1));
         for ch in 0..3 {
             let top = a[ch] as f64 * (1.0 - fx) + b[ch] as f64 * fx;
@@ -206,16 +221,33 @@ mod tests {
     #[test]
     fn conversion_crops_to_16_9_and_turns_about_the_centre() {
         let camera = Camera { hfov_deg: 80.0, width_px: 32, height_px: 18 };
-        // 64x64: cropped to 64x36, resized to 32x18.
+        // 64x64 with the camera's lens: scaled to 32x32, its middle 32x18 kept.
         let image = RgbImage::from_fn(64, 64, |x, _| image::Rgb([(x * 4) as u8, 0, 0]));
-        let (out, outside) = convert(&image, &camera, 0.0);
+        let (out, outside) = convert(&image, &camera, 80.0, 80.0, 0.0).unwrap();
         assert_eq!((out.width(), out.height(), outside), (32, 18, 0));
         // A half turn maps left to right: the red ramp reverses.
         let ramp = RgbImage::from_fn(32, 18, |x, _| image::Rgb([(x * 8) as u8, 0, 0]));
-        let (turned, outside) = convert(&ramp, &camera, 180.0);
+        let (turned, outside) = convert(&ramp, &camera, 80.0, 80.0, 180.0).unwrap();
         assert_eq!(outside, 0);
         assert_eq!(turned.get_pixel(0, 9).0[0], ramp.get_pixel(31, 9).0[0]);
-        let (_, outside) = convert(&ramp, &camera, 90.0);
+        let (_, outside) = convert(&ramp, &camera, 80.0, 80.0, 90.0).unwrap();
         assert!(outside > 0);
+    }
+
+    #[test]
+    fn a_wide_lens_gives_the_footprint_and_room_to_turn_in() {
+        let camera = Camera { hfov_deg: 80.0, width_px: 32, height_px: 18 };
+        // A lens whose footprint tangent is twice the camera's: the middle half of the photo.
+        let wide = 2.0 * (2.0 * 40f64.to_radians().tan()).atan().to_degrees();
+        let photo = RgbImage::from_fn(128, 96, |x, y| image::Rgb([x as u8, y as u8, 0]));
+        let (out, outside) = convert(&photo, &camera, wide, 80.0, 0.0).unwrap();
+        assert_eq!(outside, 0);
+        // Scaled to 64x48: the frame's left edge is photo column 32 (scaled 16).
+        assert!((i32::from(out.get_pixel(0, 0).0[0]) - 33).abs() <= 2, "{:?}", out.get_pixel(0, 0));
+        assert!((i32::from(out.get_pixel(0, 0).0[1]) - 30).abs() <= 2, "{:?}", out.get_pixel(0, 0));
+        // A quarter turn stays inside the photo.
+        assert_eq!(convert(&photo, &camera, wide, 80.0, 90.0).unwrap().1, 0);
+        // A lens narrower than the camera's is refused.
+        assert!(convert(&photo, &camera, 60.0, 80.0, 0.0).is_err());
     }
 }

@@ -15,14 +15,16 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 mod frames;
+pub mod lens;
 pub mod log;
 pub mod video;
 mod write;
 
 use self::frames::{convert, match_frames, wrap_deg, Converted, Matched};
+use self::lens::{lens, scaled_size, Lens, LensTags, LensUsed};
 use self::log::clean::{clean, CleanOptions, CleanReport};
 use self::log::csv::CsvOptions;
-use self::log::exif::image_files;
+use self::log::exif::{image_files, read_exif};
 use self::log::{LineProblem, LogFormat, LogRecord};
 use self::write::{new_manifest, relabel};
 use crate::augment::Augmentation;
@@ -76,6 +78,11 @@ pub struct IngestOptions {
     pub resample_m: Option<f64>,
     /// Altitude above ground for logs that carry none, metres.
     pub altitude_m: Option<f64>,
+    /// The ground's height above sea level, metres: subtracted from a log's sea-level heights
+    /// where it has no height above take-off.
+    pub ground_elevation_m: Option<f64>,
+    /// The frames' horizontal field of view, degrees, over what their EXIF says.
+    pub hfov_deg: Option<f64>,
     pub split: Split,
     /// Classes of a new dataset (at most one per frame).
     pub classes: usize,
@@ -119,7 +126,23 @@ pub struct IngestSummary {
     /// How the latitude/longitude order was decided, when the log's text did not say.
     #[serde(default)]
     pub order_note: Option<String>,
+    /// Frames dropped because the camera looked more than [`OBLIQUE_LIMIT_DEG`] away from
+    /// straight down.
+    #[serde(default)]
+    pub oblique_frames: usize,
+    /// Frames dropped because their photo does not hold the dataset camera's footprint.
+    #[serde(default)]
+    pub uncovered_frames: usize,
+    /// The lens the frames were sized by.
+    #[serde(default)]
+    pub lens: Option<LensUsed>,
+    /// Where the heights came from, when they were not the log's heights above take-off.
+    #[serde(default)]
+    pub height_note: Option<String>,
 }
+
+/// The farthest a frame's camera may look from straight down (pitch -90), degrees.
+pub const OBLIQUE_LIMIT_DEG: f64 = 10.0;
 
 fn invalid(path: &Path, reason: impl Into<String>) -> DatasetError {
     DatasetError::Invalid { path: path.to_path_buf(), reason: reason.into() }
@@ -149,10 +172,15 @@ pub fn ingest(options: &IngestOptions, progress: &ProgressBar) -> Result<IngestS
     });
     let frames = match &options.video {
         Some(path) => load_video(options, path, every_s, camera, &mut track, progress)?,
-        None => load_frames(options, &mut track, progress)?,
+        None => load_frames(options, camera, &mut track, progress)?,
     };
     let motion = Motion::of(&frames.frames);
-    let converted = convert_frames(&frames.frames, &motion, camera)?;
+    let converted = convert_frames(&frames.frames, &frames.lenses, &motion, camera, options.default_altitude_m())?;
+    let lens_used = LensUsed {
+        hfov_deg_min: frames.lenses.iter().map(|l| l.hfov_deg).fold(f64::INFINITY, f64::min),
+        hfov_deg_max: frames.lenses.iter().map(|l| l.hfov_deg).fold(f64::NEG_INFINITY, f64::max),
+        source: frames.lenses[0].source,
+    };
     let rotated_frames = converted.iter().filter(|c| c.rotated).count();
 
     let staging = Staging::create(&options.out)?;
@@ -200,6 +228,7 @@ pub fn ingest(options: &IngestOptions, progress: &ProgressBar) -> Result<IngestS
             .collect(),
         cleaning: track.cleaning,
         video: frames.video.clone(),
+        lens: Some(lens_used),
     };
     let manifest = match existing {
         Some(mut manifest) => {
@@ -243,6 +272,10 @@ pub fn ingest(options: &IngestOptions, progress: &ProgressBar) -> Result<IngestS
         dataset_frames: total_frames,
         video: frames.video,
         order_note: track.order_note,
+        oblique_frames: frames.oblique,
+        uncovered_frames: frames.uncovered,
+        lens: Some(lens_used),
+        height_note: track.height_note,
     })
 }
 
@@ -260,6 +293,18 @@ fn check_options(options: &IngestOptions) -> Result<(), DatasetError> {
     if let Some(every) = options.every_s {
         if !(every.is_finite() && every > 0.0) {
             return Err(invalid(&options.log, format!("--every-s {every}: must be a positive number of seconds")));
+        }
+    }
+    for (value, flag) in [(options.hfov_deg, "--hfov-deg")] {
+        if let Some(v) = value {
+            if !(v.is_finite() && v > 0.0 && v < 180.0) {
+                return Err(invalid(&options.log, format!("{flag} {v}: must be between 0 and 180 degrees")));
+            }
+        }
+    }
+    if let Some(ground) = options.ground_elevation_m {
+        if !ground.is_finite() {
+            return Err(invalid(&options.log, format!("--ground-elevation-m {ground}: must be a number of metres")));
         }
     }
     if options.video.is_some() && options.format.is_some_and(|f| f != LogFormat::Srt) {
@@ -283,6 +328,8 @@ struct Track {
     time_column: Option<String>,
     /// How an unsure latitude/longitude order was decided.
     order_note: Option<String>,
+    /// Where heights came from when the log had no height above take-off.
+    height_note: Option<String>,
 }
 
 /// Stage 1: read, clean and project the log.
@@ -308,6 +355,7 @@ fn read_track(options: &IngestOptions) -> Result<Track, DatasetError> {
             *t += options.time_offset_s;
         }
     }
+    let height_note = from_sea_level(&mut records, options.ground_elevation_m);
 
     let map = Orthophoto::open(&options.map, &OpenOptions { crs_override: options.crs_override.clone() })?;
     let project = |records: &[LogRecord]| -> Result<Vec<MapPoint>, DatasetError> {
@@ -358,7 +406,26 @@ fn read_track(options: &IngestOptions) -> Result<Track, DatasetError> {
             ),
         ));
     }
-    Ok(Track { format, map, on_map, off_map, cleaning, problems, log_problems, time_column, order_note })
+    Ok(Track { format, map, on_map, off_map, cleaning, problems, log_problems, time_column, order_note, height_note })
+}
+
+/// Gives records that have only a sea-level height their height above ground, the ground being
+/// `ground_m` above sea level; says what it did.
+fn from_sea_level(records: &mut [LogRecord], ground_m: Option<f64>) -> Option<String> {
+    let ground_m = ground_m?;
+    let mut tags = std::collections::BTreeSet::new();
+    let mut count = 0;
+    for record in records.iter_mut().filter(|r| r.altitude_m.is_none()) {
+        if let Some(sea_level) = record.sea_level {
+            record.altitude_m = Some(sea_level.metres - ground_m);
+            tags.insert(sea_level.tag);
+            count += 1;
+        }
+    }
+    (count > 0).then(|| {
+        let tags: Vec<&str> = tags.into_iter().collect();
+        format!("{count} heights above sea level ({}) less --ground-elevation-m {ground_m} m", tags.join(", "))
+    })
 }
 
 /// How many entries could not be read, and the first few with their reasons, for an error
@@ -387,6 +454,10 @@ struct LoadedFrames {
     unreadable: usize,
     resampled_out: usize,
     video: Option<video::VideoReport>,
+    /// Each frame's lens.
+    lenses: Vec<Lens>,
+    oblique: usize,
+    uncovered: usize,
 }
 
 /// `items` thinned to those at least `spacing` metres from the previous one kept; and how
@@ -406,15 +477,60 @@ fn resample<T>(items: Vec<T>, position: impl Fn(&T) -> MapPoint, spacing: Option
 }
 
 /// Refuses frames whose records carry no positive height above ground when there is no
-/// `--altitude-m` to stand in.
+/// `--altitude-m` to stand in, naming the sea-level tag a log has instead.
 fn check_altitudes<'a>(
     options: &IngestOptions,
     mut records: impl Iterator<Item = &'a LogRecord>,
 ) -> Result<(), DatasetError> {
-    if records.any(|r| r.altitude_m.is_none_or(|a| a <= 0.0)) && options.default_altitude_m().is_none() {
-        return Err(invalid(&options.log, "some records carry no positive altitude above ground; pass --altitude-m"));
+    if options.default_altitude_m().is_some() {
+        return Ok(());
     }
-    Ok(())
+    let Some(record) = records.find(|r| r.altitude_m.is_none_or(|a| a <= 0.0)) else { return Ok(()) };
+    let reason = match (record.altitude_m, record.sea_level) {
+        (None, Some(sea_level)) => format!(
+            "the log gives only heights above sea level ({} {:.1} m at entry {}) and no height above take-off; \
+             pass --ground-elevation-m (the ground's height above sea level) or --altitude-m",
+            sea_level.tag, sea_level.metres, record.line
+        ),
+        (Some(height), _) => format!(
+            "entry {} has a height above ground of {height:.1} m{}; pass --altitude-m, or a --ground-elevation-m \
+             below the flight",
+            record.line,
+            if record.sea_level.is_some() { " after --ground-elevation-m" } else { "" }
+        ),
+        (None, None) => {
+            format!("entry {} carries no altitude above ground; pass --altitude-m", record.line)
+        }
+    };
+    Err(invalid(&options.log, reason))
+}
+
+/// A record's height above ground, `--altitude-m` where it has none (as the frames table
+/// records it).
+fn height_of(record: &LogRecord, default_altitude: Option<f64>) -> f64 {
+    record.altitude_m.filter(|a| *a > 0.0).or(default_altitude).unwrap_or(1.0)
+}
+
+/// Drops frames whose camera looks more than [`OBLIQUE_LIMIT_DEG`] from straight down, each
+/// named in `problems`; returns how many.
+fn drop_oblique(matched: &mut Vec<Matched>, problems: &mut Vec<LineProblem>) -> usize {
+    let before = matched.len();
+    matched.retain(|m| match m.record.pitch_deg {
+        Some(pitch) if (pitch + 90.0).abs() > OBLIQUE_LIMIT_DEG => {
+            problems.push(LineProblem {
+                file: m.file.display().to_string(),
+                line: 0,
+                reason: format!(
+                    "oblique: the gimbal's pitch is {pitch:.1} deg, {:.1} deg from straight down (-90), more than \
+                     {OBLIQUE_LIMIT_DEG}",
+                    (pitch + 90.0).abs()
+                ),
+            });
+            false
+        }
+        _ => true,
+    });
+    before - matched.len()
 }
 
 /// Stage 2 for a video: its SRT blocks thinned to one every `every_s` seconds (and to
@@ -456,13 +572,22 @@ fn load_video(
         ));
     }
     check_altitudes(options, matched.iter().map(|m| &m.record))?;
+    // A video's frames have no lens tags: `--hfov-deg` or the dataset camera's. They share
+    // the lens, so one frame's footprint tells for all.
+    let lens = lens(&LensTags::default(), info.width, info.height, options.hfov_deg, &camera);
+    let altitude = height_of(&matched[0].record, options.default_altitude_m());
+    if let Err(uncovered) = scaled_size(info.width, info.height, lens.hfov_deg, &camera, altitude) {
+        return Err(invalid(path, uncovered.describe(&lens, &camera, altitude)));
+    }
     let wanted: Vec<u64> = taken.iter().map(|(_, f)| f.frame_count - 1).collect();
     report.taken = taken.into_iter().map(|(_, f)| f).collect();
     progress.set_length(wanted.len() as u64);
-    let images = video::decode(path, &info, &wanted, &camera, progress).map_err(|reason| invalid(path, reason))?;
+    let images = video::decode(path, &info, &wanted, &camera, lens.hfov_deg, progress)
+        .map_err(|reason| invalid(path, reason))?;
     report.video = path.display().to_string();
     report.video_sha256 = sha256_file(path)?.0;
     Ok(LoadedFrames {
+        lenses: vec![lens; images.len()],
         frames: matched.into_iter().zip(images).collect(),
         matching: Matching::Name,
         files: info.frame_times_s.len(),
@@ -470,6 +595,8 @@ fn load_video(
         unreadable: 0,
         resampled_out,
         video: Some(report),
+        oblique: 0,
+        uncovered: 0,
     })
 }
 
@@ -477,6 +604,7 @@ fn load_video(
 /// decode them in parallel; unreadable ones are reported in the track's problems and dropped.
 fn load_frames(
     options: &IngestOptions,
+    camera: Camera,
     track: &mut Track,
     progress: &ProgressBar,
 ) -> Result<LoadedFrames, DatasetError> {
@@ -488,23 +616,49 @@ fn load_frames(
     };
     let (mut matched, unmatched, nearest_gap_s) =
         match_frames(&files, &track.on_map, matching, options.tolerance_s, &mut track.problems);
+    let oblique = drop_oblique(&mut matched, &mut track.problems);
     let resampled_out;
     (matched, resampled_out) = resample(matched, |m| m.position, options.resample_m);
 
     progress.set_length(matched.len() as u64);
-    let decoded: Vec<Result<RgbImage, String>> = matched
+    let decoded: Vec<Result<(RgbImage, LensTags), String>> = matched
         .par_iter()
         .map(|m| {
             let image = image::open(&m.file).map(|i| i.to_rgb8()).map_err(|e| format!("unreadable image: {e}"));
+            // A frame without readable EXIF has no lens tags; its lens is `--hfov-deg` or the
+            // dataset camera's.
+            let tags = match read_exif(&m.file) {
+                Ok(Some(exif)) => LensTags::of(&exif),
+                _ => LensTags::default(),
+            };
             progress.inc(1);
-            image
+            image.map(|image| (image, tags))
         })
         .collect();
-    let mut unreadable = 0;
+    let (mut unreadable, mut uncovered) = (0, 0);
+    let default_altitude = options.default_altitude_m();
     let mut frames: Vec<(Matched, RgbImage)> = Vec::with_capacity(matched.len());
+    let mut lenses = Vec::with_capacity(matched.len());
     for (m, image) in matched.into_iter().zip(decoded) {
         match image {
-            Ok(image) if image.width() > 0 && image.height() > 0 => frames.push((m, image)),
+            Ok((image, tags)) if image.width() > 0 && image.height() > 0 => {
+                let lens = lens(&tags, image.width(), image.height(), options.hfov_deg, &camera);
+                let altitude = height_of(&m.record, default_altitude);
+                match scaled_size(image.width(), image.height(), lens.hfov_deg, &camera, altitude) {
+                    Ok(_) => {
+                        frames.push((m, image));
+                        lenses.push(lens);
+                    }
+                    Err(short) => {
+                        uncovered += 1;
+                        track.problems.push(LineProblem {
+                            file: m.file.display().to_string(),
+                            line: 0,
+                            reason: short.describe(&lens, &camera, altitude),
+                        });
+                    }
+                }
+            }
             Ok(_) | Err(_) => {
                 unreadable += 1;
                 track.problems.push(LineProblem {
@@ -538,7 +692,8 @@ fn load_frames(
         return Err(invalid(
             &options.frames,
             format!(
-                "{} usable frame(s) after matching ({} of {} files unmatched, {unreadable} unreadable); a route needs at least 2{hint}{}",
+                "{} usable frame(s) after matching ({} of {} files unmatched, {unreadable} unreadable, {oblique} oblique, \
+                 {uncovered} not holding the footprint); a route needs at least 2{hint}{}",
                 frames.len(),
                 unmatched,
                 files.len(),
@@ -547,7 +702,18 @@ fn load_frames(
         ));
     }
     check_altitudes(options, frames.iter().map(|(m, _)| &m.record))?;
-    Ok(LoadedFrames { frames, matching, files: files.len(), unmatched, unreadable, resampled_out, video: None })
+    Ok(LoadedFrames {
+        frames,
+        matching,
+        files: files.len(),
+        unmatched,
+        unreadable,
+        resampled_out,
+        video: None,
+        lenses,
+        oblique,
+        uncovered,
+    })
 }
 
 /// Where each frame was, when, and how it moved: the heading and speed of the leg that
@@ -581,18 +747,25 @@ impl Motion {
     }
 }
 
-/// Stage 3: each frame as the dataset stores it, turned to face its leg, PNG-encoded.
+/// Stage 3: each frame as the dataset stores it (the camera's footprint through its lens),
+/// turned to face its leg, PNG-encoded.
 fn convert_frames(
     frames: &[(Matched, RgbImage)],
+    lenses: &[Lens],
     motion: &Motion,
     camera: Camera,
+    default_altitude: Option<f64>,
 ) -> Result<Vec<Converted>, DatasetError> {
     frames
         .par_iter()
+        .zip(lenses)
         .enumerate()
-        .map(|(i, (m, image))| {
+        .map(|(i, ((m, image), lens))| {
             let turn = m.record.yaw_deg.map_or(0.0, |yaw| wrap_deg(motion.headings[i] - (90.0 - yaw)));
-            let (frame, outside) = convert(image, &camera, turn);
+            let altitude = height_of(&m.record, default_altitude);
+            let (frame, outside) = convert(image, &camera, lens.hfov_deg, altitude, turn).map_err(|short| {
+                DatasetError::Encode { frame_id: i as i64, reason: short.describe(lens, &camera, altitude) }
+            })?;
             let mut png = Vec::new();
             encode_png(frame.as_raw(), &camera, &mut png)
                 .map_err(|e| DatasetError::Encode { frame_id: i as i64, reason: e.to_string() })?;
@@ -629,7 +802,7 @@ fn new_route(
             augmentation: Augmentation::None,
             position: positions[i],
             lat_lon: lat_lons[i],
-            altitude_m: frames[i].0.record.altitude_m.filter(|a| *a > 0.0).or(default_altitude).unwrap_or(1.0),
+            altitude_m: height_of(&frames[i].0.record, default_altitude),
             heading_deg: headings[i],
             speed_mps: speeds[i],
             class_id: 0,

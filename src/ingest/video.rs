@@ -247,8 +247,8 @@ impl Drop for Script {
     }
 }
 
-/// Decodes the video frames `frames` (0-based, ascending) and fits each to `camera` as it
-/// arrives. `ffmpeg` selects them, so the others are decoded but never converted or piped.
+/// Decodes the video frames `frames` (0-based, ascending) and fits each to `camera` (through a
+/// lens `lens_hfov_deg` wide) as it arrives. `ffmpeg` selects them, so the others are decoded but never converted or piped.
 ///
 /// # Errors
 /// `ffmpeg` missing or failing, or fewer frames than asked for.
@@ -257,6 +257,7 @@ pub fn decode(
     info: &VideoInfo,
     frames: &[u64],
     camera: &Camera,
+    lens_hfov_deg: f64,
     progress: &ProgressBar,
 ) -> Result<Vec<RgbImage>, String> {
     if frames.is_empty() {
@@ -309,10 +310,11 @@ pub fn decode(
                     }
                 }
             }
+            // The caller checked that the video's frames hold the footprint.
             let fitted: Vec<RgbImage> = raw
                 .into_par_iter()
                 .filter_map(|buffer| RgbImage::from_raw(info.width, info.height, buffer))
-                .map(|image| fit(&image, camera))
+                .filter_map(|image| fit(&image, camera, lens_hfov_deg, 0.0).ok())
                 .collect();
             progress.inc(fitted.len() as u64);
             out.extend(fitted);
@@ -471,13 +473,9 @@ mod tests {
 
     fn block(line: usize, n: u64, t: f64) -> (LogRecord, MapPoint) {
         let record = LogRecord {
-            line,
-            time_s: Some(t),
-            lat_deg: 0.0,
-            lon_deg: 0.0,
             altitude_m: Some(80.0),
-            yaw_deg: None,
             frame: Some(FrameKey::Number(n)),
+            ..LogRecord::at(line, Some(t), 0.0, 0.0)
         };
         (record, MapPoint::new(0.0, 0.0))
     }

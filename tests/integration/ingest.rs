@@ -13,11 +13,11 @@ use uavnav::dataset::{tables, FrameRecord, RouteRecord, Source, ROUTES_FILE};
 
 use crate::{build_tiny, fixture, hashes};
 
-fn uavnav() -> Command {
+pub(crate) fn uavnav() -> Command {
     Command::new(env!("CARGO_BIN_EXE_uavnav"))
 }
 
-fn ok(output: Output) -> String {
+pub(crate) fn ok(output: Output) -> String {
     let text = String::from_utf8_lossy(&output.stdout).into_owned();
     assert!(output.status.success(), "{text}\n{}", String::from_utf8_lossy(&output.stderr));
     text
@@ -68,29 +68,54 @@ fn ascii(text: &str) -> (u32, Vec<u8>) {
     (bytes.len() as u32, bytes)
 }
 
-/// A JPEG of `rgb` with EXIF GPS position, altitude, camera direction and capture time.
-fn geotagged_jpeg(image: &image::RgbImage, lat: f64, lon: f64, altitude: f64, yaw: f64, time: &str) -> Vec<u8> {
+/// What a test photo's EXIF and XMP say.
+pub(crate) struct Geotags<'a> {
+    pub(crate) lat: f64,
+    pub(crate) lon: f64,
+    /// EXIF `GPSAltitude`: above sea level.
+    pub(crate) gps_altitude_m: f64,
+    /// EXIF `GPSImgDirection`, degrees clockwise from north.
+    pub(crate) direction_deg: Option<f64>,
+    pub(crate) time: &'a str,
+    pub(crate) focal_35mm_mm: Option<u16>,
+    /// An XMP packet, written as its own APP1 segment after the EXIF one.
+    pub(crate) xmp: Option<String>,
+}
+
+/// The ground's height above sea level the tests' logs and photos write their sea-level
+/// altitudes over.
+const GROUND_M: f64 = 35.0;
+
+/// A JPEG of `image` with the EXIF GPS position, sea-level altitude, optional camera direction
+/// and 35 mm-equivalent focal length, capture time, and optional XMP packet of `tags`.
+pub(crate) fn tagged_jpeg(image: &image::RgbImage, tags: &Geotags) -> Vec<u8> {
     let mut jpeg = Vec::new();
     image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 95)
         .write_image(image.as_raw(), image.width(), image.height(), image::ExtendedColorType::Rgb8)
         .unwrap();
-    let (n, dt) = ascii(time);
+    let (lat, lon) = (tags.lat, tags.lon);
+    let (n, dt) = ascii(tags.time);
     let (_, sub) = ascii("00");
-    let exif_entries = vec![(0x9003, 2, n, dt), (0x9291, 2, 3, sub)];
+    let mut exif_entries = vec![(0x9003, 2, n, dt), (0x9291, 2, 3, sub)];
+    if let Some(f) = tags.focal_35mm_mm {
+        exif_entries.push((0xA405, 3, 1, f.to_le_bytes().to_vec()));
+    }
     let (_, lat_ref) = ascii(if lat < 0.0 { "S" } else { "N" });
     let (_, lon_ref) = ascii(if lon < 0.0 { "W" } else { "E" });
     let (_, true_north) = ascii("T");
-    let gps_entries = vec![
+    let mut gps_entries = vec![
         (0x0000, 1, 4, vec![2, 3, 0, 0]),
         (0x0001, 2, 2, lat_ref),
         (0x0002, 5, 3, dms(lat)),
         (0x0003, 2, 2, lon_ref),
         (0x0004, 5, 3, dms(lon)),
         (0x0005, 1, 1, vec![0]),
-        (0x0006, 5, 1, rationals(&[((altitude * 1000.0).round() as u32, 1000)])),
-        (0x0010, 2, 2, true_north),
-        (0x0011, 5, 1, rationals(&[((yaw * 1000.0).round() as u32, 1000)])),
+        (0x0006, 5, 1, rationals(&[((tags.gps_altitude_m * 1000.0).round() as u32, 1000)])),
     ];
+    if let Some(direction) = tags.direction_deg {
+        gps_entries.push((0x0010, 2, 2, true_north));
+        gps_entries.push((0x0011, 5, 1, rationals(&[((direction * 1000.0).round() as u32, 1000)])));
+    }
     let exif_offset = 8 + 2 + 2 * 12 + 4;
     let exif_ifd = ifd(&exif_entries, exif_offset);
     let gps_offset = exif_offset + exif_ifd.len() as u32;
@@ -107,14 +132,29 @@ fn geotagged_jpeg(image: &image::RgbImage, lat: f64, lon: f64, altitude: f64, ya
     app1.extend(((2 + 6 + tiff.len()) as u16).to_be_bytes());
     app1.extend(b"Exif\0\0");
     app1.extend(tiff);
+    if let Some(packet) = &tags.xmp {
+        let name = b"http://ns.adobe.com/xap/1.0/\0";
+        app1.extend(b"\xff\xe1");
+        app1.extend(((2 + name.len() + packet.len()) as u16).to_be_bytes());
+        app1.extend(name);
+        app1.extend(packet.as_bytes());
+    }
     let mut out = jpeg[..2].to_vec();
     out.extend(app1);
     out.extend(&jpeg[2..]);
     out
 }
 
+/// A JPEG of `rgb` with EXIF GPS position, altitude above sea level, camera direction and
+/// capture time.
+fn geotagged_jpeg(image: &image::RgbImage, lat: f64, lon: f64, altitude: f64, yaw: f64, time: &str) -> Vec<u8> {
+    let tags =
+        Geotags { lat, lon, gps_altitude_m: altitude, direction_deg: Some(yaw), time, focal_35mm_mm: None, xmp: None };
+    tagged_jpeg(image, &tags)
+}
+
 /// Frames of one route of a dataset, in order, with their PNG bytes.
-fn route_frames(dataset: &Path, route_id: i32) -> Vec<(FrameRecord, Vec<u8>)> {
+pub(crate) fn route_frames(dataset: &Path, route_id: i32) -> Vec<(FrameRecord, Vec<u8>)> {
     let mut out = Vec::new();
     for path in uavnav::dataset::frame_parts(dataset).unwrap() {
         for batch in tables::open_reader(&path, None).unwrap() {
@@ -138,7 +178,8 @@ fn clock(i: usize) -> (String, String) {
     (format!("2024:01:01 {hms}"), format!("2024-01-01T{hms}Z"))
 }
 
-/// Writes the route's frames as geotagged JPEGs plus a CSV log and an SRT track.
+/// Writes the route's frames as geotagged JPEGs (altitudes above sea level, [`GROUND_M`] over the
+/// ground) plus a CSV log and an SRT track.
 fn write_flight(dir: &Path, frames: &[(FrameRecord, Vec<u8>)]) -> (PathBuf, PathBuf, PathBuf) {
     let jpegs = dir.join("jpegs");
     std::fs::create_dir_all(&jpegs).unwrap();
@@ -150,8 +191,8 @@ fn write_flight(dir: &Path, frames: &[(FrameRecord, Vec<u8>)]) -> (PathBuf, Path
         let yaw = (90.0 - record.heading_deg).rem_euclid(360.0);
         let (lat, lon) = (record.lat_lon.lat_deg, record.lat_lon.lon_deg);
         let name = format!("frame_{:05}.jpg", i + 1);
-        std::fs::write(jpegs.join(&name), geotagged_jpeg(&image, lat, lon, record.altitude_m, yaw, &exif_time))
-            .unwrap();
+        let sea_level = record.altitude_m + GROUND_M;
+        std::fs::write(jpegs.join(&name), geotagged_jpeg(&image, lat, lon, sea_level, yaw, &exif_time)).unwrap();
         csv.push_str(&format!("{iso_time},{lat:.9},{lon:.9},{:.3},{yaw:.3},{name}\n", record.altitude_m));
         srt.push_str(&format!(
             "{n}\n00:00:{s:02},000 --> 00:00:{s:02},033\n<font size=\"28\">FrameCnt: {n}, DiffTime: 3000ms\n{date}.000\n\
@@ -161,7 +202,7 @@ fn write_flight(dir: &Path, frames: &[(FrameRecord, Vec<u8>)]) -> (PathBuf, Path
             s = (3 * i) % 60,
             date = iso_time.replace('T', " ").trim_end_matches('Z'),
             alt = record.altitude_m,
-            abs = record.altitude_m + 35.0,
+            abs = record.altitude_m + GROUND_M,
         ));
     }
     let (csv_path, srt_path) = (dir.join("flight.csv"), dir.join("DJI_0001.SRT"));
@@ -213,7 +254,7 @@ fn a_rendered_route_round_trips_through_exif_csv_and_srt() {
     let map = fixture("dc_crop_320.tif");
 
     let runs: Vec<(&str, Vec<&std::ffi::OsStr>)> = vec![
-        ("exif", vec!["--log".as_ref(), jpegs.as_os_str()]),
+        ("exif", vec!["--log".as_ref(), jpegs.as_os_str(), "--ground-elevation-m".as_ref(), "35".as_ref()]),
         ("csv-name", vec!["--log".as_ref(), csv.as_os_str(), "--frames".as_ref(), jpegs.as_os_str()]),
         (
             "csv-time",
@@ -288,13 +329,14 @@ fn firmware_tracks(frames: &[(FrameRecord, Vec<u8>)]) -> Vec<(&'static str, Stri
         let cue = format!("{n}\n00:00:{s:02},000 --> 00:00:{s:02},033\n", s = (3 * i) % 60);
         let seconds = 36_000 + 3 * i;
         let (hh, mm, ss) = (seconds / 3600, seconds / 60 % 60, seconds % 60);
-        // `SrtCnt : N`, spaced colons, `longtitude`, milliseconds then microseconds; the height in
-        // `[altitude: ...]` (taken as above ground; sea-level heights are not told apart yet).
+        // `SrtCnt : N`, spaced colons, `longtitude`, milliseconds then microseconds; the height
+        // above sea level in `[altitude: ...]`.
         older.push_str(&format!(
             "{cue}<font size=\"36\">SrtCnt : {n}, DiffTime : 3000ms\n2024-01-01 {hh:02}:{mm:02}:{ss:02},000,{micro:03}\n\
              [iso : 110] [shutter : 1/200.0] [fnum : 280] [ev : 0] [ct : 5064] [color_md : default] [focal_len : 240] \
-             [latitude: {lat:.6}] [longtitude: {lon:.6}] [altitude: {h:.6}] </font>\n\n",
+             [latitude: {lat:.6}] [longtitude: {lon:.6}] [altitude: {sea:.6}] </font>\n\n",
             micro = i % 1000,
+            sea = h + GROUND_M,
         ));
         let home_line = |a: f64, b: f64| format!("HOME({a:.6},{b:.6}) 2024.01.01 {hh:02}:{mm:02}:{ss:02}\n");
         phantom.push_str(&format!(
@@ -330,7 +372,14 @@ fn srt_tracks_of_every_firmware_family_give_the_route_back() {
         let srt = dir.path().join(format!("{name}.SRT"));
         std::fs::write(&srt, track).unwrap();
         let target = dir.path().join(format!("with-{name}"));
-        let args = ["--log".as_ref(), srt.as_os_str(), "--frames".as_ref(), jpegs.as_os_str()];
+        let mut args = vec!["--log".as_ref(), srt.as_os_str(), "--frames".as_ref(), jpegs.as_os_str()];
+        if name == "older" {
+            // Its heights are above sea level: refused without the ground's elevation, which is
+            // named.
+            let err = refused_ingest(&srt, &jpegs, &dir.path().join("older-refused"), &[]);
+            assert!(err.contains("SRT [altitude: ...]") && err.contains("--ground-elevation-m"), "{err}");
+            args.extend([std::ffi::OsStr::new("--ground-elevation-m"), std::ffi::OsStr::new("35")]);
+        }
         let (text, _, ingested) = append_to_copy(&dataset, &target, &args, &map);
         assert!(text.contains(&format!("{} frames", original.len())), "{name}: {text}");
         assert!(text.contains("0 unparseable entries"), "{name}: {text}");
@@ -446,7 +495,7 @@ fn a_log_off_the_map_is_refused_and_an_append_target_is_left_untouched() {
 
 /// Runs an ingest onto the tiny map that must be refused: exit 2 and nothing at `out`.
 /// Returns the error text.
-fn refused_ingest(log: &Path, frames: &Path, out: &Path, extra: &[&str]) -> String {
+pub(crate) fn refused_ingest(log: &Path, frames: &Path, out: &Path, extra: &[&str]) -> String {
     let run = uavnav()
         .args(["ingest", "--log"])
         .arg(log)
@@ -480,9 +529,11 @@ fn matching_by_time_against_a_shifted_clock_names_the_offset_and_the_flags() {
 fn ingested_alone(log: &Path, frames: Option<&Path>, out: &Path) -> String {
     let mut command = uavnav();
     command.args(["ingest", "--log"]).arg(log);
-    if let Some(frames) = frames {
-        command.arg("--frames").arg(frames);
-    }
+    match frames {
+        Some(frames) => command.arg("--frames").arg(frames),
+        // A geotagged folder: its altitudes are above sea level.
+        None => command.args(["--ground-elevation-m", "35"]),
+    };
     ok(command
         .arg("--map")
         .arg(fixture("dc_crop_320.tif"))

@@ -76,7 +76,7 @@ mod tests {
     use super::*;
 
     fn fix(time_s: f64, lat_deg: f64, lon_deg: f64) -> LogRecord {
-        LogRecord { line: 0, time_s: Some(time_s), lat_deg, lon_deg, altitude_m: None, yaw_deg: None, frame: None }
+        LogRecord::at(0, Some(time_s), lat_deg, lon_deg)
     }
 
     #[test]

@@ -188,13 +188,10 @@ pub fn parse(text: &str, file: &str, options: &CsvOptions) -> Result<ParsedLog, 
                     .ok_or_else(|| format!("time {time_text:?} is neither a number nor a date-time"))?,
             };
             Ok(LogRecord {
-                line: line_number,
-                time_s: Some(time_s),
-                lat_deg: number(lat, "latitude")?,
-                lon_deg: number(lon, "longitude")?,
                 altitude_m: optional(altitude, "altitude")?.map(|a| a * altitude_scale),
                 yaw_deg: optional(yaw, "yaw")?,
                 frame: frame.map(get).filter(|f| !f.is_empty()).map(|f| FrameKey::File(f.to_string())),
+                ..LogRecord::at(line_number, Some(time_s), number(lat, "latitude")?, number(lon, "longitude")?)
             })
         })();
         match parsed {

@@ -1,6 +1,9 @@
-//! Geotagged JPEG folders: each image's EXIF GPS latitude, longitude and altitude, its
-//! `DateTimeOriginal` (with `SubSecTimeOriginal` and `OffsetTimeOriginal` when present) and its
-//! `GPSImgDirection` as yaw. Read with the `kamadak-exif` crate.
+//! Geotagged JPEG folders: each image's EXIF GPS latitude, longitude and altitude (above sea
+//! level, as EXIF defines it), its `DateTimeOriginal` (with `SubSecTimeOriginal` and
+//! `OffsetTimeOriginal` when present) and its `GPSImgDirection` as yaw, read with the
+//! `kamadak-exif` crate; and, where a DJI drone wrote them in the XMP packet, the height above
+//! take-off and the gimbal's heading and tilt ([`super::xmp`]). Also the lens tags the ingest
+//! sizes frames by ([`lens_tags`]).
 
 use std::io::BufReader;
 use std::path::{Path, PathBuf};
@@ -8,7 +11,8 @@ use std::path::{Path, PathBuf};
 use exif::{Exif, In, Tag, Value};
 
 use super::time::parse_datetime;
-use super::{FrameKey, LineProblem, LogError, LogRecord, ParsedLog};
+use super::xmp::{self, DjiTags};
+use super::{FrameKey, LineProblem, LogError, LogRecord, ParsedLog, SeaLevel};
 
 /// Image files of a folder (png, jpg, jpeg, tif, tiff), sorted by name.
 ///
@@ -84,11 +88,20 @@ pub fn read_exif(path: &Path) -> Result<Option<Exif>, String> {
     }
 }
 
-/// A log record from one image's EXIF.
-pub fn record_from_exif(exif: &Exif, index: usize, name: &str) -> Result<LogRecord, String> {
-    let lat = degrees(exif, Tag::GPSLatitude, Tag::GPSLatitudeRef, 'S')?;
-    let lon = degrees(exif, Tag::GPSLongitude, Tag::GPSLongitudeRef, 'W')?;
-    let altitude = rationals(exif, Tag::GPSAltitude).and_then(|v| v.first().copied()).map(|a| {
+/// A log record from one image's EXIF and the DJI properties of its XMP packet. DJI's
+/// `RelativeAltitude` is the height; without it the altitude is above sea level (EXIF's
+/// `GPSAltitude`, or DJI's `AbsoluteAltitude`). The camera's heading is DJI's `GimbalYawDegree`,
+/// else EXIF's `GPSImgDirection`, else the aircraft's `FlightYawDegree`.
+pub fn record_from_exif(exif: &Exif, dji: Option<&DjiTags>, index: usize, name: &str) -> Result<LogRecord, String> {
+    let dji = dji.copied().unwrap_or_default();
+    let exif_position = degrees(exif, Tag::GPSLatitude, Tag::GPSLatitudeRef, 'S')
+        .and_then(|lat| Ok((lat, degrees(exif, Tag::GPSLongitude, Tag::GPSLongitudeRef, 'W')?)));
+    let (lat, lon) = match (exif_position, dji.lat_deg, dji.lon_deg) {
+        (Ok(position), _, _) => position,
+        (Err(_), Some(lat), Some(lon)) => (lat, lon),
+        (Err(reason), _, _) => return Err(reason),
+    };
+    let gps_altitude = rationals(exif, Tag::GPSAltitude).and_then(|v| v.first().copied()).map(|a| {
         let below = matches!(exif.get_field(Tag::GPSAltitudeRef, In::PRIMARY).map(|f| &f.value), Some(Value::Byte(b)) if b.first() == Some(&1));
         if below {
             -a
@@ -96,18 +109,27 @@ pub fn record_from_exif(exif: &Exif, index: usize, name: &str) -> Result<LogReco
             a
         }
     });
+    let sea_level = match (gps_altitude, dji.absolute_altitude_m) {
+        (Some(metres), _) => Some(SeaLevel { metres, tag: "EXIF GPSAltitude" }),
+        (None, Some(metres)) => Some(SeaLevel { metres, tag: "XMP drone-dji:AbsoluteAltitude" }),
+        (None, None) => None,
+    };
+    let yaw = dji
+        .gimbal_yaw_deg
+        .or_else(|| rationals(exif, Tag::GPSImgDirection).and_then(|v| v.first().copied()))
+        .or(dji.flight_yaw_deg);
     Ok(LogRecord {
-        line: index + 1,
-        time_s: Some(capture_time(exif).ok_or("no DateTimeOriginal")?),
-        lat_deg: lat,
-        lon_deg: lon,
-        altitude_m: altitude,
-        yaw_deg: rationals(exif, Tag::GPSImgDirection).and_then(|v| v.first().copied()),
+        altitude_m: dji.relative_altitude_m,
+        sea_level: dji.relative_altitude_m.is_none().then_some(sea_level).flatten(),
+        yaw_deg: yaw,
+        pitch_deg: dji.gimbal_pitch_deg,
         frame: Some(FrameKey::File(name.to_string())),
+        ..LogRecord::at(index + 1, Some(capture_time(exif).ok_or("no DateTimeOriginal")?), lat, lon)
     })
 }
 
-/// Reads the geotags of every image of a folder; images without usable tags are problems.
+/// Reads the geotags of every image of a folder (EXIF, and the XMP packet's DJI properties);
+/// images without usable tags are problems.
 ///
 /// # Errors
 /// The folder cannot be listed.
@@ -116,8 +138,15 @@ pub fn read(dir: &Path) -> Result<ParsedLog, LogError> {
     for (index, path) in image_files(dir)?.iter().enumerate() {
         let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
         let problem = |reason: String| LineProblem { file: path.display().to_string(), line: 0, reason };
+        let dji = match xmp::read_file(path) {
+            Ok(dji) => dji,
+            Err(reason) => {
+                log.problems.push(problem(reason));
+                continue;
+            }
+        };
         match read_exif(path) {
-            Ok(Some(exif)) => match record_from_exif(&exif, index, &name) {
+            Ok(Some(exif)) => match record_from_exif(&exif, dji.as_ref(), index, &name) {
                 Ok(record) => log.records.push(record),
                 Err(reason) => log.problems.push(problem(reason)),
             },
@@ -132,5 +161,7 @@ pub fn read(dir: &Path) -> Result<ParsedLog, LogError> {
 pub fn record_from_bytes(bytes: &[u8], index: usize, name: &str) -> Result<LogRecord, String> {
     let exif =
         exif::Reader::new().read_from_container(&mut std::io::Cursor::new(bytes)).map_err(|e| format!("EXIF: {e}"))?;
-    record_from_exif(&exif, index, name)
+    let head = &bytes[..bytes.len().min(xmp::READ_LIMIT as usize)];
+    let dji = xmp::from_bytes(head)?;
+    record_from_exif(&exif, dji.as_ref(), index, name)
 }

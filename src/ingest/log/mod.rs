@@ -8,6 +8,7 @@ pub mod csv;
 pub mod exif;
 pub mod srt;
 pub mod time;
+pub mod xmp;
 
 use std::fmt;
 use std::path::{Path, PathBuf};
@@ -41,11 +42,40 @@ pub struct LogRecord {
     pub time_s: Option<f64>,
     pub lat_deg: f64,
     pub lon_deg: f64,
-    /// Metres above ground.
+    /// Metres above ground (above the take-off point, as drones log it).
     pub altitude_m: Option<f64>,
+    /// A height above sea level, when the log gives that and no height above take-off; the
+    /// ingest turns it into one with `--ground-elevation-m`.
+    pub sea_level: Option<SeaLevel>,
     /// Camera yaw, degrees clockwise from north (compass convention).
     pub yaw_deg: Option<f64>,
+    /// Camera pitch, degrees (-90: straight down), when the log says.
+    pub pitch_deg: Option<f64>,
     pub frame: Option<FrameKey>,
+}
+
+/// A height above sea level and the tag it was read from (what a refusal names).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SeaLevel {
+    pub metres: f64,
+    pub tag: &'static str,
+}
+
+impl LogRecord {
+    /// A fix with nothing but its line, time and position.
+    pub fn at(line: usize, time_s: Option<f64>, lat_deg: f64, lon_deg: f64) -> LogRecord {
+        LogRecord {
+            line,
+            time_s,
+            lat_deg,
+            lon_deg,
+            altitude_m: None,
+            sea_level: None,
+            yaw_deg: None,
+            pitch_deg: None,
+            frame: None,
+        }
+    }
 }
 
 /// A line that could not be parsed (or a file that could not be used); the rest is kept.

@@ -9,15 +9,16 @@
 //!   BAROMETER:h`, where h is metres above take-off;
 //! - the same with metres suffixed `M`: `GPS(lat,lon,0.0M) BAROMETER:36.9M`, latitude first.
 //!
-//! The altitude is `rel_alt` or the barometer's (above the take-off point), the closest a log
-//! comes to height above ground. Which of a `GPS(...)` pair is the latitude is plain when a value
+//! The height is `rel_alt` or the barometer's (above the take-off point), the closest a log
+//! comes to height above ground; `abs_alt` or `[altitude: ...]` alone is above sea level, and is
+//! recorded as such for the ingest to subtract the ground's elevation. Which of a `GPS(...)` pair is the latitude is plain when a value
 //! is beyond +-90 degrees; otherwise the form's order is only a convention, and the track says so
 //! ([`ParsedLog::order_unsure`]) for the ingest to decide by which order lands on the map.
 
 use std::path::Path;
 
 use super::time::{parse_cue_time, parse_datetime};
-use super::{read_text, FrameKey, LineProblem, LogError, LogRecord, ParsedLog};
+use super::{read_text, FrameKey, LineProblem, LogError, LogRecord, ParsedLog, SeaLevel};
 
 /// The number after `name:` (DJI writes `latitude:` or `latitude :`), up to the next space,
 /// comma or bracket.
@@ -126,22 +127,27 @@ fn parse_block(block: &[&str], line_number: usize) -> Result<(LogRecord, bool), 
     let datetime = block.iter().find_map(|l| line_datetime(l));
     let longitude = value_after(&body, "longitude").or_else(|| value_after(&body, "longtitude"));
     let (lat, lon, altitude, unsure) = match (value_after(&body, "latitude"), longitude) {
-        (Some(lat), Some(lon)) => {
-            (lat, lon, value_after(&body, "rel_alt").or_else(|| value_after(&body, "altitude")), false)
-        }
+        (Some(lat), Some(lon)) => (lat, lon, value_after(&body, "rel_alt"), false),
         _ => {
             let fix = legacy_gps(&body).ok_or("no [latitude: ...] [longitude: ...] or GPS(...) fields")?;
             (fix.lat, fix.lon, fix.altitude, fix.order_unsure)
         }
     };
+    // Without `rel_alt`, a named field's height is above sea level: `abs_alt`, or the older
+    // firmwares' `[altitude: ...]`.
+    let sea_level = if altitude.is_some() {
+        None
+    } else {
+        [("abs_alt", "SRT abs_alt"), ("altitude", "SRT [altitude: ...]")]
+            .into_iter()
+            .find_map(|(name, tag)| value_after(&body, name).map(|metres| SeaLevel { metres, tag }))
+    };
     let record = LogRecord {
-        line: line_number,
-        time_s: Some(datetime.unwrap_or(cue_start)),
-        lat_deg: lat,
-        lon_deg: lon,
         altitude_m: altitude,
+        sea_level,
         yaw_deg: value_after(&body, "gb_yaw").or_else(|| value_after(&body, "yaw")),
         frame: frame_count.or(index).map(FrameKey::Number),
+        ..LogRecord::at(line_number, Some(datetime.unwrap_or(cue_start)), lat, lon)
     };
     Ok((record, unsure))
 }
@@ -214,7 +220,8 @@ mod tests {
         assert!(!log.order_unsure, "named fields say which is which");
         let (a, b) = (&log.records[0], &log.records[1]);
         assert_eq!((a.frame.clone(), b.frame.clone()), (Some(FrameKey::Number(101)), Some(FrameKey::Number(102))));
-        assert_eq!((a.lat_deg, a.lon_deg, a.altitude_m), (38.897712, -77.036534, Some(95.3)));
+        assert_eq!((a.lat_deg, a.lon_deg, a.altitude_m), (38.897712, -77.036534, None));
+        assert_eq!(a.sea_level, Some(SeaLevel { metres: 95.3, tag: "SRT [altitude: ...]" }));
         // 01:22:35,118,697 and ,151,997: 33.3 ms apart, to the microsecond.
         assert!((a.time_s.unwrap() - 1_569_374_555.118_697).abs() < 1e-6);
         assert!((b.time_s.unwrap() - a.time_s.unwrap() - 0.0333).abs() < 1e-6);
@@ -265,10 +272,8 @@ mod tests {
         assert_eq!(log.problems[0].line, 13);
         // `[latitude : ...]` with a space, `[altitude: ...]`, and no FrameCnt: the block index.
         let last = &log.records[2];
-        assert_eq!(
-            (last.lat_deg, last.altitude_m, last.frame.clone()),
-            (38.990103, Some(120.03), Some(FrameKey::Number(4)))
-        );
+        assert_eq!((last.lat_deg, last.altitude_m, last.frame.clone()), (38.990103, None, Some(FrameKey::Number(4))));
+        assert_eq!(last.sea_level.map(|s| s.metres), Some(120.03));
         assert!((log.records[1].time_s.unwrap() - log.records[0].time_s.unwrap() - 0.033).abs() < 1e-6);
     }
 }
