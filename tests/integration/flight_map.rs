@@ -14,7 +14,7 @@ use uavnav::dataset::build_dataset;
 use crate::bench::{bench, identity, ok, results, write_policy};
 use crate::{fixture, tiny_options};
 
-fn nd_map(year: &str) -> PathBuf {
+pub(crate) fn nd_map(year: &str) -> PathBuf {
     let shared = std::env::var("SHARED")
         .map(PathBuf::from)
         .unwrap_or_else(|_| Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared"));

@@ -16,6 +16,7 @@ mod ingest;
 mod layers;
 mod map_windows;
 mod onnx;
+mod photos;
 mod release;
 mod report_page;
 mod sandbox;

@@ -257,3 +257,30 @@ fn the_card_is_checked_against_the_manifest() {
     let report = validate(&out, &ProgressBar::hidden());
     assert_eq!(report.failed_codes(), vec!["V012"], "{}", report.to_text());
 }
+
+#[test]
+fn an_nd_dataset_with_weather_over_farmland_validates_and_an_exchanged_picture_still_fails() {
+    // Regression: over nd's uniform fields, correct fog, snow and rain copies used to fail the
+    // picture check (120 of a full build's frames). A slice of the nd preset, every effect.
+    let dir = tempdir().unwrap();
+    let mut options = tiny_options(&dir.path().join("nd"));
+    options.map = crate::flight_map::nd_map("2010");
+    options.preset = uavnav::route::Preset { base_routes: 20, ..uavnav::route::Preset::named("nd").unwrap() };
+    build_dataset(&options, &ProgressBar::hidden()).unwrap();
+    let report = validate(&options.out, &ProgressBar::hidden());
+    assert!(report.failed_codes().is_empty(), "{}", report.to_text());
+    let pictures = report.checks.iter().find(|c| c.code == "V011").unwrap();
+    eprintln!("nd slice: {}", pictures.message);
+
+    // Two unaugmented pictures of one route far apart, exchanged, still fail.
+    let train = uavnav::dataset::tables::read_frame_records(&options.out.join(frames_file(Split::Train))).unwrap();
+    let plain: Vec<usize> = (0..train.len()).filter(|&i| train[i].augmentation.as_str() == "none").collect();
+    let route = train[plain[0]].route_id;
+    let of_route: Vec<usize> = plain.iter().copied().filter(|&i| train[i].route_id == route).collect();
+    let (a, b) = (of_route[5], of_route[of_route.len() - 5]);
+    swap_pictures(&options.out, Split::Train, a, b);
+    let report = validate(&options.out, &ProgressBar::hidden());
+    assert_eq!(report.failed_codes(), vec!["V011"], "{}", report.to_text());
+    let pictures = report.checks.iter().find(|c| c.code == "V011").unwrap();
+    assert_eq!(pictures.offender_count, 2, "{:?}", pictures.offenders);
+}

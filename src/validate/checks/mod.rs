@@ -7,7 +7,7 @@ mod classes;
 mod duplicate_images;
 mod images;
 mod manifest;
-mod pictures;
+pub mod pictures;
 mod positions;
 mod route_continuity;
 mod schema;

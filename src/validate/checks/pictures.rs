@@ -8,8 +8,16 @@
 //! - its similarity with its own view is below the floor of its kind: rendered frames
 //!   without augmentation are re-rendered almost exactly ([`RENDERED_FLOOR`]); augmented
 //!   copies keep the scene under their effect ([`augmented_floor`]), except fog, which can
-//!   hide it entirely. Fog and real flight frames have the neighbour rule only (a camera is
-//!   not the orthophoto).
+//!   hide it entirely, so fog copies have the neighbour rule only.
+//!
+//! Real flight frames (a camera is not the orthophoto: another year, another sun) are judged
+//! as well, by what an ingest gets wrong. A picture with too little texture of its own to be
+//! placed ([`PLAIN_TEXTURE`]) is counted, not judged; the others have the neighbour rule, and
+//! their route is judged as a whole ([`route_verdict`]): its pictures must resemble the views
+//! at their recorded poses more than the views at [`perturbed_poses`] (the height a quarter
+//! higher or a fifth lower, the position moved, the heading turned), and reach a floor, both
+//! on the route's medians. A lens, height, heading or position read wrong is wrong at every
+//! frame; another year's crops differ here and there.
 //!
 //! Both rules allow for how much of the picture its views do not explain, which is large on
 //! low-texture maps (fields, lakes), where snow, rain or fog is most of what the picture shows:
@@ -29,10 +37,10 @@ use rayon::prelude::*;
 
 use super::need;
 use crate::augment::Augmentation;
-use crate::camera::{Pose, Renderer};
+use crate::camera::{Camera, Pose, Renderer};
 use crate::dataset::manifest::sha256_file;
 use crate::dataset::{FrameRecord, Source};
-use crate::geo::{OpenOptions, Orthophoto};
+use crate::geo::{MapPoint, OpenOptions, Orthophoto};
 use crate::validate::{frame_label, Check, Context, Outcome, Thumbnail};
 
 /// Least similarity of an unaugmented rendered frame with the map rendered at its pose.
@@ -64,6 +72,22 @@ pub const NOISE_MARGIN: f64 = 0.2;
 pub const BURIED_GAIN: f64 = 0.35;
 /// Least similarity of a copy passed as buried (the lowest correct one on `nd`: 0.247, snow).
 pub const BURIED_FLOOR: f64 = 0.2;
+
+/// Least median similarity of a flight route's pictures with their poses' views (a camera is
+/// not the orthophoto: another season, another sun, parallax). Calibrated in
+/// `benchmark/v011_flights.rs`.
+pub const FLIGHT_FLOOR: f64 = 0.2;
+/// How much more a perturbation's median similarity may exceed the own views' median on a
+/// flight route before its poses are called wrong, at the least (pictures their views explain
+/// entirely).
+pub const ROUTE_MARGIN: f64 = 0.02;
+/// What that margin grows by per unit of the pictures' unexplained share `sqrt(1 - s^2)` (`s`
+/// the better median). Correct routes of `nd`'s 2015 imagery against its 2010 map had views
+/// a quarter higher ahead by up to 0.09 at medians near 0.3 (where fields changed crops).
+pub const ROUTE_NOISE_MARGIN: f64 = 0.1;
+/// Least texture ([`texture`]) of a flight frame's picture for it to be judged; below, it is
+/// counted as too plain to place.
+pub const PLAIN_TEXTURE: f64 = 3.0;
 
 pub struct PicturesMatchPoses;
 
@@ -105,6 +129,63 @@ pub fn compare(a: &[f32], b: &[f32]) -> Option<Comparison> {
 struct Compared {
     own: Option<Comparison>,
     best_neighbour: Option<(f64, i32)>,
+    /// Flight frames: the similarity with each perturbed pose's view, in [`perturbed_poses`]'
+    /// order (`None`: a flat view).
+    perturbed: Vec<(Perturbation, Option<f64>)>,
+    /// The picture's own texture ([`texture`]).
+    texture: f64,
+}
+
+/// A pose near a flight frame's recorded one, as a wrong ingest would have recorded it.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Perturbation {
+    /// The height times this (a wrong height, or a lens not allowed for).
+    Height(f64),
+    /// The position moved this far east and north, metres.
+    Shift(f64, f64),
+    /// The heading turned by this, degrees.
+    Turn(f64),
+}
+
+impl Perturbation {
+    pub fn describe(&self) -> String {
+        match self {
+            Perturbation::Height(k) => format!("{k}x its recorded height"),
+            Perturbation::Shift(east, north) => {
+                format!("{east:+.0} m east, {north:+.0} m north of its recorded position")
+            }
+            Perturbation::Turn(d) => format!("its recorded heading turned {d:+.0} deg"),
+        }
+    }
+}
+
+/// The poses a flight frame's picture is also compared at: its height a quarter higher and a
+/// fifth lower (what a sea-level altitude taken as the height, or a lens not allowed for, does
+/// to the scale), its position a quarter of the footprint's height away in each direction, its
+/// heading 20 degrees either way (a yaw ignored). A correctly ingested picture resembles its own
+/// view best.
+pub fn perturbed_poses(camera: &Camera, pose: &Pose) -> Vec<(Perturbation, Pose)> {
+    let step = camera.footprint_m(pose.altitude_m).1 / 4.0;
+    let mut out = Vec::with_capacity(8);
+    for k in [1.25, 0.8] {
+        out.push((Perturbation::Height(k), Pose { altitude_m: pose.altitude_m * k, ..*pose }));
+    }
+    for (east, north) in [(step, 0.0), (-step, 0.0), (0.0, step), (0.0, -step)] {
+        let position = MapPoint::new(pose.position.x_m + east, pose.position.y_m + north);
+        out.push((Perturbation::Shift(east, north), Pose { position, ..*pose }));
+    }
+    for d in [20.0, -20.0] {
+        out.push((Perturbation::Turn(d), Pose { heading_deg: pose.heading_deg + d, ..*pose }));
+    }
+    out
+}
+
+/// A picture's own texture: the standard deviation of its grey thumbnail, grey levels (0-255).
+/// Fog, glare or a lens cap leave little; the ground's own pattern gives tens.
+pub fn texture(grey: &[f32]) -> f64 {
+    let n = grey.len().max(1) as f64;
+    let mean = grey.iter().map(|v| f64::from(*v)).sum::<f64>() / n;
+    (grey.iter().map(|v| (f64::from(*v) - mean).powi(2)).sum::<f64>() / n).sqrt()
 }
 
 /// What the rules make of one frame's comparisons.
@@ -117,6 +198,8 @@ pub enum Verdict {
     Neighbour(f64),
     /// Below the floor of its kind (the floor).
     Floor(f64),
+    /// A flight frame whose picture has too little texture of its own to place.
+    Plain,
 }
 
 /// Judges a frame from its similarity and gain with its own view, the best similarity with a
@@ -138,6 +221,61 @@ pub fn judge(own: Comparison, neighbour: Option<f64>, floor: Option<f64>, augmen
         }
         _ => Verdict::Pass,
     }
+}
+
+/// Judges one flight frame: by its own texture first ([`PLAIN_TEXTURE`]), then by the neighbour
+/// rule of rendered frames. Its pose is judged with its route's ([`route_verdict`]).
+pub fn flight_frame_verdict(own: Comparison, neighbour: Option<f64>, texture: f64) -> Verdict {
+    if texture < PLAIN_TEXTURE {
+        return Verdict::Plain;
+    }
+    judge(own, neighbour, None, false)
+}
+
+/// What the pose rules make of a flight route's frames.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum RouteVerdict {
+    Pass,
+    /// The pictures resemble the views at a perturbed pose (median similarity) more than at
+    /// their own (median).
+    Perturbed(Perturbation, f64, f64),
+    /// The pictures' median similarity with their own views is below [`FLIGHT_FLOOR`].
+    Floor(f64),
+}
+
+/// The median of a list of similarities; `None` when empty.
+pub fn median(values: &[f64]) -> Option<f64> {
+    let mut sorted = values.to_vec();
+    sorted.sort_by(f64::total_cmp);
+    let n = sorted.len();
+    match n {
+        0 => None,
+        _ if n % 2 == 1 => Some(sorted[n / 2]),
+        _ => Some(0.5 * (sorted[n / 2 - 1] + sorted[n / 2])),
+    }
+}
+
+/// Judges a flight route's poses from its judged frames' similarities with their own views
+/// (`own`) and with each perturbation's views. A wrong ingest (a lens, height, heading or
+/// position misread) is wrong at every frame, while a camera's picture differs from another
+/// year's map here and there: so the route's medians are compared, never a frame's alone. The
+/// best perturbation must not beat the own views' median by more than [`ROUTE_MARGIN`] plus
+/// [`ROUTE_NOISE_MARGIN`] times the unexplained share, and that median must reach
+/// [`FLIGHT_FLOOR`].
+pub fn route_verdict(own: &[f64], perturbed: &[(Perturbation, Vec<f64>)]) -> RouteVerdict {
+    let Some(own_median) = median(own) else { return RouteVerdict::Pass };
+    let best =
+        perturbed.iter().filter_map(|(what, values)| Some((*what, median(values)?))).max_by(|a, b| a.1.total_cmp(&b.1));
+    if let Some((what, best)) = best {
+        let unexplained = (1.0 - best.max(own_median).powi(2)).max(0.0).sqrt();
+        if best > own_median + ROUTE_MARGIN + ROUTE_NOISE_MARGIN * unexplained {
+            return RouteVerdict::Perturbed(what, best, own_median);
+        }
+    }
+    if own_median < FLIGHT_FLOOR {
+        return RouteVerdict::Floor(own_median);
+    }
+    RouteVerdict::Pass
 }
 
 impl Check for PicturesMatchPoses {
@@ -203,14 +341,33 @@ impl Check for PicturesMatchPoses {
                     .filter_map(|index| by_position.get(&(f.route_id, *index)))
                     .filter_map(|g| Some((view(g).and_then(|v| similarity(&picture.grey, &v.grey))?, g.frame_index)))
                     .max_by(|a, b| a.0.total_cmp(&b.0));
-                (i, Compared { own, best_neighbour })
+                let perturbed = match f.source {
+                    Source::Flight => {
+                        let pose = Pose { position: f.position, altitude_m: f.altitude_m, heading_deg: f.heading_deg };
+                        perturbed_poses(&camera, &pose)
+                            .into_iter()
+                            .map(|(what, pose)| {
+                                let view = renderer
+                                    .render(&camera, &pose)
+                                    .ok()
+                                    .map(|(image, _)| Thumbnail::of_rgb(image.as_raw(), image.width(), image.height()));
+                                (what, view.and_then(|v| similarity(&picture.grey, &v.grey)))
+                            })
+                            .collect()
+                    }
+                    Source::Rendered => Vec::new(),
+                };
+                (i, Compared { own, best_neighbour, perturbed, texture: texture(&picture.grey) })
             })
             .collect();
         let seconds = started.elapsed().as_secs_f64();
 
         let mut offenders = Vec::new();
         let mut lowest: BTreeMap<&'static str, f64> = BTreeMap::new();
-        let (mut flat, mut hazy, mut buried) = (0usize, 0usize, 0usize);
+        let (mut flat, mut hazy, mut buried, mut plain) = (0usize, 0usize, 0usize, 0usize);
+        // Flight routes: their judged frames' own similarities and each perturbation's.
+        type RouteSimilarities = (Vec<f64>, Vec<(Perturbation, Vec<f64>)>);
+        let mut flight_routes: BTreeMap<i32, RouteSimilarities> = BTreeMap::new();
         for (i, c) in &compared {
             let f = &frames[*i];
             let Some(own) = c.own else {
@@ -227,17 +384,31 @@ impl Check for PicturesMatchPoses {
                 .or_insert(own.similarity);
             *entry = entry.min(own.similarity);
             let neighbour = c.best_neighbour.map(|(similarity, _)| similarity);
-            if neighbour.is_some_and(|n| n.max(own.similarity) < INFORMATIVE) {
-                hazy += 1;
-            }
-            let floor = match f.source {
-                Source::Rendered => augmented_floor(f.augmentation),
-                Source::Flight => None,
+            let verdict = match f.source {
+                Source::Rendered => {
+                    if neighbour.is_some_and(|n| n.max(own.similarity) < INFORMATIVE) {
+                        hazy += 1;
+                    }
+                    judge(own, neighbour, augmented_floor(f.augmentation), kind == "augmented")
+                }
+                Source::Flight => {
+                    let verdict = flight_frame_verdict(own, neighbour, c.texture);
+                    if verdict != Verdict::Plain {
+                        let (owns, perturbed) = flight_routes.entry(f.route_id).or_insert_with(|| {
+                            (Vec::new(), c.perturbed.iter().map(|(what, _)| (*what, Vec::new())).collect())
+                        });
+                        owns.push(own.similarity);
+                        for ((_, values), (_, value)) in perturbed.iter_mut().zip(&c.perturbed) {
+                            values.extend(*value);
+                        }
+                    }
+                    verdict
+                }
             };
-            let augmented = kind == "augmented";
-            match judge(own, neighbour, floor, augmented) {
+            match verdict {
                 Verdict::Pass => {}
                 Verdict::Buried => buried += 1,
+                Verdict::Plain => plain += 1,
                 Verdict::Neighbour(neighbour) => {
                     let index = c.best_neighbour.map_or(f.frame_index, |(_, index)| index);
                     offenders.push(format!(
@@ -254,6 +425,22 @@ impl Check for PicturesMatchPoses {
                 )),
             }
         }
+        for (route_id, (owns, perturbed)) in &flight_routes {
+            match route_verdict(owns, perturbed) {
+                RouteVerdict::Pass => {}
+                RouteVerdict::Perturbed(what, best, own) => offenders.push(format!(
+                    "flight route {route_id}: its {} pictures resemble the map at {} (median similarity {best:.3}) more \
+                     than at their own poses ({own:.3}): its positions, heights, headings or lens were read wrong",
+                    owns.len(),
+                    what.describe()
+                )),
+                RouteVerdict::Floor(own) => offenders.push(format!(
+                    "flight route {route_id}: its {} pictures match the map at their poses with median similarity \
+                     {own:.3}, below {FLIGHT_FLOOR}: they are not of their poses",
+                    owns.len()
+                )),
+            }
+        }
         let sample = match context.options.sample {
             Some(n) if n < frames.len() => format!("a seeded sample of {} of {} frames", compared.len(), frames.len()),
             _ => format!("all {} frames", compared.len()),
@@ -263,24 +450,29 @@ impl Check for PicturesMatchPoses {
         crate::validate::conclude(
             offenders,
             format!(
-                "{sample} match the map at their poses (lowest similarity: {}{}{}{}), {rate:.0} frames/s",
+                "{sample} match the map at their poses (lowest similarity: {}{}{}{}{}), {rate:.0} frames/s",
                 if lows.is_empty() { "-".to_string() } else { lows.join(", ") },
                 if flat > 0 { format!("; {flat} flat pictures not compared") } else { String::new() },
                 if hazy > 0 { format!("; {hazy} too hazy to tell from their neighbours") } else { String::new() },
+                if plain > 0 {
+                    format!("; {plain} flight pictures too plain to place (texture below {PLAIN_TEXTURE})")
+                } else {
+                    String::new()
+                },
                 if buried > 0 {
                     format!("; {buried} augmented copies below their floor passed as buried under their effect")
                 } else {
                     String::new()
                 }
             ),
-            "picture(s) not of their pose",
+            "picture(s) or flight route(s) not of their poses",
         )
     }
 }
 
 #[cfg(test)]
 mod tests {
-    use super::{compare, judge, similarity, Comparison, Verdict};
+    use super::*;
 
     fn own(similarity: f64, gain: f64) -> Comparison {
         Comparison { similarity, gain }
@@ -315,6 +507,51 @@ mod tests {
         assert_eq!(judge(own(0.1, 0.9), None, Some(0.5), true), Verdict::Floor(0.5));
         // Unaugmented frames are never passed as buried.
         assert_eq!(judge(own(0.9, 1.0), None, Some(0.95), false), Verdict::Floor(0.95));
+    }
+
+    #[test]
+    fn a_flight_route_fails_when_its_pictures_resemble_a_perturbed_pose_or_nothing() {
+        let higher = Perturbation::Height(1.25);
+        let route = |own: f64, perturbed: f64| route_verdict(&[own; 9], &[(higher, vec![perturbed; 9])]);
+        // Pictures their views explain: a lead of 0.03 is no chance.
+        assert_eq!(route(0.95, 0.99), RouteVerdict::Perturbed(higher, 0.99, 0.95));
+        assert_eq!(route(0.99, 0.95), RouteVerdict::Pass);
+        // Another year's farmland (medians near 0.3): a lead of 0.09 is within chance; 0.2 is not.
+        assert_eq!(route(0.29, 0.36), RouteVerdict::Pass);
+        assert_eq!(route(0.24, 0.44), RouteVerdict::Perturbed(higher, 0.44, 0.24));
+        // Nothing resembles the pictures: below the floor.
+        assert_eq!(route(0.1, 0.05), RouteVerdict::Floor(0.1));
+        // The medians, not single frames, decide.
+        let own = [0.9, 0.9, 0.9, 0.9, 0.1];
+        assert_eq!(route_verdict(&own, &[(higher, vec![0.5, 0.5, 0.5, 0.5, 0.99])]), RouteVerdict::Pass);
+        assert_eq!(route_verdict(&[], &[]), RouteVerdict::Pass);
+        assert_eq!(median(&[3.0, 1.0, 2.0, 10.0]), Some(2.5));
+    }
+
+    #[test]
+    fn a_flight_picture_too_plain_to_place_is_counted_not_judged() {
+        let flat_fog: Vec<f32> = (0..400).map(|i| 200.0 + (i % 3) as f32).collect();
+        assert!(texture(&flat_fog) < PLAIN_TEXTURE);
+        assert_eq!(flight_frame_verdict(own(0.0, 0.0), Some(0.9), texture(&flat_fog)), Verdict::Plain);
+        let ground: Vec<f32> = (0..400).map(|i| ((i * 37) % 101) as f32).collect();
+        assert!(texture(&ground) > 20.0);
+        // A textured picture is held to the neighbour rule.
+        assert_eq!(flight_frame_verdict(own(0.5, 0.5), Some(0.9), texture(&ground)), Verdict::Neighbour(0.9));
+        assert_eq!(flight_frame_verdict(own(0.5, 0.5), Some(0.5), texture(&ground)), Verdict::Pass);
+    }
+
+    #[test]
+    fn perturbed_poses_are_a_quarter_of_the_footprint_away() {
+        let camera = Camera::paper();
+        let pose = Pose { position: MapPoint::new(100.0, 200.0), altitude_m: 80.0, heading_deg: 10.0 };
+        let poses = perturbed_poses(&camera, &pose);
+        assert_eq!(poses.len(), 8);
+        let step = camera.footprint_m(80.0).1 / 4.0;
+        assert!(poses
+            .iter()
+            .any(|(what, p)| *what == Perturbation::Shift(0.0, step) && p.position.y_m == 200.0 + step));
+        assert!(poses.iter().any(|(what, p)| *what == Perturbation::Height(0.8) && p.altitude_m == 64.0));
+        assert!(poses.iter().any(|(what, p)| *what == Perturbation::Turn(-20.0) && p.heading_deg == -10.0));
     }
 
     #[test]
