@@ -117,9 +117,14 @@ pub struct IngestArgs {
     /// CSV: unit of a numeric time column (date-time strings are read as such)
     #[arg(long, value_enum, default_value = "s")]
     time_unit: TimeUnitArg,
-    /// CSV: unit of the altitude column
+    /// CSV: unit of the altitude column when its header states none (`height(feet)`,
+    /// `OSD.height [ft]` and the like are read as they say)
     #[arg(long, value_enum, default_value = "m")]
     altitude_unit: LengthUnitArg,
+    /// CSV: hours a `[local]` clock (DJI flight records) is ahead of UTC, to match frames whose
+    /// EXIF times carry their offset; without it the local clock is matched as written
+    #[arg(long, allow_negative_numbers = true)]
+    utc_offset_h: Option<f64>,
     /// Drop fixes implying a speed above this from the previous fix (GNSS jumps), m/s
     #[arg(long, default_value_t = 60.0)]
     max_speed_mps: f64,
@@ -203,6 +208,7 @@ pub fn run_ingest(args: IngestArgs) -> Result<ExitCode> {
                 LengthUnitArg::M => LengthUnit::M,
                 LengthUnitArg::Ft => LengthUnit::Ft,
             },
+            utc_offset_h: args.utc_offset_h,
             ..CsvOptions::default()
         },
         clean: CleanOptions { max_speed_mps: args.max_speed_mps },
@@ -236,8 +242,8 @@ pub fn run_ingest(args: IngestArgs) -> Result<ExitCode> {
         s.length_m
     );
     println!(
-        "  log: {} records read, {} unparseable entries; cleaning dropped {} invalid, {} non-monotonic, {} duplicate, {} jump(s); {} off the map",
-        c.input, s.log_problems, c.invalid, c.non_monotonic, c.duplicates, c.jumps, s.off_map
+        "  log: {} records read, {} unparseable entries; cleaning dropped {} invalid ({} without a fix), {} non-monotonic, {} duplicate, {} jump(s); {} off the map",
+        c.input, s.log_problems, c.invalid, c.no_fix, c.non_monotonic, c.duplicates, c.jumps, s.off_map
     );
     if let Some(note) = &s.order_note {
         println!("  order: {note}");

@@ -43,6 +43,10 @@ pub struct CleanReport {
     pub input: usize,
     /// NaN, infinite, out-of-range or (0, 0) coordinates, or no time stamp.
     pub invalid: usize,
+    /// Of those, rows without a fix: written at latitude 0, longitude 0 (AirData, flight
+    /// records before the GNSS locks).
+    #[serde(default)]
+    pub no_fix: usize,
     /// Time stamps not after the previous kept one (with a different position).
     pub non_monotonic: usize,
     /// The same time and position as the previous kept record.

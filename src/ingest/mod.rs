@@ -346,6 +346,7 @@ fn read_track(options: &IngestOptions) -> Result<Track, DatasetError> {
     }
     .map_err(|e| invalid(&options.log, e.to_string()))?;
     let order_unsure = parsed.order_unsure;
+    let unit_note = parsed.height_note;
     let problems = parsed.problems;
     let time_column = parsed.time_column;
     let log_problems = problems.len();
@@ -355,7 +356,10 @@ fn read_track(options: &IngestOptions) -> Result<Track, DatasetError> {
             *t += options.time_offset_s;
         }
     }
-    let height_note = from_sea_level(&mut records, options.ground_elevation_m);
+    let height_note = match (unit_note, from_sea_level(&mut records, options.ground_elevation_m)) {
+        (Some(a), Some(b)) => Some(format!("{a}; {b}")),
+        (a, b) => a.or(b),
+    };
 
     let map = Orthophoto::open(&options.map, &OpenOptions { crs_override: options.crs_override.clone() })?;
     let project = |records: &[LogRecord]| -> Result<Vec<MapPoint>, DatasetError> {

@@ -682,3 +682,100 @@ fn parsers_never_panic_on_arbitrary_bytes() {
         let _ = exif::record_from_bytes(&bytes, 0, "fuzz.jpg");
     }
 }
+
+/// The route's track as the log tools export it, ten rows a second with two rows without a fix
+/// first, interpolated between the frames (which fall on rows): an AirData UAV CSV and a DJI
+/// flight record converted to CSV, each in its own header, heights in feet.
+fn tool_logs(frames: &[(FrameRecord, Vec<u8>)]) -> Vec<(&'static str, String)> {
+    let mut airdata = String::from(
+        "time(millisecond),datetime(utc),latitude,longitude,height_above_takeoff(feet),altitude_above_seaLevel(feet),\
+         height_sonar(feet),speed(mph),distance(feet),satellites,gpslevel,voltage(v),max_altitude(feet), \
+         compass_heading(degrees),pitch(degrees),roll(degrees),isPhoto,isVideo,gimbal_heading(degrees),\
+         gimbal_pitch(degrees)\n",
+    );
+    let mut record = String::from(
+        "sep=,\nCUSTOM.date [local],CUSTOM.updateTime [local],OSD.flyTime [s],OSD.latitude,OSD.longitude,\
+         OSD.height [ft],OSD.altitude [ft],OSD.yaw,GIMBAL.yaw,GIMBAL.pitch,CAMERA.isPhoto,CAMERA.isVideo\n",
+    );
+    // The log starts 0.5 s before the first frame (10:00:00), whose clock is the frames' EXIF one.
+    let start_ms: i64 = 36_000_000 - 500;
+    let feet = |m: f64| m / 0.3048;
+    let mut row = |ms: i64, lat: f64, lon: f64, height: f64, yaw: f64| {
+        let total = start_ms + ms;
+        let (seconds, hundredths) = (total / 1000, (total % 1000) / 10);
+        let (h, m, s) = (seconds / 3600, seconds / 60 % 60, seconds % 60);
+        airdata.push_str(&format!(
+            "{ms},2024-01-01 {h:02}:{m:02}:{s:02},{lat:.8},{lon:.8},{:.1},{:.1},0,20.1,0,14,5,15.2,400, {yaw:.1},0,0,0,0,\
+             {yaw:.1},-90.0\n",
+            feet(height),
+            feet(height + 35.0)
+        ));
+        let (h12, meridiem) = (if h % 12 == 0 { 12 } else { h % 12 }, if h < 12 { "AM" } else { "PM" });
+        let dji_yaw = if yaw > 180.0 { yaw - 360.0 } else { yaw };
+        record.push_str(&format!(
+            "1/1/2024,{h12}:{m:02}:{s:02}.{hundredths:02} {meridiem},{:.1},{lat:.8},{lon:.8},{:.1},{:.1},{dji_yaw:.1},\
+             {dji_yaw:.1},-90.0,,\n",
+            ms as f64 / 1000.0,
+            feet(height),
+            feet(height + 35.0)
+        ));
+    };
+    row(0, 0.0, 0.0, 0.0, 0.0);
+    row(100, 0.0, 0.0, 0.0, 0.0);
+    for pair in frames.windows(2) {
+        let (a, b) = (&pair[0].0, &pair[1].0);
+        let yaw = (90.0 - a.heading_deg).rem_euclid(360.0);
+        let first_ms = 500 + 3000 * i64::from(a.frame_index);
+        for k in 0..30 {
+            let f = f64::from(k) / 30.0;
+            let lerp = |x: f64, y: f64| x + (y - x) * f;
+            row(
+                first_ms + 100 * i64::from(k),
+                lerp(a.lat_lon.lat_deg, b.lat_lon.lat_deg),
+                lerp(a.lat_lon.lon_deg, b.lat_lon.lon_deg),
+                lerp(a.altitude_m, b.altitude_m),
+                yaw,
+            );
+        }
+    }
+    let last = &frames[frames.len() - 1].0;
+    let yaw = (90.0 - last.heading_deg).rem_euclid(360.0);
+    row(500 + 3000 * i64::from(last.frame_index), last.lat_lon.lat_deg, last.lat_lon.lon_deg, last.altitude_m, yaw);
+    vec![("airdata", airdata), ("dji-record", record)]
+}
+
+#[test]
+fn airdata_and_dji_flight_record_csvs_give_the_route_back() {
+    let dir = tempdir().unwrap();
+    let (dataset, _) = build_tiny(dir.path(), "d");
+    let original = route_frames(&dataset, 1);
+    assert_eq!(original[0].0.frame_index, 0);
+    let (jpegs, _, _) = write_flight(dir.path(), &original);
+    for (name, text) in tool_logs(&original) {
+        let log = dir.path().join(format!("{name}.csv"));
+        std::fs::write(&log, &text).unwrap();
+        let out = dir.path().join(name);
+        let summary = ingested_alone(&log, Some(&jpegs), &out);
+        assert!(summary.contains("matched by time"), "{name}: {summary}");
+        assert!(summary.contains("(2 without a fix)"), "{name}: {summary}");
+        assert!(summary.contains(&format!("{} frames", original.len())), "{name}: {summary}");
+        let route = tables::read_routes(&out.join(ROUTES_FILE)).unwrap()[0].route_id;
+        let ingested = route_frames(&out, route);
+        assert_eq!(ingested.len(), original.len(), "{name}");
+        let (mut worst_m, mut worst_h) = (0.0f64, 0.0f64);
+        for ((a, _), (b, _)) in original.iter().zip(&ingested) {
+            worst_m = worst_m.max(a.position.distance_to(b.position));
+            worst_h = worst_h.max((a.altitude_m - b.altitude_m).abs());
+        }
+        eprintln!("{name}: worst position error {worst_m:.3} m, worst height error {worst_h:.3} m");
+        assert!(worst_m < 0.5 && worst_h < 1.5, "{name}: {worst_m} m, {worst_h} m");
+        let run = uavnav().arg("validate").arg(&out).output().unwrap();
+        assert_eq!(run.status.code(), Some(0), "{name}: {}", String::from_utf8_lossy(&run.stdout));
+
+        // A unit it does not read is refused by name, and nothing is written.
+        let strange = dir.path().join(format!("{name}-furlongs.csv"));
+        std::fs::write(&strange, text.replace("(feet)", "(furlongs)").replace("[ft]", "[furlongs]")).unwrap();
+        let err = refused_ingest(&strange, &jpegs, &dir.path().join(format!("{name}-refused")), &[]);
+        assert!(err.contains("unit \"furlongs\" is not a length"), "{name}: {err}");
+    }
+}

@@ -47,6 +47,7 @@ pub fn clean(records: Vec<LogRecord>, options: &CleanOptions) -> (Vec<LogRecord>
     for record in records {
         if !valid(&record) {
             report.invalid += 1;
+            report.no_fix += usize::from(record.lat_deg == 0.0 && record.lon_deg == 0.0);
             continue;
         }
         if let Some(previous) = kept.last() {
@@ -95,6 +96,9 @@ mod tests {
         ];
         let (kept, report) = clean(records, &CleanOptions::default());
         assert_eq!(kept.iter().map(|r| r.time_s.unwrap()).collect::<Vec<_>>(), vec![0.0, 1.0, 3.0]);
-        assert_eq!(report, CleanReport { input: 9, invalid: 3, non_monotonic: 1, duplicates: 1, jumps: 1, kept: 3 });
+        assert_eq!(
+            report,
+            CleanReport { input: 9, invalid: 3, no_fix: 1, non_monotonic: 1, duplicates: 1, jumps: 1, kept: 3 }
+        );
     }
 }

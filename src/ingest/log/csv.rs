@@ -1,12 +1,19 @@
-//! CSV flight logs with a header: time, latitude, longitude, optional altitude, yaw and frame
-//! file columns, found by common names or named explicitly, with their units stated.
+//! CSV flight logs with a header: time, latitude, longitude, optional altitude, yaw, pitch and
+//! frame file columns, found by common names or named explicitly. The logs of the tools pilots
+//! export with are read as they come: AirData UAV (`time(millisecond)` with `datetime(utc)`,
+//! `height_above_takeoff(feet)`, `gimbal_heading(degrees)`, ...) and DJI flight records
+//! converted to CSV (a `sep=,` line, `CUSTOM.date [local]` with `CUSTOM.updateTime [local]`,
+//! `OSD.height [ft]`, `GIMBAL.yaw`, ...). A unit in the header (`(feet)`, `[ft]`, `(meters)`,
+//! `(millisecond)`) is applied, one it does not know refused by name; without one, the flags'
+//! units hold. A height above take-off is taken over a sea-level altitude, the gimbal's heading
+//! over the aircraft's.
 
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use super::time::parse_datetime;
-use super::{read_text, FrameKey, LineProblem, LogError, LogRecord, ParsedLog};
+use super::time::{parse_datetime, parse_month_day_year_clock};
+use super::{read_text, FrameKey, LineProblem, LogError, LogRecord, ParsedLog, SeaLevel};
 
 /// Unit of a numeric time column (date-time strings are recognised whatever this says).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -42,6 +49,9 @@ pub struct CsvOptions {
     /// columns, one of calendar date-times (what EXIF clocks can match) is taken over one of
     /// seconds from take-off. A log without a frame-file column is matched by time anyway.
     pub match_by_time: bool,
+    /// Hours a `[local]` clock (DJI flight records) is ahead of UTC, to put it on UTC; `None`
+    /// keeps it as written, which matches EXIF times written without an offset.
+    pub utc_offset_h: Option<f64>,
 }
 
 const TIME_NAMES: &[&str] = &[
@@ -57,12 +67,101 @@ const TIME_NAMES: &[&str] = &[
     "utc_time",
     "gps_time",
     "timestamp_utc",
+    "osd.flytime",
 ];
-const LAT_NAMES: &[&str] = &["lat", "latitude", "lat_deg", "latitude_deg"];
-const LON_NAMES: &[&str] = &["lon", "lng", "long", "longitude", "lon_deg", "longitude_deg"];
-const ALT_NAMES: &[&str] = &["alt", "altitude", "altitude_m", "alt_m", "height", "rel_alt", "relative_altitude"];
-const YAW_NAMES: &[&str] = &["yaw", "heading", "yaw_deg", "heading_deg", "compass_heading"];
+const LAT_NAMES: &[&str] = &["lat", "latitude", "lat_deg", "latitude_deg", "osd.latitude"];
+const LON_NAMES: &[&str] = &["lon", "lng", "long", "longitude", "lon_deg", "longitude_deg", "osd.longitude"];
+/// Heights above take-off (or ground), preferred to sea-level altitudes.
+const ALT_NAMES: &[&str] = &[
+    "alt",
+    "altitude",
+    "altitude_m",
+    "alt_m",
+    "height",
+    "rel_alt",
+    "relative_altitude",
+    "height_above_takeoff",
+    "osd.height",
+];
+/// Altitudes above sea level, with the tag a refusal names.
+const SEA_LEVEL_NAMES: &[(&str, &str)] = &[
+    ("altitude_above_sealevel", "CSV altitude_above_seaLevel"),
+    ("osd.altitude", "CSV OSD.altitude"),
+    ("abs_alt", "CSV abs_alt"),
+    ("altitude_msl", "CSV altitude_msl"),
+    ("altitude_amsl", "CSV altitude_amsl"),
+];
+/// The camera's heading: the gimbal's first, then the aircraft's.
+const YAW_NAMES: &[&str] = &[
+    "gimbal_heading",
+    "gimbal.yaw",
+    "gimbal_yaw",
+    "yaw",
+    "heading",
+    "yaw_deg",
+    "heading_deg",
+    "compass_heading",
+    "osd.yaw",
+];
+const PITCH_NAMES: &[&str] = &["gimbal_pitch", "gimbal.pitch", "pitch"];
 const FILE_NAMES: &[&str] = &["file", "filename", "file_name", "image", "frame", "frame_file"];
+
+/// A header cell: what it says (trimmed), its name (lower case, without the unit) and the unit
+/// written after it in parentheses or brackets (`height_above_takeoff(feet)`, `OSD.height [ft]`).
+#[derive(Debug, Clone, PartialEq)]
+struct Heading {
+    text: String,
+    name: String,
+    unit: Option<String>,
+}
+
+impl Heading {
+    fn of(cell: &str) -> Heading {
+        let text = cell.trim().to_string();
+        let lower = text.to_ascii_lowercase();
+        for (open, close) in [('(', ')'), ('[', ']')] {
+            if let Some(body) = lower.strip_suffix(close) {
+                if let Some((name, unit)) = body.rsplit_once(open) {
+                    return Heading { text, name: name.trim().to_string(), unit: Some(unit.trim().to_string()) };
+                }
+            }
+        }
+        Heading { text, name: lower, unit: None }
+    }
+}
+
+/// Metres per unit of a length column's stated unit.
+fn metres_per(heading: &Heading, unit: &str) -> Result<f64, String> {
+    match unit {
+        "m" | "meter" | "meters" | "metre" | "metres" => Ok(1.0),
+        "ft" | "feet" | "foot" => Ok(0.3048),
+        _ => Err(format!(
+            "column {:?}: unit {unit:?} is not a length this reads (m, meters, metres, ft, feet)",
+            heading.text
+        )),
+    }
+}
+
+/// Checks an angle column's stated unit.
+fn check_degrees(heading: &Heading) -> Result<(), String> {
+    match heading.unit.as_deref() {
+        None | Some("degrees" | "degree" | "deg" | "\u{b0}") => Ok(()),
+        Some(unit) => Err(format!("column {:?}: unit {unit:?} is not an angle this reads (degrees)", heading.text)),
+    }
+}
+
+/// Seconds per unit of a numeric time column's stated unit; `None` for a clock's zone
+/// (`(utc)`, `[local]`).
+fn seconds_per(heading: &Heading) -> Result<Option<f64>, String> {
+    match heading.unit.as_deref() {
+        None => Ok(None),
+        Some("s" | "sec" | "second" | "seconds") => Ok(Some(1.0)),
+        Some("ms" | "millisecond" | "milliseconds") => Ok(Some(1e-3)),
+        Some("us" | "microsecond" | "microseconds") => Ok(Some(1e-6)),
+        Some("utc" | "local" | "gmt") => Ok(None),
+        Some(unit) => Err(format!("column {:?}: unit {unit:?} is not a time this reads (s, ms, us)", heading.text)),
+    }
+}
 
 /// Splits one CSV line into fields (RFC 4180 quotes; a comma or semicolon separator).
 fn fields(line: &str, separator: char) -> Result<Vec<String>, String> {
@@ -92,28 +191,29 @@ fn fields(line: &str, separator: char) -> Result<Vec<String>, String> {
     Ok(out)
 }
 
-fn find(header: &[String], wanted: &Option<String>, names: &[&str], what: &str) -> Result<Option<usize>, String> {
-    let normalised: Vec<String> = header.iter().map(|h| h.trim().to_ascii_lowercase()).collect();
+/// The column named `wanted` (as the header writes it, with or without its unit), or else the
+/// first of `names` the header has.
+fn find(header: &[Heading], wanted: &Option<String>, names: &[&str], what: &str) -> Result<Option<usize>, String> {
     match wanted {
-        Some(name) => normalised
-            .iter()
-            .position(|h| *h == name.to_ascii_lowercase())
-            .map(Some)
-            .ok_or_else(|| format!("no column named {name:?} for {what} (header: {})", header.join(", "))),
-        None => Ok(normalised.iter().position(|h| names.contains(&h.as_str()))),
+        Some(name) => {
+            let name = name.trim().to_ascii_lowercase();
+            header.iter().position(|h| h.text.to_ascii_lowercase() == name || h.name == name).map(Some).ok_or_else(
+                || {
+                    let texts: Vec<&str> = header.iter().map(|h| h.text.as_str()).collect();
+                    format!("no column named {name:?} for {what} (header: {})", texts.join(", "))
+                },
+            )
+        }
+        None => Ok(names.iter().find_map(|n| header.iter().position(|h| h.name == *n))),
     }
 }
 
 /// The time column when none is named: the first header in [`TIME_NAMES`], unless frames will
 /// be matched by time and another such column holds date-times in the first data row while
 /// the first does not (seconds from take-off cannot match an EXIF clock).
-fn time_column(header: &[String], first_row: Option<&[String]>, by_time: bool) -> Option<usize> {
-    let candidates: Vec<usize> = header
-        .iter()
-        .enumerate()
-        .filter(|(_, h)| TIME_NAMES.contains(&h.trim().to_ascii_lowercase().as_str()))
-        .map(|(i, _)| i)
-        .collect();
+fn time_column(header: &[Heading], first_row: Option<&[String]>, by_time: bool) -> Option<usize> {
+    let candidates: Vec<usize> =
+        header.iter().enumerate().filter(|(_, h)| TIME_NAMES.contains(&h.name.as_str())).map(|(i, _)| i).collect();
     let first = *candidates.first()?;
     let calendar = |i: usize| {
         first_row.and_then(|row| row.get(i)).is_some_and(|v| v.parse::<f64>().is_err() && parse_datetime(v).is_some())
@@ -126,39 +226,119 @@ fn time_column(header: &[String], first_row: Option<&[String]>, by_time: bool) -
     Some(first)
 }
 
-/// Parses CSV text; `file` names the log in problems.
-///
-/// # Errors
-/// No header, or no latitude, longitude or time column.
-pub fn parse(text: &str, file: &str, options: &CsvOptions) -> Result<ParsedLog, String> {
-    let mut lines = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty() && !l.trim_start().starts_with('#'));
-    let Some((_, header_line)) = lines.next() else {
-        return Err("empty log: no header line".into());
-    };
-    let header_line = header_line.trim_start_matches('\u{feff}');
-    let separator = if header_line.matches(';').count() > header_line.matches(',').count() { ';' } else { ',' };
-    let header = fields(header_line, separator).map_err(|e| format!("header: {e}"))?;
-    let lat = find(&header, &options.lat, LAT_NAMES, "latitude")?.ok_or("no latitude column (e.g. `lat`)")?;
-    let lon = find(&header, &options.lon, LON_NAMES, "longitude")?.ok_or("no longitude column (e.g. `lon`)")?;
-    let altitude = find(&header, &options.altitude, ALT_NAMES, "altitude")?;
-    let yaw = find(&header, &options.yaw, YAW_NAMES, "yaw")?;
-    let frame = find(&header, &options.file, FILE_NAMES, "frame file")?;
-    let first_row = lines.clone().next().and_then(|(_, line)| fields(line, separator).ok());
-    let time = match &options.time {
-        Some(_) => find(&header, &options.time, TIME_NAMES, "time")?,
-        None => time_column(&header, first_row.as_deref(), options.match_by_time || frame.is_none()),
-    }
-    .ok_or("no time column (e.g. `time`)")?;
-    let time_scale = match options.time_unit {
+/// Where a row's time comes from.
+#[derive(Debug, Clone, Copy)]
+enum Clock {
+    /// One column: seconds times `scale`, or a date-time.
+    Column { column: usize, scale: f64 },
+    /// AirData: `datetime(utc)` to the second, and `time(millisecond)` since the log began,
+    /// which places the rows within the second.
+    AirData { datetime: usize, millis: usize },
+    /// A DJI flight record: `CUSTOM.date [local]` (m/d/Y) and `CUSTOM.updateTime [local]` (a
+    /// 12-hour clock), on the drone's local clock.
+    DjiRecord { date: usize, clock: usize },
+}
+
+/// The log's clock: the named column, else a known tool's pair of columns, else a time column.
+fn clock(
+    header: &[Heading],
+    first_row: Option<&[String]>,
+    options: &CsvOptions,
+    by_time: bool,
+) -> Result<Clock, String> {
+    let flag_scale = match options.time_unit {
         TimeUnit::S => 1.0,
         TimeUnit::Ms => 1e-3,
         TimeUnit::Us => 1e-6,
     };
-    let altitude_scale = match options.altitude_unit {
+    let column_clock = |column: usize| -> Result<Clock, String> {
+        Ok(Clock::Column { column, scale: seconds_per(&header[column])?.unwrap_or(flag_scale) })
+    };
+    if options.time.is_some() {
+        let column = find(header, &options.time, TIME_NAMES, "time")?.ok_or("no time column")?;
+        return column_clock(column);
+    }
+    let named = |name: &str, unit: Option<&str>| {
+        header.iter().position(|h| h.name == name && unit.is_none_or(|u| h.unit.as_deref() == Some(u)))
+    };
+    let millis = named("time", Some("millisecond")).or_else(|| named("time", Some("ms")));
+    if let (Some(datetime), Some(millis)) = (named("datetime", Some("utc")), millis) {
+        return Ok(Clock::AirData { datetime, millis });
+    }
+    if let (Some(date), Some(clock)) = (named("custom.date", None), named("custom.updatetime", None)) {
+        return Ok(Clock::DjiRecord { date, clock });
+    }
+    column_clock(time_column(header, first_row, by_time).ok_or("no time column (e.g. `time`)")?)
+}
+
+/// Parses CSV text; `file` names the log in problems.
+///
+/// # Errors
+/// No header; no latitude, longitude or time column; a column's unit it does not read.
+pub fn parse(text: &str, file: &str, options: &CsvOptions) -> Result<ParsedLog, String> {
+    let mut lines = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty() && !l.trim_start().starts_with('#'));
+    let Some((_, mut header_line)) = lines.next() else {
+        return Err("empty log: no header line".into());
+    };
+    header_line = header_line.trim_start_matches('\u{feff}');
+    // A spreadsheet's `sep=,` line (DJI flight-record converters write one) names the separator.
+    let mut separator = None;
+    if let Some(named) = header_line.trim().strip_prefix("sep=") {
+        separator = named.chars().next();
+        header_line = lines.next().ok_or("no header line after `sep=`")?.1;
+    }
+    let separator = separator.unwrap_or(if header_line.matches(';').count() > header_line.matches(',').count() {
+        ';'
+    } else {
+        ','
+    });
+    let header: Vec<Heading> =
+        fields(header_line, separator).map_err(|e| format!("header: {e}"))?.iter().map(|c| Heading::of(c)).collect();
+    let lat = find(&header, &options.lat, LAT_NAMES, "latitude")?.ok_or("no latitude column (e.g. `lat`)")?;
+    let lon = find(&header, &options.lon, LON_NAMES, "longitude")?.ok_or("no longitude column (e.g. `lon`)")?;
+    let altitude = find(&header, &options.altitude, ALT_NAMES, "altitude")?;
+    let sea_level_names: Vec<&str> = SEA_LEVEL_NAMES.iter().map(|(n, _)| *n).collect();
+    let sea_level = match altitude {
+        Some(_) => None,
+        None => find(&header, &None, &sea_level_names, "sea-level altitude")?,
+    };
+    let yaw = find(&header, &options.yaw, YAW_NAMES, "yaw")?;
+    let pitch = find(&header, &None, PITCH_NAMES, "pitch")?;
+    let frame = find(&header, &options.file, FILE_NAMES, "frame file")?;
+    for column in [yaw, pitch].into_iter().flatten() {
+        check_degrees(&header[column])?;
+    }
+    let flag_metres = match options.altitude_unit {
         LengthUnit::M => 1.0,
         LengthUnit::Ft => 0.3048,
     };
-    let mut log = ParsedLog { time_column: Some(header[time].clone()), ..ParsedLog::default() };
+    let length_scale = |column: usize| match &header[column].unit {
+        Some(unit) => metres_per(&header[column], unit),
+        None => Ok(flag_metres),
+    };
+    let altitude_scale = altitude.map(length_scale).transpose()?.unwrap_or(1.0);
+    let sea_level_scale = sea_level.map(length_scale).transpose()?.unwrap_or(1.0);
+    let first_row = lines.clone().next().and_then(|(_, line)| fields(line, separator).ok());
+    let clock = clock(&header, first_row.as_deref(), options, options.match_by_time || frame.is_none())?;
+    let local_shift_s = options.utc_offset_h.map_or(0.0, |h| -h * 3600.0);
+    let time_column = match clock {
+        Clock::Column { column, .. } => header[column].text.clone(),
+        Clock::AirData { datetime, millis } => format!("{} + {}", header[datetime].text, header[millis].text),
+        Clock::DjiRecord { date, clock } => format!("{} + {}", header[date].text, header[clock].text),
+    };
+    let height_note = altitude.filter(|&c| header[c].unit.is_none()).map(|c| {
+        format!(
+            "column {:?} states no unit: read as {} (--altitude-unit)",
+            header[c].text,
+            if options.altitude_unit == LengthUnit::Ft { "feet" } else { "metres" }
+        )
+    });
+    let sea_level_tag = sea_level.map(|c| {
+        SEA_LEVEL_NAMES.iter().find(|(n, _)| *n == header[c].name).map_or("CSV sea-level altitude", |(_, tag)| tag)
+    });
+    let mut log = ParsedLog { time_column: Some(time_column), height_note, ..ParsedLog::default() };
+    // AirData rows' date-times, to place the millisecond clock on the calendar after the loop.
+    let mut airdata_offsets: Vec<f64> = Vec::new();
     for (index, line) in lines {
         let line_number = index + 1;
         let problem = |reason: String| LineProblem { file: file.to_string(), line: line_number, reason };
@@ -180,23 +360,60 @@ pub fn parse(text: &str, file: &str, options: &CsvOptions) -> Result<ParsedLog, 
                 _ => Ok(None),
             }
         };
-        let parsed = (|| -> Result<LogRecord, String> {
-            let time_text = get(time);
-            let time_s = match time_text.parse::<f64>() {
-                Ok(t) => t * time_scale,
-                Err(_) => parse_datetime(time_text)
-                    .ok_or_else(|| format!("time {time_text:?} is neither a number nor a date-time"))?,
+        let parsed = (|| -> Result<(LogRecord, Option<f64>), String> {
+            let (time_s, airdata_offset) = match clock {
+                Clock::Column { column, scale } => {
+                    let time_text = get(column);
+                    let time_s = match time_text.parse::<f64>() {
+                        Ok(t) => t * scale,
+                        Err(_) => parse_datetime(time_text)
+                            .ok_or_else(|| format!("time {time_text:?} is neither a number nor a date-time"))?,
+                    };
+                    (time_s, None)
+                }
+                Clock::AirData { datetime, millis } => {
+                    let since_start = number(millis, "time")? * 1e-3;
+                    let text = get(datetime);
+                    let calendar = parse_datetime(text).ok_or_else(|| format!("date-time {text:?} is not one"))?;
+                    (since_start, Some(calendar - since_start))
+                }
+                Clock::DjiRecord { date, clock } => {
+                    let (d, c) = (get(date), get(clock));
+                    let time = parse_month_day_year_clock(d, c)
+                        .ok_or_else(|| format!("date {d:?} and time {c:?} are not m/d/Y and a clock"))?;
+                    (time + local_shift_s, None)
+                }
             };
-            Ok(LogRecord {
+            let record = LogRecord {
                 altitude_m: optional(altitude, "altitude")?.map(|a| a * altitude_scale),
+                sea_level: match (sea_level, sea_level_tag) {
+                    (Some(c), Some(tag)) => {
+                        optional(Some(c), "sea-level altitude")?.map(|m| SeaLevel { metres: m * sea_level_scale, tag })
+                    }
+                    _ => None,
+                },
                 yaw_deg: optional(yaw, "yaw")?,
+                pitch_deg: optional(pitch, "pitch")?,
                 frame: frame.map(get).filter(|f| !f.is_empty()).map(|f| FrameKey::File(f.to_string())),
                 ..LogRecord::at(line_number, Some(time_s), number(lat, "latitude")?, number(lon, "longitude")?)
-            })
+            };
+            Ok((record, airdata_offset))
         })();
         match parsed {
-            Ok(record) => log.records.push(record),
+            Ok((record, offset)) => {
+                log.records.push(record);
+                airdata_offsets.extend(offset);
+            }
             Err(reason) => log.problems.push(problem(reason)),
+        }
+    }
+    // The date-time is the millisecond clock plus an offset, cut to the second: the largest
+    // (date-time - clock) over the rows is the offset to within the rows' spacing.
+    if let Some(offset) = airdata_offsets.iter().copied().reduce(f64::max) {
+        for record in &mut log.records {
+            if let Some(t) = record.time_s.as_mut() {
+                *t += offset;
+            }
         }
     }
     Ok(log)
@@ -233,6 +450,80 @@ mod tests {
         assert_eq!(log.records[2].time_s, Some(1_682_942_400.0));
         assert_eq!(log.problems.len(), 1);
         assert_eq!(log.problems[0].to_string(), "log.csv:4: latitude \"north\" is not a number");
+    }
+
+    /// Rows as AirData UAV exports them (values of the test's own): a row without a fix first,
+    /// ten rows a second, the date-time to the second, a leading space in one header.
+    const AIRDATA: &str = "time(millisecond),datetime(utc),latitude,longitude,height_above_takeoff(feet),\
+        altitude_above_seaLevel(feet),height_sonar(feet),speed(mph), compass_heading(degrees),gimbal_heading(degrees),\
+        gimbal_pitch(degrees),isPhoto,isVideo\n\
+        0,2024-01-01 10:00:00,0.0,0.0,0.0,374.0,0,0,0,0,0,0,0\n\
+        700,2024-01-01 10:00:00,38.8977,-77.0365,262.5,636.5,0,0,90.0,80.5,-89.9,0,0\n\
+        800,2024-01-01 10:00:00,38.89771,-77.0365,262.8,636.8,0,0,90.0,80.5,-89.9,0,0\n\
+        900,2024-01-01 10:00:00,38.89772,-77.0365,263.1,637.1,0,0,90.0,80.5,-89.9,0,0\n\
+        1000,2024-01-01 10:00:01,38.89773,-77.0365,263.4,637.4,0,0,90.0,80.5,-45.0,1,0\n";
+
+    #[test]
+    fn an_airdata_export_reads_its_units_clock_and_gimbal() {
+        let log = parse(AIRDATA, "airdata.csv", &CsvOptions::default()).unwrap();
+        assert!(log.problems.is_empty(), "{:?}", log.problems);
+        assert_eq!(log.records.len(), 5);
+        let a = &log.records[1];
+        // Feet to metres; the gimbal's heading over the aircraft's; its pitch.
+        assert!((a.altitude_m.unwrap() - 80.01).abs() < 1e-9);
+        assert_eq!((a.yaw_deg, a.pitch_deg, a.sea_level), (Some(80.5), Some(-89.9), None));
+        // 10:00:00 at 700 ms and 10:00:01 at 1000 ms: the millisecond clock starts at 09:59:59.999..10:00:00.
+        let t = |i: usize| log.records[i].time_s.unwrap();
+        assert!((t(4) - 1_704_103_201.0).abs() <= 0.1, "{}", t(4));
+        assert!((t(2) - t(1) - 0.1).abs() < 1e-6);
+        assert_eq!(log.time_column.as_deref(), Some("datetime(utc) + time(millisecond)"));
+        // The row without a fix is read (cleaning drops and counts it).
+        assert_eq!((log.records[0].lat_deg, log.records[0].lon_deg), (0.0, 0.0));
+        // Without the height above take-off, the sea-level altitude is kept as such.
+        let sea = AIRDATA.replace("height_above_takeoff(feet)", "height_x(feet)");
+        let log = parse(&sea, "airdata.csv", &CsvOptions::default()).unwrap();
+        let a = &log.records[1];
+        assert_eq!(a.altitude_m, None);
+        let sea_level = a.sea_level.unwrap();
+        assert!((sea_level.metres - 194.0052).abs() < 1e-6 && sea_level.tag == "CSV altitude_above_seaLevel");
+    }
+
+    #[test]
+    fn a_unit_it_does_not_know_is_refused_by_name() {
+        let furlongs = AIRDATA.replace("height_above_takeoff(feet)", "height_above_takeoff(furlongs)");
+        let err = parse(&furlongs, "airdata.csv", &CsvOptions::default()).unwrap_err();
+        assert!(err.contains("\"height_above_takeoff(furlongs)\"") && err.contains("\"furlongs\""), "{err}");
+        let radians = AIRDATA.replace("gimbal_heading(degrees)", "gimbal_heading(radians)");
+        assert!(parse(&radians, "a.csv", &CsvOptions::default()).unwrap_err().contains("radians"));
+        // A height column stating no unit is read in --altitude-unit, and the log says so.
+        let log = parse("time,lat,lon,height\n0,38.9,-77.0,80\n", "x.csv", &CsvOptions::default()).unwrap();
+        assert!(log.height_note.unwrap().contains("\"height\" states no unit: read as metres"));
+    }
+
+    /// A DJI flight record converted to CSV: the spreadsheet's `sep=,` line, the local date and
+    /// 12-hour clock, heights in feet, the aircraft's and the gimbal's yaw.
+    const DJI_RECORD: &str = "sep=,\n\
+        CUSTOM.date [local],CUSTOM.updateTime [local],OSD.flyTime [s],OSD.latitude,OSD.longitude,OSD.height [ft],\
+        OSD.altitude [ft],OSD.yaw,GIMBAL.yaw,GIMBAL.pitch,CAMERA.isPhoto,CAMERA.isVideo\n\
+        1/1/2024,1:59:59.90 PM,0.0,0,0,0.0,374.0,0.0,0.0,0.0,,\n\
+        1/1/2024,2:00:00.00 PM,0.1,38.8977,-77.0365,262.5,636.5,-170.0,-169.5,-90.0,,\n\
+        1/1/2024,2:00:00.10 PM,0.2,38.89771,-77.0365,262.8,636.8,-170.0,-169.5,-90.0,,\n";
+
+    #[test]
+    fn a_dji_flight_record_reads_its_separator_line_and_local_clock() {
+        let log = parse(DJI_RECORD, "record.csv", &CsvOptions::default()).unwrap();
+        assert!(log.problems.is_empty(), "{:?}", log.problems);
+        assert_eq!(log.records.len(), 3);
+        let a = &log.records[1];
+        assert_eq!(a.time_s, Some(1_704_117_600.0));
+        assert!((log.records[2].time_s.unwrap() - a.time_s.unwrap() - 0.1).abs() < 1e-6);
+        assert!((a.altitude_m.unwrap() - 80.01).abs() < 1e-9);
+        assert_eq!((a.yaw_deg, a.pitch_deg), (Some(-169.5), Some(-90.0)));
+        assert_eq!(log.time_column.as_deref(), Some("CUSTOM.date [local] + CUSTOM.updateTime [local]"));
+        // Five hours behind UTC: the local clock moved onto UTC.
+        let utc =
+            parse(DJI_RECORD, "record.csv", &CsvOptions { utc_offset_h: Some(-5.0), ..Default::default() }).unwrap();
+        assert_eq!(utc.records[1].time_s, Some(1_704_117_600.0 + 5.0 * 3600.0));
     }
 
     #[test]

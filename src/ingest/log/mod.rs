@@ -107,6 +107,8 @@ pub struct ParsedLog {
     /// Which value of a pair is the latitude is only the form's convention (SRT `GPS(a,b,...)`
     /// with both within +-90 degrees): the ingest keeps the order that puts the track on the map.
     pub order_unsure: bool,
+    /// What was assumed of the heights (a CSV height column without a unit).
+    pub height_note: Option<String>,
 }
 
 impl LogRecord {

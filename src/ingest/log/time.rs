@@ -78,6 +78,43 @@ fn split_zone(clock: &str) -> Option<(&str, f64)> {
     Some((clock, 0.0))
 }
 
+/// Parses the date and clock of a DJI flight record converted to CSV: `m/d/Y` (`1/31/2024`)
+/// and a 12-hour clock with hundredths (`2:05:03.25 PM`), or a 24-hour one; a clock without a
+/// zone, read as UTC like [`parse_datetime`].
+pub fn parse_month_day_year_clock(date: &str, clock: &str) -> Option<f64> {
+    let mut parts = date.trim().splitn(3, '/');
+    let month: u32 = number(parts.next()?)?;
+    let day: u32 = number(parts.next()?)?;
+    let year: i64 = number(parts.next()?)?;
+    if !(1..=12).contains(&month) || !(1..=31).contains(&day) || year < 1000 {
+        return None;
+    }
+    let clock = clock.trim();
+    let (clock, meridiem) = match clock.rsplit_once(' ') {
+        Some((c, m)) if m.eq_ignore_ascii_case("am") => (c.trim(), Some(false)),
+        Some((c, m)) if m.eq_ignore_ascii_case("pm") => (c.trim(), Some(true)),
+        _ => (clock, None),
+    };
+    let mut fields = clock.splitn(3, ':');
+    let hour: u32 = number(fields.next()?)?;
+    let minute: u32 = number(fields.next()?)?;
+    let seconds_text = fields.next()?;
+    let (whole, fraction) = seconds_text.split_once('.').unwrap_or((seconds_text, ""));
+    let second: u32 = number(whole)?;
+    let fraction: f64 =
+        if fraction.is_empty() { 0.0 } else { number::<u64>(fraction)? as f64 / 10f64.powi(fraction.len() as i32) };
+    let hour = match meridiem {
+        Some(pm) if (1..=12).contains(&hour) => hour % 12 + if pm { 12 } else { 0 },
+        Some(_) => return None,
+        None => hour,
+    };
+    if hour > 23 || minute > 59 || second > 60 {
+        return None;
+    }
+    let days = days_from_civil(year, month, day);
+    Some((days * 86_400 + (hour * 3600 + minute * 60 + second) as i64) as f64 + fraction)
+}
+
 /// Parses an SRT cue time `HH:MM:SS,mmm` to seconds.
 pub fn parse_cue_time(text: &str) -> Option<f64> {
     let text = text.trim().replace('.', ",");
@@ -118,6 +155,17 @@ mod tests {
             "2019-09-25 01:22:35,11,697",
         ] {
             assert_eq!(parse_datetime(bad), None, "{bad}");
+        }
+        // DJI flight records: m/d/Y and a 12-hour clock with hundredths.
+        assert_eq!(parse_month_day_year_clock("5/1/2023", "12:00:00.00 PM"), Some(1_682_942_400.0));
+        assert_eq!(parse_month_day_year_clock("5/1/2023", "12:00:00 AM"), Some(1_682_899_200.0));
+        let t = parse_month_day_year_clock("05/01/2023", "2:05:03.25 PM").unwrap();
+        assert!((t - (1_682_942_400.0 + 7503.25)).abs() < 1e-6, "{t}");
+        assert_eq!(parse_month_day_year_clock("5/1/2023", "14:05:03"), Some(1_682_942_400.0 + 7503.0));
+        for (date, clock) in
+            [("13/1/2023", "1:00:00 PM"), ("5/1/2023", "13:00:00 PM"), ("5/1", "1:00:00"), ("5/1/2023", "0:00:00 AM")]
+        {
+            assert_eq!(parse_month_day_year_clock(date, clock), None, "{date} {clock}");
         }
         assert_eq!(parse_cue_time("00:01:02,500"), Some(62.5));
         assert_eq!(parse_cue_time("1:2"), None);
