@@ -121,8 +121,9 @@ pub struct IngestArgs {
     /// `OSD.height [ft]` and the like are read as they say)
     #[arg(long, value_enum, default_value = "m")]
     altitude_unit: LengthUnitArg,
-    /// CSV: hours a `[local]` clock (DJI flight records) is ahead of UTC, to match frames whose
-    /// EXIF times carry their offset; without it the local clock is matched as written
+    /// Hours the camera's local clock is ahead of UTC: matching by time, puts EXIF times written
+    /// without OffsetTimeOriginal on a UTC log's clock (AirData's datetime(utc), ISO times with
+    /// Z); such a log is refused without it
     #[arg(long, allow_negative_numbers = true)]
     utc_offset_h: Option<f64>,
     /// Drop fixes implying a speed above this from the previous fix (GNSS jumps), m/s
@@ -208,13 +209,13 @@ pub fn run_ingest(args: IngestArgs) -> Result<ExitCode> {
                 LengthUnitArg::M => LengthUnit::M,
                 LengthUnitArg::Ft => LengthUnit::Ft,
             },
-            utc_offset_h: args.utc_offset_h,
             ..CsvOptions::default()
         },
         clean: CleanOptions { max_speed_mps: args.max_speed_mps },
         resample_m: args.resample_m,
         altitude_m: args.altitude_m,
         ground_elevation_m: args.ground_elevation_m,
+        utc_offset_h: args.utc_offset_h,
         hfov_deg: args.hfov_deg,
         split: match args.split {
             SplitArg::Train => Split::Train,

@@ -8,8 +8,8 @@ use std::path::{Path, PathBuf};
 use image::RgbImage;
 
 use super::lens::{scaled_size, Uncovered};
-use super::log::exif::{capture_time, read_exif};
-use super::log::{FrameKey, LineProblem, LogRecord};
+use super::log::exif::{capture_time_zoned, read_exif};
+use super::log::{ClockZone, FrameKey, LineProblem, LogRecord};
 use super::Matching;
 use crate::camera::Camera;
 use crate::geo::MapPoint;
@@ -40,16 +40,37 @@ fn file_name(path: &Path) -> String {
     path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()
 }
 
-/// Pairs frame files with records; returns the pairs in time order, the number of unmatched
-/// files, and (matching by time) the smallest signed gap from a frame's EXIF time to its nearest
-/// log time, in seconds (what `--time-offset-s` should add to align them).
+/// The clocks of a match by time: the log's, and the hours a camera's local clock is ahead of
+/// UTC (`--utc-offset-h`).
+#[derive(Debug, Clone, Copy)]
+pub(super) struct Clocks {
+    pub log: ClockZone,
+    pub utc_offset_h: Option<f64>,
+}
+
+/// What matching found: the pairs in time order, the unmatched files, (by time) the smallest
+/// signed gap from a frame's EXIF time to its nearest log time in seconds (what
+/// `--time-offset-s` should add to align them), and the frames whose local EXIF clock could not
+/// be put on the log's UTC one.
+pub(super) struct Matches {
+    pub matched: Vec<Matched>,
+    pub unmatched: usize,
+    pub nearest_gap_s: Option<f64>,
+    pub zoneless: usize,
+}
+
+/// Pairs frame files with records. By time, a frame's EXIF clock is put on the log's: a UTC time
+/// (with `OffsetTimeOriginal`) back on a local log's clock, a camera's local time onto a UTC log's
+/// with `--utc-offset-h` (without it the frame is unmatched and counted in `zoneless`).
 pub(super) fn match_frames(
     files: &[PathBuf],
     records: &[(LogRecord, MapPoint)],
     matching: Matching,
     tolerance_s: f64,
+    clocks: Clocks,
     problems: &mut Vec<LineProblem>,
-) -> (Vec<Matched>, usize, Option<f64>) {
+) -> Matches {
+    let mut zoneless = 0;
     let mut used = BTreeSet::new();
     let mut matched = Vec::new();
     let mut unmatched = 0;
@@ -75,28 +96,41 @@ pub(super) fn match_frames(
                 .copied()
                 .ok_or_else(|| "no log record names it".to_string()),
             Matching::Time => match read_exif(file) {
-                Ok(Some(exif)) => match capture_time(&exif) {
-                    Some(t) => {
-                        let at = times.partition_point(|(time, _)| *time < t);
-                        let nearest = [at.checked_sub(1), Some(at)]
-                            .into_iter()
-                            .flatten()
-                            .filter_map(|i| times.get(i))
-                            .min_by(|a, b| (a.0 - t).abs().total_cmp(&(b.0 - t).abs()));
-                        if let Some((time, _)) = nearest {
-                            let gap = t - time;
-                            if nearest_gap.is_none_or(|g| gap.abs() < g.abs()) {
-                                nearest_gap = Some(gap);
+                Ok(Some(exif)) => {
+                    match capture_time_zoned(&exif).map(|(t, offset)| match (clocks.log, offset, clocks.utc_offset_h) {
+                        (ClockZone::Local, Some(offset), _) => Some(t + offset),
+                        (ClockZone::Utc, None, Some(hours)) => Some(t - hours * 3600.0),
+                        (ClockZone::Utc, None, None) => None,
+                        _ => Some(t),
+                    }) {
+                        Some(None) => {
+                            zoneless += 1;
+                            Err("its EXIF time is the camera's local clock (no OffsetTimeOriginal) and the log's is UTC: \
+                             pass --utc-offset-h"
+                            .into())
+                        }
+                        Some(Some(t)) => {
+                            let at = times.partition_point(|(time, _)| *time < t);
+                            let nearest = [at.checked_sub(1), Some(at)]
+                                .into_iter()
+                                .flatten()
+                                .filter_map(|i| times.get(i))
+                                .min_by(|a, b| (a.0 - t).abs().total_cmp(&(b.0 - t).abs()));
+                            if let Some((time, _)) = nearest {
+                                let gap = t - time;
+                                if nearest_gap.is_none_or(|g| gap.abs() < g.abs()) {
+                                    nearest_gap = Some(gap);
+                                }
+                            }
+                            match nearest {
+                                Some((time, i)) if (time - t).abs() <= tolerance_s => Ok(*i),
+                                Some((time, _)) => Err(format!("nearest log record is {:.3} s away", (time - t).abs())),
+                                None => Err("the log has no time stamps".into()),
                             }
                         }
-                        match nearest {
-                            Some((time, i)) if (time - t).abs() <= tolerance_s => Ok(*i),
-                            Some((time, _)) => Err(format!("nearest log record is {:.3} s away", (time - t).abs())),
-                            None => Err("the log has no time stamps".into()),
-                        }
+                        None => Err("no EXIF DateTimeOriginal to match by time".into()),
                     }
-                    None => Err("no EXIF DateTimeOriginal to match by time".into()),
-                },
+                }
                 Ok(None) => Err("no EXIF time stamp to match by time".into()),
                 Err(reason) => Err(reason),
             },
@@ -121,7 +155,7 @@ pub(super) fn match_frames(
         }
     }
     matched.sort_by(|a, b| a.record.time_s.unwrap_or(0.0).total_cmp(&b.record.time_s.unwrap_or(0.0)));
-    (matched, unmatched, nearest_gap)
+    Matches { matched, unmatched, nearest_gap_s: nearest_gap, zoneless }
 }
 
 /// The part of `image` the dataset's camera sees from the same pose (see [`super::lens`]),

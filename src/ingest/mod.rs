@@ -20,7 +20,7 @@ pub mod log;
 pub mod video;
 mod write;
 
-use self::frames::{convert, match_frames, wrap_deg, Converted, Matched};
+use self::frames::{convert, match_frames, wrap_deg, Clocks, Converted, Matched, Matches};
 use self::lens::{lens, scaled_size, Lens, LensTags, LensUsed};
 use self::log::clean::{clean, CleanOptions, CleanReport};
 use self::log::csv::CsvOptions;
@@ -83,6 +83,9 @@ pub struct IngestOptions {
     pub ground_elevation_m: Option<f64>,
     /// The frames' horizontal field of view, degrees, over what their EXIF says.
     pub hfov_deg: Option<f64>,
+    /// Hours the camera's local clock is ahead of UTC (for EXIF times without an offset matched
+    /// to a UTC log).
+    pub utc_offset_h: Option<f64>,
     pub split: Split,
     /// Classes of a new dataset (at most one per frame).
     pub classes: usize,
@@ -330,6 +333,8 @@ struct Track {
     order_note: Option<String>,
     /// Where heights came from when the log had no height above take-off.
     height_note: Option<String>,
+    /// What the log's clock is on.
+    clock: log::ClockZone,
 }
 
 /// Stage 1: read, clean and project the log.
@@ -347,6 +352,7 @@ fn read_track(options: &IngestOptions) -> Result<Track, DatasetError> {
     .map_err(|e| invalid(&options.log, e.to_string()))?;
     let order_unsure = parsed.order_unsure;
     let unit_note = parsed.height_note;
+    let clock = parsed.clock;
     let problems = parsed.problems;
     let time_column = parsed.time_column;
     let log_problems = problems.len();
@@ -410,7 +416,19 @@ fn read_track(options: &IngestOptions) -> Result<Track, DatasetError> {
             ),
         ));
     }
-    Ok(Track { format, map, on_map, off_map, cleaning, problems, log_problems, time_column, order_note, height_note })
+    Ok(Track {
+        format,
+        map,
+        on_map,
+        off_map,
+        cleaning,
+        problems,
+        log_problems,
+        time_column,
+        order_note,
+        height_note,
+        clock,
+    })
 }
 
 /// Gives records that have only a sea-level height their height above ground, the ground being
@@ -618,8 +636,20 @@ fn load_frames(
         LogFormat::Exif => Matching::Name,
         _ => options.matching.unwrap_or(if names_frames { Matching::Name } else { Matching::Time }),
     };
-    let (mut matched, unmatched, nearest_gap_s) =
-        match_frames(&files, &track.on_map, matching, options.tolerance_s, &mut track.problems);
+    let clocks = Clocks { log: track.clock, utc_offset_h: options.utc_offset_h };
+    let Matches { mut matched, unmatched, nearest_gap_s, zoneless } =
+        match_frames(&files, &track.on_map, matching, options.tolerance_s, clocks, &mut track.problems);
+    if zoneless > 0 && matched.len() < 2 {
+        let column = track.time_column.as_ref().map_or(String::new(), |c| format!(" ({c})"));
+        return Err(invalid(
+            &options.frames,
+            format!(
+                "the log's clock{column} is UTC and {zoneless} frames' EXIF times are the camera's local clock \
+                 (DateTimeOriginal without OffsetTimeOriginal): the two disagree by the camera's time zone; pass \
+                 --utc-offset-h H, the hours local time was ahead of UTC (0 if the camera kept UTC)"
+            ),
+        ));
+    }
     let oblique = drop_oblique(&mut matched, &mut track.problems);
     let resampled_out;
     (matched, resampled_out) = resample(matched, |m| m.position, options.resample_m);

@@ -77,6 +77,8 @@ pub(crate) struct Geotags<'a> {
     /// EXIF `GPSImgDirection`, degrees clockwise from north.
     pub(crate) direction_deg: Option<f64>,
     pub(crate) time: &'a str,
+    /// EXIF `OffsetTimeOriginal` (`+02:00`): the zone of `time`.
+    pub(crate) offset: Option<&'a str>,
     pub(crate) focal_35mm_mm: Option<u16>,
     /// An XMP packet, written as its own APP1 segment after the EXIF one.
     pub(crate) xmp: Option<String>,
@@ -96,7 +98,12 @@ pub(crate) fn tagged_jpeg(image: &image::RgbImage, tags: &Geotags) -> Vec<u8> {
     let (lat, lon) = (tags.lat, tags.lon);
     let (n, dt) = ascii(tags.time);
     let (_, sub) = ascii("00");
-    let mut exif_entries = vec![(0x9003, 2, n, dt), (0x9291, 2, 3, sub)];
+    let mut exif_entries = vec![(0x9003, 2, n, dt)];
+    if let Some(offset) = tags.offset {
+        let (n, zone) = ascii(offset);
+        exif_entries.push((0x9011, 2, n, zone));
+    }
+    exif_entries.push((0x9291, 2, 3, sub));
     if let Some(f) = tags.focal_35mm_mm {
         exif_entries.push((0xA405, 3, 1, f.to_le_bytes().to_vec()));
     }
@@ -148,8 +155,16 @@ pub(crate) fn tagged_jpeg(image: &image::RgbImage, tags: &Geotags) -> Vec<u8> {
 /// A JPEG of `rgb` with EXIF GPS position, altitude above sea level, camera direction and
 /// capture time.
 fn geotagged_jpeg(image: &image::RgbImage, lat: f64, lon: f64, altitude: f64, yaw: f64, time: &str) -> Vec<u8> {
-    let tags =
-        Geotags { lat, lon, gps_altitude_m: altitude, direction_deg: Some(yaw), time, focal_35mm_mm: None, xmp: None };
+    let tags = Geotags {
+        lat,
+        lon,
+        gps_altitude_m: altitude,
+        direction_deg: Some(yaw),
+        time,
+        offset: None,
+        focal_35mm_mm: None,
+        xmp: None,
+    };
     tagged_jpeg(image, &tags)
 }
 
@@ -265,6 +280,8 @@ fn a_rendered_route_round_trips_through_exif_csv_and_srt() {
                 jpegs.as_os_str(),
                 "--match".as_ref(),
                 "time".as_ref(),
+                "--utc-offset-h".as_ref(),
+                "0".as_ref(),
             ],
         ),
         ("srt", vec!["--log".as_ref(), srt.as_os_str(), "--frames".as_ref(), jpegs.as_os_str()]),
@@ -519,14 +536,15 @@ fn matching_by_time_against_a_shifted_clock_names_the_offset_and_the_flags() {
     let (dataset, _) = build_tiny(dir.path(), "d");
     let (jpegs, csv, _) = write_flight(dir.path(), &route_frames(&dataset, 1));
     let out = dir.path().join("x");
-    let err = refused_ingest(&csv, &jpegs, &out, &["--match", "time", "--time-offset-s", "1000"]);
+    let err =
+        refused_ingest(&csv, &jpegs, &out, &["--match", "time", "--time-offset-s", "1000", "--utc-offset-h", "0"]);
     assert!(err.contains("0 usable frame(s)"), "{err}");
     assert!(err.contains("nearest log record is 1000.000 s away"), "{err}");
     assert!(err.contains("--time-column") && err.contains("--time-offset-s 1000 s"), "{err}");
 }
 
 /// Ingests a flight into a dataset of its own at `out` (4 classes) on the test map; its report.
-fn ingested_alone(log: &Path, frames: Option<&Path>, out: &Path) -> String {
+fn ingested_alone(log: &Path, frames: Option<&Path>, out: &Path, extra: &[&str]) -> String {
     let mut command = uavnav();
     command.args(["ingest", "--log"]).arg(log);
     match frames {
@@ -540,6 +558,7 @@ fn ingested_alone(log: &Path, frames: Option<&Path>, out: &Path) -> String {
         .arg("--out")
         .arg(out)
         .args(["--classes", "4"])
+        .args(extra)
         .output()
         .unwrap())
 }
@@ -571,7 +590,8 @@ fn a_log_with_two_clocks_is_matched_by_its_date_times() {
     let (jpegs, _, _) = write_flight(dir.path(), &frames);
     let log = two_clock_log(dir.path(), &frames);
     let out = dir.path().join("flight");
-    let text = ingested_alone(&log, Some(&jpegs), &out);
+    // Its date-times are UTC, the frames' EXIF times local without an offset: the camera kept UTC.
+    let text = ingested_alone(&log, Some(&jpegs), &out, &["--utc-offset-h", "0"]);
     assert!(text.contains(&format!("{} frames", frames.len())), "{text}");
     let flight = tables::read_routes(&out.join(ROUTES_FILE)).unwrap()[0].route_id;
     let ingested = route_frames(&out, flight);
@@ -614,7 +634,7 @@ fn exif_with_overlapping_ifd_offsets_is_read_leniently() {
         .read_from_container(&mut std::io::BufReader::new(std::fs::File::open(&names[0]).unwrap()));
     assert!(strict.is_err(), "the edit should break a strict reader");
     let out = dir.path().join("flight");
-    let text = ingested_alone(&jpegs, None, &out);
+    let text = ingested_alone(&jpegs, None, &out, &[]);
     assert!(text.contains(&format!("{} frames", frames.len())), "{text}");
 }
 
@@ -755,7 +775,19 @@ fn airdata_and_dji_flight_record_csvs_give_the_route_back() {
         let log = dir.path().join(format!("{name}.csv"));
         std::fs::write(&log, &text).unwrap();
         let out = dir.path().join(name);
-        let summary = ingested_alone(&log, Some(&jpegs), &out);
+        // AirData's clock is UTC, the frames' EXIF times local without an offset: refused until
+        // the zone is given. The DJI record's clock is local, as the frames' are.
+        let extra: &[&str] = if name == "airdata" {
+            let err = refused_ingest(&log, &jpegs, &dir.path().join(format!("{name}-zoneless")), &[]);
+            assert!(
+                err.contains("the two disagree by the camera's time zone") && err.contains("--utc-offset-h"),
+                "{err}"
+            );
+            &["--utc-offset-h", "0"]
+        } else {
+            &[]
+        };
+        let summary = ingested_alone(&log, Some(&jpegs), &out, extra);
         assert!(summary.contains("matched by time"), "{name}: {summary}");
         assert!(summary.contains("(2 without a fix)"), "{name}: {summary}");
         assert!(summary.contains(&format!("{} frames", original.len())), "{name}: {summary}");
@@ -771,6 +803,30 @@ fn airdata_and_dji_flight_record_csvs_give_the_route_back() {
         assert!(worst_m < 0.5 && worst_h < 1.5, "{name}: {worst_m} m, {worst_h} m");
         let run = uavnav().arg("validate").arg(&out).output().unwrap();
         assert_eq!(run.status.code(), Some(0), "{name}: {}", String::from_utf8_lossy(&run.stdout));
+
+        // The DJI record's local clock against frames whose EXIF says they were taken at 10:00
+        // local, two hours ahead of UTC: put back on the local clock, they match.
+        if name == "dji-record" {
+            let zoned = dir.path().join("zoned");
+            std::fs::create_dir_all(&zoned).unwrap();
+            for (i, (frame, png)) in original.iter().enumerate() {
+                let image = image::load_from_memory(png).unwrap().to_rgb8();
+                let (time, _) = clock(i);
+                let tags = Geotags {
+                    lat: frame.lat_lon.lat_deg,
+                    lon: frame.lat_lon.lon_deg,
+                    gps_altitude_m: frame.altitude_m + GROUND_M,
+                    direction_deg: None,
+                    time: &time,
+                    offset: Some("+02:00"),
+                    focal_35mm_mm: None,
+                    xmp: None,
+                };
+                std::fs::write(zoned.join(format!("frame_{:05}.jpg", i + 1)), tagged_jpeg(&image, &tags)).unwrap();
+            }
+            let text = ingested_alone(&log, Some(&zoned), &dir.path().join("zoned-flight"), &[]);
+            assert!(text.contains(&format!("{} frames", original.len())), "{text}");
+        }
 
         // A unit it does not read is refused by name, and nothing is written.
         let strange = dir.path().join(format!("{name}-furlongs.csv"));

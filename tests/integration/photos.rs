@@ -95,6 +95,7 @@ fn write_photos(dir: &Path, name: &str, frames: &[(FrameRecord, Vec<u8>)], relat
             gps_altitude_m: record.altitude_m + GROUND_M,
             direction_deg: None,
             time: &time,
+            offset: None,
             focal_35mm_mm: Some(FOCAL_35MM),
             xmp: Some(dji_packet(record, wrap(90.0 - heading_deg), pitch, relative)),
         };

@@ -12,8 +12,8 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use super::time::{parse_datetime, parse_month_day_year_clock};
-use super::{read_text, FrameKey, LineProblem, LogError, LogRecord, ParsedLog, SeaLevel};
+use super::time::{parse_datetime, parse_month_day_year_clock, states_zone};
+use super::{read_text, ClockZone, FrameKey, LineProblem, LogError, LogRecord, ParsedLog, SeaLevel};
 
 /// Unit of a numeric time column (date-time strings are recognised whatever this says).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -49,9 +49,6 @@ pub struct CsvOptions {
     /// columns, one of calendar date-times (what EXIF clocks can match) is taken over one of
     /// seconds from take-off. A log without a frame-file column is matched by time anyway.
     pub match_by_time: bool,
-    /// Hours a `[local]` clock (DJI flight records) is ahead of UTC, to put it on UTC; `None`
-    /// keeps it as written, which matches EXIF times written without an offset.
-    pub utc_offset_h: Option<f64>,
 }
 
 const TIME_NAMES: &[&str] = &[
@@ -320,7 +317,6 @@ pub fn parse(text: &str, file: &str, options: &CsvOptions) -> Result<ParsedLog, 
     let sea_level_scale = sea_level.map(length_scale).transpose()?.unwrap_or(1.0);
     let first_row = lines.clone().next().and_then(|(_, line)| fields(line, separator).ok());
     let clock = clock(&header, first_row.as_deref(), options, options.match_by_time || frame.is_none())?;
-    let local_shift_s = options.utc_offset_h.map_or(0.0, |h| -h * 3600.0);
     let time_column = match clock {
         Clock::Column { column, .. } => header[column].text.clone(),
         Clock::AirData { datetime, millis } => format!("{} + {}", header[datetime].text, header[millis].text),
@@ -336,7 +332,23 @@ pub fn parse(text: &str, file: &str, options: &CsvOptions) -> Result<ParsedLog, 
     let sea_level_tag = sea_level.map(|c| {
         SEA_LEVEL_NAMES.iter().find(|(n, _)| *n == header[c].name).map_or("CSV sea-level altitude", |(_, tag)| tag)
     });
-    let mut log = ParsedLog { time_column: Some(time_column), height_note, ..ParsedLog::default() };
+    let zone = match clock {
+        Clock::AirData { .. } => ClockZone::Utc,
+        Clock::DjiRecord { .. } => ClockZone::Local,
+        Clock::Column { column, .. } => match header[column].unit.as_deref() {
+            Some("utc" | "gmt") => ClockZone::Utc,
+            Some("local") => ClockZone::Local,
+            _ if first_row
+                .as_ref()
+                .and_then(|r| r.get(column))
+                .is_some_and(|v| v.parse::<f64>().is_err() && parse_datetime(v).is_some() && states_zone(v)) =>
+            {
+                ClockZone::Utc
+            }
+            _ => ClockZone::Unstated,
+        },
+    };
+    let mut log = ParsedLog { time_column: Some(time_column), height_note, clock: zone, ..ParsedLog::default() };
     // AirData rows' date-times, to place the millisecond clock on the calendar after the loop.
     let mut airdata_offsets: Vec<f64> = Vec::new();
     for (index, line) in lines {
@@ -381,7 +393,7 @@ pub fn parse(text: &str, file: &str, options: &CsvOptions) -> Result<ParsedLog, 
                     let (d, c) = (get(date), get(clock));
                     let time = parse_month_day_year_clock(d, c)
                         .ok_or_else(|| format!("date {d:?} and time {c:?} are not m/d/Y and a clock"))?;
-                    (time + local_shift_s, None)
+                    (time, None)
                 }
             };
             let record = LogRecord {
@@ -520,10 +532,12 @@ mod tests {
         assert!((a.altitude_m.unwrap() - 80.01).abs() < 1e-9);
         assert_eq!((a.yaw_deg, a.pitch_deg), (Some(-169.5), Some(-90.0)));
         assert_eq!(log.time_column.as_deref(), Some("CUSTOM.date [local] + CUSTOM.updateTime [local]"));
-        // Five hours behind UTC: the local clock moved onto UTC.
-        let utc =
-            parse(DJI_RECORD, "record.csv", &CsvOptions { utc_offset_h: Some(-5.0), ..Default::default() }).unwrap();
-        assert_eq!(utc.records[1].time_s, Some(1_704_117_600.0 + 5.0 * 3600.0));
+        assert_eq!(log.clock, ClockZone::Local);
+        assert_eq!(parse(AIRDATA, "a.csv", &CsvOptions::default()).unwrap().clock, ClockZone::Utc);
+        let iso = "time,lat,lon\n2024-01-01T10:00:00Z,38.9,-77.0\n";
+        assert_eq!(parse(iso, "a.csv", &CsvOptions::default()).unwrap().clock, ClockZone::Utc);
+        let naive = "time,lat,lon\n2024-01-01 10:00:00,38.9,-77.0\n";
+        assert_eq!(parse(naive, "a.csv", &CsvOptions::default()).unwrap().clock, ClockZone::Unstated);
     }
 
     #[test]

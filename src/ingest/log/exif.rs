@@ -75,6 +75,17 @@ pub fn capture_time(exif: &Exif) -> Option<f64> {
     Some(time)
 }
 
+/// [`capture_time`], and the offset from UTC `OffsetTimeOriginal` gives it, seconds (`None`:
+/// the camera's clock, zone unknown).
+pub fn capture_time_zoned(exif: &Exif) -> Option<(f64, Option<f64>)> {
+    let time = capture_time(exif)?;
+    let offset = ascii(exif, Tag::OffsetTimeOriginal).filter(|o| !o.is_empty()).and_then(|offset| {
+        let base = ascii(exif, Tag::DateTimeOriginal)?;
+        Some(parse_datetime(&base)? - parse_datetime(&format!("{base}{offset}"))?)
+    });
+    Some((time, offset))
+}
+
 /// The EXIF of an image file, if it has any.
 pub fn read_exif(path: &Path) -> Result<Option<Exif>, String> {
     let file = std::fs::File::open(path).map_err(|e| e.to_string())?;

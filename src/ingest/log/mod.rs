@@ -109,6 +109,20 @@ pub struct ParsedLog {
     pub order_unsure: bool,
     /// What was assumed of the heights (a CSV height column without a unit).
     pub height_note: Option<String>,
+    /// What the log's date-times are on, for matching them to EXIF clocks.
+    pub clock: ClockZone,
+}
+
+/// What a log's clock is on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ClockZone {
+    /// Not said (seconds from take-off, or a date-time without a zone): matched as written.
+    #[default]
+    Unstated,
+    /// UTC: `datetime(utc)`, or date-times with `Z` or an offset.
+    Utc,
+    /// The drone's local clock (`[local]`), as cameras write `DateTimeOriginal`.
+    Local,
 }
 
 impl LogRecord {

@@ -59,6 +59,13 @@ pub fn parse_datetime(text: &str) -> Option<f64> {
     Some((days * 86_400 + (hour * 3600 + minute * 60 + second) as i64) as f64 + fraction - zone_s)
 }
 
+/// Whether a date-time [`parse_datetime`] reads states its zone (`Z`, `+hh:mm`, `-hhmm`).
+pub fn states_zone(text: &str) -> bool {
+    let text = text.trim();
+    let Some(clock) = text.get(11..) else { return false };
+    clock.ends_with(['Z', 'z']) || clock.contains(['+', '-'])
+}
+
 /// Splits a trailing zone (`Z`, `+hh:mm`, `-hhmm`) off a clock; returns the offset in seconds.
 fn split_zone(clock: &str) -> Option<(&str, f64)> {
     if let Some(stripped) = clock.strip_suffix(['Z', 'z']) {
@@ -167,6 +174,8 @@ mod tests {
         {
             assert_eq!(parse_month_day_year_clock(date, clock), None, "{date} {clock}");
         }
+        assert!(states_zone("2024-01-01T10:00:00Z") && states_zone("2024-01-01 10:00:00-05:00"));
+        assert!(!states_zone("2024-01-01 10:00:00") && !states_zone("2024-01-01"));
         assert_eq!(parse_cue_time("00:01:02,500"), Some(62.5));
         assert_eq!(parse_cue_time("1:2"), None);
     }
