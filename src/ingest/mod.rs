@@ -298,17 +298,14 @@ fn check_options(options: &IngestOptions) -> Result<(), DatasetError> {
             return Err(invalid(&options.log, format!("--every-s {every}: must be a positive number of seconds")));
         }
     }
-    for (value, flag) in [(options.hfov_deg, "--hfov-deg")] {
-        if let Some(v) = value {
-            if !(v.is_finite() && v > 0.0 && v < 180.0) {
-                return Err(invalid(&options.log, format!("{flag} {v}: must be between 0 and 180 degrees")));
-            }
-        }
+    if let Some(hfov) = options.hfov_deg.filter(|v| !(v.is_finite() && *v > 0.0 && *v < 180.0)) {
+        return Err(invalid(&options.log, format!("--hfov-deg {hfov}: must be between 0 and 180 degrees")));
     }
-    if let Some(ground) = options.ground_elevation_m {
-        if !ground.is_finite() {
-            return Err(invalid(&options.log, format!("--ground-elevation-m {ground}: must be a number of metres")));
-        }
+    if let Some(ground) = options.ground_elevation_m.filter(|v| !v.is_finite()) {
+        return Err(invalid(&options.log, format!("--ground-elevation-m {ground}: must be a number of metres")));
+    }
+    if let Some(hours) = options.utc_offset_h.filter(|v| !(v.is_finite() && v.abs() <= 14.0)) {
+        return Err(invalid(&options.log, format!("--utc-offset-h {hours}: must be between -14 and 14 hours")));
     }
     if options.video.is_some() && options.format.is_some_and(|f| f != LogFormat::Srt) {
         return Err(invalid(&options.log, "a video's track must be its SRT (--format srt)"));

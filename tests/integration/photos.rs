@@ -174,6 +174,12 @@ fn a_dji_photo_folder_comes_back_at_its_poses_and_the_lens_ignored_fails_v011() 
     assert_eq!(code, Some(1), "{report}");
     assert!(report.contains("FAIL V011") && report.contains("recorded height"), "{report}");
 
+    // Flags out of their range are refused by name.
+    for (flag, value) in [("--hfov-deg", "200"), ("--utc-offset-h", "30"), ("--ground-elevation-m", "NaN")] {
+        let err = refused_ingest(&photos, &photos, &dir.path().join("bad-flag"), &[flag, value]);
+        assert!(err.contains(&format!("{flag} {value}")), "{err}");
+    }
+
     // A lens narrower than the dataset camera's cannot give its footprint: refused with the figures.
     let err = refused_ingest(&photos, &photos, &dir.path().join("narrow"), &["--hfov-deg", "60"]);
     assert!(err.contains("not holding the footprint") && err.contains("less than the"), "{err}");

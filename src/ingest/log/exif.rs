@@ -2,8 +2,8 @@
 //! level, as EXIF defines it), its `DateTimeOriginal` (with `SubSecTimeOriginal` and
 //! `OffsetTimeOriginal` when present) and its `GPSImgDirection` as yaw, read with the
 //! `kamadak-exif` crate; and, where a DJI drone wrote them in the XMP packet, the height above
-//! take-off and the gimbal's heading and tilt ([`super::xmp`]). Also the lens tags the ingest
-//! sizes frames by ([`lens_tags`]).
+//! take-off and the gimbal's heading and tilt ([`super::xmp`]). The lens tags the ingest sizes
+//! frames by are read in [`crate::ingest::lens::LensTags::of`].
 
 use std::io::BufReader;
 use std::path::{Path, PathBuf};
