@@ -153,6 +153,10 @@ pub struct IngestArgs {
     /// Seed of a new dataset's class clustering
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// A new dataset's camera: its horizontal field of view, degrees (default: the paper's,
+    /// 79.9), for photos through a narrower lens (a 24 mm-equivalent DJI camera is about 72)
+    #[arg(long, conflicts_with = "append")]
+    camera_hfov_deg: Option<f64>,
 }
 
 pub fn run_ingest(args: IngestArgs) -> Result<ExitCode> {
@@ -222,7 +226,10 @@ pub fn run_ingest(args: IngestArgs) -> Result<ExitCode> {
             SplitArg::Test => Split::Test,
         },
         classes: args.classes,
-        camera: Camera::paper(),
+        camera: match args.camera_hfov_deg {
+            Some(hfov_deg) => Camera { hfov_deg, ..Camera::paper() },
+            None => Camera::paper(),
+        },
         seed: args.seed,
     };
     let progress = super::bar(0, "decode");

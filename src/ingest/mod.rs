@@ -304,6 +304,10 @@ fn check_options(options: &IngestOptions) -> Result<(), DatasetError> {
     if let Some(ground) = options.ground_elevation_m.filter(|v| !v.is_finite()) {
         return Err(invalid(&options.log, format!("--ground-elevation-m {ground}: must be a number of metres")));
     }
+    let hfov = options.camera.hfov_deg;
+    if !(hfov.is_finite() && hfov > 1.0 && hfov < 170.0) {
+        return Err(invalid(&options.log, format!("--camera-hfov-deg {hfov}: must be between 1 and 170 degrees")));
+    }
     if let Some(hours) = options.utc_offset_h.filter(|v| !(v.is_finite() && v.abs() <= 14.0)) {
         return Err(invalid(&options.log, format!("--utc-offset-h {hours}: must be between -14 and 14 hours")));
     }

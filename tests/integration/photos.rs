@@ -76,12 +76,12 @@ fn wrap(degrees: f64) -> f64 {
 
 /// Photos of `frames` into `dir/name`: each rendered from the map through the photos' lens at
 /// its pose, the camera turned [`CAMERA_OFFSET_DEG`] off the track, tagged as DJI tags it.
-fn write_photos(dir: &Path, name: &str, frames: &[(FrameRecord, Vec<u8>)], relative: bool) -> PathBuf {
+fn write_photos(dir: &Path, name: &str, frames: &[(FrameRecord, Vec<u8>)], relative: bool, focal: u16) -> PathBuf {
     let folder = dir.join(name);
     std::fs::create_dir_all(&folder).unwrap();
     let map = Orthophoto::open(&fixture("dc_crop_320.tif"), &OpenOptions::default()).unwrap();
     let renderer = Renderer::new(&map);
-    let lens = Camera { hfov_deg: hfov_4_3(f64::from(FOCAL_35MM)), width_px: 640, height_px: 480 };
+    let lens = Camera { hfov_deg: hfov_4_3(f64::from(focal)), width_px: 640, height_px: 480 };
     for (i, (record, _)) in frames.iter().enumerate() {
         let heading_deg = record.heading_deg + CAMERA_OFFSET_DEG;
         let pose = Pose { position: record.position, altitude_m: record.altitude_m, heading_deg };
@@ -96,7 +96,7 @@ fn write_photos(dir: &Path, name: &str, frames: &[(FrameRecord, Vec<u8>)], relat
             direction_deg: None,
             time: &time,
             offset: None,
-            focal_35mm_mm: Some(FOCAL_35MM),
+            focal_35mm_mm: Some(focal),
             xmp: Some(dji_packet(record, wrap(90.0 - heading_deg), pitch, relative)),
         };
         std::fs::write(folder.join(format!("DJI_{:04}.JPG", i + 1)), tagged_jpeg(&photo, &tags)).unwrap();
@@ -147,7 +147,7 @@ fn a_dji_photo_folder_comes_back_at_its_poses_and_the_lens_ignored_fails_v011() 
     let (dataset, _) = build_tiny(dir.path(), "d");
     let truth = route_frames(&dataset, 1);
     assert!(truth.len() > 10);
-    let photos = write_photos(dir.path(), "dji", &truth, true);
+    let photos = write_photos(dir.path(), "dji", &truth, true, FOCAL_35MM);
 
     let out = dir.path().join("flight");
     let (text, ingested) = ingest(&photos, &out, &[]);
@@ -190,7 +190,7 @@ fn photos_with_only_sea_level_heights_are_refused_until_the_ground_is_given() {
     let dir = tempdir().unwrap();
     let (dataset, _) = build_tiny(dir.path(), "d");
     let truth = route_frames(&dataset, 1);
-    let photos = write_photos(dir.path(), "no-relative", &truth, false);
+    let photos = write_photos(dir.path(), "no-relative", &truth, false, FOCAL_35MM);
 
     let err = refused_ingest(&photos, &photos, &dir.path().join("refused"), &[]);
     assert!(err.contains("EXIF GPSAltitude") && err.contains("--ground-elevation-m"), "{err}");
@@ -209,4 +209,36 @@ fn photos_with_only_sea_level_heights_are_refused_until_the_ground_is_given() {
     let (code, report) = validate(&high);
     assert_eq!(code, Some(1), "{report}");
     assert!(report.contains("FAIL V011"), "{report}");
+}
+
+#[test]
+fn photos_narrower_than_the_paper_camera_make_a_dataset_of_their_own_camera() {
+    // A 24 mm-equivalent 4:3 camera (the usual DJI one) sees 71.6 deg: less than the paper
+    // camera's 79.9, so its photos cannot give that footprint; a dataset of a 70 deg camera can.
+    let dir = tempdir().unwrap();
+    let (dataset, _) = build_tiny(dir.path(), "d");
+    let truth = route_frames(&dataset, 1);
+    let photos = write_photos(dir.path(), "mavic", &truth, true, 24);
+    let err = refused_ingest(&photos, &photos, &dir.path().join("paper"), &[]);
+    assert!(err.contains("0 usable frame(s)") && err.contains("its lens is too narrow"), "{err}");
+    let out = dir.path().join("own-camera");
+    let (text, ingested) = ingest(&photos, &out, &["--camera-hfov-deg", "70"]);
+    assert!(text.contains("0 not holding the dataset camera's footprint"), "{text}");
+    let (worst_m, worst_h) = worst_errors(&truth, &ingested);
+    assert!(worst_m < 0.5 && worst_h < 1.5, "{worst_m} m, {worst_h} m");
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(manifest["preset"]["camera"]["hfov_deg"], 70.0);
+    let (code, report) = validate(&out);
+    assert_eq!(code, Some(0), "{report}");
+    // Appending to a dataset keeps its camera: the flag is refused there.
+    let run = uavnav()
+        .args(["ingest", "--log"])
+        .arg(&photos)
+        .args(["--out"])
+        .arg(&dataset)
+        .args(["--append", "--camera-hfov-deg", "70"])
+        .output()
+        .unwrap();
+    assert_eq!(run.status.code(), Some(2));
 }
