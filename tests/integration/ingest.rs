@@ -168,6 +168,17 @@ fn geotagged_jpeg(image: &image::RgbImage, lat: f64, lon: f64, altitude: f64, ya
     tagged_jpeg(image, &tags)
 }
 
+/// The worst position and height errors of `ingested` against the frames they were taken at,
+/// pair by pair, metres.
+pub(crate) fn worst_errors<'a>(
+    truth: impl Iterator<Item = &'a FrameRecord>,
+    ingested: &[(FrameRecord, Vec<u8>)],
+) -> (f64, f64) {
+    truth.zip(ingested).fold((0.0f64, 0.0f64), |(m, h), (a, (b, _))| {
+        (m.max(a.position.distance_to(b.position)), h.max((a.altitude_m - b.altitude_m).abs()))
+    })
+}
+
 /// Frames of one route of a dataset, in order, with their PNG bytes.
 pub(crate) fn route_frames(dataset: &Path, route_id: i32) -> Vec<(FrameRecord, Vec<u8>)> {
     let mut out = Vec::new();
@@ -405,11 +416,7 @@ fn srt_tracks_of_every_firmware_family_give_the_route_back() {
             None => assert!(!text.contains("order: "), "{name}: {text}"),
         }
         assert_eq!(ingested.len(), original.len(), "{name}");
-        let (mut worst_m, mut worst_h) = (0.0f64, 0.0f64);
-        for ((a, _), (b, _)) in original.iter().zip(&ingested) {
-            worst_m = worst_m.max(a.position.distance_to(b.position));
-            worst_h = worst_h.max((a.altitude_m - b.altitude_m).abs());
-        }
+        let (worst_m, worst_h) = worst_errors(original.iter().map(|(r, _)| r), &ingested);
         eprintln!("{name}: worst position error {worst_m:.3} m, worst height error {worst_h:.3} m");
         assert!(worst_m < 0.5, "{name}: a frame {worst_m:.3} m off");
         assert!(worst_h < 1.5, "{name}: a height {worst_h:.3} m off");
@@ -794,11 +801,7 @@ fn airdata_and_dji_flight_record_csvs_give_the_route_back() {
         let route = tables::read_routes(&out.join(ROUTES_FILE)).unwrap()[0].route_id;
         let ingested = route_frames(&out, route);
         assert_eq!(ingested.len(), original.len(), "{name}");
-        let (mut worst_m, mut worst_h) = (0.0f64, 0.0f64);
-        for ((a, _), (b, _)) in original.iter().zip(&ingested) {
-            worst_m = worst_m.max(a.position.distance_to(b.position));
-            worst_h = worst_h.max((a.altitude_m - b.altitude_m).abs());
-        }
+        let (worst_m, worst_h) = worst_errors(original.iter().map(|(r, _)| r), &ingested);
         eprintln!("{name}: worst position error {worst_m:.3} m, worst height error {worst_h:.3} m");
         assert!(worst_m < 0.5 && worst_h < 1.5, "{name}: {worst_m} m, {worst_h} m");
         let run = uavnav().arg("validate").arg(&out).output().unwrap();

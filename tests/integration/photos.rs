@@ -127,9 +127,7 @@ fn worst_errors(truth: &[(FrameRecord, Vec<u8>)], ingested: &[(FrameRecord, Vec<
     let kept: Vec<&FrameRecord> =
         truth.iter().enumerate().filter(|(i, _)| !OBLIQUE.contains(i)).map(|(_, (r, _))| r).collect();
     assert_eq!(kept.len(), ingested.len());
-    kept.iter().zip(ingested).fold((0.0f64, 0.0f64), |(m, h), (a, (b, _))| {
-        (m.max(a.position.distance_to(b.position)), h.max((a.altitude_m - b.altitude_m).abs()))
-    })
+    crate::ingest::worst_errors(kept.into_iter(), ingested)
 }
 
 /// `uavnav validate DATASET`: its exit code and report (V011's lines are also printed).
