@@ -235,7 +235,7 @@ pub fn build_dataset(options: &BuildOptions, progress: &ProgressBar) -> Result<B
 
 fn build_in_pool(options: &BuildOptions, progress: &ProgressBar, threads: usize) -> Result<BuildSummary, DatasetError> {
     let started = Instant::now();
-    let map = Orthophoto::open(&options.map, &OpenOptions { crs_override: options.crs_override.clone() })?;
+    let map = Orthophoto::open(&options.map, &OpenOptions::with_crs(options.crs_override.clone()))?;
     let (map_sha256, map_bytes) = sha256_file(&options.map)?;
     let mut plan = plan_base_routes(options, &map)?;
     add_augmented_copies(&mut plan, &options.preset);

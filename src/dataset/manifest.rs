@@ -73,6 +73,10 @@ pub struct SourceMap {
     /// The map's licence (`--map-licence`, or known by its sha256), for the dataset card.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub licence: Option<String>,
+    /// The georeference the map was read with in place of its own (a table of map corners
+    /// beside a satellite image that carries none): every reader opens the map with it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub given_georef: Option<crate::geo::GivenGeoref>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -129,7 +133,14 @@ impl SourceMap {
             metres_per_pixel: map.georef.metres_per_pixel(),
             map_from_pixel: map.georef.map_from_pixel,
             bounds: map.georef.bounds(),
+            given_georef: map.given.clone(),
         }
+    }
+
+    /// How to open the map as the dataset read it: with its given georeference if it had one,
+    /// else with `crs_override` (a CLI's `--crs`) over the file's own CRS.
+    pub fn open_options(&self, crs_override: Option<String>) -> crate::geo::OpenOptions {
+        crate::geo::OpenOptions { crs_override, given: self.given_georef.clone() }
     }
 }
 

@@ -321,6 +321,8 @@ impl Georef {
 pub struct Orthophoto {
     pub path: PathBuf,
     pub georef: Georef,
+    /// The georeference it was opened with in place of its own, if any.
+    pub given: Option<GivenGeoref>,
     pixels: Pixels,
 }
 
@@ -330,6 +332,77 @@ pub struct OpenOptions {
     /// A CRS (anything GDAL's `SetFromUserInput` takes, e.g. `EPSG:32618`) for rasters that
     /// carry none, such as a PNG with a world file. It overrides the file's own CRS.
     pub crs_override: Option<String>,
+    /// A georeference from outside the file, used in place of the file's own (and of
+    /// `crs_override`).
+    pub given: Option<GivenGeoref>,
+}
+
+impl OpenOptions {
+    /// Options that override the file's CRS only.
+    pub fn with_crs(crs_override: Option<String>) -> OpenOptions {
+        OpenOptions { crs_override, given: None }
+    }
+}
+
+/// A raster's georeference as something other than the raster states it: a published
+/// dataset's table of map corners (UAV-VisLoc's `satellite_coordinates_range.csv`) for a
+/// satellite image that carries none.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GivenGeoref {
+    /// The CRS, as GDAL's `SetFromUserInput` takes it.
+    pub crs: String,
+    /// Pixel `(col, row)` -> native CRS coordinates (longitude, latitude for a geographic CRS).
+    pub native_from_pixel: Affine,
+    /// Where it was read from, for the dataset card and messages.
+    pub from: String,
+}
+
+impl GivenGeoref {
+    /// WGS84 latitude/longitude of the raster's outer corners (the left-top corner of its first
+    /// pixel and the right-bottom corner of its last), for a raster of `width` x `height` px.
+    ///
+    /// # Errors
+    /// Corners that are not numbers, are off the globe, or do not span an area with north up.
+    pub fn from_corners(
+        left_top: LatLon,
+        right_bottom: LatLon,
+        width: usize,
+        height: usize,
+        from: &str,
+    ) -> Result<GivenGeoref, String> {
+        let (lt, rb) = (left_top, right_bottom);
+        let numbers = [lt.lat_deg, lt.lon_deg, rb.lat_deg, rb.lon_deg];
+        if numbers.iter().any(|v| !v.is_finite()) {
+            return Err(format!("corner coordinates {numbers:?} are not all numbers"));
+        }
+        if [lt.lat_deg, rb.lat_deg].iter().any(|v| v.abs() > 90.0)
+            || [lt.lon_deg, rb.lon_deg].iter().any(|v| v.abs() > 180.0)
+        {
+            return Err(format!("corner coordinates {numbers:?} are off the globe"));
+        }
+        if !(lt.lat_deg > rb.lat_deg && rb.lon_deg > lt.lon_deg) {
+            return Err(format!(
+                "left-top corner (lat {}, lon {}) is not north-west of the right-bottom one (lat {}, lon {})",
+                lt.lat_deg, lt.lon_deg, rb.lat_deg, rb.lon_deg
+            ));
+        }
+        if width == 0 || height == 0 {
+            return Err(format!("a raster of {width} x {height} px has no corners"));
+        }
+        Ok(GivenGeoref {
+            crs: "EPSG:4326".into(),
+            native_from_pixel: Affine([
+                lt.lon_deg,
+                (rb.lon_deg - lt.lon_deg) / width as f64,
+                0.0,
+                lt.lat_deg,
+                0.0,
+                (rb.lat_deg - lt.lat_deg) / height as f64,
+            ]),
+            from: from.to_string(),
+        })
+    }
 }
 
 impl Orthophoto {
@@ -378,7 +451,7 @@ impl Orthophoto {
             let rgb = raster::read_whole(path, &dataset, width_px, height_px)?;
             Pixels::Memory { path: path.to_path_buf(), width: width_px, height: height_px, rgb: Arc::new(rgb) }
         };
-        Ok(Orthophoto { path: path.to_path_buf(), georef, pixels })
+        Ok(Orthophoto { path: path.to_path_buf(), georef, given: options.given.clone(), pixels })
     }
 
     /// A map of pixels made in memory (interleaved RGB, row-major) in a metric CRS with no name,
@@ -406,6 +479,7 @@ impl Orthophoto {
             pixels: Pixels::Memory { path: path.clone(), width, height, rgb: Arc::new(rgb) },
             path,
             georef,
+            given: None,
         })
     }
 
@@ -423,9 +497,23 @@ impl Orthophoto {
     }
 }
 
+/// A raster's width and height in pixels, whatever its georeference.
+///
+/// # Errors
+/// A missing or unreadable file.
+pub fn raster_size(path: &Path) -> Result<(usize, usize), GeoError> {
+    if !path.exists() {
+        return Err(GeoError::NotFound { path: path.to_path_buf() });
+    }
+    let dataset =
+        Dataset::open(path).map_err(|e| GeoError::Open { path: path.to_path_buf(), reason: e.to_string() })?;
+    Ok(dataset.raster_size())
+}
+
 fn read_georef(path: &Path, dataset: &Dataset, options: &OpenOptions) -> Result<Georef, GeoError> {
     let (width_px, height_px) = dataset.raster_size();
-    let srs = match &options.crs_override {
+    let given_crs = options.given.as_ref().map(|g| g.crs.clone());
+    let srs = match given_crs.as_ref().or(options.crs_override.as_ref()) {
         Some(definition) => SpatialRef::from_definition(definition).map_err(|e| GeoError::BadCrs {
             path: path.to_path_buf(),
             crs: definition.clone(),
@@ -444,7 +532,10 @@ fn read_georef(path: &Path, dataset: &Dataset, options: &OpenOptions) -> Result<
     let crs_name = srs.name().unwrap_or_else(|| "unnamed".to_string());
     let crs_code = srs.auth_name().and_then(|auth| srs.auth_code().ok().map(|code| format!("{auth}:{code}")));
 
-    let transform = dataset.geo_transform().map_err(|_| GeoError::NoGeotransform { path: path.to_path_buf() })?;
+    let transform = match &options.given {
+        Some(given) => given.native_from_pixel.0,
+        None => dataset.geo_transform().map_err(|_| GeoError::NoGeotransform { path: path.to_path_buf() })?,
+    };
     if transform == [0.0, 1.0, 0.0, 0.0, 0.0, 1.0] {
         return Err(GeoError::NoGeotransform { path: path.to_path_buf() });
     }

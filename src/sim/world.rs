@@ -154,7 +154,7 @@ impl World {
                 expected: manifest.source_map.sha256.clone(),
             });
         }
-        let map = Orthophoto::open(&map_path, &OpenOptions { crs_override })?;
+        let map = Orthophoto::open(&map_path, &manifest.source_map.open_options(crs_override))?;
         let renderer = Renderer::new(&map);
         let camera = manifest.preset.camera;
         let crs = map.georef.crs_code.clone().unwrap_or_else(|| map.georef.crs_wkt.clone());

@@ -106,13 +106,13 @@ fn png_with_world_file_needs_a_crs_and_takes_one() {
     let err = Orthophoto::open(&path, &OpenOptions::default()).unwrap_err();
     assert!(matches!(err, GeoError::NoCrs { .. }), "{err}");
     assert!(err.to_string().contains("--crs"));
-    let options = OpenOptions { crs_override: Some("EPSG:32618".into()) };
+    let options = OpenOptions::with_crs(Some("EPSG:32618".into()));
     let map = Orthophoto::open(&path, &options).unwrap();
     let b = map.georef.bounds();
     assert!((b.min_x_m - 400000.0).abs() < 1e-6 && (b.width_m() - 100.0).abs() < 1e-6, "{b:?}");
     assert!((b.height_m() - 75.0).abs() < 1e-6);
     assert_eq!(&all_rgb(&map)[..3], &[0, 0, 7]);
-    let bad = OpenOptions { crs_override: Some("EPSG:999999".into()) };
+    let bad = OpenOptions::with_crs(Some("EPSG:999999".into()));
     assert!(matches!(Orthophoto::open(&path, &bad).unwrap_err(), GeoError::BadCrs { .. }));
 }
 
