@@ -19,6 +19,14 @@ enum FormatArg {
     Csv,
     Srt,
     Exif,
+    /// A UAV-VisLoc flight folder
+    Visloc,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum DatumArg {
+    Ground,
+    SeaLevel,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -51,10 +59,11 @@ enum SplitArg {
 uavnav ingest --log flight.csv --frames frames/ --out D            # CSV: time, lat, lon, altitude[, yaw, file]\n  \
 uavnav ingest --log DJI_0001.SRT --frames frames/ --out D --append # frames named ..._<FrameCnt>.jpg\n  \
 uavnav ingest --log photos/ --out D                               # geotagged JPEGs (EXIF GPS)\n  \
+uavnav ingest --log UAV-VisLoc/03 --out D                         # a UAV-VisLoc flight on its own map\n  \
 uavnav ingest --video DJI_0001.MP4 --out D                        # a DJI video and DJI_0001.SRT beside it")]
 pub struct IngestArgs {
-    /// Flight log: a CSV file, a DJI .SRT track, or a folder of geotagged JPEGs
-    /// [default with --video: the .SRT beside the video]
+    /// Flight log: a CSV file, a DJI .SRT track, a folder of geotagged JPEGs, or a UAV-VisLoc
+    /// flight folder (NN/ with NN.csv and drone/) [default with --video: the .SRT beside the video]
     #[arg(long, required_unless_present = "video")]
     log: Option<PathBuf>,
     /// Folder of the frames (default: the log itself when it is a folder)
@@ -68,7 +77,7 @@ pub struct IngestArgs {
     #[arg(long, requires = "video")]
     every_s: Option<f64>,
     /// Orthophoto the positions are projected into (for --append: the dataset's map)
-    /// [default: maps/DC_rgb.tif in the data folder]
+    /// [default: a UAV-VisLoc flight's satelliteNN.tif, else maps/DC_rgb.tif in the data folder]
     #[arg(long)]
     map: Option<PathBuf>,
     /// CRS for a map that carries none
@@ -140,6 +149,9 @@ pub struct IngestArgs {
     /// height above take-off
     #[arg(long, allow_negative_numbers = true)]
     ground_elevation_m: Option<f64>,
+    /// UAV-VisLoc: what the table's `height` is measured from (the dataset does not say)
+    #[arg(long, value_enum, default_value = "ground")]
+    height_datum: DatumArg,
     /// The frames' horizontal field of view, degrees (default: from EXIF FocalLengthIn35mmFilm,
     /// or FocalLength and FocalPlaneXResolution, else the dataset camera's)
     #[arg(long)]
@@ -166,11 +178,27 @@ pub fn run_ingest(args: IngestArgs) -> Result<ExitCode> {
             .with_context(|| format!("{}: no .SRT track beside it; pass it with --log", video.display()))?,
         (None, None) => anyhow::bail!("--log is needed"),
     };
-    let frames = match (&args.frames, &args.video) {
-        (Some(dir), _) => dir.clone(),
-        (None, Some(video)) => video.clone(),
-        (None, None) if log.is_dir() => log.clone(),
-        (None, None) => anyhow::bail!("--frames (or --video) is needed unless --log is a folder of geotagged JPEGs"),
+    let format = args.format.map(|f| match f {
+        FormatArg::Csv => LogFormat::Csv,
+        FormatArg::Srt => LogFormat::Srt,
+        FormatArg::Exif => LogFormat::Exif,
+        FormatArg::Visloc => LogFormat::VisLoc,
+    });
+    let visloc = if args.video.is_none() && format.unwrap_or_else(|| LogFormat::detect(&log)) == LogFormat::VisLoc {
+        Some(uavnav::ingest::log::visloc::Flight::of(&log).with_context(|| {
+            format!("{}: not a UAV-VisLoc flight folder (NN/ with NN.csv and drone/)", log.display())
+        })?)
+    } else {
+        None
+    };
+    let frames = match (&args.frames, &args.video, &visloc) {
+        (Some(dir), _, _) => dir.clone(),
+        (None, Some(video), _) => video.clone(),
+        (None, None, Some(flight)) => flight.photos.clone(),
+        (None, None, None) if log.is_dir() => log.clone(),
+        (None, None, None) => {
+            anyhow::bail!("--frames (or --video) is needed unless --log is a folder of geotagged JPEGs")
+        }
     };
     if let Some(spacing) = args.resample_m {
         anyhow::ensure!(spacing.is_finite() && spacing > 0.0, "--resample-m must be a positive number of metres");
@@ -180,13 +208,13 @@ pub fn run_ingest(args: IngestArgs) -> Result<ExitCode> {
         log: log.clone(),
         video: args.video.clone(),
         every_s: args.every_s,
-        format: args.format.map(|f| match f {
-            FormatArg::Csv => LogFormat::Csv,
-            FormatArg::Srt => LogFormat::Srt,
-            FormatArg::Exif => LogFormat::Exif,
-        }),
+        format,
         frames,
-        map: args.map.clone().unwrap_or_else(super::default_map),
+        map: match (&args.map, visloc.as_ref().and_then(|f| f.map.clone())) {
+            (Some(map), _) => map.clone(),
+            (None, Some(map)) => map,
+            (None, None) => super::default_map(),
+        },
         crs_override: args.crs.clone(),
         out: args.out.clone(),
         append: args.append,
@@ -220,6 +248,10 @@ pub fn run_ingest(args: IngestArgs) -> Result<ExitCode> {
         altitude_m: args.altitude_m,
         ground_elevation_m: args.ground_elevation_m,
         utc_offset_h: args.utc_offset_h,
+        height_datum: match args.height_datum {
+            DatumArg::Ground => uavnav::ingest::log::visloc::HeightDatum::Ground,
+            DatumArg::SeaLevel => uavnav::ingest::log::visloc::HeightDatum::SeaLevel,
+        },
         hfov_deg: args.hfov_deg,
         split: match args.split {
             SplitArg::Train => Split::Train,
@@ -258,6 +290,9 @@ pub fn run_ingest(args: IngestArgs) -> Result<ExitCode> {
     }
     if let Some(note) = &s.height_note {
         println!("  heights: {note}");
+    }
+    if let Some(note) = &s.map_note {
+        println!("  map: {note}");
     }
     if let Some(lens) = &s.lens {
         let range = if lens.hfov_deg_max - lens.hfov_deg_min < 0.05 {

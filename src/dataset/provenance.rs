@@ -13,12 +13,18 @@ pub enum LogFormat {
     Csv,
     Srt,
     Exif,
+    /// A UAV-VisLoc flight folder (`NN/NN.csv`, `NN/drone/`).
+    #[serde(rename = "visloc")]
+    VisLoc,
 }
 
 impl LogFormat {
-    /// From the path: a folder is a geotagged JPEG folder, `.srt` a DJI subtitle track, anything
-    /// else CSV.
+    /// From the path: a folder laid out as UAV-VisLoc lays out a flight is one, another folder
+    /// is a geotagged JPEG folder, `.srt` a DJI subtitle track, anything else CSV.
     pub fn detect(path: &Path) -> LogFormat {
+        if crate::ingest::log::visloc::Flight::of(path).is_some() {
+            return LogFormat::VisLoc;
+        }
         if path.is_dir() {
             return LogFormat::Exif;
         }
@@ -33,6 +39,7 @@ impl LogFormat {
             LogFormat::Csv => "csv",
             LogFormat::Srt => "srt",
             LogFormat::Exif => "exif",
+            LogFormat::VisLoc => "visloc",
         }
     }
 }

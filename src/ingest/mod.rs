@@ -86,6 +86,8 @@ pub struct IngestOptions {
     /// Hours the camera's local clock is ahead of UTC (for EXIF times without an offset matched
     /// to a UTC log).
     pub utc_offset_h: Option<f64>,
+    /// What a UAV-VisLoc table's `height` is measured from.
+    pub height_datum: log::visloc::HeightDatum,
     pub split: Split,
     /// Classes of a new dataset (at most one per frame).
     pub classes: usize,
@@ -142,6 +144,9 @@ pub struct IngestSummary {
     /// Where the heights came from, when they were not the log's heights above take-off.
     #[serde(default)]
     pub height_note: Option<String>,
+    /// Where the map's georeference came from, when not from the map file.
+    #[serde(default)]
+    pub map_note: Option<String>,
 }
 
 /// The farthest a frame's camera may look from straight down (pitch -90), degrees.
@@ -158,8 +163,9 @@ fn invalid(path: &Path, reason: impl Into<String>) -> DatasetError {
 /// without `overwrite` (or a missing one with `append`); I/O.
 pub fn ingest(options: &IngestOptions, progress: &ProgressBar) -> Result<IngestSummary, DatasetError> {
     check_options(options)?;
-    let mut track = read_track(options)?;
     let existing = if options.append { Some(Manifest::read(&options.out)?) } else { None };
+    let given = existing.as_ref().and_then(|m| m.source_map.given_georef.clone());
+    let mut track = read_track(options, given)?;
     let camera = existing.as_ref().map_or(options.camera, |m| m.preset.camera);
     if let Some(manifest) = &existing {
         let (sha, _) = sha256_file(&options.map)?;
@@ -279,6 +285,7 @@ pub fn ingest(options: &IngestOptions, progress: &ProgressBar) -> Result<IngestS
         uncovered_frames: frames.uncovered,
         lens: Some(lens_used),
         height_note: track.height_note,
+        map_note: track.map_note,
     })
 }
 
@@ -336,10 +343,71 @@ struct Track {
     height_note: Option<String>,
     /// What the log's clock is on.
     clock: log::ClockZone,
+    /// Where the map's georeference came from, when not from the map file.
+    map_note: Option<String>,
+}
+
+/// A UAV-VisLoc flight folder's files, or a refusal saying what the folder lacks.
+fn visloc_flight(options: &IngestOptions) -> Result<log::visloc::Flight, DatasetError> {
+    log::visloc::Flight::of(&options.log).ok_or_else(|| {
+        let name = options.log.file_name().map_or("NN".into(), |n| n.to_string_lossy().into_owned());
+        invalid(
+            &options.log,
+            format!("not a UAV-VisLoc flight folder: it needs {name}.csv and a drone/ folder of photos"),
+        )
+    })
+}
+
+/// The map, georeferenced as the file says; or, for a UAV-VisLoc flight's satellite image that
+/// carries no georeference, by its row in the corners table beside the flight folder. `given`
+/// (an appended-to dataset's record) is used as it is. The note says where a georeference from
+/// outside the file came from.
+fn open_map(
+    options: &IngestOptions,
+    format: LogFormat,
+    given: Option<crate::geo::GivenGeoref>,
+) -> Result<(Orthophoto, Option<String>), DatasetError> {
+    use crate::geo::{GeoError, GivenGeoref};
+    if let Some(given) = given {
+        let map = Orthophoto::open(&options.map, &OpenOptions { crs_override: None, given: Some(given) })?;
+        return Ok((map, None));
+    }
+    let error = match Orthophoto::open(&options.map, &OpenOptions::with_crs(options.crs_override.clone())) {
+        Ok(map) => return Ok((map, None)),
+        Err(error @ (GeoError::NoCrs { .. } | GeoError::NoGeotransform { .. })) if format == LogFormat::VisLoc => error,
+        Err(error) => return Err(error.into()),
+    };
+    let flight = visloc_flight(options)?;
+    let Some(table) = flight.corners else {
+        return Err(invalid(
+            &options.map,
+            format!(
+                "{error}; and there is no {:?} beside the flight folder to georeference it by its corners",
+                log::visloc::CORNERS_FILES[0]
+            ),
+        ));
+    };
+    let file_name = options.map.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let (left_top, right_bottom) =
+        log::visloc::read_corners(&table, &file_name).map_err(|e| invalid(&table, e.to_string()))?;
+    let (width, height) = crate::geo::raster_size(&options.map)?;
+    let given = GivenGeoref::from_corners(left_top, right_bottom, width, height, &table.display().to_string())
+        .map_err(|reason| invalid(&table, format!("{file_name}: {reason}")))?;
+    let map = Orthophoto::open(&options.map, &OpenOptions { crs_override: None, given: Some(given) })?;
+    let note = format!(
+        "{file_name} carries no georeference: read as EPSG:4326 by its corners in {} (latitude {} to {}, \
+         longitude {} to {})",
+        table.display(),
+        left_top.lat_deg,
+        right_bottom.lat_deg,
+        left_top.lon_deg,
+        right_bottom.lon_deg
+    );
+    Ok((map, Some(note)))
 }
 
 /// Stage 1: read, clean and project the log.
-fn read_track(options: &IngestOptions) -> Result<Track, DatasetError> {
+fn read_track(options: &IngestOptions, given: Option<crate::geo::GivenGeoref>) -> Result<Track, DatasetError> {
     let format = options.format.unwrap_or_else(|| LogFormat::detect(&options.log));
     let csv = log::csv::CsvOptions {
         match_by_time: options.csv.match_by_time || options.matching == Some(Matching::Time),
@@ -349,6 +417,7 @@ fn read_track(options: &IngestOptions) -> Result<Track, DatasetError> {
         LogFormat::Csv => log::csv::read(&options.log, &csv),
         LogFormat::Srt => log::srt::read(&options.log),
         LogFormat::Exif => log::exif::read(&options.log),
+        LogFormat::VisLoc => log::visloc::read(&visloc_flight(options)?.table, options.height_datum),
     }
     .map_err(|e| invalid(&options.log, e.to_string()))?;
     let order_unsure = parsed.order_unsure;
@@ -368,7 +437,7 @@ fn read_track(options: &IngestOptions) -> Result<Track, DatasetError> {
         (a, b) => a.or(b),
     };
 
-    let map = Orthophoto::open(&options.map, &OpenOptions { crs_override: options.crs_override.clone() })?;
+    let (map, map_note) = open_map(options, format, given)?;
     let project = |records: &[LogRecord]| -> Result<Vec<MapPoint>, DatasetError> {
         let lat_lons: Vec<LatLon> = records.iter().map(|r| LatLon { lat_deg: r.lat_deg, lon_deg: r.lon_deg }).collect();
         Ok(map.georef.from_wgs84(&lat_lons)?)
@@ -429,6 +498,7 @@ fn read_track(options: &IngestOptions) -> Result<Track, DatasetError> {
         order_note,
         height_note,
         clock,
+        map_note,
     })
 }
 

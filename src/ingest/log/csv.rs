@@ -161,7 +161,7 @@ fn seconds_per(heading: &Heading) -> Result<Option<f64>, String> {
 }
 
 /// Splits one CSV line into fields (RFC 4180 quotes; a comma or semicolon separator).
-fn fields(line: &str, separator: char) -> Result<Vec<String>, String> {
+pub(super) fn fields(line: &str, separator: char) -> Result<Vec<String>, String> {
     let mut out = Vec::new();
     let mut field = String::new();
     let mut quoted = false;

@@ -1,5 +1,6 @@
 //! Flight logs: where each camera frame of a real flight was taken. One parser per format
-//! (`csv`, `srt` for DJI subtitle tracks, `exif` for geotagged JPEG folders), all producing
+//! (`csv`, `srt` for DJI subtitle tracks, `exif` for geotagged JPEG folders, `visloc` for
+//! UAV-VisLoc's flight folders), all producing
 //! [`LogRecord`]s; lines that cannot be parsed are reported with file and line and the rest is
 //! kept. [`clean`] then drops what a GNSS track should not contain.
 
@@ -8,6 +9,7 @@ pub mod csv;
 pub mod exif;
 pub mod srt;
 pub mod time;
+pub mod visloc;
 pub mod xmp;
 
 use std::fmt;
