@@ -6,7 +6,10 @@
 //! For a seeded sample of a dataset's routes (their unaugmented rendered frames, each route
 //! taken as one flight) it prints, per case: the median frame's similarity with its recorded
 //! pose's view; percentiles over routes of the route's median; of how far the best perturbed
-//! pose's median beats it; the share of frames too plain to judge; and the routes V011 fails.
+//! pose's median beats it; the share of frames too plain to judge; percentiles over routes of
+//! the route's median registration offset (where its photos match the map best, from their
+//! recorded positions) and the routes beyond the misplaced limit; and the routes V011 fails
+//! (by its perturbed-pose rules or as misplaced).
 //!
 //! cargo run --release --example v011_flights -- DATASET CAMERA_MAP|same [ROUTES] [FRAMES_PER_ROUTE] [SEED]
 
@@ -25,7 +28,8 @@ use uavnav::dataset::manifest::Manifest;
 use uavnav::dataset::{tables, FrameRecord, Source};
 use uavnav::geo::{MapPoint, OpenOptions, Orthophoto};
 use uavnav::validate::checks::pictures::{
-    compare, flight_frame_verdict, median, perturbed_poses, route_verdict, texture, Perturbation, RouteVerdict, Verdict,
+    compare, flight_frame_verdict, median, misplaced_limit_m, perturbed_poses, register, route_offset, route_verdict,
+    texture, Perturbation, Registration, RouteVerdict, Verdict,
 };
 use uavnav::validate::Thumbnail;
 
@@ -70,8 +74,9 @@ impl Case {
 }
 
 /// A route under one case: its judged frames' own similarities, each perturbation's, the frames
-/// too plain to judge, and its frames.
-type RouteRun = (Vec<f64>, Vec<(Perturbation, Vec<f64>)>, usize, usize);
+/// too plain to judge, its frames, its judged frames' registrations and the coarsest ground
+/// sampling of its frames.
+type RouteRun = (Vec<f64>, Vec<(Perturbation, Vec<f64>)>, usize, usize, Vec<Registration>, f64);
 
 fn percentile(values: &mut [f64], p: f64) -> f64 {
     values.sort_by(f64::total_cmp);
@@ -130,12 +135,23 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         Case::HeightHigh(35.0),
         Case::HeightHigh(400.0),
         Case::North(10.0),
+        Case::North(20.0),
         Case::North(30.0),
         Case::Heading(30.0),
     ];
     println!(
-        "{:<22} {:>11} {:>6} {:>6} {:>11} {:>6} {:>7} {:>8}",
-        "case", "frame p50", "route p5", "p50", "best-own p50", "p95", "plain", "fail"
+        "{:<22} {:>11} {:>6} {:>6} {:>11} {:>6} {:>7} {:>10} {:>6} {:>9} {:>8}",
+        "case",
+        "frame p50",
+        "route p5",
+        "p50",
+        "best-own p50",
+        "p95",
+        "plain",
+        "offset p50",
+        "p95",
+        "misplaced",
+        "fail"
     );
     for case in cases {
         // Per route: judged frames' own similarities and each perturbation's; plain frames.
@@ -145,18 +161,23 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 let mut own = Vec::new();
                 let mut perturbed: Vec<(Perturbation, Vec<f64>)> = Vec::new();
                 let mut plain = 0;
+                let mut registrations = Vec::new();
+                let mut mpp = 0.0f64;
                 for f in frames {
                     let truth = Pose { position: f.position, altitude_m: f.altitude_m, heading_deg: f.heading_deg };
                     let (taken, recorded) = case.poses(truth);
                     let Some(photo) = thumbnail(&photos, &taken) else { continue };
-                    let Some(c) = thumbnail(&views, &recorded).and_then(|v| compare(&photo.grey, &v.grey)) else {
-                        continue;
-                    };
+                    let Some(view) = thumbnail(&views, &recorded) else { continue };
+                    let Some(c) = compare(&photo.grey, &view.grey) else { continue };
                     if flight_frame_verdict(c, None, texture(&photo.grey)) == Verdict::Plain {
                         plain += 1;
                         continue;
                     }
                     own.push(c.similarity);
+                    let (frame_mpp, width_m) =
+                        (camera.metres_per_pixel(recorded.altitude_m), camera.footprint_m(recorded.altitude_m).0);
+                    mpp = mpp.max(frame_mpp);
+                    registrations.extend(register(&photo, &view, recorded.heading_deg, frame_mpp, width_m));
                     let poses = perturbed_poses(&camera, &recorded);
                     if perturbed.is_empty() {
                         perturbed = poses.iter().map(|(what, _)| (*what, Vec::new())).collect();
@@ -167,29 +188,47 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                         );
                     }
                 }
-                (own, perturbed, plain, frames.len())
+                (own, perturbed, plain, frames.len(), registrations, mpp)
             })
             .collect();
         let mut frame_own: Vec<f64> = judged.iter().flat_map(|r| r.0.iter().copied()).collect();
         let mut route_own: Vec<f64> = judged.iter().filter_map(|r| median(&r.0)).collect();
         let mut gap: Vec<f64> = judged
             .iter()
-            .filter_map(|(own, perturbed, _, _)| {
+            .filter_map(|(own, perturbed, ..)| {
                 let best = perturbed.iter().filter_map(|(_, v)| median(v)).fold(f64::NEG_INFINITY, f64::max);
                 Some(best - median(own)?)
             })
             .collect();
         let verdicts: Vec<RouteVerdict> = judged.iter().map(|r| route_verdict(&r.0, &r.1)).collect();
-        let fails = verdicts.iter().filter(|v| **v != RouteVerdict::Pass).count();
+        // Each route's median registration offset, and whether it is beyond the limit.
+        let offsets: Vec<Option<(f64, bool)>> = judged
+            .iter()
+            .map(|r| {
+                let (east, north) = route_offset(&r.4, r.0.len())?;
+                let offset = east.hypot(north);
+                Some((offset, offset > misplaced_limit_m(r.5)))
+            })
+            .collect();
+        let misplaced = offsets.iter().filter(|o| o.is_some_and(|(_, beyond)| beyond)).count();
+        let fails = verdicts
+            .iter()
+            .zip(&offsets)
+            .filter(|(v, o)| **v != RouteVerdict::Pass || o.is_some_and(|(_, beyond)| beyond))
+            .count();
         if matches!(case, Case::Correct) {
             for verdict in verdicts.iter().filter(|v| **v != RouteVerdict::Pass) {
                 println!("  correct route failed: {verdict:?}");
             }
+            for (offset, _) in offsets.iter().flatten().filter(|(_, beyond)| *beyond) {
+                println!("  correct route misplaced: median offset {offset:.1} m");
+            }
         }
+        let mut route_offsets: Vec<f64> = offsets.iter().flatten().map(|(o, _)| *o).collect();
         let plain: usize = judged.iter().map(|r| r.2).sum();
         let frames: usize = judged.iter().map(|r| r.3).sum();
         println!(
-            "{:<22} {:>11.3} {:>6.3} {:>6.3} {:>11.3} {:>6.3} {:>6.1}% {:>3}/{:<3}",
+            "{:<22} {:>11.3} {:>6.3} {:>6.3} {:>11.3} {:>6.3} {:>6.1}% {:>9.1}m {:>5.1}m {:>5}/{:<3} {:>3}/{:<3}",
             case.name(),
             percentile(&mut frame_own, 0.5),
             percentile(&mut route_own, 0.05),
@@ -197,6 +236,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             percentile(&mut gap, 0.5),
             percentile(&mut gap, 0.95),
             100.0 * plain as f64 / frames.max(1) as f64,
+            percentile(&mut route_offsets, 0.5),
+            percentile(&mut route_offsets, 0.95),
+            misplaced,
+            route_offsets.len(),
             fails,
             judged.len()
         );

@@ -176,6 +176,10 @@ struct ValidateArgs {
     /// The dataset's map, if it is no longer where the manifest says (V011 renders it)
     #[arg(long)]
     map: Option<PathBuf>,
+    /// Write every flight frame's registration against the map (V011: where its picture
+    /// matches the map best, metres east and north of its recorded position) to this CSV
+    #[arg(long, value_name = "FILE")]
+    registration: Option<PathBuf>,
     /// Report format
     #[arg(long, value_enum, default_value = "text")]
     format: Format,
@@ -350,6 +354,7 @@ fn run_validate(args: ValidateArgs) -> Result<ExitCode> {
         sample: args.sample.map(|n| n as usize),
         sample_seed: args.sample_seed,
         map: args.map.clone(),
+        registration: args.registration.clone(),
     };
     let report = pool.install(|| validate_with(Path::new(&args.dataset), &options, &progress));
     progress.finish_and_clear();

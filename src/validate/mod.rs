@@ -41,6 +41,8 @@ pub struct ValidateOptions {
     pub sample_seed: u64,
     /// The dataset's map, if it is no longer where the manifest says.
     pub map: Option<PathBuf>,
+    /// Where to write every flight frame's registration against the map (V011), as CSV.
+    pub registration: Option<PathBuf>,
 }
 
 /// Side of the grey thumbnail a picture is compared at: the frame shrunk by this factor.

@@ -196,7 +196,7 @@ fn two_exchanged_test_pictures_of_one_route_fail_the_picture_check_only() {
         }
     }
     // A seeded sample checks that many frames, the same ones every time.
-    let options = ValidateOptions { sample: Some(10), sample_seed: 4, map: None };
+    let options = ValidateOptions { sample: Some(10), sample_seed: 4, ..Default::default() };
     let sampled = validate_with(&out, &options, &ProgressBar::hidden());
     let message = &sampled.checks.iter().find(|c| c.code == "V011").unwrap().message;
     assert!(message.starts_with("a seeded sample of 10 of "), "{message}");

@@ -28,6 +28,13 @@
 //!   added effect leaves unchanged while it lowers the correlation) and its similarity is at
 //!   least [`BURIED_FLOOR`]. Such copies are counted in the check's line.
 //!
+//! A flight picture is also registered against the map around its recorded pose (the
+//! homing policy's ground-plane registration, [`register`]): the offset at which it matches
+//! the map best. A route whose pictures match, at their median offset, farther than
+//! [`misplaced_limit_m`] from their recorded positions fails, named with the offset and its
+//! direction (positions read from a GNSS that was off, or a map that is); `validate
+//! --registration FILE` writes every flight frame's offset as CSV.
+//!
 //! All frames, or a seeded sample (`validate --sample N`).
 
 use std::collections::BTreeMap;
@@ -36,11 +43,12 @@ use std::time::Instant;
 use rayon::prelude::*;
 
 use super::need;
+use crate::adapter::homing::registration::{EndTarget, HomingConfig};
 use crate::augment::Augmentation;
 use crate::camera::{Camera, Pose, Renderer};
 use crate::dataset::manifest::sha256_file;
 use crate::dataset::{FrameRecord, Source};
-use crate::geo::{MapPoint, OpenOptions, Orthophoto};
+use crate::geo::{MapPoint, Orthophoto};
 use crate::validate::{frame_label, Check, Context, Outcome, Thumbnail};
 
 /// Least similarity of an unaugmented rendered frame with the map rendered at its pose.
@@ -85,6 +93,81 @@ pub const ROUTE_MARGIN: f64 = 0.02;
 /// the better median). Correct routes of `nd`'s 2015 imagery against its 2010 map had views
 /// a quarter higher ahead by up to 0.09 at medians near 0.3 (where fields changed crops).
 pub const ROUTE_NOISE_MARGIN: f64 = 0.1;
+/// The least offset at which a flight route's pictures are misplaced, metres (a GNSS fix is
+/// good to a few metres; the registration to about a thumbnail pixel).
+pub const MISPLACED_MIN_M: f64 = 10.0;
+/// ... and, at coarse ground sampling, the least offset in frame pixels.
+pub const MISPLACED_PIXELS: f64 = 6.0;
+
+/// The offset beyond which a flight route's median registration says its positions are off,
+/// metres, for frames of `metres_per_pixel`.
+pub fn misplaced_limit_m(metres_per_pixel: f64) -> f64 {
+    MISPLACED_MIN_M.max(MISPLACED_PIXELS * metres_per_pixel)
+}
+
+/// Where a flight picture matches the map best, relative to its recorded position.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Registration {
+    /// Map metres east and north of the recorded position.
+    pub east_m: f64,
+    pub north_m: f64,
+    /// Normalised cross-correlation at the match.
+    pub score: f64,
+}
+
+impl Registration {
+    pub fn distance_m(&self) -> f64 {
+        self.east_m.hypot(self.north_m)
+    }
+}
+
+/// A grey thumbnail as the RGB image the registration reads.
+fn grey_image(thumbnail: &Thumbnail) -> Option<image::RgbImage> {
+    let rgb: Vec<u8> = thumbnail.grey.iter().flat_map(|&g| [g.round().clamp(0.0, 255.0) as u8; 3]).collect();
+    image::RgbImage::from_raw(thumbnail.width, thumbnail.height, rgb)
+}
+
+/// Registers a flight picture's thumbnail against the thumbnail of the map's view at its
+/// recorded pose (both facing `heading_deg`, frames of `metres_per_pixel` and `width_m`
+/// across): where the picture matches the map, relative to the recorded position; `None`
+/// when no shift is a confident match (the homing policy's thresholds).
+pub fn register(
+    picture: &Thumbnail,
+    view: &Thumbnail,
+    heading_deg: f64,
+    metres_per_pixel: f64,
+    width_m: f64,
+) -> Option<Registration> {
+    let defaults = crate::adapter::homing::HomingOptions::default();
+    let config =
+        HomingConfig { cell_m: width_m / defaults.cells_per_width, altitude_factors: &[1.0], ..defaults.registration };
+    let thumb_mpp = metres_per_pixel * f64::from(crate::validate::THUMBNAIL_FACTOR);
+    let target = EndTarget::new(&grey_image(view)?, heading_deg, thumb_mpp, config);
+    // The fix is the recorded position's offset from where the picture was taken.
+    let fix = target.locate(&grey_image(picture)?, heading_deg, thumb_mpp)?;
+    Some(Registration { east_m: -fix.offset.0, north_m: -fix.offset.1, score: fix.score })
+}
+
+/// The median east and north offsets of a route's registrations, when at least three of its
+/// `judged` frames and at least half of them registered.
+pub fn route_offset(registrations: &[Registration], judged: usize) -> Option<(f64, f64)> {
+    let n = registrations.len();
+    if n < 3 || 2 * n < judged {
+        return None;
+    }
+    let east: Vec<f64> = registrations.iter().map(|r| r.east_m).collect();
+    let north: Vec<f64> = registrations.iter().map(|r| r.north_m).collect();
+    Some((median(&east)?, median(&north)?))
+}
+
+/// The compass point of an offset east and north (`N`, `NNE`, ...), and its bearing, degrees.
+pub fn compass(east_m: f64, north_m: f64) -> (&'static str, f64) {
+    const POINTS: [&str; 16] =
+        ["N", "NNE", "NE", "ENE", "E", "ESE", "SE", "SSE", "S", "SSW", "SW", "WSW", "W", "WNW", "NW", "NNW"];
+    let bearing = east_m.atan2(north_m).to_degrees().rem_euclid(360.0);
+    (POINTS[((bearing / 22.5).round() as usize) % 16], bearing)
+}
+
 /// Least texture ([`texture`]) of a flight frame's picture for it to be judged; below, it is
 /// counted as too plain to place.
 pub const PLAIN_TEXTURE: f64 = 3.0;
@@ -134,6 +217,9 @@ struct Compared {
     perturbed: Vec<(Perturbation, Option<f64>)>,
     /// The picture's own texture ([`texture`]).
     texture: f64,
+    /// Flight frames with texture enough: the registration against the map (`None`: none
+    /// confident).
+    registration: Option<Registration>,
 }
 
 /// A pose near a flight frame's recorded one, as a wrong ingest would have recorded it.
@@ -313,8 +399,8 @@ impl Check for PicturesMatchPoses {
             }
             Err(e) => return Outcome::Skip(format!("{}: {e}", map_path.display())),
         }
-        let map = match Orthophoto::open(&map_path, &OpenOptions::default()).or_else(|_| {
-            Orthophoto::open(&map_path, &OpenOptions { crs_override: manifest.source_map.crs_code.clone() })
+        let map = match Orthophoto::open(&map_path, &manifest.source_map.open_options(None)).or_else(|_| {
+            Orthophoto::open(&map_path, &manifest.source_map.open_options(manifest.source_map.crs_code.clone()))
         }) {
             Ok(map) => map,
             Err(e) => return Outcome::Skip(format!("{}: {e}", map_path.display())),
@@ -335,7 +421,19 @@ impl Check for PicturesMatchPoses {
             .filter_map(|(i, t)| t.as_ref().map(|t| (i, t)))
             .map(|(i, picture)| {
                 let f = &frames[i];
-                let own = view(f).and_then(|v| compare(&picture.grey, &v.grey));
+                let own_view = view(f);
+                let own = own_view.as_ref().and_then(|v| compare(&picture.grey, &v.grey));
+                let picture_texture = texture(&picture.grey);
+                let registration = match (f.source, &own_view) {
+                    (Source::Flight, Some(v)) if picture_texture >= PLAIN_TEXTURE => register(
+                        picture,
+                        v,
+                        f.heading_deg,
+                        camera.metres_per_pixel(f.altitude_m),
+                        camera.footprint_m(f.altitude_m).0,
+                    ),
+                    _ => None,
+                };
                 let best_neighbour = [f.frame_index - 1, f.frame_index + 1]
                     .iter()
                     .filter_map(|index| by_position.get(&(f.route_id, *index)))
@@ -357,7 +455,7 @@ impl Check for PicturesMatchPoses {
                     }
                     Source::Rendered => Vec::new(),
                 };
-                (i, Compared { own, best_neighbour, perturbed, texture: texture(&picture.grey) })
+                (i, Compared { own, best_neighbour, perturbed, texture: picture_texture, registration })
             })
             .collect();
         let seconds = started.elapsed().as_secs_f64();
@@ -368,6 +466,9 @@ impl Check for PicturesMatchPoses {
         // Flight routes: their judged frames' own similarities and each perturbation's.
         type RouteSimilarities = (Vec<f64>, Vec<(Perturbation, Vec<f64>)>);
         let mut flight_routes: BTreeMap<i32, RouteSimilarities> = BTreeMap::new();
+        // Flight routes: their judged frames' registrations (frame index, registration), and
+        // their frames' ground sampling.
+        let mut registrations: BTreeMap<i32, (Vec<(i32, Registration)>, f64)> = BTreeMap::new();
         for (i, c) in &compared {
             let f = &frames[*i];
             let Some(own) = c.own else {
@@ -401,6 +502,9 @@ impl Check for PicturesMatchPoses {
                         for ((_, values), (_, value)) in perturbed.iter_mut().zip(&c.perturbed) {
                             values.extend(*value);
                         }
+                        let (registered, mpp) = registrations.entry(f.route_id).or_insert((Vec::new(), 0.0));
+                        registered.extend(c.registration.map(|r| (f.frame_index, r)));
+                        *mpp = mpp.max(camera.metres_per_pixel(f.altitude_m));
                     }
                     verdict
                 }
@@ -441,6 +545,42 @@ impl Check for PicturesMatchPoses {
                 )),
             }
         }
+        let mut route_offsets: Vec<(i32, f64)> = Vec::new();
+        for (route_id, (owns, _)) in &flight_routes {
+            let Some((registered, mpp)) = registrations.get(route_id) else { continue };
+            let regs: Vec<Registration> = registered.iter().map(|(_, r)| *r).collect();
+            let Some((east, north)) = route_offset(&regs, owns.len()) else { continue };
+            let offset = east.hypot(north);
+            route_offsets.push((*route_id, offset));
+            let limit = misplaced_limit_m(*mpp);
+            if offset > limit {
+                let (point, bearing) = compass(east, north);
+                let (far_index, far) = registered
+                    .iter()
+                    .max_by(|a, b| a.1.distance_m().total_cmp(&b.1.distance_m()))
+                    .map(|(i, r)| (*i, r.distance_m()))
+                    .unwrap_or((0, offset));
+                offenders.push(format!(
+                    "flight route {route_id}: its pictures match the map {offset:.1} m {point} (bearing {bearing:.0} deg) \
+                     of their recorded positions (median over {} registered of {} frames; farthest {far:.1} m, frame \
+                     {far_index}), beyond {limit:.0} m: its positions (or its map) are off",
+                    regs.len(),
+                    owns.len()
+                ));
+            }
+        }
+        if let Some(path) = &context.options.registration {
+            if let Err(e) = write_registrations(path, frames, &compared) {
+                offenders.push(format!("{}: the registrations could not be written: {e}", path.display()));
+            }
+        }
+        let registered_note = match route_offsets.iter().max_by(|a, b| a.1.total_cmp(&b.1)) {
+            Some((route, offset)) => format!(
+                "; {} flight route(s) registered against the map, largest median offset {offset:.1} m (route {route})",
+                route_offsets.len()
+            ),
+            None => String::new(),
+        };
         let sample = match context.options.sample {
             Some(n) if n < frames.len() => format!("a seeded sample of {} of {} frames", compared.len(), frames.len()),
             _ => format!("all {} frames", compared.len()),
@@ -450,7 +590,7 @@ impl Check for PicturesMatchPoses {
         crate::validate::conclude(
             offenders,
             format!(
-                "{sample} match the map at their poses (lowest similarity: {}{}{}{}{}), {rate:.0} frames/s",
+                "{sample} match the map at their poses (lowest similarity: {}{}{}{}{}{}), {rate:.0} frames/s",
                 if lows.is_empty() { "-".to_string() } else { lows.join(", ") },
                 if flat > 0 { format!("; {flat} flat pictures not compared") } else { String::new() },
                 if hazy > 0 { format!("; {hazy} too hazy to tell from their neighbours") } else { String::new() },
@@ -463,11 +603,50 @@ impl Check for PicturesMatchPoses {
                     format!("; {buried} augmented copies below their floor passed as buried under their effect")
                 } else {
                     String::new()
-                }
+                },
+                registered_note
             ),
             "picture(s) or flight route(s) not of their poses",
         )
     }
+}
+
+/// Every compared flight frame's registration, as CSV, written through a temporary file.
+fn write_registrations(
+    path: &std::path::Path,
+    frames: &[FrameRecord],
+    compared: &[(usize, Compared)],
+) -> std::io::Result<()> {
+    use std::fmt::Write as _;
+    let mut text = String::from("route_id,frame_index,frame_id,east_m,north_m,offset_m,score\n");
+    let mut rows: Vec<(&FrameRecord, Option<Registration>)> = compared
+        .iter()
+        .filter(|(i, _)| frames[*i].source == Source::Flight)
+        .map(|(i, c)| (&frames[*i], c.registration))
+        .collect();
+    rows.sort_by_key(|(f, _)| (f.route_id, f.frame_index, f.frame_id));
+    for (f, r) in rows {
+        let _ = match r {
+            Some(r) => writeln!(
+                text,
+                "{},{},{},{:.2},{:.2},{:.2},{:.3}",
+                f.route_id,
+                f.frame_index,
+                f.frame_id,
+                r.east_m,
+                r.north_m,
+                r.distance_m(),
+                r.score
+            ),
+            None => writeln!(text, "{},{},{},,,,", f.route_id, f.frame_index, f.frame_id),
+        };
+    }
+    let name = path.file_name().map_or("registrations".into(), |n| n.to_string_lossy().into_owned());
+    let temporary = path.with_file_name(format!(".{name}.{}.tmp", std::process::id()));
+    std::fs::write(&temporary, text)?;
+    std::fs::rename(&temporary, path).inspect_err(|_| {
+        let _ = std::fs::remove_file(&temporary);
+    })
 }
 
 #[cfg(test)]
