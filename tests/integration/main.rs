@@ -25,6 +25,7 @@ mod split;
 mod train;
 mod validate;
 mod video;
+mod visloc;
 
 use std::path::{Path, PathBuf};
 

@@ -26,7 +26,7 @@ const OBLIQUE: [usize; 2] = [3, 7];
 
 /// The horizontal field of view of a 4:3 frame through a lens stated as `f35` mm equivalent
 /// (against the full-frame diagonal, as makers state it).
-fn hfov_4_3(f35: f64) -> f64 {
+pub(crate) fn hfov_4_3(f35: f64) -> f64 {
     let half_diagonal = (43.266_615 / (2.0 * f35)).atan();
     2.0 * (half_diagonal.tan() * 0.8).atan().to_degrees()
 }
