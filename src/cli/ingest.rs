@@ -60,7 +60,8 @@ uavnav ingest --log flight.csv --frames frames/ --out D            # CSV: time, 
 uavnav ingest --log DJI_0001.SRT --frames frames/ --out D --append # frames named ..._<FrameCnt>.jpg\n  \
 uavnav ingest --log photos/ --out D                               # geotagged JPEGs (EXIF GPS)\n  \
 uavnav ingest --log UAV-VisLoc/03 --out D                         # a UAV-VisLoc flight on its own map\n  \
-uavnav ingest --video DJI_0001.MP4 --out D                        # a DJI video and DJI_0001.SRT beside it")]
+uavnav ingest --video DJI_0001.MP4 --out D                        # a DJI video and DJI_0001.SRT beside it\n  \
+uavnav ingest --video DJI_0001.MP4 --log airdata.csv --out D      # a video on a CSV log's isVideo rows")]
 pub struct IngestArgs {
     /// Flight log: a CSV file, a DJI .SRT track, a folder of geotagged JPEGs, or a UAV-VisLoc
     /// flight folder (NN/ with NN.csv and drone/) [default with --video: the .SRT beside the video]
@@ -293,6 +294,9 @@ pub fn run_ingest(args: IngestArgs) -> Result<ExitCode> {
     }
     if let Some(note) = &s.map_note {
         println!("  map: {note}");
+    }
+    if let Some(note) = &s.recording_note {
+        println!("  recording: {note}");
     }
     if let Some(lens) = &s.lens {
         let range = if lens.hfov_deg_max - lens.hfov_deg_min < 0.05 {

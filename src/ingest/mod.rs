@@ -147,6 +147,9 @@ pub struct IngestSummary {
     /// Where the map's georeference came from, when not from the map file.
     #[serde(default)]
     pub map_note: Option<String>,
+    /// From a video over a CSV log: which of the log's recordings it is.
+    #[serde(default)]
+    pub recording_note: Option<String>,
 }
 
 /// The farthest a frame's camera may look from straight down (pitch -90), degrees.
@@ -286,6 +289,7 @@ pub fn ingest(options: &IngestOptions, progress: &ProgressBar) -> Result<IngestS
         lens: Some(lens_used),
         height_note: track.height_note,
         map_note: track.map_note,
+        recording_note: track.recording_note,
     })
 }
 
@@ -318,8 +322,8 @@ fn check_options(options: &IngestOptions) -> Result<(), DatasetError> {
     if let Some(hours) = options.utc_offset_h.filter(|v| !(v.is_finite() && v.abs() <= 14.0)) {
         return Err(invalid(&options.log, format!("--utc-offset-h {hours}: must be between -14 and 14 hours")));
     }
-    if options.video.is_some() && options.format.is_some_and(|f| f != LogFormat::Srt) {
-        return Err(invalid(&options.log, "a video's track must be its SRT (--format srt)"));
+    if options.video.is_some() && options.format.is_some_and(|f| !matches!(f, LogFormat::Srt | LogFormat::Csv)) {
+        return Err(invalid(&options.log, "a video's track must be its SRT, or a CSV log that says when it records"));
     }
     Ok(())
 }
@@ -345,6 +349,8 @@ struct Track {
     clock: log::ClockZone,
     /// Where the map's georeference came from, when not from the map file.
     map_note: Option<String>,
+    /// Which of a CSV log's recordings a video is, and what was dropped.
+    recording_note: Option<String>,
 }
 
 /// A UAV-VisLoc flight folder's files, or a refusal saying what the folder lacks.
@@ -499,6 +505,7 @@ fn read_track(options: &IngestOptions, given: Option<crate::geo::GivenGeoref>) -
         height_note,
         clock,
         map_note,
+        recording_note: None,
     })
 }
 
@@ -638,20 +645,33 @@ fn load_video(
     track: &mut Track,
     progress: &ProgressBar,
 ) -> Result<LoadedFrames, DatasetError> {
-    if track.format != LogFormat::Srt {
-        return Err(invalid(&options.log, "a video's track must be an SRT file (one block per video frame)"));
-    }
     let info = video::probe(path).map_err(|reason| invalid(path, reason))?;
+    match track.format {
+        LogFormat::Srt => {}
+        LogFormat::Csv => track.recording_note = Some(place_recording(options, track, &info)?),
+        _ => {
+            return Err(invalid(
+                &options.log,
+                "a video's track must be an SRT file (one block per video frame), or a CSV log with isVideo",
+            ))
+        }
+    }
     let track_file = options.log.display().to_string();
     let (taken, mut report) = video::select(&track.on_map, &info, every_s, &track_file, &mut track.problems);
     let (taken, resampled_out) = resample(taken, |(i, _)| track.on_map[*i].1, options.resample_m);
-    let matched: Vec<Matched> = taken
+    let mut matched: Vec<Matched> = taken
         .iter()
         .map(|(i, f)| {
             let (record, position) = track.on_map[*i].clone();
             Matched { file: PathBuf::from(format!("{}#frame={}", path.display(), f.frame_count)), record, position }
         })
         .collect();
+    // Frames the log says the gimbal took looking away from straight down.
+    let files: Vec<PathBuf> = matched.iter().map(|m| m.file.clone()).collect();
+    let oblique = drop_oblique(&mut matched, &mut track.problems);
+    let kept: std::collections::BTreeSet<&PathBuf> = matched.iter().map(|m| &m.file).collect();
+    let taken: Vec<(usize, video::TakenFrame)> =
+        taken.into_iter().zip(&files).filter(|(_, file)| kept.contains(file)).map(|(t, _)| t).collect();
     if matched.len() < 2 {
         return Err(invalid(
             path,
@@ -688,9 +708,81 @@ fn load_video(
         unreadable: 0,
         resampled_out,
         video: Some(report),
-        oblique: 0,
+        oblique,
         uncovered: 0,
     })
+}
+
+/// Places a CSV log's rows on a video's frames: the log's recordings are its runs of rows with
+/// `isVideo` set, and the video is the one whose length is nearest its own (a log holds every
+/// recording of the flight); its first row is the video's first frame, and every row of it is
+/// numbered as the frame at its time since then. The rows outside it are dropped. Returns what
+/// was done, for the summary.
+fn place_recording(
+    options: &IngestOptions,
+    track: &mut Track,
+    info: &video::VideoInfo,
+) -> Result<String, DatasetError> {
+    if track.on_map.iter().all(|(r, _)| r.recording.is_none()) {
+        return Err(invalid(
+            &options.log,
+            "the log does not say when the camera recorded (no isVideo or CAMERA.isVideo column): its rows cannot be \
+             placed on the video's frames",
+        ));
+    }
+    let mut runs: Vec<(usize, usize)> = Vec::new();
+    for (i, (record, _)) in track.on_map.iter().enumerate() {
+        if record.recording == Some(true) {
+            match runs.last_mut() {
+                Some((_, end)) if *end == i => *end = i + 1,
+                _ => runs.push((i, i + 1)),
+            }
+        }
+    }
+    let time = |i: usize| track.on_map[i].0.time_s.unwrap_or(0.0);
+    let frame_s = if info.fps > 0.0 { 1.0 / info.fps } else { 0.0 };
+    let video_s = info.frame_times_s.last().map_or(0.0, |t| t + frame_s);
+    let length = |&(a, b): &(usize, usize)| time(b - 1) - time(a) + frame_s;
+    let Some((chosen, &(first, end))) =
+        runs.iter().enumerate().min_by(|a, b| (length(a.1) - video_s).abs().total_cmp(&(length(b.1) - video_s).abs()))
+    else {
+        return Err(invalid(&options.log, "the log never says the camera recorded (isVideo is never set)"));
+    };
+    let run_s = length(&(first, end));
+    if (run_s - video_s).abs() > (0.1 * video_s).max(2.0) {
+        return Err(invalid(
+            &options.log,
+            format!(
+                "no recording in the log is as long as the video ({video_s:.1} s): the nearest, recording {} of {}, \
+                 lasts {run_s:.1} s (a video of another flight, or one cut after it was recorded?)",
+                chosen + 1,
+                runs.len()
+            ),
+        ));
+    }
+    let t0 = time(first);
+    let dropped = track.on_map.len() - (end - first);
+    let mut kept: Vec<(LogRecord, MapPoint)> = track.on_map.drain(first..end).collect();
+    track.on_map.clear();
+    for (record, _) in &mut kept {
+        let since = record.time_s.unwrap_or(t0) - t0;
+        let at = info.frame_times_s.partition_point(|t| *t < since);
+        let nearest = match at {
+            0 => 0,
+            _ if at >= info.frame_times_s.len() => at - 1,
+            _ if since - info.frame_times_s[at - 1] <= info.frame_times_s[at] - since => at - 1,
+            _ => at,
+        };
+        record.frame = Some(log::FrameKey::Number(nearest as u64 + 1));
+    }
+    track.on_map = kept;
+    Ok(format!(
+        "the video ({video_s:.1} s) is the log's recording {} of {} ({run_s:.1} s, from entry {}), placed from its \
+         first row; {dropped} rows outside it dropped",
+        chosen + 1,
+        runs.len(),
+        track.on_map.first().map_or(0, |(r, _)| r.line)
+    ))
 }
 
 /// Stage 2: pair the frame files with the track's records, thin them to `resample_m`, and

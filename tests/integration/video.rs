@@ -139,3 +139,109 @@ fn a_video_ffmpeg_cannot_read_is_refused_by_name_and_nothing_is_written() {
     assert!(stderr.contains("DJI_0002.MP4: ffprobe cannot read it"), "{stderr}");
     assert!(!out.exists());
 }
+
+/// An AirData export of a flight holding two recordings, 10 rows a second: a 2 s clip, then the
+/// 12 s of `clip` (its frame `n` at `start_s + n / fps`), with rows before, between and after in
+/// which the camera does not record.
+fn airdata_log(map: &Orthophoto, clip: &uavnav::ingest::video::SyntheticClip, start_s: f64) -> String {
+    let (first, last) = (clip.poses[0].position, clip.poses[clip.poses.len() - 1].position);
+    let video_s = clip.poses.len() as f64 / 10.0;
+    let step = ((last.x_m - first.x_m) / (video_s - 0.1), (last.y_m - first.y_m) / (video_s - 0.1));
+    let mut text = String::from(
+        "time(millisecond),datetime(utc),latitude,longitude,height_above_takeoff(feet), compass_heading(degrees),gimbal_pitch(degrees),isVideo\n",
+    );
+    for row in 0..((start_s + video_s + 3.0) * 10.0) as usize {
+        let t = row as f64 / 10.0;
+        let since = t - start_s;
+        let position = MapPoint::new(first.x_m + step.0 * since, first.y_m + step.1 * since);
+        let ll = map.georef.to_wgs84(&[position]).unwrap()[0];
+        let recording = (1.0..3.0).contains(&t) || (0.0..video_s - 0.05).contains(&since);
+        let seconds = 36_000 + t.floor() as u64;
+        text.push_str(&format!(
+            "{},2024-01-01 {:02}:{:02}:{:02},{:.8},{:.8},{:.2},45.0,{},{}\n",
+            row * 100,
+            seconds / 3600,
+            seconds / 60 % 60,
+            seconds % 60,
+            ll.lat_deg,
+            ll.lon_deg,
+            80.0 / 0.3048,
+            // The gimbal tilted up to look ahead, 6 s into the clip, for a tenth of a second.
+            if (6.0..6.05).contains(&since) { -60.0 } else { -90.0 },
+            u8::from(recording)
+        ));
+    }
+    text
+}
+
+#[test]
+fn a_clip_is_placed_on_a_csv_log_by_the_rows_that_say_the_camera_recorded() {
+    let dir = tempdir().unwrap();
+    let map_path = fixture("dc_crop_320.tif");
+    let map = Orthophoto::open(&map_path, &OpenOptions::default()).unwrap();
+    let camera = Camera { width_px: 640, height_px: 360, ..Camera::paper() };
+    let line = (MapPoint::new(329_400.0, 4_314_400.0), MapPoint::new(329_900.0, 4_314_900.0));
+    let clip = write_synthetic_clip(&map, &camera, line, 80.0, 30.0, 10.0, 12.0, dir.path(), "DJI_0003").unwrap();
+    let log = dir.path().join("airdata.csv");
+    std::fs::write(&log, airdata_log(&map, &clip, 5.0)).unwrap();
+    let out = dir.path().join("d");
+    let output = ingest(&[
+        "--video".as_ref(),
+        clip.video.as_os_str(),
+        "--log".as_ref(),
+        log.as_os_str(),
+        "--every-s".as_ref(),
+        "1".as_ref(),
+        "--map".as_ref(),
+        map_path.as_os_str(),
+        "--out".as_ref(),
+        out.as_os_str(),
+    ]);
+    let text = String::from_utf8_lossy(&output.stdout).into_owned();
+    assert!(output.status.success(), "{text}\n{}", String::from_utf8_lossy(&output.stderr));
+    eprintln!("{text}");
+    // 200 rows: 120 recording the clip, 20 an earlier clip, 60 not recording.
+    assert!(text.contains("recording: the video (12.0 s) is the log's recording 2 of 2 (12.0 s"), "{text}");
+    assert!(text.contains("80 rows outside it dropped"), "{text}");
+    assert!(text.contains("11 taken, one every 1 s"), "{text}");
+    assert!(text.contains("1 oblique frame(s) dropped"), "{text}");
+    let manifest = Manifest::read(&out).unwrap();
+    let video = manifest.ingested[0].video.as_ref().unwrap();
+    let counts: Vec<u64> = video.taken.iter().map(|f| f.frame_count).collect();
+    assert_eq!(counts, (0..12).filter(|k| *k != 6).map(|k| 1 + 10 * k).collect::<Vec<u64>>());
+    let path = out.join(frames_file(Split::Train));
+    let mut worst = (0.0f64, 0.0f64);
+    for batch in tables::open_reader(&path, None).unwrap() {
+        for record in tables::frame_records(&path, &batch.unwrap()).unwrap() {
+            let n = video.taken[record.frame_index as usize].frame_count as usize - 1;
+            worst.0 = worst.0.max(record.position.distance_to(clip.poses[n].position));
+            worst.1 = worst.1.max((record.altitude_m - 80.0).abs());
+        }
+    }
+    eprintln!("clip on an AirData log: worst position error {:.3} m, worst height error {:.3} m", worst.0, worst.1);
+    assert!(worst.0 < 0.5 && worst.1 < 1.5, "{worst:?}");
+
+    // A log that never says when it records cannot place the clip: refused by name.
+    let silent = dir.path().join("silent.csv");
+    let without: String = std::fs::read_to_string(&log)
+        .unwrap()
+        .lines()
+        .map(|l| l.rsplit_once(',').unwrap().0.to_string() + "\n")
+        .collect();
+    std::fs::write(&silent, without).unwrap();
+    let refused = dir.path().join("refused");
+    let output = ingest(&[
+        "--video".as_ref(),
+        clip.video.as_os_str(),
+        "--log".as_ref(),
+        silent.as_os_str(),
+        "--map".as_ref(),
+        map_path.as_os_str(),
+        "--out".as_ref(),
+        refused.as_os_str(),
+    ]);
+    let err = String::from_utf8_lossy(&output.stderr).into_owned();
+    assert_eq!(output.status.code(), Some(2), "{err}");
+    assert!(err.contains("does not say when the camera recorded"), "{err}");
+    assert!(!refused.exists());
+}

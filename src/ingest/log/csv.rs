@@ -102,6 +102,18 @@ const YAW_NAMES: &[&str] = &[
 ];
 const PITCH_NAMES: &[&str] = &["gimbal_pitch", "gimbal.pitch", "pitch"];
 const FILE_NAMES: &[&str] = &["file", "filename", "file_name", "image", "frame", "frame_file"];
+/// Whether the camera records video at the row's time (AirData, DJI flight records).
+const RECORDING_NAMES: &[&str] = &["isvideo", "camera.isvideo", "is_video", "recording"];
+
+/// A flag cell: `1`/`0`, `true`/`false`, `yes`/`no` in any case; `None` for an empty cell.
+fn flag(text: &str, what: &str) -> Result<Option<bool>, String> {
+    match text.trim().to_ascii_lowercase().as_str() {
+        "" => Ok(None),
+        "1" | "true" | "yes" => Ok(Some(true)),
+        "0" | "false" | "no" => Ok(Some(false)),
+        other => Err(format!("{what} {other:?} is neither 1/true nor 0/false")),
+    }
+}
 
 /// A header cell: what it says (trimmed), its name (lower case, without the unit) and the unit
 /// written after it in parentheses or brackets (`height_above_takeoff(feet)`, `OSD.height [ft]`).
@@ -302,6 +314,7 @@ pub fn parse(text: &str, file: &str, options: &CsvOptions) -> Result<ParsedLog, 
     let yaw = find(&header, &options.yaw, YAW_NAMES, "yaw")?;
     let pitch = find(&header, &None, PITCH_NAMES, "pitch")?;
     let frame = find(&header, &options.file, FILE_NAMES, "frame file")?;
+    let recording = find(&header, &None, RECORDING_NAMES, "recording")?;
     for column in [yaw, pitch].into_iter().flatten() {
         check_degrees(&header[column])?;
     }
@@ -407,6 +420,7 @@ pub fn parse(text: &str, file: &str, options: &CsvOptions) -> Result<ParsedLog, 
                 yaw_deg: optional(yaw, "yaw")?,
                 pitch_deg: optional(pitch, "pitch")?,
                 frame: frame.map(get).filter(|f| !f.is_empty()).map(|f| FrameKey::File(f.to_string())),
+                recording: recording.map(|c| flag(get(c), &header[c].text)).transpose()?.flatten(),
                 ..LogRecord::at(line_number, Some(time_s), number(lat, "latitude")?, number(lon, "longitude")?)
             };
             Ok((record, airdata_offset))

@@ -54,6 +54,9 @@ pub struct LogRecord {
     /// Camera pitch, degrees (-90: straight down), when the log says.
     pub pitch_deg: Option<f64>,
     pub frame: Option<FrameKey>,
+    /// Whether the camera was recording video (AirData `isVideo`, DJI `CAMERA.isVideo`), when
+    /// the log says.
+    pub recording: Option<bool>,
 }
 
 /// A height above sea level and the tag it was read from (what a refusal names).
@@ -76,6 +79,7 @@ impl LogRecord {
             yaw_deg: None,
             pitch_deg: None,
             frame: None,
+            recording: None,
         }
     }
 }
