@@ -28,8 +28,8 @@ use uavnav::dataset::manifest::Manifest;
 use uavnav::dataset::{tables, FrameRecord, Source};
 use uavnav::geo::{MapPoint, OpenOptions, Orthophoto};
 use uavnav::validate::checks::pictures::{
-    compare, flight_frame_verdict, median, misplaced_limit_m, perturbed_poses, register, route_offset, route_verdict,
-    texture, Perturbation, Registration, RouteVerdict, Verdict,
+    compare, flight_frame_verdict, median, misplaced_limit_m, perturbed_poses, register_route, route_verdict, texture,
+    FlightView, Perturbation, RouteOffset, RouteVerdict, Verdict, MISPLACED_GAIN,
 };
 use uavnav::validate::Thumbnail;
 
@@ -74,9 +74,9 @@ impl Case {
 }
 
 /// A route under one case: its judged frames' own similarities, each perturbation's, the frames
-/// too plain to judge, its frames, its judged frames' registrations and the coarsest ground
-/// sampling of its frames.
-type RouteRun = (Vec<f64>, Vec<(Perturbation, Vec<f64>)>, usize, usize, Vec<Registration>, f64);
+/// too plain to judge, its frames, its registration offset and the ground sampling of its
+/// median frame.
+type RouteRun = (Vec<f64>, Vec<(Perturbation, Vec<f64>)>, usize, usize, Option<RouteOffset>, f64);
 
 fn percentile(values: &mut [f64], p: f64) -> f64 {
     values.sort_by(f64::total_cmp);
@@ -161,8 +161,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 let mut own = Vec::new();
                 let mut perturbed: Vec<(Perturbation, Vec<f64>)> = Vec::new();
                 let mut plain = 0;
-                let mut registrations = Vec::new();
-                let mut mpp = 0.0f64;
+                let mut pairs: Vec<(Thumbnail, Thumbnail, f64, f64)> = Vec::new();
                 for f in frames {
                     let truth = Pose { position: f.position, altitude_m: f.altitude_m, heading_deg: f.heading_deg };
                     let (taken, recorded) = case.poses(truth);
@@ -174,10 +173,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                         continue;
                     }
                     own.push(c.similarity);
-                    let (frame_mpp, width_m) =
-                        (camera.metres_per_pixel(recorded.altitude_m), camera.footprint_m(recorded.altitude_m).0);
-                    mpp = mpp.max(frame_mpp);
-                    registrations.extend(register(&photo, &view, recorded.heading_deg, frame_mpp, width_m));
+                    pairs.push((photo.clone(), view.clone(), recorded.heading_deg, recorded.altitude_m));
                     let poses = perturbed_poses(&camera, &recorded);
                     if perturbed.is_empty() {
                         perturbed = poses.iter().map(|(what, _)| (*what, Vec::new())).collect();
@@ -188,7 +184,22 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                         );
                     }
                 }
-                (own, perturbed, plain, frames.len(), registrations, mpp)
+                let views: Vec<FlightView> = pairs
+                    .iter()
+                    .map(|(picture, view, heading_deg, altitude)| FlightView {
+                        picture,
+                        view,
+                        heading_deg: *heading_deg,
+                        metres_per_pixel: camera.metres_per_pixel(*altitude),
+                    })
+                    .collect();
+                let altitudes: Vec<f64> = pairs.iter().map(|p| p.3).collect();
+                let altitude = median(&altitudes).unwrap_or(0.0);
+                let (_, offset) = register_route(
+                    &views,
+                    camera.footprint_m(altitude).0 / uavnav::adapter::homing::HomingOptions::default().cells_per_width,
+                );
+                (own, perturbed, plain, frames.len(), offset, camera.metres_per_pixel(altitude))
             })
             .collect();
         let mut frame_own: Vec<f64> = judged.iter().flat_map(|r| r.0.iter().copied()).collect();
@@ -205,9 +216,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let offsets: Vec<Option<(f64, bool)>> = judged
             .iter()
             .map(|r| {
-                let (east, north) = route_offset(&r.4, r.0.len())?;
-                let offset = east.hypot(north);
-                Some((offset, offset > misplaced_limit_m(r.5)))
+                let o = r.4?;
+                let offset = o.distance_m();
+                Some((offset, offset > misplaced_limit_m(r.5) && o.score - o.at_zero >= MISPLACED_GAIN))
             })
             .collect();
         let misplaced = offsets.iter().filter(|o| o.is_some_and(|(_, beyond)| beyond)).count();

@@ -28,10 +28,12 @@ page=$(set -e  # built first, so that a failing step publishes nothing
     echo "Each route of the sample is taken as one flight, its frames' photos rendered from the"
     echo "first map named and its poses recorded as the case says; \`fail\` counts the routes V011"
     echo "fails. 'best-own' is how far the best perturbed pose's median similarity beats the route's"
-    echo "own median. 'offset' is a route's median registration offset (where its photos match the map"
+    echo "own median. 'offset' is a route's registration offset (where its photos match the map"
     echo "best, from their recorded positions: the homing registration), p50 and p95 over routes;"
-    echo "'misplaced' counts the routes beyond V011's limit (the larger of 10 m and 6 frame pixels),"
-    echo "which fail whatever the perturbed poses say."
+    echo "'misplaced' counts the routes beyond V011's limit (the larger of 20 m and 6 frame pixels,"
+    echo "with the peak's mean NCC at least 0.02 above the recorded positions'), which fail whatever"
+    echo "the perturbed poses say. The registration is of the route's pictures together: the peak of"
+    echo "the mean of their NCC surfaces."
     echo
     echo "Another year's imagery over farmland (\`nd\`, 2015 photos, 2010 map):"
     echo

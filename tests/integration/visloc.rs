@@ -213,7 +213,7 @@ fn a_visloc_flight_folder_ingests_on_its_own_map_and_a_30_m_shift_is_reported() 
         report.lines().filter(|l| l.contains("V011") || l.contains("flight route")).collect::<Vec<_>>().join("\n")
     );
     assert_eq!(run.status.code(), Some(1), "{report}");
-    assert!(report.contains("of their recorded positions") && report.contains(" m S (bearing"), "{report}");
+    assert!(report.contains("of their recorded positions") && report.contains(" m S (bearing 180 deg)"), "{report}");
     let offsets = read_offsets(&registrations);
     let (east, north) = (median(offsets.iter().map(|o| o.0).collect()), median(offsets.iter().map(|o| o.1).collect()));
     eprintln!("shifted 30 m north: median registration {east:.1} m east, {north:.1} m north");
@@ -234,7 +234,8 @@ fn a_visloc_flight_folder_ingests_on_its_own_map_and_a_30_m_shift_is_reported() 
     assert!(!dir.path().join("no-corners").exists());
 }
 
-/// `(east_m, north_m)` of each registered frame of a `validate --registration` file.
+/// `(east_m, north_m)` of each registered frame of a `validate --registration` file (the
+/// route's own row, without a frame, left out).
 fn read_offsets(path: &Path) -> Vec<(f64, f64)> {
     let text = std::fs::read_to_string(path).unwrap();
     let mut lines = text.lines();
@@ -242,6 +243,9 @@ fn read_offsets(path: &Path) -> Vec<(f64, f64)> {
     lines
         .filter_map(|l| {
             let cells: Vec<&str> = l.split(',').collect();
+            if cells[1].is_empty() {
+                return None;
+            }
             Some((cells[3].parse().ok()?, cells[4].parse().ok()?))
         })
         .collect()

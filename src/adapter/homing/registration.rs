@@ -287,6 +287,23 @@ impl EndTarget {
     }
 
     fn locate_at(&self, view: &Grey, heading_deg: f64, metres_per_pixel: f64, factor: f64) -> Option<Fix> {
+        let surface = self.surface_of(view, heading_deg, metres_per_pixel)?;
+        let (offset, score, margin) = surface.peak(self.config.exclusion_cells)?;
+        if score < self.config.min_score || margin < self.config.min_margin {
+            return None;
+        }
+        Some(Fix { offset, score, margin, altitude_factor: factor })
+    }
+
+    /// The NCC of the current view (facing `heading_deg`, at `metres_per_pixel`) against the
+    /// end frame at every shift of the ground grid, before any threshold: what
+    /// [`EndTarget::locate`] finds its peak in, for callers that pool several views' evidence.
+    /// `None` when either view covers too little of the grid.
+    pub fn surface(&self, view: &RgbImage, heading_deg: f64, metres_per_pixel: f64) -> Option<Surface> {
+        self.surface_of(&smoothed_grey(view), heading_deg, metres_per_pixel)
+    }
+
+    fn surface_of(&self, view: &Grey, heading_deg: f64, metres_per_pixel: f64) -> Option<Surface> {
         let config = &self.config;
         let (n, side) = (config.cells, 2 * config.cells);
         let grid = ground_grid(view, heading_deg, metres_per_pixel, config);
@@ -320,7 +337,6 @@ impl EndTarget {
         let min_overlap = config.min_overlap * self.area.min(grid.area);
         // NCC at every shift with enough overlap; shifts are stored cyclically.
         let mut ncc = vec![f64::NEG_INFINITY; side * side];
-        let mut peak = (f64::NEG_INFINITY, 0usize);
         for k in 0..side * side {
             let overlap = f64::from(nm[k].re) * norm;
             if overlap < min_overlap {
@@ -336,8 +352,55 @@ impl EndTarget {
             if var1 <= 1e-6 * overlap || var2 <= 1e-6 * overlap {
                 continue;
             }
-            let value = (s12 - s1 * s2 / overlap) / (var1 * var2).sqrt();
-            ncc[k] = value;
+            ncc[k] = (s12 - s1 * s2 / overlap) / (var1 * var2).sqrt();
+        }
+        Some(Surface { ncc, side, cell_m: config.cell_m })
+    }
+}
+
+/// NCC at every shift of a ground grid (stored cyclically, `-inf` where the views overlap too
+/// little), or the mean of several views' surfaces.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Surface {
+    ncc: Vec<f64>,
+    side: usize,
+    cell_m: f64,
+}
+
+impl Surface {
+    /// The mean of `surfaces` (all of one grid) at every shift where at least `least` of them
+    /// are defined; `None` when there are none, or they are of different grids.
+    pub fn mean(surfaces: &[Surface], least: usize) -> Option<Surface> {
+        let first = surfaces.first()?;
+        if surfaces.iter().any(|s| s.side != first.side || s.cell_m != first.cell_m) {
+            return None;
+        }
+        let ncc = (0..first.ncc.len())
+            .map(|k| {
+                let values: Vec<f64> = surfaces.iter().map(|s| s.ncc[k]).filter(|v| v.is_finite()).collect();
+                if values.len() >= least.max(1) {
+                    values.iter().sum::<f64>() / values.len() as f64
+                } else {
+                    f64::NEG_INFINITY
+                }
+            })
+            .collect();
+        Some(Surface { ncc, side: first.side, cell_m: first.cell_m })
+    }
+
+    /// The NCC at no shift, when defined.
+    pub fn at_zero(&self) -> Option<f64> {
+        Some(self.ncc[0]).filter(|v| v.is_finite())
+    }
+
+    /// The peak: the end point's offset from the view centre (map metres, x east, y north,
+    /// refined to a fraction of a cell), its NCC, and its margin over the best shift more than
+    /// `exclusion_cells` away; `None` when no shift is defined.
+    pub fn peak(&self, exclusion_cells: usize) -> Option<((f64, f64), f64, f64)> {
+        let (side, n) = (self.side, self.side / 2);
+        let ncc = &self.ncc;
+        let mut peak = (f64::NEG_INFINITY, 0usize);
+        for (k, &value) in ncc.iter().enumerate() {
             if value > peak.0 {
                 peak = (value, k);
             }
@@ -348,7 +411,7 @@ impl EndTarget {
         let signed = |c: usize| if c >= n { c as i64 - side as i64 } else { c as i64 };
         let (py, px) = (peak.1 / side, peak.1 % side);
         let (sy, sx) = (signed(py), signed(px));
-        let ex = config.exclusion_cells as i64;
+        let ex = exclusion_cells as i64;
         let mut second = f64::NEG_INFINITY;
         for (k, &v) in ncc.iter().enumerate() {
             let (y, x) = (signed(k / side), signed(k % side));
@@ -357,9 +420,6 @@ impl EndTarget {
             }
         }
         let margin = if second.is_finite() { peak.0 - second } else { peak.0 };
-        if peak.0 < config.min_score || margin < config.min_margin {
-            return None;
-        }
         // Sub-cell peak: a parabola through the neighbours along each axis.
         let at = |y: i64, x: i64| {
             let (y, x) = (y.rem_euclid(side as i64) as usize, x.rem_euclid(side as i64) as usize);
@@ -376,7 +436,7 @@ impl EndTarget {
         let fy = sy as f64 + refine(at(sy - 1, sx), peak.0, at(sy + 1, sx));
         let fx = sx as f64 + refine(at(sy, sx - 1), peak.0, at(sy, sx + 1));
         // G_view(x + s) matches G_end(x): s = (end - centre) / cell, rows counting south.
-        Some(Fix { offset: (fx * config.cell_m, -fy * config.cell_m), score: peak.0, margin, altitude_factor: factor })
+        Some(((fx * self.cell_m, -fy * self.cell_m), peak.0, margin))
     }
 }
 

@@ -29,11 +29,14 @@
 //!   least [`BURIED_FLOOR`]. Such copies are counted in the check's line.
 //!
 //! A flight picture is also registered against the map around its recorded pose (the
-//! homing policy's ground-plane registration, [`register`]): the offset at which it matches
-//! the map best. A route whose pictures match, at their median offset, farther than
-//! [`misplaced_limit_m`] from their recorded positions fails, named with the offset and its
-//! direction (positions read from a GNSS that was off, or a map that is); `validate
-//! --registration FILE` writes every flight frame's offset as CSV.
+//! homing policy's ground-plane registration, [`register_route`]): the offset at which it
+//! matches the map best. A route's pictures are registered together, on the mean of their
+//! correlation surfaces (its GNSS error is the same at every frame, and frames too weak to place
+//! alone add up); a route whose pictures match farther than [`misplaced_limit_m`] from their
+//! recorded positions, by at least [`MISPLACED_GAIN`] of correlation, fails, named with the
+//! offset and its direction (positions read from a GNSS that was off, or a map that is).
+//! `validate --registration FILE` writes each route's offset and every flight frame's own (where
+//! it alone is a confident match) as CSV.
 //!
 //! All frames, or a seeded sample (`validate --sample N`).
 
@@ -43,7 +46,7 @@ use std::time::Instant;
 use rayon::prelude::*;
 
 use super::need;
-use crate::adapter::homing::registration::{EndTarget, HomingConfig};
+use crate::adapter::homing::registration::{EndTarget, HomingConfig, Surface};
 use crate::augment::Augmentation;
 use crate::camera::{Camera, Pose, Renderer};
 use crate::dataset::manifest::sha256_file;
@@ -93,9 +96,12 @@ pub const ROUTE_MARGIN: f64 = 0.02;
 /// the better median). Correct routes of `nd`'s 2015 imagery against its 2010 map had views
 /// a quarter higher ahead by up to 0.09 at medians near 0.3 (where fields changed crops).
 pub const ROUTE_NOISE_MARGIN: f64 = 0.1;
-/// The least offset at which a flight route's pictures are misplaced, metres (a GNSS fix is
-/// good to a few metres; the registration to about a thumbnail pixel).
-pub const MISPLACED_MIN_M: f64 = 10.0;
+/// The least offset at which a flight route's pictures are misplaced, metres. A GNSS fix is good
+/// to a few metres, but orthophotos are not: over `nd`, photos of the 2015 imagery registered
+/// on the 2010 map sit a median 5 m and at the 95th percentile 16 m from their true positions
+/// (docs/results/v011-flights.md), so a route is called misplaced from 20 m (UAV-VisLoc's
+/// users report 24-48 m).
+pub const MISPLACED_MIN_M: f64 = 20.0;
 /// ... and, at coarse ground sampling, the least offset in frame pixels.
 pub const MISPLACED_PIXELS: f64 = 6.0;
 
@@ -127,37 +133,73 @@ fn grey_image(thumbnail: &Thumbnail) -> Option<image::RgbImage> {
     image::RgbImage::from_raw(thumbnail.width, thumbnail.height, rgb)
 }
 
-/// Registers a flight picture's thumbnail against the thumbnail of the map's view at its
-/// recorded pose (both facing `heading_deg`, frames of `metres_per_pixel` and `width_m`
-/// across): where the picture matches the map, relative to the recorded position; `None`
-/// when no shift is a confident match (the homing policy's thresholds).
-pub fn register(
-    picture: &Thumbnail,
-    view: &Thumbnail,
-    heading_deg: f64,
-    metres_per_pixel: f64,
-    width_m: f64,
-) -> Option<Registration> {
-    let defaults = crate::adapter::homing::HomingOptions::default();
-    let config =
-        HomingConfig { cell_m: width_m / defaults.cells_per_width, altitude_factors: &[1.0], ..defaults.registration };
-    let thumb_mpp = metres_per_pixel * f64::from(crate::validate::THUMBNAIL_FACTOR);
-    let target = EndTarget::new(&grey_image(view)?, heading_deg, thumb_mpp, config);
-    // The fix is the recorded position's offset from where the picture was taken.
-    let fix = target.locate(&grey_image(picture)?, heading_deg, thumb_mpp)?;
-    Some(Registration { east_m: -fix.offset.0, north_m: -fix.offset.1, score: fix.score })
+/// The least gain of a route's registration peak over its pictures' match at their recorded
+/// positions (mean NCC) for the peak to say they are elsewhere: below it, the pictures match the
+/// map about as well everywhere near (plain fields, haze) and the peak is chance.
+pub const MISPLACED_GAIN: f64 = 0.02;
+
+/// A flight picture with the map's view at its recorded pose, as the registration takes them.
+pub struct FlightView<'a> {
+    pub picture: &'a Thumbnail,
+    pub view: &'a Thumbnail,
+    /// Both face it, degrees counter-clockwise from east.
+    pub heading_deg: f64,
+    /// Of the frame (not the thumbnail).
+    pub metres_per_pixel: f64,
 }
 
-/// The median east and north offsets of a route's registrations, when at least three of its
-/// `judged` frames and at least half of them registered.
-pub fn route_offset(registrations: &[Registration], judged: usize) -> Option<(f64, f64)> {
-    let n = registrations.len();
-    if n < 3 || 2 * n < judged {
-        return None;
+/// Where a route's pictures, together, match the map best relative to their recorded positions:
+/// the peak of the mean of their NCC surfaces (a route's GNSS error is the same at every frame,
+/// so frames too weak alone add up).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RouteOffset {
+    pub east_m: f64,
+    pub north_m: f64,
+    /// Mean NCC at the peak, and at the recorded positions (no shift).
+    pub score: f64,
+    pub at_zero: f64,
+}
+
+impl RouteOffset {
+    pub fn distance_m(&self) -> f64 {
+        self.east_m.hypot(self.north_m)
     }
-    let east: Vec<f64> = registrations.iter().map(|r| r.east_m).collect();
-    let north: Vec<f64> = registrations.iter().map(|r| r.north_m).collect();
-    Some((median(&east)?, median(&north)?))
+}
+
+/// Registers a route's pictures against the map's views at their recorded poses, on ground grids
+/// of `cell_m` metres (the homing policy's registration, at thumbnail scale and one altitude):
+/// each picture's own offset when it alone is a confident match, and the route's offset from the
+/// mean of their surfaces (where at least half of them overlap), when there is one.
+pub fn register_route(frames: &[FlightView], cell_m: f64) -> (Vec<Option<Registration>>, Option<RouteOffset>) {
+    let defaults = crate::adapter::homing::HomingOptions::default();
+    let config = HomingConfig { cell_m, altitude_factors: &[1.0], ..defaults.registration };
+    let thumb = f64::from(crate::validate::THUMBNAIL_FACTOR);
+    let surfaces: Vec<Option<Surface>> = frames
+        .iter()
+        .map(|f| {
+            let mpp = f.metres_per_pixel * thumb;
+            let target = EndTarget::new(&grey_image(f.view)?, f.heading_deg, mpp, config);
+            target.surface(&grey_image(f.picture)?, f.heading_deg, mpp)
+        })
+        .collect();
+    // A surface's peak is the recorded position's offset from where the picture was taken.
+    let own = surfaces
+        .iter()
+        .map(|surface| {
+            let (offset, score, margin) = surface.as_ref()?.peak(config.exclusion_cells)?;
+            (score >= config.min_score && margin >= config.min_margin).then_some(Registration {
+                east_m: -offset.0,
+                north_m: -offset.1,
+                score,
+            })
+        })
+        .collect();
+    let defined: Vec<Surface> = surfaces.into_iter().flatten().collect();
+    let route = Surface::mean(&defined, frames.len().div_ceil(2)).and_then(|mean| {
+        let (offset, score, _) = mean.peak(config.exclusion_cells)?;
+        Some(RouteOffset { east_m: -offset.0, north_m: -offset.1, score, at_zero: mean.at_zero()? })
+    });
+    (own, route)
 }
 
 /// The compass point of an offset east and north (`N`, `NNE`, ...), and its bearing, degrees.
@@ -217,9 +259,8 @@ struct Compared {
     perturbed: Vec<(Perturbation, Option<f64>)>,
     /// The picture's own texture ([`texture`]).
     texture: f64,
-    /// Flight frames with texture enough: the registration against the map (`None`: none
-    /// confident).
-    registration: Option<Registration>,
+    /// Flight frames: the map's view at the recorded pose, for the registration.
+    view: Option<Thumbnail>,
 }
 
 /// A pose near a flight frame's recorded one, as a wrong ingest would have recorded it.
@@ -424,16 +465,6 @@ impl Check for PicturesMatchPoses {
                 let own_view = view(f);
                 let own = own_view.as_ref().and_then(|v| compare(&picture.grey, &v.grey));
                 let picture_texture = texture(&picture.grey);
-                let registration = match (f.source, &own_view) {
-                    (Source::Flight, Some(v)) if picture_texture >= PLAIN_TEXTURE => register(
-                        picture,
-                        v,
-                        f.heading_deg,
-                        camera.metres_per_pixel(f.altitude_m),
-                        camera.footprint_m(f.altitude_m).0,
-                    ),
-                    _ => None,
-                };
                 let best_neighbour = [f.frame_index - 1, f.frame_index + 1]
                     .iter()
                     .filter_map(|index| by_position.get(&(f.route_id, *index)))
@@ -455,7 +486,8 @@ impl Check for PicturesMatchPoses {
                     }
                     Source::Rendered => Vec::new(),
                 };
-                (i, Compared { own, best_neighbour, perturbed, texture: picture_texture, registration })
+                let view = if f.source == Source::Flight { own_view } else { None };
+                (i, Compared { own, best_neighbour, perturbed, texture: picture_texture, view })
             })
             .collect();
         let seconds = started.elapsed().as_secs_f64();
@@ -466,10 +498,9 @@ impl Check for PicturesMatchPoses {
         // Flight routes: their judged frames' own similarities and each perturbation's.
         type RouteSimilarities = (Vec<f64>, Vec<(Perturbation, Vec<f64>)>);
         let mut flight_routes: BTreeMap<i32, RouteSimilarities> = BTreeMap::new();
-        // Flight routes: their judged frames' registrations (frame index, registration), and
-        // their frames' ground sampling.
-        let mut registrations: BTreeMap<i32, (Vec<(i32, Registration)>, f64)> = BTreeMap::new();
-        for (i, c) in &compared {
+        // Flight routes: their judged frames (index into `compared`).
+        let mut judged_frames: BTreeMap<i32, Vec<usize>> = BTreeMap::new();
+        for (k, (i, c)) in compared.iter().enumerate() {
             let f = &frames[*i];
             let Some(own) = c.own else {
                 flat += 1;
@@ -502,9 +533,7 @@ impl Check for PicturesMatchPoses {
                         for ((_, values), (_, value)) in perturbed.iter_mut().zip(&c.perturbed) {
                             values.extend(*value);
                         }
-                        let (registered, mpp) = registrations.entry(f.route_id).or_insert((Vec::new(), 0.0));
-                        registered.extend(c.registration.map(|r| (f.frame_index, r)));
-                        *mpp = mpp.max(camera.metres_per_pixel(f.altitude_m));
+                        judged_frames.entry(f.route_id).or_default().push(k);
                     }
                     verdict
                 }
@@ -545,32 +574,54 @@ impl Check for PicturesMatchPoses {
                 )),
             }
         }
-        let mut route_offsets: Vec<(i32, f64)> = Vec::new();
-        for (route_id, (owns, _)) in &flight_routes {
-            let Some((registered, mpp)) = registrations.get(route_id) else { continue };
-            let regs: Vec<Registration> = registered.iter().map(|(_, r)| *r).collect();
-            let Some((east, north)) = route_offset(&regs, owns.len()) else { continue };
-            let offset = east.hypot(north);
-            route_offsets.push((*route_id, offset));
-            let limit = misplaced_limit_m(*mpp);
-            if offset > limit {
-                let (point, bearing) = compass(east, north);
-                let (far_index, far) = registered
+        // Each flight route's registration: (route, its frames' registrations, its offset).
+        type Registered = (i32, Vec<(usize, Option<Registration>)>, Option<RouteOffset>, f64);
+        let registered: Vec<Registered> = judged_frames
+            .par_iter()
+            .map(|(route_id, members)| {
+                let (indices, views): (Vec<usize>, Vec<FlightView>) = members
                     .iter()
-                    .max_by(|a, b| a.1.distance_m().total_cmp(&b.1.distance_m()))
-                    .map(|(i, r)| (*i, r.distance_m()))
-                    .unwrap_or((0, offset));
+                    .filter_map(|&k| {
+                        let (i, c) = &compared[k];
+                        let f = &frames[*i];
+                        let view = FlightView {
+                            picture: thumbnails[*i].as_ref()?,
+                            view: c.view.as_ref()?,
+                            heading_deg: f.heading_deg,
+                            metres_per_pixel: camera.metres_per_pixel(f.altitude_m),
+                        };
+                        Some((*i, view))
+                    })
+                    .unzip();
+                let altitudes: Vec<f64> = indices.iter().map(|i| frames[*i].altitude_m).collect();
+                let altitude = median(&altitudes).unwrap_or(0.0);
+                let cells_per_width = crate::adapter::homing::HomingOptions::default().cells_per_width;
+                let (own, offset) = register_route(&views, camera.footprint_m(altitude).0 / cells_per_width);
+                let per_frame = indices.into_iter().zip(own).collect();
+                (*route_id, per_frame, offset, camera.metres_per_pixel(altitude))
+            })
+            .collect();
+        let mut route_offsets: Vec<(i32, f64)> = Vec::new();
+        for (route_id, per_frame, offset, mpp) in &registered {
+            let Some(offset) = offset else { continue };
+            let distance = offset.distance_m();
+            route_offsets.push((*route_id, distance));
+            let limit = misplaced_limit_m(*mpp);
+            if distance > limit && offset.score - offset.at_zero >= MISPLACED_GAIN {
+                let (point, bearing) = compass(offset.east_m, offset.north_m);
+                let alone = per_frame.iter().filter(|(_, r)| r.is_some()).count();
                 offenders.push(format!(
-                    "flight route {route_id}: its pictures match the map {offset:.1} m {point} (bearing {bearing:.0} deg) \
-                     of their recorded positions (median over {} registered of {} frames; farthest {far:.1} m, frame \
-                     {far_index}), beyond {limit:.0} m: its positions (or its map) are off",
-                    regs.len(),
-                    owns.len()
+                    "flight route {route_id}: its pictures match the map {distance:.1} m {point} (bearing {bearing:.0} deg) \
+                     of their recorded positions (mean NCC {:.3} there, {:.3} at their positions, over {} pictures; {alone} \
+                     of them place themselves alone), beyond {limit:.0} m: its positions (or its map) are off",
+                    offset.score,
+                    offset.at_zero,
+                    per_frame.len()
                 ));
             }
         }
         if let Some(path) = &context.options.registration {
-            if let Err(e) = write_registrations(path, frames, &compared) {
+            if let Err(e) = write_registrations(path, frames, &registered) {
                 offenders.push(format!("{}: the registrations could not be written: {e}", path.display()));
             }
         }
@@ -611,35 +662,37 @@ impl Check for PicturesMatchPoses {
     }
 }
 
-/// Every compared flight frame's registration, as CSV, written through a temporary file.
+/// Every judged flight frame's registration, and each route's, as CSV (a route's row has no
+/// frame), written through a temporary file.
 fn write_registrations(
     path: &std::path::Path,
     frames: &[FrameRecord],
-    compared: &[(usize, Compared)],
+    registered: &[(i32, Vec<(usize, Option<Registration>)>, Option<RouteOffset>, f64)],
 ) -> std::io::Result<()> {
     use std::fmt::Write as _;
     let mut text = String::from("route_id,frame_index,frame_id,east_m,north_m,offset_m,score\n");
-    let mut rows: Vec<(&FrameRecord, Option<Registration>)> = compared
-        .iter()
-        .filter(|(i, _)| frames[*i].source == Source::Flight)
-        .map(|(i, c)| (&frames[*i], c.registration))
-        .collect();
-    rows.sort_by_key(|(f, _)| (f.route_id, f.frame_index, f.frame_id));
-    for (f, r) in rows {
-        let _ = match r {
-            Some(r) => writeln!(
-                text,
-                "{},{},{},{:.2},{:.2},{:.2},{:.3}",
-                f.route_id,
-                f.frame_index,
-                f.frame_id,
-                r.east_m,
-                r.north_m,
-                r.distance_m(),
-                r.score
-            ),
-            None => writeln!(text, "{},{},{},,,,", f.route_id, f.frame_index, f.frame_id),
-        };
+    for (route_id, per_frame, offset, _) in registered {
+        if let Some(o) = offset {
+            let _ =
+                writeln!(text, "{route_id},,,{:.2},{:.2},{:.2},{:.3}", o.east_m, o.north_m, o.distance_m(), o.score);
+        }
+        for (i, r) in per_frame {
+            let f = &frames[*i];
+            let _ = match r {
+                Some(r) => writeln!(
+                    text,
+                    "{},{},{},{:.2},{:.2},{:.2},{:.3}",
+                    f.route_id,
+                    f.frame_index,
+                    f.frame_id,
+                    r.east_m,
+                    r.north_m,
+                    r.distance_m(),
+                    r.score
+                ),
+                None => writeln!(text, "{},{},{},,,,", f.route_id, f.frame_index, f.frame_id),
+            };
+        }
     }
     let name = path.file_name().map_or("registrations".into(), |n| n.to_string_lossy().into_owned());
     let temporary = path.with_file_name(format!(".{name}.{}.tmp", std::process::id()));
