@@ -19,6 +19,28 @@ fn ingest(args: &[&std::ffi::OsStr]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_uavnav")).arg("ingest").args(args).output().unwrap()
 }
 
+/// `uavnav ingest --video VIDEO [--log LOG] --every-s 1 --map MAP --out OUT`.
+fn ingest_clip(
+    video: &std::path::Path,
+    log: Option<&std::path::Path>,
+    map: &std::path::Path,
+    out: &std::path::Path,
+) -> Output {
+    let mut args: Vec<&std::ffi::OsStr> = vec!["--video".as_ref(), video.as_os_str()];
+    if let Some(log) = log {
+        args.extend(["--log".as_ref(), log.as_os_str()]);
+    }
+    args.extend([
+        "--every-s".as_ref(),
+        "1".as_ref(),
+        "--map".as_ref(),
+        map.as_os_str(),
+        "--out".as_ref(),
+        out.as_os_str(),
+    ]);
+    ingest(&args)
+}
+
 /// Mean absolute difference of two RGB images of one size.
 fn difference(a: &RgbImage, b: &RgbImage) -> f64 {
     let sum: u64 = a.as_raw().iter().zip(b.as_raw()).map(|(x, y)| u64::from(x.abs_diff(*y))).sum();
@@ -50,16 +72,7 @@ fn a_rendered_clip_ingests_with_every_frame_at_its_true_position() {
     std::fs::write(&clip.track, blocks.join("\n\n") + "\n\n").unwrap();
 
     let out = dir.path().join("d");
-    let output = ingest(&[
-        "--video".as_ref(),
-        clip.video.as_os_str(),
-        "--every-s".as_ref(),
-        "1".as_ref(),
-        "--map".as_ref(),
-        map_path.as_os_str(),
-        "--out".as_ref(),
-        out.as_os_str(),
-    ]);
+    let output = ingest_clip(&clip.video, None, &map_path, &out);
     let text = String::from_utf8_lossy(&output.stdout).into_owned();
     assert!(output.status.success(), "{text}\n{}", String::from_utf8_lossy(&output.stderr));
     assert!(
@@ -185,18 +198,7 @@ fn a_clip_is_placed_on_a_csv_log_by_the_rows_that_say_the_camera_recorded() {
     let log = dir.path().join("airdata.csv");
     std::fs::write(&log, airdata_log(&map, &clip, 5.0)).unwrap();
     let out = dir.path().join("d");
-    let output = ingest(&[
-        "--video".as_ref(),
-        clip.video.as_os_str(),
-        "--log".as_ref(),
-        log.as_os_str(),
-        "--every-s".as_ref(),
-        "1".as_ref(),
-        "--map".as_ref(),
-        map_path.as_os_str(),
-        "--out".as_ref(),
-        out.as_os_str(),
-    ]);
+    let output = ingest_clip(&clip.video, Some(&log), &map_path, &out);
     let text = String::from_utf8_lossy(&output.stdout).into_owned();
     assert!(output.status.success(), "{text}\n{}", String::from_utf8_lossy(&output.stderr));
     eprintln!("{text}");
@@ -230,16 +232,7 @@ fn a_clip_is_placed_on_a_csv_log_by_the_rows_that_say_the_camera_recorded() {
         .collect();
     std::fs::write(&silent, without).unwrap();
     let refused = dir.path().join("refused");
-    let output = ingest(&[
-        "--video".as_ref(),
-        clip.video.as_os_str(),
-        "--log".as_ref(),
-        silent.as_os_str(),
-        "--map".as_ref(),
-        map_path.as_os_str(),
-        "--out".as_ref(),
-        refused.as_os_str(),
-    ]);
+    let output = ingest_clip(&clip.video, Some(&silent), &map_path, &refused);
     let err = String::from_utf8_lossy(&output.stderr).into_owned();
     assert_eq!(output.status.code(), Some(2), "{err}");
     assert!(err.contains("does not say when the camera recorded"), "{err}");
