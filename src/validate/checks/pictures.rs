@@ -574,9 +574,8 @@ impl Check for PicturesMatchPoses {
                 )),
             }
         }
-        // Each flight route's registration: (route, its frames' registrations, its offset).
-        type Registered = (i32, Vec<(usize, Option<Registration>)>, Option<RouteOffset>, f64);
-        let registered: Vec<Registered> = judged_frames
+        // Each flight route's registration.
+        let registered: Vec<RoutePlacement> = judged_frames
             .par_iter()
             .map(|(route_id, members)| {
                 let (indices, views): (Vec<usize>, Vec<FlightView>) = members
@@ -598,11 +597,16 @@ impl Check for PicturesMatchPoses {
                 let cells_per_width = crate::adapter::homing::HomingOptions::default().cells_per_width;
                 let (own, offset) = register_route(&views, camera.footprint_m(altitude).0 / cells_per_width);
                 let per_frame = indices.into_iter().zip(own).collect();
-                (*route_id, per_frame, offset, camera.metres_per_pixel(altitude))
+                RoutePlacement {
+                    route_id: *route_id,
+                    frames: per_frame,
+                    offset,
+                    metres_per_pixel: camera.metres_per_pixel(altitude),
+                }
             })
             .collect();
         let mut route_offsets: Vec<(i32, f64)> = Vec::new();
-        for (route_id, per_frame, offset, mpp) in &registered {
+        for RoutePlacement { route_id, frames: per_frame, offset, metres_per_pixel: mpp } in &registered {
             let Some(offset) = offset else { continue };
             let distance = offset.distance_m();
             route_offsets.push((*route_id, distance));
@@ -662,16 +666,26 @@ impl Check for PicturesMatchPoses {
     }
 }
 
+/// A flight route's registration, as V011 judges and writes it.
+struct RoutePlacement {
+    route_id: i32,
+    /// Its judged frames (index into the frames) with their own registrations.
+    frames: Vec<(usize, Option<Registration>)>,
+    offset: Option<RouteOffset>,
+    /// Of its median frame.
+    metres_per_pixel: f64,
+}
+
 /// Every judged flight frame's registration, and each route's, as CSV (a route's row has no
 /// frame), written through a temporary file.
 fn write_registrations(
     path: &std::path::Path,
     frames: &[FrameRecord],
-    registered: &[(i32, Vec<(usize, Option<Registration>)>, Option<RouteOffset>, f64)],
+    registered: &[RoutePlacement],
 ) -> std::io::Result<()> {
     use std::fmt::Write as _;
     let mut text = String::from("route_id,frame_index,frame_id,east_m,north_m,offset_m,score\n");
-    for (route_id, per_frame, offset, _) in registered {
+    for RoutePlacement { route_id, frames: per_frame, offset, .. } in registered {
         if let Some(o) = offset {
             let _ =
                 writeln!(text, "{route_id},,,{:.2},{:.2},{:.2},{:.3}", o.east_m, o.north_m, o.distance_m(), o.score);
