@@ -13,8 +13,8 @@ use std::path::Path;
 use std::time::Instant;
 
 use rand::Rng;
-use uavnav::adapter::homing::registration::{EndTarget, HomingConfig};
 use uavnav::augment::Effect;
+use uavnav::camera::registration::{EndTarget, HomingConfig};
 use uavnav::camera::Pose;
 use uavnav::dataset::Split;
 use uavnav::geo::MapPoint;

@@ -197,7 +197,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 let altitude = median(&altitudes).unwrap_or(0.0);
                 let (_, offset) = register_route(
                     &views,
-                    camera.footprint_m(altitude).0 / uavnav::adapter::homing::HomingOptions::default().cells_per_width,
+                    camera.footprint_m(altitude).0 / uavnav::camera::registration::CELLS_PER_WIDTH,
                 );
                 (own, perturbed, plain, frames.len(), offset, camera.metres_per_pixel(altitude))
             })

@@ -5,7 +5,7 @@
 //!
 //! At each step the position estimate is carried by the commanded move. The current view is
 //! then registered against the train frame nearest to the estimate (the ground-plane
-//! registration of end-frame homing, [`super::homing::registration`]), which gives where
+//! registration of end-frame homing, [`crate::camera::registration`]), which gives where
 //! that frame's centre lies from the view's, so where the view was taken. A fix is believed
 //! as homing believes one: it must lie within a gate of the estimate that widens with every
 //! step since the last accepted fix (the wind can have carried the UAV that far), and either
@@ -21,9 +21,9 @@ use indicatif::ProgressBar;
 use rayon::prelude::*;
 
 use super::builtin::DeadReckoning;
-use super::homing::registration::{EndTarget, HomingConfig};
 use super::{Answer, Briefing, Needs, Observation, Policy, PolicyError, PolicyFactory, SeenFrame, Track};
 use crate::augment::Augmentation;
+use crate::camera::registration::{EndTarget, HomingConfig};
 use crate::camera::Camera;
 use crate::dataset::{frames_file, tables, DatasetError, Split};
 use crate::geo::MapPoint;
@@ -317,8 +317,8 @@ mod tests {
     use image::RgbImage;
 
     use super::*;
-    use crate::adapter::homing::registration::tests::texture_map;
     use crate::adapter::{steer_along, Coordinates};
+    use crate::camera::registration::tests::texture_map;
     use crate::camera::{Pose, Renderer};
     use crate::route::Polyline;
 

@@ -17,6 +17,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::geo::{Affine, Georef, MapPoint, Orthophoto, Pixels, Window};
 
+pub mod registration;
 mod tiles;
 
 /// Errors of rendering a view.

@@ -6,6 +6,13 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+/// Whether `folder` is laid out as UAV-VisLoc lays out a flight: a table named after the folder
+/// (`03/03.csv`) and a `drone/` folder of photos.
+pub fn is_visloc_flight(folder: &Path) -> bool {
+    let Some(name) = folder.file_name().and_then(|n| n.to_str()) else { return false };
+    folder.is_dir() && folder.join(format!("{name}.csv")).is_file() && folder.join("drone").is_dir()
+}
+
 /// Log formats.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -22,7 +29,7 @@ impl LogFormat {
     /// From the path: a folder laid out as UAV-VisLoc lays out a flight is one, another folder
     /// is a geotagged JPEG folder, `.srt` a DJI subtitle track, anything else CSV.
     pub fn detect(path: &Path) -> LogFormat {
-        if crate::ingest::log::visloc::Flight::of(path).is_some() {
+        if is_visloc_flight(path) {
             return LogFormat::VisLoc;
         }
         if path.is_dir() {

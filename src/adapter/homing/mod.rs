@@ -10,10 +10,10 @@
 //! their commanded headings and dead-reckoned positions, the end frame, the route), so it can
 //! wrap built-in and external policies alike, and results name it (`MODEL+homing`).
 
-pub mod registration;
+pub use crate::camera::registration;
 
-use self::registration::{EndTarget, HomingConfig};
 use super::{Answer, Briefing, Needs, Observation, Policy, PolicyError, PolicyFactory, Track};
+use crate::camera::registration::{EndTarget, HomingConfig, CELLS_PER_WIDTH};
 use crate::geo::MapPoint;
 
 /// When homing looks and what it trusts. Distances given in footprint widths scale with the
@@ -41,7 +41,7 @@ impl Default for HomingOptions {
             trigger_widths: 0.9,
             agree_m: 25.0,
             max_drift_widths: 0.52,
-            cells_per_width: 112.0,
+            cells_per_width: CELLS_PER_WIDTH,
             registration: HomingConfig::default(),
         }
     }

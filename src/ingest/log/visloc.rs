@@ -50,12 +50,12 @@ impl Flight {
     /// The flight in `folder`, if the folder is laid out as UAV-VisLoc lays one out (a table
     /// named after the folder and a `drone/` folder of photos).
     pub fn of(folder: &Path) -> Option<Flight> {
+        if !crate::dataset::provenance::is_visloc_flight(folder) {
+            return None;
+        }
         let name = folder.file_name()?.to_str()?.to_string();
         let table = folder.join(format!("{name}.csv"));
         let photos = folder.join("drone");
-        if !(folder.is_dir() && table.is_file() && photos.is_dir()) {
-            return None;
-        }
         let map = ["tif", "TIF", "tiff"]
             .iter()
             .map(|ext| folder.join(format!("satellite{name}.{ext}")))

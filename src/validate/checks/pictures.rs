@@ -46,8 +46,8 @@ use std::time::Instant;
 use rayon::prelude::*;
 
 use super::need;
-use crate::adapter::homing::registration::{EndTarget, HomingConfig, Surface};
 use crate::augment::Augmentation;
+use crate::camera::registration::{EndTarget, HomingConfig, Surface, CELLS_PER_WIDTH};
 use crate::camera::{Camera, Pose, Renderer};
 use crate::dataset::manifest::sha256_file;
 use crate::dataset::{FrameRecord, Source};
@@ -171,8 +171,7 @@ impl RouteOffset {
 /// each picture's own offset when it alone is a confident match, and the route's offset from the
 /// mean of their surfaces (where at least half of them overlap), when there is one.
 pub fn register_route(frames: &[FlightView], cell_m: f64) -> (Vec<Option<Registration>>, Option<RouteOffset>) {
-    let defaults = crate::adapter::homing::HomingOptions::default();
-    let config = HomingConfig { cell_m, altitude_factors: &[1.0], ..defaults.registration };
+    let config = HomingConfig { cell_m, altitude_factors: &[1.0], ..HomingConfig::default() };
     let thumb = f64::from(crate::validate::THUMBNAIL_FACTOR);
     let surfaces: Vec<Option<Surface>> = frames
         .iter()
@@ -594,8 +593,7 @@ impl Check for PicturesMatchPoses {
                     .unzip();
                 let altitudes: Vec<f64> = indices.iter().map(|i| frames[*i].altitude_m).collect();
                 let altitude = median(&altitudes).unwrap_or(0.0);
-                let cells_per_width = crate::adapter::homing::HomingOptions::default().cells_per_width;
-                let (own, offset) = register_route(&views, camera.footprint_m(altitude).0 / cells_per_width);
+                let (own, offset) = register_route(&views, camera.footprint_m(altitude).0 / CELLS_PER_WIDTH);
                 let per_frame = indices.into_iter().zip(own).collect();
                 RoutePlacement {
                     route_id: *route_id,

@@ -18,6 +18,10 @@ use image::RgbImage;
 use rustfft::num_complex::Complex;
 use rustfft::{Fft, FftPlanner};
 
+/// Grid cells per footprint width the homing policy and V011 use: the grid then holds the
+/// footprint at any heading and a cell spans about three pixels.
+pub const CELLS_PER_WIDTH: f64 = 112.0;
+
 /// How the views are compared.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct HomingConfig {
