@@ -243,6 +243,25 @@ fn split_spectra(z: &[Complex<f32>], side: usize) -> (Vec<Complex<f32>>, Vec<Com
     (a, b)
 }
 
+/// A grid's spectra at the padded size (twice the grid's side): of `m + i f m` packed in one
+/// transform, and of `f^2 m`.
+fn spectra(grid: &Grid, n: usize, fft: &dyn Fft<f32>) -> (Vec<Complex<f32>>, Vec<Complex<f32>>) {
+    let side = 2 * n;
+    let mut column = Vec::new();
+    let mut z = vec![Complex::new(0.0, 0.0); side * side];
+    let mut q = vec![Complex::new(0.0, 0.0); side * side];
+    for i in 0..n {
+        for j in 0..n {
+            let (f, m) = (grid.values[i * n + j], grid.mask[i * n + j]);
+            z[i * side + j] = Complex::new(m, f * m);
+            q[i * side + j] = Complex::new(f * f * m, 0.0);
+        }
+    }
+    fft2(&mut z, side, fft, &mut column);
+    fft2(&mut q, side, fft, &mut column);
+    (z, q)
+}
+
 impl EndTarget {
     /// Prepares the end frame, seen facing `heading_deg` at `metres_per_pixel`.
     pub fn new(end_frame: &RgbImage, heading_deg: f64, metres_per_pixel: f64, config: HomingConfig) -> EndTarget {
@@ -251,19 +270,7 @@ impl EndTarget {
         let fft = planner.plan_fft_forward(side);
         let ifft = planner.plan_fft_inverse(side);
         let grid = ground_grid(&smoothed_grey(end_frame), heading_deg, metres_per_pixel, &config);
-        let n = config.cells;
-        let mut column = Vec::new();
-        let mut z = vec![Complex::new(0.0, 0.0); side * side];
-        let mut q = vec![Complex::new(0.0, 0.0); side * side];
-        for i in 0..n {
-            for j in 0..n {
-                let (f, m) = (grid.values[i * n + j], grid.mask[i * n + j]);
-                z[i * side + j] = Complex::new(m, f * m);
-                q[i * side + j] = Complex::new(f * f * m, 0.0);
-            }
-        }
-        fft2(&mut z, side, fft.as_ref(), &mut column);
-        fft2(&mut q, side, fft.as_ref(), &mut column);
+        let (z, q) = spectra(&grid, config.cells, fft.as_ref());
         let (m1, f1) = split_spectra(&z, side);
         let conj = |v: Vec<Complex<f32>>| v.into_iter().map(|c| c.conj()).collect::<Vec<_>>();
         EndTarget { config, fft, ifft, m1: conj(m1), f1: conj(f1), q1: conj(q), area: grid.area }
@@ -315,17 +322,7 @@ impl EndTarget {
             return None;
         }
         let mut column = Vec::new();
-        let mut z = vec![Complex::new(0.0, 0.0); side * side];
-        let mut q2 = vec![Complex::new(0.0, 0.0); side * side];
-        for i in 0..n {
-            for j in 0..n {
-                let (f, m) = (grid.values[i * n + j], grid.mask[i * n + j]);
-                z[i * side + j] = Complex::new(m, f * m);
-                q2[i * side + j] = Complex::new(f * f * m, 0.0);
-            }
-        }
-        fft2(&mut z, side, self.fft.as_ref(), &mut column);
-        fft2(&mut q2, side, self.fft.as_ref(), &mut column);
+        let (z, q2) = spectra(&grid, n, self.fft.as_ref());
         let (m2, f2) = split_spectra(&z, side);
         let i = Complex::new(0.0f32, 1.0);
         // Correlations C[a, b](s) = sum_x a(x) b(x + s) = IFFT(conj(A) B), two per transform.
@@ -379,15 +376,17 @@ impl Surface {
         if surfaces.iter().any(|s| s.side != first.side || s.cell_m != first.cell_m) {
             return None;
         }
-        let ncc = (0..first.ncc.len())
-            .map(|k| {
-                let values: Vec<f64> = surfaces.iter().map(|s| s.ncc[k]).filter(|v| v.is_finite()).collect();
-                if values.len() >= least.max(1) {
-                    values.iter().sum::<f64>() / values.len() as f64
-                } else {
-                    f64::NEG_INFINITY
-                }
-            })
+        let (mut sum, mut count) = (vec![0.0f64; first.ncc.len()], vec![0usize; first.ncc.len()]);
+        for surface in surfaces {
+            for (k, v) in surface.ncc.iter().enumerate().filter(|(_, v)| v.is_finite()) {
+                sum[k] += v;
+                count[k] += 1;
+            }
+        }
+        let ncc = sum
+            .iter()
+            .zip(&count)
+            .map(|(s, &c)| if c >= least.max(1) { s / c as f64 } else { f64::NEG_INFINITY })
             .collect();
         Some(Surface { ncc, side: first.side, cell_m: first.cell_m })
     }
