@@ -138,6 +138,45 @@ pub fn compute(flights: &[FlightTrack], storage_mb: f64) -> Metrics {
     }
 }
 
+/// DenseUAV's SDM@K constant in metres: its code weighs a result `d` degrees of latitude and
+/// longitude from the truth by `exp(-5000 d)`; a degree of latitude being 111,320 m, that is
+/// `exp(-d_m / SDM_SCALE_M)` with this scale. (It measured degrees of longitude alike, which at
+/// its site, 30 degrees north, are 15 % shorter; here every metre counts the same.)
+pub const SDM_SCALE_M: f64 = 111_320.0 / 5000.0;
+
+/// The radii of the offline track's hits, metres: a prediction within one of them is a hit at it.
+pub const HIT_RADII_M: [f64; 2] = [25.0, 50.0];
+
+/// Whether any of the first `k` predictions lies within `radius_m` of `truth` (Recall@K's hit).
+pub fn hit_at(predictions: &[MapPoint], truth: MapPoint, k: usize, radius_m: f64) -> bool {
+    predictions.iter().take(k).any(|p| p.distance_to(truth) <= radius_m)
+}
+
+/// SDM@K of one query as DenseUAV defines it: the mean over the first `k` results of
+/// `exp(-d_i / SDM_SCALE_M)`, result `i` (from 1) weighted by `1 - (i - 1) / k`. A model that
+/// gives fewer than `k` results scores 0 for each missing one (it is infinitely far).
+pub fn sdm_at(predictions: &[MapPoint], truth: MapPoint, k: usize) -> f64 {
+    if k == 0 {
+        return 0.0;
+    }
+    let mut score = 0.0;
+    let mut weights = 0.0;
+    for i in 0..k {
+        let weight = 1.0 - i as f64 / k as f64;
+        weights += weight;
+        if let Some(p) = predictions.get(i) {
+            score += weight * (-p.distance_to(truth) / SDM_SCALE_M).exp();
+        }
+    }
+    score / weights
+}
+
+/// The absolute difference of two headings, degrees in [0, 180].
+pub fn heading_error_deg(answer_deg: f64, target_deg: f64) -> f64 {
+    let d = (answer_deg - target_deg).rem_euclid(360.0);
+    d.min(360.0 - d)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -216,5 +255,26 @@ mod tests {
         let json = serde_json::to_string(&t).unwrap();
         assert_eq!(json, r#"{"kind":"policy_failed","reason":"timeout after 5 s"}"#);
         assert_eq!(serde_json::from_str::<Termination>(&json).unwrap(), t);
+    }
+
+    #[test]
+    fn offline_hits_sdm_and_heading_errors_are_as_defined() {
+        let truth = MapPoint::new(0.0, 0.0);
+        let predictions = [MapPoint::new(30.0, 0.0), MapPoint::new(0.0, 10.0), MapPoint::new(100.0, 0.0)];
+        assert!(!hit_at(&predictions, truth, 1, 25.0) && hit_at(&predictions, truth, 1, 50.0));
+        assert!(hit_at(&predictions, truth, 2, 25.0) && !hit_at(&[], truth, 5, 25.0));
+        // One exact result: SDM@1 is 1; at 5 the missing four count as infinitely far.
+        assert!((sdm_at(&[truth], truth, 1) - 1.0).abs() < 1e-12);
+        assert!((sdm_at(&[truth], truth, 5) - 1.0 / 3.0).abs() < 1e-12, "weights 1, .8, .6, .4, .2");
+        // DenseUAV's 5000 per degree: a result 0.001 degrees of latitude off weighs exp(-5).
+        let off = MapPoint::new(0.0, 111.32);
+        assert!((sdm_at(&[off], truth, 1) - (-5.0f64).exp()).abs() < 1e-9);
+        let two = sdm_at(&[truth, off], truth, 2);
+        assert!((two - (1.0 + 0.5 * (-5.0f64).exp()) / 1.5).abs() < 1e-12);
+        assert_eq!(sdm_at(&predictions, truth, 0), 0.0);
+        assert!((heading_error_deg(170.0, -170.0) - 20.0).abs() < 1e-12);
+        assert!((heading_error_deg(10.0, 350.0) - 20.0).abs() < 1e-12);
+        assert!((heading_error_deg(90.0, -90.0) - 180.0).abs() < 1e-12);
+        assert_eq!(heading_error_deg(45.0, 45.0), 0.0);
     }
 }

@@ -10,7 +10,9 @@ use std::sync::Arc;
 
 use candle_core::{Device, Tensor};
 
-use super::{class_centroid, Answer, BatchPolicy, Briefing, Needs, Observation, Policy, PolicyError, PolicyFactory};
+use super::{
+    class_centroids, Answer, BatchPolicy, Briefing, Needs, Observation, Policy, PolicyError, PolicyFactory, Ranked,
+};
 use crate::dataset::manifest::sha256_file;
 use crate::geo::MapPoint;
 use crate::models::backbone::{BackboneKind, Frozen};
@@ -297,11 +299,16 @@ impl Policy for ClassifierPolicy {
     }
 
     fn step(&mut self, observation: &Observation) -> Result<Answer, PolicyError> {
+        Ok(self.step_ranked(observation, 1)?.answer)
+    }
+
+    fn step_ranked(&mut self, observation: &Observation, k: usize) -> Result<Ranked, PolicyError> {
         let current = observation.current().ok_or_else(|| PolicyError::Io("no frame".into()))?;
         let features = self.shared.backbone.features(&current.image).map_err(model_error)?;
         let x = Tensor::from_vec(features, (1, self.shared.backbone.width()), &Device::Cpu).map_err(model_error)?;
         let logits =
             self.shared.model.forward(&x).and_then(|l| l.flatten_all()?.to_vec1::<f32>()).map_err(model_error)?;
-        Ok(Answer::Position { position: class_centroid(&logits, &self.shared.centroids)? })
+        let positions = class_centroids(&logits, &self.shared.centroids, k)?;
+        Ok(Ranked { answer: Answer::Position { position: positions[0] }, positions })
     }
 }

@@ -13,7 +13,7 @@ use std::sync::{Arc, Mutex};
 
 use image::RgbImage;
 
-use super::{Answer, Briefing, CandidateSet, Needs, Observation, Policy, PolicyError, PolicyFactory};
+use super::{Answer, Briefing, CandidateSet, Needs, Observation, Policy, PolicyError, PolicyFactory, Ranked};
 use crate::geo::MapPoint;
 use crate::models::backbone::Frozen;
 
@@ -90,12 +90,31 @@ impl SearchRows {
 
     /// As [`most_similar`] over the rows: the index of the row most similar to `query`.
     pub fn most_similar(&self, query: &[f32]) -> Option<usize> {
+        let mut best: Option<(f32, usize)> = None;
+        self.each_score(query, |i, similarity| {
+            if best.is_none_or(|(s, _)| similarity > s) {
+                best = Some((similarity, i));
+            }
+        });
+        best.map(|(_, i)| i)
+    }
+
+    /// The indices of the `k` rows most similar to `query`, most similar first (ties in row
+    /// order, so the first is [`SearchRows::most_similar`]'s); none for a query of another width.
+    pub fn ranked(&self, query: &[f32], k: usize) -> Vec<usize> {
+        let mut scores = Vec::with_capacity(self.rows);
+        self.each_score(query, |_, similarity| scores.push(similarity));
+        super::top_k(&scores, k)
+    }
+
+    /// Calls `score(row, similarity)` for every row in order; nothing for a query of another
+    /// width.
+    fn each_score(&self, query: &[f32], mut score: impl FnMut(usize, f32)) {
         if query.len() != self.width {
-            return None;
+            return;
         }
         #[cfg(target_arch = "x86_64")]
         let avx2 = is_x86_feature_detected!("avx2");
-        let mut best: Option<(f32, usize)> = None;
         for (b, block) in self.blocks.chunks_exact(LANES * self.width).enumerate() {
             #[cfg(target_arch = "x86_64")]
             // SAFETY: the CPU was checked for AVX2; the function only indexes slices.
@@ -103,12 +122,9 @@ impl SearchRows {
             #[cfg(not(target_arch = "x86_64"))]
             let scores = block_scores(block, query);
             for (lane, &similarity) in scores.iter().enumerate().take(self.rows - b * LANES) {
-                if best.is_none_or(|(s, _)| similarity > s) {
-                    best = Some((similarity, b * LANES + lane));
-                }
+                score(b * LANES + lane, similarity);
             }
         }
-        best.map(|(_, i)| i)
     }
 }
 
@@ -181,6 +197,28 @@ impl CandidateEmbeddings {
         let rows = self.get_or_embed(set, embed)?;
         let index = most_similar(query, &rows).ok_or_else(|| PolicyError::Io("empty candidate set".into()))?;
         Ok(set.candidates[index].position)
+    }
+
+    /// The positions of the `k` candidates of `set` most similar to `query`, most similar
+    /// first (the first is [`CandidateEmbeddings::nearest`]'s).
+    ///
+    /// # Errors
+    /// As [`CandidateEmbeddings::nearest`].
+    pub fn ranked(
+        &self,
+        set: &CandidateSet,
+        query: &[f32],
+        k: usize,
+        embed: impl FnMut(&RgbImage) -> Result<Vec<f32>, PolicyError>,
+    ) -> Result<Vec<MapPoint>, PolicyError> {
+        let rows = self.get_or_embed(set, embed)?;
+        let width = query.len();
+        if width == 0 || set.candidates.is_empty() {
+            return Err(PolicyError::Io("empty candidate set".into()));
+        }
+        let scores: Vec<f32> =
+            rows.chunks_exact(width).map(|row| row.iter().zip(query).map(|(a, b)| a * b).sum()).collect();
+        Ok(super::top_k(&scores, k.max(1)).into_iter().map(|i| set.candidates[i].position).collect())
     }
 }
 
@@ -268,20 +306,27 @@ impl Policy for ReferenceMatcher {
     }
 
     fn step(&mut self, observation: &Observation) -> Result<Answer, PolicyError> {
+        Ok(self.step_ranked(observation, 1)?.answer)
+    }
+
+    fn step_ranked(&mut self, observation: &Observation, k: usize) -> Result<Ranked, PolicyError> {
         let current = observation.current().ok_or_else(|| PolicyError::Io("no frame".into()))?;
         let backbone = &self.shared.backbone;
         let query = normalised(backbone.features(&current.image).map_err(backbone_error)?);
-        let position = match &self.shared.reference {
+        let positions = match &self.shared.reference {
             Reference::Candidates { embeddings, .. } => {
                 let set = observation.candidates.ok_or_else(|| PolicyError::Io("no candidate set".into()))?;
-                embeddings.nearest(set, &query, |image| backbone.features(image).map_err(backbone_error))?
+                embeddings.ranked(set, &query, k, |image| backbone.features(image).map_err(backbone_error))?
             }
             Reference::Gallery { rows, positions } => {
-                let index = rows.most_similar(&query).ok_or_else(|| PolicyError::Io("empty gallery".into()))?;
-                positions[index]
+                let ranked = rows.ranked(&query, k.max(1));
+                if ranked.is_empty() {
+                    return Err(PolicyError::Io("empty gallery".into()));
+                }
+                ranked.into_iter().map(|i| positions[i]).collect()
             }
         };
-        Ok(Answer::Position { position })
+        Ok(Ranked { answer: Answer::Position { position: positions[0] }, positions })
     }
 }
 
@@ -328,6 +373,16 @@ mod tests {
                     "{count} rows, query {q}"
                 );
             }
+            let query = normalised((0..width).map(|_| rng.random_range(-1.0..1.0)).collect());
+            let ranked = search.ranked(&query, 5);
+            assert_eq!(ranked.len(), count.min(5));
+            assert_eq!(ranked.first().copied(), search.most_similar(&query), "{count} rows: the best comes first");
+            let score = |i: usize| -> f32 {
+                normalised_rows[i * width..][..width].iter().zip(&query).map(|(a, b)| a * b).sum()
+            };
+            assert!(ranked.windows(2).all(|w| score(w[0]) >= score(w[1])), "{count} rows: best first");
+            let outside = (0..count).filter(|i| !ranked.contains(i)).map(score).fold(f32::NEG_INFINITY, f32::max);
+            assert!(ranked.last().is_none_or(|&i| score(i) >= outside), "{count} rows: none better left out");
             assert_eq!(search.most_similar(&vec![0.0; width]), Some(0), "all scores zero: the first row");
             assert_eq!(search.most_similar(&[1.0]), None, "a query of another width");
         }

@@ -197,6 +197,26 @@ pub enum Answer {
     Position { position: MapPoint },
 }
 
+/// An answer with the model's further guesses of where the frame was taken, for the offline
+/// track's Recall@K and SDM@K: `positions` best first, the answer's own position first (empty
+/// for a heading answer).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Ranked {
+    pub answer: Answer,
+    pub positions: Vec<MapPoint>,
+}
+
+impl Ranked {
+    /// An answer without further guesses: its position alone, or none for a heading.
+    pub fn single(answer: Answer) -> Ranked {
+        let positions = match answer {
+            Answer::Position { position } => vec![position],
+            Answer::Heading { .. } => Vec::new(),
+        };
+        Ranked { answer, positions }
+    }
+}
+
 /// A navigation policy for one flight at a time. `reset` starts a flight.
 pub trait Policy: Send {
     /// # Errors
@@ -205,6 +225,15 @@ pub trait Policy: Send {
     /// # Errors
     /// The policy failed; the flight fails with the reason.
     fn step(&mut self, observation: &Observation) -> Result<Answer, PolicyError>;
+    /// A step answered with up to `k` positions, best first (the offline track). Models that
+    /// rank positions (class logits, candidate or gallery similarities) give their `k` best;
+    /// the default gives the step's one answer.
+    ///
+    /// # Errors
+    /// As [`Policy::step`].
+    fn step_ranked(&mut self, observation: &Observation, _k: usize) -> Result<Ranked, PolicyError> {
+        self.step(observation).map(Ranked::single)
+    }
     /// The flight is over (however it ended); a policy may release what it held for it.
     fn end_flight(&mut self) {}
 }
@@ -276,13 +305,34 @@ pub fn file_digests(
 /// # Errors
 /// No logits, a non-finite one, or a class without a centroid.
 pub fn class_centroid(logits: &[f32], centroids: &[MapPoint]) -> Result<MapPoint, PolicyError> {
+    Ok(class_centroids(logits, centroids, 1)?[0])
+}
+
+/// The centroids of the `k` classes with the largest logits, best first (as [`top_k`]).
+///
+/// # Errors
+/// As [`class_centroid`].
+pub fn class_centroids(logits: &[f32], centroids: &[MapPoint], k: usize) -> Result<Vec<MapPoint>, PolicyError> {
     if logits.iter().any(|v| !v.is_finite()) {
         return Err(PolicyError::Io("model: class logits are not finite".into()));
     }
-    let best = (0..logits.len())
-        .reduce(|best, i| if logits[i] > logits[best] { i } else { best })
-        .ok_or_else(|| PolicyError::Io("model: no class logits".into()))?;
-    centroids.get(best).copied().ok_or_else(|| PolicyError::Io(format!("model: class {best} has no centroid")))
+    if logits.is_empty() {
+        return Err(PolicyError::Io("model: no class logits".into()));
+    }
+    top_k(logits, k.max(1))
+        .into_iter()
+        .map(|i| centroids.get(i).copied().ok_or_else(|| PolicyError::Io(format!("model: class {i} has no centroid"))))
+        .collect()
+}
+
+/// Indices of the `k` largest scores, largest first; equal scores in index order, so the first
+/// is the index a strict "greater than" scan keeps. NaN scores come last.
+pub fn top_k(scores: &[f32], k: usize) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..scores.len()).collect();
+    let key = |i: usize| if scores[i].is_nan() { f32::NEG_INFINITY } else { scores[i] };
+    order.sort_by(|&a, &b| key(b).total_cmp(&key(a)).then(a.cmp(&b)));
+    order.truncate(k);
+    order
 }
 
 /// Pure pursuit along the planned route: the heading from `position` to the route point one
@@ -339,6 +389,21 @@ mod tests {
         // Near the end: straight at it.
         let h = steer_along(&route, end, MapPoint::new(280.0, 290.0), 30.0);
         assert!((h - MapPoint::new(280.0, 290.0).bearing_to_deg(end)).abs() < 1e-9);
+    }
+
+    #[test]
+    fn the_k_best_classes_come_best_first_and_ties_in_index_order() {
+        let centroids: Vec<MapPoint> = (0..5).map(|i| MapPoint::new(f64::from(i), 0.0)).collect();
+        let logits = [0.5, 2.0, -1.0, 2.0, 1.0];
+        assert_eq!(top_k(&logits, 3), vec![1, 3, 4]);
+        assert_eq!(top_k(&logits, 9), vec![1, 3, 4, 0, 2]);
+        assert_eq!(class_centroid(&logits, &centroids).unwrap(), centroids[1]);
+        let ranked = class_centroids(&logits, &centroids, 2).unwrap();
+        assert_eq!(ranked, vec![centroids[1], centroids[3]]);
+        assert_eq!(top_k(&[f32::NAN, 0.0], 2), vec![1, 0]);
+        assert!(class_centroids(&[f32::NAN], &centroids, 1).is_err());
+        assert!(class_centroids(&[], &centroids, 1).is_err());
+        assert!(class_centroids(&[0.0; 6], &centroids, 6).is_err(), "a class without a centroid");
     }
 
     #[test]

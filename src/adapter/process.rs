@@ -36,7 +36,7 @@ use image::RgbImage;
 use serde_json::{json, Value};
 
 use super::sandbox::{sandbox_uid, Containment, Sandbox};
-use super::{file_digests, Answer, Briefing, Needs, Observation, Policy, PolicyError, PolicyFactory};
+use super::{file_digests, Answer, Briefing, Needs, Observation, Policy, PolicyError, PolicyFactory, Ranked};
 use crate::geo::MapPoint;
 
 /// How to run an external policy.
@@ -423,6 +423,31 @@ pub fn parse_answer(value: &Value) -> Result<Answer, String> {
     }
 }
 
+/// Reads an answer with its `alternatives`, the further positions a policy may give after
+/// `position` on the offline track, best first: `{"position": [x, y], "alternatives": [[x, y],
+/// ...]}`. At most `k` positions are kept, `position` first.
+pub fn parse_ranked(value: &Value, k: usize) -> Result<Ranked, String> {
+    let answer = parse_answer(value)?;
+    let mut ranked = Ranked::single(answer);
+    let Some(more) = value.get("alternatives") else {
+        return Ok(ranked);
+    };
+    if ranked.positions.is_empty() {
+        return Err("alternatives go with a position answer, not a heading".into());
+    }
+    let Some(more) = more.as_array() else {
+        return Err("alternatives must be a list of [x, y]".into());
+    };
+    for p in more {
+        match p.as_array().map(|a| a.iter().map(finite_number).collect::<Vec<_>>()).as_deref() {
+            Some([Some(x), Some(y)]) => ranked.positions.push(MapPoint::new(*x, *y)),
+            _ => return Err("each alternative must be [x, y], two finite numbers".into()),
+        }
+    }
+    ranked.positions.truncate(k.max(1));
+    Ok(ranked)
+}
+
 impl Policy for ProcessPolicy {
     fn reset(&mut self, briefing: &Briefing) -> Result<(), PolicyError> {
         for (_, path) in self.written.drain(..) {
@@ -449,6 +474,31 @@ impl Policy for ProcessPolicy {
     }
 
     fn step(&mut self, observation: &Observation) -> Result<Answer, PolicyError> {
+        let message = self.step_message(observation, 1)?;
+        let answer = self.request(&message)?;
+        parse_answer(&answer).map_err(|reason| PolicyError::WrongShape { line: truncate(&answer.to_string()), reason })
+    }
+
+    fn step_ranked(&mut self, observation: &Observation, k: usize) -> Result<Ranked, PolicyError> {
+        let message = self.step_message(observation, k)?;
+        let answer = self.request(&message)?;
+        parse_ranked(&answer, k)
+            .map_err(|reason| PolicyError::WrongShape { line: truncate(&answer.to_string()), reason })
+    }
+
+    fn end_flight(&mut self) {
+        // A sandbox lives one flight: nothing a policy started outlives it, and no state
+        // carries over to the next flight.
+        if self.sandbox.is_some() {
+            self.stop();
+        }
+    }
+}
+
+impl ProcessPolicy {
+    /// The step's message, its frame (and candidates) written; with `rank` above 1 (the
+    /// offline track) it asks for that many positions (`"rank"`).
+    fn step_message(&mut self, observation: &Observation, rank: usize) -> Result<Value, PolicyError> {
         let Some(current) = observation.current() else {
             return Err(PolicyError::Io("no frame to observe".into()));
         };
@@ -487,16 +537,10 @@ impl Policy for ProcessPolicy {
             }
             message["candidates"] = Value::Array(candidates);
         }
-        let answer = self.request(&message)?;
-        parse_answer(&answer).map_err(|reason| PolicyError::WrongShape { line: truncate(&answer.to_string()), reason })
-    }
-
-    fn end_flight(&mut self) {
-        // A sandbox lives one flight: nothing a policy started outlives it, and no state
-        // carries over to the next flight.
-        if self.sandbox.is_some() {
-            self.stop();
+        if rank > 1 {
+            message["rank"] = json!(rank);
         }
+        Ok(message)
     }
 }
 
@@ -578,5 +622,13 @@ mod tests {
             assert!(parse(bad).is_err(), "{bad}");
         }
         assert!(parse(r#"{"heading_deg": 1, "position": [0, 0]}"#).unwrap_err().contains("not both"));
+        let ranked = |text: &str, k| parse_ranked(&serde_json::from_str(text).unwrap(), k);
+        let r = ranked(r#"{"position": [1, 2], "alternatives": [[3, 4], [5, 6], [7, 8]]}"#, 3).unwrap();
+        assert_eq!(r.positions, vec![MapPoint::new(1.0, 2.0), MapPoint::new(3.0, 4.0), MapPoint::new(5.0, 6.0)]);
+        assert_eq!(r.answer, Answer::Position { position: MapPoint::new(1.0, 2.0) });
+        assert_eq!(ranked(r#"{"position": [1, 2]}"#, 5).unwrap().positions.len(), 1);
+        assert!(ranked(r#"{"heading_deg": 1, "alternatives": [[3, 4]]}"#, 5).unwrap_err().contains("position"));
+        assert!(ranked(r#"{"position": [1, 2], "alternatives": [[3]]}"#, 5).is_err());
+        assert!(ranked(r#"{"position": [1, 2], "alternatives": 3}"#, 5).is_err());
     }
 }

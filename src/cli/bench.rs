@@ -23,6 +23,7 @@ use uavnav::dataset::Split;
 use uavnav::dataset::CLASSES_FILE;
 use uavnav::geo::{OpenOptions, Orthophoto};
 use uavnav::models::backbone::{BackboneKind, Frozen};
+use uavnav::report::offline::{OfflineResults, OfflineTiming, OFFLINE_FORMAT};
 use uavnav::report::{self, table, RouteSummary, RunResults, RunTiming, RESULTS_FORMAT};
 use uavnav::sim::journal::{count_flights, Journal, RunIdentity, JOURNAL_FORMAT};
 use uavnav::sim::{
@@ -151,6 +152,15 @@ pub struct BenchArgs {
     /// frame and, once two fixes agree, steer straight at the end (reported as MODEL+homing)
     #[arg(long)]
     homing: bool,
+    /// The offline localisation track: score every test frame where it was taken instead of
+    /// flying (Recall@1/5 at 25 and 50 m, the first position's distance, SDM@1/5, the heading
+    /// error of angle models); a matching model ranks a gallery of views along each route
+    #[arg(long, conflicts_with_all = ["homing", "repeats", "shard", "resume"])]
+    offline: bool,
+    /// The dataset whose train split is the retrieval model's gallery [default: --dataset],
+    /// e.g. to score an ingested flight against a rendered dataset of the same map
+    #[arg(long, value_name = "DIR")]
+    gallery: Option<PathBuf>,
     /// Replace the output directory if it exists
     #[arg(long)]
     overwrite: bool,
@@ -314,7 +324,8 @@ fn retrieval(args: &BenchArgs) -> Result<ReferenceMatcherFactory> {
     let (weights_sha256, _) = sha256_file(&args.backbone_weights)?;
     let cache = FeatureCache::open(&args.cache, backbone.width(), &weights_sha256)?;
     let progress = super::bar(0, "gallery features");
-    let data = dataset_features(&args.dataset, &backbone, &cache, &progress)?;
+    let gallery = args.gallery.as_deref().unwrap_or(&args.dataset);
+    let data = dataset_features(gallery, &backbone, &cache, &progress)?;
     progress.finish_and_clear();
     let mut features = Vec::new();
     let mut positions = Vec::new();
@@ -331,9 +342,15 @@ fn retrieval(args: &BenchArgs) -> Result<ReferenceMatcherFactory> {
         data.cached,
         args.cache.display()
     );
+    if positions.is_empty() {
+        bail!(
+            "{}: no train frames for the retrieval gallery (name a dataset that has them with --gallery)",
+            gallery.display()
+        );
+    }
     ReferenceMatcherFactory::gallery(backbone, &features, positions)
         .map_err(anyhow::Error::msg)
-        .with_context(|| format!("{}: the retrieval gallery", args.dataset.display()))
+        .with_context(|| format!("{}: the retrieval gallery", gallery.display()))
 }
 
 fn print_timing(timing: &RunTiming, scenario: &Scenario, flights: usize) {
@@ -432,7 +449,7 @@ pub fn run_bench(args: BenchArgs) -> Result<ExitCode> {
         // What the models read besides the routes: the classes (class centroids), and the
         // frames for the retrieval and gallery-fix galleries. Each file is hashed once.
         let mut files = vec![CLASSES_FILE.to_string()];
-        if args.model == "retrieval" || args.model == "gallery-fix" {
+        if (args.model == "retrieval" && args.gallery.is_none()) || args.model == "gallery-fix" || args.offline {
             let parts = uavnav::dataset::frame_parts(&args.dataset)?;
             files.extend(parts.iter().filter_map(|p| p.file_name()).map(|n| n.to_string_lossy().into_owned()));
         }
@@ -449,6 +466,9 @@ pub fn run_bench(args: BenchArgs) -> Result<ExitCode> {
     let pool = rayon::ThreadPoolBuilder::new().num_threads(args.threads.unwrap_or(0)).build()?;
     let threads = pool.current_num_threads();
     let factory = factory(&args, &world, &work_dir)?;
+    if args.offline {
+        return run_offline(&args, &world, scenario, factory.as_ref(), &pool);
+    }
     let tool = ToolInfo::current();
     let identity = RunIdentity {
         format: JOURNAL_FORMAT.to_string(),
@@ -580,24 +600,108 @@ pub fn run_bench(args: BenchArgs) -> Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
+/// `bench --offline`: every frame of the split replayed to the model, scored, written.
+fn run_offline(
+    args: &BenchArgs,
+    world: &World,
+    scenario: Scenario,
+    factory: &dyn PolicyFactory,
+    pool: &rayon::ThreadPool,
+) -> Result<ExitCode> {
+    let progress = super::bar(0, "frames");
+    let started = Instant::now();
+    let frames = pool
+        .install(|| uavnav::sim::offline::run_offline(world, &args.dataset, &scenario, factory, &progress))
+        .with_context(|| format!("scoring the frames of {}", args.dataset.display()))?;
+    let wall_s = started.elapsed().as_secs_f64();
+    progress.finish_and_clear();
+    let needs = factory.needs();
+    let results = OfflineResults {
+        format: OFFLINE_FORMAT.to_string(),
+        tool: ToolInfo::current(),
+        model: factory.name(),
+        model_files: factory.model_files(),
+        needs,
+        runtime: factory.runtime(),
+        containment: factory.containment(),
+        gallery_step_m: needs.candidates.map(|_| scenario.step_m),
+        scenario,
+        dataset: world.dataset.clone(),
+        ranked: uavnav::sim::offline::RANKED,
+        frames,
+        timing: OfflineTiming { wall_s, threads: pool.current_num_threads() },
+    };
+    results.write(&args.out, args.overwrite).with_context(|| format!("writing {}", args.out.display()))?;
+    let summary = results.summary();
+    print!("{}", report::offline::markdown(std::slice::from_ref(&summary)));
+    let routes: std::collections::BTreeSet<i32> = results.frames.iter().map(|f| f.route_id).collect();
+    println!(
+        "scored {} offline on {} frames of {} {} routes of {} in {:.1} s on {} threads ({:.1} frames/s)",
+        results.model,
+        results.frames.len(),
+        routes.len(),
+        world.dataset.routes.as_str(),
+        args.dataset.display(),
+        wall_s,
+        results.timing.threads,
+        results.frames.len() as f64 / wall_s.max(1e-9)
+    );
+    if let Some(step) = results.gallery_step_m {
+        println!("  candidates: each route's gallery, a view every {step:.0} m of its plan and at its end");
+    }
+    let failed = results.frames.iter().filter(|f| f.error.is_some()).count();
+    if let Some(first) = results.frames.iter().find_map(|f| f.error.as_deref()) {
+        println!("  {failed} frame(s) without an answer (misses); first: {first}");
+    }
+    println!("  results, table.md, frames.csv and {} in {}", report::offline::OFFLINE_PLOT, args.out.display());
+    Ok(ExitCode::SUCCESS)
+}
+
 fn safe_name(text: &str) -> String {
     text.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect()
 }
 
 pub fn run_report(args: ReportArgs) -> Result<ExitCode> {
-    let runs = args.results.iter().map(|p| RunResults::read(p)).collect::<Result<Vec<_>, _>>()?;
+    let (offline_paths, flown_paths): (Vec<&PathBuf>, Vec<&PathBuf>) =
+        args.results.iter().partition(|p| report::offline::is_offline(p));
+    let runs = flown_paths.iter().map(|p| RunResults::read(p)).collect::<Result<Vec<_>, _>>()?;
+    let offline = offline_paths.iter().map(|p| OfflineResults::read(p)).collect::<Result<Vec<_>, _>>()?;
+    for (i, a) in offline.iter().enumerate() {
+        if let Some(j) = offline[..i]
+            .iter()
+            .position(|b| b.label() == a.label() && b.dataset.manifest_sha256 == a.dataset.manifest_sha256)
+        {
+            bail!(
+                "{} and {}: two offline runs of {} on the same dataset; give one",
+                offline_paths[j].display(),
+                offline_paths[i].display(),
+                a.model
+            );
+        }
+    }
+    let offline_summaries: Vec<_> = offline.iter().map(OfflineResults::summary).collect();
     let shards = runs.len();
-    let merged = report::merge(runs)?;
+    let merged = if runs.is_empty() { Vec::new() } else { report::merge(runs)? };
     let summaries: Vec<_> = merged.iter().map(RunResults::summary).collect();
     let comparisons = report::compare_all(&merged);
-    let mut markdown = table::markdown(&summaries);
+    let mut markdown = if merged.is_empty() { String::new() } else { table::markdown(&summaries) };
     let paired = table::comparisons_markdown(&comparisons);
     if !paired.is_empty() {
         markdown.push('\n');
         markdown.push_str(&paired);
     }
+    if !offline.is_empty() {
+        if !markdown.is_empty() {
+            markdown.push('\n');
+        }
+        markdown.push_str(&report::offline::markdown(&offline_summaries));
+    }
     print!("{markdown}");
-    println!("merged {shards} result file(s) into {} run(s)", merged.len());
+    println!(
+        "merged {shards} result file(s) into {} run(s){}",
+        merged.len(),
+        if offline.is_empty() { String::new() } else { format!(", and {} offline run(s)", offline.len()) }
+    );
     for run in &merged {
         print!("{} on {}:", run.label(), run.scenario.name);
         print_timing(&run.timing, &run.scenario, run.flights.len());
@@ -641,8 +745,16 @@ pub fn run_report(args: ReportArgs) -> Result<ExitCode> {
                 run.write(&staging.join(&folder), false, map.as_ref())?;
                 plots.push((folder, map.is_some()));
             }
+            let mut entries = Vec::new();
+            for (run, summary) in offline.iter().zip(&offline_summaries) {
+                let folder = safe_name(&format!("{}__offline", run.label()));
+                let dir = staging.join(&folder);
+                std::fs::create_dir_all(&dir)?;
+                run.write_files(&dir)?;
+                entries.push(report::html::OfflineEntry { results: run, summary, folder });
+            }
             if args.html.is_some() {
-                let page = report::html::page(&merged, &summaries, &comparisons, &plots);
+                let page = report::html::page(&merged, &summaries, &comparisons, &plots, &entries);
                 std::fs::write(staging.join("index.html"), page)?;
             }
             Ok(())

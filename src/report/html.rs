@@ -7,6 +7,7 @@
 use std::fmt::Write as _;
 
 use super::intervals::{Interval, CONFIDENCE, RESAMPLES};
+use super::offline::{OfflineResults, OfflineSummary};
 use super::{Comparisons, RunResults, SetSummary, Summary, ROUTE_ERROR_PLOT};
 
 /// Escapes text for HTML content and attribute values.
@@ -72,7 +73,89 @@ fn set_rows(out: &mut String, set: &SetSummary) {
 
 /// The page. `plots[i]` is the folder (relative to the page) holding run `i`'s plots, and
 /// whether it has the track plots (they need the map).
-pub fn page(runs: &[RunResults], summaries: &[Summary], comparisons: &Comparisons, plots: &[(String, bool)]) -> String {
+/// An offline run on the page: its results, summary and folder.
+pub struct OfflineEntry<'a> {
+    pub results: &'a OfflineResults,
+    pub summary: &'a OfflineSummary,
+    pub folder: String,
+}
+
+/// The offline track's table (clean and augmented rows of every run) and each run's sets.
+fn offline_section(out: &mut String, offline: &[OfflineEntry]) {
+    if offline.is_empty() {
+        return;
+    }
+    let _ = writeln!(
+        out,
+        "<h2 id=\"offline\">Offline localisation</h2>\n<p>Every test frame scored where it was taken \
+         (<code>bench --offline</code>). R@K: one of the first K positions within the radius; dist: the first \
+         position's distance; SDM@K as DenseUAV defines it, a result d m off weighing exp(-d / {:.2} m); heading \
+         error against the bearing to the route's end. Brackets: {:.0} % interval, a bootstrap over the test \
+         routes.</p>",
+        crate::metrics::SDM_SCALE_M,
+        100.0 * CONFIDENCE
+    );
+    let header: String = super::offline::COLUMNS.iter().map(|c| format!("<th>{}</th>", escape(c))).collect();
+    let _ = writeln!(out, "<table id=\"offline-table\"><tr>{header}</tr>");
+    for (i, entry) in offline.iter().enumerate() {
+        for set in entry.summary.sets.iter().filter(|s| matches!(s.set.as_str(), "clean" | "augmented")) {
+            let cells = super::offline::row_cells(set);
+            let _ = writeln!(
+                out,
+                "<tr><td class=\"name\"><a href=\"#offline{i}\">{}</a></td><td>{}</td><td>{}</td>{}</tr>",
+                escape(&entry.summary.model),
+                escape(&cells[0]),
+                escape(&set.set),
+                cells[1..].iter().map(|c| format!("<td>{}</td>", escape(c))).collect::<String>()
+            );
+        }
+    }
+    out.push_str("</table>\n");
+    for (i, entry) in offline.iter().enumerate() {
+        let r = entry.results;
+        let _ = writeln!(
+            out,
+            "<h3 id=\"offline{i}\">{}</h3>\n<p>{} frames of dataset <code>{}</code>; runtime {}; files in \
+             <a href=\"{}/\">{}</a>.</p>",
+            escape(&r.label()),
+            r.frames.len(),
+            escape(&r.dataset.path),
+            escape(r.runtime.as_deref().unwrap_or("built in")),
+            escape(&entry.folder),
+            escape(&entry.folder)
+        );
+        let _ = writeln!(
+            out,
+            "<table><tr><th>Set</th>{header}</tr>",
+            header = super::offline::COLUMNS[1..]
+                .iter()
+                .filter(|c| **c != "Set")
+                .map(|c| format!("<th>{}</th>", escape(c)))
+                .collect::<String>()
+        );
+        for set in &entry.summary.sets {
+            let cells: String =
+                super::offline::row_cells(set).iter().map(|c| format!("<td>{}</td>", escape(c))).collect();
+            let _ = writeln!(out, "<tr><td>{}</td>{cells}</tr>", escape(&set.set));
+        }
+        let _ = writeln!(
+            out,
+            "</table>\n<div class=\"plots\"><figure style=\"width:100%\"><img src=\"{}/{}\" alt=\"localisation error of {}\">\
+             <figcaption>Each frame's error along its route.</figcaption></figure></div>",
+            escape(&entry.folder),
+            super::offline::OFFLINE_PLOT,
+            escape(&r.label())
+        );
+    }
+}
+
+pub fn page(
+    runs: &[RunResults],
+    summaries: &[Summary],
+    comparisons: &Comparisons,
+    plots: &[(String, bool)],
+    offline: &[OfflineEntry],
+) -> String {
     let mut out = String::new();
     out.push_str("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">\n");
     out.push_str("<title>uavnav leaderboard</title>\n");
@@ -201,6 +284,7 @@ pub fn page(runs: &[RunResults], summaries: &[Summary], comparisons: &Comparison
         }
         out.push_str("</div>\n");
     }
+    offline_section(&mut out, offline);
     let _ = writeln!(out, "<script>{IMAGES_SCRIPT}</script>\n</body></html>");
     out
 }

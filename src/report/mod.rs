@@ -4,6 +4,7 @@
 
 pub mod html;
 pub mod intervals;
+pub mod offline;
 pub mod plot;
 pub mod table;
 

@@ -11,6 +11,7 @@
 pub mod env;
 pub mod flight;
 pub mod journal;
+pub mod offline;
 pub mod runner;
 pub mod scenario;
 pub mod world;
@@ -52,6 +53,8 @@ pub enum SimError {
     Policy(crate::adapter::PolicyError),
     #[error("cannot start a flight worker: {0}")]
     Worker(String),
+    #[error("route {route_id}: cannot render its gallery: {reason}")]
+    Gallery { route_id: i32, reason: String },
     #[error("route {route_id}: candidate storage: {reason}")]
     CandidateStorage { route_id: i32, reason: String },
     #[error("{model} needs the {} track (the start, end and route), and scenario's track is {}; fly it with --track full", needs.name(), track.name())]

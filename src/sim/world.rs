@@ -10,6 +10,7 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, OnceLock};
 
 use image::RgbImage;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::SimError;
@@ -36,6 +37,8 @@ pub struct FlightRoute {
     candidates: OnceLock<Vec<LazySet>>,
     /// What all of the route's sets weigh encoded, bytes.
     candidate_bytes: OnceLock<Result<u64, String>>,
+    /// The route's gallery for the offline track, rendered on first use.
+    gallery: LazySet,
 }
 
 /// Where the results came from, for reports and for merging shards.
@@ -208,6 +211,7 @@ impl World {
                 end_frame: Arc::new(end_frame),
                 candidates: OnceLock::new(),
                 candidate_bytes: OnceLock::new(),
+                gallery: OnceLock::new(),
             });
         }
         let dataset_ref = DatasetRef {
@@ -347,6 +351,37 @@ impl World {
                     }
                 }
                 Ok(total)
+            })
+            .clone()
+    }
+
+    /// The route's gallery for the offline track: one candidate set (index 0) of a view at
+    /// every `step_m` of the plan from start to end (the ideal route points a closed-loop
+    /// flight's candidate sets are centred on) and at the end, each facing the plan's heading at
+    /// the route's altitude. Rendered on first use and shared by the route's augmented copies.
+    ///
+    /// # Errors
+    /// A view that cannot be rendered.
+    pub fn route_gallery(&self, route: &FlightRoute, step_m: f64) -> Result<Arc<CandidateSet>, String> {
+        route
+            .gallery
+            .get_or_init(|| {
+                let length = route.plan.length_m();
+                let count = (length / step_m).floor() as u32;
+                let mut along: Vec<f64> = (0..=count).map(|i| f64::from(i) * step_m).collect();
+                if length - along.last().copied().unwrap_or(0.0) > 1e-6 {
+                    along.push(length);
+                }
+                let candidates = along
+                    .par_iter()
+                    .map(|&s| {
+                        let (position, heading_deg) = route.plan.at(s);
+                        let pose = Pose { position, altitude_m: route.altitude_m, heading_deg };
+                        let (image, _) = self.view_renderer().render(&self.camera, &pose).map_err(|e| e.to_string())?;
+                        Ok(Candidate { image: Arc::new(image), position, heading_deg })
+                    })
+                    .collect::<Result<Vec<_>, String>>()?;
+                Ok(Arc::new(CandidateSet { route_id: route.route_id, index: 0, candidates }))
             })
             .clone()
     }

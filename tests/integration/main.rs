@@ -15,6 +15,7 @@ mod geo_inputs;
 mod ingest;
 mod layers;
 mod map_windows;
+mod offline;
 mod onnx;
 mod photos;
 mod release;

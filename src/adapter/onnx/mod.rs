@@ -22,7 +22,7 @@ use sha2::{Digest, Sha256};
 use self::contract::{Contract, ContractError, Input, Output, PixelConvention};
 use self::engine::{Engine, EngineError, EngineFactory, InputTensor, OrtFactory, RuntimeKind, TractFactory};
 use super::matching::{normalised, CandidateEmbeddings};
-use super::{class_centroid, Answer, Briefing, Needs, Observation, Policy, PolicyError, PolicyFactory};
+use super::{class_centroids, Answer, Briefing, Needs, Observation, Policy, PolicyError, PolicyFactory, Ranked};
 use crate::geo::MapPoint;
 use crate::models::saved::displacement_guidance;
 
@@ -201,15 +201,19 @@ impl OnnxPolicy {
         finite(out, width, "embedding")
     }
 
-    /// The position of the step's candidate most like the current frame.
-    fn nearest_candidate(&mut self, observation: &Observation, width: usize) -> Result<Answer, PolicyError> {
+    /// The positions of the `k` step candidates most like the current frame, best first.
+    fn nearest_candidates(
+        &mut self,
+        observation: &Observation,
+        width: usize,
+        k: usize,
+    ) -> Result<Vec<MapPoint>, PolicyError> {
         let current = observation.current().ok_or_else(|| PolicyError::Io("no frame".into()))?;
         let set = observation.candidates.ok_or_else(|| PolicyError::Io("no candidate set".into()))?;
         // Candidate rows are normalised as they are cached; the query here.
         let query = normalised(self.embed(&current.image, width)?);
         let shared = self.shared.clone();
-        let position = shared.candidate_embeddings.nearest(set, &query, |image| self.embed(image, width))?;
-        Ok(Answer::Position { position })
+        shared.candidate_embeddings.ranked(set, &query, k, |image| self.embed(image, width))
     }
 
     fn run_model(&mut self, observation: &Observation) -> Result<Vec<f32>, PolicyError> {
@@ -261,23 +265,30 @@ impl Policy for OnnxPolicy {
     }
 
     fn step(&mut self, observation: &Observation) -> Result<Answer, PolicyError> {
-        match self.shared.contract.output {
-            Output::Embedding { width } => self.nearest_candidate(observation, width),
+        Ok(self.step_ranked(observation, 1)?.answer)
+    }
+
+    fn step_ranked(&mut self, observation: &Observation, k: usize) -> Result<Ranked, PolicyError> {
+        let ranked =
+            |positions: Vec<MapPoint>| Ranked { answer: Answer::Position { position: positions[0] }, positions };
+        let answer = match self.shared.contract.output {
+            Output::Embedding { width } => return Ok(ranked(self.nearest_candidates(observation, width, k)?)),
             Output::ClassLogits { classes } => {
                 let logits = finite(self.run_model(observation)?, classes, "class_logits")?;
-                Ok(Answer::Position { position: class_centroid(&logits, &self.shared.centroids)? })
+                return Ok(ranked(class_centroids(&logits, &self.shared.centroids, k)?));
             }
             Output::Heading => {
                 let v = finite(self.run_model(observation)?, 2, "heading")?;
                 if v[0] == 0.0 && v[1] == 0.0 {
                     return Err(PolicyError::Io("model: heading (0, 0) has no direction".into()));
                 }
-                Ok(Answer::Heading { heading_deg: f64::from(v[0]).atan2(f64::from(v[1])).to_degrees() })
+                Answer::Heading { heading_deg: f64::from(v[0]).atan2(f64::from(v[1])).to_degrees() }
             }
             Output::Position => {
                 let v = finite(self.run_model(observation)?, 2, "position")?;
-                Ok(Answer::Position { position: MapPoint::new(f64::from(v[0]), f64::from(v[1])) })
+                Answer::Position { position: MapPoint::new(f64::from(v[0]), f64::from(v[1])) }
             }
-        }
+        };
+        Ok(Ranked::single(answer))
     }
 }
