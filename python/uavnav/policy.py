@@ -41,10 +41,17 @@ def _read_png(path: str) -> np.ndarray:
 
 
 def _answer(action: Any) -> dict:
-    """A heading (a number or a one-element array) or a position (two numbers)."""
+    """A heading (a number or a one-element array), a position (two numbers), or ranked
+    positions (an ``(n, 2)`` array, best first: the offline track's Recall@5 and SDM@5)."""
     if isinstance(action, dict):
         return action
-    values = np.asarray(action, dtype=np.float64).reshape(-1)
+    array = np.asarray(action, dtype=np.float64)
+    if array.ndim == 2 and array.shape[1] == 2 and array.shape[0] >= 1:
+        reply = {"position": [float(v) for v in array[0]]}
+        if array.shape[0] > 1:
+            reply["alternatives"] = [[float(x), float(y)] for x, y in array[1:]]
+        return reply
+    values = array.reshape(-1)
     if values.size == 1:
         return {"heading_deg": float(values[0])}
     if values.size == 2:
@@ -64,7 +71,9 @@ class Policy:
         and ``crs``."""
 
     def act(self, observation: dict):
-        """Returns a heading in degrees (a number) or a position estimate ``(x, y)``."""
+        """Returns a heading in degrees (a number) or a position estimate ``(x, y)``. On the
+        offline track (``bench --offline``) ``observation["rank"]`` says how many positions
+        count: an ``(n, 2)`` array of them, best first, is then scored for Recall@n and SDM@n."""
         raise NotImplementedError
 
     # -- the protocol ---------------------------------------------------------------------
@@ -95,9 +104,17 @@ class Policy:
         if "start" in brief:
             observation["start"] = np.asarray(brief["start"], np.float64)
             observation["end"] = np.asarray(brief["end"], np.float64)
+        if "rank" in message:
+            observation["rank"] = int(message["rank"])
         if "candidates" in message:
             cands = message["candidates"]
-            observation["candidates"] = np.stack([_read_png(c["path"]) for c in cands])
+            # A candidate file is one view for the run (a route step's, or the route's gallery on
+            # the offline track), so each is decoded once per flight.
+            cache = self.__dict__.setdefault("_candidate_images", {})
+            for c in cands:
+                if c["path"] not in cache:
+                    cache[c["path"]] = _read_png(c["path"])
+            observation["candidates"] = np.stack([cache[c["path"]] for c in cands])
             observation["candidate_positions"] = np.array([c["position"] for c in cands], np.float64)
             observation["candidate_headings_deg"] = np.array([c["heading_deg"] for c in cands], np.float64)
         return observation
@@ -114,6 +131,7 @@ class Policy:
                 self.briefing = briefing
                 self._end_frame = _read_png(message["end_frame"])
                 self._end_frame.flags.writeable = False
+                self.__dict__["_candidate_images"] = {}
                 self.reset(briefing)
                 reply = {"type": "ready"}
             elif kind == "step":

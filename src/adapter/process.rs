@@ -13,6 +13,9 @@
 //! -> {"type":"shutdown"}
 //! ```
 //!
+//! On the offline track a step also carries `"rank":5`, and a position answer may add
+//! `"alternatives":[[x,y],...]`, its next guesses best first.
+//!
 //! Coordinates are map metres (x east, y north) in the dataset's map CRS; headings are degrees
 //! counter-clockwise from east. On the `paper` track the reset carries no `start`, `end`,
 //! `route` or `crs`, and `position_dr` is relative to the start (the moves alone). `frames` holds the last K frames, oldest first, the current one
