@@ -17,6 +17,7 @@ use uavnav::route::Preset;
 use uavnav::validate::{validate_with, ValidateOptions};
 
 mod bench;
+mod check;
 mod ingest;
 mod train;
 
@@ -58,6 +59,8 @@ enum Command {
     Bench(bench::BenchArgs),
     /// Merge shards and put several models' benchmark results side by side
     Report(bench::ReportArgs),
+    /// Check a submission (onnx:FILE or process:COMMAND) before sending it: exit 0 ready, 1 not
+    Check(check::CheckArgs),
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -429,6 +432,7 @@ pub fn run() -> ExitCode {
         Command::Train(args) => train::run_train(args),
         Command::Bench(args) => bench::run_bench(args),
         Command::Report(args) => bench::run_report(args),
+        Command::Check(args) => check::run_check(args),
     };
     match result {
         Ok(code) => code,

@@ -8,6 +8,7 @@
 //! and moves one step the commanded way plus the wind. It ends on arrival within the arrival
 //! radius, at the step limit, when the view centre leaves the map, or when the policy fails.
 
+pub mod check;
 pub mod env;
 pub mod flight;
 pub mod journal;

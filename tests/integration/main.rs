@@ -5,6 +5,7 @@
 mod backbone;
 mod bench;
 mod build;
+mod check;
 mod cli;
 mod cluster;
 mod datadir;

@@ -25,7 +25,7 @@ fn shared() -> PathBuf {
         .unwrap_or_else(|_| Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared"))
 }
 
-fn onnx_dir() -> PathBuf {
+pub(crate) fn onnx_dir() -> PathBuf {
     let dir = shared().join("fixtures/onnx");
     assert!(dir.exists(), "{} is missing (set SHARED to the shared folder)", dir.display());
     dir
@@ -215,7 +215,7 @@ fn every_fixture_flies_the_closed_loop_and_the_results_name_the_runtime() {
 }
 
 /// Writes a fixture after `edit`, for the refusals.
-fn edited(dir: &Path, name: &str, edit: impl Fn(&mut pb::ModelProto)) -> PathBuf {
+pub(crate) fn edited(dir: &Path, name: &str, edit: impl Fn(&mut pb::ModelProto)) -> PathBuf {
     let bytes = std::fs::read(onnx_dir().join("angle_tiny.onnx")).unwrap();
     let mut model = pb::ModelProto::decode(bytes.as_slice()).unwrap();
     edit(&mut model);

@@ -54,7 +54,7 @@ for line in sys.stdin:
         break
 "#;
 
-fn hostile(dir: &Path, mode: &str, target: &str) -> String {
+pub(crate) fn hostile(dir: &Path, mode: &str, target: &str) -> String {
     let script =
         write_policy(dir, &format!("hostile_{mode}.py"), &format!("MODE = {mode:?}\nTARGET = {target:?}\n{HOSTILE}"));
     format!("process:python3 {}", script.display())
