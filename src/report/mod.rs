@@ -52,6 +52,37 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> ReportError + '_ {
     move |source| ReportError::Io { path: path.to_path_buf(), source }
 }
 
+/// Writes a results folder `out` through `write` into a staging folder beside it, renamed into
+/// place once complete (removed if `write` fails), so that no half-written folder is left.
+///
+/// # Errors
+/// `out` exists without `overwrite`, or `write` or the file system fails.
+pub fn write_staged(
+    out: &Path,
+    overwrite: bool,
+    write: impl FnOnce(&Path) -> Result<(), ReportError>,
+) -> Result<(), ReportError> {
+    if out.exists() && !overwrite {
+        return Err(ReportError::OutputExists { path: out.to_path_buf() });
+    }
+    let name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "results".into());
+    let parent = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    std::fs::create_dir_all(parent).map_err(io(parent))?;
+    let staging = parent.join(format!(".{name}.partial-{}", std::process::id()));
+    if staging.exists() {
+        std::fs::remove_dir_all(&staging).map_err(io(&staging))?;
+    }
+    std::fs::create_dir_all(&staging).map_err(io(&staging))?;
+    if let Err(e) = write(&staging) {
+        let _ = std::fs::remove_dir_all(&staging);
+        return Err(e);
+    }
+    if out.exists() {
+        std::fs::remove_dir_all(out).map_err(io(out))?;
+    }
+    std::fs::rename(&staging, out).map_err(io(out))
+}
+
 /// A test route as the results record it (for metrics and plots without the dataset).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -233,26 +264,7 @@ impl RunResults {
     /// # Errors
     /// `out` exists without `overwrite`; I/O failure; a map that cannot be read for plots.
     pub fn write(&self, out: &Path, overwrite: bool, map: Option<&crate::geo::Orthophoto>) -> Result<(), ReportError> {
-        if out.exists() && !overwrite {
-            return Err(ReportError::OutputExists { path: out.to_path_buf() });
-        }
-        let name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "results".into());
-        let parent = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-        std::fs::create_dir_all(parent).map_err(io(parent))?;
-        let staging = parent.join(format!(".{name}.partial-{}", std::process::id()));
-        if staging.exists() {
-            std::fs::remove_dir_all(&staging).map_err(io(&staging))?;
-        }
-        std::fs::create_dir_all(&staging).map_err(io(&staging))?;
-        let written = self.write_files(&staging, map);
-        if let Err(e) = written {
-            let _ = std::fs::remove_dir_all(&staging);
-            return Err(e);
-        }
-        if out.exists() {
-            std::fs::remove_dir_all(out).map_err(io(out))?;
-        }
-        std::fs::rename(&staging, out).map_err(io(out))
+        write_staged(out, overwrite, |staging| self.write_files(staging, map))
     }
 
     fn write_files(&self, dir: &Path, map: Option<&crate::geo::Orthophoto>) -> Result<(), ReportError> {

@@ -243,29 +243,7 @@ impl OfflineResults {
     /// # Errors
     /// `out` exists without `overwrite`, or writing fails.
     pub fn write(&self, out: &Path, overwrite: bool) -> Result<(), ReportError> {
-        if out.exists() && !overwrite {
-            return Err(ReportError::OutputExists { path: out.to_path_buf() });
-        }
-        let name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "results".into());
-        let parent = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-        let io = |path: &Path| {
-            let path = path.to_path_buf();
-            move |source| ReportError::Io { path, source }
-        };
-        std::fs::create_dir_all(parent).map_err(io(parent))?;
-        let staging = parent.join(format!(".{name}.partial-{}", std::process::id()));
-        if staging.exists() {
-            std::fs::remove_dir_all(&staging).map_err(io(&staging))?;
-        }
-        std::fs::create_dir_all(&staging).map_err(io(&staging))?;
-        if let Err(e) = self.write_files(&staging) {
-            let _ = std::fs::remove_dir_all(&staging);
-            return Err(e);
-        }
-        if out.exists() {
-            std::fs::remove_dir_all(out).map_err(io(out))?;
-        }
-        std::fs::rename(&staging, out).map_err(io(out))
+        super::write_staged(out, overwrite, |staging| self.write_files(staging))
     }
 
     /// The files of [`OfflineResults::write`], into `dir` as it is.
