@@ -265,6 +265,7 @@ pub fn decode(
     }
     // The selection goes in a filter script: a long list of frames would not fit an argument.
     let terms: Vec<String> = frames.iter().map(|n| format!("eq(n,{n})")).collect();
+    let terms = vec![any_of(&terms)];
     let script = Script(std::env::temp_dir().join(format!(
         "uavnav-select-{}-{}.txt",
         std::process::id(),
@@ -338,6 +339,21 @@ pub fn decode(
         ));
     }
     Ok(out)
+}
+
+/// The sum of `terms` as a balanced tree of bracketed halves. ffmpeg's expression parser nests
+/// a level per term of a flat sum and refuses more than about a hundred ("Cannot allocate
+/// memory" as the filter starts), so a flight of a few minutes at one frame a second failed;
+/// halves nest `log2(n)` deep.
+fn any_of(terms: &[String]) -> String {
+    match terms {
+        [] => "0".into(),
+        [one] => one.clone(),
+        _ => {
+            let (left, right) = terms.split_at(terms.len() / 2);
+            format!("({})+({})", any_of(left), any_of(right))
+        }
+    }
 }
 
 /// The track beside a video: `NAME.SRT` or `NAME.srt`.
@@ -535,5 +551,26 @@ mod tests {
         assert!(report.largest_drift_s > 4.0, "{}", report.largest_drift_s);
         assert!(problems.iter().any(|p| p.reason.starts_with("variable frame rate")), "{problems:?}");
         assert!(!rate_of(&(0..100).map(|i| i as f64 / 30.0).collect::<Vec<_>>()).1);
+    }
+
+    #[test]
+    fn a_long_selection_nests_logarithmically() {
+        let terms: Vec<String> = (0..1000).map(|n| format!("eq(n,{n})")).collect();
+        let expression = any_of(&terms);
+        let mut depth = 0usize;
+        let mut deepest = 0usize;
+        for c in expression.chars() {
+            match c {
+                '(' => depth += 1,
+                ')' => depth -= 1,
+                _ => {}
+            }
+            deepest = deepest.max(depth);
+        }
+        // eq(...) adds one level to the log2(1000) = 10 of the halves.
+        assert!(deepest <= 12, "{deepest}");
+        assert_eq!(expression.matches("eq(n,").count(), 1000);
+        assert_eq!(any_of(&terms[..1]), "eq(n,0)");
+        assert_eq!(any_of(&terms[..2]), "(eq(n,0))+(eq(n,1))");
     }
 }

@@ -71,6 +71,23 @@ fn a_rendered_clip_ingests_with_every_frame_at_its_true_position() {
         .collect();
     std::fs::write(&clip.track, blocks.join("\n\n") + "\n\n").unwrap();
 
+    // Every frame with a track block taken (198 of 200): a selection longer than ffmpeg's flat sums allow.
+    let all = dir.path().join("all");
+    let args: Vec<&std::ffi::OsStr> = vec![
+        "--video".as_ref(),
+        clip.video.as_os_str(),
+        "--every-s".as_ref(),
+        "0.1".as_ref(),
+        "--map".as_ref(),
+        map_path.as_os_str(),
+        "--out".as_ref(),
+        all.as_os_str(),
+    ];
+    let output = ingest(&args);
+    let text = String::from_utf8_lossy(&output.stdout).into_owned();
+    assert!(output.status.success(), "{text}\n{}", String::from_utf8_lossy(&output.stderr));
+    assert!(text.contains("198 taken"), "{text}");
+
     let out = dir.path().join("d");
     let output = ingest_clip(&clip.video, None, &map_path, &out);
     let text = String::from_utf8_lossy(&output.stdout).into_owned();
