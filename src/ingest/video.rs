@@ -265,13 +265,12 @@ pub fn decode(
     }
     // The selection goes in a filter script: a long list of frames would not fit an argument.
     let terms: Vec<String> = frames.iter().map(|n| format!("eq(n,{n})")).collect();
-    let terms = vec![any_of(&terms)];
     let script = Script(std::env::temp_dir().join(format!(
         "uavnav-select-{}-{}.txt",
         std::process::id(),
         std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos())
     )));
-    std::fs::write(&script.0, format!("select='{}'", terms.join("+")))
+    std::fs::write(&script.0, format!("select='{}'", any_of(&terms)))
         .map_err(|e| format!("{}: {e}", script.0.display()))?;
     let mut child = Command::new("ffmpeg")
         .args(["-v", "error", "-nostdin", "-noautorotate", "-i"])
