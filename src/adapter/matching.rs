@@ -194,9 +194,7 @@ impl CandidateEmbeddings {
         query: &[f32],
         embed: impl FnMut(&RgbImage) -> Result<Vec<f32>, PolicyError>,
     ) -> Result<MapPoint, PolicyError> {
-        let rows = self.get_or_embed(set, embed)?;
-        let index = most_similar(query, &rows).ok_or_else(|| PolicyError::Io("empty candidate set".into()))?;
-        Ok(set.candidates[index].position)
+        Ok(self.ranked(set, query, 1, embed)?[0])
     }
 
     /// The positions of the `k` candidates of `set` most similar to `query`, most similar
@@ -216,6 +214,7 @@ impl CandidateEmbeddings {
         if width == 0 || set.candidates.is_empty() {
             return Err(PolicyError::Io("empty candidate set".into()));
         }
+        // Summed as `most_similar` sums, so the first is its answer, ties included.
         let scores: Vec<f32> =
             rows.chunks_exact(width).map(|row| row.iter().zip(query).map(|(a, b)| a * b).sum()).collect();
         Ok(super::top_k(&scores, k.max(1)).into_iter().map(|i| set.candidates[i].position).collect())

@@ -161,10 +161,6 @@ fn median(values: &[f64]) -> f64 {
 fn describe(answer: &Answer) -> String {
     match answer {
         Answer::Heading { heading_deg } => format!("heading {heading_deg:.3} deg"),
-        // Without a dataset, class i stands at (i, 0): its x is the class.
-        Answer::Position { position } if position.y_m == 0.0 && position.x_m.fract() == 0.0 && position.x_m < 1e4 => {
-            format!("class {}", position.x_m)
-        }
         Answer::Position { position } => format!("position ({:.2}, {:.2})", position.x_m, position.y_m),
     }
 }
@@ -306,7 +302,10 @@ fn check_onnx(args: &CheckArgs, path: &Path, report: &mut Report) -> Result<()> 
     let ground = ground(args, candidates)?;
     let centroids: Vec<MapPoint> = match &args.dataset {
         Some(dataset) => read_classes(&dataset.join(CLASSES_FILE))?.into_iter().map(|c| c.centroid).collect(),
-        None => (0..classes).map(|i| MapPoint::new(i as f64, 0.0)).collect(),
+        None => {
+            report.ok("centroids", "no dataset: class i stands at (i, 0), so a position's x is the class");
+            (0..classes).map(|i| MapPoint::new(i as f64, 0.0)).collect()
+        }
     };
     let ort = locate_ort_library(args.ort_library.as_deref());
     let mut answers: Vec<(String, ProbeRun)> = Vec::new();

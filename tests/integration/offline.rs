@@ -12,8 +12,9 @@ use uavnav::dataset::build_dataset;
 use crate::tiny_options;
 
 /// A matching policy that ranks the route gallery by distance to the frame's dead-reckoned
-/// place, which on the full track is where the frame was taken: its first guess is the
-/// nearest gallery view, its alternatives the next four.
+/// place, which on the full track is where the frame was taken. With `FIRST = "near"` its first
+/// guess is the nearest view and its alternatives the next four; with `"far"` its first guess
+/// is the nearest view over 100 m off, then the nearest four: Recall@1 falls, Recall@5 not.
 const RANKER: &str = r#"
 import json, sys
 for line in sys.stdin:
@@ -22,26 +23,15 @@ for line in sys.stdin:
         print(json.dumps({"type": "ready"}), flush=True)
     elif m["type"] == "step":
         x, y = m["frames"][-1]["position_dr"]
-        c = sorted(m["candidates"], key=lambda c: (c["position"][0] - x) ** 2 + (c["position"][1] - y) ** 2)
         assert m["rank"] == 5, m.get("rank")
-        print(json.dumps({"position": c[0]["position"], "alternatives": [d["position"] for d in c[1:5]]}), flush=True)
-    else:
-        break
-"#;
-
-/// The same, but answering only the fifth nearest view first: Recall@1 falls, Recall@5 not.
-const FIFTH_FIRST: &str = r#"
-import json, sys
-for line in sys.stdin:
-    m = json.loads(line)
-    if m["type"] == "reset":
-        print(json.dumps({"type": "ready"}), flush=True)
-    elif m["type"] == "step":
-        x, y = m["frames"][-1]["position_dr"]
-        c = sorted(m["candidates"], key=lambda c: (c["position"][0] - x) ** 2 + (c["position"][1] - y) ** 2)
-        far = [p for p in c if (p["position"][0] - x) ** 2 + (p["position"][1] - y) ** 2 > 100 ** 2]
-        first = far[0] if far else c[-1]
-        print(json.dumps({"position": first["position"], "alternatives": [d["position"] for d in c[:4]]}), flush=True)
+        d2 = lambda c: (c["position"][0] - x) ** 2 + (c["position"][1] - y) ** 2
+        c = sorted(m["candidates"], key=d2)
+        if FIRST == "near":
+            first, rest = c[0], c[1:5]
+        else:
+            far = [p for p in c if d2(p) > 100 ** 2]
+            first, rest = (far[0] if far else c[-1]), c[:4]
+        print(json.dumps({"position": first["position"], "alternatives": [d["position"] for d in rest]}), flush=True)
     else:
         break
 "#;
@@ -111,7 +101,7 @@ fn every_test_frame_is_scored_and_the_numbers_say_what_the_answers_were() {
 
     // A process ranks the route gallery: its first guess is within half a gallery step of the
     // frame, and its five guesses are kept in order.
-    let ranker = write_policy(dir.path(), "ranker.py", RANKER);
+    let ranker = write_policy(dir.path(), "ranker.py", &format!("FIRST = 'near'\n{RANKER}"));
     let ranked = dir.path().join("ranked");
     let model = format!("process:python3 {}", ranker.display());
     ok(bench(&dataset, &model, &ranked, &["--offline", "--candidates", "9", "--track", "full"]));
@@ -121,7 +111,7 @@ fn every_test_frame_is_scored_and_the_numbers_say_what_the_answers_were() {
     let clean = set(&r, "clean");
     assert_eq!(rate(clean, "recall1_25"), 1.0, "{clean}");
     assert!(clean["distance_mean_m"].as_f64().unwrap() <= 15.0 + 1e-6);
-    let fifth = write_policy(dir.path(), "fifth.py", FIFTH_FIRST);
+    let fifth = write_policy(dir.path(), "fifth.py", &format!("FIRST = 'far'\n{RANKER}"));
     let late = dir.path().join("late");
     let model = format!("process:python3 {}", fifth.display());
     ok(bench(&dataset, &model, &late, &["--offline", "--candidates", "9", "--track", "full"]));
