@@ -44,7 +44,7 @@ fn main() {
     let library = locate_ort_library(None);
     let work = tempfile::tempdir().unwrap();
     let ort = library.exists().then(|| {
-        let (contract, _, bytes) = open(&mobilenet_v2_224(&fixtures, work.path()));
+        let (contract, bytes) = open(&mobilenet_v2_224(&fixtures, work.path()));
         let engines = OrtFactory::new(&contract, bytes, &library, threads).unwrap();
         // Rounds of 40 runs each, alternated, with a pause between them: both runtimes keep
         // their worker threads spinning for a while after a run, which would steal the cores

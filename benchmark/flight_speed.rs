@@ -60,7 +60,7 @@ fn main() {
     let d = Tensor::from_vec(moves.clone(), (1, k + 1, 2), &Device::Cpu).unwrap();
 
     let library = locate_ort_library(None);
-    let (contract, _, bytes) = open(&fixtures.join("matcher_mnv2_imagenet.onnx"));
+    let (contract, bytes) = open(&fixtures.join("matcher_mnv2_imagenet.onnx"));
     let engines = library.exists().then(|| OrtFactory::new(&contract, bytes, &library, 2).unwrap());
     let mut ort_run = engines.as_ref().map(|e| bare_runner(&contract, e));
     let (mut ort, mut ours2, mut ours1, mut flying, mut graph) = (vec![], vec![], vec![], vec![], vec![]);

@@ -31,11 +31,11 @@ pub fn mobilenet_v2_224(fixtures: &Path, out: &Path) -> PathBuf {
     path
 }
 
-pub fn open(path: &Path) -> (Contract, pb::ModelProto, Vec<u8>) {
+pub fn open(path: &Path) -> (Contract, Vec<u8>) {
     let bytes = contract::read_model_bytes(path).unwrap();
     let model = contract::decode(path, &bytes).unwrap();
     let contract = contract::inspect(path, &model, 100, (320, 180)).unwrap();
-    (contract, model, bytes)
+    (contract, bytes)
 }
 
 pub fn test_image(width: u32, height: u32) -> image::RgbImage {

@@ -21,9 +21,8 @@ use std::sync::Arc;
 
 use onnx_models::{bare_run_ms, bare_runner, mobilenet_v2_224, open, test_image};
 use timing::{interleaved_ms, median_ms};
-use uavnav::adapter::onnx::engine::{
-    locate_ort_library, EngineFactory, InputTensor, OrtFactory, RuntimeKind, TractFactory,
-};
+use uavnav::adapter::onnx::engine::{locate_ort_library, EngineFactory, InputTensor, OrtFactory, RuntimeKind};
+use uavnav::adapter::onnx::tract::TractFactory;
 use uavnav::adapter::onnx::{frame_tensor, OnnxFactory, OnnxOptions};
 use uavnav::adapter::{Briefing, Observation, PolicyFactory, SeenFrame, Track};
 use uavnav::camera::Camera;
@@ -83,13 +82,13 @@ fn main() {
     let ort = library.exists();
 
     let path = mobilenet_v2_224(&fixtures, &out);
-    let (contract, model, bytes) = open(&path);
+    let (contract, bytes) = open(&path);
     if ort_only {
         let engines = OrtFactory::new(&contract, bytes, &library, threads).unwrap();
         println!("{:.3}", bare_run_ms(&contract, &engines, 50));
         return;
     }
-    let tract = TractFactory::new(&contract, &model, threads).unwrap();
+    let tract = TractFactory::new(&contract, &bytes, threads).unwrap();
     let tract_ms = bare_run_ms(&contract, &tract, 50);
     let ort_ms =
         ort.then(|| bare_run_ms(&contract, &OrtFactory::new(&contract, bytes, &library, threads).unwrap(), 50));
@@ -130,10 +129,10 @@ fn main() {
     println!("|---|---|---|---|---|");
     for name in ["classifier_mnv3s", "angle_tiny"] {
         let path = fixtures.join(format!("{name}.onnx"));
-        let (contract, model, bytes) = open(&path);
+        let (contract, bytes) = open(&path);
         let mut runtimes = vec![(
             RuntimeKind::Tract,
-            Box::new(TractFactory::new(&contract, &model, 1).unwrap()) as Box<dyn EngineFactory>,
+            Box::new(TractFactory::new(&contract, &bytes, 1).unwrap()) as Box<dyn EngineFactory>,
         )];
         if ort {
             runtimes.push((RuntimeKind::Ort, Box::new(OrtFactory::new(&contract, bytes, &library, 1).unwrap())));

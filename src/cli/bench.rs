@@ -60,7 +60,7 @@ pub struct BenchArgs {
     /// feature-cache/mobilenet_v2 in the data folder]
     #[arg(long, default_value_os_t = super::train::default_cache("mobilenet_v2"), hide_default_value = true)]
     cache: PathBuf,
-    /// Runtime for onnx: models: tract (built in) or ort (ONNX Runtime, fetched by setup)
+    /// Runtime for onnx: models: tract (pure Rust, in builds with the default features) or ort (ONNX Runtime, fetched by setup)
     #[arg(long, default_value = "tract")]
     runtime: String,
     /// The ONNX Runtime library for --runtime ort (default: data/onnxruntime/, as setup fetches it)

@@ -13,7 +13,7 @@ use clap::{Args, ValueEnum};
 use serde::Serialize;
 
 use uavnav::adapter::onnx::contract::{self, ContractError, Output};
-use uavnav::adapter::onnx::engine::{locate_ort_library, RuntimeKind};
+use uavnav::adapter::onnx::engine::{locate_ort_library, RuntimeKind, TRACT_BUILT};
 use uavnav::adapter::onnx::{OnnxFactory, OnnxOptions};
 use uavnav::adapter::process::{ProcessConfig, ProcessFactory};
 use uavnav::adapter::sandbox::{find_program, program_installation, submission_folders, Limits, Sandbox};
@@ -311,6 +311,10 @@ fn check_onnx(args: &CheckArgs, path: &Path, report: &mut Report) -> Result<()> 
     let mut answers: Vec<(String, ProbeRun)> = Vec::new();
     for runtime in [RuntimeKind::Tract, RuntimeKind::Ort] {
         let label = runtime.describe();
+        if runtime == RuntimeKind::Tract && !TRACT_BUILT {
+            report.warn(&label, "not in this build of uavnav (built without the `tract` feature), so not checked");
+            continue;
+        }
         if runtime == RuntimeKind::Ort && !ort.exists() {
             report.warn(
                 "onnxruntime",

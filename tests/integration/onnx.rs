@@ -13,9 +13,10 @@ use tract_onnx::pb;
 
 use uavnav::adapter::onnx::contract::{self, Contract, Input};
 use uavnav::adapter::onnx::engine::{
-    locate_ort_library, EngineFactory, InputTensor, OrtFactory, TractFactory, ORT_LIBRARY_SHA256, TRACT_VERSION,
+    locate_ort_library, EngineFactory, InputTensor, OrtFactory, ORT_LIBRARY_SHA256, TRACT_VERSION,
 };
 use uavnav::adapter::onnx::frame_tensor;
+use uavnav::adapter::onnx::tract::TractFactory;
 
 use crate::{fixture, tiny_options};
 
@@ -47,12 +48,12 @@ fn images(list: &str, dir: &Path) -> Vec<image::RgbImage> {
         .collect()
 }
 
-fn open(name: &str, classes: usize) -> (Contract, pb::ModelProto, Vec<u8>) {
+fn open(name: &str, classes: usize) -> (Contract, Vec<u8>) {
     let path = onnx_dir().join(format!("{name}.onnx"));
     let bytes = contract::read_model_bytes(&path).unwrap();
     let model = contract::decode(&path, &bytes).unwrap();
     let contract = contract::inspect(&path, &model, classes, (320, 180)).unwrap();
-    (contract, model, bytes)
+    (contract, bytes)
 }
 
 /// Runs a fixture on its reference inputs, one row per run, as reference.json describes.
@@ -104,8 +105,8 @@ fn relative_error(name: &str, got: &[Vec<f32>]) -> f32 {
 #[test]
 fn every_fixture_reproduces_onnx_runtimes_outputs_through_tract() {
     for name in FIXTURES {
-        let (contract, model, _) = open(name, 100);
-        let engines = TractFactory::new(&contract, &model, 2).unwrap();
+        let (contract, bytes) = open(name, 100);
+        let engines = TractFactory::new(&contract, &bytes, 2).unwrap();
         let error = relative_error(name, &outputs(&contract, &engines));
         eprintln!("{name}: tract within {error:.1e} of ONNX Runtime's reference");
         assert!(error <= 1e-4, "{name}: tract differs by {error:e}");
@@ -120,7 +121,7 @@ fn every_fixture_reproduces_onnx_runtimes_outputs_through_ort() {
         return;
     }
     for name in FIXTURES {
-        let (contract, _, bytes) = open(name, 100);
+        let (contract, bytes) = open(name, 100);
         let engines = OrtFactory::new(&contract, bytes, &library, 2).unwrap();
         let error = relative_error(name, &outputs(&contract, &engines));
         eprintln!("{name}: onnxruntime within {error:.1e} of the reference");

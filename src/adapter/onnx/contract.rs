@@ -16,7 +16,8 @@ use std::io::Read;
 use std::path::{Path, PathBuf};
 
 use prost::Message;
-use tract_onnx::pb;
+
+use super::proto::{self, DimensionValue};
 
 /// Largest model file read, bytes. A protobuf message cannot exceed 2 GiB anyway; the bound
 /// keeps a hostile "model" from filling memory before it is refused.
@@ -165,9 +166,9 @@ pub fn read_model_bytes(path: &Path) -> Result<Vec<u8>, ContractError> {
 ///
 /// # Errors
 /// Bytes that are not a model with a graph.
-pub fn decode(path: &Path, bytes: &[u8]) -> Result<pb::ModelProto, ContractError> {
+pub fn decode(path: &Path, bytes: &[u8]) -> Result<proto::Model, ContractError> {
     let not_onnx = |reason: String| ContractError::NotOnnx { path: path.to_path_buf(), reason };
-    let model = pb::ModelProto::decode(bytes).map_err(|e| not_onnx(format!("protobuf: {e}")))?;
+    let model = proto::Model::decode(bytes).map_err(|e| not_onnx(format!("protobuf: {e}")))?;
     if model.ir_version <= 0 {
         return Err(not_onnx("no IR version".into()));
     }
@@ -177,10 +178,9 @@ pub fn decode(path: &Path, bytes: &[u8]) -> Result<pb::ModelProto, ContractError
     }
 }
 
-fn check_graph(path: &Path, graph: &pb::GraphProto) -> Result<(), ContractError> {
+fn check_graph(path: &Path, graph: &proto::Graph) -> Result<(), ContractError> {
     for tensor in &graph.initializer {
-        let external = tensor.data_location == Some(pb::tensor_proto::DataLocation::External as i32)
-            || !tensor.external_data.is_empty();
+        let external = tensor.data_location == Some(proto::DATA_LOCATION_EXTERNAL) || !tensor.external_data.is_empty();
         if external {
             return Err(ContractError::ExternalData { path: path.to_path_buf(), tensor: tensor.name.clone() });
         }
@@ -204,9 +204,8 @@ fn check_graph(path: &Path, graph: &pb::GraphProto) -> Result<(), ContractError>
 }
 
 /// A tensor's element type and dims as declared (`None` for a symbolic dimension).
-fn declared(value: &pb::ValueInfoProto) -> (i32, Vec<Option<i64>>) {
-    use pb::tensor_shape_proto::dimension::Value;
-    let Some(pb::type_proto::Value::TensorType(tensor)) = value.r#type.as_ref().and_then(|t| t.value.as_ref()) else {
+fn declared(value: &proto::ValueInfo) -> (i32, Vec<Option<i64>>) {
+    let Some(tensor) = value.r#type.as_ref().and_then(|t| t.tensor_type.as_ref()) else {
         return (0, Vec::new());
     };
     let dims = tensor
@@ -217,7 +216,7 @@ fn declared(value: &pb::ValueInfoProto) -> (i32, Vec<Option<i64>>) {
                 .dim
                 .iter()
                 .map(|d| match d.value {
-                    Some(Value::DimValue(v)) if v > 0 => Some(v),
+                    Some(DimensionValue::DimValue(v)) if v > 0 => Some(v),
                     _ => None,
                 })
                 .collect()
@@ -249,10 +248,8 @@ impl Shapes<'_> {
                 expected: text.into(),
             });
         };
-        if *elem != pb::tensor_proto::DataType::Float as i32 {
-            let found = pb::tensor_proto::DataType::try_from(*elem)
-                .map(|t| t.as_str_name().to_lowercase())
-                .unwrap_or_else(|_| format!("element type {elem}"));
+        if *elem != proto::FLOAT {
+            let found = proto::element_type_name(*elem).map_or_else(|| format!("element type {elem}"), str::to_string);
             return Err(ContractError::ElementType { path: self.path.to_path_buf(), tensor: name.into(), found });
         }
         let fits = dims.len() == expected.len()
@@ -305,7 +302,7 @@ fn parse_triple(path: &Path, key: &str, value: &str) -> Result<[f32; 3], Contrac
 /// The first rule the model breaks.
 pub fn inspect(
     path: &Path,
-    model: &pb::ModelProto,
+    model: &proto::Model,
     classes: usize,
     frame_size: (usize, usize),
 ) -> Result<Contract, ContractError> {
@@ -325,7 +322,7 @@ pub fn inspect(
     check_graph(path, graph)?;
 
     let initializers: std::collections::HashSet<&str> = graph.initializer.iter().map(|t| t.name.as_str()).collect();
-    let inputs: Vec<&pb::ValueInfoProto> =
+    let inputs: Vec<&proto::ValueInfo> =
         graph.input.iter().filter(|v| !initializers.contains(v.name.as_str())).collect();
     let input_names: Vec<String> = inputs.iter().map(|v| v.name.clone()).collect();
     let output_names: Vec<String> = graph.output.iter().map(|v| v.name.clone()).collect();

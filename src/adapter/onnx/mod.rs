@@ -11,6 +11,9 @@
 
 pub mod contract;
 pub mod engine;
+pub mod proto;
+#[cfg(feature = "tract")]
+pub mod tract;
 
 use std::collections::{BTreeMap, VecDeque};
 use std::path::{Path, PathBuf};
@@ -20,7 +23,7 @@ use image::RgbImage;
 use sha2::{Digest, Sha256};
 
 use self::contract::{Contract, ContractError, Input, Output, PixelConvention};
-use self::engine::{Engine, EngineError, EngineFactory, InputTensor, OrtFactory, RuntimeKind, TractFactory};
+use self::engine::{tract_factory, Engine, EngineError, EngineFactory, InputTensor, OrtFactory, RuntimeKind};
 use super::matching::{normalised, CandidateEmbeddings};
 use super::{class_centroids, Answer, Briefing, Needs, Observation, Policy, PolicyError, PolicyFactory, Ranked};
 use crate::geo::MapPoint;
@@ -92,11 +95,8 @@ impl OnnxFactory {
             }
         }
         let engines: Box<dyn EngineFactory> = match options.runtime {
-            RuntimeKind::Tract => Box::new(TractFactory::new(&contract, &model, options.threads)?),
-            RuntimeKind::Ort => {
-                drop(model);
-                Box::new(OrtFactory::new(&contract, bytes, &options.ort_library, options.threads)?)
-            }
+            RuntimeKind::Tract => tract_factory(&contract, &bytes, options.threads)?,
+            RuntimeKind::Ort => Box::new(OrtFactory::new(&contract, bytes, &options.ort_library, options.threads)?),
         };
         let stem = path.file_stem().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
         Ok(OnnxFactory {
