@@ -6,10 +6,16 @@
 # on a leaderboard page (out/bench/site/index.html: tables with intervals, paired differences,
 # plots). Plots: out/quick/routes.png (the routes), out/bench/*/tracks_*.svg and
 # route_error.svg (the flights). Also writes the participants' release of the dataset.
+#
+# The binary is built without the `tract` feature (the pure-Rust ONNX runtime, most of a cold
+# build's time); the ONNX file is scored with ONNX Runtime, which setup fetches. `cargo build
+# --release` builds the full binary.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-cargo build --release --quiet
+started=$SECONDS
+cargo build --release --quiet --no-default-features
+built=$SECONDS
 uavnav=./target/release/uavnav
 $uavnav build --preset quick --out out/quick --overwrite
 $uavnav validate out/quick
@@ -17,7 +23,8 @@ $uavnav release out/quick --out out/quick-public --overwrite
 $uavnav validate out/quick-public | tail -n 1
 rm -rf out/models/angle-robust
 $uavnav train --dataset out/quick --model angle-robust --out out/models/angle-robust --epochs "${DEMO_EPOCHS:-4}"
-$uavnav bench --dataset out/quick --model candle:out/models/angle-robust --scenario quick --out out/bench/angle-robust --overwrite | sed -n '/^benched/,$p'
+$uavnav bench --dataset out/quick --model candle:out/models/angle-robust --scenario quick --flights-together 8 \
+    --out out/bench/angle-robust --overwrite | sed -n '/^benched/,$p'
 $uavnav bench --dataset out/quick --model candle:out/models/angle-robust --homing --scenario quick --out out/bench/angle-robust+homing --overwrite | sed -n '/^benched/,$p'
 for model in oracle dead-reckoning; do
     $uavnav bench --dataset out/quick --model "$model" --scenario quick --out "out/bench/$model" --overwrite | sed -n '/^benched/,$p'
@@ -32,3 +39,4 @@ $uavnav report out/bench/angle-robust out/bench/angle-robust+homing out/bench/or
     out/bench/onnx-angle-tiny --html out/bench/site --overwrite
 echo "demo: dataset in out/quick (route plot: out/quick/routes.png), its release in out/quick-public;" \
     "benchmark in out/bench (tracks_*.svg, route_error.svg), leaderboard out/bench/site/index.html"
+echo "demo: $((SECONDS - started)) s, of which the build $((built - started)) s"
