@@ -14,14 +14,20 @@
 # the seeds to docs/results/dagger-$PRESET-$SCENARIO.md.
 #
 # Which iteration to keep is chosen without the test routes (Ross et al. return the best of the
-# iterations' policies on validation): every iteration is also flown alone over the train routes
-# (`bench --routes train`) through SELECT (benchmark/dagger_select.toml: 100 ideal flights and 60
-# with wind, altitude and weather at once), and the one with the highest mean of its ideal and
-# disturbed SR@25 there is the chain's result (the earlier of equals). SELECT= (empty) skips it.
-# Only the chosen iteration is then flown through SCENARIO over the test routes (the test routes
-# are looked at once); TESTS=all flies every iteration there too, for the progression (it costs
-# one run of SCENARIO per iteration), and SELECT= implies it. The page records the chain's wall
-# time: the sum of its trainings (rollouts included), train-route runs and test runs.
+# iterations' policies on validation), by each iteration's own rollouts: closed-loop flights of
+# it alone over every train route, wind, altitude and weather drawn per flight, the ones the next
+# iteration trains on. `uavnav rollouts` reads the earlier iterations' sets back from the
+# rollout cache (training flew them) and flies the last one's; the iteration whose flights
+# reached the end (within one step) most often is the chain's result (of equals, the one with
+# the smaller median closest approach, then the earlier).
+# SELECT=benchmark/dagger_select.toml instead flies every iteration through that scenario over
+# the train routes (`bench --routes train`: 100 ideal flights and 60 with every disturbance,
+# about 6 min an iteration on `default`) and keeps the highest mean of its ideal and disturbed
+# SR@25; SELECT= (empty) chooses nothing. Only the chosen iteration is then flown through
+# SCENARIO over the test routes (the test routes are looked at once); TESTS=all flies every
+# iteration there too, for the progression (it costs one run of SCENARIO per iteration), and
+# SELECT= implies it. The page records the chain's wall time: the sum of its trainings
+# (rollouts included), its choice and its test runs.
 #
 #   PRESET=default SCENARIO=default ITERATIONS=3 bash benchmark/dagger.sh
 #   SEEDS="1 2" ... bash benchmark/dagger.sh          # one chain of iterations per training seed
@@ -34,12 +40,13 @@
 # iteration after one that was trained again is trained again too. An interrupted training
 # continues exactly from its resume point (`train --resume`, which refuses one of another
 # recipe or inputs). REUSE=1 keeps the bench runs that finished and finishes an interrupted
-# one (`bench --resume`). Iteration i flies its rollouts (the earlier iterations' flights come
-# back from the feature cache) and trains one epoch over the dataset and every rollout frame so
-# far. Cost on 2 cores and `default`, estimated from the parts' measured speeds: on the machine
-# of docs/results/head-training.md (an epoch 149 s, the 280 test flights 535 s) iteration 0
-# trains in about 8 min, each later iteration flies its rollouts and trains in 5 to 10 min, a
-# run of SELECT takes about 5 min and the one test run about 9: a chain of about an hour.
+# one (`bench --resume`). Iteration i flies the last iteration's rollouts (the earlier sets are
+# read back from the rollout cache, `rollouts/` in the feature cache) and trains one epoch over
+# the dataset and every rollout frame so far. Cost on 2 cores and `default`, from the parts
+# measured alone at 7e3e1d8 (an epoch 178-201 s on the dataset, growing with the rollout frames;
+# a set of rollouts about 200-270 s; the 280 test flights 535 s): iteration 0 about 10 min, each
+# later iteration 8 to 12 min, the choice about 5 min (the last iteration's set), the test run 9:
+# a chain of about 55 min, where choosing by four bench runs over the train routes made it 75.
 # Caching the dataset's features first (once per machine) adds a backbone pass over its frames.
 # On a machine with a third of that floating-point speed (seen 2026-12-22: an epoch 504 s, and
 # numpy's 2-thread sgemm at 38 GFLOP/s) everything takes about 3.4 times as long.
@@ -56,7 +63,7 @@ EPOCHS=${EPOCHS:-1}
 LR=${LR:-5e-4}
 ROLLOUTS=${ROLLOUTS:-1}
 REUSE=${REUSE:-0}
-SELECT=${SELECT-benchmark/dagger_select.toml}
+SELECT=${SELECT-rollouts}
 SUMMARY_ONLY=${SUMMARY_ONLY:-0}
 TESTS=${TESTS:-chosen}
 [ -n "$SELECT" ] || TESTS=all  # nothing to choose by: every iteration is flown over the test routes
@@ -99,6 +106,31 @@ fly() {  # fly MODEL_DIR: the scenario flown by the model alone over the test ro
     name=$(basename "$1")
     runs+=("$OUT/$name")
     bench_run "$1" "$SCENARIO" "$OUT/$name"
+}
+by_bench() {  # true when SELECT names a scenario that every iteration is flown through
+    [ -n "$SELECT" ] && [ "$SELECT" != rollouts ]
+}
+score_rollouts() {  # score_rollouts SEED MODEL_DIR...: every iteration's rollouts and how they ended
+    local seed=$1 start dagger=() p
+    shift
+    for p in "$@"; do dagger+=(--dagger "$p"); done
+    mkdir -p "$OUT/select-s$seed"
+    echo "== the iterations' rollouts over the train routes" >&2
+    start=$SECONDS
+    $uavnav rollouts --dataset "$DATA" --seed "$seed" "${dagger[@]}" --dagger-rollouts "$ROLLOUTS" \
+        --out "$OUT/select-s$seed/rollouts.json" >"$OUT/select-s$seed/rollouts.md"
+    echo "$((SECONDS - start))" >"$OUT/select-s$seed/rollouts_wall_s"
+    tail -n 1 "$OUT/select-s$seed/rollouts.md" >&2
+}
+chosen_by_rollouts() {  # chosen_by_rollouts JSON: "index reached within_25_m flights" of the iteration that reached most often
+    python3 -c '
+import json, sys
+pilots = json.load(open(sys.argv[1]))["pilots"]
+# Most flights that reached the end; of equals, the smaller median closest approach, then the earlier.
+closest = lambda p: p["closest_m_median"] if p["closest_m_median"] is not None else float("inf")
+best = max(range(len(pilots)), key=lambda i: (pilots[i]["reached"], -closest(pilots[i]), -i))
+p = pilots[best]
+print(best, "%.1f" % (100 * p["reached"] / p["flights"]), "%.1f" % (100 * p["within_25_m"] / p["flights"]), p["flights"])' "$1"
 }
 fly_select() {  # fly_select MODEL_DIR: SELECT flown by the model alone over the train routes
     local name
@@ -195,10 +227,12 @@ for arg in sys.argv[1:]:
     kind, path = arg.split(":", 1)
     if kind == "training":
         trainings.append(float(open(os.path.join(path, "training_wall_s")).read()))
+    elif kind == "rollouts":
+        runs["select"].append(float(open(path).read()))
     else:
         runs[kind].append(json.load(open(os.path.join(path, "results.json")))["timing"]["wall_s"])
 total = sum(trainings) + sum(runs["select"]) + sum(runs["test"])
-print("%.0f s (%.1f min): %d trainings with their rollouts %.0f s, %d runs over the train routes %.0f s, %d over the test routes %.0f s"
+print("%.0f s (%.1f min): %d trainings with their rollouts %.0f s, %d runs over the train routes to choose by %.0f s, %d over the test routes %.0f s"
       % (total, total / 60, len(trainings), sum(trainings), len(runs["select"]), sum(runs["select"]),
          len(runs["test"]), sum(runs["test"])))' "$@"
 }
@@ -208,6 +242,7 @@ seed_page() {  # seed_page SEED: the report of that seed's chain, and its traini
     walls=$(run_walls "${runs[@]}")
     for note in "${training[@]}"; do parts+=("training:${note##*|}"); done
     for dir in "${select_runs[@]}"; do parts+=("select:$dir"); done
+    [ "$SELECT" != rollouts ] || parts+=("rollouts:$OUT/select-s$seed/rollouts_wall_s")
     for dir in "${runs[@]}"; do parts+=("test:$dir"); done
     echo "Dataset \`$DATA\` (preset \`$PRESET\`, $frames frames), scenario \`$SCENARIO\`, every model flown alone (no"
     echo "homing, the \`paper\` track's inputs). Iteration 0: \`train --model angle-robust --epochs $EPOCHS0 --t0 $T0\`"
@@ -225,7 +260,22 @@ seed_page() {  # seed_page SEED: the report of that seed's chain, and its traini
     echo
     cat "$OUT/report-s$seed/table.md"
     echo
-    if [ -n "$SELECT" ]; then
+    if [ "$SELECT" = rollouts ]; then
+        local choice pick reached within flights
+        choice=$(chosen_by_rollouts "$OUT/select-s$seed/rollouts.json")
+        read -r pick reached within flights <<<"$choice"
+        echo "## The iteration chosen on the train routes"
+        echo
+        echo "Each iteration's own rollouts: $flights flights of it alone over the train routes (\`uavnav rollouts\`,"
+        echo "the flights the next iteration trains on; wind up to 5 m a step, altitude and weather drawn per flight; a"
+        echo "flight ends within one step, 30 m, of the end, past 300 m from the planned route, or at 250 steps). The"
+        echo "test routes play no part. Sets read back had been flown by the trainings:"
+        echo
+        sed '$d' "$OUT/select-s$seed/rollouts.md"
+        echo
+        echo "Selected by the train routes: iteration $pick ($(basename "${previous[$pick]}"), $reached % of its flights reached the end there, $within % came within 25 m)."
+        echo
+    elif [ -n "$SELECT" ]; then
         local choice pick ideal disturbed routes
         choice=$(chosen "${select_runs[@]}")
         read -r pick ideal disturbed routes <<<"$choice"
@@ -264,7 +314,7 @@ for seed in $SEEDS; do
     train_model "${previous[0]}" "$EPOCHS0" --t0 "$T0" --seed "$seed"
     training+=("0|$seed|${previous[0]}")
     [ "$TESTS" = chosen ] || fly "${previous[0]}"
-    [ -z "$SELECT" ] || fly_select "${previous[0]}"
+    ! by_bench || fly_select "${previous[0]}"
     for i in $(seq 1 "$ITERATIONS"); do
         dir="out/models/$PRESET-dagger-s$seed-i$i"
         dagger=()
@@ -273,15 +323,22 @@ for seed in $SEEDS; do
             --dagger-rollouts "$ROLLOUTS"
         training+=("$i|$seed|$dir")
         [ "$TESTS" = chosen ] || fly "$dir"
-        [ -z "$SELECT" ] || fly_select "$dir"
+        ! by_bench || fly_select "$dir"
         previous+=("$dir")
     done
+    if [ "$SELECT" = rollouts ]; then
+        score_rollouts "$seed" "${previous[@]}"
+    fi
     if [ "$TESTS" = chosen ]; then
-        read -r pick _ <<<"$(chosen "${select_runs[@]}")"
+        if [ "$SELECT" = rollouts ]; then
+            read -r pick _ <<<"$(chosen_by_rollouts "$OUT/select-s$seed/rollouts.json")"
+        else
+            read -r pick _ <<<"$(chosen "${select_runs[@]}")"
+        fi
         fly "${previous[$pick]}"
     fi
     $uavnav report "${runs[@]}" --out "$OUT/report-s$seed" --overwrite >/dev/null
-    [ -z "$SELECT" ] || $uavnav report "${select_runs[@]}" --out "$OUT/select-s$seed" --overwrite >/dev/null
+    ! by_bench || $uavnav report "${select_runs[@]}" --out "$OUT/select-s$seed" --overwrite >/dev/null
     page=$(set -e; seed_page "$seed")  # built first, so that a failing step publishes nothing
     publish_command="PRESET=$PRESET SCENARIO=$SCENARIO ITERATIONS=$ITERATIONS SEEDS='$seed' EPOCHS0=$EPOCHS0 T0=$T0 EPOCHS=$EPOCHS LR=$LR ROLLOUTS=$ROLLOUTS REUSE=$REUSE SELECT=$SELECT TESTS=$TESTS bash benchmark/dagger.sh"
     echo "$page" | publish "dagger-$PRESET-$SCENARIO-s$seed" "DAgger iterations: \`$PRESET\` dataset, \`$SCENARIO\` scenario"

@@ -55,6 +55,9 @@ enum Command {
     Ingest(ingest::IngestArgs),
     /// Train the angle-robust navigator (or an ablation) on a dataset, backbone frozen or trained
     Train(train::TrainArgs),
+    /// Fly trained navigators over the train routes as a training's rollouts, and report how
+    /// their flights ended (DAgger's choice of iteration; the flights are shared with training)
+    Rollouts(train::RolloutsArgs),
     /// Fly a model through a scenario's closed-loop flights over a dataset's test routes
     Bench(bench::BenchArgs),
     /// Merge shards and put several models' benchmark results side by side
@@ -430,6 +433,7 @@ pub fn run() -> ExitCode {
         Command::Augment(args) => run_augment(args),
         Command::Ingest(args) => ingest::run_ingest(args),
         Command::Train(args) => train::run_train(args),
+        Command::Rollouts(args) => train::run_rollouts(args),
         Command::Bench(args) => bench::run_bench(args),
         Command::Report(args) => bench::run_report(args),
         Command::Check(args) => check::run_check(args),

@@ -15,6 +15,7 @@ pub mod journal;
 pub mod offline;
 pub mod runner;
 pub mod scenario;
+pub mod workers;
 pub mod world;
 
 use std::path::PathBuf;

@@ -5,7 +5,6 @@
 use std::collections::BTreeMap;
 use std::fmt;
 use std::str::FromStr;
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 use indicatif::ProgressBar;
 use rayon::prelude::*;
@@ -177,41 +176,11 @@ pub fn run_flights(
         progress.inc(1);
         (record, timing)
     };
-    // Flights are not rayon jobs: a model that runs on a thread pool (ours, or tract's) makes
-    // the waiting thread steal pending jobs, and a flight stolen that way would be charged to
-    // the step that waits. Each worker is a plain thread that takes the next flight and flies
-    // it inside a one-thread pool of its own, whose queue holds only that flight's work.
-    let workers = rayon::current_num_threads().clamp(1, flights.len().max(1));
-    let mut results: Vec<(FlightRecord, StepTiming)> = if workers == 1 {
-        let mut slot = None;
-        flights.iter().take_while(|_| !is_stopped()).map(|spec| fly_one(&mut slot, spec)).collect()
-    } else {
-        let next = AtomicUsize::new(0);
-        let worker = || -> Result<Vec<(FlightRecord, StepTiming)>, SimError> {
-            let own =
-                rayon::ThreadPoolBuilder::new().num_threads(1).build().map_err(|e| SimError::Worker(e.to_string()))?;
-            Ok(own.install(|| {
-                let mut slot = None;
-                let mut flown = Vec::new();
-                while let Some(spec) = flights.get(next.fetch_add(1, Ordering::Relaxed)) {
-                    if is_stopped() {
-                        break;
-                    }
-                    flown.push(fly_one(&mut slot, spec));
-                }
-                flown
-            }))
-        };
-        let per_worker: Vec<Result<Vec<_>, SimError>> = std::thread::scope(|scope| {
-            let handles: Vec<_> = (0..workers).map(|_| scope.spawn(worker)).collect();
-            handles.into_iter().map(|h| h.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic))).collect()
-        });
-        let mut all = Vec::with_capacity(flights.len());
-        for flown in per_worker {
-            all.extend(flown?);
-        }
-        all
-    };
+    // Flights are not rayon jobs (a model that runs on a thread pool would make a waiting
+    // flight steal others): each runs on a plain worker, in a one-thread pool of its own.
+    let mut results =
+        super::workers::map_on_workers(flights, || None, |slot, spec| (!is_stopped()).then(|| fly_one(slot, spec)))
+            .map_err(|e| SimError::Worker(e.to_string()))?;
     if let Some(e) = stopped.into_inner().ok().flatten() {
         return Err(e);
     }

@@ -64,6 +64,11 @@ impl FeatureCache {
         Ok(FeatureCache { dir: dir.to_path_buf(), width })
     }
 
+    /// The cache's folder.
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
     fn path(&self, key: &str) -> PathBuf {
         self.dir.join(&key[..2]).join(format!("{key}.f32"))
     }
@@ -115,26 +120,6 @@ pub struct DatasetFeatures {
 impl DatasetFeatures {
     pub fn row(&self, index: usize) -> &[f32] {
         &self.features[index * self.width..(index + 1) * self.width]
-    }
-}
-
-impl FeatureCache {
-    /// The features of a decoded image (a frame rendered in memory), keyed by its size and
-    /// pixels, apart from the keys of encoded images.
-    ///
-    /// # Errors
-    /// A backbone or cache write failure.
-    pub fn features_of_pixels(&self, backbone: &Frozen, image: &image::RgbImage) -> Result<Vec<f32>, String> {
-        let mut hasher = Sha256::new();
-        hasher.update(format!("rgb8 {}x{}\n", image.width(), image.height()).as_bytes());
-        hasher.update(image.as_raw());
-        let key: String = hasher.finalize().iter().map(|b| format!("{b:02x}")).collect();
-        if let Some(features) = self.read(&key) {
-            return Ok(features);
-        }
-        let features = backbone.features(image).map_err(|e| e.to_string())?;
-        self.write(&key, &features).map_err(|e| e.to_string())?;
-        Ok(features)
     }
 }
 

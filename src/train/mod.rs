@@ -11,6 +11,7 @@
 pub mod classifier;
 pub mod features;
 pub mod resume;
+pub mod rollout_cache;
 pub mod rollouts;
 
 use std::collections::{BTreeMap, HashMap};
@@ -26,7 +27,8 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use self::features::{dataset_frames, DatasetFeatures, FeatureCache};
-use self::rollouts::Pilot;
+use self::rollout_cache::RolloutCache;
+use self::rollouts::{Pilot, Rollout, RolloutEnd};
 use crate::augment::Augmentation;
 use crate::dataset::manifest::{sha256_file, Manifest};
 use crate::dataset::{tables, Split, ROUTES_FILE};
@@ -115,6 +117,8 @@ pub struct Trained {
     pub resumed: Option<(Point, bool)>,
     /// Where it stopped, if `max_batches` ended it before the last epoch did.
     pub stopped: Option<Point>,
+    /// Sets of rollouts flown, and read back from the rollout cache.
+    pub rollout_sets: (usize, usize),
 }
 
 /// A training window: frame indices (into the features table) oldest first, then the end.
@@ -254,67 +258,253 @@ const ROLLOUT_ROUTE_BASE: i32 = 100_000_000;
 /// (n + 1) times this, far above any route's block of 1,000 streams.
 const PILOT_STREAMS: u64 = 1 << 40;
 
-/// Flies the rollouts of `options.rollouts` over the train routes (the noisy expert's, then each
-/// DAgger navigator's) and appends their frames to `data` as train-split routes of their own
-/// (positions dead-reckoned, labels the oracle's headings), each ending on its base route's end
-/// frame.
-#[allow(clippy::too_many_arguments)]
-fn add_rollouts(
-    dataset: &Path,
-    data: &mut DatasetFeatures,
-    end_of_route: &mut BTreeMap<i32, usize>,
-    backbone: &Frozen,
-    navigators: &[FlyingHead],
-    cache: &FeatureCache,
-    options: &TrainOptions,
-    progress: &indicatif::ProgressBar,
-) -> Result<(), TrainError> {
-    let map = options.rollouts.map.as_ref().map(PathBuf::from);
-    let world = crate::sim::world::World::open_split(dataset, map.as_deref(), None, Split::Train, true)
-        .map_err(|e| TrainError::Invalid(format!("rollouts: {e}")))?;
-    let classes = crate::dataset::classes::Classes {
-        centroids: tables::read_classes(&dataset.join(crate::dataset::CLASSES_FILE))?
-            .into_iter()
-            .map(|c| c.centroid)
-            .collect(),
-    };
-    let mut rollouts = Vec::new();
-    {
-        let data = &*data;
-        let end_features = |route_id: i32| end_of_route.get(&route_id).map(|&i| data.row(i).to_vec());
-        let rollout_options = &options.rollouts;
-        let fly = |pilot: Pilot<'_>, per_route: usize, base: u64, what: String| {
-            progress.reset();
-            progress.set_message(what.clone());
-            let flown = rollouts::rollouts(
-                &world,
-                &classes,
-                backbone,
-                cache,
-                rollout_options,
-                pilot,
-                per_route,
-                &end_features,
-                (options.seed, base),
-                progress,
-            )
-            .map_err(|e| TrainError::Invalid(format!("{what}: {e}")))?;
-            progress.finish_and_clear();
-            Ok::<_, TrainError>(flown)
-        };
-        if rollout_options.per_route > 0 {
-            rollouts.extend(fly(Pilot::Expert, rollout_options.per_route, 0, "expert rollouts".into())?);
-        }
-        for (n, (dir, model)) in rollout_options.dagger.iter().zip(navigators).enumerate() {
-            let pilot = Pilot::Navigator { model, beta: rollout_options.dagger_beta };
-            let base = (n as u64 + 1) * PILOT_STREAMS;
-            rollouts.extend(fly(pilot, rollout_options.dagger_per_route, base, format!("DAgger rollouts of {dir}"))?);
+/// Each route's end frame in `data`: the last frame of its un-augmented copy (the loop renders
+/// the end point clean).
+fn end_frames(dataset: &Path, data: &DatasetFeatures) -> Result<BTreeMap<i32, usize>, TrainError> {
+    let routes = tables::read_routes(&dataset.join(ROUTES_FILE))?;
+    let mut last_frame: BTreeMap<i32, usize> = BTreeMap::new();
+    for (i, r) in data.records.iter().enumerate() {
+        let entry = last_frame.entry(r.route_id).or_insert(i);
+        if data.records[*entry].frame_index < r.frame_index {
+            *entry = i;
         }
     }
+    let clean_of_base: BTreeMap<i32, i32> =
+        routes.iter().filter(|r| r.augmentation == Augmentation::None).map(|r| (r.base_route_id, r.route_id)).collect();
+    Ok(routes
+        .iter()
+        .filter_map(|r| {
+            let clean = clean_of_base.get(&r.base_route_id).copied().unwrap_or(r.route_id);
+            last_frame.get(&clean).map(|&i| (r.route_id, i))
+        })
+        .collect())
+}
+
+/// One pilot's set of rollouts over the train routes: flown, or read back from the rollout cache.
+pub struct RolloutSet {
+    /// `expert`, or the navigator's model directory.
+    pub pilot: String,
+    pub rollouts: Vec<Rollout>,
+    /// Read back from the cache rather than flown.
+    pub kept: bool,
+    /// The time it took, seconds.
+    pub seconds: f64,
+}
+
+/// A DAgger navigator to fly: its packed head and the sha256 of its model files.
+pub struct DaggerPilot {
+    pub dir: String,
+    pub head: FlyingHead,
+    pub files: BTreeMap<String, String>,
+}
+
+/// What a set of rollouts is flown with: the key of its file in the rollout cache.
+#[derive(Serialize)]
+struct SetDescription<'a> {
+    format: u32,
+    pilot: &'a str,
+    model_files: Option<&'a BTreeMap<String, String>>,
+    backbone_sha256: &'a str,
+    dataset_manifest_sha256: &'a str,
+    options: RolloutOptions,
+    flights_per_route: usize,
+    seed: u64,
+    stream_base: u64,
+}
+
+/// Flies the sets of rollouts `options` asks for over the train routes (the noisy expert's,
+/// then each DAgger navigator's), or reads them back from the rollout cache beside `cache`;
+/// a set flown is kept there. `end_of_route` maps a route to its end frame in `data`.
+#[allow(clippy::too_many_arguments)]
+fn rollout_sets(
+    dataset: &Path,
+    data: &DatasetFeatures,
+    end_of_route: &BTreeMap<i32, usize>,
+    backbone: &Frozen,
+    navigators: &[DaggerPilot],
+    cache: &FeatureCache,
+    (backbone_sha256, manifest_sha256): (&str, &str),
+    (options, seed): (&RolloutOptions, u64),
+    progress: &indicatif::ProgressBar,
+) -> Result<Vec<RolloutSet>, TrainError> {
+    let kept = RolloutCache::new(cache.dir(), backbone.width());
+    // The parts of the options a set's flights depend on; the pilots and counts are its own.
+    let flown_with =
+        RolloutOptions { per_route: 0, dagger: Vec::new(), dagger_per_route: 0, map: None, ..options.clone() };
+    // The simulator is opened for the first set to fly, or at once for a map given by name, so
+    // that a wrong one is refused even when every set is read back.
+    let open_world = || {
+        let map = options.map.as_ref().map(PathBuf::from);
+        crate::sim::world::World::open_split(dataset, map.as_deref(), None, Split::Train, true)
+            .map_err(|e| TrainError::Invalid(format!("rollouts: {e}")))
+    };
+    let mut world = options.map.is_some().then(open_world).transpose()?;
+    let mut classes = None;
+    let end_features = |route_id: i32| end_of_route.get(&route_id).map(|&i| data.row(i).to_vec());
+    // Each pilot with its model files, flights per route and stream base: the expert's streams
+    // start at 0, the n-th navigator's (from 0) at n + 1 times PILOT_STREAMS.
+    type Files<'f> = Option<&'f BTreeMap<String, String>>;
+    let mut pilots: Vec<(String, Pilot<'_>, Files<'_>, usize, u64)> = Vec::new();
+    if options.per_route > 0 {
+        pilots.push(("expert".into(), Pilot::Expert, None, options.per_route, 0));
+    }
+    for (n, navigator) in navigators.iter().enumerate() {
+        let pilot = Pilot::Navigator { model: &navigator.head, beta: options.dagger_beta };
+        let base = (n as u64 + 1) * PILOT_STREAMS;
+        pilots.push((navigator.dir.clone(), pilot, Some(&navigator.files), options.dagger_per_route, base));
+    }
+    let mut sets = Vec::with_capacity(pilots.len());
+    for (name, pilot, files, per_route, stream_base) in pilots {
+        let description = serde_json::to_string(&SetDescription {
+            format: rollout_cache::FORMAT,
+            pilot: if files.is_some() { "navigator" } else { "expert" },
+            model_files: files,
+            backbone_sha256,
+            dataset_manifest_sha256: manifest_sha256,
+            options: flown_with.clone(),
+            flights_per_route: per_route,
+            seed,
+            stream_base,
+        })
+        .map_err(|e| TrainError::Invalid(format!("rollouts of {name}: {e}")))?;
+        let started = Instant::now();
+        if let Some(rollouts) = kept.read(&description) {
+            sets.push(RolloutSet { pilot: name, rollouts, kept: true, seconds: started.elapsed().as_secs_f64() });
+            continue;
+        }
+        if world.is_none() {
+            world = Some(open_world()?);
+        }
+        if classes.is_none() {
+            classes = Some(crate::dataset::classes::Classes {
+                centroids: tables::read_classes(&dataset.join(crate::dataset::CLASSES_FILE))?
+                    .into_iter()
+                    .map(|c| c.centroid)
+                    .collect(),
+            });
+        }
+        let (Some(world), Some(classes)) = (&world, &classes) else {
+            return Err(TrainError::Invalid("rollouts: the simulator was not opened".into()));
+        };
+        let what = if files.is_some() { format!("DAgger rollouts of {name}") } else { "expert rollouts".to_string() };
+        progress.reset();
+        progress.set_message(what.clone());
+        let rollouts = rollouts::rollouts(
+            world,
+            classes,
+            backbone,
+            options,
+            pilot,
+            per_route,
+            &end_features,
+            (seed, stream_base),
+            progress,
+        )
+        .map_err(|e| TrainError::Invalid(format!("{what}: {e}")))?;
+        progress.finish_and_clear();
+        kept.write(&description, &rollouts).map_err(|e| TrainError::Invalid(format!("rollout cache: {e}")))?;
+        sets.push(RolloutSet { pilot: name, rollouts, kept: false, seconds: started.elapsed().as_secs_f64() });
+    }
+    Ok(sets)
+}
+
+/// How one pilot's rollouts ended: a closed-loop score of it alone over the train routes.
+#[derive(Debug, Clone, Serialize)]
+pub struct PilotOutcome {
+    pub pilot: String,
+    pub flights: usize,
+    pub frames: usize,
+    /// Flights that came within one step (`step_m`) of the end, where a rollout stops.
+    pub reached: usize,
+    /// Flights whose closest approach was within 25 m (the benchmark's SR@25 criterion).
+    pub within_25_m: usize,
+    /// Flights by how they ended.
+    pub ends: BTreeMap<String, usize>,
+    /// Median closest approach to the end, metres.
+    pub closest_m_median: Option<f64>,
+}
+
+impl PilotOutcome {
+    pub fn of(set: &RolloutSet) -> PilotOutcome {
+        let rollouts = &set.rollouts;
+        let mut closest: Vec<f64> = rollouts.iter().map(|r| r.closest_m).collect();
+        closest.sort_by(f64::total_cmp);
+        let ends = RolloutEnd::ALL
+            .into_iter()
+            .map(|end| {
+                let name =
+                    serde_json::to_value(end).ok().and_then(|v| v.as_str().map(str::to_string)).unwrap_or_default();
+                (name, rollouts.iter().filter(|r| r.end == end).count())
+            })
+            .collect();
+        PilotOutcome {
+            pilot: set.pilot.clone(),
+            flights: rollouts.len(),
+            frames: rollouts.iter().map(|r| r.frames.len()).sum(),
+            reached: rollouts.iter().filter(|r| r.end == RolloutEnd::Reached).count(),
+            within_25_m: closest.iter().filter(|d| **d <= 25.0).count(),
+            ends,
+            closest_m_median: match closest.len() {
+                0 => None,
+                n if n % 2 == 1 => Some(closest[n / 2]),
+                n => Some((closest[n / 2 - 1] + closest[n / 2]) / 2.0),
+            },
+        }
+    }
+}
+
+/// The rollouts `options` asks for over the train routes of `dataset`, exactly as a training
+/// with these options and `seed` flies them (the same streams, the same rollout cache beside
+/// the features in `cache_dir`): read back where a training or an earlier call flew them,
+/// flown and kept otherwise. Their outcomes ([`PilotOutcome`]) score each navigator there.
+///
+/// # Errors
+/// Unreadable dataset, backbone weights or navigators (or navigators of other backbone
+/// features); a cache or simulator failure.
+pub fn rollout_outcomes(
+    dataset: &Path,
+    backbone_weights: &Path,
+    options: &RolloutOptions,
+    seed: u64,
+    cache_dir: &Path,
+    progress: &indicatif::ProgressBar,
+) -> Result<Vec<RolloutSet>, TrainError> {
+    if options.per_route == 0 && options.dagger.is_empty() {
+        return Err(TrainError::Invalid("no rollouts asked for: give navigators to fly, or expert rollouts".into()));
+    }
+    let (backbone_sha256, _) = sha256_file(backbone_weights)?;
+    let backbone = Frozen::open(BackboneKind::MobilenetV2, backbone_weights)?;
+    let navigators = options
+        .dagger
+        .iter()
+        .map(|dir| dagger_navigator(Path::new(dir), &backbone_sha256, backbone.width()))
+        .collect::<Result<Vec<_>, _>>()?;
+    let (manifest_sha256, _) = sha256_file(&dataset.join(crate::dataset::MANIFEST_FILE))?;
+    let cache = FeatureCache::open(cache_dir, backbone.width(), &backbone_sha256)?;
+    let data = self::features::dataset_features(dataset, &backbone, &cache, progress)?;
+    progress.finish_and_clear();
+    let end_of_route = end_frames(dataset, &data)?;
+    rollout_sets(
+        dataset,
+        &data,
+        &end_of_route,
+        &backbone,
+        &navigators,
+        &cache,
+        (&backbone_sha256, &manifest_sha256),
+        (options, seed),
+        progress,
+    )
+}
+
+/// Appends the frames of the rollout sets to `data` as train-split routes of their own
+/// (positions dead-reckoned, labels the oracle's headings), each ending on its base route's
+/// end frame.
+fn add_rollouts(data: &mut DatasetFeatures, end_of_route: &mut BTreeMap<i32, usize>, sets: &[RolloutSet]) {
     let template_of: BTreeMap<i32, usize> =
         data.records.iter().enumerate().rev().map(|(i, r)| (r.route_id, i)).collect();
     let mut next_frame_id = -1i64;
-    for (n, rollout) in rollouts.iter().enumerate() {
+    for (n, rollout) in sets.iter().flat_map(|set| &set.rollouts).enumerate() {
         let (Some(&template), Some(&end)) = (template_of.get(&rollout.route_id), end_of_route.get(&rollout.route_id))
         else {
             continue;
@@ -341,13 +531,11 @@ fn add_rollouts(
             next_frame_id -= 1;
         }
     }
-    Ok(())
 }
 
-/// A navigator to fly for DAgger rollouts, and the sha256 of the weights it was loaded from:
-/// it must read the features this training caches (the same frozen backbone weights, the
-/// same width).
-fn dagger_navigator(dir: &Path, backbone_sha256: &str, width: usize) -> Result<(FlyingHead, String), TrainError> {
+/// A navigator to fly for DAgger rollouts: it must read the features this training caches (the
+/// same frozen backbone weights, the same width).
+fn dagger_navigator(dir: &Path, backbone_sha256: &str, width: usize) -> Result<DaggerPilot, TrainError> {
     let loaded = crate::models::saved::load(dir)
         .map_err(|e| TrainError::Invalid(format!("DAgger navigator {}: {e}", dir.display())))?;
     let saved = &loaded.config;
@@ -357,8 +545,7 @@ fn dagger_navigator(dir: &Path, backbone_sha256: &str, width: usize) -> Result<(
             dir.display()
         )));
     }
-    let sha256 = loaded.files.get(WEIGHTS_FILE).cloned().unwrap_or_default();
-    Ok((loaded.flying, sha256))
+    Ok(DaggerPilot { dir: dir.display().to_string(), head: loaded.flying, files: loaded.files })
 }
 
 /// The weights of the navigator `--init` names, read once, and their sha256, once it is known
@@ -624,14 +811,12 @@ pub fn train(
         BackboneKind::MobilenetV3Small => Config::paper_mobilenet_v3_small(options.variant, classes),
     };
     // The models this training reads are checked before any work.
-    let (navigators, dagger_sha256): (Vec<_>, Vec<_>) = options
+    let navigators = options
         .rollouts
         .dagger
         .iter()
         .map(|dir| dagger_navigator(Path::new(dir), &backbone_sha256, config.feature_dim))
-        .collect::<Result<Vec<_>, _>>()?
-        .into_iter()
-        .unzip();
+        .collect::<Result<Vec<_>, _>>()?;
     let init = options.init.as_ref().map(|dir| init_weights(Path::new(dir), &config, &backbone_sha256)).transpose()?;
     let (manifest_sha256, _) = sha256_file(&dataset.join(crate::dataset::MANIFEST_FILE))?;
     // The files whose bytes the batches depend on, beyond the recipe's own values; a resume
@@ -643,8 +828,9 @@ pub fn train(
     if let Some((_, sha256)) = &init {
         inputs.insert("--init weights".into(), sha256.clone());
     }
-    for (dir, sha256) in options.rollouts.dagger.iter().zip(dagger_sha256) {
-        inputs.insert(format!("--dagger {dir} weights"), sha256);
+    for navigator in &navigators {
+        let sha256 = navigator.files.get(WEIGHTS_FILE).cloned().unwrap_or_default();
+        inputs.insert(format!("--dagger {} weights", navigator.dir), sha256);
     }
     let checkpoint = if control.resume { resume::read(out)? } else { None };
     if let Some(checkpoint) = &checkpoint {
@@ -664,31 +850,25 @@ pub fn train(
     progress.finish_and_clear();
     let images = if options.fine_tune { Some(dataset_frames(dataset, kind.width())?.1) } else { None };
 
-    let routes = tables::read_routes(&dataset.join(ROUTES_FILE))?;
-    // The end frame of a route is the last frame of its un-augmented copy (the loop renders
-    // the end point clean).
-    let mut last_frame: BTreeMap<i32, usize> = BTreeMap::new();
-    for (i, r) in data.records.iter().enumerate() {
-        let entry = last_frame.entry(r.route_id).or_insert(i);
-        if data.records[*entry].frame_index < r.frame_index {
-            *entry = i;
-        }
-    }
-    let clean_of_base: BTreeMap<i32, i32> =
-        routes.iter().filter(|r| r.augmentation == Augmentation::None).map(|r| (r.base_route_id, r.route_id)).collect();
-    let end_of_route: BTreeMap<i32, usize> = routes
-        .iter()
-        .filter_map(|r| {
-            let clean = clean_of_base.get(&r.base_route_id).copied().unwrap_or(r.route_id);
-            last_frame.get(&clean).map(|&i| (r.route_id, i))
-        })
-        .collect();
-
-    let mut end_of_route = end_of_route;
+    let mut end_of_route = end_frames(dataset, &data)?;
     let dataset_frames = data.records.len();
     let any_rollouts = options.rollouts.per_route > 0 || !options.rollouts.dagger.is_empty();
+    let mut rollout_tally = (0, 0);
     if let (true, Some(frozen), Some(cache)) = (any_rollouts, &frozen, &cache) {
-        add_rollouts(dataset, &mut data, &mut end_of_route, frozen, &navigators, cache, options, progress)?;
+        let sets = rollout_sets(
+            dataset,
+            &data,
+            &end_of_route,
+            frozen,
+            &navigators,
+            cache,
+            (&backbone_sha256, &manifest_sha256),
+            (&options.rollouts, options.seed),
+            progress,
+        )?;
+        add_rollouts(&mut data, &mut end_of_route, &sets);
+        let kept = sets.iter().filter(|set| set.kept).count();
+        rollout_tally = (sets.len() - kept, kept);
     }
     let rollout_frames = data.records.len() - dataset_frames;
 
@@ -847,7 +1027,12 @@ pub fn train(
                 if stop_now(batches_run) {
                     progress.finish_and_clear();
                     let stopped = Point { epoch, batch: done, batches: batches_per_epoch };
-                    return Ok(Trained { config: model_config, resumed, stopped: Some(stopped) });
+                    return Ok(Trained {
+                        config: model_config,
+                        resumed,
+                        stopped: Some(stopped),
+                        rollout_sets: rollout_tally,
+                    });
                 }
             }
         }
@@ -900,10 +1085,10 @@ pub fn train(
         on_epoch(&report);
         if stop_now(batches_run) && epoch + 1 < options.epochs {
             let stopped = Point { epoch: epoch + 1, batch: 0, batches: batches_per_epoch };
-            return Ok(Trained { config: model_config, resumed, stopped: Some(stopped) });
+            return Ok(Trained { config: model_config, resumed, stopped: Some(stopped), rollout_sets: rollout_tally });
         }
     }
-    Ok(Trained { config: model_config, resumed, stopped: None })
+    Ok(Trained { config: model_config, resumed, stopped: None, rollout_sets: rollout_tally })
 }
 
 #[cfg(test)]

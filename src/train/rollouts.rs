@@ -14,12 +14,15 @@
 //! With `overshoot_steps`, a flight that reaches the end keeps going for a few steps before it
 //! turns back, so training also sees views beyond the end, labelled toward it. The positions a
 //! window's displacement guidance is built from are dead-reckoned, as in flight.
+//!
+//! A navigator's rollouts are closed-loop flights of it alone over the train routes, so how
+//! they end ([`RolloutEnd`], the closest approach) also scores it there: DAgger chooses its
+//! iteration by them ([`super::rollout_outcomes`]). A set of rollouts is flown once and kept
+//! in a cache ([`super::rollout_cache`]), since every later iteration trains on it again.
 
 use indicatif::ProgressBar;
 use rand::Rng;
-use rayon::prelude::*;
 
-use super::features::FeatureCache;
 use crate::adapter::steer_along;
 use crate::augment::Effect;
 use crate::camera::Pose;
@@ -54,25 +57,59 @@ pub enum Pilot<'a> {
     Navigator { model: &'a FlyingHead, beta: f64 },
 }
 
+/// How a rollout ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RolloutEnd {
+    /// Within one step of the end (after its overshoot, if it flew one).
+    Reached,
+    /// A navigator's flight that strayed past `dagger_corridor_m` from the planned route.
+    LeftCorridor,
+    /// The view's centre left the map, or the view could not be rendered.
+    LeftMap,
+    StepLimit,
+}
+
+impl RolloutEnd {
+    pub const ALL: [RolloutEnd; 4] =
+        [RolloutEnd::Reached, RolloutEnd::LeftCorridor, RolloutEnd::LeftMap, RolloutEnd::StepLimit];
+
+    pub fn code(self) -> u8 {
+        match self {
+            RolloutEnd::Reached => 0,
+            RolloutEnd::LeftCorridor => 1,
+            RolloutEnd::LeftMap => 2,
+            RolloutEnd::StepLimit => 3,
+        }
+    }
+
+    pub fn from_code(code: u8) -> Option<RolloutEnd> {
+        RolloutEnd::ALL.into_iter().find(|end| end.code() == code)
+    }
+}
+
 /// One flight over a train route.
 pub struct Rollout {
     pub route_id: i32,
     pub frames: Vec<ExpertFrame>,
+    pub end: RolloutEnd,
+    /// The closest the true positions came to the route's end, metres (the benchmark's
+    /// closest approach: SR@25 counts the flights within 25 m).
+    pub closest_m: f64,
 }
 
-/// Flies `per_route` rollouts of `pilot` over every route of `world`, in parallel, each from
-/// its own seeded stream (`stream_base` keeps different pilots' streams apart), and returns
-/// them in (route, rollout) order. `end_features` holds each route's end-frame token, which a
-/// navigator pilot needs.
+/// Flies `per_route` rollouts of `pilot` over every route of `world`, each from its own seeded
+/// stream (`stream_base` keeps different pilots' streams apart), one flight per thread as the
+/// benchmark flies them, and returns them in (route, rollout) order. `end_features` holds each
+/// route's end-frame token, which a navigator pilot needs.
 ///
 /// # Errors
-/// A backbone, feature-cache or model failure (a frame off the map ends its rollout instead).
+/// A backbone or model failure (a frame off the map ends its rollout instead).
 #[allow(clippy::too_many_arguments)]
 pub fn rollouts(
     world: &World,
     classes: &Classes,
     backbone: &Frozen,
-    cache: &FeatureCache,
     options: &RolloutOptions,
     pilot: Pilot<'_>,
     per_route: usize,
@@ -82,16 +119,20 @@ pub fn rollouts(
 ) -> Result<Vec<Rollout>, String> {
     let jobs: Vec<(usize, usize)> = (0..world.routes.len()).flat_map(|r| (0..per_route).map(move |j| (r, j))).collect();
     progress.set_length(jobs.len() as u64);
-    jobs.par_iter()
-        .map(|&(r, j)| {
+    let flown = crate::sim::workers::map_on_workers(
+        &jobs,
+        || (),
+        |(), &(r, j)| {
             let route = &world.routes[r];
             let id = stream_base + route.route_id as u64 * 1_000 + j as u64;
-            let flight = Flight { world, route, classes, backbone, cache, options };
+            let flight = Flight { world, route, classes, backbone, options };
             let rollout = flight.fly(pilot, end_features, stream(seed, Purpose::Rollout, id));
             progress.inc(1);
-            rollout
-        })
-        .collect()
+            Some(rollout)
+        },
+    )
+    .map_err(|e| format!("rollout workers: {e}"))?;
+    flown.into_iter().collect()
 }
 
 /// What one rollout flies over and with.
@@ -100,7 +141,6 @@ struct Flight<'a> {
     route: &'a FlightRoute,
     classes: &'a Classes,
     backbone: &'a Frozen,
-    cache: &'a FeatureCache,
     options: &'a RolloutOptions,
 }
 
@@ -142,15 +182,21 @@ impl Flight<'_> {
         let (mut coasting, mut overshot) = (0, false);
         let mut heading = route.plan.at(0.0).1;
         let mut frames = Vec::new();
+        let mut closest_m = f64::INFINITY;
+        let mut end = RolloutEnd::StepLimit;
         for _ in 0..options.max_steps {
+            closest_m = closest_m.min(truth.distance_to(route.end));
             if !world.map.georef.contains(truth) {
+                end = RolloutEnd::LeftMap;
                 break;
             }
             if navigator.is_some() && route.plan.project(truth).0 > options.dagger_corridor_m {
+                end = RolloutEnd::LeftCorridor;
                 break;
             }
             if coasting == 0 && truth.distance_to(route.end) <= options.step_m {
                 if overshot || options.overshoot_steps == 0 {
+                    end = RolloutEnd::Reached;
                     break;
                 }
                 // Past the end on the heading that brought it there, then back. Drawn here, so
@@ -161,12 +207,15 @@ impl Flight<'_> {
             let altitude_m =
                 route.altitude_m * (1.0 + rng.random_range(-options.altitude_fraction..=options.altitude_fraction));
             let pose = Pose { position: truth, altitude_m, heading_deg: heading };
-            let Ok((mut image, _)) = world.renderer.render(&world.camera, &pose) else { break };
+            let Ok((mut image, _)) = world.renderer.render(&world.camera, &pose) else {
+                end = RolloutEnd::LeftMap;
+                break;
+            };
             if let Some(effect) = &effect {
                 effect.apply(&mut image, &mut rng).map_err(|e| e.to_string())?;
             }
             let expert = steer_along(&route.plan, route.end, truth, options.step_m);
-            let features = self.cache.features_of_pixels(self.backbone, &image)?;
+            let features = self.backbone.features(&image).map_err(|e| e.to_string())?;
             if let Some((model, _, _)) = &navigator {
                 window.push(model.frame_parts(&features), (position_dr.x_m, position_dr.y_m), model.config.frames);
             }
@@ -198,6 +247,9 @@ impl Flight<'_> {
             truth = MapPoint::new(moved.x_m + wind_x, moved.y_m + wind_y);
             position_dr = position_dr.offset(heading, options.step_m);
         }
-        Ok(Rollout { route_id: route.route_id, frames })
+        if end == RolloutEnd::StepLimit {
+            closest_m = closest_m.min(truth.distance_to(route.end));
+        }
+        Ok(Rollout { route_id: route.route_id, frames, end, closest_m })
     }
 }

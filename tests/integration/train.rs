@@ -212,8 +212,9 @@ fn expert_rollouts_add_frames_deterministically_at_any_thread_count() {
     let text = train(&dataset, &a, &cache, "1", &["--rollouts", "1", "--threads", "1"]);
     let frames = rollout_frames(&text);
     assert!(frames > 0, "{text}");
-    let text_b = train(&dataset, &b, &cache, "1", &["--rollouts", "1", "--threads", "2"]);
-    assert!(text_b.contains(&format!("with {frames} frames of rollouts")), "{text_b}");
+    // Flown again (a cache of its own) at two threads: the same frames.
+    let text_b = train(&dataset, &b, &dir.path().join("cache-b"), "1", &["--rollouts", "1", "--threads", "2"]);
+    assert!(text_b.contains(&format!("with {frames} frames of rollouts: 1 sets flown")), "{text_b}");
     let weights_of = |d: &Path| std::fs::read(d.join("model.safetensors")).unwrap();
     assert_eq!(weights_of(&a), weights_of(&b), "same seed, same rollouts, same weights");
 
@@ -265,14 +266,16 @@ fn dagger_flies_the_last_navigator_and_continues_its_weights() {
     train(&dataset, &same, &cache, "1", &["--init", &init, "--lr", "0", "--weight-decay", "0"]);
     assert_eq!(weights_of(&first), weights_of(&same), "--init loads the weights");
 
-    // The navigator flies the train routes; its views are trained on, the same at any thread count.
+    // The navigator flies the train routes; its views are trained on, the same at any thread
+    // count (flown again for the second, which has a cache of its own).
     let dagger = ["--init", &init, "--dagger", &init, "--dagger-rollouts", "2"];
     let (a, b) = (dir.path().join("a"), dir.path().join("b"));
     let text = train(&dataset, &a, &cache, "1", &[&dagger[..], &["--threads", "1"]].concat());
     let frames = rollout_frames(&text);
-    assert!(frames > 0, "{text}");
-    let text_b = train(&dataset, &b, &cache, "1", &[&dagger[..], &["--threads", "2"]].concat());
+    assert!(frames > 0 && text.contains("1 sets flown, 0 read back"), "{text}");
+    let text_b = train(&dataset, &b, &dir.path().join("cache-b"), "1", &[&dagger[..], &["--threads", "2"]].concat());
     assert_eq!(rollout_frames(&text_b), frames, "{text_b}");
+    assert!(text_b.contains("1 sets flown"), "{text_b}");
     assert_eq!(weights_of(&a), weights_of(&b), "same seed, same flights, same weights");
     assert_ne!(weights_of(&a), weights_of(&first), "the DAgger iteration trained");
     let config: serde_json::Value =
@@ -321,6 +324,84 @@ fn dagger_flies_the_last_navigator_and_continues_its_weights() {
         assert!(stderr.contains(needle), "{extra:?}: {stderr}");
         assert!(!out.join("model.safetensors").exists(), "{extra:?}: no weights written for a refused run");
     }
+}
+
+/// `uavnav rollouts` over the tiny dataset: its standard output and the outcomes it wrote.
+fn rollouts(dataset: &Path, cache: &Path, out: &Path, extra: &[&str]) -> (String, serde_json::Value) {
+    let run = uavnav()
+        .args(["rollouts", "--dataset"])
+        .arg(dataset)
+        .arg("--cache")
+        .arg(cache)
+        .arg("--backbone-weights")
+        .arg(weights())
+        .arg("--out")
+        .arg(out)
+        .args(extra)
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&run.stdout).into_owned();
+    assert!(run.status.success(), "{text}\n{}", String::from_utf8_lossy(&run.stderr));
+    (text, serde_json::from_str(&std::fs::read_to_string(out).unwrap()).unwrap())
+}
+
+#[test]
+fn rollouts_are_flown_once_shared_with_training_and_score_each_navigator() {
+    let dir = tempdir().unwrap();
+    let (dataset, _) = build_tiny(dir.path(), "d");
+    let cache = dir.path().join("cache");
+    let first = dir.path().join("i0");
+    train(&dataset, &first, &cache, "1", &[]);
+    let init = first.display().to_string();
+    let fly = ["--dagger", init.as_str(), "--dagger-rollouts", "2", "--seed", "3"];
+    let json = dir.path().join("outcomes.json");
+
+    // Flown the first time, at one thread; how every flight ended adds up.
+    let (text, outcomes) = rollouts(&dataset, &cache, &json, &[&fly[..], &["--threads", "1"]].concat());
+    assert!(text.contains("(1 flown, 0 read back)"), "{text}");
+    let pilot = &outcomes["pilots"][0];
+    let flights = pilot["flights"].as_u64().unwrap();
+    let ends: u64 = pilot["ends"].as_object().unwrap().values().map(|v| v.as_u64().unwrap()).sum();
+    assert!(flights > 0 && ends == flights, "{outcomes}");
+    assert_eq!(pilot["reached"], pilot["ends"]["reached"], "{outcomes}");
+    assert!(pilot["within_25_m"].as_u64().unwrap() <= flights, "{outcomes}");
+    let kept: Vec<_> = std::fs::read_dir(cache.join("rollouts")).unwrap().map(|e| e.unwrap().path()).collect();
+    assert_eq!(kept.len(), 1, "one file for the one set: {kept:?}");
+
+    // Read back the second time (the same outcomes, byte for byte), and by a training with the
+    // same options and seed, which trains on exactly those frames.
+    let again = dir.path().join("again.json");
+    let (text, _) = rollouts(&dataset, &cache, &again, &fly);
+    assert!(text.contains("(0 flown, 1 read back)"), "{text}");
+    assert_eq!(std::fs::read(&json).unwrap(), std::fs::read(&again).unwrap());
+    let trained =
+        train(&dataset, &dir.path().join("i1"), &cache, "1", &[&["--init", init.as_str()][..], &fly].concat());
+    assert!(trained.contains("0 sets flown, 1 read back"), "{trained}");
+    assert_eq!(rollout_frames(&trained) as u64, pilot["frames"].as_u64().unwrap(), "{trained}");
+
+    // Flown afresh elsewhere at two threads, and after the kept file is damaged: the same.
+    let elsewhere = dir.path().join("elsewhere.json");
+    let (text, _) =
+        rollouts(&dataset, &dir.path().join("cache-2"), &elsewhere, &[&fly[..], &["--threads", "2"]].concat());
+    assert!(text.contains("(1 flown"), "{text}");
+    assert_eq!(std::fs::read(&json).unwrap(), std::fs::read(&elsewhere).unwrap(), "thread count");
+    let bytes = std::fs::read(&kept[0]).unwrap();
+    std::fs::write(&kept[0], &bytes[..bytes.len() / 2]).unwrap();
+    let (text, _) = rollouts(&dataset, &cache, &again, &fly);
+    assert!(text.contains("(1 flown, 0 read back)"), "a truncated set is flown again: {text}");
+    assert_eq!(std::fs::read(&json).unwrap(), std::fs::read(&again).unwrap());
+    assert_eq!(std::fs::read(&kept[0]).unwrap(), bytes, "and kept again whole");
+
+    // Another seed is other flights; nothing to fly is refused by name.
+    let (text, _) = rollouts(&dataset, &cache, &again, &["--dagger", init.as_str(), "--seed", "4"]);
+    assert!(text.contains("(1 flown"), "{text}");
+    let run = uavnav().args(["rollouts", "--dataset"]).arg(&dataset).output().unwrap();
+    assert_eq!(run.status.code(), Some(2));
+    assert!(
+        String::from_utf8_lossy(&run.stderr).contains("nothing to fly"),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
 }
 
 #[test]
