@@ -25,6 +25,9 @@ TARGET_IDEAL = 90.0
 TARGET_DISTURBED = 67.5
 
 CHOSEN = re.compile(r"^Selected by the train routes: iteration (\d+) ")
+CHAIN = re.compile(r"^Chain wall time \(train, fly, choose\): (\d+) s \((\d+(?:\.\d+)?) min\)")
+# The issue's target for one seed's whole chain on 2 cores, minutes.
+TARGET_CHAIN_MIN = 60
 RATE = re.compile(r"^(\d+(?:\.\d+)?)%(?: \[(\d+(?:\.\d+)?), (\d+(?:\.\d+)?)\])?$")
 
 
@@ -102,6 +105,12 @@ def page(path):
     return seed, commit, rows, chosen
 
 
+def chain_wall(path):
+    """A page's chain wall time as (seconds, minutes as the page writes them), or None for a
+    page that does not give it."""
+    return next(((int(m.group(1)), m.group(2)) for m in map(CHAIN.match, open(path, encoding="utf-8")) if m), None)
+
+
 def spread(values, digits=1, unit="%"):
     if len(values) == 1:
         return f"{values[0]:.{digits}f}{unit}"
@@ -166,6 +175,13 @@ def main(prefix, commit=None):
         print()
         print("The iteration each seed's train-route flights chose: " + ", ".join(
             f"seed {s}: iteration {iteration(r['model'])}" for s, r in chosen) + ".")
+    walls = [(seed_of(p), chain_wall(p)) for p in paths]
+    if any(w is not None for _, w in walls):
+        within = sum(w is not None and w[0] <= 60 * TARGET_CHAIN_MIN for _, w in walls)
+        print()
+        print("Each seed's chain wall time (train, fly, choose; from its page): " + ", ".join(
+            f"seed {s}: " + (f"{w[0]} s ({w[1]} min)" if w is not None else "not given") for s, w in walls)
+            + f"; {within} of {len(walls)} within the target of {TARGET_CHAIN_MIN} min.")
     print()
     names = []
     for _, _, rows, _ in pages:
