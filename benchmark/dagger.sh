@@ -132,6 +132,13 @@ best = max(range(len(pilots)), key=lambda i: (pilots[i]["reached"], -closest(pil
 p = pilots[best]
 print(best, "%.1f" % (100 * p["reached"] / p["flights"]), "%.1f" % (100 * p["within_25_m"] / p["flights"]), p["flights"])' "$1"
 }
+choose() {  # choose SEED: "index a b c" of the iteration SELECT chooses (see chosen_by_rollouts and chosen)
+    if [ "$SELECT" = rollouts ]; then
+        chosen_by_rollouts "$OUT/select-s$1/rollouts.json"
+    else
+        chosen "${select_runs[@]}"
+    fi
+}
 fly_select() {  # fly_select MODEL_DIR: SELECT flown by the model alone over the train routes
     local name
     name=$(basename "$1")
@@ -260,34 +267,29 @@ seed_page() {  # seed_page SEED: the report of that seed's chain, and its traini
     echo
     cat "$OUT/report-s$seed/table.md"
     echo
-    if [ "$SELECT" = rollouts ]; then
-        local choice pick reached within flights
-        choice=$(chosen_by_rollouts "$OUT/select-s$seed/rollouts.json")
-        read -r pick reached within flights <<<"$choice"
+    if [ -n "$SELECT" ]; then
+        local pick a b c why
+        read -r pick a b c <<<"$(choose "$seed")"
         echo "## The iteration chosen on the train routes"
         echo
-        echo "Each iteration's own rollouts: $flights flights of it alone over the train routes (\`uavnav rollouts\`,"
-        echo "the flights the next iteration trains on; wind up to 5 m a step, altitude and weather drawn per flight; a"
-        echo "flight ends within one step, 30 m, of the end, past 300 m from the planned route, or at 250 steps). The"
-        echo "test routes play no part. Sets read back had been flown by the trainings:"
+        if [ "$SELECT" = rollouts ]; then  # a: reached, b: within 25 m, c: flights
+            echo "Each iteration's own rollouts: $c flights of it alone over the train routes (\`uavnav rollouts\`,"
+            echo "the flights the next iteration trains on; wind up to 5 m a step, altitude and weather drawn per flight; a"
+            echo "flight ends within one step, 30 m, of the end, past 300 m from the planned route, or at 250 steps). The"
+            echo "test routes play no part. Sets read back had been flown by the trainings:"
+            echo
+            sed '$d' "$OUT/select-s$seed/rollouts.md"
+            why="$a % of its flights reached the end there, $b % came within 25 m"
+        else  # a: SR@25 ideal, b: disturbed, c: routes
+            echo "Each iteration flown alone through \`$SELECT\` over $c of the train routes"
+            echo "(\`bench --routes train\`; the test routes play no part). w/o is its ideal set, w/ its disturbed one:"
+            echo
+            # Table 1 of that report, without its notes and per-set rows.
+            awk '/^\|/ {p = 1; print; next} p {exit}' "$OUT/select-s$seed/table.md"
+            why="SR@25 $a % ideal and $b % disturbed there"
+        fi
         echo
-        sed '$d' "$OUT/select-s$seed/rollouts.md"
-        echo
-        echo "Selected by the train routes: iteration $pick ($(basename "${previous[$pick]}"), $reached % of its flights reached the end there, $within % came within 25 m)."
-        echo
-    elif [ -n "$SELECT" ]; then
-        local choice pick ideal disturbed routes
-        choice=$(chosen "${select_runs[@]}")
-        read -r pick ideal disturbed routes <<<"$choice"
-        echo "## The iteration chosen on the train routes"
-        echo
-        echo "Each iteration flown alone through \`$SELECT\` over $routes of the train routes"
-        echo "(\`bench --routes train\`; the test routes play no part). w/o is its ideal set, w/ its disturbed one:"
-        echo
-        # Table 1 of that report, without its notes and per-set rows.
-        awk '/^\|/ {p = 1; print; next} p {exit}' "$OUT/select-s$seed/table.md"
-        echo
-        echo "Selected by the train routes: iteration $pick ($(basename "${select_runs[$pick]}"), SR@25 $ideal % ideal and $disturbed % disturbed there)."
+        echo "Selected by the train routes: iteration $pick ($(basename "${previous[$pick]}"), $why)."
         echo
     fi
     echo "## Training"
@@ -330,11 +332,7 @@ for seed in $SEEDS; do
         score_rollouts "$seed" "${previous[@]}"
     fi
     if [ "$TESTS" = chosen ]; then
-        if [ "$SELECT" = rollouts ]; then
-            read -r pick _ <<<"$(chosen_by_rollouts "$OUT/select-s$seed/rollouts.json")"
-        else
-            read -r pick _ <<<"$(chosen "${select_runs[@]}")"
-        fi
+        read -r pick _ <<<"$(choose "$seed")"
         fly "${previous[$pick]}"
     fi
     $uavnav report "${runs[@]}" --out "$OUT/report-s$seed" --overwrite >/dev/null

@@ -12,6 +12,7 @@ use uavnav::models::angle_robust::Variant;
 use uavnav::models::backbone::BackboneKind;
 use uavnav::models::classifier::ClassifierOptions;
 use uavnav::train::classifier::train_classifier;
+use uavnav::train::rollouts::RolloutEnd;
 use uavnav::train::RolloutOptions;
 use uavnav::train::{train, Control, TrainOptions};
 
@@ -389,6 +390,10 @@ pub struct RolloutsArgs {
 struct RolloutsReport<'a> {
     dataset: String,
     seed: u64,
+    /// The rollout cache's format version, which the flights are of.
+    format: u32,
+    /// The kernels this CPU ran the backbone with: the features' last bits depend on them.
+    kernels: &'static str,
     options: &'a RolloutOptions,
     pilots: Vec<uavnav::train::PilotOutcome>,
 }
@@ -413,7 +418,7 @@ pub fn run_rollouts(args: RolloutsArgs) -> Result<ExitCode> {
     println!("|---|---|---|---|---|---|---|---|---|---|");
     for (set, outcome) in sets.iter().zip(&pilots) {
         let share = |n: usize| format!("{n} ({:.1} %)", 100.0 * n as f64 / outcome.flights.max(1) as f64);
-        let end = |name: &str| outcome.ends.get(name).copied().unwrap_or(0);
+        let end = |end: RolloutEnd| outcome.ends.get(end.name()).copied().unwrap_or(0);
         println!(
             "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} in {:.1} s |",
             outcome.pilot,
@@ -421,17 +426,23 @@ pub fn run_rollouts(args: RolloutsArgs) -> Result<ExitCode> {
             share(outcome.reached),
             share(outcome.within_25_m),
             outcome.closest_m_median.map_or("-".into(), |m| format!("{m:.1}")),
-            end("left_corridor"),
-            end("left_map"),
-            end("step_limit"),
+            end(RolloutEnd::LeftCorridor),
+            end(RolloutEnd::LeftMap),
+            end(RolloutEnd::StepLimit),
             outcome.frames,
             if set.kept { "read back" } else { "flown" },
             set.seconds
         );
     }
     if let Some(out) = &args.out {
-        let report =
-            RolloutsReport { dataset: args.dataset.display().to_string(), seed: args.seed, options: &options, pilots };
+        let report = RolloutsReport {
+            dataset: args.dataset.display().to_string(),
+            seed: args.seed,
+            format: uavnav::train::rollout_cache::FORMAT,
+            kernels: uavnav::nn::kernels::name(),
+            options: &options,
+            pilots,
+        };
         let text = serde_json::to_string_pretty(&report)? + "\n";
         let partial = out.with_extension("partial");
         std::fs::write(&partial, text).with_context(|| format!("writing {}", partial.display()))?;

@@ -281,6 +281,16 @@ unsafe fn tile<const R: usize>(fast: bool, tile: Tile) {
     unsafe { store_tile(&sums, tile) };
 }
 
+/// The kernels this CPU runs: `avx2+fma`, or `portable` (whose results differ in the last
+/// bits, as a fused multiply-add rounds once where a multiply and an add round twice).
+pub fn name() -> &'static str {
+    if simd() {
+        "avx2+fma"
+    } else {
+        "portable"
+    }
+}
+
 /// Whether this CPU runs the AVX2 and FMA kernels.
 fn simd() -> bool {
     #[cfg(target_arch = "x86_64")]

@@ -173,6 +173,46 @@ pub fn dataset_features(
     Ok(out)
 }
 
+/// The features of the frames `wanted` (by frame id) of a dataset, the same as
+/// [`dataset_features`] gives them, without hashing or reading the features of any other
+/// frame: for callers that need a few frames (each route's end frame) of a large dataset.
+///
+/// # Errors
+/// An unreadable frames table or image; a cache failure; a wanted frame not in the dataset.
+pub fn frames_features(
+    dataset: &Path,
+    backbone: &Frozen,
+    cache: &FeatureCache,
+    wanted: &std::collections::BTreeSet<i64>,
+) -> Result<std::collections::BTreeMap<i64, Vec<f32>>, FeatureError> {
+    let mut found = std::collections::BTreeMap::new();
+    let parts = crate::dataset::frame_parts(dataset)?;
+    for item in tables::frame_batches(&parts, None) {
+        let (path, batch) = item?;
+        let records = tables::frame_records(path, &batch)?;
+        let images = tables::Columns::new(path, &batch).image_bytes()?;
+        let rows: Vec<Result<(i64, Vec<f32>), FeatureError>> = (0..records.len())
+            .into_par_iter()
+            .filter(|&i| wanted.contains(&records[i].frame_id))
+            .map(|i| {
+                let frame_id = records[i].frame_id;
+                cache
+                    .features(backbone, images.value(i))
+                    .map(|(features, _)| (frame_id, features))
+                    .map_err(|reason| FeatureError::Frame { frame_id, reason })
+            })
+            .collect();
+        for row in rows {
+            let (frame_id, features) = row?;
+            found.insert(frame_id, features);
+        }
+    }
+    if let Some(missing) = wanted.iter().find(|id| !found.contains_key(id)) {
+        return Err(FeatureError::Frame { frame_id: *missing, reason: "not in the frames tables".into() });
+    }
+    Ok(found)
+}
+
 /// The frames of a dataset, in frame-id order, with their encoded images (for a backbone
 /// trained with the navigator, which needs pixels rather than cached features) and features
 /// left at zero, `width` wide.

@@ -31,7 +31,7 @@ use self::rollout_cache::RolloutCache;
 use self::rollouts::{Pilot, Rollout, RolloutEnd};
 use crate::augment::Augmentation;
 use crate::dataset::manifest::{sha256_file, Manifest};
-use crate::dataset::{tables, Split, ROUTES_FILE};
+use crate::dataset::{tables, FrameRecord, Split, ROUTES_FILE};
 use crate::models::angle_robust::{
     fresh, parameter_count, set_input_statistics, trainable, AngleRobust, Config, Variant,
 };
@@ -258,14 +258,14 @@ const ROLLOUT_ROUTE_BASE: i32 = 100_000_000;
 /// (n + 1) times this, far above any route's block of 1,000 streams.
 const PILOT_STREAMS: u64 = 1 << 40;
 
-/// Each route's end frame in `data`: the last frame of its un-augmented copy (the loop renders
-/// the end point clean).
-fn end_frames(dataset: &Path, data: &DatasetFeatures) -> Result<BTreeMap<i32, usize>, TrainError> {
+/// Each route's end frame, as an index into `records` (a dataset's frames in frame-id order):
+/// the last frame of its un-augmented copy (the loop renders the end point clean).
+fn end_frames(dataset: &Path, records: &[FrameRecord]) -> Result<BTreeMap<i32, usize>, TrainError> {
     let routes = tables::read_routes(&dataset.join(ROUTES_FILE))?;
     let mut last_frame: BTreeMap<i32, usize> = BTreeMap::new();
-    for (i, r) in data.records.iter().enumerate() {
+    for (i, r) in records.iter().enumerate() {
         let entry = last_frame.entry(r.route_id).or_insert(i);
-        if data.records[*entry].frame_index < r.frame_index {
+        if records[*entry].frame_index < r.frame_index {
             *entry = i;
         }
     }
@@ -314,12 +314,11 @@ struct SetDescription<'a> {
 
 /// Flies the sets of rollouts `options` asks for over the train routes (the noisy expert's,
 /// then each DAgger navigator's), or reads them back from the rollout cache beside `cache`;
-/// a set flown is kept there. `end_of_route` maps a route to its end frame in `data`.
+/// a set flown is kept there. `end_features` holds each route's end-frame features.
 #[allow(clippy::too_many_arguments)]
 fn rollout_sets(
     dataset: &Path,
-    data: &DatasetFeatures,
-    end_of_route: &BTreeMap<i32, usize>,
+    end_features: &BTreeMap<i32, Vec<f32>>,
     backbone: &Frozen,
     navigators: &[DaggerPilot],
     cache: &FeatureCache,
@@ -340,7 +339,7 @@ fn rollout_sets(
     };
     let mut world = options.map.is_some().then(open_world).transpose()?;
     let mut classes = None;
-    let end_features = |route_id: i32| end_of_route.get(&route_id).map(|&i| data.row(i).to_vec());
+    let end_features = |route_id: i32| end_features.get(&route_id).cloned();
     // Each pilot with its model files, flights per route and stream base: the expert's streams
     // start at 0, the n-th navigator's (from 0) at n + 1 times PILOT_STREAMS.
     type Files<'f> = Option<&'f BTreeMap<String, String>>;
@@ -422,6 +421,10 @@ pub struct PilotOutcome {
     pub ends: BTreeMap<String, usize>,
     /// Median closest approach to the end, metres.
     pub closest_m_median: Option<f64>,
+    /// [`rollout_cache::digest`] of the set: equal, the same flights and frames.
+    pub sha256: String,
+    /// [`rollout_cache::flights_digest`]: the flights without the frames' features.
+    pub flights_sha256: String,
 }
 
 impl PilotOutcome {
@@ -431,11 +434,7 @@ impl PilotOutcome {
         closest.sort_by(f64::total_cmp);
         let ends = RolloutEnd::ALL
             .into_iter()
-            .map(|end| {
-                let name =
-                    serde_json::to_value(end).ok().and_then(|v| v.as_str().map(str::to_string)).unwrap_or_default();
-                (name, rollouts.iter().filter(|r| r.end == end).count())
-            })
+            .map(|end| (end.name().to_string(), rollouts.iter().filter(|r| r.end == end).count()))
             .collect();
         PilotOutcome {
             pilot: set.pilot.clone(),
@@ -449,6 +448,8 @@ impl PilotOutcome {
                 n if n % 2 == 1 => Some(closest[n / 2]),
                 n => Some((closest[n / 2 - 1] + closest[n / 2]) / 2.0),
             },
+            sha256: rollout_cache::digest(rollouts),
+            flights_sha256: rollout_cache::flights_digest(rollouts),
         }
     }
 }
@@ -481,13 +482,18 @@ pub fn rollout_outcomes(
         .collect::<Result<Vec<_>, _>>()?;
     let (manifest_sha256, _) = sha256_file(&dataset.join(crate::dataset::MANIFEST_FILE))?;
     let cache = FeatureCache::open(cache_dir, backbone.width(), &backbone_sha256)?;
-    let data = self::features::dataset_features(dataset, &backbone, &cache, progress)?;
-    progress.finish_and_clear();
-    let end_of_route = end_frames(dataset, &data)?;
+    // Only the end frames' features are needed: the flights render their own views.
+    let records = tables::read_frame_records_in(dataset)?;
+    let end_of_route = end_frames(dataset, &records)?;
+    let wanted = end_of_route.values().map(|&i| records[i].frame_id).collect();
+    let by_frame = self::features::frames_features(dataset, &backbone, &cache, &wanted)?;
+    let end_features = end_of_route
+        .iter()
+        .filter_map(|(&route, &i)| Some((route, by_frame.get(&records[i].frame_id)?.clone())))
+        .collect();
     rollout_sets(
         dataset,
-        &data,
-        &end_of_route,
+        &end_features,
         &backbone,
         &navigators,
         &cache,
@@ -499,19 +505,29 @@ pub fn rollout_outcomes(
 
 /// Appends the frames of the rollout sets to `data` as train-split routes of their own
 /// (positions dead-reckoned, labels the oracle's headings), each ending on its base route's
-/// end frame.
-fn add_rollouts(data: &mut DatasetFeatures, end_of_route: &mut BTreeMap<i32, usize>, sets: &[RolloutSet]) {
+/// end frame. The sets are consumed: each rollout's features are dropped once copied, so that a
+/// training over many rollouts does not hold them twice. Returns (sets flown, sets read back).
+fn add_rollouts(
+    data: &mut DatasetFeatures,
+    end_of_route: &mut BTreeMap<i32, usize>,
+    sets: Vec<RolloutSet>,
+) -> (usize, usize) {
+    let kept = sets.iter().filter(|set| set.kept).count();
+    let tally = (sets.len() - kept, kept);
     let template_of: BTreeMap<i32, usize> =
         data.records.iter().enumerate().rev().map(|(i, r)| (r.route_id, i)).collect();
+    let frames: usize = sets.iter().flat_map(|set| &set.rollouts).map(|r| r.frames.len()).sum();
+    data.records.reserve(frames);
+    data.features.reserve(frames.saturating_mul(data.width));
     let mut next_frame_id = -1i64;
-    for (n, rollout) in sets.iter().flat_map(|set| &set.rollouts).enumerate() {
+    for (n, rollout) in sets.into_iter().flat_map(|set| set.rollouts).enumerate() {
         let (Some(&template), Some(&end)) = (template_of.get(&rollout.route_id), end_of_route.get(&rollout.route_id))
         else {
             continue;
         };
         let route_id = ROLLOUT_ROUTE_BASE + n as i32;
         end_of_route.insert(route_id, end);
-        for (step, frame) in rollout.frames.iter().enumerate() {
+        for (step, frame) in rollout.frames.into_iter().enumerate() {
             let mut record = data.records[template].clone();
             let (sin, cos) = frame.expert_heading_deg.to_radians().sin_cos();
             record.frame_id = next_frame_id;
@@ -531,6 +547,7 @@ fn add_rollouts(data: &mut DatasetFeatures, end_of_route: &mut BTreeMap<i32, usi
             next_frame_id -= 1;
         }
     }
+    tally
 }
 
 /// A navigator to fly for DAgger rollouts: it must read the features this training caches (the
@@ -850,15 +867,15 @@ pub fn train(
     progress.finish_and_clear();
     let images = if options.fine_tune { Some(dataset_frames(dataset, kind.width())?.1) } else { None };
 
-    let mut end_of_route = end_frames(dataset, &data)?;
+    let mut end_of_route = end_frames(dataset, &data.records)?;
     let dataset_frames = data.records.len();
     let any_rollouts = options.rollouts.per_route > 0 || !options.rollouts.dagger.is_empty();
     let mut rollout_tally = (0, 0);
     if let (true, Some(frozen), Some(cache)) = (any_rollouts, &frozen, &cache) {
+        let end_features = end_of_route.iter().map(|(&route, &i)| (route, data.row(i).to_vec())).collect();
         let sets = rollout_sets(
             dataset,
-            &data,
-            &end_of_route,
+            &end_features,
             frozen,
             &navigators,
             cache,
@@ -866,9 +883,7 @@ pub fn train(
             (&options.rollouts, options.seed),
             progress,
         )?;
-        add_rollouts(&mut data, &mut end_of_route, &sets);
-        let kept = sets.iter().filter(|set| set.kept).count();
-        rollout_tally = (sets.len() - kept, kept);
+        rollout_tally = add_rollouts(&mut data, &mut end_of_route, sets);
     }
     let rollout_frames = data.records.len() - dataset_frames;
 

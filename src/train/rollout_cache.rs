@@ -79,26 +79,54 @@ fn encode(rollouts: &[Rollout], description: &str, width: usize) -> Vec<u8> {
     out.extend_from_slice(&(description.len() as u64).to_le_bytes());
     out.extend_from_slice(description.as_bytes());
     out.extend_from_slice(&(rollouts.len() as u64).to_le_bytes());
-    for rollout in rollouts {
-        out.extend_from_slice(&rollout.route_id.to_le_bytes());
-        out.push(rollout.end.code());
-        out.extend_from_slice(&rollout.closest_m.to_le_bytes());
-        out.extend_from_slice(&(rollout.frames.len() as u32).to_le_bytes());
-        for frame in &rollout.frames {
-            for v in [frame.position_dr.x_m, frame.position_dr.y_m, frame.truth.x_m, frame.truth.y_m] {
-                out.extend_from_slice(&v.to_le_bytes());
-            }
-            out.extend_from_slice(&frame.expert_heading_deg.to_le_bytes());
-            out.extend_from_slice(&frame.class_id.to_le_bytes());
-            out.extend_from_slice(&frame.next_class_id.to_le_bytes());
-            for v in &frame.features {
-                out.extend_from_slice(&v.to_le_bytes());
-            }
-        }
-    }
+    body(rollouts, true, &mut |bytes| out.extend_from_slice(bytes));
     let digest = Sha256::digest(&out);
     out.extend_from_slice(&digest);
     out
+}
+
+/// The rollouts as the file holds them, field by field into `sink`; the frames' features
+/// only `with_features`.
+fn body(rollouts: &[Rollout], with_features: bool, sink: &mut dyn FnMut(&[u8])) {
+    for rollout in rollouts {
+        sink(&rollout.route_id.to_le_bytes());
+        sink(&[rollout.end.code()]);
+        sink(&rollout.closest_m.to_le_bytes());
+        sink(&(rollout.frames.len() as u32).to_le_bytes());
+        for frame in &rollout.frames {
+            for v in [frame.position_dr.x_m, frame.position_dr.y_m, frame.truth.x_m, frame.truth.y_m] {
+                sink(&v.to_le_bytes());
+            }
+            sink(&frame.expert_heading_deg.to_le_bytes());
+            sink(&frame.class_id.to_le_bytes());
+            sink(&frame.next_class_id.to_le_bytes());
+            if with_features {
+                let bytes: Vec<u8> = frame.features.iter().flat_map(|v| v.to_le_bytes()).collect();
+                sink(&bytes);
+            }
+        }
+    }
+}
+
+fn hex_sha256(rollouts: &[Rollout], with_features: bool) -> String {
+    let mut hasher = Sha256::new();
+    hasher.update((rollouts.len() as u64).to_le_bytes());
+    body(rollouts, with_features, &mut |bytes| hasher.update(bytes));
+    hasher.finalize().iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// The sha256 of a set's rollouts as its file holds them (every field of every rollout and
+/// frame, features included; not the description): equal digests, the same flights and frames.
+pub fn digest(rollouts: &[Rollout]) -> String {
+    hex_sha256(rollouts, true)
+}
+
+/// The sha256 of what the simulator flew (routes, endings, closest approaches, positions,
+/// headings and classes), without the frames' features. An expert's flights do not depend on
+/// the features, so this digest is the same on every CPU, where the features' last bits
+/// depend on which kernels the CPU runs (AVX2 and FMA, or the portable ones).
+pub fn flights_digest(rollouts: &[Rollout]) -> String {
+    hex_sha256(rollouts, false)
 }
 
 /// Reads fixed-size fields off the front of a byte slice; `None` once it runs out.
@@ -238,5 +266,45 @@ mod tests {
         std::fs::write(cache.path("other"), &whole).unwrap();
         assert!(cache.read("other").is_none());
         assert!(cache.read("set").is_some());
+    }
+
+    #[test]
+    fn the_digests_see_every_field_and_the_flights_digest_no_feature() {
+        let set = sample(5);
+        let (all, flights) = (digest(&set), flights_digest(&set));
+        assert_ne!(all, flights);
+        // Read back, the same digests.
+        let dir = tempfile::tempdir().unwrap();
+        let cache = RolloutCache::new(dir.path(), 5);
+        cache.write("set", &set).unwrap();
+        assert_eq!(digest(&cache.read("set").unwrap()), all);
+        let edits: [fn(&mut Vec<Rollout>); 9] = [
+            |s| s[0].route_id += 1,
+            |s| s[1].end = RolloutEnd::StepLimit,
+            |s| s[2].closest_m += 1e-9,
+            |s| s[0].frames[1].position_dr.x_m += 1e-9,
+            |s| s[0].frames[1].truth.y_m -= 1e-9,
+            |s| s[0].frames[2].expert_heading_deg += 1e-9,
+            |s| s[0].frames[3].class_id += 1,
+            |s| s[2].frames[0].next_class_id -= 1,
+            |s| {
+                s[0].frames.pop();
+            },
+        ];
+        for (n, edit) in edits.iter().enumerate() {
+            let mut changed = sample(5);
+            edit(&mut changed);
+            assert_ne!(digest(&changed), all, "edit {n}");
+            assert_ne!(flights_digest(&changed), flights, "edit {n}");
+        }
+        // A feature's last bit: the full digest only.
+        let mut changed = sample(5);
+        changed[0].frames[0].features[4] = f32::from_bits(changed[0].frames[0].features[4].to_bits() ^ 1);
+        assert_ne!(digest(&changed), all);
+        assert_eq!(flights_digest(&changed), flights);
+        // A rollout moved to another place in the set.
+        let mut moved = sample(5);
+        moved.swap(0, 2);
+        assert_ne!(digest(&moved), all);
     }
 }

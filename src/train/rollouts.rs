@@ -86,6 +86,16 @@ impl RolloutEnd {
     pub fn from_code(code: u8) -> Option<RolloutEnd> {
         RolloutEnd::ALL.into_iter().find(|end| end.code() == code)
     }
+
+    /// Its name in reports and JSON (the serde name).
+    pub fn name(self) -> &'static str {
+        match self {
+            RolloutEnd::Reached => "reached",
+            RolloutEnd::LeftCorridor => "left_corridor",
+            RolloutEnd::LeftMap => "left_map",
+            RolloutEnd::StepLimit => "step_limit",
+        }
+    }
 }
 
 /// One flight over a train route.
@@ -251,5 +261,19 @@ impl Flight<'_> {
             closest_m = closest_m.min(truth.distance_to(route.end));
         }
         Ok(Rollout { route_id: route.route_id, frames, end, closest_m })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::RolloutEnd;
+
+    #[test]
+    fn an_ending_names_itself_as_serde_does_and_its_code_reads_back() {
+        for end in RolloutEnd::ALL {
+            assert_eq!(serde_json::to_value(end).unwrap(), serde_json::Value::from(end.name()));
+            assert_eq!(RolloutEnd::from_code(end.code()), Some(end));
+        }
+        assert_eq!(RolloutEnd::from_code(4), None);
     }
 }

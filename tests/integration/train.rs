@@ -7,6 +7,7 @@ use std::process::Command;
 use tempfile::tempdir;
 use uavnav::dataset::manifest::sha256_file;
 
+use crate::bench::ok;
 use crate::{build_tiny, fixture};
 
 fn uavnav() -> Command {
@@ -19,17 +20,21 @@ fn weights() -> std::path::PathBuf {
     path
 }
 
+/// `uavnav SUBCOMMAND --dataset DATASET` with the setup's backbone weights; the caller adds
+/// the rest.
+fn on_dataset(subcommand: &str, dataset: &Path) -> Command {
+    let mut command = uavnav();
+    command.args([subcommand, "--dataset"]).arg(dataset).arg("--backbone-weights").arg(weights());
+    command
+}
+
 /// `uavnav train` on the tiny dataset with batches of 64 and the setup's backbone weights.
 fn train_output(dataset: &Path, out: &Path, cache: &Path, epochs: &str, extra: &[&str]) -> std::process::Output {
-    uavnav()
-        .args(["train", "--dataset"])
-        .arg(dataset)
+    on_dataset("train", dataset)
         .arg("--out")
         .arg(out)
         .args(["--epochs", epochs, "--batch", "64", "--cache"])
         .arg(cache)
-        .arg("--backbone-weights")
-        .arg(weights())
         .args(extra)
         .output()
         .unwrap()
@@ -37,10 +42,7 @@ fn train_output(dataset: &Path, out: &Path, cache: &Path, epochs: &str, extra: &
 
 /// [`train_output`] of a training that must succeed: its standard output.
 fn train(dataset: &Path, out: &Path, cache: &Path, epochs: &str, extra: &[&str]) -> String {
-    let run = train_output(dataset, out, cache, epochs, extra);
-    let text = String::from_utf8_lossy(&run.stdout).into_owned();
-    assert!(run.status.success(), "{text}\n{}", String::from_utf8_lossy(&run.stderr));
-    text
+    ok(train_output(dataset, out, cache, epochs, extra))
 }
 
 #[test]
@@ -175,20 +177,7 @@ fn resume_in_slices(dataset: &Path, cache: &Path, reference: &Path, dir: &Path) 
 /// Flies a trained model through the tiny scenario; every ideal flight must be flown and no
 /// step refused by the policy.
 fn fly(dataset: &Path, model: &Path, out: &Path, extra: &[&str]) {
-    let run = uavnav()
-        .args(["bench", "--dataset"])
-        .arg(dataset)
-        .arg("--model")
-        .arg(format!("candle:{}", model.display()))
-        .arg("--scenario")
-        .arg(fixture("tiny_scenario.toml"))
-        .arg("--out")
-        .arg(out)
-        .args(extra)
-        .output()
-        .unwrap();
-    let text = String::from_utf8_lossy(&run.stdout);
-    assert!(run.status.success(), "{text}\n{}", String::from_utf8_lossy(&run.stderr));
+    let text = ok(bench_builtin(dataset, &format!("candle:{}", model.display()), out, extra));
     let name = model.file_name().unwrap().to_string_lossy();
     assert!(
         text.contains(&format!("| candle:{name} | ideal | 4 |")) && !text.contains("failed by the policy"),
@@ -328,20 +317,14 @@ fn dagger_flies_the_last_navigator_and_continues_its_weights() {
 
 /// `uavnav rollouts` over the tiny dataset: its standard output and the outcomes it wrote.
 fn rollouts(dataset: &Path, cache: &Path, out: &Path, extra: &[&str]) -> (String, serde_json::Value) {
-    let run = uavnav()
-        .args(["rollouts", "--dataset"])
-        .arg(dataset)
+    let text = ok(on_dataset("rollouts", dataset)
         .arg("--cache")
         .arg(cache)
-        .arg("--backbone-weights")
-        .arg(weights())
         .arg("--out")
         .arg(out)
         .args(extra)
         .output()
-        .unwrap();
-    let text = String::from_utf8_lossy(&run.stdout).into_owned();
-    assert!(run.status.success(), "{text}\n{}", String::from_utf8_lossy(&run.stderr));
+        .unwrap());
     (text, serde_json::from_str(&std::fs::read_to_string(out).unwrap()).unwrap())
 }
 
@@ -404,6 +387,69 @@ fn rollouts_are_flown_once_shared_with_training_and_score_each_navigator() {
     );
 }
 
+/// The tiny dataset's expert rollouts (one per route, seed 0) against the digests recorded in
+/// `tests/fixtures/rollouts-tiny.json` under the rollout cache's FORMAT. Kept sets are found by
+/// what they were flown with, not by the code that flew them, so a change to how rollouts fly
+/// or what they record must raise `rollout_cache::FORMAT`, or a chain would train on sets of
+/// the old code: this test fails until it is raised and the digests recorded again
+/// (`UPDATE_GOLDEN=1`, which refuses to record other flights under the same FORMAT).
+#[test]
+fn the_tiny_expert_rollouts_are_those_recorded_under_this_format() {
+    let dir = tempdir().unwrap();
+    let (dataset, _) = build_tiny(dir.path(), "d");
+    let json = dir.path().join("expert.json");
+    let (_, outcomes) = rollouts(&dataset, &dir.path().join("cache"), &json, &["--rollouts", "1", "--seed", "0"]);
+    let pilot = &outcomes["pilots"][0];
+    assert_eq!(pilot["pilot"], "expert", "{outcomes}");
+    let got = serde_json::json!({
+        "format": outcomes["format"],
+        "kernels": outcomes["kernels"],
+        "flights_sha256": pilot["flights_sha256"],
+        "sha256": pilot["sha256"],
+    });
+    let golden_path = fixture("rollouts-tiny.json");
+    let golden: Option<serde_json::Value> =
+        std::fs::read_to_string(&golden_path).ok().map(|text| serde_json::from_str(&text).unwrap());
+    if std::env::var_os("UPDATE_GOLDEN").is_some() {
+        if let Some(golden) = &golden {
+            let same_kernels = golden["kernels"] == got["kernels"];
+            let other = golden["flights_sha256"] != got["flights_sha256"]
+                || (same_kernels && golden["sha256"] != got["sha256"]);
+            assert!(
+                !(other && golden["format"] == got["format"]),
+                "other rollouts under the same FORMAT {}: raise rollout_cache::FORMAT first",
+                got["format"]
+            );
+        }
+        std::fs::write(&golden_path, serde_json::to_string_pretty(&got).unwrap() + "\n").unwrap();
+        return;
+    }
+    let golden = golden.unwrap_or_else(|| panic!("{} is missing: run with UPDATE_GOLDEN=1", golden_path.display()));
+    assert_eq!(
+        got["format"], golden["format"],
+        "rollout_cache::FORMAT was raised: record the digests under it with UPDATE_GOLDEN=1"
+    );
+    assert_eq!(
+        got["flights_sha256"], golden["flights_sha256"],
+        "the tiny dataset's expert rollouts fly otherwise than under FORMAT {}: raise rollout_cache::FORMAT, \
+         then record them with UPDATE_GOLDEN=1",
+        got["format"]
+    );
+    if got["kernels"] == golden["kernels"] {
+        assert_eq!(
+            got["sha256"], golden["sha256"],
+            "the tiny dataset's expert rollouts record other features than under FORMAT {}: raise \
+             rollout_cache::FORMAT, then record them with UPDATE_GOLDEN=1",
+            got["format"]
+        );
+    } else {
+        eprintln!(
+            "the rollouts' features were not compared: this CPU runs the {} kernels, the digest was recorded with {}",
+            got["kernels"], golden["kernels"]
+        );
+    }
+}
+
 #[test]
 fn mobilenet_v3_small_trains_from_scratch_with_the_navigator_and_flies() {
     let dir = tempdir().unwrap();
@@ -442,9 +488,7 @@ fn mobilenet_v3_small_trains_from_scratch_with_the_navigator_and_flies() {
         assert!(!model.exists(), "{extra:?}: nothing written for a refused run");
     }
 
-    let output = run(&["--fine-tune"]);
-    let text = String::from_utf8_lossy(&output.stdout);
-    assert!(output.status.success(), "{text}\n{}", String::from_utf8_lossy(&output.stderr));
+    let text = ok(run(&["--fine-tune"]));
     assert!(text.contains("MobileNetV3-Small trained with it, 927008 parameters more"), "{text}");
     assert!(model.join("backbone.safetensors").exists());
 
@@ -491,19 +535,9 @@ fn the_classifier_trains_deterministically_and_flies_as_candle() {
     fly(&dataset, &a, &dir.path().join("bench"), &[]);
 }
 
+/// `uavnav bench` of `model` through the tiny scenario, with the setup's backbone weights.
 fn bench_builtin(dataset: &Path, model: &str, out: &Path, extra: &[&str]) -> std::process::Output {
-    uavnav()
-        .args(["bench", "--dataset"])
-        .arg(dataset)
-        .args(["--model", model, "--scenario"])
-        .arg(fixture("tiny_scenario.toml"))
-        .arg("--out")
-        .arg(out)
-        .arg("--backbone-weights")
-        .arg(weights())
-        .args(extra)
-        .output()
-        .unwrap()
+    crate::bench::bench_command(dataset, model, out, extra).arg("--backbone-weights").arg(weights()).output().unwrap()
 }
 
 #[test]
@@ -512,9 +546,7 @@ fn the_matcher_and_retrieval_reference_models_fly_and_refuse_the_wrong_inputs() 
     let (dataset, _) = build_tiny(dir.path(), "d");
     let cache = dir.path().join("cache");
     let out = dir.path().join("matcher");
-    let run = bench_builtin(&dataset, "matcher", &out, &["--candidates", "9"]);
-    let text = String::from_utf8_lossy(&run.stdout);
-    assert!(run.status.success(), "{text}\n{}", String::from_utf8_lossy(&run.stderr));
+    let text = ok(bench_builtin(&dataset, "matcher", &out, &["--candidates", "9"]));
     assert!(text.contains("| matcher | ideal | 4 |") && !text.contains("failed by the policy"), "{text}");
     let results: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap();
