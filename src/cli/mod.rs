@@ -12,7 +12,7 @@ use anyhow::{Context as _, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use uavnav::dataset::{build_dataset, resplit_dataset, BuildOptions, SplitRule};
+use uavnav::dataset::{build_dataset, build_shard, merge_shards, resplit_dataset, BuildOptions, SplitRule};
 use uavnav::route::Preset;
 use uavnav::validate::{validate_with, ValidateOptions};
 
@@ -41,8 +41,10 @@ pub struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Build a route dataset (Parquet) from an orthophoto
+    /// Build a route dataset (Parquet) from an orthophoto (or one shard of it: --shard I/N)
     Build(BuildArgs),
+    /// Make the dataset of a sharded build's parts, byte for byte the one-machine build
+    BuildMerge(BuildMergeArgs),
     /// Rewrite the train/test split of an existing dataset without re-rendering
     Split(SplitArgs),
     /// Check a dataset's integrity; exits 1 if any check fails
@@ -138,6 +140,26 @@ struct BuildArgs {
     /// name such as public-domain; default: known for the default map, else unknown)
     #[arg(long, value_name = "ID")]
     map_licence: Option<String>,
+    /// Render only shard I of N (every N-th row group of frames) into a part at --out, for a
+    /// build spread over machines; `uavnav build-merge` makes the dataset of the N parts
+    #[arg(long, value_name = "I/N")]
+    shard: Option<String>,
+}
+
+#[derive(Args)]
+#[command(after_help = "The merged dataset is byte for byte the one `uavnav build` writes on one machine with the \
+same options: the routes and classes are planned again from the map the parts name (checked by its sha256), and \
+every part's frames are checked against that plan.")]
+struct BuildMergeArgs {
+    /// The parts of a sharded build (`uavnav build --shard I/N`), one per shard, in any order
+    #[arg(required = true)]
+    parts: Vec<PathBuf>,
+    /// Output dataset directory
+    #[arg(long)]
+    out: PathBuf,
+    /// Replace the output directory if it exists
+    #[arg(long)]
+    overwrite: bool,
 }
 
 #[derive(Args)]
@@ -272,19 +294,37 @@ fn run_build(args: BuildArgs) -> Result<ExitCode> {
         map_licence: args.map_licence.clone(),
     };
     let progress = bar(0, "render");
-    let summary = build_dataset(&options, &progress).with_context(|| format!("building {}", args.out.display()))?;
+    let shard = args.shard.as_deref().map(str::parse::<uavnav::sim::runner::Shard>).transpose()?;
+    let summary = match shard {
+        Some(shard) => build_shard(&options, shard.index, shard.count, &progress),
+        None => build_dataset(&options, &progress),
+    }
+    .with_context(|| format!("building {}", args.out.display()))?;
     progress.finish_and_clear();
     let s = &summary;
-    println!(
-        "built {}: {} routes, {} frames ({} train, {} test), {} classes, {:.1} MB",
-        args.out.display(),
-        s.routes,
-        s.frames,
-        s.train_frames,
-        s.test_frames,
-        s.classes,
-        s.bytes as f64 / 1e6
-    );
+    if let Some(shard) = shard {
+        println!(
+            "rendered shard {shard} of the build into {}: {} of its frames ({} train, {} test), {:.1} MB; \
+             merge the {} parts with `uavnav build-merge`",
+            args.out.display(),
+            s.frames,
+            s.train_frames,
+            s.test_frames,
+            s.bytes as f64 / 1e6,
+            shard.count
+        );
+    } else {
+        println!(
+            "built {}: {} routes, {} frames ({} train, {} test), {} classes, {:.1} MB",
+            args.out.display(),
+            s.routes,
+            s.frames,
+            s.train_frames,
+            s.test_frames,
+            s.classes,
+            s.bytes as f64 / 1e6
+        );
+    }
     println!(
         "  {:.0} frames/s on {} threads; wall {:.2} s (prepare {:.2} s, frames {:.2} s)",
         s.frames_per_s(),
@@ -304,6 +344,26 @@ fn run_build(args: BuildArgs) -> Result<ExitCode> {
     }
     println!("  map: {}", map_holding(s.map_in_memory));
     println!("  preview: {}", args.out.join(uavnav::dataset::PREVIEW_FILE).display());
+    Ok(ExitCode::SUCCESS)
+}
+
+fn run_build_merge(args: BuildMergeArgs) -> Result<ExitCode> {
+    let progress = bar(0, "merge");
+    let s = merge_shards(&args.parts, &args.out, args.overwrite, &progress)
+        .with_context(|| format!("merging {} parts into {}", args.parts.len(), args.out.display()))?;
+    progress.finish_and_clear();
+    println!(
+        "merged {} parts into {}: {} routes, {} frames ({} train, {} test), {} classes, {:.1} MB in {:.2} s",
+        args.parts.len(),
+        args.out.display(),
+        s.routes,
+        s.frames,
+        s.train_frames,
+        s.test_frames,
+        s.classes,
+        s.bytes as f64 / 1e6,
+        s.wall_s
+    );
     Ok(ExitCode::SUCCESS)
 }
 
@@ -427,6 +487,7 @@ pub fn run() -> ExitCode {
     }
     let result = match cli.command {
         Command::Build(args) => run_build(args),
+        Command::BuildMerge(args) => run_build_merge(args),
         Command::Split(args) => run_split(args),
         Command::Validate(args) => run_validate(args),
         Command::Release(args) => run_release(args),

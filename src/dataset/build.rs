@@ -4,6 +4,10 @@
 //! the route count). Everything is written into a staging directory beside the output, which
 //! is renamed into place only when complete: an error or an interruption never leaves a
 //! partial dataset under the output name.
+//!
+//! A build can also be spread over machines: `build_shard` renders every N-th row group of
+//! frames into a part of its own (each shard plans the same routes from the seed), and
+//! `merge_shards` writes the dataset from the parts, byte for byte the one-machine build.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -20,11 +24,9 @@ use super::classes::{kmeans, Classes};
 use super::labels::label_route;
 use super::manifest::{sha256_file, Counts, FileEntry, ImageInfo, Manifest, SourceMap, ToolInfo};
 use super::split::SplitRule;
+use super::staging::{file_entries_with, Staging};
 use super::tables::{self, FRAMES_ROW_GROUP};
-use super::{
-    DatasetError, FrameRecord, RouteRecord, Source, Split, CARD_FILE, CLASSES_FILE, MANIFEST_FILE, PREVIEW_FILE,
-    ROUTES_FILE,
-};
+use super::{DatasetError, FrameRecord, RouteRecord, Source, Split, CLASSES_FILE, PREVIEW_FILE, ROUTES_FILE};
 use crate::augment::{Augmentation, Effect};
 use crate::camera::{Camera, Pose, Renderer};
 use crate::geo::{LatLon, OpenOptions, Orthophoto};
@@ -82,117 +84,6 @@ impl BuildSummary {
     }
 }
 
-/// A directory beside the target that becomes the target when complete, and is removed if
-/// dropped before that.
-pub(crate) struct Staging {
-    path: PathBuf,
-    committed: bool,
-}
-
-fn sibling(target: &Path, tag: &str) -> Result<PathBuf, DatasetError> {
-    let name = target.file_name().ok_or_else(|| DatasetError::Invalid {
-        path: target.to_path_buf(),
-        reason: "output path has no directory name".into(),
-    })?;
-    let parent = target.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    Ok(parent.join(format!(".{}.{tag}-{}", name.to_string_lossy(), std::process::id())))
-}
-
-impl Staging {
-    /// Creates the staging directory of `target`, removing stale ones of builds that died.
-    pub(crate) fn create(target: &Path) -> Result<Staging, DatasetError> {
-        let path = sibling(target, "partial")?;
-        let parent = path.parent().unwrap_or(Path::new(".")).to_path_buf();
-        std::fs::create_dir_all(&parent).map_err(DatasetError::io(&parent))?;
-        remove_stale_siblings(target, &parent);
-        if path.exists() {
-            std::fs::remove_dir_all(&path).map_err(DatasetError::io(&path))?;
-        }
-        std::fs::create_dir(&path).map_err(DatasetError::io(&path))?;
-        Ok(Staging { path, committed: false })
-    }
-
-    pub(crate) fn path(&self) -> &Path {
-        &self.path
-    }
-
-    /// Moves the staging directory to `target`; an existing target is replaced only with
-    /// `overwrite`, and is kept until the new one is in place.
-    pub(crate) fn commit(mut self, target: &Path, overwrite: bool) -> Result<(), DatasetError> {
-        if target.exists() {
-            if !overwrite {
-                return Err(DatasetError::OutputExists { path: target.to_path_buf() });
-            }
-            let old = sibling(target, "old")?;
-            std::fs::rename(target, &old).map_err(DatasetError::io(target))?;
-            if let Err(e) = std::fs::rename(&self.path, target) {
-                // Put the old dataset back before reporting.
-                let _ = std::fs::rename(&old, target);
-                return Err(DatasetError::Io { path: target.to_path_buf(), source: e });
-            }
-            std::fs::remove_dir_all(&old).map_err(DatasetError::io(&old))?;
-        } else {
-            std::fs::rename(&self.path, target).map_err(DatasetError::io(target))?;
-        }
-        self.committed = true;
-        Ok(())
-    }
-}
-
-impl Drop for Staging {
-    fn drop(&mut self) {
-        if !self.committed {
-            let _ = std::fs::remove_dir_all(&self.path);
-        }
-    }
-}
-
-/// Removes `.NAME.partial-PID` / `.NAME.old-PID` siblings whose process is gone.
-fn remove_stale_siblings(target: &Path, parent: &Path) {
-    let Some(name) = target.file_name().map(|n| n.to_string_lossy().to_string()) else { return };
-    let Ok(entries) = std::fs::read_dir(parent) else { return };
-    for entry in entries.flatten() {
-        let file_name = entry.file_name().to_string_lossy().to_string();
-        for tag in ["partial", "old"] {
-            let prefix = format!(".{name}.{tag}-");
-            if let Some(pid) = file_name.strip_prefix(&prefix).and_then(|p| p.parse::<u32>().ok()) {
-                let alive = Path::new(&format!("/proc/{pid}")).exists();
-                if !alive || pid == std::process::id() {
-                    let _ = std::fs::remove_dir_all(entry.path());
-                }
-            }
-        }
-    }
-}
-
-/// Manifest entries (sha256, size, rows) of every file in a dataset directory but the
-/// manifest; `known` entries are taken as given instead of re-reading the file.
-pub(crate) fn file_entries_with(
-    dir: &Path,
-    known: &BTreeMap<String, FileEntry>,
-) -> Result<BTreeMap<String, FileEntry>, DatasetError> {
-    let mut entries = BTreeMap::new();
-    let mut names: Vec<String> = std::fs::read_dir(dir)
-        .map_err(DatasetError::io(dir))?
-        .filter_map(|e| e.ok())
-        .filter(|e| e.path().is_file())
-        .map(|e| e.file_name().to_string_lossy().to_string())
-        .filter(|n| n != MANIFEST_FILE && n != CARD_FILE)
-        .collect();
-    names.sort();
-    for name in names {
-        if let Some(entry) = known.get(&name) {
-            entries.insert(name, entry.clone());
-            continue;
-        }
-        let path = dir.join(&name);
-        let (sha256, bytes) = sha256_file(&path)?;
-        let rows = if name.ends_with(".parquet") { Some(tables::row_count(&path)?) } else { None };
-        entries.insert(name, FileEntry { sha256, bytes, rows });
-    }
-    Ok(entries)
-}
-
 /// Encodes an RGB frame as PNG with the fast deflate settings.
 ///
 /// # Errors
@@ -233,22 +124,50 @@ pub fn build_dataset(options: &BuildOptions, progress: &ProgressBar) -> Result<B
     pool.install(|| build_in_pool(options, progress, pool.current_num_threads()))
 }
 
-fn build_in_pool(options: &BuildOptions, progress: &ProgressBar, threads: usize) -> Result<BuildSummary, DatasetError> {
-    let started = Instant::now();
+/// What every machine of a build computes alike from its options: the map, its checksum, the
+/// plan of every frame and route, and the effects of the augmented copies.
+struct Prepared {
+    map: Orthophoto,
+    map_sha256: String,
+    map_bytes: u64,
+    plan: Plan,
+    effects: Vec<(Augmentation, Effect)>,
+}
+
+fn prepare(options: &BuildOptions) -> Result<Prepared, DatasetError> {
     let map = Orthophoto::open(&options.map, &OpenOptions::with_crs(options.crs_override.clone()))?;
     let (map_sha256, map_bytes) = sha256_file(&options.map)?;
     let mut plan = plan_base_routes(options, &map)?;
     add_augmented_copies(&mut plan, &options.preset);
     let effects = effects_of(options)?;
+    Ok(Prepared { map, map_sha256, map_bytes, plan, effects })
+}
+
+fn build_in_pool(options: &BuildOptions, progress: &ProgressBar, threads: usize) -> Result<BuildSummary, DatasetError> {
+    let started = Instant::now();
+    let prepared = prepare(options)?;
     let prepare_s = started.elapsed().as_secs_f64();
-
     let staging = Staging::create(&options.out)?;
-    let rendered = render_frames(options, &map, &plan.jobs, &effects, staging.path(), progress)?;
-    write_route_tables(staging.path(), &map, &plan)?;
+    let chunks: Vec<&[FrameJob]> = prepared.plan.jobs.chunks(FRAMES_ROW_GROUP).collect();
+    let sink = FrameSink::Splits(tables::SplitWriters::new(staging.path()));
+    let rendered = render_frames(options, &prepared, &chunks, sink, progress)?;
+    finish_dataset(options, &prepared, staging, rendered, (started, prepare_s, threads))
+}
 
+/// Writes the route tables and the manifest beside the frames of `rendered`, and moves the
+/// dataset into place.
+fn finish_dataset(
+    options: &BuildOptions,
+    prepared: &Prepared,
+    staging: Staging,
+    rendered: RenderedFrames,
+    (started, prepare_s, threads): (Instant, f64, usize),
+) -> Result<BuildSummary, DatasetError> {
+    let Prepared { map, map_sha256, map_bytes, plan, .. } = prepared;
+    write_route_tables(staging.path(), map, plan)?;
     let files = file_entries_with(staging.path(), &rendered.entries)?;
     let bytes = files.values().map(|f| f.bytes).sum();
-    let manifest = manifest_of(options, &map, map_sha256, map_bytes, &plan, files);
+    let manifest = manifest_of(options, map, map_sha256.clone(), *map_bytes, plan, files);
     let counts = manifest.counts.clone();
     manifest.write(staging.path())?;
     staging.commit(&options.out, options.overwrite)?;
@@ -401,19 +320,49 @@ struct RenderedFrames {
     wall_s: f64,
 }
 
-/// Stage 3: render, augment and PNG-encode every frame in parallel, row group by row group,
-/// while one thread streams the row groups into the frames table, one file per split in `dir`.
+/// Where rendered row groups go: the frames table of a dataset (one file per split), or the
+/// single frames file of a shard's part.
+enum FrameSink {
+    Splits(tables::SplitWriters),
+    Part(Box<tables::TableWriter>),
+}
+
+impl FrameSink {
+    fn write(&mut self, records: &[FrameRecord], images: &[Vec<u8>]) -> Result<(), DatasetError> {
+        match self {
+            FrameSink::Splits(writers) => writers.write_records(records, images),
+            FrameSink::Part(writer) => {
+                let batch = tables::frames_batch(records, images).map_err(|e| DatasetError::Invalid {
+                    path: PathBuf::from(PART_FRAMES_FILE),
+                    reason: e.to_string(),
+                })?;
+                writer.write(&batch)
+            }
+        }
+    }
+
+    fn close(self) -> Result<BTreeMap<String, FileEntry>, DatasetError> {
+        match self {
+            FrameSink::Splits(writers) => writers.close(),
+            FrameSink::Part(writer) => Ok(BTreeMap::from([(PART_FRAMES_FILE.to_string(), writer.close()?)])),
+        }
+    }
+}
+
+/// Stage 3: render, augment and PNG-encode the frames of `chunks` (row groups of the plan's
+/// jobs) in parallel, row group by row group, while one thread streams the row groups into
+/// `sink`.
 fn render_frames(
     options: &BuildOptions,
-    map: &Orthophoto,
-    jobs: &[FrameJob],
-    effects: &[(Augmentation, Effect)],
-    dir: &Path,
+    prepared: &Prepared,
+    chunks: &[&[FrameJob]],
+    mut sink: FrameSink,
     progress: &ProgressBar,
 ) -> Result<RenderedFrames, DatasetError> {
+    let effects = &prepared.effects;
     let effect_of = |tag: Augmentation| effects.iter().find(|(k, _)| *k == tag).map(|(_, e)| e);
-    let renderer = Renderer::new(map);
-    progress.set_length(jobs.len() as u64);
+    let renderer = Renderer::new(&prepared.map);
+    progress.set_length(chunks.iter().map(|c| c.len() as u64).sum());
     let frames_started = Instant::now();
     let render_ns = AtomicU64::new(0);
     let encode_ns = AtomicU64::new(0);
@@ -422,22 +371,21 @@ fn render_frames(
     // holds up to WRITE_QUEUE row groups (~16 MB each), enough to ride out the stalls of
     // kernel writeback without letting memory grow with the dataset.
     let (sender, receiver) = mpsc::sync_channel::<(Vec<FrameRecord>, Vec<Vec<u8>>)>(WRITE_QUEUE);
-    let mut table = tables::SplitWriters::new(dir);
     let writer = std::thread::spawn(move || -> Result<(BTreeMap<String, FileEntry>, f64), DatasetError> {
         let mut busy = 0.0;
         for (records, images) in receiver {
             let t = Instant::now();
-            table.write_records(&records, &images)?;
+            sink.write(&records, &images)?;
             busy += t.elapsed().as_secs_f64();
         }
         let t = Instant::now();
-        let entries = table.close()?;
+        let entries = sink.close()?;
         Ok((entries, busy + t.elapsed().as_secs_f64()))
     });
 
     let camera = options.preset.camera;
     let mut render_result = Ok(());
-    for chunk in jobs.chunks(FRAMES_ROW_GROUP) {
+    for chunk in chunks {
         let encoded: Result<Vec<(FrameRecord, Vec<u8>)>, DatasetError> = chunk
             .par_iter()
             .map_init(
@@ -492,7 +440,7 @@ fn render_frames(
     drop(sender);
     let written = writer
         .join()
-        .map_err(|_| DatasetError::Invalid { path: dir.to_path_buf(), reason: "writer thread panicked".into() })?;
+        .map_err(|_| DatasetError::Invalid { path: options.out.clone(), reason: "writer thread panicked".into() })?;
     render_result?;
     let (entries, write_s) = written?;
     Ok(RenderedFrames {
@@ -550,4 +498,377 @@ fn manifest_of(
         ingested: Vec::new(),
         release_of: None,
     }
+}
+
+/// The frames file of a shard's part: its row groups, in order, all splits together.
+pub const PART_FRAMES_FILE: &str = "frames.parquet";
+/// The description of a shard's part ([`PartDescription`]).
+pub const PART_FILE: &str = "part.json";
+/// The version of a part's layout.
+const PART_FORMAT: u32 = 1;
+
+/// What a shard's part was rendered from and what it holds. The parts of one build agree on
+/// everything but `index` and `frames`; shard `index` of `count` holds the row groups
+/// `index`, `index + count`, ... of the build's frames.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PartDescription {
+    pub format: u32,
+    pub index: u32,
+    pub count: u32,
+    pub map: PathBuf,
+    pub map_sha256: String,
+    pub preset: Preset,
+    pub seed: u64,
+    pub split: SplitRule,
+    pub crs_override: Option<String>,
+    pub map_licence: Option<String>,
+    /// The sha256 of the plan: every frame's record and pose, every route.
+    pub plan_sha256: String,
+    /// Frames of the whole build.
+    pub frames_total: u64,
+    /// Frames of this part.
+    pub frames: u64,
+}
+
+/// The sha256 of a plan, over every field of every frame job and route that the frames
+/// depend on: shards that agree on it render the same build.
+fn plan_sha256(plan: &Plan) -> String {
+    use sha2::{Digest, Sha256};
+    let mut hasher = Sha256::new();
+    for job in &plan.jobs {
+        let r = &job.record;
+        hasher.update(r.frame_id.to_le_bytes());
+        hasher.update(r.route_id.to_le_bytes());
+        hasher.update(r.frame_index.to_le_bytes());
+        hasher.update([r.split as u8]);
+        hasher.update(r.augmentation.as_str().as_bytes());
+        for v in [
+            r.position.x_m,
+            r.position.y_m,
+            r.lat_lon.lat_deg,
+            r.lat_lon.lon_deg,
+            r.altitude_m,
+            r.heading_deg,
+            r.speed_mps,
+            r.angle_sin,
+            r.angle_cos,
+            r.angle_deg,
+            r.dx_next_m,
+            r.dy_next_m,
+            job.pose.position.x_m,
+            job.pose.position.y_m,
+            job.pose.altitude_m,
+            job.pose.heading_deg,
+        ] {
+            hasher.update(v.to_le_bytes());
+        }
+        hasher.update(r.class_id.to_le_bytes());
+        hasher.update(r.next_class_id.to_le_bytes());
+    }
+    for route in &plan.routes {
+        hasher.update(route.route_id.to_le_bytes());
+        hasher.update(route.first_frame_id.to_le_bytes());
+        hasher.update(route.frame_count.to_le_bytes());
+        for p in &route.plan {
+            hasher.update(p.x_m.to_le_bytes());
+            hasher.update(p.y_m.to_le_bytes());
+        }
+    }
+    hasher.finalize().iter().map(|b| format!("{b:02x}")).collect()
+}
+
+fn pool_for(options: &BuildOptions) -> Result<rayon::ThreadPool, DatasetError> {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(options.threads.unwrap_or(0))
+        .build()
+        .map_err(|e| DatasetError::Invalid { path: options.out.clone(), reason: format!("thread pool: {e}") })
+}
+
+/// Renders shard `index` of `count` of the build `options` describes into a part at
+/// `options.out` ([`PART_FILE`] and [`PART_FRAMES_FILE`]): every shard plans the whole build
+/// from the seed, and renders every `count`-th row group of its frames. [`merge_shards`]
+/// makes the dataset of the parts. The summary counts this part's frames.
+///
+/// # Errors
+/// As [`build_dataset`]; a shard index not below the count.
+pub fn build_shard(
+    options: &BuildOptions,
+    index: u32,
+    count: u32,
+    progress: &ProgressBar,
+) -> Result<BuildSummary, DatasetError> {
+    if count == 0 || index >= count {
+        return Err(DatasetError::Invalid {
+            path: options.out.clone(),
+            reason: format!("shard {index}/{count}: the index must be below the count"),
+        });
+    }
+    if options.out.exists() && !options.overwrite {
+        return Err(DatasetError::OutputExists { path: options.out.clone() });
+    }
+    options.split.validate()?;
+    options.preset.validate()?;
+    if let Some(licence) = &options.map_licence {
+        super::card::check_licence(licence)?;
+    }
+    let pool = pool_for(options)?;
+    pool.install(|| {
+        let started = Instant::now();
+        let prepared = prepare(options)?;
+        let prepare_s = started.elapsed().as_secs_f64();
+        let staging = Staging::create(&options.out)?;
+        let chunks: Vec<&[FrameJob]> = prepared
+            .plan
+            .jobs
+            .chunks(FRAMES_ROW_GROUP)
+            .enumerate()
+            .filter(|(k, _)| *k as u64 % u64::from(count) == u64::from(index))
+            .map(|(_, chunk)| chunk)
+            .collect();
+        let frames_path = staging.path().join(PART_FRAMES_FILE);
+        let sink = FrameSink::Part(Box::new(tables::TableWriter::create(&frames_path, tables::frames_schema())?));
+        let rendered = render_frames(options, &prepared, &chunks, sink, progress)?;
+        let jobs = chunks.iter().flat_map(|c| c.iter());
+        let frames = chunks.iter().map(|c| c.len() as u64).sum();
+        let train_frames = jobs.filter(|j| j.record.split == Split::Train).count() as u64;
+        let description = PartDescription {
+            format: PART_FORMAT,
+            index,
+            count,
+            map: options.map.clone(),
+            map_sha256: prepared.map_sha256.clone(),
+            preset: options.preset.clone(),
+            seed: options.seed,
+            split: options.split.clone(),
+            crs_override: options.crs_override.clone(),
+            map_licence: options.map_licence.clone(),
+            plan_sha256: plan_sha256(&prepared.plan),
+            frames_total: prepared.plan.jobs.len() as u64,
+            frames,
+        };
+        let path = staging.path().join(PART_FILE);
+        let text = serde_json::to_string_pretty(&description)
+            .map_err(|e| DatasetError::Invalid { path: path.clone(), reason: e.to_string() })?;
+        std::fs::write(&path, text + "\n").map_err(DatasetError::io(&path))?;
+        let bytes = rendered.entries.values().map(|f| f.bytes).sum();
+        staging.commit(&options.out, options.overwrite)?;
+        Ok(BuildSummary {
+            routes: prepared.plan.routes.len(),
+            frames,
+            classes: prepared.plan.classes.len(),
+            train_frames,
+            test_frames: frames - train_frames,
+            bytes,
+            wall_s: started.elapsed().as_secs_f64(),
+            prepare_s,
+            render_cpu_s: rendered.render_cpu_s,
+            encode_cpu_s: rendered.encode_cpu_s,
+            write_s: rendered.write_s,
+            frames_wall_s: rendered.wall_s,
+            threads: pool.current_num_threads(),
+            map_in_memory: prepared.map.pixels().in_memory(),
+        })
+    })
+}
+
+/// The part at `dir`: its description, read and checked.
+fn read_part(dir: &Path) -> Result<PartDescription, DatasetError> {
+    let path = dir.join(PART_FILE);
+    let text = std::fs::read_to_string(&path).map_err(|e| DatasetError::Invalid {
+        path: path.clone(),
+        reason: format!("not a shard's part ({e}); make parts with `uavnav build --shard I/N`"),
+    })?;
+    let part: PartDescription = serde_json::from_str(&text)
+        .map_err(|e| DatasetError::Invalid { path: path.clone(), reason: format!("not a part description: {e}") })?;
+    if part.format != PART_FORMAT {
+        return Err(DatasetError::Invalid {
+            path,
+            reason: format!("part format {} (this uavnav reads {PART_FORMAT})", part.format),
+        });
+    }
+    Ok(part)
+}
+
+/// The first field (in the order of [`PartDescription`]) in which two parts' descriptions
+/// differ, apart from the index and the frames of the part.
+fn differing_field(a: &PartDescription, b: &PartDescription) -> Option<&'static str> {
+    let fields = |p: &PartDescription| match serde_json::to_value(p) {
+        Ok(serde_json::Value::Object(map)) => map,
+        _ => serde_json::Map::new(),
+    };
+    let (a, b) = (fields(a), fields(b));
+    const AGREED: [&str; 11] = [
+        "format",
+        "count",
+        "map",
+        "map_sha256",
+        "preset",
+        "seed",
+        "split",
+        "crs_override",
+        "map_licence",
+        "plan_sha256",
+        "frames_total",
+    ];
+    AGREED.into_iter().find(|k| a.get(*k) != b.get(*k))
+}
+
+/// The rows of a part's frames file, taken row group by row group.
+struct PartRows {
+    path: PathBuf,
+    batches: parquet::arrow::arrow_reader::ParquetRecordBatchReader,
+    buffered: std::collections::VecDeque<(FrameRecord, Vec<u8>)>,
+}
+
+impl PartRows {
+    fn open(dir: &Path) -> Result<PartRows, DatasetError> {
+        let path = dir.join(PART_FRAMES_FILE);
+        Ok(PartRows { batches: tables::open_reader(&path, None)?, path, buffered: Default::default() })
+    }
+
+    /// The next `n` rows.
+    fn take(&mut self, n: usize) -> Result<(Vec<FrameRecord>, Vec<Vec<u8>>), DatasetError> {
+        while self.buffered.len() < n {
+            let Some(batch) = self.batches.next() else {
+                return Err(DatasetError::Invalid {
+                    path: self.path.clone(),
+                    reason: "ends before the frames its description counts".into(),
+                });
+            };
+            let batch = batch.map_err(|e| DatasetError::Invalid { path: self.path.clone(), reason: e.to_string() })?;
+            let records = tables::frame_records(&self.path, &batch)?;
+            let images = tables::Columns::new(&self.path, &batch).image_bytes()?;
+            for (i, record) in records.into_iter().enumerate() {
+                self.buffered.push_back((record, images.value(i).to_vec()));
+            }
+        }
+        Ok(self.buffered.drain(..n).unzip())
+    }
+}
+
+/// Writes the dataset at `out` from the parts of a sharded build ([`build_shard`]), one part
+/// per shard: byte for byte the dataset a one-machine build with the same options writes. The
+/// routes and classes are planned again here, from the map the parts name (checked by its
+/// sha256), and every part's rows are checked against that plan.
+///
+/// # Errors
+/// A missing, repeated or foreign part (named, with what differs), a map that changed, a part
+/// whose rows are not the plan's, I/O.
+pub fn merge_shards(
+    parts: &[PathBuf],
+    out: &Path,
+    overwrite: bool,
+    progress: &ProgressBar,
+) -> Result<BuildSummary, DatasetError> {
+    let started = Instant::now();
+    if out.exists() && !overwrite {
+        return Err(DatasetError::OutputExists { path: out.to_path_buf() });
+    }
+    let Some(first_dir) = parts.first() else {
+        return Err(DatasetError::Invalid { path: out.to_path_buf(), reason: "no parts to merge".into() });
+    };
+    let described: Vec<PartDescription> = parts.iter().map(|p| read_part(p)).collect::<Result<_, _>>()?;
+    let first = &described[0];
+    for (dir, part) in parts.iter().zip(&described) {
+        if let Some(field) = differing_field(first, part) {
+            return Err(DatasetError::Invalid {
+                path: dir.join(PART_FILE),
+                reason: format!("a part of another build than {}: its `{field}` differs", first_dir.display()),
+            });
+        }
+    }
+    let mut by_index: Vec<Option<usize>> = vec![None; first.count as usize];
+    for (n, part) in described.iter().enumerate() {
+        let slot = &mut by_index[part.index as usize];
+        if let Some(other) = slot {
+            return Err(DatasetError::Invalid {
+                path: parts[n].clone(),
+                reason: format!(
+                    "shard {}/{} is given twice (also {})",
+                    part.index,
+                    part.count,
+                    parts[*other].display()
+                ),
+            });
+        }
+        *slot = Some(n);
+    }
+    if let Some(missing) = by_index.iter().position(Option::is_none) {
+        return Err(DatasetError::Invalid {
+            path: out.to_path_buf(),
+            reason: format!("no part of shard {missing}/{} among the {} given", first.count, parts.len()),
+        });
+    }
+    let options = BuildOptions {
+        map: first.map.clone(),
+        out: out.to_path_buf(),
+        preset: first.preset.clone(),
+        seed: first.seed,
+        split: first.split.clone(),
+        overwrite,
+        crs_override: first.crs_override.clone(),
+        threads: None,
+        map_licence: first.map_licence.clone(),
+    };
+    let prepared = prepare(&options)?;
+    if prepared.map_sha256 != first.map_sha256 {
+        return Err(DatasetError::Invalid {
+            path: first.map.clone(),
+            reason: format!(
+                "sha256 {} is not that of the map the parts were rendered from ({})",
+                prepared.map_sha256, first.map_sha256
+            ),
+        });
+    }
+    if plan_sha256(&prepared.plan) != first.plan_sha256 || prepared.plan.jobs.len() as u64 != first.frames_total {
+        return Err(DatasetError::Invalid {
+            path: first_dir.join(PART_FILE),
+            reason: "the parts' plan is not the one this uavnav makes of their options (another version?)".into(),
+        });
+    }
+    let prepare_s = started.elapsed().as_secs_f64();
+    let staging = Staging::create(out)?;
+    let mut sink = FrameSink::Splits(tables::SplitWriters::new(staging.path()));
+    let mut readers: Vec<PartRows> =
+        by_index.iter().map(|n| PartRows::open(&parts[n.unwrap_or(0)])).collect::<Result<_, _>>()?;
+    progress.set_length(prepared.plan.jobs.len() as u64);
+    let frames_started = Instant::now();
+    let mut write_s = 0.0;
+    for (k, chunk) in prepared.plan.jobs.chunks(FRAMES_ROW_GROUP).enumerate() {
+        let shard = k % readers.len();
+        let (records, images) = readers[shard].take(chunk.len())?;
+        for (record, job) in records.iter().zip(chunk) {
+            let planned = FrameRecord { outside_pixels: record.outside_pixels, ..job.record.clone() };
+            if *record != planned {
+                return Err(DatasetError::Invalid {
+                    path: readers[shard].path.clone(),
+                    reason: format!("frame {} is not the plan's frame {}", record.frame_id, job.record.frame_id),
+                });
+            }
+        }
+        let t = Instant::now();
+        sink.write(&records, &images)?;
+        write_s += t.elapsed().as_secs_f64();
+        progress.inc(chunk.len() as u64);
+    }
+    for (shard, reader) in readers.iter_mut().enumerate() {
+        if reader.buffered.len() + reader.batches.next().map_or(0, |b| b.map_or(1, |b| b.num_rows().max(1))) > 0 {
+            return Err(DatasetError::Invalid {
+                path: reader.path.clone(),
+                reason: format!("shard {shard} holds more frames than the plan gives it"),
+            });
+        }
+    }
+    let t = Instant::now();
+    let entries = sink.close()?;
+    write_s += t.elapsed().as_secs_f64();
+    let rendered = RenderedFrames {
+        entries,
+        render_cpu_s: 0.0,
+        encode_cpu_s: 0.0,
+        write_s,
+        wall_s: frames_started.elapsed().as_secs_f64(),
+    };
+    finish_dataset(&options, &prepared, staging, rendered, (started, prepare_s, 1))
 }

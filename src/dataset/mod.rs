@@ -11,6 +11,7 @@ pub mod provenance;
 pub mod release;
 pub mod schema;
 pub mod split;
+pub mod staging;
 pub mod tables;
 
 use std::path::PathBuf;
@@ -20,7 +21,7 @@ use serde::{Deserialize, Serialize};
 use crate::augment::Augmentation;
 use crate::geo::{LatLon, MapPoint};
 
-pub use build::{build_dataset, BuildOptions, BuildSummary};
+pub use build::{build_dataset, build_shard, merge_shards, BuildOptions, BuildSummary};
 pub use release::{release_dataset, ReleaseSummary};
 pub use split::{resplit_dataset, SplitRule};
 

@@ -16,8 +16,8 @@ use arrow_array::BooleanArray;
 use indicatif::ProgressBar;
 use serde::{Deserialize, Serialize};
 
-use super::build::{file_entries_with, Staging};
 use super::manifest::{sha256_file, Manifest};
+use super::staging::{file_entries_with, Staging};
 use super::{tables, DatasetError, Split, CLASSES_FILE, MANIFEST_FILE, ROUTES_FILE};
 
 /// What a release's manifest says it is.

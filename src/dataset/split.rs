@@ -119,7 +119,7 @@ pub fn resplit_dataset(dataset: &Path, rule: &SplitRule) -> Result<ResplitSummar
         route_split.insert(route.route_id, split);
     }
 
-    let staging = super::build::Staging::create(dataset)?;
+    let staging = super::staging::Staging::create(dataset)?;
     tables::write_routes(&staging.path().join(ROUTES_FILE), &routes)?;
     let mut writers = tables::SplitWriters::new(staging.path());
     let (mut train_frames, mut test_frames) = (0u64, 0u64);
@@ -154,7 +154,7 @@ pub fn resplit_dataset(dataset: &Path, rule: &SplitRule) -> Result<ResplitSummar
     manifest.split = rule.clone();
     manifest.counts.train_frames = train_frames;
     manifest.counts.test_frames = test_frames;
-    manifest.files = super::build::file_entries_with(staging.path(), &known)?;
+    manifest.files = super::staging::file_entries_with(staging.path(), &known)?;
     // The rewrite is in the current layout, whatever the dataset's was.
     manifest.schema_version = super::schema::SCHEMA_VERSION.to_string();
     manifest.write(staging.path())?;

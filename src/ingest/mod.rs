@@ -29,9 +29,10 @@ use self::log::{LineProblem, LogFormat, LogRecord};
 use self::write::{new_manifest, relabel};
 use crate::augment::Augmentation;
 use crate::camera::Camera;
-use crate::dataset::build::{encode_png, file_entries_with, Staging};
+use crate::dataset::build::encode_png;
 use crate::dataset::classes::{kmeans, Classes};
 use crate::dataset::manifest::{sha256_file, Counts, Manifest, ToolInfo};
+use crate::dataset::staging::{file_entries_with, Staging};
 use crate::dataset::tables::{self, FRAMES_ROW_GROUP};
 use crate::dataset::{
     DatasetError, FrameRecord, RouteRecord, Source, Split, CLASSES_FILE, MANIFEST_FILE, PREVIEW_FILE, ROUTES_FILE,

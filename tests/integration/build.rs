@@ -1,9 +1,13 @@
 //! Building datasets: contents, determinism, schemas, and refusing bad output paths.
 
+use std::path::{Path, PathBuf};
+
 use indicatif::ProgressBar;
 use tempfile::tempdir;
 use uavnav::dataset::schema::{differences, Table};
-use uavnav::dataset::{build_dataset, frames_file, tables, DatasetError, Split, CLASSES_FILE, ROUTES_FILE};
+use uavnav::dataset::{
+    build_dataset, build_shard, frames_file, merge_shards, tables, DatasetError, Split, CLASSES_FILE, ROUTES_FILE,
+};
 
 use crate::{build_tiny, hashes, tiny_options};
 
@@ -165,4 +169,59 @@ fn augmented_half_carries_all_five_tags_and_validates() {
     }
     let report = uavnav::validate::validate(&options.out, &ProgressBar::hidden());
     assert!(report.passed, "{}", report.to_text());
+}
+
+#[test]
+fn a_build_in_shards_merges_to_the_one_machine_build_byte_for_byte() {
+    let dir = tempdir().unwrap();
+    let (single, summary) = build_tiny(dir.path(), "single");
+    // Three shards of two row groups: the last part holds no frame, and merges all the same.
+    let part = |i: u32, options: &uavnav::dataset::BuildOptions| {
+        let mut options = options.clone();
+        options.out = dir.path().join(format!("part-{i}"));
+        options.threads = Some(1 + i as usize % 2);
+        build_shard(&options, i, 3, &ProgressBar::hidden()).unwrap();
+        options.out
+    };
+    let options = tiny_options(&dir.path().join("unused"));
+    let parts: Vec<PathBuf> = [2, 0, 1].into_iter().map(|i| part(i, &options)).collect();
+    let frames: u64 = parts
+        .iter()
+        .map(|p| {
+            let text = std::fs::read_to_string(p.join("part.json")).unwrap();
+            serde_json::from_str::<serde_json::Value>(&text).unwrap()["frames"].as_u64().unwrap()
+        })
+        .sum();
+    assert_eq!(frames, summary.frames);
+    let merged = dir.path().join("merged");
+    let merge = |parts: &[PathBuf], out: &Path| merge_shards(parts, out, false, &ProgressBar::hidden());
+    let merged_summary = merge(&parts, &merged).unwrap();
+    assert_eq!(merged_summary.frames, summary.frames);
+    assert_eq!(hashes(&merged), hashes(&single), "the merged dataset is the one-machine build, byte for byte");
+
+    // Refused, naming the part, and nothing written: a missing shard, one given twice, a part
+    // of another build, an output that exists.
+    let refused = |parts: &[PathBuf], needle: &str| {
+        let out = dir.path().join("refused");
+        let err = merge(parts, &out).err().unwrap().to_string();
+        assert!(err.contains(needle), "{err}");
+        assert!(!out.exists(), "{needle}: nothing written");
+    };
+    refused(&parts[..2], "no part of shard 1/3");
+    refused(&[parts.clone(), vec![parts[1].clone()]].concat(), "given twice");
+    let mut other = tiny_options(&dir.path().join("other"));
+    other.seed = 8;
+    build_shard(&other, 1, 3, &ProgressBar::hidden()).unwrap();
+    refused(&[parts[0].clone(), parts[1].clone(), other.out.clone()], "`seed` differs");
+    refused(&[parts[0].clone(), single.clone()], "not a shard's part");
+    let err = merge(&parts, &merged).err().unwrap().to_string();
+    assert!(err.contains("exists"), "{err}");
+    // A truncated part is refused too.
+    let frames_file = parts[1].join("frames.parquet");
+    let bytes = std::fs::read(&frames_file).unwrap();
+    std::fs::write(&frames_file, &bytes[..bytes.len() / 2]).unwrap();
+    refused(&parts, "frames.parquet");
+    // A shard index beyond the count is refused before any work.
+    let err = build_shard(&tiny_options(&dir.path().join("x")), 3, 3, &ProgressBar::hidden()).err().unwrap();
+    assert!(err.to_string().contains("shard 3/3"), "{err}");
 }
