@@ -104,11 +104,9 @@ struct FrameJob {
     pose: Pose,
 }
 
-/// Builds a dataset as `options` says, reporting progress on `progress` (frames).
-///
-/// # Errors
-/// Bad map, preset that does not fit the map, existing output without `overwrite`, I/O.
-pub fn build_dataset(options: &BuildOptions, progress: &ProgressBar) -> Result<BuildSummary, DatasetError> {
+/// What a build refuses before any work: an existing output without `overwrite`, an invalid
+/// split rule or preset, an unknown licence.
+fn check_options(options: &BuildOptions) -> Result<(), DatasetError> {
     if options.out.exists() && !options.overwrite {
         return Err(DatasetError::OutputExists { path: options.out.clone() });
     }
@@ -117,10 +115,16 @@ pub fn build_dataset(options: &BuildOptions, progress: &ProgressBar) -> Result<B
     if let Some(licence) = &options.map_licence {
         super::card::check_licence(licence)?;
     }
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(options.threads.unwrap_or(0))
-        .build()
-        .map_err(|e| DatasetError::Invalid { path: options.out.clone(), reason: format!("thread pool: {e}") })?;
+    Ok(())
+}
+
+/// Builds a dataset as `options` says, reporting progress on `progress` (frames).
+///
+/// # Errors
+/// Bad map, preset that does not fit the map, existing output without `overwrite`, I/O.
+pub fn build_dataset(options: &BuildOptions, progress: &ProgressBar) -> Result<BuildSummary, DatasetError> {
+    check_options(options)?;
+    let pool = pool_for(options)?;
     pool.install(|| build_in_pool(options, progress, pool.current_num_threads()))
 }
 
@@ -604,14 +608,7 @@ pub fn build_shard(
             reason: format!("shard {index}/{count}: the index must be below the count"),
         });
     }
-    if options.out.exists() && !options.overwrite {
-        return Err(DatasetError::OutputExists { path: options.out.clone() });
-    }
-    options.split.validate()?;
-    options.preset.validate()?;
-    if let Some(licence) = &options.map_licence {
-        super::card::check_licence(licence)?;
-    }
+    check_options(options)?;
     let pool = pool_for(options)?;
     pool.install(|| {
         let started = Instant::now();
