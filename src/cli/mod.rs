@@ -314,16 +314,7 @@ fn run_build(args: BuildArgs) -> Result<ExitCode> {
             shard.count
         );
     } else {
-        println!(
-            "built {}: {} routes, {} frames ({} train, {} test), {} classes, {:.1} MB",
-            args.out.display(),
-            s.routes,
-            s.frames,
-            s.train_frames,
-            s.test_frames,
-            s.classes,
-            s.bytes as f64 / 1e6
-        );
+        println!("built {}: {}", args.out.display(), dataset_counts(s));
     }
     println!(
         "  {:.0} frames/s on {} threads; wall {:.2} s (prepare {:.2} s, frames {:.2} s)",
@@ -353,18 +344,26 @@ fn run_build_merge(args: BuildMergeArgs) -> Result<ExitCode> {
         .with_context(|| format!("merging {} parts into {}", args.parts.len(), args.out.display()))?;
     progress.finish_and_clear();
     println!(
-        "merged {} parts into {}: {} routes, {} frames ({} train, {} test), {} classes, {:.1} MB in {:.2} s",
+        "merged {} parts into {}: {} in {:.2} s",
         args.parts.len(),
         args.out.display(),
+        dataset_counts(&s),
+        s.wall_s
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+/// A built dataset's counts and size, as `build` and `build-merge` print them.
+fn dataset_counts(s: &uavnav::dataset::BuildSummary) -> String {
+    format!(
+        "{} routes, {} frames ({} train, {} test), {} classes, {:.1} MB",
         s.routes,
         s.frames,
         s.train_frames,
         s.test_frames,
         s.classes,
-        s.bytes as f64 / 1e6,
-        s.wall_s
-    );
-    Ok(ExitCode::SUCCESS)
+        s.bytes as f64 / 1e6
+    )
 }
 
 /// How a map was held, for the summaries.

@@ -182,14 +182,7 @@ fn finish_dataset(
         train_frames: counts.train_frames,
         test_frames: counts.test_frames,
         bytes,
-        wall_s: started.elapsed().as_secs_f64(),
-        prepare_s,
-        render_cpu_s: rendered.render_cpu_s,
-        encode_cpu_s: rendered.encode_cpu_s,
-        write_s: rendered.write_s,
-        frames_wall_s: rendered.wall_s,
-        threads,
-        map_in_memory: map.pixels().in_memory(),
+        ..rendered.summary(started, prepare_s, threads, map)
     })
 }
 
@@ -322,6 +315,29 @@ struct RenderedFrames {
     encode_cpu_s: f64,
     write_s: f64,
     wall_s: f64,
+}
+
+impl RenderedFrames {
+    /// A build's summary with this writing's costs, the build's wall time so far and how the
+    /// map was held; the counts at zero, for the caller to fill.
+    fn summary(&self, started: Instant, prepare_s: f64, threads: usize, map: &Orthophoto) -> BuildSummary {
+        BuildSummary {
+            routes: 0,
+            frames: 0,
+            classes: 0,
+            train_frames: 0,
+            test_frames: 0,
+            bytes: 0,
+            wall_s: started.elapsed().as_secs_f64(),
+            prepare_s,
+            render_cpu_s: self.render_cpu_s,
+            encode_cpu_s: self.encode_cpu_s,
+            write_s: self.write_s,
+            frames_wall_s: self.wall_s,
+            threads,
+            map_in_memory: map.pixels().in_memory(),
+        }
+    }
 }
 
 /// Where rendered row groups go: the frames table of a dataset (one file per split), or the
@@ -657,14 +673,7 @@ pub fn build_shard(
             train_frames,
             test_frames: frames - train_frames,
             bytes,
-            wall_s: started.elapsed().as_secs_f64(),
-            prepare_s,
-            render_cpu_s: rendered.render_cpu_s,
-            encode_cpu_s: rendered.encode_cpu_s,
-            write_s: rendered.write_s,
-            frames_wall_s: rendered.wall_s,
-            threads: pool.current_num_threads(),
-            map_in_memory: prepared.map.pixels().in_memory(),
+            ..rendered.summary(started, prepare_s, pool.current_num_threads(), &prepared.map)
         })
     })
 }
@@ -850,7 +859,7 @@ pub fn merge_shards(
         progress.inc(chunk.len() as u64);
     }
     for (shard, reader) in readers.iter_mut().enumerate() {
-        if reader.buffered.len() + reader.batches.next().map_or(0, |b| b.map_or(1, |b| b.num_rows().max(1))) > 0 {
+        if !reader.buffered.is_empty() || reader.batches.next().is_some() {
             return Err(DatasetError::Invalid {
                 path: reader.path.clone(),
                 reason: format!("shard {shard} holds more frames than the plan gives it"),

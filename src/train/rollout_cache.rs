@@ -88,6 +88,7 @@ fn encode(rollouts: &[Rollout], description: &str, width: usize) -> Vec<u8> {
 /// The rollouts as the file holds them, field by field into `sink`; the frames' features
 /// only `with_features`.
 fn body(rollouts: &[Rollout], with_features: bool, sink: &mut dyn FnMut(&[u8])) {
+    let mut bytes = Vec::new();
     for rollout in rollouts {
         sink(&rollout.route_id.to_le_bytes());
         sink(&[rollout.end.code()]);
@@ -101,7 +102,8 @@ fn body(rollouts: &[Rollout], with_features: bool, sink: &mut dyn FnMut(&[u8])) 
             sink(&frame.class_id.to_le_bytes());
             sink(&frame.next_class_id.to_le_bytes());
             if with_features {
-                let bytes: Vec<u8> = frame.features.iter().flat_map(|v| v.to_le_bytes()).collect();
+                bytes.clear();
+                bytes.extend(frame.features.iter().flat_map(|v| v.to_le_bytes()));
                 sink(&bytes);
             }
         }

@@ -82,24 +82,6 @@ fn shards_run_side_by_side_by_the_cluster_scripts_merge_to_the_single_run() {
     assert!(String::from_utf8_lossy(&output.stderr).contains("no shard index"));
 }
 
-/// A policy that takes half a second to get ready for each flight, then heads for the end from
-/// its dead-reckoned position: deterministic, and slow enough for a task to be caught mid-shard.
-const SLOW_POLICY: &str = r#"
-import json, math, sys, time
-end = None
-for line in sys.stdin:
-    m = json.loads(line)
-    if m["type"] == "reset":
-        end = m["end"]
-        time.sleep(0.5)
-        print(json.dumps({"type": "ready"}), flush=True)
-    elif m["type"] == "step":
-        x, y = m["frames"][-1]["position_dr"]
-        print(json.dumps({"heading_deg": math.degrees(math.atan2(end[1] - y, end[0] - x))}), flush=True)
-    else:
-        break
-"#;
-
 /// The one folder under `report` that holds a results.json.
 fn merged_run(report: &Path) -> PathBuf {
     let runs: Vec<PathBuf> = std::fs::read_dir(report)
@@ -121,7 +103,8 @@ fn a_slurm_array_scores_in_shards_resumes_a_requeued_task_and_merges_to_the_sing
     // In a folder of its own: the sandbox refuses a policy whose folder holds the dataset.
     std::fs::create_dir(dir.path().join("policy")).unwrap();
     let policy = dir.path().join("policy/slow_policy.py");
-    std::fs::write(&policy, SLOW_POLICY).unwrap();
+    // Half a second to get ready for each flight: slow enough for a task to be caught mid-shard.
+    std::fs::write(&policy, crate::sandbox::slow_policy(0.5)).unwrap();
     let model = format!("process:python3 {}", policy.display());
     let single = dir.path().join("single");
     ok(Command::new(env!("CARGO_BIN_EXE_uavnav"))

@@ -157,21 +157,25 @@ fn unconfined_the_same_policy_reads_the_dataset_and_the_results_say_so() {
 }
 
 /// A deterministic policy that takes its time: heads for the end from dead reckoning, after
-/// a pause at each flight's start.
-const SLOW: &str = r#"
+/// a pause of `pause_s` seconds at each flight's start.
+pub(crate) fn slow_policy(pause_s: f64) -> String {
+    format!(
+        r#"
 import json, math, sys, time
 for line in sys.stdin:
     m = json.loads(line)
     if m["type"] == "reset":
         end = m["end"]
-        time.sleep(0.25)
-        print(json.dumps({"type": "ready"}), flush=True)
+        time.sleep({pause_s})
+        print(json.dumps({{"type": "ready"}}), flush=True)
     elif m["type"] == "step":
         x, y = m["frames"][-1]["position_dr"]
-        print(json.dumps({"heading_deg": math.degrees(math.atan2(end[1] - y, end[0] - x))}), flush=True)
+        print(json.dumps({{"heading_deg": math.degrees(math.atan2(end[1] - y, end[0] - x))}}), flush=True)
     else:
         break
-"#;
+"#
+    )
+}
 
 fn journal_of(out: &Path) -> PathBuf {
     let name = out.file_name().unwrap().to_string_lossy();
@@ -207,7 +211,7 @@ fn kill_after_flights(dataset: &Path, model: &str, out: &Path, count: usize) -> 
 fn a_run_killed_at_any_point_resumes_to_the_results_of_an_uninterrupted_one() {
     let dir = tempdir().unwrap();
     let (dataset, _) = build_tiny(dir.path(), "d");
-    let script = write_policy(dir.path(), "slow.py", SLOW);
+    let script = write_policy(dir.path(), "slow.py", &slow_policy(0.25));
     let model = format!("process:python3 {}", script.display());
     let whole = dir.path().join("whole");
     ok(bench(&dataset, &model, &whole, &["--threads", "2"]));
