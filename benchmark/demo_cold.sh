@@ -36,7 +36,7 @@ page=$(
     echo "|---|---|"
     echo "| \`bash scripts/setup.sh\` | $setup_s |"
     echo "| \`bash scripts/demo.sh\`: its release build (\`--no-default-features\`, crates downloaded) | $build_s |"
-    echo "| \`bash scripts/demo.sh\`: the rest (dataset, validation, release, training, six runs, page) | $((demo_s - build_s)) |"
+    echo "| \`bash scripts/demo.sh\`: the rest (dataset, validation, release, DAgger's training and choice, six runs, page) | $((demo_s - build_s)) |"
     echo "| **setup and demo** | **$((setup_s + demo_s))** |"
     echo
     echo "Target: at most 900 s (15 minutes) on 2 cores, compile included."
@@ -44,7 +44,7 @@ page=$(
     echo "The demo's training:"
     echo
     echo '```'
-    grep -E '^trained' "$work/demo.log"
+    grep -E '^(trained|chosen:)' "$work/demo.log"
     echo '```'
     echo
     echo "The leaderboard's table (\`out/bench/site/index.html\` shows the same, with plots):"

@@ -128,9 +128,19 @@ impl Preset {
         Preset { name: "generalize".into(), mode: PairMode::ManyPairs, wander_m: 300.0, ..Preset::default_map() }
     }
 
-    /// A small shared-pair dataset on the default map, for the demo and tests.
+    /// A small shared-pair dataset on the default map, for the demo and tests: a pair 2.5 km
+    /// apart (flights of about 85 steps) with 24 base routes, dense enough that the navigator
+    /// learns the corridor in minutes (the demo trains it by DAgger).
     pub fn quick() -> Preset {
-        Preset { name: "quick".into(), base_routes: 12, ..Preset::default_map() }
+        Preset {
+            name: "quick".into(),
+            base_routes: 24,
+            pair_distance_m: 2500.0,
+            min_pair_distance_m: 2000.0,
+            wander_m: 250.0,
+            min_route_length_m: 2500.0,
+            ..Preset::default_map()
+        }
     }
 
     /// The North Dakota NAIP quarter quad of `../shared/maps/nd/` (5 m/px, 4.7 x 3.6 km), whose

@@ -395,7 +395,16 @@ struct RolloutsReport<'a> {
     /// The kernels this CPU ran the backbone with: the features' last bits depend on them.
     kernels: &'static str,
     options: &'a RolloutOptions,
-    pilots: Vec<uavnav::train::PilotOutcome>,
+    pilots: &'a [uavnav::train::PilotOutcome],
+    /// DAgger's choice among the --dagger navigators ([`uavnav::train::chosen_navigator`]):
+    /// its index among them (0: the first --dagger) and its pilot name.
+    chosen: Option<&'a Chosen>,
+}
+
+#[derive(serde::Serialize)]
+struct Chosen {
+    index: usize,
+    pilot: String,
 }
 
 /// `uavnav rollouts`: each pilot flown over the train routes as a training's rollouts (read
@@ -434,6 +443,10 @@ pub fn run_rollouts(args: RolloutsArgs) -> Result<ExitCode> {
             set.seconds
         );
     }
+    // The navigators are the last sets, in --dagger order, after the expert's.
+    let navigators = &pilots[pilots.len() - options.dagger.len()..];
+    let chosen = uavnav::train::chosen_navigator(navigators)
+        .map(|index| Chosen { index, pilot: navigators[index].pilot.clone() });
     if let Some(out) = &args.out {
         let report = RolloutsReport {
             dataset: args.dataset.display().to_string(),
@@ -441,12 +454,20 @@ pub fn run_rollouts(args: RolloutsArgs) -> Result<ExitCode> {
             format: uavnav::train::rollout_cache::FORMAT,
             kernels: uavnav::nn::kernels::name(),
             options: &options,
-            pilots,
+            pilots: &pilots,
+            chosen: chosen.as_ref(),
         };
         let text = serde_json::to_string_pretty(&report)? + "\n";
         let partial = out.with_extension("partial");
         std::fs::write(&partial, text).with_context(|| format!("writing {}", partial.display()))?;
         std::fs::rename(&partial, out).with_context(|| format!("writing {}", out.display()))?;
+    }
+    if let Some(chosen) = &chosen {
+        let outcome = &navigators[chosen.index];
+        println!(
+            "chosen: {} (reached the end in {} of {} flights; the navigator whose flights reached it most often)",
+            chosen.pilot, outcome.reached, outcome.flights
+        );
     }
     let flown = sets.iter().filter(|s| !s.kept).count();
     println!(

@@ -454,6 +454,23 @@ impl PilotOutcome {
     }
 }
 
+/// DAgger's choice of iteration without the test routes: of `navigators` (each iteration's
+/// own rollouts over the train routes), the one whose flights reached the end most often; of
+/// equals, the one with the smaller median closest approach, then the earlier. `None` when
+/// there is none.
+pub fn chosen_navigator(navigators: &[PilotOutcome]) -> Option<usize> {
+    let closest = |o: &PilotOutcome| o.closest_m_median.unwrap_or(f64::INFINITY);
+    (0..navigators.len()).reduce(|best, i| {
+        let (a, b) = (&navigators[best], &navigators[i]);
+        let better = b.reached > a.reached || (b.reached == a.reached && closest(b) < closest(a));
+        if better {
+            i
+        } else {
+            best
+        }
+    })
+}
+
 /// The rollouts `options` asks for over the train routes of `dataset`, exactly as a training
 /// with these options and `seed` flies them (the same streams, the same rollout cache beside
 /// the features in `cache_dir`): read back where a training or an earlier call flew them,
@@ -1133,5 +1150,27 @@ mod tests {
         assert!((cosine_lr(&options, 5.0) - 1e-3).abs() < 1e-12); // restart
         assert!((cosine_lr(&options, 10.0) - 5e-4).abs() < 1e-12); // middle of the 10-epoch period
         assert!((cosine_lr(&options, 15.0) - 1e-3).abs() < 1e-12);
+    }
+
+    #[test]
+    fn the_chosen_navigator_reached_most_then_came_closest_then_is_the_earlier() {
+        let outcome = |reached: usize, closest: Option<f64>| PilotOutcome {
+            pilot: format!("{reached} {closest:?}"),
+            flights: 10,
+            frames: 0,
+            reached,
+            within_25_m: 0,
+            ends: BTreeMap::new(),
+            closest_m_median: closest,
+            sha256: String::new(),
+            flights_sha256: String::new(),
+        };
+        assert_eq!(chosen_navigator(&[]), None);
+        let most = [outcome(3, Some(9.0)), outcome(7, Some(40.0)), outcome(5, Some(1.0))];
+        assert_eq!(chosen_navigator(&most), Some(1));
+        let closer = [outcome(7, Some(40.0)), outcome(7, None), outcome(7, Some(12.0))];
+        assert_eq!(chosen_navigator(&closer), Some(2));
+        let equal = [outcome(0, None), outcome(4, Some(12.0)), outcome(4, Some(12.0))];
+        assert_eq!(chosen_navigator(&equal), Some(1));
     }
 }
