@@ -143,6 +143,7 @@ fn a_slurm_array_scores_in_shards_resumes_a_requeued_task_and_merges_to_the_sing
     let array = submit(&["--array=0-3", "--open-mode=append", "-o", &task_log], "slurm.sh");
     let merge_log = logs.join("merge.out").display().to_string();
     let merge = submit(&[&format!("--dependency=afterok:{array}"), "-o", &merge_log], "merge.sh");
+    eprintln!("{name}: array {array} (slurm.sh, 4 tasks) and merge {merge} (afterok) submitted");
 
     // Task 0 is requeued while it runs, once its journal holds a flight.
     let journal = run.join(".shard-0.staging/journal.jsonl");
@@ -159,6 +160,7 @@ fn a_slurm_array_scores_in_shards_resumes_a_requeued_task_and_merges_to_the_sing
     };
     let task = format!("{array}_0");
     slurm.output(&["scontrol", "requeue", &task]).unwrap();
+    eprintln!("{name}: task {task} requeued with {journaled} flight(s) in its journal");
     // A requeued task waits (BeginTime, about two minutes) before it runs again; start it now.
     let deadline = Instant::now() + Duration::from_secs(60);
     loop {
@@ -180,6 +182,7 @@ fn a_slurm_array_scores_in_shards_resumes_a_requeued_task_and_merges_to_the_sing
     let merged = std::fs::read_to_string(&merge_log).unwrap_or_default();
     assert!(merged.contains("merged 4 result file(s) into 1 run(s)"), "merge: {merged}\ntasks: {task_logs}");
     assert_eq!(identity(results(&single)), identity(results(&merged_run(&run.join("report")))));
+    eprintln!("{name}: merged results equal the single run's identity ({flights} flights)");
 
     // Task 0 ran twice, and its second run flew only what its journal lacked.
     assert_eq!(slurm.job_field(&task, "Restarts").as_deref(), Some("1"), "{task_logs}");

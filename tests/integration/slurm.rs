@@ -269,5 +269,8 @@ pub fn required_or_skip<T>(test: &str, what: &str, found: Result<T, Reason>) -> 
 
 /// The cluster, or `None` after saying why the test is skipped (see [`required_or_skip`]).
 pub fn slurm_or_skip(test: &str) -> Option<Slurm> {
-    required_or_skip(test, "one-node Slurm", Slurm::start())
+    let started = Instant::now();
+    let slurm = required_or_skip(test, "one-node Slurm", Slurm::start())?;
+    eprintln!("{test}: munged, slurmctld and slurmd started, node idle in {:.1} s", started.elapsed().as_secs_f64());
+    Some(slurm)
 }
