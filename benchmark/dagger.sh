@@ -122,15 +122,17 @@ score_rollouts() {  # score_rollouts SEED MODEL_DIR...: every iteration's rollou
     echo "$((SECONDS - start))" >"$OUT/select-s$seed/rollouts_wall_s"
     tail -n 1 "$OUT/select-s$seed/rollouts.md" >&2
 }
-chosen_by_rollouts() {  # chosen_by_rollouts JSON: "index reached within_25_m flights" of the iteration that reached most often
+chosen_by_rollouts() {  # chosen_by_rollouts JSON: "index reached within_25_m flights" of the iteration `uavnav rollouts` chose
     python3 -c '
 import json, sys
-pilots = json.load(open(sys.argv[1]))["pilots"]
-# Most flights that reached the end; of equals, the smaller median closest approach, then the earlier.
-closest = lambda p: p["closest_m_median"] if p["closest_m_median"] is not None else float("inf")
-best = max(range(len(pilots)), key=lambda i: (pilots[i]["reached"], -closest(pilots[i]), -i))
-p = pilots[best]
-print(best, "%.1f" % (100 * p["reached"] / p["flights"]), "%.1f" % (100 * p["within_25_m"] / p["flights"]), p["flights"])' "$1"
+report = json.load(open(sys.argv[1]))
+# uavnav rollouts applies the rule (docs/models.md): most flights that reached the end; of
+# equals, the smaller median closest approach, then the earlier.
+if "chosen" not in report:
+    sys.exit(sys.argv[1] + ": no `chosen` (written by a uavnav older than 8a7dbac; use that commit'"'"'s dagger.sh)")
+chosen = report["chosen"]
+p = next(p for p in report["pilots"] if p["pilot"] == chosen["pilot"])
+print(chosen["index"], "%.1f" % (100 * p["reached"] / p["flights"]), "%.1f" % (100 * p["within_25_m"] / p["flights"]), p["flights"])' "$1"
 }
 choose() {  # choose SEED: "index a b c" of the iteration SELECT chooses (see chosen_by_rollouts and chosen)
     if [ "$SELECT" = rollouts ]; then
