@@ -48,23 +48,21 @@ def single(dataset, scenario):
 
 def vector(dataset, scenario, num_envs, threads):
     env = uavnav.make_vec_env(dataset, scenario, num_envs=num_envs, action="position", threads=threads)
-    total = len(uavnav.make_env(dataset, scenario, verify=False).flight_ids())
-    records, steps = {}, 0
+    total = len(env.flight_ids())
+    records, steps, restarting = {}, 0, 0
     started = time.perf_counter()
     obs, infos = env.reset()
-    positions = np.asarray(infos["position"], np.float64)
-    done = np.zeros(num_envs, bool)
     while len(records) < total:
-        obs, rewards, terminated, truncated, infos = env.step(positions)
-        steps += int((~done).sum())  # an autoreset step moves nobody
-        ended = terminated | truncated
-        for i in np.flatnonzero(ended):
-            record = infos["record"][i]
-            records.setdefault(record["flight_id"], record)
-        if "position" in infos:
-            fresh = infos["_position"]
-            positions[fresh] = infos["position"][fresh]
-        done = ended
+        # The oracle answers each environment's true position. A row whose flight ended or is
+        # restarting is not read, so the info array itself is the next action.
+        obs, rewards, terminated, truncated, infos = env.step(infos["position"])
+        steps += num_envs - restarting  # an autoreset step moves nobody
+        restarting = 0
+        if "record" in infos:
+            for i in np.flatnonzero(infos["_record"]):
+                record = infos["record"][i]
+                records.setdefault(record["flight_id"], record)
+                restarting += 1
     return [records[k] for k in sorted(records)], steps, time.perf_counter() - started
 
 

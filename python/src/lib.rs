@@ -1,22 +1,29 @@
-//! `uavnav._native`: the simulator's environments for Python. One environment
-//! ([`NativeEnv`]) or N of them stepped together on Rust threads with the GIL released
-//! ([`NativeVecEnv`]), over one shared world. The Gymnasium classes, spaces and the `Policy`
-//! base class are Python (`uavnav/`); this module only moves flights and copies what they
-//! see into Python memory, once per step.
+//! `uavnav._native`: the simulator's environments for Python. [`NativeVecEnv`] steps N
+//! environments (one, for the single Gymnasium env) over one shared world, on Rust threads
+//! with the GIL released. The Gymnasium classes, spaces and the `Policy` base class are Python
+//! (`uavnav/`); this module only moves flights and writes what they see into arrays it made
+//! once, which Python reads through NumPy views. A step allocates no Python object but its
+//! return value.
+//!
+//! The views of a flight are a sliding window over a longer strip of frame slots per
+//! environment ([`Layout::window`] slots): each step writes only the newest view into the slot
+//! after the last one and the observation's `frames` is the strip from one slot later. Only
+//! when the window reaches the strip's end are its views copied back to the front, once every
+//! `window - K` steps, so a step copies about one view per environment instead of K.
 
 use std::path::PathBuf;
-use std::sync::Arc;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
 
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
-use pyo3::types::{PyByteArray, PyDict};
-use rayon::prelude::*;
+use pyo3::types::{PyByteArray, PyDict, PyMemoryView};
 
 use uavnav::adapter::process::briefing_message;
-use uavnav::adapter::{Answer, Observation, Track};
+use uavnav::adapter::{Answer, Track};
 use uavnav::dataset::Split;
 use uavnav::geo::MapPoint;
-use uavnav::sim::env::{Env, EnvError, EnvOptions, EnvShared, EnvStep};
+use uavnav::sim::env::{Env, EnvError, EnvOptions, EnvShared};
 
 // As in the binary: frames are 170 KB buffers, which glibc serves with mmap/munmap and a page
 // fault per page; mimalloc reuses them. Only Rust's allocations use it; Python's are its own.
@@ -73,350 +80,562 @@ impl Options {
     }
 }
 
-/// A new `bytearray` of `len` bytes, filled by `fill` with the GIL released (on the caller's
-/// rayon pool, if it uses one). Unlike `PyByteArray::new_with` it is not zeroed first: the
-/// frames are megabytes per step, and `fill` writes every byte.
-fn filled_bytearray<'py>(
-    py: Python<'py>,
-    len: usize,
-    fill: impl FnOnce(&mut [u8]) + Send,
-) -> PyResult<Bound<'py, PyByteArray>> {
-    let size = isize::try_from(len).map_err(|_| PyValueError::new_err(format!("{len} bytes")))?;
-    // SAFETY: a null source makes CPython allocate `size` bytes uninitialised and return a new
-    // reference (or null with an exception set, which from_owned_ptr_or_err turns into Err).
-    let any =
-        unsafe { Bound::from_owned_ptr_or_err(py, pyo3::ffi::PyByteArray_FromStringAndSize(std::ptr::null(), size))? };
-    let array = any.cast_into::<PyByteArray>().map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
-    // SAFETY: the bytearray was just made and no Python code has seen it, so nothing else
-    // reads or resizes it while `fill` writes; `fill` writes all of it.
-    let bytes = unsafe { array.as_bytes_mut() };
-    py.detach(|| fill(bytes));
-    Ok(array)
+/// The arrays shared with Python, in this order; their element types and shapes per
+/// environment are in [`Layout::bytes`] and `uavnav/env.py`.
+const FIELDS: [&str; 23] = [
+    "frames",
+    "end_frame",
+    "candidates",
+    "candidate_positions",
+    "candidate_headings_deg",
+    "frame_mask",
+    "frame_steps",
+    "positions_dr",
+    "headings_deg",
+    "step",
+    "start",
+    "end",
+    "flight_id",
+    "trial",
+    "position",
+    "position_dr_abs",
+    "distance_to_end_m",
+    "altitude_m",
+    "active",
+    "reward",
+    "terminated",
+    "truncated",
+    "action",
+];
+const FRAMES: usize = 0;
+const END_FRAME: usize = 1;
+const CANDIDATES: usize = 2;
+const CANDIDATE_POSITIONS: usize = 3;
+const CANDIDATE_HEADINGS: usize = 4;
+const FRAME_MASK: usize = 5;
+const FRAME_STEPS: usize = 6;
+const POSITIONS_DR: usize = 7;
+const HEADINGS: usize = 8;
+const STEP: usize = 9;
+const START: usize = 10;
+const END: usize = 11;
+const FLIGHT_ID: usize = 12;
+const TRIAL: usize = 13;
+const POSITION: usize = 14;
+const POSITION_DR_ABS: usize = 15;
+const DISTANCE: usize = 16;
+const ALTITUDE: usize = 17;
+const ACTIVE: usize = 18;
+const REWARD: usize = 19;
+const TERMINATED: usize = 20;
+const TRUNCATED: usize = 21;
+const ACTION: usize = 22;
+
+/// The sizes of the shared arrays.
+#[derive(Debug, Clone, Copy)]
+struct Layout {
+    /// Views per observation (the scenario's `history_frames`).
+    k: usize,
+    /// Frame slots per environment, of which the observation is K consecutive ones.
+    window: usize,
+    /// Bytes of one frame (height x width x 3).
+    frame: usize,
+    /// Candidate images per step (0 without candidates).
+    candidates: usize,
+    /// Numbers per action: 1 (a heading) or 2 (a position).
+    action: usize,
 }
 
-fn f64s<'py>(py: Python<'py>, values: &[f64]) -> Bound<'py, PyByteArray> {
-    let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_ne_bytes()).collect();
-    PyByteArray::new(py, &bytes)
-}
-
-fn i64s<'py>(py: Python<'py>, values: &[i64]) -> Bound<'py, PyByteArray> {
-    let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_ne_bytes()).collect();
-    PyByteArray::new(py, &bytes)
-}
-
-/// Bytes of one frame (height x width x 3).
-fn frame_bytes(shared: &EnvShared) -> usize {
-    let camera = &shared.world.camera;
-    camera.width_px as usize * camera.height_px as usize * 3
-}
-
-/// Writes the observation's frames into `out` (K frames, oldest first, the current one last;
-/// the slots before the first frame of a young flight stay zero), and returns the count.
-fn write_frames(observation: &Observation, out: &mut [u8], frame: usize) -> usize {
-    let k = out.len() / frame;
-    let n = observation.frames.len().min(k);
-    out[..(k - n) * frame].fill(0);
-    for (slot, seen) in
-        out[(k - n) * frame..].chunks_exact_mut(frame).zip(&observation.frames[observation.frames.len() - n..])
-    {
-        slot.copy_from_slice(seen.image.as_raw());
-    }
-    n
-}
-
-fn write_candidates(observation: &Observation, out: &mut [u8], frame: usize) {
-    if let Some(set) = observation.candidates {
-        for (slot, c) in out.chunks_exact_mut(frame).zip(&set.candidates) {
-            slot.copy_from_slice(c.image.as_raw());
+impl Layout {
+    /// Bytes of `field` per environment.
+    fn bytes(&self, field: usize) -> usize {
+        let Layout { k, window, frame, candidates, action } = *self;
+        match field {
+            FRAMES => window * frame,
+            END_FRAME => frame,
+            CANDIDATES => candidates * frame,
+            CANDIDATE_POSITIONS => candidates * 16,
+            CANDIDATE_HEADINGS => candidates * 8,
+            FRAME_MASK => k,
+            FRAME_STEPS | HEADINGS => k * 8,
+            POSITIONS_DR => k * 16,
+            START | END | POSITION | POSITION_DR_ABS => 16,
+            ACTIVE | TERMINATED | TRUNCATED => 1,
+            ACTION => action * 8,
+            _ => 8,
         }
     }
 }
 
-fn point(p: MapPoint) -> [f64; 2] {
-    [p.x_m, p.y_m]
-}
+/// One environment's part of every shared array, indexed by the field constants.
+type Row<'a> = Vec<&'a mut [u8]>;
 
-fn answer(kind: &str, action: &[f64]) -> PyResult<Answer> {
-    match (kind, action) {
-        ("heading", [h]) => Ok(Answer::Heading { heading_deg: *h }),
-        ("position", [x, y]) => Ok(Answer::Position { position: MapPoint::new(*x, *y) }),
-        ("heading", _) => Err(PyValueError::new_err(format!("a heading action is one number, got {}", action.len()))),
-        ("position", _) => {
-            Err(PyValueError::new_err(format!("a position action is two numbers, got {}", action.len())))
-        }
-        (other, _) => {
-            Err(PyValueError::new_err(format!("unknown action kind {other:?}: expected heading or position")))
+/// Splits the shared arrays into one [`Row`] per environment.
+fn rows<'a>(buffers: Vec<&'a mut [u8]>, layout: &Layout, n: usize) -> Vec<Row<'a>> {
+    let mut rows: Vec<Row<'a>> = (0..n).map(|_| Vec::with_capacity(FIELDS.len())).collect();
+    for (field, buffer) in buffers.into_iter().enumerate() {
+        let size = layout.bytes(field);
+        if size == 0 {
+            rows.iter_mut().for_each(|row| row.push(&mut []));
+        } else {
+            rows.iter_mut().zip(buffer.chunks_exact_mut(size)).for_each(|(row, part)| row.push(part));
         }
     }
+    rows
 }
 
-/// The step's candidate set: (images, N x height x width x 3 bytes; positions; headings), or
-/// None.
-#[allow(clippy::type_complexity)]
-fn candidate_set<'py>(
-    py: Python<'py>,
-    env: &Env,
-) -> PyResult<Option<(Bound<'py, PyByteArray>, Vec<[f64; 2]>, Vec<f64>)>> {
-    let frame = frame_bytes(env.shared());
-    let Some(observation) = env.observation() else { return Ok(None) };
-    let Some(set) = observation.candidates else { return Ok(None) };
-    let images = filled_bytearray(py, set.candidates.len() * frame, |out| write_candidates(&observation, out, frame))?;
-    let positions = set.candidates.iter().map(|c| point(c.position)).collect();
-    let headings = set.candidates.iter().map(|c| c.heading_deg).collect();
-    Ok(Some((images, positions, headings)))
+fn put_f64(out: &mut [u8], index: usize, value: f64) {
+    out[index * 8..index * 8 + 8].copy_from_slice(&value.to_ne_bytes());
 }
 
-/// The end frame of the flight in progress, height x width x 3 bytes.
-fn end_frame<'py>(py: Python<'py>, env: &Env) -> PyResult<Bound<'py, PyByteArray>> {
-    let (_, briefing, _) = env.flight().ok_or_else(|| error(EnvError::NotStarted("")))?;
-    Ok(PyByteArray::new(py, briefing.end_frame.as_raw()))
+fn put_i64(out: &mut [u8], index: usize, value: i64) {
+    out[index * 8..index * 8 + 8].copy_from_slice(&value.to_ne_bytes());
 }
 
-/// The briefing of the flight in progress as JSON (the `process` protocol's reset message
-/// without its `type` and `end_frame`).
-fn briefing_json(env: &Env) -> PyResult<String> {
-    let (_, briefing, _) = env.flight().ok_or_else(|| error(EnvError::NotStarted("")))?;
-    Ok(briefing_message(briefing).to_string())
+fn put_point(out: &mut [u8], index: usize, p: MapPoint) {
+    put_f64(out, 2 * index, p.x_m);
+    put_f64(out, 2 * index + 1, p.y_m);
 }
 
-fn record_json(env: &Env) -> PyResult<Option<String>> {
-    env.finished().map(|r| serde_json::to_string(r).map_err(|e| PyRuntimeError::new_err(e.to_string()))).transpose()
+fn get_f64(bytes: &[u8], index: usize) -> f64 {
+    let mut b = [0u8; 8];
+    b.copy_from_slice(&bytes[index * 8..index * 8 + 8]);
+    f64::from_ne_bytes(b)
 }
 
-/// One environment: a flight at a time.
-#[pyclass(module = "uavnav._native")]
-struct NativeEnv {
-    env: Env,
+/// Writes what `env` sees now into its row, the frames into the window starting at `slot`:
+/// all K of them when `whole` (a new flight, or a window moved back to the front), else only
+/// the newest (the others are in place from the step before). `fresh` also writes what is
+/// fixed for a flight (the end frame, the start and end).
+fn write_row(env: &Env, row: &mut Row<'_>, layout: &Layout, slot: usize, whole: bool, fresh: bool) {
+    let Layout { k, frame, .. } = *layout;
+    let (Some((flight, briefing, spec)), Some(observation)) = (env.flight(), env.observation()) else {
+        return;
+    };
+    let seen = &observation.frames[observation.frames.len().saturating_sub(k)..];
+    let pad = k - seen.len();
+    let strip = &mut row[FRAMES][slot * frame..(slot + k) * frame];
+    if whole {
+        strip[..pad * frame].fill(0);
+        for (out, view) in strip[pad * frame..].chunks_exact_mut(frame).zip(seen) {
+            out.copy_from_slice(view.image.as_raw());
+        }
+    } else if let Some(newest) = seen.last() {
+        strip[(k - 1) * frame..].copy_from_slice(newest.image.as_raw());
+    }
+    for j in 0..k {
+        let view = j.checked_sub(pad).map(|s| &seen[s]);
+        row[FRAME_MASK][j] = u8::from(view.is_some());
+        put_i64(row[FRAME_STEPS], j, view.map_or(-1, |v| i64::from(v.step)));
+        put_point(row[POSITIONS_DR], j, view.map_or(MapPoint::new(0.0, 0.0), |v| v.position_dr));
+        put_f64(row[HEADINGS], j, view.map_or(0.0, |v| v.heading_deg));
+    }
+    put_i64(row[STEP], 0, i64::from(observation.step));
+    if layout.candidates > 0 {
+        let set = observation.candidates.map_or(&[][..], |s| &s.candidates[..]);
+        for c in 0..layout.candidates {
+            let out = &mut row[CANDIDATES][c * frame..(c + 1) * frame];
+            match set.get(c) {
+                Some(candidate) => {
+                    out.copy_from_slice(candidate.image.as_raw());
+                    put_point(row[CANDIDATE_POSITIONS], c, candidate.position);
+                    put_f64(row[CANDIDATE_HEADINGS], c, candidate.heading_deg);
+                }
+                None => {
+                    out.fill(0);
+                    put_point(row[CANDIDATE_POSITIONS], c, MapPoint::new(0.0, 0.0));
+                    put_f64(row[CANDIDATE_HEADINGS], c, 0.0);
+                }
+            }
+        }
+    }
+    if fresh {
+        row[END_FRAME].copy_from_slice(briefing.end_frame.as_raw());
+        let (start, end) = briefing
+            .coordinates
+            .as_ref()
+            .map_or((MapPoint::new(0.0, 0.0), MapPoint::new(0.0, 0.0)), |c| (c.start, c.end));
+        put_point(row[START], 0, start);
+        put_point(row[END], 0, end);
+        put_i64(row[FLIGHT_ID], 0, i64::from(spec.flight_id));
+        put_i64(row[TRIAL], 0, i64::from(spec.trial));
+    }
+    let record = flight.record();
+    let p = flight.position();
+    put_point(row[POSITION], 0, p);
+    put_point(row[POSITION_DR_ABS], 0, flight.position_dr());
+    put_f64(row[DISTANCE], 0, ((p.x_m - record.end[0]).powi(2) + (p.y_m - record.end[1]).powi(2)).sqrt());
+    put_f64(row[ALTITUDE], 0, record.altitudes_m.last().copied().unwrap_or(f64::NAN));
+    row[ACTIVE][0] = 1;
 }
 
-#[pymethods]
-impl NativeEnv {
-    #[new]
-    fn new(py: Python<'_>, options: Options) -> PyResult<NativeEnv> {
-        Ok(NativeEnv { env: Env::new(options.open(py)?, 0, 1) })
-    }
+/// The frames an environment's flight is no longer rendering: its row repeats its last
+/// observation, whose K views move from the window at `from` to the one at `to`.
+fn repeat_row(row: &mut Row<'_>, layout: &Layout, from: usize, to: usize) {
+    let (k, frame) = (layout.k, layout.frame);
+    row[FRAMES].copy_within(from * frame..(from + k) * frame, to * frame);
+    row[ACTIVE][0] = 0;
+}
 
-    /// The scenario as JSON (seed, step, thresholds, sets).
-    fn scenario_json(&self) -> PyResult<String> {
-        serde_json::to_string(self.env.scenario()).map_err(|e| PyRuntimeError::new_err(e.to_string()))
-    }
+/// What happens to one environment in a step.
+#[derive(Debug, Clone, Copy)]
+enum Move {
+    /// Its flight ended the step before: start this flight (Gymnasium's next-step autoreset).
+    Restart(u32),
+    Step(Answer),
+}
 
-    /// Flight ids flown, in order.
-    fn flight_ids(&self) -> Vec<u32> {
-        self.env.shared().flights().iter().map(|f| f.flight_id).collect()
-    }
-
-    /// (height, width) of a frame.
-    fn frame_shape(&self) -> (u32, u32) {
-        let c = &self.env.shared().world.camera;
-        (c.height_px, c.width_px)
-    }
-
-    #[pyo3(signature = (seed=None, flight=None))]
-    fn reset(&mut self, py: Python<'_>, seed: Option<u64>, flight: Option<u32>) -> PyResult<()> {
-        let env = &mut self.env;
-        py.detach(|| env.reset(seed, flight)).map_err(error)
-    }
-
-    fn briefing_json(&self) -> PyResult<String> {
-        briefing_json(&self.env)
-    }
-
-    fn end_frame<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyByteArray>> {
-        end_frame(py, &self.env)
-    }
-
-    /// The current view and its history: (K x height x width x 3 bytes, the rest as
-    /// [`small_parts`] of one environment).
-    fn observe<'py>(&self, py: Python<'py>) -> PyResult<(Bound<'py, PyByteArray>, Bound<'py, PyDict>)> {
-        let observation = self.env.observation().ok_or_else(|| error(EnvError::NotStarted("")))?;
-        let frame = frame_bytes(self.env.shared());
-        let k = self.env.scenario().history_frames;
-        let frames = filled_bytearray(py, k * frame, |out| {
-            write_frames(&observation, out, frame);
-        })?;
-        Ok((frames, small_parts(py, std::slice::from_ref(&self.env), k)?))
-    }
-
-    #[allow(clippy::type_complexity)]
-    fn candidates<'py>(&self, py: Python<'py>) -> PyResult<Option<(Bound<'py, PyByteArray>, Vec<[f64; 2]>, Vec<f64>)>> {
-        candidate_set(py, &self.env)
-    }
-
-    /// Moves: `kind` is "heading" (one number, degrees counter-clockwise from east) or
-    /// "position" (x, y map metres: "I am here"). Returns (reward, terminated, truncated).
-    fn step(&mut self, py: Python<'_>, kind: &str, action: Vec<f64>) -> PyResult<(f64, bool, bool)> {
-        let answer = answer(kind, &action)?;
-        let env = &mut self.env;
-        let EnvStep { reward, terminated, truncated } = py.detach(|| env.step(answer)).map_err(error)?;
-        Ok((reward, terminated, truncated))
-    }
-
-    /// The record of the flight that just ended, as JSON (the `flights` entry of `bench`'s
-    /// results.json), or None while a flight is in progress.
-    fn record_json(&self) -> PyResult<Option<String>> {
-        record_json(&self.env)
+/// Moves one environment and writes its row; returns whether its flight ended.
+fn advance_one(
+    env: &mut Env,
+    row: &mut Row<'_>,
+    layout: &Layout,
+    to: usize,
+    from: usize,
+    action: Move,
+) -> Result<bool, EnvError> {
+    match action {
+        Move::Restart(flight_id) => {
+            env.reset(None, Some(flight_id))?;
+            write_row(env, row, layout, to, true, true);
+            put_f64(row[REWARD], 0, 0.0);
+            row[TERMINATED][0] = 0;
+            row[TRUNCATED][0] = 0;
+            Ok(false)
+        }
+        Move::Step(answer) => {
+            let s = env.step(answer)?;
+            put_f64(row[REWARD], 0, s.reward);
+            row[TERMINATED][0] = u8::from(s.terminated);
+            row[TRUNCATED][0] = u8::from(s.truncated);
+            let ended = s.terminated || s.truncated;
+            if ended {
+                repeat_row(row, layout, from, to);
+            } else {
+                write_row(env, row, layout, to, to != from + 1, false);
+            }
+            Ok(ended)
+        }
     }
 }
 
-/// N environments over one world, stepped together on Rust threads with the GIL released.
-/// Environment i flies flights i, i + N, ... of the scenario in turn.
+/// Runs `work` on every item on the caller's thread and the pool's workers at once, each
+/// taking the next item no one has taken, in order. A thread that finishes early takes over
+/// what is left instead of waiting, and the caller works too, so no thread is woken to wait
+/// for the others. Returns the first error; no item is started after it.
+fn run_all<T: Send>(
+    pool: Option<&rayon::ThreadPool>,
+    items: Vec<T>,
+    work: impl Fn(T) -> Result<(), EnvError> + Sync,
+) -> Result<(), EnvError> {
+    let Some(pool) = pool else { return items.into_iter().try_for_each(work) };
+    let slots: Vec<Mutex<Option<T>>> = items.into_iter().map(|item| Mutex::new(Some(item))).collect();
+    let next = AtomicUsize::new(0);
+    let failed: Mutex<Option<EnvError>> = Mutex::new(None);
+    let drain = || {
+        while let Some(slot) = slots.get(next.fetch_add(1, Ordering::Relaxed)) {
+            // Each slot is taken once (the counter hands it to one thread), so the lock is
+            // never contended; a poisoned one (a panic, which the scope re-raises) is skipped.
+            let Some(item) = slot.lock().ok().and_then(|mut s| s.take()) else { continue };
+            if let Err(e) = work(item) {
+                if let Ok(mut first) = failed.lock() {
+                    first.get_or_insert(e);
+                }
+                next.store(slots.len(), Ordering::Relaxed);
+                break;
+            }
+        }
+    };
+    pool.in_place_scope(|scope| {
+        for _ in 0..pool.current_num_threads() {
+            scope.spawn(|_| drain());
+        }
+        drain();
+    });
+    match failed.into_inner() {
+        Ok(Some(e)) => Err(e),
+        Ok(None) => Ok(()),
+        Err(_) => Err(EnvError::Options("a worker thread failed".into())),
+    }
+}
+
+/// N environments over one world, stepped together with the GIL released, each writing its
+/// observation into its row of the shared arrays. The scenario's flights are one queue: at a
+/// reset environment i takes the i-th next one, and an environment whose flight ended takes the
+/// next one on the following step (by environment index when several do), so the vector flies
+/// them in order, each once, then again from the first. Which environment flies a flight
+/// changes nothing in it.
 #[pyclass(module = "uavnav._native")]
 struct NativeVecEnv {
     envs: Vec<Env>,
-    pool: rayon::ThreadPool,
+    /// The workers besides the caller's thread (threads - 1); absent for one thread or one
+    /// environment, where the steps run on the caller's thread alone.
+    pool: Option<rayon::ThreadPool>,
+    layout: Layout,
+    /// "heading" or "position".
+    kind: &'static str,
+    buffers: Vec<Py<PyByteArray>>,
+    /// A view of each buffer held for the environment's life: a bytearray with a view cannot
+    /// be resized, so the slices written with the GIL released stay where they are.
+    _pins: Vec<Py<PyMemoryView>>,
+    /// The first slot of the current observation's window.
+    slot: usize,
+    /// Environments whose flight ended at the last step (all before the first reset).
+    done: Vec<bool>,
+    /// `bench`'s flight ids in order (the queue), and the position of the next one to fly.
+    queue: Vec<u32>,
+    next: usize,
+    started: bool,
 }
 
 #[pymethods]
 impl NativeVecEnv {
     #[new]
-    #[pyo3(signature = (options, num_envs, threads=None))]
-    fn new(py: Python<'_>, options: Options, num_envs: usize, threads: Option<usize>) -> PyResult<NativeVecEnv> {
+    #[pyo3(signature = (options, num_envs, action, threads=None))]
+    fn new(
+        py: Python<'_>,
+        options: Options,
+        num_envs: usize,
+        action: &str,
+        threads: Option<usize>,
+    ) -> PyResult<NativeVecEnv> {
         if num_envs == 0 {
             return Err(PyValueError::new_err("num_envs must be at least 1"));
         }
+        let (kind, numbers) = match action {
+            "heading" => ("heading", 1),
+            "position" => ("position", 2),
+            other => {
+                return Err(PyValueError::new_err(format!(
+                    "unknown action {other:?}: expected \"heading\" or \"position\""
+                )))
+            }
+        };
+        let candidates = options.candidates.unwrap_or(0);
         let shared = options.open(py)?;
-        let envs = (0..num_envs).map(|i| Env::new(Arc::clone(&shared), i, num_envs)).collect();
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(threads.unwrap_or(0))
-            .build()
-            .map_err(|e| PyRuntimeError::new_err(format!("cannot start the worker threads: {e}")))?;
-        Ok(NativeVecEnv { envs, pool })
+        let camera = &shared.world.camera;
+        let k = shared.scenario.history_frames;
+        let layout = Layout {
+            k,
+            window: 4 * k,
+            frame: camera.width_px as usize * camera.height_px as usize * 3,
+            candidates,
+            action: numbers,
+        };
+        let queue: Vec<u32> = shared.flights().iter().map(|f| f.flight_id).collect();
+        if queue.is_empty() {
+            return Err(PyValueError::new_err("the scenario has no flights to fly"));
+        }
+        let envs: Vec<Env> = (0..num_envs).map(|_| Env::new(Arc::clone(&shared), 0, 1)).collect();
+        let threads = threads.unwrap_or_else(rayon::current_num_threads);
+        let pool = if threads <= 1 || num_envs == 1 {
+            None
+        } else {
+            Some(
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads - 1)
+                    .build()
+                    .map_err(|e| PyRuntimeError::new_err(format!("cannot start the worker threads: {e}")))?,
+            )
+        };
+        let mut buffers = Vec::with_capacity(FIELDS.len());
+        let mut pins = Vec::with_capacity(FIELDS.len());
+        for field in 0..FIELDS.len() {
+            let buffer = PyByteArray::new_with(py, layout.bytes(field) * num_envs, |b| {
+                b.fill(0);
+                Ok(())
+            })?;
+            pins.push(PyMemoryView::from(buffer.as_any())?.unbind());
+            buffers.push(buffer.unbind());
+        }
+        Ok(NativeVecEnv {
+            envs,
+            pool,
+            layout,
+            kind,
+            buffers,
+            _pins: pins,
+            slot: 0,
+            done: vec![true; num_envs],
+            queue,
+            next: 0,
+            started: false,
+        })
     }
 
     fn num_envs(&self) -> usize {
         self.envs.len()
     }
 
+    /// Threads a step runs on.
     fn threads(&self) -> usize {
-        self.pool.current_num_threads()
+        self.pool.as_ref().map_or(1, |pool| pool.current_num_threads() + 1)
     }
 
+    /// (height, width) of a frame.
     fn frame_shape(&self) -> (u32, u32) {
         let c = &self.envs[0].shared().world.camera;
         (c.height_px, c.width_px)
+    }
+
+    /// Frame slots per environment in `frames` (the observation is `history_frames` of them
+    /// from the offset `reset` and `advance` return).
+    fn window(&self) -> usize {
+        self.layout.window
     }
 
     fn scenario_json(&self) -> PyResult<String> {
         serde_json::to_string(self.envs[0].scenario()).map_err(|e| PyRuntimeError::new_err(e.to_string()))
     }
 
-    /// Resets the environments in `which` (all when None), environment i with `seeds[i]` if
-    /// given (a seed restarts its turn of flights).
-    #[pyo3(signature = (which=None, seeds=None))]
-    fn reset(&mut self, py: Python<'_>, which: Option<Vec<usize>>, seeds: Option<Vec<Option<u64>>>) -> PyResult<()> {
-        let n = self.envs.len();
-        let which = which.unwrap_or_else(|| (0..n).collect());
-        if let Some(i) = which.iter().find(|&&i| i >= n) {
-            return Err(PyValueError::new_err(format!("environment {i} of {n}")));
-        }
-        if seeds.as_ref().is_some_and(|s| s.len() != n) {
-            return Err(PyValueError::new_err(format!("{} seeds for {n} environments", seeds.map_or(0, |s| s.len()))));
-        }
-        let (envs, pool) = (&mut self.envs, &self.pool);
-        py.detach(|| {
-            pool.install(|| {
-                envs.par_iter_mut()
-                    .enumerate()
-                    .filter(|(i, _)| which.contains(i))
-                    .map(|(i, env)| env.reset(seeds.as_ref().and_then(|s| s[i]), None))
-                    .collect::<Result<Vec<()>, EnvError>>()
-            })
-        })
-        .map(|_| ())
-        .map_err(error)
+    /// `bench`'s flight ids, in the order the environments take them.
+    fn flight_ids(&self) -> Vec<u32> {
+        self.queue.clone()
     }
 
-    /// One step of the vector: resets the environments in `restart` (their flights ended the
-    /// step before), steps those in `which` with their rows of `actions`, and returns what
-    /// they all see, batched, from one parallel pass with the GIL released: (per environment
-    /// of `which` (reward, terminated, truncated); the frames, N x K x height x width x 3
-    /// bytes; the end frames, N x height x width x 3 bytes; the rest, numbers as native-endian
-    /// f64 or i64 bytes). An environment with no flight in progress has zero bytes and
-    /// `active` false.
-    #[allow(clippy::type_complexity)]
-    fn advance<'py>(
+    /// The shared arrays by name, as bytearrays (native-endian numbers; their shapes are
+    /// `uavnav/env.py`'s). Python writes only `action`.
+    fn buffers<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let d = PyDict::new(py);
+        for (name, buffer) in FIELDS.iter().zip(&self.buffers) {
+            d.set_item(name, buffer.bind(py))?;
+        }
+        Ok(d)
+    }
+
+    /// Starts a flight in every environment, environment i with `seeds[i]` if given and
+    /// flight `flights[i]` (a `bench` flight id) if given, else the queue's next; a seed starts
+    /// the queue again from its first flight. Writes what they see, and returns the offset of
+    /// the observation's window.
+    #[pyo3(signature = (seeds=None, flights=None))]
+    fn reset(
         &mut self,
-        py: Python<'py>,
-        kind: &str,
-        restart: Vec<usize>,
-        which: Vec<usize>,
-        actions: Vec<Vec<f64>>,
-    ) -> PyResult<(Vec<(f64, bool, bool)>, Bound<'py, PyByteArray>, Bound<'py, PyByteArray>, Bound<'py, PyDict>)> {
+        py: Python<'_>,
+        seeds: Option<Vec<Option<u64>>>,
+        flights: Option<Vec<Option<u32>>>,
+    ) -> PyResult<usize> {
         let n = self.envs.len();
-        if which.len() != actions.len() || which.iter().chain(&restart).any(|&i| i >= n) {
-            return Err(PyValueError::new_err(format!(
-                "{} actions for environments {which:?} (restarting {restart:?}) of {n}",
-                actions.len()
-            )));
+        for (what, len) in [("seeds", seeds.as_ref().map(Vec::len)), ("flights", flights.as_ref().map(Vec::len))] {
+            if let Some(len) = len.filter(|&l| l != n) {
+                return Err(PyValueError::new_err(format!("{len} {what} for {n} environments")));
+            }
         }
-        let mut answers: Vec<Option<Answer>> = vec![None; n];
-        for (&i, action) in which.iter().zip(&actions) {
-            answers[i] = Some(answer(kind, action)?);
-        }
-        let frame = frame_bytes(self.envs[0].shared());
-        let k = self.envs[0].scenario().history_frames;
-        let mut outcomes: Vec<Result<Option<EnvStep>, EnvError>> = Vec::new();
-        let (envs, pool) = (&mut self.envs, &self.pool);
-        let frames = filled_bytearray(py, n * k * frame, |out| {
-            pool.install(|| {
-                outcomes = out
-                    .par_chunks_mut(k * frame)
-                    .zip(envs.par_iter_mut())
-                    .zip(answers.par_iter())
-                    .enumerate()
-                    .map(|(i, ((slot, env), answer))| {
-                        let outcome = if restart.contains(&i) {
-                            env.reset(None, None).map(|()| None)
-                        } else {
-                            answer.map(|a| env.step(a)).transpose()
-                        };
-                        match env.observation() {
-                            Some(observation) => {
-                                write_frames(&observation, slot, frame);
-                            }
-                            None => slot.fill(0),
-                        }
-                        outcome
-                    })
-                    .collect();
-            })
-        })?;
-        let stepped: Vec<Option<EnvStep>> = outcomes.into_iter().collect::<Result<_, _>>().map_err(error)?;
-        let results =
-            which.iter().filter_map(|&i| stepped[i].as_ref().map(|s| (s.reward, s.terminated, s.truncated))).collect();
-        let (envs, pool) = (&self.envs, &self.pool);
-        let ends = filled_bytearray(py, n * frame, |out| {
-            pool.install(|| {
-                out.par_chunks_mut(frame).zip(envs.par_iter()).for_each(|(slot, env)| match env.flight() {
-                    Some((_, briefing, _)) => slot.copy_from_slice(briefing.end_frame.as_raw()),
-                    None => slot.fill(0),
+        let layout = self.layout;
+        let mut next = if seeds.as_ref().is_some_and(|s| s.iter().any(Option::is_some)) { 0 } else { self.next };
+        let chosen: Vec<u32> = (0..n)
+            .map(|i| {
+                flights.as_ref().and_then(|f| f[i]).unwrap_or_else(|| {
+                    next += 1;
+                    self.queue[(next - 1) % self.queue.len()]
                 })
             })
-        })?;
-        Ok((results, frames, ends, small_parts(py, &self.envs, k)?))
+            .collect();
+        let NativeVecEnv { envs, pool, buffers, done, .. } = self;
+        // SAFETY: the buffers were made by this environment and are pinned by a view (see
+        // `_pins`), so nothing resizes them; each is borrowed once here.
+        let slices: Vec<&mut [u8]> = buffers.iter().map(|b| unsafe { b.bind(py).as_bytes_mut() }).collect();
+        let run = || -> Result<(), EnvError> {
+            let items: Vec<_> = envs.iter_mut().zip(rows(slices, &layout, n)).enumerate().collect();
+            run_all(pool.as_ref(), items, |(i, (env, mut row))| {
+                env.reset(seeds.as_ref().and_then(|s| s[i]), Some(chosen[i]))?;
+                write_row(env, &mut row, &layout, 0, true, true);
+                put_f64(row[REWARD], 0, 0.0);
+                row[TERMINATED][0] = 0;
+                row[TRUNCATED][0] = 0;
+                Ok(())
+            })
+        };
+        py.detach(run).map_err(error)?;
+        done.iter_mut().for_each(|d| *d = false);
+        self.next = next;
+        self.slot = 0;
+        self.started = true;
+        Ok(0)
     }
 
-    /// Environment i's candidate set: as [`candidate_set`].
-    #[allow(clippy::type_complexity)]
-    fn candidates<'py>(
-        &self,
-        py: Python<'py>,
-        i: usize,
-    ) -> PyResult<Option<(Bound<'py, PyByteArray>, Vec<[f64; 2]>, Vec<f64>)>> {
-        candidate_set(py, self.env_at(i)?)
+    /// One step of every environment: one whose flight ended at the last step starts its next
+    /// flight, the others move by their row of `action`. Returns the offset of the new
+    /// observation's window and how many flights ended. A non-finite action is refused before
+    /// any environment moves.
+    fn advance(&mut self, py: Python<'_>) -> PyResult<(usize, usize)> {
+        if !self.started {
+            return Err(error(EnvError::NotStarted("")));
+        }
+        let n = self.envs.len();
+        let layout = self.layout;
+        let mut next = self.next;
+        let moves: Vec<Move> = {
+            let actions = self.buffers[ACTION].bind(py);
+            // SAFETY: read with the GIL held; nothing else holds a Rust borrow of it.
+            let bytes = unsafe { actions.as_bytes() };
+            (0..n)
+                .map(|i| {
+                    if self.done[i] {
+                        next += 1;
+                        return Ok(Move::Restart(self.queue[(next - 1) % self.queue.len()]));
+                    }
+                    let values: Vec<f64> = (0..layout.action).map(|j| get_f64(bytes, i * layout.action + j)).collect();
+                    if values.iter().any(|v| !v.is_finite()) {
+                        return Err(PyValueError::new_err(format!(
+                            "invalid action for environment {i}: non-finite {} {values:?}",
+                            self.kind
+                        )));
+                    }
+                    Ok(Move::Step(match self.kind {
+                        "heading" => Answer::Heading { heading_deg: values[0] },
+                        _ => Answer::Position { position: MapPoint::new(values[0], values[1]) },
+                    }))
+                })
+                .collect::<PyResult<_>>()?
+        };
+        let from = self.slot;
+        let to = if from + layout.k < layout.window { from + 1 } else { 0 };
+        let NativeVecEnv { envs, pool, buffers, done, .. } = self;
+        // SAFETY: as in `reset`.
+        let slices: Vec<&mut [u8]> = buffers.iter().map(|b| unsafe { b.bind(py).as_bytes_mut() }).collect();
+        let run = || -> Result<(), EnvError> {
+            let mut items: Vec<_> =
+                envs.iter_mut().zip(rows(slices, &layout, n)).zip(done.iter_mut().zip(moves)).collect();
+            // A restart (a new flight's end frame and first view) costs more than a step: start
+            // those first, so that the last item left to a thread is a short one.
+            items.sort_by_key(|(_, (_, action))| !matches!(action, Move::Restart(_)));
+            run_all(pool.as_ref(), items, |((env, mut row), (done, action))| {
+                *done = advance_one(env, &mut row, &layout, to, from, action)?;
+                Ok(())
+            })
+        };
+        let outcome = py.detach(run);
+        if let Err(e) = outcome {
+            // Some environments moved and others did not: the vector cannot go on.
+            self.started = false;
+            return Err(error(e));
+        }
+        self.slot = to;
+        self.next = next;
+        Ok((to, self.done.iter().filter(|&&d| d).count()))
     }
 
+    /// Environment i's flight labels: (the trial set's name, the image effect's or None).
+    fn labels(&self, i: usize) -> PyResult<(String, Option<String>)> {
+        let env = self.env_at(i)?;
+        let (flight, _, spec) = env.flight().ok_or_else(|| error(EnvError::NotStarted("")))?;
+        Ok((env.scenario().sets[spec.set_index].name.clone(), flight.record().effect.clone()))
+    }
+
+    /// The briefing of environment i's flight as JSON (the `process` protocol's reset message
+    /// without its `type` and `end_frame`).
     fn briefing_json(&self, i: usize) -> PyResult<String> {
-        briefing_json(self.env_at(i)?)
+        let (_, briefing, _) = self.env_at(i)?.flight().ok_or_else(|| error(EnvError::NotStarted("")))?;
+        Ok(briefing_message(briefing).to_string())
     }
 
-    fn end_frame<'py>(&self, py: Python<'py>, i: usize) -> PyResult<Bound<'py, PyByteArray>> {
-        end_frame(py, self.env_at(i)?)
-    }
-
+    /// The record of environment i's flight that just ended, as JSON (the `flights` entry of
+    /// `bench`'s results.json), or None while a flight is in progress.
     fn record_json(&self, i: usize) -> PyResult<Option<String>> {
-        record_json(self.env_at(i)?)
+        self.env_at(i)?
+            .finished()
+            .map(|r| serde_json::to_string(r).map_err(|e| PyRuntimeError::new_err(e.to_string())))
+            .transpose()
     }
 }
 
@@ -426,83 +645,8 @@ impl NativeVecEnv {
     }
 }
 
-/// Everything but the pixels of what the environments see, and the metrics' ingredients of
-/// their `info`, one flat array per key (numbers as native-endian f64 or i64 bytes), with
-/// `active` false for an environment with no flight in progress.
-fn small_parts<'py>(py: Python<'py>, envs: &[Env], k: usize) -> PyResult<Bound<'py, PyDict>> {
-    let n = envs.len();
-    let mut active = Vec::with_capacity(n);
-    let (mut step, mut count) = (Vec::with_capacity(n), Vec::with_capacity(n));
-    let (mut steps, mut positions, mut headings) =
-        (Vec::with_capacity(n * k), Vec::with_capacity(n * k * 2), Vec::with_capacity(n * k));
-    let (mut flight_id, mut trial, mut set, mut effect) =
-        (Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n));
-    let (mut position, mut position_dr, mut distance, mut altitude) =
-        (Vec::with_capacity(2 * n), Vec::with_capacity(2 * n), Vec::with_capacity(n), Vec::with_capacity(n));
-    for env in envs {
-        let Some((flight, _, spec)) = env.flight() else {
-            active.push(false);
-            step.push(0i64);
-            count.push(0i64);
-            steps.extend(std::iter::repeat_n(-1i64, k));
-            positions.extend(std::iter::repeat_n(0.0, 2 * k));
-            headings.extend(std::iter::repeat_n(0.0, k));
-            flight_id.push(0i64);
-            trial.push(0i64);
-            set.push(String::new());
-            effect.push(None);
-            position.extend([f64::NAN; 2]);
-            position_dr.extend([f64::NAN; 2]);
-            distance.push(f64::NAN);
-            altitude.push(f64::NAN);
-            continue;
-        };
-        let observation = flight.observation();
-        let seen = &observation.frames[observation.frames.len().saturating_sub(k)..];
-        let pad = k - seen.len();
-        active.push(true);
-        step.push(i64::from(observation.step));
-        count.push(seen.len() as i64);
-        steps.extend(std::iter::repeat_n(-1i64, pad));
-        positions.extend(std::iter::repeat_n(0.0, 2 * pad));
-        headings.extend(std::iter::repeat_n(0.0, pad));
-        for f in seen {
-            steps.push(f.step as i64);
-            positions.extend(point(f.position_dr));
-            headings.push(f.heading_deg);
-        }
-        flight_id.push(i64::from(spec.flight_id));
-        trial.push(i64::from(spec.trial));
-        set.push(env.scenario().sets[spec.set_index].name.clone());
-        let record = flight.record();
-        effect.push(record.effect.clone());
-        let p = flight.position();
-        position.extend(point(p));
-        position_dr.extend(point(flight.position_dr()));
-        distance.push(((p.x_m - record.end[0]).powi(2) + (p.y_m - record.end[1]).powi(2)).sqrt());
-        altitude.push(record.altitudes_m.last().copied().unwrap_or(f64::NAN));
-    }
-    let d = PyDict::new(py);
-    d.set_item("active", active)?;
-    d.set_item("step", i64s(py, &step))?;
-    d.set_item("frame_count", i64s(py, &count))?;
-    d.set_item("frame_steps", i64s(py, &steps))?;
-    d.set_item("positions_dr", f64s(py, &positions))?;
-    d.set_item("headings_deg", f64s(py, &headings))?;
-    d.set_item("flight_id", i64s(py, &flight_id))?;
-    d.set_item("trial", i64s(py, &trial))?;
-    d.set_item("set", set)?;
-    d.set_item("effect", effect)?;
-    d.set_item("position", f64s(py, &position))?;
-    d.set_item("position_dr_abs", f64s(py, &position_dr))?;
-    d.set_item("distance_to_end_m", f64s(py, &distance))?;
-    d.set_item("altitude_m", f64s(py, &altitude))?;
-    Ok(d)
-}
-
 #[pymodule]
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
-    m.add_class::<NativeEnv>()?;
     m.add_class::<NativeVecEnv>()?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())

@@ -94,6 +94,60 @@ class Env(unittest.TestCase):
             for key in IDENTITY:
                 self.assertEqual(info["record"].get(key), record.get(key), f"flight {flight_id}: {key}")
 
+    def test_every_vector_observation_is_the_single_envs(self):
+        # Flights long enough for the frame window to wrap several times (its strip is 4 K
+        # slots), through an end (the row repeats its last view) and the next flight's start.
+        vec = uavnav.make_vec_env(DATASET, "quick", num_envs=2, threads=2)
+        single = uavnav.make_env(DATASET, "quick")
+        obs, infos = vec.reset(seed=4)
+        mine = []  # environment 0's observations, copied, until its second flight starts
+        flights = [int(infos["flight_id"][0])]
+        started = [int(i) for i in infos["flight_id"]]  # every flight started, in order
+        headings = np.array([[20.0], [200.0]])
+        ending = np.zeros(2, bool)
+        for _ in range(400):
+            mine.append({key: np.array(value[0]) for key, value in obs.items()})
+            obs, rewards, terminated, truncated, infos = vec.step(headings)
+            started += [int(infos["flight_id"][i]) for i in np.flatnonzero(ending)]
+            ending = terminated | truncated
+            if ending[0]:
+                ended = {key: np.array(value[0]) for key, value in obs.items()}
+                obs, _, _, _, infos = vec.step(headings)
+                started += [int(infos["flight_id"][i]) for i in np.flatnonzero(ending)]
+                flights.append(int(infos["flight_id"][0]))
+                break
+        self.assertGreater(len(mine), 3 * 4 * 5, "the flight is long enough to wrap the window")
+        self.assertEqual(started, vec.flight_ids()[:len(started)], "the flights are taken in the queue's order")
+        first, _ = single.reset(seed=4, options={"flight": flights[0]})
+        seen = [first]
+        while True:
+            step, reward, terminated, truncated, info = single.step(np.array([20.0]))
+            if terminated or truncated:
+                last = step
+                break
+            seen.append(step)
+        self.assertEqual(len(seen), len(mine))
+        for t, (a, b) in enumerate(zip(mine, seen)):
+            for key in b:
+                np.testing.assert_array_equal(a[key], b[key], err_msg=f"step {t}: {key}")
+        for key in last:
+            np.testing.assert_array_equal(ended[key], last[key], err_msg=f"the ending step: {key}")
+        start, _ = single.reset(seed=4, options={"flight": flights[1]})
+        for key in start:
+            np.testing.assert_array_equal(obs[key][0], start[key], err_msg=f"the next flight's start: {key}")
+
+    def test_vector_arrays_are_views_until_the_next_step_or_copies(self):
+        for copy in (False, True):
+            vec = uavnav.make_vec_env(DATASET, "quick", num_envs=2, copy=copy)
+            obs, _ = vec.reset(seed=1)
+            kept = np.array(obs["frames"])
+            after, *_ = vec.step(np.zeros((2, 1)))
+            self.assertEqual(np.shares_memory(obs["end_frame"], after["end_frame"]), not copy)
+            self.assertFalse(np.shares_memory(obs["frames"], kept))
+            np.testing.assert_array_equal(after["frames"][:, :-1], kept[:, 1:], err_msg="the window moved by one")
+        with self.assertRaisesRegex(ValueError, r"expected 2 row\(s\) of 1 number"):
+            vec.step(np.zeros(3))
+
     def test_train_routes_are_benchs_train_routes(self):
         with tempfile.TemporaryDirectory() as tmp:
             out = Path(tmp) / "bench"

@@ -35,12 +35,17 @@ after a flight ends, so the last observation of a flight repeats its last view.
 ``briefing`` (the ``process`` protocol's reset message); when a flight ends, ``record``: the
 flight as ``bench`` writes it in ``results.json`` (termination, tracks, headings), from which
 the paper's metrics are computed.
+
+The simulator writes what the flights see into arrays it allocates once; a step copies only
+the newest view of each flight. :class:`FlightEnv` returns copies of them, as Gymnasium asks of
+an ``Env``. :class:`FlightVectorEnv` returns NumPy views of them, which hold until its next
+``step`` or ``reset`` (copy what you keep), or copies with ``copy=True``.
 """
 
 from __future__ import annotations
 
 import json
-from typing import Any, Optional
+from typing import Optional
 
 import gymnasium as gym
 import numpy as np
@@ -91,69 +96,74 @@ def _options(dataset, scenario, set, seed, track, candidates, map, routes, verif
             "verify": verify, "arrival_bonus": arrival_bonus}
 
 
-def _assemble(frames, ends, small, n, k, shape, start, end, candidates):
-    """The batch of ``n`` observations and its infos (Gymnasium's vector form, each key with a
-    ``_key`` mask), from the native module's buffers: ``frames`` and ``ends`` raw bytes,
-    ``small`` its flat arrays, ``start`` and ``end`` ``(n, 2)`` or None, ``candidates`` a
-    function of the environment index giving its candidate set, or None."""
-    h, w = shape
-    count = np.frombuffer(small["frame_count"], np.int64)
-    batch = {
-        "frames": np.frombuffer(frames, np.uint8).reshape((n, k, h, w, 3)),
-        "frame_mask": (np.arange(k)[None, :] >= (k - count)[:, None]).astype(np.int8),
-        "frame_steps": np.frombuffer(small["frame_steps"], np.int64).reshape(n, k),
-        "positions_dr": np.frombuffer(small["positions_dr"], np.float64).reshape(n, k, 2),
-        "headings_deg": np.frombuffer(small["headings_deg"], np.float64).reshape(n, k),
-        "step": np.frombuffer(small["step"], np.int64),
-        "end_frame": np.frombuffer(ends, np.uint8).reshape((n, h, w, 3)),
-    }
-    if start is not None:
-        batch["start"], batch["end"] = start.copy(), end.copy()
-    active = np.asarray(small["active"], bool)
-    if candidates is not None:
-        c = None
-        rows = {}
-        for i in np.flatnonzero(active):
-            raw, where, facing = candidates(i)
-            c = len(where)
-            rows[i] = (np.frombuffer(raw, np.uint8).reshape((c, h, w, 3)), where, facing)
-        c = c or 1
-        images = np.zeros((n, c, h, w, 3), np.uint8)
-        positions, headings = np.zeros((n, c, 2)), np.zeros((n, c))
-        for i, (image, where, facing) in rows.items():
-            images[i], positions[i], headings[i] = image, where, facing
-        batch["candidates"], batch["candidate_positions"], batch["candidate_headings_deg"] = \
-            images, positions, headings
-    infos = {
-        "flight_id": np.frombuffer(small["flight_id"], np.int64),
-        "set": np.asarray(small["set"], object),
-        "trial": np.frombuffer(small["trial"], np.int64),
-        "position": np.frombuffer(small["position"], np.float64).reshape(n, 2),
-        "position_dr_abs": np.frombuffer(small["position_dr_abs"], np.float64).reshape(n, 2),
-        "distance_to_end_m": np.frombuffer(small["distance_to_end_m"], np.float64),
-        "altitude_m": np.frombuffer(small["altitude_m"], np.float64),
-        "effect": np.asarray(small["effect"], object),
-    }
-    for key in list(infos):
-        infos["_" + key] = active
-    return batch, infos, active
+class _Shared:
+    """The native environments and NumPy views of the arrays they write their observations
+    into, made once. ``frames`` is ``(n, window, H, W, 3)``: an observation's K views are K
+    consecutive slots of it, from the offset each reset and step return."""
+
+    def __init__(self, options: dict, num_envs: int, action: str, threads, candidates: Optional[int]):
+        self.native = _native.NativeVecEnv(options, num_envs, action, threads)
+        self.scenario = json.loads(self.native.scenario_json())
+        self.k = k = int(self.scenario["history_frames"])
+        self.shape = h, w = tuple(self.native.frame_shape())
+        self.full = self.scenario.get("track", "full") == "full"
+        n, c = num_envs, candidates or 0
+        raw = self.native.buffers()
+
+        def view(name, dtype, *shape):
+            return np.frombuffer(raw[name], dtype).reshape((n,) + shape)
+
+        self.frames = view("frames", np.uint8, self.native.window(), h, w, 3)
+        self.obs = {
+            "frame_mask": view("frame_mask", np.int8, k),
+            "frame_steps": view("frame_steps", np.int64, k),
+            "positions_dr": view("positions_dr", np.float64, k, 2),
+            "headings_deg": view("headings_deg", np.float64, k),
+            "step": view("step", np.int64),
+            "end_frame": view("end_frame", np.uint8, h, w, 3),
+        }
+        if self.full:
+            self.obs["start"] = view("start", np.float64, 2)
+            self.obs["end"] = view("end", np.float64, 2)
+        if c:
+            self.obs["candidates"] = view("candidates", np.uint8, c, h, w, 3)
+            self.obs["candidate_positions"] = view("candidate_positions", np.float64, c, 2)
+            self.obs["candidate_headings_deg"] = view("candidate_headings_deg", np.float64, c)
+        self.set = np.full(n, "", dtype=object)
+        self.effect = np.full(n, None, dtype=object)
+        self.info = {
+            "flight_id": view("flight_id", np.int64),
+            "set": self.set,
+            "trial": view("trial", np.int64),
+            "position": view("position", np.float64, 2),
+            "position_dr_abs": view("position_dr_abs", np.float64, 2),
+            "distance_to_end_m": view("distance_to_end_m", np.float64),
+            "altitude_m": view("altitude_m", np.float64),
+            "effect": self.effect,
+        }
+        self.active = view("active", np.bool_)
+        self.reward = view("reward", np.float64)
+        self.terminated = view("terminated", np.bool_)
+        self.truncated = view("truncated", np.bool_)
+        self.action = view("action", np.float64, 1 if action == "heading" else 2)
+
+    def label(self, which):
+        """Reads the set and image effect of the flights just started in ``which``."""
+        for i in which:
+            self.set[i], self.effect[i] = self.native.labels(int(i))
+
+    def put_action(self, actions):
+        try:
+            self.action[...] = np.reshape(actions, self.action.shape)
+        except (ValueError, TypeError):
+            rows, per = self.action.shape
+            raise ValueError(f"actions of shape {np.shape(actions)}: expected {rows} row(s) of {per} number(s) "
+                             f"({'a heading' if per == 1 else 'a position x, y'})") from None
 
 
-_NUMBERS = ("flight_id", "trial", "distance_to_end_m", "altitude_m")
-
-
-def _row(batch: dict, infos: dict):
-    """The observation and info of a batch of one (the single environment's)."""
-    obs = {key: value[0] for key, value in batch.items()}
-    obs["step"] = np.asarray(obs["step"])
-    info = {key: value[0] for key, value in infos.items() if key[0] != "_"}
-    for key in _NUMBERS:
-        info[key] = info[key].item()
-    return obs, info
-
-
-def _action(action) -> list:
-    return [float(v) for v in np.asarray(action, dtype=np.float64).reshape(-1)]
+def _fresh(obs: dict, info: dict):
+    return ({key: np.array(value) for key, value in obs.items()},
+            {key: np.array(value) if isinstance(value, np.ndarray) else value for key, value in info.items()})
 
 
 class FlightEnv(gym.Env):
@@ -164,25 +174,30 @@ class FlightEnv(gym.Env):
     ``reset(seed=s)`` flies with scenario seed ``s`` (as ``bench --seed s``) and starts again
     from the first flight; ``reset(options={"flight": i})`` flies ``bench``'s flight ``i``; a
     plain ``reset()`` takes the next flight in turn.
+
+    Every step returns fresh arrays, as Gymnasium asks of an ``Env`` (its checker tests it): a
+    copy of the K views and the end frame, about 1 MB at 320x180, which costs a few per cent of
+    a step. :class:`FlightVectorEnv` can skip it.
     """
 
     metadata = {"render_modes": ["rgb_array"]}
 
     def __init__(self, dataset, scenario="default", *, set=None, seed=None, track=None, action="heading",
                  candidates=None, map=None, routes="test", verify=True, arrival_bonus=10.0, render_mode=None):
-        self._native = _native.NativeEnv(
-            _options(dataset, scenario, set, seed, track, candidates, map, routes, verify, arrival_bonus))
-        self.scenario = json.loads(self._native.scenario_json())
-        self._shape = self._native.frame_shape()
-        self._kind = action
-        self._full = self.scenario.get("track", "full") == "full"
-        self._candidates = candidates
-        self.observation_space, self.action_space = _spaces(self.scenario, self._shape, candidates, action)
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode {render_mode!r}: only 'rgb_array' is offered")
+        self._shared = _Shared(_options(dataset, scenario, set, seed, track, candidates, map, routes, verify,
+                                        arrival_bonus), 1, action, 1, candidates)
+        self._native = self._shared.native
+        self.scenario = self._shared.scenario
+        self._shape = self._shared.shape
+        self.observation_space, self.action_space = _spaces(self.scenario, self._shape, candidates, action)
         self.render_mode = render_mode
-        self._end_frame: Optional[bytes] = None
-        self._start = self._end = None
+        s = self._shared
+        self._obs_row = {key: value[0] for key, value in s.obs.items()}
+        self._obs_row["step"] = s.obs["step"][0:1].reshape(())
+        self._slot = 0
+        self._done = False
         self._last: Optional[dict] = None
 
     def flight_ids(self) -> list:
@@ -190,43 +205,44 @@ class FlightEnv(gym.Env):
         return self._native.flight_ids()
 
     def _observe(self):
-        frames, small = self._native.observe()
-        k = int(self.scenario["history_frames"])
-        candidates = (lambda i: self._native.candidates()) if self._candidates else None
-        # A fresh copy of the end frame: Gymnasium's users keep observations.
-        batch, infos, _ = _assemble(frames, bytearray(self._end_frame), small, 1, k, self._shape, self._start,
-                                    self._end, candidates)
-        return _row(batch, infos)
+        s, k = self._shared, self._shared.k
+        obs = dict(self._obs_row)
+        obs["frames"] = s.frames[0, self._slot:self._slot + k]
+        info = {"flight_id": int(s.info["flight_id"][0]), "set": s.set[0], "trial": int(s.info["trial"][0]),
+                "position": s.info["position"][0], "position_dr_abs": s.info["position_dr_abs"][0],
+                "distance_to_end_m": float(s.info["distance_to_end_m"][0]),
+                "altitude_m": float(s.info["altitude_m"][0]), "effect": s.effect[0]}
+        return _fresh(obs, info)
 
     def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
         super().reset(seed=seed)
         flight = None if options is None else options.get("flight")
-        self._native.reset(seed, flight)
-        briefing = json.loads(self._native.briefing_json())
-        self._end_frame = bytes(self._native.end_frame())
-        if self._full:
-            self._start = np.asarray([briefing["start"]], np.float64)
-            self._end = np.asarray([briefing["end"]], np.float64)
+        self._slot = self._native.reset(None if seed is None else [int(seed)],
+                                        None if flight is None else [int(flight)])
+        self._done = False
+        self._shared.label([0])
         obs, info = self._observe()
-        info["briefing"] = briefing
+        info["briefing"] = json.loads(self._native.briefing_json(0))
         self._last = obs
         return obs, info
 
     def step(self, action):
-        reward, terminated, truncated = self._native.step(self._kind, _action(action))
+        if self._done:
+            raise ValueError("no flight in progress: call reset first (the last flight is over)")
+        s = self._shared
+        s.put_action(action)
+        self._slot, _ = self._native.advance()
+        reward, terminated, truncated = float(s.reward[0]), bool(s.terminated[0]), bool(s.truncated[0])
+        obs, info = self._observe()
         if terminated or truncated:
-            obs, info = {key: np.array(value) for key, value in self._last.items()}, {}
-            record = json.loads(self._native.record_json())
-            info.update(flight_id=record["flight_id"], set=record["set"], trial=record["trial"],
-                        position=np.asarray(record["track_true"][-1], np.float64),
-                        position_dr_abs=np.asarray(record["track_dr"][-1], np.float64), record=record)
-            end = record["end"]
-            p = record["track_true"][-1]
-            info["distance_to_end_m"] = float(np.hypot(p[0] - end[0], p[1] - end[1]))
-        else:
-            obs, info = self._observe()
-            self._last = obs
-        return obs, float(reward), bool(terminated), bool(truncated), info
+            self._done = True
+            record = json.loads(self._native.record_json(0))
+            end, p = record["end"], record["track_true"][-1]
+            info.update(position=np.asarray(p, np.float64),
+                        position_dr_abs=np.asarray(record["track_dr"][-1], np.float64),
+                        distance_to_end_m=float(np.hypot(p[0] - end[0], p[1] - end[1])), record=record)
+        self._last = obs
+        return obs, reward, terminated, truncated, info
 
     def render(self):
         if self._last is None:
@@ -236,55 +252,56 @@ class FlightEnv(gym.Env):
 
 class FlightVectorEnv(VectorEnv):
     """``num_envs`` flights stepped together in Rust threads with the GIL released, over one
-    shared world. Environment ``i`` flies flights ``i, i + num_envs, ...`` of the scenario in
-    turn. Autoreset is Gymnasium's default (next step): the step after an environment's flight
+    shared world. The scenario's flights are one queue, flown in order, each once, then again
+    from the first: a reset gives environment ``i`` the ``i``-th next flight, and an environment
+    whose flight ended takes the next one (by environment index when several end together).
+    Which environment flies a flight changes nothing in it. Autoreset is Gymnasium's default (next step): the step after an environment's flight
     ends resets it and returns its first observation, with zero reward; on the step a flight
-    ends, its row repeats its last view and ``infos["record"][i]`` holds its record.
+    ends, its row repeats its last view and ``infos["record"][i]`` holds its record. Each
+    environment resets on its own: the others step on in the same call.
 
     ``reset(seed=s)`` sets scenario seed ``s`` for every environment (a list gives one per
     environment): as in :class:`FlightEnv`, the seed is ``bench``'s, not a per-env stream.
+
+    The observations and infos are NumPy views of arrays the simulator writes in place, one
+    allocation for the environment's life; they hold until the next ``step`` or ``reset``.
+    Copy what you keep (``buffer[t] = obs[key]`` does), or pass ``copy=True`` (Gymnasium's
+    vector-env keyword) for fresh arrays at every step.
     """
 
     metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
 
     def __init__(self, dataset, scenario="default", num_envs=2, *, set=None, seed=None, track=None,
                  action="heading", candidates=None, map=None, routes="test", verify=True, arrival_bonus=10.0,
-                 threads=None):
-        self._native = _native.NativeVecEnv(
-            _options(dataset, scenario, set, seed, track, candidates, map, routes, verify, arrival_bonus), num_envs,
-            threads)
+                 threads=None, copy=False):
+        self._shared = _Shared(_options(dataset, scenario, set, seed, track, candidates, map, routes, verify,
+                                        arrival_bonus), num_envs, action, threads, candidates)
+        self._native = self._shared.native
         self.num_envs = num_envs
-        self.scenario = json.loads(self._native.scenario_json())
-        self._shape = self._native.frame_shape()
-        self._kind = action
-        self._full = self.scenario.get("track", "full") == "full"
-        self._candidates = candidates
+        self.scenario = self._shared.scenario
+        self._shape = self._shared.shape
         self.single_observation_space, self.single_action_space = _spaces(
             self.scenario, self._shape, candidates, action)
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
-        self._start = np.zeros((num_envs, 2), np.float64)
-        self._end = np.zeros((num_envs, 2), np.float64)
-        self._done = np.zeros(num_envs, dtype=bool)
-        self._last: Optional[dict] = None
+        self._copy = copy
+        s = self._shared
+        self._infos = dict(s.info)
+        self._infos.update({"_" + key: s.active for key in s.info})
+        self._slot = 0
+        # Which environments' flights ended at the last step (None: none did).
+        self._done: Optional[np.ndarray] = None
 
-    def _brief(self, which):
-        for i in which:
-            briefing = json.loads(self._native.briefing_json(i))
-            if self._full:
-                self._start[i], self._end[i] = briefing["start"], briefing["end"]
+    def flight_ids(self) -> list:
+        """``bench``'s ids of the flights, in the order the environments take them."""
+        return self._native.flight_ids()
 
-    def _observe(self, frames, ends, small):
-        """The batch; an environment whose flight just ended keeps its last row (the flight
-        renders no view after its end)."""
-        k = int(self.scenario["history_frames"])
-        start, end = (self._start, self._end) if self._full else (None, None)
-        candidates = self._native.candidates if self._candidates else None
-        batch, infos, active = _assemble(frames, ends, small, self.num_envs, k, self._shape, start, end, candidates)
-        if not active.all() and self._last is not None:
-            for key, value in batch.items():
-                value[~active] = self._last[key][~active]
-        return batch, infos
+    def _observe(self):
+        s = self._shared
+        obs = dict(s.obs)
+        obs["frames"] = s.frames[:, self._slot:self._slot + s.k]
+        infos = dict(self._infos)
+        return _fresh(obs, infos) if self._copy else (obs, infos)
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
@@ -294,39 +311,30 @@ class FlightVectorEnv(VectorEnv):
             seeds = [None if s is None else int(s) for s in seed]
         else:
             seeds = [int(seed)] * self.num_envs
-        self._native.reset(None, seeds)
-        self._brief(range(self.num_envs))
-        self._last = None
-        _, frames, ends, small = self._native.advance(self._kind, [], [], [])
-        batch, infos = self._observe(frames, ends, small)
-        self._done[:] = False
-        self._last = batch
-        return batch, infos
+        self._slot = self._native.reset(seeds)
+        self._shared.label(range(self.num_envs))
+        self._done = None
+        return self._observe()
 
     def step(self, actions):
-        actions = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, -1)
-        rewards = np.zeros(self.num_envs, np.float64)
-        terminated = np.zeros(self.num_envs, bool)
-        truncated = np.zeros(self.num_envs, bool)
-        restart = np.flatnonzero(self._done).tolist()
-        flying = np.flatnonzero(~self._done).tolist()
-        # One object array, not Gymnasium's nested-dict form of a dict value: a record is read
-        # whole (infos["record"][i]), masked by infos["_record"].
-        records = np.full(self.num_envs, None, dtype=object)
-        results, frames, ends, small = self._native.advance(self._kind, restart, flying, actions[flying].tolist())
-        if restart:
-            self._brief(restart)
-        for i, (reward, term, trunc) in zip(flying, results):
-            rewards[i], terminated[i], truncated[i] = reward, term, trunc
-            if term or trunc:
-                records[i] = json.loads(self._native.record_json(i))
-        batch, infos = self._observe(frames, ends, small)
-        ended = terminated | truncated
-        if ended.any():
-            infos["record"], infos["_record"] = records, ended
-        self._done = ended
-        self._last = batch
-        return batch, rewards, terminated, truncated, infos
+        s = self._shared
+        s.put_action(actions)
+        restarted = self._done
+        self._slot, ended = self._native.advance()
+        rewards, terminated, truncated = s.reward.copy(), s.terminated.copy(), s.truncated.copy()
+        if restarted is not None:
+            s.label(np.flatnonzero(restarted))
+        obs, infos = self._observe()
+        self._done = None
+        if ended:
+            self._done = terminated | truncated
+            # One object array, not Gymnasium's nested-dict form of a dict value: a record is
+            # read whole (infos["record"][i]), masked by infos["_record"].
+            records = np.full(self.num_envs, None, dtype=object)
+            for i in np.flatnonzero(self._done):
+                records[i] = json.loads(self._native.record_json(int(i)))
+            infos["record"], infos["_record"] = records, self._done.copy()
+        return obs, rewards, terminated, truncated, infos
 
 
 def make_env(dataset, scenario="default", **kwargs) -> FlightEnv:
