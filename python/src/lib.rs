@@ -14,6 +14,7 @@
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
+use std::time::Instant;
 
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
@@ -385,6 +386,8 @@ struct NativeVecEnv {
     /// `bench`'s flight ids in order (the queue), and the position of the next one to fly.
     queue: Vec<u32>,
     next: usize,
+    /// Nanoseconds each environment's last step took: the order they are handed out in.
+    costs: Vec<u64>,
     started: bool,
 }
 
@@ -459,6 +462,7 @@ impl NativeVecEnv {
             done: vec![true; num_envs],
             queue,
             next: 0,
+            costs: vec![0; num_envs],
             started: false,
         })
     }
@@ -590,17 +594,27 @@ impl NativeVecEnv {
         };
         let from = self.slot;
         let to = if from + layout.k < layout.window { from + 1 } else { 0 };
-        let NativeVecEnv { envs, pool, buffers, done, .. } = self;
+        let NativeVecEnv { envs, pool, buffers, done, costs, .. } = self;
         // SAFETY: as in `reset`.
         let slices: Vec<&mut [u8]> = buffers.iter().map(|b| unsafe { b.bind(py).as_bytes_mut() }).collect();
         let run = || -> Result<(), EnvError> {
-            let mut items: Vec<_> =
-                envs.iter_mut().zip(rows(slices, &layout, n)).zip(done.iter_mut().zip(moves)).collect();
-            // A restart (a new flight's end frame and first view) costs more than a step: start
-            // those first, so that the last item left to a thread is a short one.
-            items.sort_by_key(|(_, (_, action))| !matches!(action, Move::Restart(_)));
-            run_all(pool.as_ref(), items, |((env, mut row), (done, action))| {
+            let mut items: Vec<_> = envs
+                .iter_mut()
+                .zip(rows(slices, &layout, n))
+                .zip(done.iter_mut().zip(moves))
+                .zip(costs.iter_mut())
+                .collect();
+            // Longest first, so that what is left for the last thread to take is short: a
+            // restart (a new flight's end frame and first view), then by what the env's last
+            // step took (the same flight's next step costs about as much: the same effect,
+            // altitude and heading). The order changes only who flies what, never a flight.
+            items.sort_by_key(|(((_, _), (_, action)), cost)| {
+                (!matches!(action, Move::Restart(_)), std::cmp::Reverse(**cost))
+            });
+            run_all(pool.as_ref(), items, |(((env, mut row), (done, action)), cost)| {
+                let started = Instant::now();
                 *done = advance_one(env, &mut row, &layout, to, from, action)?;
+                *cost = started.elapsed().as_nanos().try_into().unwrap_or(u64::MAX);
                 Ok(())
             })
         };
