@@ -19,6 +19,7 @@ import numpy as np
 import uavnav
 
 VECTORS = (2, 8, 32)
+COPIED = 8  # the vector size also measured with copy=True
 IDENTITY = ("flight_id", "termination", "steps", "track_true", "track_dr", "headings_deg", "altitudes_m")
 
 
@@ -46,8 +47,8 @@ def single(dataset, scenario):
     return records, steps, time.perf_counter() - started
 
 
-def vector(dataset, scenario, num_envs, threads):
-    env = uavnav.make_vec_env(dataset, scenario, num_envs=num_envs, action="position", threads=threads)
+def vector(dataset, scenario, num_envs, threads, copy=False):
+    env = uavnav.make_vec_env(dataset, scenario, num_envs=num_envs, action="position", threads=threads, copy=copy)
     total = len(env.flight_ids())
     records, steps, restarting = {}, 0, 0
     started = time.perf_counter()
@@ -90,6 +91,8 @@ def main():
             for n in VECTORS:
                 records, steps, wall = vector(dataset, scenario, n, 2)
                 runs.setdefault(f"vec{n}", []).append((steps, wall, same(records, ref1)))
+            records, steps, wall = vector(dataset, scenario, COPIED, 2, copy=True)
+            runs.setdefault("copied", []).append((steps, wall, same(records, ref1)))
     best = {name: max(rs, key=lambda r: r[0] / r[1]) for name, rs in runs.items()}
     equal = {name: all(r[2] for r in rs) for name, rs in runs.items()}
     rate = {name: steps / wall for name, (steps, wall, _) in best.items()}
@@ -98,7 +101,8 @@ def main():
         ("`uavnav bench --model oracle`, 2 threads", "bench2", None),
         ("`make_env`, one env (Python oracle)", "single", "bench1"),
         ("`make_vec_env`, 2 envs on 2 threads", "vec2", "bench2"),
-    ] + [(f"`make_vec_env`, {n} envs on 2 threads", f"vec{n}", "bench2") for n in VECTORS[1:]]
+    ] + [(f"`make_vec_env`, {n} envs on 2 threads", f"vec{n}", "bench2") for n in VECTORS[1:]] + [
+        (f"`make_vec_env`, {COPIED} envs on 2 threads, `copy=True` (fresh arrays each step)", "copied", "bench2")]
     print(f"The `{scenario}` scenario over `{dataset}`, every flight once, flown by the oracle; "
           f"the fastest of {rounds} alternating rounds of each run.\n")
     print("| run | steps | wall (s) | steps/s | against bench (same threads) | Python layer's cost | tracks as bench's |")
@@ -109,9 +113,12 @@ def main():
             against, cost = "-", "-"
         else:
             ratio = rate[name] / rate[reference]
-            against, cost = f"{ratio:.2f}x", f"{100 * (1 - ratio):.0f} %"
+            against, cost = f"{ratio:.3f}x", f"{100 * (1 - ratio):.1f} %"
         print(f"| {label} | {steps} | {wall:.2f} | {rate[name]:.0f} | {against} | {cost} | "
               f"{'yes' if equal[name] else 'NO'} |")
+    print("\nA vector counts a few more steps than `bench`: the flights are one queue, and while its last "
+          "flights end, the environments that are free start the queue again. Those steps are the "
+          "environment's work and count in its steps/s; the tracks compared are each flight id's first flight.")
 
 
 if __name__ == "__main__":

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Environment speed: the oracle flown through the Python package (one env, and vector envs on
 # 2 threads) against `uavnav bench --model oracle` on 1 and 2 threads, the same flights in the
-# same run (issue target: the Python layer costs at most 30 % of bench's steps/s). Installs the
+# same run (issue 43's target: the Python layer costs at most 10 % of bench's steps/s, for the
+# single env and every vector size). Installs the
 # package from this checkout first. Publishes docs/results/env-speed.md (benchmark/publish.sh).
 set -euo pipefail
 cd "$(dirname "$0")/.."
