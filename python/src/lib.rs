@@ -81,6 +81,26 @@ impl Options {
     }
 }
 
+/// A new `bytearray` of `len` bytes, filled by `fill` with the GIL released. Unlike
+/// `PyByteArray::new_with` it is not zeroed first: `fill` writes every byte.
+fn filled_bytearray<'py>(
+    py: Python<'py>,
+    len: usize,
+    fill: impl FnOnce(&mut [u8]) + Send,
+) -> PyResult<Bound<'py, PyByteArray>> {
+    let size = isize::try_from(len).map_err(|_| PyValueError::new_err(format!("{len} bytes")))?;
+    // SAFETY: a null source makes CPython allocate `size` bytes uninitialised and return a new
+    // reference (or null with an exception set, which from_owned_ptr_or_err turns into Err).
+    let any =
+        unsafe { Bound::from_owned_ptr_or_err(py, pyo3::ffi::PyByteArray_FromStringAndSize(std::ptr::null(), size))? };
+    let array = any.cast_into::<PyByteArray>().map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
+    // SAFETY: the bytearray was just made and no Python code has seen it, so nothing else
+    // reads or resizes it while `fill` writes; `fill` writes all of it.
+    let bytes = unsafe { array.as_bytes_mut() };
+    py.detach(|| fill(bytes));
+    Ok(array)
+}
+
 /// The arrays shared with Python, in this order; their element types and shapes per
 /// environment are in [`Layout::bytes`] and `uavnav/env.py`.
 const FIELDS: [&str; 23] = [
@@ -153,6 +173,7 @@ impl Layout {
         let Layout { k, window, frame, candidates, action } = *self;
         match field {
             FRAMES => window * frame,
+            END_FRAME if window == 0 => 0,
             END_FRAME => frame,
             CANDIDATES => candidates * frame,
             CANDIDATE_POSITIONS => candidates * 16,
@@ -215,14 +236,17 @@ fn write_row(env: &Env, row: &mut Row<'_>, layout: &Layout, slot: usize, whole: 
     };
     let seen = &observation.frames[observation.frames.len().saturating_sub(k)..];
     let pad = k - seen.len();
-    let strip = &mut row[FRAMES][slot * frame..(slot + k) * frame];
-    if whole {
-        strip[..pad * frame].fill(0);
-        for (out, view) in strip[pad * frame..].chunks_exact_mut(frame).zip(seen) {
-            out.copy_from_slice(view.image.as_raw());
+    // Without a strip (`fresh`), the frames are copied out at each step instead.
+    if layout.window > 0 {
+        let strip = &mut row[FRAMES][slot * frame..(slot + k) * frame];
+        if whole {
+            strip[..pad * frame].fill(0);
+            for (out, view) in strip[pad * frame..].chunks_exact_mut(frame).zip(seen) {
+                out.copy_from_slice(view.image.as_raw());
+            }
+        } else if let Some(newest) = seen.last() {
+            strip[(k - 1) * frame..].copy_from_slice(newest.image.as_raw());
         }
-    } else if let Some(newest) = seen.last() {
-        strip[(k - 1) * frame..].copy_from_slice(newest.image.as_raw());
     }
     for j in 0..k {
         let view = j.checked_sub(pad).map(|s| &seen[s]);
@@ -251,7 +275,9 @@ fn write_row(env: &Env, row: &mut Row<'_>, layout: &Layout, slot: usize, whole: 
         }
     }
     if fresh {
-        row[END_FRAME].copy_from_slice(briefing.end_frame.as_raw());
+        if !row[END_FRAME].is_empty() {
+            row[END_FRAME].copy_from_slice(briefing.end_frame.as_raw());
+        }
         let (start, end) = briefing
             .coordinates
             .as_ref()
@@ -274,7 +300,9 @@ fn write_row(env: &Env, row: &mut Row<'_>, layout: &Layout, slot: usize, whole: 
 /// observation, whose K views move from the window at `from` to the one at `to`.
 fn repeat_row(row: &mut Row<'_>, layout: &Layout, from: usize, to: usize) {
     let (k, frame) = (layout.k, layout.frame);
-    row[FRAMES].copy_within(from * frame..(from + k) * frame, to * frame);
+    if layout.window > 0 {
+        row[FRAMES].copy_within(from * frame..(from + k) * frame, to * frame);
+    }
     row[ACTIVE][0] = 0;
 }
 
@@ -394,13 +422,17 @@ struct NativeVecEnv {
 #[pymethods]
 impl NativeVecEnv {
     #[new]
-    #[pyo3(signature = (options, num_envs, action, threads=None))]
+    /// With `fresh`, the environments keep no strip of frames (nor end frames) in the shared
+    /// arrays: [`NativeVecEnv::fresh_frames`] copies them out at each step instead, into new
+    /// arrays, which is what a single Gymnasium `Env` returns.
+    #[pyo3(signature = (options, num_envs, action, threads=None, fresh=false))]
     fn new(
         py: Python<'_>,
         options: Options,
         num_envs: usize,
         action: &str,
         threads: Option<usize>,
+        fresh: bool,
     ) -> PyResult<NativeVecEnv> {
         if num_envs == 0 {
             return Err(PyValueError::new_err("num_envs must be at least 1"));
@@ -420,7 +452,7 @@ impl NativeVecEnv {
         let k = shared.scenario.history_frames;
         let layout = Layout {
             k,
-            window: 4 * k,
+            window: if fresh { 0 } else { 4 * k },
             frame: camera.width_px as usize * camera.height_px as usize * 3,
             candidates,
             action: numbers,
@@ -627,6 +659,30 @@ impl NativeVecEnv {
         self.slot = to;
         self.next = next;
         Ok((to, self.done.iter().filter(|&&d| d).count()))
+    }
+
+    /// Environment i's K views (oldest first, zero before a young flight's first) and its end
+    /// frame, copied into new bytearrays (K x height x width x 3 and height x width x 3
+    /// bytes), with the GIL released; None when its flight has ended.
+    #[allow(clippy::type_complexity)]
+    fn fresh_frames<'py>(
+        &self,
+        py: Python<'py>,
+        i: usize,
+    ) -> PyResult<Option<(Bound<'py, PyByteArray>, Bound<'py, PyByteArray>)>> {
+        let env = self.env_at(i)?;
+        let (Some((_, briefing, _)), Some(observation)) = (env.flight(), env.observation()) else { return Ok(None) };
+        let Layout { k, frame, .. } = self.layout;
+        let frames = filled_bytearray(py, k * frame, |out| {
+            let seen = &observation.frames[observation.frames.len().saturating_sub(k)..];
+            let pad = k - seen.len();
+            out[..pad * frame].fill(0);
+            for (slot, view) in out[pad * frame..].chunks_exact_mut(frame).zip(seen) {
+                slot.copy_from_slice(view.image.as_raw());
+            }
+        })?;
+        let end = filled_bytearray(py, frame, |out| out.copy_from_slice(briefing.end_frame.as_raw()))?;
+        Ok(Some((frames, end)))
     }
 
     /// Environment i's flight labels: (the trial set's name, the image effect's or None).

@@ -101,8 +101,9 @@ class _Shared:
     into, made once. ``frames`` is ``(n, window, H, W, 3)``: an observation's K views are K
     consecutive slots of it, from the offset each reset and step return."""
 
-    def __init__(self, options: dict, num_envs: int, action: str, threads, candidates: Optional[int]):
-        self.native = _native.NativeVecEnv(options, num_envs, action, threads)
+    def __init__(self, options: dict, num_envs: int, action: str, threads, candidates: Optional[int],
+                 fresh: bool = False):
+        self.native = _native.NativeVecEnv(options, num_envs, action, threads, fresh)
         self.scenario = json.loads(self.native.scenario_json())
         self.k = k = int(self.scenario["history_frames"])
         self.shape = h, w = tuple(self.native.frame_shape())
@@ -113,15 +114,17 @@ class _Shared:
         def view(name, dtype, *shape):
             return np.frombuffer(raw[name], dtype).reshape((n,) + shape)
 
-        self.frames = view("frames", np.uint8, self.native.window(), h, w, 3)
+        # With `fresh` the native side keeps no frames here: they come from fresh_frames().
+        self.frames = None if fresh else view("frames", np.uint8, self.native.window(), h, w, 3)
         self.obs = {
             "frame_mask": view("frame_mask", np.int8, k),
             "frame_steps": view("frame_steps", np.int64, k),
             "positions_dr": view("positions_dr", np.float64, k, 2),
             "headings_deg": view("headings_deg", np.float64, k),
             "step": view("step", np.int64),
-            "end_frame": view("end_frame", np.uint8, h, w, 3),
         }
+        if not fresh:
+            self.obs["end_frame"] = view("end_frame", np.uint8, h, w, 3)
         if self.full:
             self.obs["start"] = view("start", np.float64, 2)
             self.obs["end"] = view("end", np.float64, 2)
@@ -162,6 +165,7 @@ class _Shared:
 
 
 def _fresh(obs: dict, info: dict):
+    """Copies of every array of an observation and an info."""
     return ({key: np.array(value) for key, value in obs.items()},
             {key: np.array(value) if isinstance(value, np.ndarray) else value for key, value in info.items()})
 
@@ -175,9 +179,9 @@ class FlightEnv(gym.Env):
     from the first flight; ``reset(options={"flight": i})`` flies ``bench``'s flight ``i``; a
     plain ``reset()`` takes the next flight in turn.
 
-    Every step returns fresh arrays, as Gymnasium asks of an ``Env`` (its checker tests it): a
-    copy of the K views and the end frame, about 1 MB at 320x180, which costs a few per cent of
-    a step. :class:`FlightVectorEnv` can skip it.
+    Every step returns fresh arrays, as Gymnasium asks of an ``Env`` (its checker tests it): the
+    native side copies the K views and the end frame (about 1 MB at 320x180) into new arrays
+    once, with the GIL released. :class:`FlightVectorEnv` can skip that copy.
     """
 
     metadata = {"render_modes": ["rgb_array"]}
@@ -187,7 +191,7 @@ class FlightEnv(gym.Env):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode {render_mode!r}: only 'rgb_array' is offered")
         self._shared = _Shared(_options(dataset, scenario, set, seed, track, candidates, map, routes, verify,
-                                        arrival_bonus), 1, action, 1, candidates)
+                                        arrival_bonus), 1, action, 1, candidates, fresh=True)
         self._native = self._shared.native
         self.scenario = self._shared.scenario
         self._shape = self._shared.shape
@@ -205,14 +209,23 @@ class FlightEnv(gym.Env):
         return self._native.flight_ids()
 
     def _observe(self):
-        s, k = self._shared, self._shared.k
-        obs = dict(self._obs_row)
-        obs["frames"] = s.frames[0, self._slot:self._slot + k]
+        s, (h, w) = self._shared, self._shape
+        # The views and the end frame come in new arrays, copied once by the native side; a
+        # flight that just ended renders none, so its last observation repeats the one before.
+        fresh = self._native.fresh_frames(0)
+        if fresh is None:
+            frames, end_frame = np.array(self._last["frames"]), np.array(self._last["end_frame"])
+        else:
+            frames = np.frombuffer(fresh[0], np.uint8).reshape(s.k, h, w, 3)
+            end_frame = np.frombuffer(fresh[1], np.uint8).reshape(h, w, 3)
+        obs = {key: np.array(value) for key, value in self._obs_row.items()}
+        obs["frames"], obs["end_frame"] = frames, end_frame
         info = {"flight_id": int(s.info["flight_id"][0]), "set": s.set[0], "trial": int(s.info["trial"][0]),
-                "position": s.info["position"][0], "position_dr_abs": s.info["position_dr_abs"][0],
+                "position": np.array(s.info["position"][0]),
+                "position_dr_abs": np.array(s.info["position_dr_abs"][0]),
                 "distance_to_end_m": float(s.info["distance_to_end_m"][0]),
                 "altitude_m": float(s.info["altitude_m"][0]), "effect": s.effect[0]}
-        return _fresh(obs, info)
+        return obs, info
 
     def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
         super().reset(seed=seed)
