@@ -2,8 +2,9 @@
 //! environments (one, for the single Gymnasium env) over one shared world, on Rust threads
 //! with the GIL released. The Gymnasium classes, spaces and the `Policy` base class are Python
 //! (`uavnav/`); this module only moves flights and writes what they see into arrays it made
-//! once, which Python reads through NumPy views. A step allocates no Python object but its
-//! return value.
+//! once, which Python reads through NumPy views. A vector's step allocates no Python object
+//! but its return value; the single env's copies its views into new arrays, as Gymnasium asks
+//! of an `Env` ([`NativeVecEnv::fresh_frames`]).
 //!
 //! The views of a flight are a sliding window over a longer strip of frame slots per
 //! environment ([`Layout::window`] slots): each step writes only the newest view into the slot
