@@ -88,6 +88,8 @@ def main():
             runs.setdefault("bench2", []).append((steps, wall, True))
             records, steps, wall = single(dataset, scenario)
             runs.setdefault("single", []).append((steps, wall, same(records, ref1)))
+            records, steps, wall = vector(dataset, scenario, 1, 1)
+            runs.setdefault("vec1", []).append((steps, wall, same(records, ref1)))
             for n in VECTORS:
                 records, steps, wall = vector(dataset, scenario, n, 2)
                 runs.setdefault(f"vec{n}", []).append((steps, wall, same(records, ref1)))
@@ -100,6 +102,7 @@ def main():
         ("`uavnav bench --model oracle`, 1 thread", "bench1", None),
         ("`uavnav bench --model oracle`, 2 threads", "bench2", None),
         ("`make_env`, one env (Python oracle)", "single", "bench1"),
+        ("`make_vec_env`, 1 env on 1 thread (views, no copy)", "vec1", "bench1"),
         ("`make_vec_env`, 2 envs on 2 threads", "vec2", "bench2"),
     ] + [(f"`make_vec_env`, {n} envs on 2 threads", f"vec{n}", "bench2") for n in VECTORS[1:]] + [
         (f"`make_vec_env`, {COPIED} envs on 2 threads, `copy=True` (fresh arrays each step)", "copied", "bench2")]
