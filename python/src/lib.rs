@@ -22,7 +22,7 @@ use pyo3::prelude::*;
 use pyo3::types::{PyByteArray, PyDict, PyMemoryView};
 
 use uavnav::adapter::process::briefing_message;
-use uavnav::adapter::{Answer, Track};
+use uavnav::adapter::{Answer, SeenFrame, Track};
 use uavnav::dataset::Split;
 use uavnav::geo::MapPoint;
 use uavnav::sim::env::{Env, EnvError, EnvOptions, EnvShared};
@@ -158,7 +158,8 @@ const ACTION: usize = 22;
 struct Layout {
     /// Views per observation (the scenario's `history_frames`).
     k: usize,
-    /// Frame slots per environment, of which the observation is K consecutive ones.
+    /// Frame slots per environment, of which the observation is K consecutive ones; 0 for the
+    /// single env (`fresh`), which keeps neither frames nor end frames in the shared arrays.
     window: usize,
     /// Bytes of one frame (height x width x 3).
     frame: usize,
@@ -226,6 +227,16 @@ fn get_f64(bytes: &[u8], index: usize) -> f64 {
     f64::from_ne_bytes(b)
 }
 
+/// Writes `seen` (at most K views, oldest first) into `out` (K frames): zeros in the slots
+/// before a young flight's first view, then the views.
+fn write_views(seen: &[SeenFrame], out: &mut [u8], frame: usize) {
+    let pad = out.len() / frame - seen.len();
+    out[..pad * frame].fill(0);
+    for (slot, view) in out[pad * frame..].chunks_exact_mut(frame).zip(seen) {
+        slot.copy_from_slice(view.image.as_raw());
+    }
+}
+
 /// Writes what `env` sees now into its row, the frames into the window starting at `slot`:
 /// all K of them when `whole` (a new flight, or a window moved back to the front), else only
 /// the newest (the others are in place from the step before). `fresh` also writes what is
@@ -241,10 +252,7 @@ fn write_row(env: &Env, row: &mut Row<'_>, layout: &Layout, slot: usize, whole: 
     if layout.window > 0 {
         let strip = &mut row[FRAMES][slot * frame..(slot + k) * frame];
         if whole {
-            strip[..pad * frame].fill(0);
-            for (out, view) in strip[pad * frame..].chunks_exact_mut(frame).zip(seen) {
-                out.copy_from_slice(view.image.as_raw());
-            }
+            write_views(seen, strip, frame);
         } else if let Some(newest) = seen.last() {
             strip[(k - 1) * frame..].copy_from_slice(newest.image.as_raw());
         }
@@ -305,6 +313,14 @@ fn repeat_row(row: &mut Row<'_>, layout: &Layout, from: usize, to: usize) {
         row[FRAMES].copy_within(from * frame..(from + k) * frame, to * frame);
     }
     row[ACTIVE][0] = 0;
+}
+
+/// The queue's flight at position `next` (the queue starts again after its last), and moves
+/// `next` on.
+fn take_next(queue: &[u32], next: &mut usize) -> u32 {
+    let flight_id = queue[*next % queue.len()];
+    *next += 1;
+    flight_id
 }
 
 /// What happens to one environment in a step.
@@ -560,12 +576,7 @@ impl NativeVecEnv {
         let layout = self.layout;
         let mut next = if seeds.as_ref().is_some_and(|s| s.iter().any(Option::is_some)) { 0 } else { self.next };
         let chosen: Vec<u32> = (0..n)
-            .map(|i| {
-                flights.as_ref().and_then(|f| f[i]).unwrap_or_else(|| {
-                    next += 1;
-                    self.queue[(next - 1) % self.queue.len()]
-                })
-            })
+            .map(|i| flights.as_ref().and_then(|f| f[i]).unwrap_or_else(|| take_next(&self.queue, &mut next)))
             .collect();
         let NativeVecEnv { envs, pool, buffers, done, .. } = self;
         // SAFETY: the buffers were made by this environment and are pinned by a view (see
@@ -608,8 +619,7 @@ impl NativeVecEnv {
             (0..n)
                 .map(|i| {
                     if self.done[i] {
-                        next += 1;
-                        return Ok(Move::Restart(self.queue[(next - 1) % self.queue.len()]));
+                        return Ok(Move::Restart(take_next(&self.queue, &mut next)));
                     }
                     let values: Vec<f64> = (0..layout.action).map(|j| get_f64(bytes, i * layout.action + j)).collect();
                     if values.iter().any(|v| !v.is_finite()) {
@@ -674,14 +684,8 @@ impl NativeVecEnv {
         let env = self.env_at(i)?;
         let (Some((_, briefing, _)), Some(observation)) = (env.flight(), env.observation()) else { return Ok(None) };
         let Layout { k, frame, .. } = self.layout;
-        let frames = filled_bytearray(py, k * frame, |out| {
-            let seen = &observation.frames[observation.frames.len().saturating_sub(k)..];
-            let pad = k - seen.len();
-            out[..pad * frame].fill(0);
-            for (slot, view) in out[pad * frame..].chunks_exact_mut(frame).zip(seen) {
-                slot.copy_from_slice(view.image.as_raw());
-            }
-        })?;
+        let seen = &observation.frames[observation.frames.len().saturating_sub(k)..];
+        let frames = filled_bytearray(py, k * frame, |out| write_views(seen, out, frame))?;
         let end = filled_bytearray(py, frame, |out| out.copy_from_slice(briefing.end_frame.as_raw()))?;
         Ok(Some((frames, end)))
     }
