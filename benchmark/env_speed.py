@@ -32,8 +32,8 @@ def bench(binary, dataset, scenario, threads, out):
     return results, steps, results["timing"]["wall_s"]
 
 
-def single(dataset, scenario):
-    env = uavnav.make_env(dataset, scenario, action="position")
+def single(dataset, scenario, copy=True):
+    env = uavnav.make_env(dataset, scenario, action="position", copy=copy)
     records, steps = [], 0
     started = time.perf_counter()
     for flight_id in env.flight_ids():
@@ -88,8 +88,8 @@ def main():
             runs.setdefault("bench2", []).append((steps, wall, True))
             records, steps, wall = single(dataset, scenario)
             runs.setdefault("single", []).append((steps, wall, same(records, ref1)))
-            records, steps, wall = vector(dataset, scenario, 1, 1)
-            runs.setdefault("vec1", []).append((steps, wall, same(records, ref1)))
+            records, steps, wall = single(dataset, scenario, copy=False)
+            runs.setdefault("views", []).append((steps, wall, same(records, ref1)))
             for n in VECTORS:
                 records, steps, wall = vector(dataset, scenario, n, 2)
                 runs.setdefault(f"vec{n}", []).append((steps, wall, same(records, ref1)))
@@ -101,8 +101,8 @@ def main():
     rows = [
         ("`uavnav bench --model oracle`, 1 thread", "bench1", None),
         ("`uavnav bench --model oracle`, 2 threads", "bench2", None),
-        ("`make_env`, one env (Python oracle)", "single", "bench1"),
-        ("`make_vec_env`, 1 env on 1 thread (views, no copy)", "vec1", "bench1"),
+        ("`make_env`, one env (Python oracle), fresh arrays each step as Gymnasium asks", "single", "bench1"),
+        ("`make_env(copy=False)`, one env, views (no copy)", "views", "bench1"),
         ("`make_vec_env`, 2 envs on 2 threads", "vec2", "bench2"),
     ] + [(f"`make_vec_env`, {n} envs on 2 threads", f"vec{n}", "bench2") for n in VECTORS[1:]] + [
         (f"`make_vec_env`, {COPIED} envs on 2 threads, `copy=True` (fresh arrays each step)", "copied", "bench2")]

@@ -148,6 +148,34 @@ class Env(unittest.TestCase):
         with self.assertRaisesRegex(ValueError, r"expected 2 row\(s\) of 1 number"):
             vec.step(np.zeros(3))
 
+    def test_the_single_env_without_copies_sees_what_the_default_sees(self):
+        # The flight of the vector test above, long enough to wrap the frame window, to its end.
+        fresh, views = uavnav.make_env(DATASET, "quick"), uavnav.make_env(DATASET, "quick", copy=False)
+        flight = fresh.flight_ids()[0]
+        (obs_a, info_a), (obs_b, info_b) = (env.reset(seed=4, options={"flight": flight}) for env in (fresh, views))
+        steps, shared, done = 0, 0, False
+        while True:
+            for key in obs_a:
+                np.testing.assert_array_equal(obs_a[key], obs_b[key], err_msg=f"step {steps}: {key}")
+            self.assertEqual(sorted(info_a), sorted(info_b))
+            for key, value in info_a.items():
+                if isinstance(value, np.ndarray):
+                    np.testing.assert_array_equal(value, info_b[key], err_msg=f"step {steps}: info {key}")
+                elif key == "record":  # its timings differ
+                    self.assertEqual({k: value.get(k) for k in IDENTITY}, {k: info_b[key].get(k) for k in IDENTITY})
+                else:
+                    self.assertEqual(value, info_b[key], f"step {steps}: info {key}")
+            if done:
+                break
+            kept = obs_b["end_frame"]
+            obs_a, _, terminated, truncated, info_a = fresh.step(np.array([20.0]))
+            obs_b, _, *ends, info_b = views.step(np.array([20.0]))
+            self.assertEqual([terminated, truncated], ends)
+            shared += np.shares_memory(kept, obs_b["end_frame"])
+            done, steps = terminated or truncated, steps + 1
+        self.assertGreater(steps, 3 * 4 * 5, "the flight is long enough to wrap the window")
+        self.assertEqual(shared, steps, "without copies the end frame is one array, a view")
+
     def test_train_routes_are_benchs_train_routes(self):
         with tempfile.TemporaryDirectory() as tmp:
             out = Path(tmp) / "bench"

@@ -38,7 +38,7 @@ the paper's metrics are computed.
 
 The simulator writes what the flights see into arrays it allocates once; a step copies only
 the newest view of each flight. :class:`FlightEnv` returns copies of them, as Gymnasium asks of
-an ``Env``. :class:`FlightVectorEnv` returns NumPy views of them, which hold until its next
+an ``Env`` (or views, with ``copy=False``). :class:`FlightVectorEnv` returns NumPy views of them, which hold until its next
 ``step`` or ``reset`` (copy what you keep), or copies with ``copy=True``.
 """
 
@@ -181,17 +181,22 @@ class FlightEnv(gym.Env):
 
     Every step returns fresh arrays, as Gymnasium asks of an ``Env`` (its checker tests it): the
     native side copies the K views and the end frame (about 1 MB at 320x180) into new arrays
-    once, with the GIL released. :class:`FlightVectorEnv` can skip that copy.
+    once, with the GIL released. That copy alone costs about a tenth of a simulator step.
+    ``copy=False`` skips it: the observation and the info's arrays are then views of arrays the
+    simulator writes in place, as :class:`FlightVectorEnv`'s, which hold until the next ``step``
+    or ``reset`` (copy what you keep). Gymnasium's checker refuses such an env.
     """
 
     metadata = {"render_modes": ["rgb_array"]}
 
     def __init__(self, dataset, scenario="default", *, set=None, seed=None, track=None, action="heading",
-                 candidates=None, map=None, routes="test", verify=True, arrival_bonus=10.0, render_mode=None):
+                 candidates=None, map=None, routes="test", verify=True, arrival_bonus=10.0, render_mode=None,
+                 copy=True):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode {render_mode!r}: only 'rgb_array' is offered")
+        self._copy = bool(copy)
         self._shared = _Shared(_options(dataset, scenario, set, seed, track, candidates, map, routes, verify,
-                                        arrival_bonus), 1, action, 1, candidates, fresh=True)
+                                        arrival_bonus), 1, action, 1, candidates, fresh=self._copy)
         self._native = self._shared.native
         self.scenario = self._shared.scenario
         self._shape = self._shared.shape
@@ -210,6 +215,14 @@ class FlightEnv(gym.Env):
 
     def _observe(self):
         s, (h, w) = self._shared, self._shape
+        if not self._copy:
+            obs = dict(self._obs_row)
+            obs["frames"] = s.frames[0, self._slot:self._slot + s.k]
+            info = {"flight_id": int(s.info["flight_id"][0]), "set": s.set[0], "trial": int(s.info["trial"][0]),
+                    "position": s.info["position"][0], "position_dr_abs": s.info["position_dr_abs"][0],
+                    "distance_to_end_m": float(s.info["distance_to_end_m"][0]),
+                    "altitude_m": float(s.info["altitude_m"][0]), "effect": s.effect[0]}
+            return obs, info
         # The views and the end frame come in new arrays, copied once by the native side; a
         # flight that just ended renders none, so its last observation repeats the one before.
         fresh = self._native.fresh_frames(0)
