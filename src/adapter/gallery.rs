@@ -74,17 +74,21 @@ pub enum GalleryError {
 }
 
 /// One train frame of the gallery.
-struct Reference {
-    position: MapPoint,
-    heading_deg: f64,
+pub(crate) struct Reference {
+    pub(crate) position: MapPoint,
+    pub(crate) heading_deg: f64,
     /// Ground size of a pixel of `image`, metres.
-    metres_per_pixel: f64,
-    image: RgbImage,
+    pub(crate) metres_per_pixel: f64,
+    pub(crate) image: RgbImage,
 }
+
+/// What [`Gallery::load_described`] computes from each kept frame (its encoded bytes, its
+/// picture at full size and its recorded heading): a descriptor row, or why not.
+pub type Describe<'a> = &'a (dyn Fn(&[u8], &RgbImage, f64) -> Result<Vec<f32>, String> + Sync);
 
 /// The train split's frames that `gallery-fix` registers views against.
 pub struct Gallery {
-    references: Vec<Reference>,
+    pub(crate) references: Vec<Reference>,
 }
 
 impl Gallery {
@@ -95,6 +99,21 @@ impl Gallery {
     /// A missing or unreadable train frames file, a picture that does not decode, or no
     /// frame to keep.
     pub fn load(dataset: &Path, camera: &Camera, every: i32, progress: &ProgressBar) -> Result<Gallery, GalleryError> {
+        Gallery::load_described(dataset, camera, every, None, progress).map(|(gallery, _)| gallery)
+    }
+
+    /// As [`Gallery::load`], and with `describe` each kept frame's descriptor, one row per
+    /// reference in the gallery's order (none without).
+    ///
+    /// # Errors
+    /// As [`Gallery::load`], and a frame `describe` refuses.
+    pub fn load_described(
+        dataset: &Path,
+        camera: &Camera,
+        every: i32,
+        describe: Option<Describe<'_>>,
+        progress: &ProgressBar,
+    ) -> Result<(Gallery, Vec<f32>), GalleryError> {
         // A dataset's train frames file, or the one frames file of a 1.0.0 dataset.
         let parts: Vec<_> = crate::dataset::frame_parts(dataset)?
             .into_iter()
@@ -107,6 +126,7 @@ impl Gallery {
         progress.set_length(rows);
         let every = every.max(1);
         let mut references = Vec::new();
+        let mut descriptors = Vec::new();
         for item in tables::frame_batches(&parts, None) {
             let (path, batch) = item?;
             let records = tables::frame_records(path, &batch)?;
@@ -117,38 +137,41 @@ impl Gallery {
                     r.split == Split::Train && r.augmentation == Augmentation::None && r.frame_index % every == 0
                 })
                 .collect();
-            let decoded: Vec<Result<Reference, GalleryError>> = kept
+            let decoded: Vec<Result<(Reference, Vec<f32>), GalleryError>> = kept
                 .par_iter()
                 .map(|&i| {
                     let record = &records[i];
-                    let picture = image::load_from_memory(images.value(i)).map_err(|e| GalleryError::Picture {
+                    let refused = |reason: String| GalleryError::Picture {
                         path: path.display().to_string(),
                         frame_id: record.frame_id,
-                        reason: e.to_string(),
-                    })?;
+                        reason,
+                    };
+                    let picture = image::load_from_memory(images.value(i)).map_err(|e| refused(e.to_string()))?.to_rgb8();
+                    let descriptor = match describe {
+                        Some(describe) => describe(images.value(i), &picture, record.heading_deg).map_err(refused)?,
+                        None => Vec::new(),
+                    };
                     let (w, h) = ((picture.width() / 2).max(1), (picture.height() / 2).max(1));
-                    let image =
-                        image::imageops::resize(&picture.to_rgb8(), w, h, image::imageops::FilterType::Triangle);
+                    let image = image::imageops::resize(&picture, w, h, image::imageops::FilterType::Triangle);
                     // The recorded altitude sets the frame's ground scale; the camera's width in
                     // pixels is the full frame's.
                     let metres_per_pixel = camera.footprint_m(record.altitude_m).0 / f64::from(w);
-                    Ok(Reference {
-                        position: record.position,
-                        heading_deg: record.heading_deg,
-                        metres_per_pixel,
-                        image,
-                    })
+                    let reference =
+                        Reference { position: record.position, heading_deg: record.heading_deg, metres_per_pixel, image };
+                    Ok((reference, descriptor))
                 })
                 .collect();
-            for reference in decoded {
-                references.push(reference?);
+            for item in decoded {
+                let (reference, descriptor) = item?;
+                references.push(reference);
+                descriptors.extend(descriptor);
             }
             progress.inc(records.len() as u64);
         }
         if references.is_empty() {
             return Err(GalleryError::Empty(dataset.display().to_string()));
         }
-        Ok(Gallery { references })
+        Ok((Gallery { references }, descriptors))
     }
 
     pub fn len(&self) -> usize {
@@ -159,8 +182,13 @@ impl Gallery {
         self.references.is_empty()
     }
 
+    /// Where gallery frame `index` was taken (the origin for an index out of range).
+    pub fn position(&self, index: usize) -> MapPoint {
+        self.references.get(index).map_or(MapPoint::new(0.0, 0.0), |r| r.position)
+    }
+
     /// The reference nearest to `point` (the first one on ties) and its distance.
-    fn nearest(&self, point: MapPoint) -> Option<(usize, f64)> {
+    pub(crate) fn nearest(&self, point: MapPoint) -> Option<(usize, f64)> {
         self.references.iter().enumerate().map(|(i, r)| (i, r.position.distance_to(point))).reduce(|best, next| {
             if next.1 < best.1 {
                 next

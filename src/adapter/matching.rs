@@ -107,6 +107,20 @@ impl SearchRows {
         super::top_k(&scores, k)
     }
 
+    /// As [`SearchRows::ranked`], each index with its similarity.
+    pub fn ranked_with_scores(&self, query: &[f32], k: usize) -> Vec<(usize, f32)> {
+        let scores = self.scores(query);
+        super::top_k(&scores, k).into_iter().map(|i| (i, scores[i])).collect()
+    }
+
+    /// The similarity of every row to `query`, in row order (none for a query of another
+    /// width).
+    pub fn scores(&self, query: &[f32]) -> Vec<f32> {
+        let mut scores = Vec::with_capacity(self.rows);
+        self.each_score(query, |_, similarity| scores.push(similarity));
+        scores
+    }
+
     /// Calls `score(row, similarity)` for every row in order; nothing for a query of another
     /// width.
     fn each_score(&self, query: &[f32], mut score: impl FnMut(usize, f32)) {

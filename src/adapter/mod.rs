@@ -13,6 +13,7 @@
 pub mod builtin;
 pub mod candle;
 pub mod gallery;
+pub mod gallery_nav;
 pub mod homing;
 pub mod matching;
 pub mod onnx;

@@ -3,6 +3,7 @@
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
+use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{bail, Context as _, Result};
@@ -10,6 +11,7 @@ use clap::Args;
 
 use uavnav::adapter::builtin::{DeadReckoningFactory, OracleFactory};
 use uavnav::adapter::gallery::{Gallery, GalleryFixFactory, GalleryOptions};
+use uavnav::adapter::gallery_nav::{GalleryNavFactory, Localiser, NavOptions, FRAME_DISCS};
 use uavnav::adapter::homing::{HomingFactory, HomingOptions};
 use uavnav::adapter::matching::ReferenceMatcherFactory;
 use uavnav::adapter::onnx::engine::{locate_ort_library, RuntimeKind};
@@ -49,7 +51,7 @@ pub struct BenchArgs {
     /// only these; and the routes a model may be selected on without seeing the test routes)
     #[arg(long, default_value = "test", value_parser = parse_split)]
     routes: Split,
-    /// oracle, dead-reckoning, gallery-fix, matcher, retrieval, candle:DIR, onnx:FILE, or process:COMMAND
+    /// oracle, dead-reckoning, gallery-fix, gallery-nav, matcher, retrieval, candle:DIR, onnx:FILE, or process:COMMAND
     #[arg(long)]
     model: String,
     /// MobileNetV2 weights of the built-in matcher and retrieval models [default:
@@ -271,6 +273,7 @@ fn factory(args: &BenchArgs, world: &World, work_dir: &Path) -> Result<Box<dyn P
             eprintln!("gallery-fix: a gallery of {} unaugmented train frames", gallery.len());
             Box::new(GalleryFixFactory::new(gallery, GalleryOptions::default()))
         }
+        "gallery-nav" => Box::new(gallery_nav(args, world)?),
         model if model.starts_with("candle:") => {
             let dir = Path::new(&model["candle:".len()..]);
             uavnav::adapter::candle::open(dir, None)
@@ -305,11 +308,58 @@ fn factory(args: &BenchArgs, world: &World, work_dir: &Path) -> Result<Box<dyn P
                 })?)
             }
             None => bail!(
-                "unknown model {model:?}: expected oracle, dead-reckoning, gallery-fix, matcher, retrieval, candle:DIR, onnx:FILE or process:COMMAND"
+                "unknown model {model:?}: expected oracle, dead-reckoning, gallery-fix, gallery-nav, matcher, retrieval, candle:DIR, onnx:FILE or process:COMMAND"
             ),
         },
     };
     Ok(if args.homing { Box::new(HomingFactory::new(inner, HomingOptions::default())) } else { inner })
+}
+
+/// The folder of the feature cache that holds gallery-nav's descriptors (a new descriptor gets
+/// a new folder name).
+const DISC_CACHE: &str = "north-up-discs-v1";
+
+/// `gallery-nav`: the train split's gallery, each frame with the retrieval descriptors of its
+/// north-up discs.
+fn gallery_nav(args: &BenchArgs, world: &World) -> Result<GalleryNavFactory> {
+    let started = std::time::Instant::now();
+    let backbone = Arc::new(frozen_mobilenet_v2(&args.backbone_weights)?);
+    let (weights_sha256, _) = sha256_file(&args.backbone_weights)?;
+    // The descriptors are cached beside the retrieval gallery's features, by the frame's
+    // bytes and heading and the descriptor's version.
+    let cache_dir = args.cache.join(DISC_CACHE);
+    let cache = FeatureCache::open(&cache_dir, FRAME_DISCS * backbone.width(), &weights_sha256)?;
+    let describe = |encoded: &[u8], image: &image::RgbImage, heading: f64| {
+        let compute = || Localiser::describe_frame(&backbone, image, heading).map_err(|e| e.to_string());
+        cache.row_of(&[encoded, &heading.to_le_bytes()], compute).map(|(row, _)| row)
+    };
+    let progress = super::bar(0, "gallery");
+    let mut options = NavOptions::default();
+    // Registration needs overlap: keep frames about a quarter of the smallest footprint apart
+    // at most, at the mean frame spacing (every 4th at generalize's 300-500 m, every frame at
+    // the tests' 60-80 m).
+    let manifest = uavnav::dataset::manifest::Manifest::read(&args.dataset)?;
+    let footprint_m = world.camera.footprint_m(manifest.preset.altitude_m.min).0;
+    let spacing_m = (0.5 * (manifest.spacing_m.min + manifest.spacing_m.max)).max(1.0);
+    let every = (0.25 * footprint_m / spacing_m).floor().clamp(1.0, f64::from(options.tracking.every));
+    // Within 1..=every by the clamp.
+    #[allow(clippy::cast_possible_truncation)]
+    {
+        options.tracking.every = every as i32;
+    }
+    let (gallery, descriptors) =
+        Gallery::load_described(&args.dataset, &world.camera, options.tracking.every, Some(&describe), &progress)
+            .with_context(|| format!("gallery-nav: reading the train frames of {}", args.dataset.display()))?;
+    progress.finish_and_clear();
+    eprintln!(
+        "gallery-nav: a gallery of {} unaugmented train frames, described in {:.0} s",
+        gallery.len(),
+        started.elapsed().as_secs_f64()
+    );
+    let localiser = Localiser::new(Arc::new(gallery), &descriptors, backbone, options.localiser)
+        .map_err(anyhow::Error::msg)
+        .context("gallery-nav")?;
+    Ok(GalleryNavFactory::new(localiser, options))
 }
 
 fn frozen_mobilenet_v2(weights: &Path) -> Result<Frozen> {
@@ -447,9 +497,10 @@ pub fn run_bench(args: BenchArgs) -> Result<ExitCode> {
     }
     if !args.no_verify {
         // What the models read besides the routes: the classes (class centroids), and the
-        // frames for the retrieval and gallery-fix galleries. Each file is hashed once.
+        // frames for the retrieval, gallery-fix and gallery-nav galleries. Each file is hashed once.
         let mut files = vec![CLASSES_FILE.to_string()];
-        if (args.model == "retrieval" && args.gallery.is_none()) || args.model == "gallery-fix" || args.offline {
+        let galleries = ["gallery-fix", "gallery-nav"].contains(&args.model.as_str());
+        if (args.model == "retrieval" && args.gallery.is_none()) || galleries || args.offline {
             let parts = uavnav::dataset::frame_parts(&args.dataset)?;
             files.extend(parts.iter().filter_map(|p| p.file_name()).map(|n| n.to_string_lossy().into_owned()));
         }

@@ -91,6 +91,33 @@ impl FeatureCache {
         std::fs::rename(&partial, &path).map_err(fail)
     }
 
+    /// Whatever row `compute` makes of the inputs named by `key_parts` (their bytes, hashed
+    /// together): from the cache, or computed and stored; and whether it was cached.
+    ///
+    /// # Errors
+    /// `compute`'s; a row of another width; a cache write failure.
+    pub fn row_of(
+        &self,
+        key_parts: &[&[u8]],
+        compute: impl FnOnce() -> Result<Vec<f32>, String>,
+    ) -> Result<(Vec<f32>, bool), String> {
+        let mut hasher = Sha256::new();
+        for part in key_parts {
+            hasher.update((part.len() as u64).to_le_bytes());
+            hasher.update(part);
+        }
+        let key: String = hasher.finalize().iter().map(|b| format!("{b:02x}")).collect();
+        if let Some(row) = self.read(&key) {
+            return Ok((row, true));
+        }
+        let row = compute()?;
+        if row.len() != self.width {
+            return Err(format!("a row of {} values in a cache of rows of {}", row.len(), self.width));
+        }
+        self.write(&key, &row).map_err(|e| e.to_string())?;
+        Ok((row, false))
+    }
+
     /// The features of an encoded image: from the cache, or computed and stored.
     ///
     /// # Errors

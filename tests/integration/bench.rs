@@ -430,6 +430,46 @@ fn homing_finds_the_end_that_wind_pushed_dead_reckoning_off() {
     assert!(arrived(&plain) < 8, "{:?}", terminations(&plain));
 }
 
+#[test]
+fn gallery_nav_finds_its_start_and_the_end_frame_on_the_train_frames_and_arrives_on_the_paper_track() {
+    let dir = tempdir().unwrap();
+    let (dataset, _) = build_tiny(dir.path(), "d");
+    // Wind and fog: dead reckoning from a start it does not know would not arrive.
+    let scenario = dir.path().join("windy.toml");
+    std::fs::write(
+        &scenario,
+        "name = \"windy\"\nseed = 3\nstep_m = 30.0\narrival_m = 25.0\nmax_steps = 80\nstart_jitter_m = 25.0\n\
+         history_frames = 3\ncandidate_spacing_m = 50.0\n\n[[sets]]\nname = \"random_wind\"\nflights = 4\n\
+         wind = { kind = \"random\", max_m_per_step = 2.0 }\n\n[[sets]]\nname = \"fog\"\nflights = 2\n\
+         image = { effects = [\"fog\"] }\n",
+    )
+    .unwrap();
+    let cache = dir.path().join("cache");
+    let run = |out: &Path, threads: &str| {
+        let output = uavnav()
+            .args(["bench", "--dataset"])
+            .arg(&dataset)
+            .args(["--model", "gallery-nav", "--track", "paper", "--threads", threads, "--scenario"])
+            .arg(&scenario)
+            .arg("--cache")
+            .arg(&cache)
+            .arg("--out")
+            .arg(out)
+            .output()
+            .unwrap();
+        ok(output);
+        results(out)
+    };
+    let one = run(&dir.path().join("one"), "1");
+    // The second run reads the descriptors the first one cached, and flies the same tracks.
+    let two = run(&dir.path().join("two"), "2");
+    assert_eq!(one["model"], "gallery-nav");
+    assert_eq!(identity(one.clone()), identity(two));
+    let ended = terminations(&one);
+    let arrived = ended.iter().filter(|(_, t)| t == "arrived").count();
+    assert!(arrived >= 5, "{ended:?}");
+}
+
 /// A policy that checks what the paper track gives: no start, end, route or CRS, and
 /// dead-reckoned positions relative to the start; it flies east.
 const PAPER_TRACK: &str = r#"
