@@ -146,7 +146,8 @@ impl Gallery {
                         frame_id: record.frame_id,
                         reason,
                     };
-                    let picture = image::load_from_memory(images.value(i)).map_err(|e| refused(e.to_string()))?.to_rgb8();
+                    let picture =
+                        image::load_from_memory(images.value(i)).map_err(|e| refused(e.to_string()))?.to_rgb8();
                     let descriptor = match describe {
                         Some(describe) => describe(images.value(i), &picture, record.heading_deg).map_err(refused)?,
                         None => Vec::new(),
@@ -156,8 +157,12 @@ impl Gallery {
                     // The recorded altitude sets the frame's ground scale; the camera's width in
                     // pixels is the full frame's.
                     let metres_per_pixel = camera.footprint_m(record.altitude_m).0 / f64::from(w);
-                    let reference =
-                        Reference { position: record.position, heading_deg: record.heading_deg, metres_per_pixel, image };
+                    let reference = Reference {
+                        position: record.position,
+                        heading_deg: record.heading_deg,
+                        metres_per_pixel,
+                        image,
+                    };
                     Ok((reference, descriptor))
                 })
                 .collect();

@@ -25,11 +25,11 @@ use super::builtin::DeadReckoning;
 use super::gallery::{Gallery, GalleryOptions};
 use super::matching::{normalised, SearchRows};
 use super::{Answer, Briefing, Coordinates, Needs, Observation, Policy, PolicyError, PolicyFactory, SeenFrame, Track};
-use crate::route::Polyline;
 use crate::camera::registration::{EndTarget, HomingConfig};
 use crate::geo::MapPoint;
 use crate::models::backbone::Frozen;
 use crate::models::mobilenet_v2::ModelError;
+use crate::route::Polyline;
 
 /// ImageNet's mean colour, which the backbone's input normalisation maps to zero: the fill
 /// outside the disc, so that the corners weigh nothing.
@@ -332,7 +332,9 @@ impl Localiser {
             .end_candidates(end_frame)?
             .into_iter()
             .take(self.options.end_registered)
-            .filter_map(|(heading, reference)| self.register_end(reference, end_frame, heading, metres_per_pixel, config))
+            .filter_map(|(heading, reference)| {
+                self.register_end(reference, end_frame, heading, metres_per_pixel, config)
+            })
             .collect();
         found.sort_by(|a, b| b.score.total_cmp(&a.score));
         Ok(found)

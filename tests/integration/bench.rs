@@ -392,38 +392,50 @@ fn bad_benchmark_inputs_are_refused_naming_the_problem() {
     assert_eq!(before, std::fs::read(out.join("results.json")).unwrap());
 }
 
+/// Writes `dir/windy.toml`: the tiny dataset's scenario with seed `seed`, `windy` flights in
+/// `wind` (a TOML inline table) and two in fog.
+fn windy_scenario(dir: &Path, seed: u64, set: &str, windy: u32, wind: &str) -> PathBuf {
+    let scenario = dir.join("windy.toml");
+    let text = format!(
+        "name = \"windy\"\nseed = {seed}\nstep_m = 30.0\narrival_m = 25.0\nmax_steps = 80\nstart_jitter_m = 25.0\n\
+         history_frames = 3\ncandidate_spacing_m = 50.0\n\n[[sets]]\nname = \"{set}\"\nflights = {windy}\n\
+         wind = {wind}\n\n[[sets]]\nname = \"fog\"\nflights = 2\nimage = {{ effects = [\"fog\"] }}\n"
+    );
+    std::fs::write(&scenario, text).unwrap();
+    scenario
+}
+
+/// Flies `model` through `scenario` into `out` and returns its results.
+fn fly(dataset: &Path, model: &str, scenario: &Path, out: &Path, extra: &[&str]) -> Value {
+    let output = uavnav()
+        .args(["bench", "--dataset"])
+        .arg(dataset)
+        .args(["--model", model, "--scenario"])
+        .arg(scenario)
+        .arg("--out")
+        .arg(out)
+        .args(extra)
+        .output()
+        .unwrap();
+    ok(output);
+    results(out)
+}
+
+fn arrived(results: &Value) -> usize {
+    terminations(results).iter().filter(|(_, t)| t == "arrived").count()
+}
+
 #[test]
 fn homing_finds_the_end_that_wind_pushed_dead_reckoning_off() {
     let dir = tempdir().unwrap();
     let (dataset, _) = build_tiny(dir.path(), "d");
     // A one-way wind strong enough to carry dead reckoning past its search square.
-    let scenario = dir.path().join("windy.toml");
-    std::fs::write(
-        &scenario,
-        "name = \"windy\"\nseed = 5\nstep_m = 30.0\narrival_m = 25.0\nmax_steps = 80\nstart_jitter_m = 25.0\n\
-         history_frames = 3\ncandidate_spacing_m = 50.0\n\n[[sets]]\nname = \"one_way_wind\"\nflights = 6\n\
-         wind = { kind = \"one_way\", max_m_per_step = 2.0 }\n\n[[sets]]\nname = \"fog\"\nflights = 2\n\
-         image = { effects = [\"fog\"] }\n",
-    )
-    .unwrap();
-    let run = |out: &Path, extra: &[&str]| {
-        let output = uavnav()
-            .args(["bench", "--dataset"])
-            .arg(&dataset)
-            .args(["--model", "dead-reckoning", "--scenario"])
-            .arg(&scenario)
-            .arg("--out")
-            .arg(out)
-            .args(extra)
-            .output()
-            .unwrap();
-        ok(output);
-        results(out)
-    };
-    let arrived = |results: &Value| terminations(results).iter().filter(|(_, t)| t == "arrived").count();
-    let plain = run(&dir.path().join("plain"), &[]);
-    let one = run(&dir.path().join("one"), &["--homing", "--threads", "1"]);
-    let two = run(&dir.path().join("two"), &["--homing", "--threads", "2"]);
+    let wind = "{ kind = \"one_way\", max_m_per_step = 2.0 }";
+    let scenario = windy_scenario(dir.path(), 5, "one_way_wind", 6, wind);
+    let run = |name: &str, extra: &[&str]| fly(&dataset, "dead-reckoning", &scenario, &dir.path().join(name), extra);
+    let plain = run("plain", &[]);
+    let one = run("one", &["--homing", "--threads", "1"]);
+    let two = run("two", &["--homing", "--threads", "2"]);
     assert_eq!(one["model"], "dead-reckoning+homing");
     assert_eq!(identity(one.clone()), identity(two));
     assert_eq!(arrived(&one), 8, "{:?}", terminations(&one));
@@ -434,40 +446,20 @@ fn homing_finds_the_end_that_wind_pushed_dead_reckoning_off() {
 fn gallery_nav_finds_its_start_and_the_end_frame_on_the_train_frames_and_arrives_on_the_paper_track() {
     let dir = tempdir().unwrap();
     let (dataset, _) = build_tiny(dir.path(), "d");
-    // Wind and fog: dead reckoning from a start it does not know would not arrive.
-    let scenario = dir.path().join("windy.toml");
-    std::fs::write(
-        &scenario,
-        "name = \"windy\"\nseed = 3\nstep_m = 30.0\narrival_m = 25.0\nmax_steps = 80\nstart_jitter_m = 25.0\n\
-         history_frames = 3\ncandidate_spacing_m = 50.0\n\n[[sets]]\nname = \"random_wind\"\nflights = 4\n\
-         wind = { kind = \"random\", max_m_per_step = 2.0 }\n\n[[sets]]\nname = \"fog\"\nflights = 2\n\
-         image = { effects = [\"fog\"] }\n",
-    )
-    .unwrap();
+    // Wind and fog, and no start or end given.
+    let wind = "{ kind = \"random\", max_m_per_step = 2.0 }";
+    let scenario = windy_scenario(dir.path(), 3, "random_wind", 4, wind);
     let cache = dir.path().join("cache");
-    let run = |out: &Path, threads: &str| {
-        let output = uavnav()
-            .args(["bench", "--dataset"])
-            .arg(&dataset)
-            .args(["--model", "gallery-nav", "--track", "paper", "--threads", threads, "--scenario"])
-            .arg(&scenario)
-            .arg("--cache")
-            .arg(&cache)
-            .arg("--out")
-            .arg(out)
-            .output()
-            .unwrap();
-        ok(output);
-        results(out)
+    let run = |name: &str, threads: &str| {
+        let extra = ["--track", "paper", "--threads", threads, "--cache", cache.to_str().unwrap()];
+        fly(&dataset, "gallery-nav", &scenario, &dir.path().join(name), &extra)
     };
-    let one = run(&dir.path().join("one"), "1");
+    let one = run("one", "1");
     // The second run reads the descriptors the first one cached, and flies the same tracks.
-    let two = run(&dir.path().join("two"), "2");
+    let two = run("two", "2");
     assert_eq!(one["model"], "gallery-nav");
     assert_eq!(identity(one.clone()), identity(two));
-    let ended = terminations(&one);
-    let arrived = ended.iter().filter(|(_, t)| t == "arrived").count();
-    assert!(arrived >= 5, "{ended:?}");
+    assert!(arrived(&one) >= 5, "{:?}", terminations(&one));
 }
 
 /// A policy that checks what the paper track gives: no start, end, route or CRS, and
