@@ -33,7 +33,7 @@ use crate::route::Polyline;
 
 /// ImageNet's mean colour, which the backbone's input normalisation maps to zero: the fill
 /// outside the disc, so that the corners weigh nothing.
-const MEAN_RGB: [u8; 3] = [124, 116, 104];
+pub const MEAN_RGB: [u8; 3] = [124, 116, 104];
 
 /// The north-up disc of `image`, a view whose top faces `heading_deg` (counter-clockwise from
 /// east): a square of the image's shorter side with east to the right and north up, bilinear,
