@@ -187,6 +187,12 @@ impl Gallery {
         self.references.is_empty()
     }
 
+    /// Gallery frame `index` prepared for registering views on it.
+    pub(crate) fn target(&self, index: usize, config: HomingConfig) -> Option<EndTarget> {
+        let frame = self.references.get(index)?;
+        Some(EndTarget::new(&frame.image, frame.heading_deg, frame.metres_per_pixel, config))
+    }
+
     /// Where gallery frame `index` was taken (the origin for an index out of range).
     pub fn position(&self, index: usize) -> MapPoint {
         self.references.get(index).map_or(MapPoint::new(0.0, 0.0), |r| r.position)
@@ -229,7 +235,7 @@ impl PolicyFactory for GalleryFixFactory {
             gallery: Arc::clone(&self.gallery),
             options: self.options,
             flight: None,
-            targets: Vec::new(),
+            targets: TargetCache::default(),
         }))
     }
 }
@@ -237,6 +243,31 @@ impl PolicyFactory for GalleryFixFactory {
 /// Registration targets of the last few references used (a flight uses each for several
 /// steps in a row).
 const TARGETS_KEPT: usize = 4;
+
+/// The gallery frames a flight registered on last, prepared, most recent last.
+#[derive(Default)]
+pub(crate) struct TargetCache {
+    kept: Vec<(usize, f64, EndTarget)>,
+}
+
+impl TargetCache {
+    /// Gallery frame `index` prepared with `config`: kept from before (at the same cell
+    /// size), or prepared now in place of the least recently used. None for an index out of
+    /// range.
+    pub(crate) fn get(&mut self, gallery: &Gallery, index: usize, config: HomingConfig) -> Option<&EndTarget> {
+        if let Some(at) = self.kept.iter().position(|(i, cell, _)| *i == index && *cell == config.cell_m) {
+            let entry = self.kept.remove(at);
+            self.kept.push(entry);
+        } else {
+            let target = gallery.target(index, config)?;
+            if self.kept.len() >= TARGETS_KEPT {
+                self.kept.remove(0);
+            }
+            self.kept.push((index, config.cell_m, target));
+        }
+        self.kept.last().map(|(_, _, target)| target)
+    }
+}
 
 struct Flight {
     steer: DeadReckoning,
@@ -255,26 +286,7 @@ struct GalleryFix {
     gallery: Arc<Gallery>,
     options: GalleryOptions,
     flight: Option<Flight>,
-    targets: Vec<(usize, f64, EndTarget)>,
-}
-
-impl GalleryFix {
-    fn target(&mut self, index: usize, cell_m: f64) -> &EndTarget {
-        if let Some(at) = self.targets.iter().position(|(i, cell, _)| *i == index && *cell == cell_m) {
-            let entry = self.targets.remove(at);
-            self.targets.push(entry);
-        } else {
-            let reference = &self.gallery.references[index];
-            let config = HomingConfig { cell_m, ..self.options.registration };
-            let target = EndTarget::new(&reference.image, reference.heading_deg, reference.metres_per_pixel, config);
-            if self.targets.len() >= TARGETS_KEPT {
-                self.targets.remove(0);
-            }
-            self.targets.push((index, cell_m, target));
-        }
-        let last = self.targets.len() - 1;
-        &self.targets[last].2
-    }
+    targets: TargetCache,
 }
 
 impl Policy for GalleryFix {
@@ -321,8 +333,11 @@ impl Policy for GalleryFix {
             self.gallery.nearest(flight.estimate).filter(|(_, d)| *d <= options.max_gate_widths * flight.width_m);
         if let Some((index, _)) = near {
             let reference_position = self.gallery.references[index].position;
-            let fix =
-                self.target(index, flight.cell_m).locate(&current.image, current.heading_deg, flight.metres_per_pixel);
+            let config = HomingConfig { cell_m: flight.cell_m, ..options.registration };
+            let fix = self
+                .targets
+                .get(&self.gallery, index, config)
+                .and_then(|target| target.locate(&current.image, current.heading_deg, flight.metres_per_pixel));
             let seen = fix
                 .map(|fix| MapPoint::new(reference_position.x_m - fix.offset.0, reference_position.y_m - fix.offset.1));
             if let Some(seen) = seen.filter(|p| p.distance_to(flight.estimate) <= gate_m) {

@@ -22,7 +22,7 @@ use std::sync::Arc;
 use image::{Rgb, RgbImage};
 
 use super::builtin::DeadReckoning;
-use super::gallery::{Gallery, GalleryOptions};
+use super::gallery::{Gallery, GalleryOptions, TargetCache};
 use super::matching::{normalised, SearchRows};
 use super::{Answer, Briefing, Coordinates, Needs, Observation, Policy, PolicyError, PolicyFactory, SeenFrame, Track};
 use crate::camera::registration::{EndTarget, HomingConfig};
@@ -109,8 +109,6 @@ pub struct LocaliserOptions {
     pub candidates: usize,
     /// Headings tried for the end frame: this many, evenly round the circle.
     pub end_headings: usize,
-    /// End-frame candidates [`Localiser::sight_end`] registers.
-    pub end_registered: usize,
     /// Headings either side of a candidate's tried heading also registered, degrees apart.
     pub end_refine_deg: f64,
     pub end_refine_steps: usize,
@@ -118,13 +116,7 @@ pub struct LocaliserOptions {
 
 impl Default for LocaliserOptions {
     fn default() -> LocaliserOptions {
-        LocaliserOptions {
-            candidates: 8,
-            end_headings: 24,
-            end_registered: 24,
-            end_refine_deg: 5.0,
-            end_refine_steps: 1,
-        }
+        LocaliserOptions { candidates: 8, end_headings: 24, end_refine_deg: 5.0, end_refine_steps: 1 }
     }
 }
 
@@ -210,8 +202,7 @@ impl Localiser {
 
     /// Gallery frame `reference` prepared for registering views on it.
     pub fn target(&self, reference: usize, config: HomingConfig) -> Option<EndTarget> {
-        let frame = self.gallery.references.get(reference)?;
-        Some(EndTarget::new(&frame.image, frame.heading_deg, frame.metres_per_pixel, config))
+        self.gallery.target(reference, config)
     }
 
     /// Registers a view (facing `heading_deg`, `metres_per_pixel` at its assumed altitude)
@@ -315,30 +306,6 @@ impl Localiser {
             })
             .max_by(|a, b| a.score.total_cmp(&b.score))
     }
-
-    /// Where the end frame (at `metres_per_pixel`, facing a heading not given) was taken: the
-    /// first [`LocaliserOptions::end_registered`] of its candidates registered, the sightings
-    /// best score first.
-    ///
-    /// # Errors
-    /// The backbone's.
-    pub fn sight_end(
-        &self,
-        end_frame: &RgbImage,
-        metres_per_pixel: f64,
-        config: HomingConfig,
-    ) -> Result<Vec<Sighting>, ModelError> {
-        let mut found: Vec<Sighting> = self
-            .end_candidates(end_frame)?
-            .into_iter()
-            .take(self.options.end_registered)
-            .filter_map(|(heading, reference)| {
-                self.register_end(reference, end_frame, heading, metres_per_pixel, config)
-            })
-            .collect();
-        found.sort_by(|a, b| b.score.total_cmp(&a.score));
-        Ok(found)
-    }
 }
 
 /// How `gallery-nav` flies.
@@ -409,9 +376,6 @@ impl PolicyFactory for GalleryNavFactory {
     }
 }
 
-/// Prepared gallery frames a flight keeps for tracking.
-const TARGETS_KEPT: usize = 4;
-
 /// Where the end is, once found, and the end frame prepared for homing at its heading.
 struct Goal {
     sighting: Sighting,
@@ -446,9 +410,8 @@ struct Flight {
     /// The heading of the first view, and whether the end queue was put in order by it.
     first_heading: Option<f64>,
     queue_ordered: bool,
-    /// The gallery frames tracking registered on last, prepared (a flight uses each for
-    /// several steps in a row).
-    targets: Vec<(usize, EndTarget)>,
+    /// The gallery frames tracking registered on last, prepared.
+    targets: TargetCache,
 }
 
 impl Flight {
@@ -526,16 +489,7 @@ impl GalleryNav {
         else {
             return;
         };
-        if let Some(at) = flight.targets.iter().position(|(i, _)| *i == index) {
-            let entry = flight.targets.remove(at);
-            flight.targets.push(entry);
-        } else if let Some(target) = self.localiser.target(index, flight.config) {
-            if flight.targets.len() >= TARGETS_KEPT {
-                flight.targets.remove(0);
-            }
-            flight.targets.push((index, target));
-        }
-        let Some((_, target)) = flight.targets.last().filter(|(i, _)| *i == index) else { return };
+        let Some(target) = flight.targets.get(gallery, index, flight.config) else { return };
         let seen = self
             .localiser
             .register_on(index, target, &current.image, current.heading_deg, flight.metres_per_pixel)
@@ -602,7 +556,7 @@ impl Policy for GalleryNav {
             steer: None,
             first_heading: None,
             queue_ordered: false,
-            targets: Vec::new(),
+            targets: TargetCache::default(),
         };
         self.search_end(&mut flight, self.options.end_at_reset);
         self.flight = Some(flight);
