@@ -282,7 +282,8 @@ impl World {
             if let Some(p) = uncovered {
                 let b = theirs.bounds();
                 return Err(refuse(format!(
-                    "it does not cover test route {}: the view around ({:.0}, {:.0}) reaches {reach:.0} m beyond it,                      and the map spans x {:.0} to {:.0}, y {:.0} to {:.0}",
+                    "it does not cover test route {}: the view around ({:.0}, {:.0}) reaches {reach:.0} m beyond it, \
+                     and the map spans x {:.0} to {:.0}, y {:.0} to {:.0}",
                     route.route_id, p.x_m, p.y_m, b.min_x_m, b.max_x_m, b.min_y_m, b.max_y_m
                 )));
             }
