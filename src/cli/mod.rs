@@ -19,6 +19,8 @@ use uavnav::validate::{validate_with, ValidateOptions};
 mod bench;
 mod check;
 mod ingest;
+mod serve;
+mod submit;
 mod train;
 
 /// The default orthophoto, as `scripts/setup.sh` fetches it.
@@ -66,6 +68,10 @@ enum Command {
     Report(bench::ReportArgs),
     /// Check a submission (onnx:FILE or process:COMMAND) before sending it: exit 0 ready, 1 not
     Check(check::CheckArgs),
+    /// Host a challenge: a submission queue, evaluation workers and leaderboards over HTTP
+    Serve(serve::ServeArgs),
+    /// Send an ONNX model to a challenge server (`uavnav serve`)
+    Submit(submit::SubmitArgs),
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -497,6 +503,8 @@ pub fn run() -> ExitCode {
         Command::Bench(args) => bench::run_bench(args),
         Command::Report(args) => bench::run_report(args),
         Command::Check(args) => check::run_check(args),
+        Command::Serve(args) => serve::run_serve(args),
+        Command::Submit(args) => submit::run_submit(args),
     };
     match result {
         Ok(code) => code,

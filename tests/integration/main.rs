@@ -23,6 +23,7 @@ mod release;
 mod report_page;
 mod sandbox;
 mod scores;
+mod serve;
 mod slurm;
 mod split;
 mod train;

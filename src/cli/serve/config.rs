@@ -1,0 +1,173 @@
+//! `challenge.toml`: what a hosted challenge scores, where it keeps its state, and its limits.
+//!
+//! ```toml
+//! dataset = "out/quick"             # a built dataset; every phase flies its test routes
+//! state = "challenge"               # the database, submitted files and runs (made by `serve init`)
+//! address = "127.0.0.1:8080"        # loopback unless told otherwise
+//! workers = 1                       # evaluations at a time
+//! max_upload_mb = 64
+//!
+//! [[phases]]
+//! name = "dev"
+//! scenario = "quick"                # a built-in name or a scenario file
+//! per_day = 5                       # submissions per team in any 24 hours
+//! total = 50                        # submissions per team in the phase
+//!
+//! [[phases]]
+//! name = "test"
+//! scenario = "benchmark/scenarios/hidden.toml"
+//! hidden = true                     # rates only: no tracks of its routes are shown
+//! scores_open = false               # the host opens the scores (`scores_open = true`) later
+//! ```
+//!
+//! Relative paths are the config file's folder's.
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use serde::Deserialize;
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawConfig {
+    dataset: PathBuf,
+    state: PathBuf,
+    #[serde(default = "default_address")]
+    address: String,
+    #[serde(default = "default_workers")]
+    workers: usize,
+    #[serde(default = "default_upload_mb")]
+    max_upload_mb: u64,
+    /// Seconds an evaluation may run before it is stopped and failed.
+    #[serde(default = "default_eval_timeout")]
+    eval_timeout_s: u64,
+    phases: Vec<Phase>,
+}
+
+fn default_address() -> String {
+    "127.0.0.1:8080".into()
+}
+fn default_workers() -> usize {
+    1
+}
+fn default_upload_mb() -> u64 {
+    64
+}
+fn default_eval_timeout() -> u64 {
+    6 * 3600
+}
+
+/// One phase of the challenge: its scenario and its quotas.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Phase {
+    pub name: String,
+    pub scenario: String,
+    #[serde(default)]
+    pub hidden: bool,
+    #[serde(default = "default_true")]
+    pub scores_open: bool,
+    pub per_day: Option<u32>,
+    pub total: Option<u32>,
+}
+
+fn default_true() -> bool {
+    true
+}
+
+/// The checked config, paths resolved.
+#[derive(Debug, Clone)]
+pub struct Config {
+    pub path: PathBuf,
+    pub dataset: PathBuf,
+    pub state: PathBuf,
+    pub address: SocketAddr,
+    pub workers: usize,
+    pub max_upload_bytes: u64,
+    pub eval_timeout_s: u64,
+    pub phases: Vec<Phase>,
+}
+
+impl Config {
+    /// Reads and checks `path`.
+    ///
+    /// # Errors
+    /// An unreadable file, unknown or missing keys, or values out of range, each naming the
+    /// file and the key.
+    pub fn read(path: &Path) -> Result<Config> {
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("{}: cannot read the config", path.display()))?;
+        let raw: RawConfig =
+            toml::from_str(&text).with_context(|| format!("{}: not a challenge config", path.display()))?;
+        let base = path.parent().unwrap_or(Path::new("."));
+        let resolve = |p: &Path| if p.is_absolute() { p.to_path_buf() } else { base.join(p) };
+        let address: SocketAddr = raw
+            .address
+            .parse()
+            .with_context(|| format!("{}: address {:?} is not IP:PORT", path.display(), raw.address))?;
+        if raw.workers == 0 || raw.workers > 64 {
+            bail!("{}: workers = {}: expected 1 to 64", path.display(), raw.workers);
+        }
+        if raw.max_upload_mb == 0 || raw.max_upload_mb > 2048 {
+            bail!("{}: max_upload_mb = {}: expected 1 to 2048", path.display(), raw.max_upload_mb);
+        }
+        if raw.phases.is_empty() {
+            bail!("{}: no [[phases]]", path.display());
+        }
+        for (i, phase) in raw.phases.iter().enumerate() {
+            let valid = !phase.name.is_empty()
+                && phase.name.len() <= 32
+                && phase.name.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
+            if !valid {
+                bail!(
+                    "{}: phases[{i}].name {:?}: expected 1 to 32 letters, digits, - or _",
+                    path.display(),
+                    phase.name
+                );
+            }
+            if raw.phases[..i].iter().any(|p| p.name == phase.name) {
+                bail!("{}: phase {:?} is named twice", path.display(), phase.name);
+            }
+        }
+        let mut phases = raw.phases;
+        for phase in &mut phases {
+            // A scenario file is the config's folder's; a built-in name stays a name.
+            let candidate = resolve(Path::new(&phase.scenario));
+            if phase.scenario.ends_with(".toml") {
+                phase.scenario = candidate.display().to_string();
+            }
+            uavnav::sim::scenario::Scenario::load(&phase.scenario).with_context(|| {
+                format!("{}: phase {:?}: scenario {:?}", path.display(), phase.name, phase.scenario)
+            })?;
+        }
+        Ok(Config {
+            path: path.to_path_buf(),
+            dataset: resolve(&raw.dataset),
+            state: resolve(&raw.state),
+            address,
+            workers: raw.workers,
+            max_upload_bytes: raw.max_upload_mb * 1024 * 1024,
+            eval_timeout_s: raw.eval_timeout_s,
+            phases,
+        })
+    }
+
+    pub fn phase(&self, name: &str) -> Option<&Phase> {
+        self.phases.iter().find(|p| p.name == name)
+    }
+
+    pub fn database(&self) -> PathBuf {
+        self.state.join("challenge.sqlite")
+    }
+    /// Submitted files, by sha256, outside anything the server serves.
+    pub fn blobs(&self) -> PathBuf {
+        self.state.join("submissions")
+    }
+    pub fn runs(&self) -> PathBuf {
+        self.state.join("runs")
+    }
+    pub fn boards(&self) -> PathBuf {
+        self.state.join("leaderboards")
+    }
+}

@@ -1,0 +1,384 @@
+//! `uavnav serve` and `uavnav submit` over loopback: a submission scored as the CLI scores it,
+//! the API's refusals (each storing nothing), quotas, a hidden phase, a server killed with
+//! `kill -9` mid-run, databases that must be refused, and many clients at once.
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Stdio};
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+use tempfile::{tempdir, TempDir};
+
+use crate::bench::{bench, ok, results, uavnav};
+use crate::{build_tiny, fixture};
+
+fn angle_model() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/fixtures/onnx/angle_tiny.onnx")
+}
+
+/// A challenge over the tiny dataset: an open `dev` phase and a hidden `test` one.
+struct Challenge {
+    dir: TempDir,
+    config: PathBuf,
+    port: u16,
+    server: Option<Child>,
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+impl Challenge {
+    fn new(per_day: u32, workers: usize) -> Challenge {
+        let dir = tempdir().unwrap();
+        let (dataset, _) = build_tiny(dir.path(), "tiny");
+        let port = free_port();
+        let config = dir.path().join("challenge.toml");
+        let scenario = fixture("tiny_scenario.toml");
+        std::fs::write(
+            &config,
+            format!(
+                "dataset = {dataset:?}\nstate = \"state\"\naddress = \"127.0.0.1:{port}\"\nworkers = {workers}\n\
+                 max_upload_mb = 1\n\n[[phases]]\nname = \"dev\"\nscenario = {scenario:?}\nper_day = {per_day}\n\n\
+                 [[phases]]\nname = \"test\"\nscenario = {scenario:?}\nhidden = true\nscores_open = false\n"
+            ),
+        )
+        .unwrap();
+        ok(uavnav().args(["serve", "init", "--config"]).arg(&config).output().unwrap());
+        Challenge { dir, config, port, server: None }
+    }
+
+    fn team(&self, name: &str) -> String {
+        ok(uavnav().args(["serve", "team", "add", name, "--config"]).arg(&self.config).output().unwrap())
+            .trim()
+            .to_string()
+    }
+
+    fn start(&mut self) {
+        let mut child = uavnav()
+            .args(["serve", "--config"])
+            .arg(&self.config)
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
+        let first = lines.next().unwrap().unwrap();
+        assert!(first.starts_with("serving"), "{first}");
+        // Keep reading its log so that it never blocks on a full pipe.
+        std::thread::spawn(move || for _ in lines {});
+        self.server = Some(child);
+    }
+
+    fn kill(&mut self) {
+        if let Some(mut child) = self.server.take() {
+            child.kill().unwrap();
+            child.wait().unwrap();
+        }
+    }
+
+    fn url(&self, path: &str) -> String {
+        format!("http://127.0.0.1:{}{path}", self.port)
+    }
+
+    fn state(&self) -> PathBuf {
+        self.dir.path().join("state")
+    }
+
+    fn submit(&self, token: &str, phase: &str, file: &Path, wait: bool) -> std::process::Output {
+        let mut command = uavnav();
+        command.args(["submit", "--server", &self.url(""), "--token", token, "--phase", phase]);
+        if wait {
+            command.arg("--wait");
+        }
+        command.arg(file).output().unwrap()
+    }
+
+    /// The status of a submission as its team sees it, once it is scored or failed.
+    fn finished(&self, token: &str, id: i64) -> Value {
+        let started = Instant::now();
+        loop {
+            let (status, body) = get(&self.url(&format!("/api/submissions/{id}")), Some(token));
+            assert_eq!(status, 200, "{body}");
+            if body["status"] == "scored" || body["status"] == "failed" {
+                return body;
+            }
+            assert!(started.elapsed() < Duration::from_secs(300), "submission {id} never finished: {body}");
+            std::thread::sleep(Duration::from_millis(200));
+        }
+    }
+}
+
+impl Drop for Challenge {
+    fn drop(&mut self) {
+        self.kill();
+    }
+}
+
+fn agent() -> ureq::Agent {
+    ureq::Agent::config_builder().http_status_as_error(false).build().into()
+}
+
+fn read(mut response: ureq::http::Response<ureq::Body>) -> (u16, Value) {
+    let status = response.status().as_u16();
+    let text = response.body_mut().read_to_string().unwrap_or_default();
+    (status, serde_json::from_str(&text).unwrap_or(Value::String(text)))
+}
+
+fn get(url: &str, token: Option<&str>) -> (u16, Value) {
+    let mut request = agent().get(url);
+    if let Some(token) = token {
+        request = request.header("Authorization", format!("Bearer {token}"));
+    }
+    read(request.call().unwrap())
+}
+
+/// A multipart body of `fields` and one file.
+fn multipart(fields: &[(&str, &str)], file_name: &str, bytes: &[u8]) -> (String, Vec<u8>) {
+    let boundary = "test-boundary-7f3a";
+    let mut body = Vec::new();
+    for (name, value) in fields {
+        body.extend_from_slice(
+            format!("--{boundary}\r\nContent-Disposition: form-data; name=\"{name}\"\r\n\r\n{value}\r\n").as_bytes(),
+        );
+    }
+    body.extend_from_slice(
+        format!("--{boundary}\r\nContent-Disposition: form-data; name=\"file\"; filename=\"{file_name}\"\r\n\r\n")
+            .as_bytes(),
+    );
+    body.extend_from_slice(bytes);
+    body.extend_from_slice(format!("\r\n--{boundary}--\r\n").as_bytes());
+    (format!("multipart/form-data; boundary={boundary}"), body)
+}
+
+fn post(url: &str, token: Option<&str>, content_type: &str, body: &[u8]) -> (u16, Value) {
+    let mut request = agent().post(url).header("Content-Type", content_type);
+    if let Some(token) = token {
+        request = request.header("Authorization", format!("Bearer {token}"));
+    }
+    read(request.send(body).unwrap())
+}
+
+fn stored_files(state: &Path) -> Vec<String> {
+    let mut names: Vec<String> = std::fs::read_dir(state.join("submissions"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    names.sort();
+    names
+}
+
+fn flights_without_timing(run: &Path) -> Vec<Value> {
+    let mut flights = results(run)["flights"].as_array().unwrap().clone();
+    for f in &mut flights {
+        f.as_object_mut().unwrap().remove("latencies_ms");
+    }
+    flights.sort_by_key(|f| f["flight_id"].as_i64());
+    flights
+}
+
+#[test]
+fn a_submission_is_scored_as_bench_scores_it_and_leads_its_phase() {
+    let mut challenge = Challenge::new(2, 1);
+    let token = challenge.team("Team A");
+    challenge.start();
+    let out = challenge.submit(&token, "dev", &angle_model(), true);
+    let stdout = ok(out);
+    assert!(stdout.contains("scored: SR@25"), "{stdout}");
+    let status = challenge.finished(&token, 1);
+    assert_eq!(status["family"], "angle");
+    // The same file flown by the CLI: the same flights.
+    let cli = challenge.dir.path().join("cli");
+    let dataset = challenge.dir.path().join("tiny");
+    ok(bench(&dataset, &format!("onnx:{}", angle_model().display()), &cli, &[]));
+    let served = challenge.state().join("runs/1");
+    assert_eq!(flights_without_timing(&served), flights_without_timing(&cli));
+    let (code, board) = get(&challenge.url("/api/leaderboard/dev"), None);
+    assert_eq!(code, 200);
+    assert_eq!(board["entries"][0]["team"], "Team A");
+    assert_eq!(board["entries"][0]["scores"]["ideal"]["sr25"], status["sr25_ideal"]);
+    // The board's page and the report behind it (made after the score, so wait for it).
+    let page = agent().get(challenge.url("/leaderboard/dev")).call().unwrap().into_body().read_to_string().unwrap();
+    assert!(page.contains("Team A") && page.contains("#1"), "{page}");
+    let started = Instant::now();
+    while !challenge.state().join("leaderboards/dev/index.html").is_file() {
+        assert!(started.elapsed() < Duration::from_secs(60), "no report page");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let (code, _) = get(&challenge.url("/leaderboard/dev/report/index.html"), None);
+    assert_eq!(code, 200);
+    let (code, _) = get(&challenge.url("/leaderboard/dev/report/../../challenge.toml"), None);
+    assert_ne!(code, 200, "a path out of the report");
+    // The quota: two a day. The second is taken, the third refused with when it may come.
+    ok(challenge.submit(&token, "dev", &angle_model(), false));
+    let refused = challenge.submit(&token, "dev", &angle_model(), false);
+    assert_eq!(refused.status.code(), Some(2));
+    let text = String::from_utf8_lossy(&refused.stderr);
+    assert!(text.contains("429") && text.contains("the next is allowed at"), "{text}");
+    // One file, stored once by its sha256.
+    assert_eq!(stored_files(&challenge.state()).len(), 1);
+}
+
+#[test]
+fn the_api_refuses_bad_requests_and_stores_nothing_of_them() {
+    let mut challenge = Challenge::new(50, 1);
+    let a = challenge.team("Team A");
+    let b = challenge.team("Team B");
+    challenge.start();
+    let url = challenge.url("/api/submissions");
+    let model = std::fs::read(angle_model()).unwrap();
+    let (kind, body) = multipart(&[("phase", "dev")], "model.onnx", &model);
+    let wrong = format!("{}.{}", a.split('.').next().unwrap(), "0".repeat(64));
+    let cases: Vec<(&str, u16, (u16, Value))> = vec![
+        ("no token", 401, post(&url, None, &kind, &body)),
+        ("a wrong token", 401, post(&url, Some(&wrong), &kind, &body)),
+        ("a file that is no model", 422, {
+            let (k, junk) = multipart(&[("phase", "dev")], "junk.onnx", b"this is not a protobuf model at all");
+            post(&url, Some(&a), &k, &junk)
+        }),
+        ("an oversized file", 413, {
+            let (k, big) = multipart(&[("phase", "dev")], "big.onnx", &vec![7u8; 1_200_000]);
+            post(&url, Some(&a), &k, &big)
+        }),
+        ("a path in the file name", 400, {
+            let (k, pathy) = multipart(&[("phase", "dev")], "../../escape.onnx", &model);
+            post(&url, Some(&a), &k, &pathy)
+        }),
+        ("a broken multipart body", 400, {
+            let cut = &body[..body.len() / 2];
+            post(&url, Some(&a), &kind, cut)
+        }),
+        ("an unknown phase", 400, {
+            let (k, other) = multipart(&[("phase", "final")], "model.onnx", &model);
+            post(&url, Some(&a), &k, &other)
+        }),
+    ];
+    for (what, expected, (status, answer)) in &cases {
+        assert_eq!(status, expected, "{what}: {answer}");
+        assert!(answer["error"].as_str().is_some_and(|e| !e.is_empty()), "{what}: {answer}");
+    }
+    assert!(stored_files(&challenge.state()).is_empty(), "{:?}", stored_files(&challenge.state()));
+    // A good one, then another team may not see it, and it looks missing to them.
+    let (status, queued) = post(&url, Some(&a), &kind, &body);
+    assert_eq!(status, 202, "{queued}");
+    let id = queued["id"].as_i64().unwrap();
+    let (status, other) = get(&challenge.url(&format!("/api/submissions/{id}")), Some(&b));
+    assert_eq!(status, 404);
+    assert!(!other.to_string().contains("sha256"), "{other}");
+    let (status, mine) = get(&challenge.url("/api/submissions"), Some(&b));
+    assert_eq!((status, mine.as_array().map(Vec::len)), (200, Some(0)));
+    let (status, _) = get(&challenge.url(&format!("/api/submissions/{id}")), None);
+    assert_eq!(status, 401);
+    challenge.finished(&a, id);
+    assert_eq!(stored_files(&challenge.state()).len(), 1);
+}
+
+#[test]
+fn a_hidden_phase_shows_no_scores_until_opened_and_never_its_tracks() {
+    let mut challenge = Challenge::new(5, 1);
+    let token = challenge.team("Team A");
+    challenge.start();
+    let stdout = ok(challenge.submit(&token, "test", &angle_model(), true));
+    assert!(stdout.contains("hidden"), "{stdout}");
+    let status = challenge.finished(&token, 1);
+    assert_eq!((status["sr25_ideal"].clone(), status["scores_hidden"].clone()), (Value::Null, Value::Bool(true)));
+    let (_, board) = get(&challenge.url("/api/leaderboard/test"), None);
+    assert_eq!(board["entries"].as_array().map(Vec::len), Some(0));
+    let (code, _) = get(&challenge.url("/leaderboard/test/report/index.html"), None);
+    assert_eq!(code, 404);
+    assert!(!challenge.state().join("leaderboards/test").exists(), "no report of a hidden phase is made");
+}
+
+#[test]
+fn a_server_killed_mid_run_resumes_it_and_scores_what_bench_scores() {
+    let mut challenge = Challenge::new(5, 1);
+    let token = challenge.team("Team A");
+    challenge.start();
+    ok(challenge.submit(&token, "dev", &angle_model(), false));
+    // Wait until some flights are journaled, then kill -9.
+    let journal = challenge.state().join("runs/.1.staging/journal.jsonl");
+    let started = Instant::now();
+    while std::fs::read_to_string(&journal).map_or(0, |t| t.lines().count()) < 3 {
+        assert!(started.elapsed() < Duration::from_secs(120), "the run never started");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    challenge.kill();
+    // Its evaluation died with it: the journal stops growing.
+    std::thread::sleep(Duration::from_millis(300));
+    let lines = std::fs::read_to_string(&journal).unwrap().lines().count();
+    std::thread::sleep(Duration::from_secs(2));
+    assert_eq!(std::fs::read_to_string(&journal).unwrap().lines().count(), lines, "the evaluation outlived the server");
+    challenge.start();
+    let status = challenge.finished(&token, 1);
+    assert_eq!((status["status"].as_str(), status["attempts"].as_i64()), (Some("scored"), Some(2)), "{status}");
+    let served = challenge.state().join("runs/1");
+    assert!(results(&served)["timing"]["resumed_flights"].as_u64().unwrap() > 0);
+    let cli = challenge.dir.path().join("cli");
+    ok(bench(&challenge.dir.path().join("tiny"), &format!("onnx:{}", angle_model().display()), &cli, &[]));
+    assert_eq!(flights_without_timing(&served), flights_without_timing(&cli));
+    let integrity = ok(uavnav().args(["serve", "status", "--config"]).arg(&challenge.config).output().unwrap());
+    assert!(integrity.contains("integrity_check\tok"), "{integrity}");
+}
+
+#[test]
+fn a_missing_or_corrupt_database_is_refused_and_kept() {
+    let challenge = Challenge::new(5, 1);
+    let database = challenge.state().join("challenge.sqlite");
+    std::fs::remove_file(&database).unwrap();
+    let out = uavnav().args(["serve", "--config"]).arg(&challenge.config).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no database"));
+    assert!(!database.exists(), "a missing database is not made again");
+    std::fs::write(&database, b"someone's notes, not a database").unwrap();
+    for args in [&["serve"][..], &["serve", "init"], &["serve", "team", "add", "x"]] {
+        let out = uavnav().args(args).arg("--config").arg(&challenge.config).output().unwrap();
+        assert_eq!(out.status.code(), Some(2), "{args:?}");
+        let text = String::from_utf8_lossy(&out.stderr);
+        assert!(text.contains("challenge.sqlite"), "{args:?}: {text}");
+    }
+    assert_eq!(std::fs::read(&database).unwrap(), b"someone's notes, not a database");
+}
+
+#[test]
+fn many_clients_at_once_lose_nothing_and_score_nothing_twice() {
+    // 10 teams each send 5 submissions at once; the quota takes 1 per team and refuses the rest.
+    let mut challenge = Challenge::new(1, 2);
+    let tokens: Vec<String> = (0..10).map(|i| challenge.team(&format!("team {i}"))).collect();
+    challenge.start();
+    let url = challenge.url("/api/submissions");
+    let model = std::fs::read(angle_model()).unwrap();
+    let started = Instant::now();
+    let answers: Vec<(u16, Value)> = std::thread::scope(|scope| {
+        let handles: Vec<_> = tokens
+            .iter()
+            .map(|token| {
+                let (url, model) = (&url, &model);
+                scope.spawn(move || {
+                    (0..5)
+                        .map(|_| {
+                            let (kind, body) = multipart(&[("phase", "dev")], "m.onnx", model);
+                            post(url, Some(token), &kind, &body)
+                        })
+                        .collect::<Vec<_>>()
+                })
+            })
+            .collect();
+        handles.into_iter().flat_map(|h| h.join().unwrap()).collect()
+    });
+    let accepted: Vec<i64> =
+        answers.iter().filter(|(s, _)| *s == 202).map(|(_, v)| v["id"].as_i64().unwrap()).collect();
+    let refused = answers.iter().filter(|(s, _)| *s == 429).count();
+    assert_eq!((accepted.len(), refused), (10, 40), "{answers:?}");
+    // Every accepted one ends scored, once.
+    for token in &tokens {
+        let (_, mine) = get(&challenge.url("/api/submissions"), Some(token));
+        for s in mine.as_array().unwrap() {
+            let done = challenge.finished(token, s["id"].as_i64().unwrap());
+            assert_eq!((done["status"].as_str(), done["attempts"].as_i64()), (Some("scored"), Some(1)), "{done}");
+        }
+    }
+    assert!(started.elapsed() < Duration::from_secs(400));
+    let status = ok(uavnav().args(["serve", "status", "--config"]).arg(&challenge.config).output().unwrap());
+    assert!(status.contains("scored\t10") && status.contains("integrity_check\tok"), "{status}");
+}
