@@ -122,17 +122,22 @@ def with_interval(r):
     return f"{value:.1f}% [{ci[0]:.1f}, {ci[1]:.1f}]" if ci else f"{value:.1f}%"
 
 
-def main(prefix, commit=None):
-    every = sorted(glob.glob(f"{prefix}-s*.md"), key=seed_of)
+def one_commit(every, commit, what):
+    """The pages of one commit: that of the newest page (by its date line), or the one `commit`
+    names (a prefix is enough). Returns the full commit, those pages and the others."""
     if not every:
-        sys.exit(f"{prefix}-s*.md: no per-seed page")
+        sys.exit(f"{what}: no per-seed page")
     if commit is None:
         commit = header(max(every, key=lambda p: header(p, "date")), "commit")
     paths = [p for p in every if header(p, "commit").startswith(commit)]
-    left_out = [p for p in every if p not in paths]
     if not paths:
-        sys.exit(f"{prefix}-s*.md: no page of commit {commit}")
-    commit = header(paths[0], "commit")
+        sys.exit(f"{what}: no page of commit {commit}")
+    return header(paths[0], "commit"), paths, [p for p in every if p not in paths]
+
+
+def main(prefix, commit=None):
+    every = sorted(glob.glob(f"{prefix}-s*.md"), key=seed_of)
+    commit, paths, left_out = one_commit(every, commit, f"{prefix}-s*.md")
     pages = [page(p) for p in paths]
     print(f"From the pages of commit `{commit}` only.", end="")
     if left_out:

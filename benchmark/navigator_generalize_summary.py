@@ -16,7 +16,7 @@ import statistics
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from dagger_seeds import header, rate, seed_of, tables  # noqa: E402
+from dagger_seeds import header, one_commit, rate, seed_of, tables  # noqa: E402
 
 # The targets: gallery-nav alone on the paper track, mean of three scenario seeds.
 TARGET_IDEAL, TARGET_DISTURBED, MOONSHOT, SEEDS = 60.0, 45.0, 90.0, 3
@@ -39,15 +39,7 @@ def main(argv):
     if "--commit" in argv:
         commit = argv[argv.index("--commit") + 1]
     pages = sorted(glob.glob(os.path.join(folder, "navigator-generalize-*-s*.md")))
-    if not pages:
-        sys.exit(f"{folder}: no navigator-generalize-*-sS.md pages")
-    if commit is None:
-        commit = header(max(pages, key=lambda p: header(p, "date")), "commit")
-    kept = [p for p in pages if header(p, "commit").startswith(commit)]
-    left = [p for p in pages if p not in kept]
-    if not kept:
-        sys.exit(f"{folder}: no page of commit {commit}")
-    commit = header(kept[0], "commit")
+    commit, kept, left = one_commit(pages, commit, os.path.join(folder, "navigator-generalize-*-sS.md"))
     part = lambda name: sorted((p for p in kept if re.search(rf"-{name}-s\d+\.md$", p)), key=seed_of)  # noqa: E731
 
     out = [f"Made from the pages of commit `{commit}` only:"]

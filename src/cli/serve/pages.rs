@@ -3,21 +3,7 @@
 use super::config::{Config, Phase};
 use super::store::Submission;
 use super::worker::Scores;
-
-pub fn escape(text: &str) -> String {
-    let mut out = String::with_capacity(text.len());
-    for c in text.chars() {
-        match c {
-            '&' => out.push_str("&amp;"),
-            '<' => out.push_str("&lt;"),
-            '>' => out.push_str("&gt;"),
-            '"' => out.push_str("&quot;"),
-            '\'' => out.push_str("&#39;"),
-            _ => out.push(c),
-        }
-    }
-    out
-}
+use uavnav::report::html::escape;
 
 /// Seconds since 1970 as `YYYY-MM-DD HH:MM UTC`.
 pub fn utc(seconds: i64) -> String {
@@ -166,7 +152,38 @@ mod tests {
     }
 
     #[test]
-    fn values_are_escaped() {
-        assert_eq!(escape("<script>\"&'"), "&lt;script&gt;&quot;&amp;&#39;");
+    fn a_team_name_is_escaped_on_the_board() {
+        let phase = Phase {
+            name: "dev".into(),
+            scenario: "quick".into(),
+            hidden: false,
+            scores_open: true,
+            per_day: None,
+            total: None,
+        };
+        let rate = super::super::worker::Rate { flights: 4, sr25: 0.5, lo: Some(0.25), hi: Some(0.75) };
+        let scores = Scores { ideal: rate.clone(), disturbed: rate };
+        let submission = Submission {
+            id: 7,
+            team_id: 1,
+            team: "<script>alert(1)</script>".into(),
+            phase: "dev".into(),
+            sha256: String::new(),
+            file_name: "m.onnx".into(),
+            bytes: 1,
+            family: "angle".into(),
+            status: super::super::store::Status::Scored,
+            reason: None,
+            created_s: 0,
+            started_s: None,
+            finished_s: None,
+            attempts: 1,
+            sr25_ideal: Some(0.5),
+            sr25_disturbed: Some(0.5),
+            scores: None,
+        };
+        let page = board(&phase, &[(submission, scores)], false);
+        assert!(page.contains("&lt;script&gt;alert(1)&lt;/script&gt;") && !page.contains("<script>"), "{page}");
+        assert!(page.contains("50.0 % [25.0, 75.0]"), "{page}");
     }
 }
