@@ -342,29 +342,27 @@ fn a_missing_or_corrupt_database_is_refused_and_kept() {
 
 #[test]
 fn many_clients_at_once_lose_nothing_and_score_nothing_twice() {
-    // 10 teams each send 5 submissions at once; the quota takes 1 per team and refuses the rest.
+    // 10 teams send 5 submissions each, all 50 at once; the quota takes 1 per team and refuses the rest.
     let mut challenge = Challenge::new(1, 2);
     let tokens: Vec<String> = (0..10).map(|i| challenge.team(&format!("team {i}"))).collect();
     challenge.start();
     let url = challenge.url("/api/submissions");
     let model = std::fs::read(angle_model()).unwrap();
     let started = Instant::now();
+    // Every submission in its own thread, so that a team's five race each other for its quota.
     let answers: Vec<(u16, Value)> = std::thread::scope(|scope| {
         let handles: Vec<_> = tokens
             .iter()
+            .flat_map(|token| std::iter::repeat_n(token, 5))
             .map(|token| {
                 let (url, model) = (&url, &model);
                 scope.spawn(move || {
-                    (0..5)
-                        .map(|_| {
-                            let (kind, body) = multipart(&[("phase", "dev")], "m.onnx", model);
-                            post(url, Some(token), &kind, &body)
-                        })
-                        .collect::<Vec<_>>()
+                    let (kind, body) = multipart(&[("phase", "dev")], "m.onnx", model);
+                    post(url, Some(token), &kind, &body)
                 })
             })
             .collect();
-        handles.into_iter().flat_map(|h| h.join().unwrap()).collect()
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
     });
     let accepted: Vec<i64> =
         answers.iter().filter(|(s, _)| *s == 202).map(|(_, v)| v["id"].as_i64().unwrap()).collect();

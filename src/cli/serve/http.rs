@@ -14,7 +14,7 @@ use tokio::io::AsyncWriteExt;
 
 use super::board;
 use super::pages;
-use super::store::{now_s, NewSubmission, Status, Submission, Team};
+use super::store::{now_s, NewSubmission, Status, Store, Submission, Team};
 use super::worker::{blob_path, progress, Shared};
 
 pub const TOKEN_COOKIE: &str = "uavnav_token";
@@ -185,9 +185,9 @@ fn contract_family(shared: &Shared, path: &std::path::Path, file_name: &str) -> 
     Ok(found.output.family().to_string())
 }
 
-fn quota(shared: &Shared, team: &Team, phase: &super::config::Phase) -> Result<(), Refusal> {
+fn quota(store: &Store, team: &Team, phase: &super::config::Phase) -> Result<(), Refusal> {
     let now = now_s();
-    let (recent, total) = shared.store().quota_use(team.id, &phase.name, now - 86_400).map_err(internal)?;
+    let (recent, total) = store.quota_use(team.id, &phase.name, now - 86_400).map_err(internal)?;
     if let Some(limit) = phase.total {
         if total >= limit {
             return Err(Refusal(
@@ -252,9 +252,13 @@ async fn accept(shared: &Shared, headers: &HeaderMap, multipart: Multipart) -> R
     })?;
     let (file_name, temp, bytes, sha256) =
         upload.file.ok_or_else(|| Refusal(StatusCode::BAD_REQUEST, "no file field".into()))?;
-    quota(shared, &team, &phase)?;
+    // Refused early when the quota is used up, and checked again as the submission is added.
+    quota(&shared.store(), &team, &phase)?;
     let family = contract_family(shared, &temp, &file_name)?;
     let blob = blob_path(&shared.config, &sha256);
+    // One request at a time from here: the quota and the insert see the same submissions.
+    let store = shared.store();
+    quota(&store, &team, &phase)?;
     if blob.is_file() {
         // The same bytes were sent before: stored once.
         let _ = std::fs::remove_file(&temp);
@@ -270,7 +274,7 @@ async fn accept(shared: &Shared, headers: &HeaderMap, multipart: Multipart) -> R
         bytes,
         family: &family,
     };
-    let id = shared.store().add_submission(&new).map_err(internal)?;
+    let id = store.add_submission(&new).map_err(internal)?;
     Ok((id, via_form, token.unwrap_or_default()))
 }
 
