@@ -32,6 +32,11 @@ def table_with(path, first_cell, column=None):
     sys.exit(f"{path}: no table headed {first_cell!r}" + (f" with {column!r}" if column else ""))
 
 
+def markdown(head, rows):
+    """A table's lines again, as tables() read it."""
+    return ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)] + ["| " + " | ".join(r) + " |" for r in rows]
+
+
 def main(argv):
     if not argv or argv[0].startswith("-"):
         sys.exit(__doc__)
@@ -99,12 +104,10 @@ def main(argv):
     for p in part("references"):
         out += ["", f"## The references beside it, scenario seed {seed_of(p)}", ""]
         head, rows = table_with(p, "Model", "SR@25 w/o")
-        out += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-        out += ["| " + " | ".join(r) + " |" for r in rows]
+        out += markdown(head, rows)
         out += ["", "gallery-nav minus each, paired flight by flight:", ""]
         head, rows = table_with(p, "gallery-nav minus")
-        out += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-        out += ["| " + " | ".join(r) + " |" for r in rows]
+        out += markdown(head, rows)
     if not part("references"):
         out += ["", "## The references", "", "No references page of this commit."]
 
@@ -115,8 +118,7 @@ def main(argv):
         out.append("No nd page of this commit.")
     for p in nd:
         head, rows = table_with(p, "Set", "2015 - 2010")
-        out += [f"Scenario seed {seed_of(p)}:", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-        out += ["| " + " | ".join(r) + " |" for r in rows]
+        out += [f"Scenario seed {seed_of(p)}:", ""] + markdown(head, rows)
         ideal = next((r for r in rows if r[0] == "w/o"), None)
         if ideal:
             drop = float(ideal[head.index("2015 - 2010")])

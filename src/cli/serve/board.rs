@@ -8,16 +8,13 @@ use std::process::{Command, Stdio};
 
 use anyhow::{bail, Context, Result};
 
-use super::store::{Status, Submission};
+use super::store::Submission;
 use super::worker::{run_dir, Scores, Shared};
 
 /// The ranked entries: the best submission of each team, best first.
 pub fn entries(shared: &Shared, phase: &str) -> Result<Vec<(Submission, Scores)>> {
     let mut best: Vec<(Submission, Scores)> = Vec::new();
-    for s in shared.store().submissions(None)? {
-        if s.phase != phase || s.status != Status::Scored {
-            continue;
-        }
+    for s in shared.store().scored(phase)? {
         let Some(scores) = s.scores.as_deref().and_then(|j| serde_json::from_str::<Scores>(j).ok()) else { continue };
         match best.iter_mut().find(|(b, _)| b.team_id == s.team_id) {
             Some(entry) if key(&scores) > key(&entry.1) => *entry = (s, scores),

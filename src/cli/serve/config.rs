@@ -70,6 +70,9 @@ pub struct Phase {
     pub scores_open: bool,
     pub per_day: Option<u32>,
     pub total: Option<u32>,
+    /// The scenario's flight count, from loading it once when the config is read.
+    #[serde(skip)]
+    pub flights: usize,
 }
 
 fn default_true() -> bool {
@@ -81,6 +84,9 @@ fn default_true() -> bool {
 pub struct Config {
     pub path: PathBuf,
     pub dataset: PathBuf,
+    /// The dataset's class count and frame size (width, height), as the ONNX contract wants them.
+    pub classes: usize,
+    pub frame: (usize, usize),
     pub state: PathBuf,
     pub address: SocketAddr,
     pub workers: usize,
@@ -137,13 +143,20 @@ impl Config {
             if phase.scenario.ends_with(".toml") {
                 phase.scenario = candidate.display().to_string();
             }
-            uavnav::sim::scenario::Scenario::load(&phase.scenario).with_context(|| {
+            let scenario = uavnav::sim::scenario::Scenario::load(&phase.scenario).with_context(|| {
                 format!("{}: phase {:?}: scenario {:?}", path.display(), phase.name, phase.scenario)
             })?;
+            phase.flights = scenario.total_flights();
         }
+        // What an upload is checked against, read once: the dataset's classes and frame size.
+        let dataset = resolve(&raw.dataset);
+        let manifest = uavnav::dataset::manifest::Manifest::read(&dataset)
+            .with_context(|| format!("{}: dataset {}", path.display(), dataset.display()))?;
         Ok(Config {
             path: path.to_path_buf(),
-            dataset: resolve(&raw.dataset),
+            classes: usize::try_from(manifest.counts.classes).unwrap_or(usize::MAX),
+            frame: (manifest.image.width_px as usize, manifest.image.height_px as usize),
+            dataset,
             state: resolve(&raw.state),
             address,
             workers: raw.workers,

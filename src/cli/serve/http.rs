@@ -178,10 +178,7 @@ fn contract_family(shared: &Shared, path: &std::path::Path, file_name: &str) -> 
     };
     let bytes = contract::read_model_bytes(path).map_err(refuse)?;
     let model = contract::decode(path, &bytes).map_err(refuse)?;
-    let manifest = uavnav::dataset::manifest::Manifest::read(&shared.config.dataset).map_err(internal)?;
-    let classes = usize::try_from(manifest.counts.classes).unwrap_or(usize::MAX);
-    let frame = (manifest.image.width_px as usize, manifest.image.height_px as usize);
-    let found = contract::inspect(path, &model, classes, frame).map_err(refuse)?;
+    let found = contract::inspect(path, &model, shared.config.classes, shared.config.frame).map_err(refuse)?;
     Ok(found.output.family().to_string())
 }
 
@@ -298,7 +295,7 @@ fn view(shared: &Shared, submission: &Submission) -> serde_json::Value {
 
 async fn list(State(shared): State<Arc<Shared>>, headers: HeaderMap) -> Result<Json<serde_json::Value>, Refusal> {
     let team = team(&shared, token_of(&headers).as_deref())?;
-    let all = shared.store().submissions(Some(team.id)).map_err(internal)?;
+    let all = shared.store().team_submissions(team.id).map_err(internal)?;
     Ok(Json(serde_json::Value::Array(all.iter().map(|s| view(&shared, s)).collect())))
 }
 

@@ -160,6 +160,7 @@ mod tests {
             scores_open: true,
             per_day: None,
             total: None,
+            flights: 4,
         };
         let rate = super::super::worker::Rate { flights: 4, sr25: 0.5, lo: Some(0.25), hi: Some(0.75) };
         let scores = Scores { ideal: rate.clone(), disturbed: rate };

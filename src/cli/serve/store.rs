@@ -312,15 +312,25 @@ impl Store {
         Ok(self.conn.query_row(&sql, [id], Store::row).optional()?)
     }
 
-    /// Every submission, or a team's, newest first.
-    pub fn submissions(&self, team_id: Option<i64>) -> Result<Vec<Submission>> {
+    /// The submissions that meet `condition` (SQL over `s`, the submissions), newest first.
+    fn select(&self, condition: &str, values: impl rusqlite::Params) -> Result<Vec<Submission>> {
         let sql = format!(
-            "SELECT {} FROM submissions s JOIN teams t ON t.id = s.team_id WHERE ?1 IS NULL OR s.team_id = ?1 ORDER BY s.id DESC",
+            "SELECT {} FROM submissions s JOIN teams t ON t.id = s.team_id WHERE {condition} ORDER BY s.id DESC",
             Store::COLUMNS
         );
         let mut statement = self.conn.prepare(&sql)?;
-        let rows = statement.query_map([team_id], Store::row)?;
+        let rows = statement.query_map(values, Store::row)?;
         Ok(rows.collect::<std::result::Result<_, _>>()?)
+    }
+
+    /// A team's submissions, newest first.
+    pub fn team_submissions(&self, team_id: i64) -> Result<Vec<Submission>> {
+        self.select("s.team_id = ?1", [team_id])
+    }
+
+    /// A phase's scored submissions, newest first.
+    pub fn scored(&self, phase: &str) -> Result<Vec<Submission>> {
+        self.select("s.phase = ?1 AND s.status = 'scored'", [phase])
     }
 
     /// Takes the oldest queued submission for a worker: it is running from now.

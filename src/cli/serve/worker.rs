@@ -65,8 +65,7 @@ fn journal_path(config: &Config, id: i64) -> PathBuf {
 /// Flights done and to do of a running submission, from its journal (the first line is the
 /// run's identity, each other one a flight).
 pub fn progress(config: &Config, submission: &Submission) -> Option<(usize, usize)> {
-    let phase = config.phase(&submission.phase)?;
-    let total = uavnav::sim::scenario::Scenario::load(&phase.scenario).ok()?.total_flights();
+    let total = config.phase(&submission.phase)?.flights;
     let text = std::fs::read_to_string(journal_path(config, submission.id)).unwrap_or_default();
     Some((text.lines().count().saturating_sub(1).min(total), total))
 }
