@@ -101,7 +101,7 @@ def main():
     rows = [
         ("`uavnav bench --model oracle`, 1 thread", "bench1", None),
         ("`uavnav bench --model oracle`, 2 threads", "bench2", None),
-        ("`make_env`, one env (Python oracle), fresh arrays each step as Gymnasium asks", "single", "bench1"),
+        ("`make_env`, one env (Python oracle), arrays of its own at each step, as Gymnasium asks", "single", "bench1"),
         ("`make_env(copy=False)`, one env, views (no copy)", "views", "bench1"),
         ("`make_vec_env`, 2 envs on 2 threads", "vec2", "bench2"),
     ] + [(f"`make_vec_env`, {n} envs on 2 threads", f"vec{n}", "bench2") for n in VECTORS[1:]] + [

@@ -3,8 +3,11 @@
 //! with the GIL released. The Gymnasium classes, spaces and the `Policy` base class are Python
 //! (`uavnav/`); this module only moves flights and writes what they see into arrays it made
 //! once, which Python reads through NumPy views. A vector's step allocates no Python object
-//! but its return value; the single env's copies its views into new arrays, as Gymnasium asks
-//! of an `Env` ([`NativeVecEnv::fresh_frames`]).
+//! but its return value. The single env's observations must be its caller's to keep, sharing
+//! no memory with any other (Gymnasium's checker tests it): each step writes its K views and
+//! end frame whole into arrays no view is left of, taken in turns from a few it keeps
+//! ([`Layout::lasting`], [`NativeVecEnv::renew`]), so the memory written is warm in the cache
+//! and never a new allocation's.
 //!
 //! The views of a flight are a sliding window over a longer strip of frame slots per
 //! environment ([`Layout::window`] slots): each step writes only the newest view into the slot
@@ -82,26 +85,6 @@ impl Options {
     }
 }
 
-/// A new `bytearray` of `len` bytes, filled by `fill` with the GIL released. Unlike
-/// `PyByteArray::new_with` it is not zeroed first: `fill` writes every byte.
-fn filled_bytearray<'py>(
-    py: Python<'py>,
-    len: usize,
-    fill: impl FnOnce(&mut [u8]) + Send,
-) -> PyResult<Bound<'py, PyByteArray>> {
-    let size = isize::try_from(len).map_err(|_| PyValueError::new_err(format!("{len} bytes")))?;
-    // SAFETY: a null source makes CPython allocate `size` bytes uninitialised and return a new
-    // reference (or null with an exception set, which from_owned_ptr_or_err turns into Err).
-    let any =
-        unsafe { Bound::from_owned_ptr_or_err(py, pyo3::ffi::PyByteArray_FromStringAndSize(std::ptr::null(), size))? };
-    let array = any.cast_into::<PyByteArray>().map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
-    // SAFETY: the bytearray was just made and no Python code has seen it, so nothing else
-    // reads or resizes it while `fill` writes; `fill` writes all of it.
-    let bytes = unsafe { array.as_bytes_mut() };
-    py.detach(|| fill(bytes));
-    Ok(array)
-}
-
 /// The arrays shared with Python, in this order; their element types and shapes per
 /// environment are in [`Layout::bytes`] and `uavnav/env.py`.
 const FIELDS: [&str; 23] = [
@@ -158,9 +141,13 @@ const ACTION: usize = 22;
 struct Layout {
     /// Views per observation (the scenario's `history_frames`).
     k: usize,
-    /// Frame slots per environment, of which the observation is K consecutive ones; 0 for the
-    /// single env (`fresh`), which keeps neither frames nor end frames in the shared arrays.
+    /// Frame slots per environment, of which the observation is K consecutive ones.
     window: usize,
+    /// The single env's rule: what Python was shown is never written again. The window is
+    /// then K slots; every reset and step first takes a `frames` and an `end_frame` that no
+    /// view is left of ([`NativeVecEnv::renew`]) and writes them whole, and a flight that
+    /// ended writes nothing (Python copies its last observation).
+    lasting: bool,
     /// Bytes of one frame (height x width x 3).
     frame: usize,
     /// Candidate images per step (0 without candidates).
@@ -172,10 +159,9 @@ struct Layout {
 impl Layout {
     /// Bytes of `field` per environment.
     fn bytes(&self, field: usize) -> usize {
-        let Layout { k, window, frame, candidates, action } = *self;
+        let Layout { k, window, frame, candidates, action, .. } = *self;
         match field {
             FRAMES => window * frame,
-            END_FRAME if window == 0 => 0,
             END_FRAME => frame,
             CANDIDATES => candidates * frame,
             CANDIDATE_POSITIONS => candidates * 16,
@@ -248,14 +234,11 @@ fn write_row(env: &Env, row: &mut Row<'_>, layout: &Layout, slot: usize, whole: 
     };
     let seen = &observation.frames[observation.frames.len().saturating_sub(k)..];
     let pad = k - seen.len();
-    // Without a strip (`fresh`), the frames are copied out at each step instead.
-    if layout.window > 0 {
-        let strip = &mut row[FRAMES][slot * frame..(slot + k) * frame];
-        if whole {
-            write_views(seen, strip, frame);
-        } else if let Some(newest) = seen.last() {
-            strip[(k - 1) * frame..].copy_from_slice(newest.image.as_raw());
-        }
+    let strip = &mut row[FRAMES][slot * frame..(slot + k) * frame];
+    if whole {
+        write_views(seen, strip, frame);
+    } else if let Some(newest) = seen.last() {
+        strip[(k - 1) * frame..].copy_from_slice(newest.image.as_raw());
     }
     for j in 0..k {
         let view = j.checked_sub(pad).map(|s| &seen[s]);
@@ -283,10 +266,10 @@ fn write_row(env: &Env, row: &mut Row<'_>, layout: &Layout, slot: usize, whole: 
             }
         }
     }
+    if fresh || layout.lasting {
+        row[END_FRAME].copy_from_slice(briefing.end_frame.as_raw());
+    }
     if fresh {
-        if !row[END_FRAME].is_empty() {
-            row[END_FRAME].copy_from_slice(briefing.end_frame.as_raw());
-        }
         let (start, end) = briefing
             .coordinates
             .as_ref()
@@ -306,10 +289,11 @@ fn write_row(env: &Env, row: &mut Row<'_>, layout: &Layout, slot: usize, whole: 
 }
 
 /// The frames an environment's flight is no longer rendering: its row repeats its last
-/// observation, whose K views move from the window at `from` to the one at `to`.
+/// observation, whose K views move from the window at `from` to the one at `to` (a lasting
+/// env writes nothing: the single env copies its last observation itself).
 fn repeat_row(row: &mut Row<'_>, layout: &Layout, from: usize, to: usize) {
     let (k, frame) = (layout.k, layout.frame);
-    if layout.window > 0 {
+    if !layout.lasting {
         row[FRAMES].copy_within(from * frame..(from + k) * frame, to * frame);
     }
     row[ACTIVE][0] = 0;
@@ -411,6 +395,36 @@ fn run_all<T: Send>(
 /// next one on the following step (by environment index when several do), so the vector flies
 /// them in order, each once, then again from the first. Which environment flies a flight
 /// changes nothing in it.
+/// A shared array and a view of it held as long as it is: a bytearray with a view cannot be
+/// resized, so the slices written with the GIL released stay where they are.
+struct Pinned {
+    buffer: Py<PyByteArray>,
+    _pin: Py<PyMemoryView>,
+}
+
+impl Pinned {
+    fn new(py: Python<'_>, len: usize) -> PyResult<Pinned> {
+        let buffer = PyByteArray::new_with(py, len, |b| {
+            b.fill(0);
+            Ok(())
+        })?;
+        let pin = PyMemoryView::from(buffer.as_any())?.unbind();
+        Ok(Pinned { buffer: buffer.unbind(), _pin: pin })
+    }
+
+    /// Whether anything but this and its pin holds the bytearray (a NumPy view, say).
+    fn seen(&self, py: Python<'_>) -> bool {
+        // SAFETY: the object is alive (this holds it) and the GIL is held.
+        let count = unsafe { pyo3::ffi::Py_REFCNT(self.buffer.bind(py).as_ptr()) };
+        count > 2
+    }
+}
+
+/// Spare arrays kept per field by a lasting env: in a loop that keeps nothing, the one the
+/// last observation holds and the one written next take turns; more cover a caller who keeps
+/// a few (a replay buffer keeps its own, and those go to it).
+const SPARES: usize = 3;
+
 #[pyclass(module = "uavnav._native")]
 struct NativeVecEnv {
     envs: Vec<Env>,
@@ -420,10 +434,10 @@ struct NativeVecEnv {
     layout: Layout,
     /// "heading" or "position".
     kind: &'static str,
-    buffers: Vec<Py<PyByteArray>>,
-    /// A view of each buffer held for the environment's life: a bytearray with a view cannot
-    /// be resized, so the slices written with the GIL released stay where they are.
-    _pins: Vec<Py<PyMemoryView>>,
+    buffers: Vec<Pinned>,
+    /// Arrays (`frames`, `end_frame`) a lasting env took turns with, for reuse once no view
+    /// of them is left; at most [`SPARES`] per field.
+    spares: Vec<(usize, Pinned)>,
     /// The first slot of the current observation's window.
     slot: usize,
     /// Environments whose flight ended at the last step (all before the first reset).
@@ -436,23 +450,53 @@ struct NativeVecEnv {
     started: bool,
 }
 
+impl NativeVecEnv {
+    /// Makes `field`'s array one that nothing but this env holds, so that writing it changes
+    /// no view Python was given: the one in use if no view of it is left, else a spare with
+    /// none left, else a new one. Its old contents are not carried over: what is written next
+    /// (a whole window, an end frame) is all a view of it will show.
+    fn renew(&mut self, py: Python<'_>, field: usize) -> PyResult<()> {
+        if !self.buffers[field].seen(py) {
+            return Ok(());
+        }
+        let free = self.spares.iter().position(|(f, spare)| *f == field && !spare.seen(py));
+        let unseen = match free {
+            Some(i) => self.spares.remove(i).1,
+            None => Pinned::new(py, self.buffers[field].buffer.bind(py).len())?,
+        };
+        let old = std::mem::replace(&mut self.buffers[field], unseen);
+        if self.spares.iter().filter(|(f, _)| *f == field).count() >= SPARES {
+            // Every spare is still seen (none was free): the oldest goes to its views alone.
+            let oldest = self.spares.iter().position(|(f, _)| *f == field).unwrap_or(0);
+            self.spares.remove(oldest);
+        }
+        self.spares.push((field, old));
+        Ok(())
+    }
+}
+
 #[pymethods]
 impl NativeVecEnv {
     #[new]
-    /// With `fresh`, the environments keep no strip of frames (nor end frames) in the shared
-    /// arrays: [`NativeVecEnv::fresh_frames`] copies them out at each step instead, into new
-    /// arrays, which is what a single Gymnasium `Env` returns.
-    #[pyo3(signature = (options, num_envs, action, threads=None, fresh=false))]
+    /// With `lasting`, the frames and end frames Python is shown are never written again
+    /// ([`Layout::lasting`]): what a single Gymnasium `Env` returns. Python then reads them
+    /// through [`NativeVecEnv::strips`] after every reset and step, not through views made once.
+    #[pyo3(signature = (options, num_envs, action, threads=None, lasting=false))]
     fn new(
         py: Python<'_>,
         options: Options,
         num_envs: usize,
         action: &str,
         threads: Option<usize>,
-        fresh: bool,
+        lasting: bool,
     ) -> PyResult<NativeVecEnv> {
         if num_envs == 0 {
             return Err(PyValueError::new_err("num_envs must be at least 1"));
+        }
+        if lasting && num_envs != 1 {
+            // An env whose flight ends leaves its window unwritten; only one env repeats its
+            // own last observation (a vector's views hold until the next step anyway).
+            return Err(PyValueError::new_err("lasting views are for a single env (num_envs 1)"));
         }
         let (kind, numbers) = match action {
             "heading" => ("heading", 1),
@@ -469,7 +513,8 @@ impl NativeVecEnv {
         let k = shared.scenario.history_frames;
         let layout = Layout {
             k,
-            window: if fresh { 0 } else { 4 * k },
+            window: if lasting { k } else { 4 * k },
+            lasting,
             frame: camera.width_px as usize * camera.height_px as usize * 3,
             candidates,
             action: numbers,
@@ -490,23 +535,16 @@ impl NativeVecEnv {
                     .map_err(|e| PyRuntimeError::new_err(format!("cannot start the worker threads: {e}")))?,
             )
         };
-        let mut buffers = Vec::with_capacity(FIELDS.len());
-        let mut pins = Vec::with_capacity(FIELDS.len());
-        for field in 0..FIELDS.len() {
-            let buffer = PyByteArray::new_with(py, layout.bytes(field) * num_envs, |b| {
-                b.fill(0);
-                Ok(())
-            })?;
-            pins.push(PyMemoryView::from(buffer.as_any())?.unbind());
-            buffers.push(buffer.unbind());
-        }
+        let buffers = (0..FIELDS.len())
+            .map(|field| Pinned::new(py, layout.bytes(field) * num_envs))
+            .collect::<PyResult<Vec<_>>>()?;
         Ok(NativeVecEnv {
             envs,
             pool,
             layout,
             kind,
             buffers,
-            _pins: pins,
+            spares: Vec::new(),
             slot: 0,
             done: vec![true; num_envs],
             queue,
@@ -550,8 +588,8 @@ impl NativeVecEnv {
     /// `uavnav/env.py`'s). Python writes only `action`.
     fn buffers<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let d = PyDict::new(py);
-        for (name, buffer) in FIELDS.iter().zip(&self.buffers) {
-            d.set_item(name, buffer.bind(py))?;
+        for (name, pinned) in FIELDS.iter().zip(&self.buffers) {
+            d.set_item(name, pinned.buffer.bind(py))?;
         }
         Ok(d)
     }
@@ -578,10 +616,15 @@ impl NativeVecEnv {
         let chosen: Vec<u32> = (0..n)
             .map(|i| flights.as_ref().and_then(|f| f[i]).unwrap_or_else(|| take_next(&self.queue, &mut next)))
             .collect();
+        if layout.lasting {
+            // Every environment writes its whole window and end frame from the front.
+            self.renew(py, FRAMES)?;
+            self.renew(py, END_FRAME)?;
+        }
         let NativeVecEnv { envs, pool, buffers, done, .. } = self;
         // SAFETY: the buffers were made by this environment and are pinned by a view (see
         // `_pins`), so nothing resizes them; each is borrowed once here.
-        let slices: Vec<&mut [u8]> = buffers.iter().map(|b| unsafe { b.bind(py).as_bytes_mut() }).collect();
+        let slices: Vec<&mut [u8]> = buffers.iter().map(|b| unsafe { b.buffer.bind(py).as_bytes_mut() }).collect();
         let run = || -> Result<(), EnvError> {
             let items: Vec<_> = envs.iter_mut().zip(rows(slices, &layout, n)).enumerate().collect();
             run_all(pool.as_ref(), items, |(i, (env, mut row))| {
@@ -613,7 +656,7 @@ impl NativeVecEnv {
         let layout = self.layout;
         let mut next = self.next;
         let moves: Vec<Move> = {
-            let actions = self.buffers[ACTION].bind(py);
+            let actions = self.buffers[ACTION].buffer.bind(py);
             // SAFETY: read with the GIL held; nothing else holds a Rust borrow of it.
             let bytes = unsafe { actions.as_bytes() };
             (0..n)
@@ -637,9 +680,15 @@ impl NativeVecEnv {
         };
         let from = self.slot;
         let to = if from + layout.k < layout.window { from + 1 } else { 0 };
+        if layout.lasting {
+            // The window is K slots: every step writes it whole, and the end frame, into
+            // arrays no view is left of.
+            self.renew(py, FRAMES)?;
+            self.renew(py, END_FRAME)?;
+        }
         let NativeVecEnv { envs, pool, buffers, done, costs, .. } = self;
         // SAFETY: as in `reset`.
-        let slices: Vec<&mut [u8]> = buffers.iter().map(|b| unsafe { b.bind(py).as_bytes_mut() }).collect();
+        let slices: Vec<&mut [u8]> = buffers.iter().map(|b| unsafe { b.buffer.bind(py).as_bytes_mut() }).collect();
         let run = || -> Result<(), EnvError> {
             let mut items: Vec<_> = envs
                 .iter_mut()
@@ -672,22 +721,10 @@ impl NativeVecEnv {
         Ok((to, self.done.iter().filter(|&&d| d).count()))
     }
 
-    /// Environment i's K views (oldest first, zero before a young flight's first) and its end
-    /// frame, copied into new bytearrays (K x height x width x 3 and height x width x 3
-    /// bytes), with the GIL released; None when its flight has ended.
-    #[allow(clippy::type_complexity)]
-    fn fresh_frames<'py>(
-        &self,
-        py: Python<'py>,
-        i: usize,
-    ) -> PyResult<Option<(Bound<'py, PyByteArray>, Bound<'py, PyByteArray>)>> {
-        let env = self.env_at(i)?;
-        let (Some((_, briefing, _)), Some(observation)) = (env.flight(), env.observation()) else { return Ok(None) };
-        let Layout { k, frame, .. } = self.layout;
-        let seen = &observation.frames[observation.frames.len().saturating_sub(k)..];
-        let frames = filled_bytearray(py, k * frame, |out| write_views(seen, out, frame))?;
-        let end = filled_bytearray(py, frame, |out| out.copy_from_slice(briefing.end_frame.as_raw()))?;
-        Ok(Some((frames, end)))
+    /// The arrays a lasting env's observation is read from now: (`frames`, `end_frame`), laid
+    /// out as in [`NativeVecEnv::buffers`]. They change at every reset and step.
+    fn strips<'py>(&self, py: Python<'py>) -> (Bound<'py, PyByteArray>, Bound<'py, PyByteArray>) {
+        (self.buffers[FRAMES].buffer.bind(py).clone(), self.buffers[END_FRAME].buffer.bind(py).clone())
     }
 
     /// Environment i's flight labels: (the trial set's name, the image effect's or None).

@@ -148,6 +148,27 @@ class Env(unittest.TestCase):
         with self.assertRaisesRegex(ValueError, r"expected 2 row\(s\) of 1 number"):
             vec.step(np.zeros(3))
 
+    def test_the_single_envs_observations_hold_after_later_steps_and_flights(self):
+        # Two whole flights: every observation kept is at the end what it was when returned.
+        env = uavnav.make_env(DATASET, "quick")
+        kept, copies = [], []
+        for flight in env.flight_ids()[:2]:
+            obs, _ = env.reset(seed=4, options={"flight": flight})
+            done = False
+            while True:
+                kept.append(obs)
+                copies.append({key: np.array(value) for key, value in obs.items()})
+                if done:
+                    break
+                obs, _, terminated, truncated, _ = env.step(np.array([20.0]))
+                done = terminated or truncated
+        for t, (a, b) in enumerate(zip(kept, copies)):
+            for key in b:
+                np.testing.assert_array_equal(a[key], b[key], err_msg=f"observation {t}: {key}")
+        # Each is its caller's: writing one changes no other.
+        kept[0]["frames"][...] = 7
+        np.testing.assert_array_equal(kept[1]["frames"], copies[1]["frames"])
+
     def test_the_single_env_without_copies_sees_what_the_default_sees(self):
         # The flight of the vector test above, long enough to wrap the frame window, to its end.
         fresh, views = uavnav.make_env(DATASET, "quick"), uavnav.make_env(DATASET, "quick", copy=False)

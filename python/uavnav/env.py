@@ -37,9 +37,10 @@ flight as ``bench`` writes it in ``results.json`` (termination, tracks, headings
 the paper's metrics are computed.
 
 The simulator writes what the flights see into arrays it allocates once; a step copies only
-the newest view of each flight. :class:`FlightEnv` returns copies of them, as Gymnasium asks of
-an ``Env`` (or views, with ``copy=False``). :class:`FlightVectorEnv` returns NumPy views of them, which hold until its next
-``step`` or ``reset`` (copy what you keep), or copies with ``copy=True``.
+the newest view of each flight. :class:`FlightEnv` returns arrays of its own at every step, as
+Gymnasium asks of an ``Env`` (or views written in place, with ``copy=False``). :class:`FlightVectorEnv` returns NumPy views
+of them, which hold until its next ``step`` or ``reset`` (copy what you keep), or copies with
+``copy=True``.
 """
 
 from __future__ import annotations
@@ -102,8 +103,8 @@ class _Shared:
     consecutive slots of it, from the offset each reset and step return."""
 
     def __init__(self, options: dict, num_envs: int, action: str, threads, candidates: Optional[int],
-                 fresh: bool = False):
-        self.native = _native.NativeVecEnv(options, num_envs, action, threads, fresh)
+                 lasting: bool = False):
+        self.native = _native.NativeVecEnv(options, num_envs, action, threads, lasting)
         self.scenario = json.loads(self.native.scenario_json())
         self.k = k = int(self.scenario["history_frames"])
         self.shape = h, w = tuple(self.native.frame_shape())
@@ -114,8 +115,9 @@ class _Shared:
         def view(name, dtype, *shape):
             return np.frombuffer(raw[name], dtype).reshape((n,) + shape)
 
-        # With `fresh` the native side keeps no frames here: they come from fresh_frames().
-        self.frames = None if fresh else view("frames", np.uint8, self.native.window(), h, w, 3)
+        # Lasting views are made at each reset and step (native.strips()), never held here: a
+        # view held here would keep the native side from reusing the strip under it.
+        self.frames = None if lasting else view("frames", np.uint8, self.native.window(), h, w, 3)
         self.obs = {
             "frame_mask": view("frame_mask", np.int8, k),
             "frame_steps": view("frame_steps", np.int64, k),
@@ -123,7 +125,7 @@ class _Shared:
             "headings_deg": view("headings_deg", np.float64, k),
             "step": view("step", np.int64),
         }
-        if not fresh:
+        if not lasting:
             self.obs["end_frame"] = view("end_frame", np.uint8, h, w, 3)
         if self.full:
             self.obs["start"] = view("start", np.float64, 2)
@@ -179,12 +181,13 @@ class FlightEnv(gym.Env):
     from the first flight; ``reset(options={"flight": i})`` flies ``bench``'s flight ``i``; a
     plain ``reset()`` takes the next flight in turn.
 
-    Every step returns fresh arrays, as Gymnasium asks of an ``Env`` (its checker tests it): the
-    native side copies the K views and the end frame (about 1 MB at 320x180) into new arrays
-    once, with the GIL released. That copy alone costs about a tenth of a simulator step.
-    ``copy=False`` skips it: the observation and the info's arrays are then views of arrays the
-    simulator writes in place, as :class:`FlightVectorEnv`'s, which hold until the next ``step``
-    or ``reset`` (copy what you keep). Gymnasium's checker refuses such an env.
+    Every step returns arrays of its own, as Gymnasium asks of an ``Env`` (its checker tests
+    it): the native side writes the K views and the end frame (about 1 MB at 320x180) whole,
+    with the GIL released, into arrays no earlier observation holds, taken in turns from a few
+    it keeps, so the memory is warm and never a new allocation's. ``copy=False`` skips even
+    that: the observation and the info's arrays are then views of arrays the simulator writes
+    in place, as :class:`FlightVectorEnv`'s, which hold until the next ``step`` or ``reset``
+    (copy what you keep). Gymnasium's checker refuses such an env.
     """
 
     metadata = {"render_modes": ["rgb_array"]}
@@ -196,7 +199,7 @@ class FlightEnv(gym.Env):
             raise ValueError(f"render_mode {render_mode!r}: only 'rgb_array' is offered")
         self._copy = bool(copy)
         self._shared = _Shared(_options(dataset, scenario, set, seed, track, candidates, map, routes, verify,
-                                        arrival_bonus), 1, action, 1, candidates, fresh=self._copy)
+                                        arrival_bonus), 1, action, 1, candidates, lasting=self._copy)
         self._native = self._shared.native
         self.scenario = self._shared.scenario
         self._shape = self._shared.shape
@@ -213,7 +216,7 @@ class FlightEnv(gym.Env):
         """``bench``'s ids of the flights this environment flies, in order."""
         return self._native.flight_ids()
 
-    def _observe(self):
+    def _observe(self, ended=False):
         s, (h, w) = self._shared, self._shape
         if not self._copy:
             obs = dict(self._obs_row)
@@ -223,14 +226,14 @@ class FlightEnv(gym.Env):
                     "distance_to_end_m": float(s.info["distance_to_end_m"][0]),
                     "altitude_m": float(s.info["altitude_m"][0]), "effect": s.effect[0]}
             return obs, info
-        # The views and the end frame come in new arrays, copied once by the native side; a
-        # flight that just ended renders none, so its last observation repeats the one before.
-        fresh = self._native.fresh_frames(0)
-        if fresh is None:
+        if ended:
+            # A flight that ended renders nothing: its last views repeat, in new arrays.
             frames, end_frame = np.array(self._last["frames"]), np.array(self._last["end_frame"])
         else:
-            frames = np.frombuffer(fresh[0], np.uint8).reshape(s.k, h, w, 3)
-            end_frame = np.frombuffer(fresh[1], np.uint8).reshape(h, w, 3)
+            # Arrays the native side just wrote whole and holds no other view of.
+            strip, end_strip = self._native.strips()
+            frames = np.frombuffer(strip, np.uint8).reshape(s.k, h, w, 3)
+            end_frame = np.frombuffer(end_strip, np.uint8).reshape(h, w, 3)
         obs = {key: np.array(value) for key, value in self._obs_row.items()}
         obs["frames"], obs["end_frame"] = frames, end_frame
         info = {"flight_id": int(s.info["flight_id"][0]), "set": s.set[0], "trial": int(s.info["trial"][0]),
@@ -259,7 +262,7 @@ class FlightEnv(gym.Env):
         s.put_action(action)
         self._slot, _ = self._native.advance()
         reward, terminated, truncated = float(s.reward[0]), bool(s.terminated[0]), bool(s.truncated[0])
-        obs, info = self._observe()
+        obs, info = self._observe(ended=terminated or truncated)
         if terminated or truncated:
             self._done = True
             record = json.loads(self._native.record_json(0))
