@@ -171,7 +171,7 @@ pub struct BenchArgs {
 #[derive(Args)]
 pub struct ReportArgs {
     /// Results directories (or results.json files) of runs or shards
-    #[arg(required = true)]
+    #[arg(required_unless_present = "baseline")]
     results: Vec<PathBuf>,
     /// Write the merged results (one directory per model), table.md and summary.csv here
     #[arg(long, conflicts_with = "html")]
@@ -187,6 +187,22 @@ pub struct ReportArgs {
     /// runs flown with --flight-map)
     #[arg(long)]
     map: Option<PathBuf>,
+    /// A run (results directory or file, as the positional ones) that is a baseline: marked
+    /// on the leaderboard, unranked, and compared with every entry by `--pairs board`
+    #[arg(long, value_name = "RESULTS")]
+    baseline: Vec<PathBuf>,
+    /// The pairs of the paired-differences table: every pair, or a board's (each entry against
+    /// the one ranked just above it and against every baseline, about 2 rows per entry where
+    /// every pair is n²/2; every pair then goes to differences.html)
+    #[arg(long, value_enum, default_value_t = Pairs::All)]
+    pairs: Pairs,
+}
+
+/// The pairs `report` compares.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Pairs {
+    All,
+    Board,
 }
 
 /// A split's name, as `--routes` takes it.
@@ -715,7 +731,10 @@ fn safe_name(text: &str) -> String {
 pub fn run_report(args: ReportArgs) -> Result<ExitCode> {
     let (offline_paths, flown_paths): (Vec<&PathBuf>, Vec<&PathBuf>) =
         args.results.iter().partition(|p| report::offline::is_offline(p));
-    let runs = flown_paths.iter().map(|p| RunResults::read(p)).collect::<Result<Vec<_>, _>>()?;
+    let mut runs = flown_paths.iter().map(|p| RunResults::read(p)).collect::<Result<Vec<_>, _>>()?;
+    let baseline_runs = args.baseline.iter().map(|p| RunResults::read(p)).collect::<Result<Vec<_>, _>>()?;
+    let baseline_labels: Vec<String> = baseline_runs.iter().map(RunResults::label).collect();
+    runs.extend(baseline_runs);
     let offline = offline_paths.iter().map(|p| OfflineResults::read(p)).collect::<Result<Vec<_>, _>>()?;
     for (i, a) in offline.iter().enumerate() {
         if let Some(j) = offline[..i]
@@ -734,7 +753,12 @@ pub fn run_report(args: ReportArgs) -> Result<ExitCode> {
     let shards = runs.len();
     let merged = if runs.is_empty() { Vec::new() } else { report::merge(runs)? };
     let summaries: Vec<_> = merged.iter().map(RunResults::summary).collect();
-    let comparisons = report::compare_all(&merged);
+    let baselines: Vec<bool> = merged.iter().map(|r| baseline_labels.contains(&r.label())).collect();
+    let every_pair = report::compare_all(&merged);
+    let comparisons = match args.pairs {
+        Pairs::All => every_pair.clone(),
+        Pairs::Board => report::compare_pairs(&merged, &report::board_pairs(&report::ranking(&summaries), &baselines)),
+    };
     let mut markdown = if merged.is_empty() { String::new() } else { table::markdown(&summaries) };
     let paired = table::comparisons_markdown(&comparisons);
     if !paired.is_empty() {
@@ -771,7 +795,8 @@ pub fn run_report(args: ReportArgs) -> Result<ExitCode> {
         let write = || -> Result<()> {
             std::fs::write(staging.join(report::TABLE_FILE), &markdown)?;
             std::fs::write(staging.join(report::SUMMARY_CSV), table::summary_csv(&summaries))?;
-            std::fs::write(staging.join(report::COMPARISONS_CSV), table::comparisons_csv(&comparisons))?;
+            // Every pair, whichever the tables show.
+            std::fs::write(staging.join(report::COMPARISONS_CSV), table::comparisons_csv(&every_pair))?;
             let mut plots = Vec::new();
             for run in &merged {
                 // The tracks are drawn over the imagery they were flown over: the flight map of a
@@ -805,8 +830,19 @@ pub fn run_report(args: ReportArgs) -> Result<ExitCode> {
                 entries.push(report::html::OfflineEntry { results: run, summary, folder });
             }
             if args.html.is_some() {
-                let page = report::html::page(&merged, &summaries, &comparisons, &plots, &entries);
+                let board = report::html::Board {
+                    baselines: &baselines,
+                    every_pair: (args.pairs == Pairs::Board)
+                        .then_some((report::DIFFERENCES_PAGE, every_pair.differences.len())),
+                };
+                let page = report::html::page(&merged, &summaries, &comparisons, &plots, &entries, board);
                 std::fs::write(staging.join("index.html"), page)?;
+                if args.pairs == Pairs::Board {
+                    std::fs::write(
+                        staging.join(report::DIFFERENCES_PAGE),
+                        report::html::differences_page(&every_pair),
+                    )?;
+                }
             }
             Ok(())
         };

@@ -149,12 +149,71 @@ fn offline_section(out: &mut String, offline: &[OfflineEntry]) {
     }
 }
 
+/// What sets a board's page apart from a report's: its baselines, and the paired table that
+/// compares each entry with its neighbour and the baselines only, every pair on a page of its own.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Board<'a> {
+    /// Which runs are baselines (marked, and compared with every entry); empty: none.
+    pub baselines: &'a [bool],
+    /// The page of every pair's differences and its row count, when this page shows a board's
+    /// pairs only ([`super::board_pairs`]).
+    pub every_pair: Option<(&'a str, usize)>,
+}
+
+/// The paired-differences table (A - B per pair, set and rate) and the pairs not compared.
+fn differences_table(out: &mut String, comparisons: &Comparisons) {
+    out.push_str(
+        "<p>A - B over the same flights, interval and p-value from the route bootstrap; p adjusted over all \
+        rows (Holm); significant: adjusted p &lt; 0.05.</p>\n",
+    );
+    out.push_str(
+        "<table id=\"differences\"><tr><th>A</th><th>B</th><th>Set</th><th>Rate</th><th>A</th><th>B</th>\
+        <th>A - B</th><th>95% interval</th><th>p (Holm)</th><th>Significant</th></tr>\n",
+    );
+    for d in &comparisons.differences {
+        let ci = d.ci.map_or("-".into(), |c| format!("[{:+.1}, {:+.1}]", 100.0 * c.lo, 100.0 * c.hi));
+        let _ = writeln!(
+            out,
+            "<tr><td>{}</td><td class=\"name\">{}</td><td>{}</td><td>{}</td><td>{:.1}%</td><td>{:.1}%</td><td>{:+.1}</td>\
+             <td>{ci}</td><td>{}</td><td class=\"{}\">{}</td></tr>",
+            escape(&d.a),
+            escape(&d.b),
+            escape(&d.set),
+            d.rate,
+            100.0 * d.rate_a,
+            100.0 * d.rate_b,
+            100.0 * d.difference,
+            escape(&super::table::p_text(d.p_holm)),
+            if d.significant { "yes" } else { "no" },
+            if d.significant { "yes" } else { "no" }
+        );
+    }
+    out.push_str("</table>\n");
+    for reason in &comparisons.not_compared {
+        let _ = writeln!(out, "<p>Not compared: {}</p>", escape(reason));
+    }
+}
+
+/// A page of its own for every pair's differences (a board's page shows only its neighbours'
+/// and the baselines').
+pub fn differences_page(comparisons: &Comparisons) -> String {
+    let mut out = String::new();
+    out.push_str("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">\n");
+    out.push_str("<title>uavnav: every paired difference</title>\n");
+    let _ = writeln!(out, "<style>{STYLE}</style></head><body>");
+    out.push_str("<h1>Every paired difference</h1>\n<p><a href=\"index.html\">Back to the leaderboard</a></p>\n");
+    differences_table(&mut out, comparisons);
+    out.push_str("</body></html>\n");
+    out
+}
+
 pub fn page(
     runs: &[RunResults],
     summaries: &[Summary],
     comparisons: &Comparisons,
     plots: &[(String, bool)],
     offline: &[OfflineEntry],
+    board: Board<'_>,
 ) -> String {
     let mut out = String::new();
     out.push_str("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">\n");
@@ -186,58 +245,44 @@ pub fn page(
         100.0 * CONFIDENCE,
         escape(&runs.first().map(|r| r.tool.version.clone()).unwrap_or_default())
     );
-    let mut order: Vec<usize> = (0..summaries.len()).collect();
-    order.sort_by(|a, b| {
-        summaries[*b].disturbed.metrics.sr25.total_cmp(&summaries[*a].disturbed.metrics.sr25).then(a.cmp(b))
-    });
+    let order = super::ranking(summaries);
     out.push_str(
         "<table id=\"leaderboard\"><tr><th>#</th><th>Model</th><th>SR@25 w/o</th><th>SR@25 w/</th><th>SR@50 w/o</th>\
         <th>SR@50 w/</th><th>MEPE w/o (m)</th><th>MEPE w/ (m)</th><th>MRE w/o (m)</th><th>MRE w/ (m)</th>\
         <th>MRD w/o (m)</th><th>MRD w/ (m)</th><th>ms/step</th><th>Storage (MB)</th></tr>\n",
     );
-    for (rank, &i) in order.iter().enumerate() {
+    let mut rank = 0;
+    for &i in &order {
         let s = &summaries[i];
         let cells: String = super::table::table1_cells(s, &rate).iter().map(|c| format!("<td>{c}</td>")).collect();
+        let baseline = board.baselines.get(i).copied().unwrap_or(false);
+        let place = if baseline {
+            "-".to_string()
+        } else {
+            rank += 1;
+            rank.to_string()
+        };
         let _ = writeln!(
             out,
-            "<tr><td>{}</td><td class=\"name\"><a href=\"#run{i}\">{}</a></td>{cells}</tr>",
-            rank + 1,
-            escape(&s.model)
+            "<tr{}><td>{place}</td><td class=\"name\"><a href=\"#run{i}\">{}</a>{}</td>{cells}</tr>",
+            if baseline { " class=\"baseline\"" } else { "" },
+            escape(&s.model),
+            if baseline { " (baseline)" } else { "" }
         );
     }
     out.push_str("</table>\n");
 
-    if !comparisons.differences.is_empty() || !comparisons.not_compared.is_empty() {
-        out.push_str(
-            "<h2>Paired differences</h2>\n<p>A - B over the same flights, interval and p-value from the route \
-            bootstrap; p adjusted over all rows (Holm); significant: adjusted p &lt; 0.05.</p>\n",
+    if let Some((file, rows)) = board.every_pair {
+        let _ = writeln!(
+            out,
+            "<h2>Paired differences</h2>\n<p>Each entry against the one ranked just above it and against every \
+             baseline; every pair ({rows} rows) is on <a href=\"{}\">a page of its own</a>.</p>",
+            escape(file)
         );
-        out.push_str(
-            "<table id=\"differences\"><tr><th>A</th><th>B</th><th>Set</th><th>Rate</th><th>A</th><th>B</th>\
-            <th>A - B</th><th>95% interval</th><th>p (Holm)</th><th>Significant</th></tr>\n",
-        );
-        for d in &comparisons.differences {
-            let ci = d.ci.map_or("-".into(), |c| format!("[{:+.1}, {:+.1}]", 100.0 * c.lo, 100.0 * c.hi));
-            let _ = writeln!(
-                out,
-                "<tr><td>{}</td><td class=\"name\">{}</td><td>{}</td><td>{}</td><td>{:.1}%</td><td>{:.1}%</td><td>{:+.1}</td>\
-                 <td>{ci}</td><td>{}</td><td class=\"{}\">{}</td></tr>",
-                escape(&d.a),
-                escape(&d.b),
-                escape(&d.set),
-                d.rate,
-                100.0 * d.rate_a,
-                100.0 * d.rate_b,
-                100.0 * d.difference,
-                escape(&super::table::p_text(d.p_holm)),
-                if d.significant { "yes" } else { "no" },
-                if d.significant { "yes" } else { "no" }
-            );
-        }
-        out.push_str("</table>\n");
-        for reason in &comparisons.not_compared {
-            let _ = writeln!(out, "<p>Not compared: {}</p>", escape(reason));
-        }
+        differences_table(&mut out, comparisons);
+    } else if !comparisons.differences.is_empty() || !comparisons.not_compared.is_empty() {
+        out.push_str("<h2>Paired differences</h2>\n");
+        differences_table(&mut out, comparisons);
     }
 
     for (i, (run, summary)) in runs.iter().zip(summaries).enumerate() {

@@ -30,6 +30,8 @@ pub const RESULTS_FILE: &str = "results.json";
 pub const TABLE_FILE: &str = "table.md";
 pub const SUMMARY_CSV: &str = "summary.csv";
 pub const FLIGHTS_CSV: &str = "flights.csv";
+/// A board's page of every pair's differences (`report --pairs board`).
+pub const DIFFERENCES_PAGE: &str = "differences.html";
 pub const COMPARISONS_CSV: &str = "comparisons.csv";
 pub const ROUTE_ERROR_PLOT: &str = "route_error.svg";
 
@@ -475,13 +477,42 @@ pub struct Comparisons {
 /// Compares every pair of runs (in the order given) on SR@25 and SR@50, ideal and disturbed,
 /// paired by flight and resampling routes; then adjusts all p-values together (Holm).
 pub fn compare_all(runs: &[RunResults]) -> Comparisons {
+    let pairs: Vec<(usize, usize)> = (0..runs.len()).flat_map(|i| (i + 1..runs.len()).map(move |j| (i, j))).collect();
+    compare_pairs(runs, &pairs)
+}
+
+/// The leaderboard's order of the runs: by SR@25 under disturbance, best first, ties in the
+/// order given.
+pub fn ranking(summaries: &[Summary]) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..summaries.len()).collect();
+    order.sort_by(|a, b| {
+        summaries[*b].disturbed.metrics.sr25.total_cmp(&summaries[*a].disturbed.metrics.sr25).then(a.cmp(b))
+    });
+    order
+}
+
+/// The pairs a board compares, as (A, B) indices into the runs: each entry that is not a
+/// baseline against the entry ranked just above it (A the one above), and against every
+/// baseline (A the entry). That is about 2n rows for n entries, where every pair is n²/2.
+pub fn board_pairs(order: &[usize], baseline: &[bool]) -> Vec<(usize, usize)> {
+    let entries: Vec<usize> = order.iter().copied().filter(|&i| !baseline[i]).collect();
+    let baselines: Vec<usize> = order.iter().copied().filter(|&i| baseline[i]).collect();
+    let mut pairs: Vec<(usize, usize)> = entries.windows(2).map(|w| (w[0], w[1])).collect();
+    for &entry in &entries {
+        pairs.extend(baselines.iter().map(|&b| (entry, b)));
+    }
+    pairs
+}
+
+/// Compares the given pairs of runs, as [`compare_all`] does every pair; the p-values are
+/// adjusted over these rows together.
+pub fn compare_pairs(runs: &[RunResults], pairs: &[(usize, usize)]) -> Comparisons {
     let mut out = Comparisons::default();
-    for (i, a) in runs.iter().enumerate() {
-        for b in &runs[i + 1..] {
-            match paired(a, b) {
-                Ok(rows) => out.differences.extend(rows),
-                Err(reason) => out.not_compared.push(format!("{} vs {}: {reason}", a.label(), b.label())),
-            }
+    for &(i, j) in pairs {
+        let (a, b) = (&runs[i], &runs[j]);
+        match paired(a, b) {
+            Ok(rows) => out.differences.extend(rows),
+            Err(reason) => out.not_compared.push(format!("{} vs {}: {reason}", a.label(), b.label())),
         }
     }
     let p: Vec<f64> = out.differences.iter().map(|d| d.p).collect();
