@@ -1,6 +1,7 @@
 //! `uavnav serve` and `uavnav submit` over loopback: a submission scored as the CLI scores it,
 //! the API's refusals (each storing nothing), quotas, a hidden phase, a server killed with
-//! `kill -9` mid-run, databases that must be refused, and many clients at once.
+//! `kill -9` mid-run, databases that must be refused, many clients at once, and a submission
+//! made through the page's form in headless Chromium.
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
@@ -11,6 +12,7 @@ use serde_json::Value;
 use tempfile::{tempdir, TempDir};
 
 use crate::bench::{bench, ok, results, uavnav};
+use crate::browser::Page;
 use crate::{build_tiny, fixture};
 
 fn angle_model() -> PathBuf {
@@ -31,6 +33,10 @@ fn free_port() -> u16 {
 
 impl Challenge {
     fn new(per_day: u32, workers: usize) -> Challenge {
+        Challenge::with_baselines(per_day, workers, &[])
+    }
+
+    fn with_baselines(per_day: u32, workers: usize, baselines: &[&str]) -> Challenge {
         let dir = tempdir().unwrap();
         let (dataset, _) = build_tiny(dir.path(), "tiny");
         let port = free_port();
@@ -40,7 +46,7 @@ impl Challenge {
             &config,
             format!(
                 "dataset = {dataset:?}\nstate = \"state\"\naddress = \"127.0.0.1:{port}\"\nworkers = {workers}\n\
-                 max_upload_mb = 1\n\n[[phases]]\nname = \"dev\"\nscenario = {scenario:?}\nper_day = {per_day}\n\n\
+                 max_upload_mb = 1\nbaselines = {baselines:?}\n\n[[phases]]\nname = \"dev\"\nscenario = {scenario:?}\nper_day = {per_day}\n\n\
                  [[phases]]\nname = \"test\"\nscenario = {scenario:?}\nhidden = true\nscores_open = false\n"
             ),
         )
@@ -180,7 +186,7 @@ fn flights_without_timing(run: &Path) -> Vec<Value> {
 
 #[test]
 fn a_submission_is_scored_as_bench_scores_it_and_leads_its_phase() {
-    let mut challenge = Challenge::new(2, 1);
+    let mut challenge = Challenge::with_baselines(2, 1, &["dead-reckoning"]);
     let token = challenge.team("Team A");
     challenge.start();
     let out = challenge.submit(&token, "dev", &angle_model(), true);
@@ -202,11 +208,30 @@ fn a_submission_is_scored_as_bench_scores_it_and_leads_its_phase() {
     let page = agent().get(challenge.url("/leaderboard/dev")).call().unwrap().into_body().read_to_string().unwrap();
     assert!(page.contains("Team A") && page.contains("#1"), "{page}");
     let started = Instant::now();
-    while !challenge.state().join("leaderboards/dev/index.html").is_file() {
+    let report_page = challenge.state().join("leaderboards/dev/index.html");
+    while !std::fs::read_to_string(&report_page).is_ok_and(|t| t.contains("Team A #1")) {
         assert!(started.elapsed() < Duration::from_secs(60), "no report page");
         std::thread::sleep(Duration::from_millis(200));
     }
-    let (code, _) = get(&challenge.url("/leaderboard/dev/report/index.html"), None);
+    let (code, report) = get(&challenge.url("/leaderboard/dev/report/index.html"), None);
+    assert_eq!(code, 200);
+    // The baseline flew before the queue was taken, as the CLI flies it, and sits on the board
+    // unranked; the report's pairs are the board's, every pair a link away.
+    assert_eq!(board["baselines"][0]["baseline"], "dead-reckoning", "{board}");
+    let runs: Vec<PathBuf> = std::fs::read_dir(challenge.state().join("baselines/dev"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.is_dir())
+        .collect();
+    assert_eq!(runs.len(), 1, "{runs:?}");
+    let cli_baseline = challenge.dir.path().join("cli-baseline");
+    ok(bench(&dataset, "dead-reckoning", &cli_baseline, &[]));
+    assert_eq!(flights_without_timing(&runs[0]), flights_without_timing(&cli_baseline));
+    assert!(page.contains("baseline dead-reckoning"), "{page}");
+    let report = report.as_str().unwrap_or_default().to_string();
+    assert!(report.contains("baseline dead-reckoning</a> (baseline)"), "{report}");
+    assert!(report.contains("href=\"differences.html\""), "{report}");
+    let (code, _) = get(&challenge.url("/leaderboard/dev/report/differences.html"), None);
     assert_eq!(code, 200);
     let (code, _) = get(&challenge.url("/leaderboard/dev/report/../../challenge.toml"), None);
     assert_ne!(code, 200, "a path out of the report");
@@ -379,4 +404,43 @@ fn many_clients_at_once_lose_nothing_and_score_nothing_twice() {
     assert!(started.elapsed() < Duration::from_secs(400));
     let status = ok(uavnav().args(["serve", "status", "--config"]).arg(&challenge.config).output().unwrap());
     assert!(status.contains("scored\t10") && status.contains("integrity_check\tok"), "{status}");
+}
+
+#[test]
+fn a_submission_made_through_the_page_form_is_scored_and_shown_on_the_board() {
+    let mut challenge = Challenge::new(5, 1);
+    let token = challenge.team("Browser Team");
+    challenge.start();
+    let mut page = Page::open();
+    page.goto(&challenge.url("/"));
+    let index = page.text();
+    assert!(index.contains("Submit an ONNX model") && index.contains("test (hidden test phase)"), "{index}");
+    // As a participant does it: the token typed, the phase chosen, the file picked, the button pressed.
+    page.eval(&format!(
+        "document.querySelector('input[name=token]').value = {}; \
+         document.querySelector('select[name=phase]').value = 'dev'; true",
+        serde_json::json!(token)
+    ));
+    page.choose_file("input[name=file]", &angle_model().canonicalize().unwrap());
+    let ready =
+        page.eval("[document.querySelector('input[name=file]').files.length, document.forms.submit.checkValidity()]");
+    assert_eq!(ready, serde_json::json!([1, true]), "the form is not ready to send");
+    page.eval("document.querySelector('#submit button').click(); true");
+    let at = page.wait_for("/submissions/");
+    let id: i64 = at.trim_start_matches("/submissions/").parse().unwrap();
+    let status = page.text();
+    assert!(status.contains("Browser Team") && status.contains("angle_tiny.onnx"), "{status}");
+    assert!(["queued", "running", "scored"].iter().any(|s| status.contains(s)), "{status}");
+    let scored = challenge.finished(&token, id);
+    assert_eq!(scored["status"], "scored", "{scored}");
+    // The page again, with the cookie the form's answer set: now scored, with its rates.
+    page.goto(&challenge.url(&format!("/submissions/{id}")));
+    let status = page.text();
+    assert!(status.contains("scored") && status.contains("SR@25 w/o, w/"), "{status}");
+    page.goto(&challenge.url("/leaderboard/dev"));
+    let board = page.eval("document.querySelector('#board').innerText").as_str().unwrap_or_default().to_string();
+    assert!(board.contains("Browser Team") && board.contains(&format!("#{id}")), "{board}");
+    // The hidden phase's board shows no score.
+    page.goto(&challenge.url("/leaderboard/test"));
+    assert!(page.text().contains("Scores are hidden"), "{}", page.text());
 }

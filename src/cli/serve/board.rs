@@ -1,7 +1,9 @@
-//! A phase's leaderboard: each team's best scored submission, ranked by SR@25 without
-//! disturbances, then with. An open phase also gets `uavnav report --html` over those runs
-//! (relabelled by team), made again after every scored submission; a hidden phase shows its
-//! rates only, never the tracks of its routes.
+//! A phase's leaderboard: each team's best scored submission, ranked as the report page ranks
+//! (SR@25 with disturbances, then without), and the config's baselines beside them, unranked.
+//! An open phase also gets `uavnav report --html --pairs board` over those runs (relabelled by
+//! team), made again after every scored submission: its paired table compares each entry with
+//! the one above it and with the baselines, every pair on a page of its own. A hidden phase
+//! shows its rates only, never the tracks of its routes.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -29,7 +31,24 @@ pub fn entries(shared: &Shared, phase: &str) -> Result<Vec<(Submission, Scores)>
 }
 
 fn key(s: &Scores) -> (f64, f64) {
-    (s.ideal.sr25, s.disturbed.sr25)
+    (s.disturbed.sr25, s.ideal.sr25)
+}
+
+/// The config's baselines that have flown on `phase`, in the config's order, with their scores.
+pub fn baselines(shared: &Shared, phase: &str) -> Vec<(super::config::Baseline, Scores)> {
+    shared
+        .config
+        .baselines
+        .iter()
+        .filter_map(|b| {
+            let run = shared.config.baseline_run(phase, b);
+            run.join("results.json")
+                .is_file()
+                .then(|| super::worker::scores_of(&run).ok())
+                .flatten()
+                .map(|s| (b.clone(), s))
+        })
+        .collect()
 }
 
 /// Where a phase's report page is.
@@ -48,24 +67,44 @@ pub fn regenerate(shared: &Shared, phase: &str) -> Result<()> {
     }
     let _one_at_a_time = shared.boards.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
     let entries = entries(shared, phase)?;
-    if entries.is_empty() {
+    let baselines: Vec<_> = shared
+        .config
+        .baselines
+        .iter()
+        .map(|b| (b, shared.config.baseline_run(phase, b)))
+        .filter(|(_, run)| run.join("results.json").is_file())
+        .collect();
+    if entries.is_empty() && baselines.is_empty() {
         return Ok(());
     }
     let staging = shared.config.boards().join(format!(".{phase}.entries"));
     let _ = std::fs::remove_dir_all(&staging);
     std::fs::create_dir_all(&staging).with_context(|| format!("{}", staging.display()))?;
-    let mut inputs = Vec::new();
-    for (submission, _) in &entries {
-        let source = run_dir(&shared.config, submission.id).join("results.json");
+    // The board names an entry by its team and submission, not by the stored file's name, and
+    // a baseline as the config does.
+    let relabel = |run: &Path, label: String, dir: PathBuf| -> Result<PathBuf> {
+        let source = run.join("results.json");
         let text = std::fs::read_to_string(&source).with_context(|| format!("{}", source.display()))?;
         let mut value: serde_json::Value =
             serde_json::from_str(&text).with_context(|| format!("{}: not results", source.display()))?;
-        // The board names an entry by its team and submission, not by the stored file's name.
-        value["model"] = serde_json::Value::String(format!("{} #{}", submission.team, submission.id));
-        let dir = staging.join(submission.id.to_string());
+        value["model"] = serde_json::Value::String(label);
         std::fs::create_dir_all(&dir)?;
         std::fs::write(dir.join("results.json"), serde_json::to_vec(&value)?)?;
-        inputs.push(dir);
+        Ok(dir)
+    };
+    let mut inputs = Vec::new();
+    for (submission, _) in &entries {
+        let label = format!("{} #{}", submission.team, submission.id);
+        let run = run_dir(&shared.config, submission.id);
+        inputs.push(relabel(&run, label, staging.join(submission.id.to_string()))?);
+    }
+    let mut baseline_inputs = Vec::new();
+    for (i, (baseline, run)) in baselines.iter().enumerate() {
+        baseline_inputs.push(relabel(
+            run,
+            format!("baseline {}", baseline.name),
+            staging.join(format!("baseline-{i}")),
+        )?);
     }
     let out = report_dir(shared, phase);
     let mut command = Command::new(&shared.exe);
@@ -73,6 +112,8 @@ pub fn regenerate(shared: &Shared, phase: &str) -> Result<()> {
     let status = command
         .arg("report")
         .args(&inputs)
+        .args(baseline_inputs.iter().flat_map(|b| [std::ffi::OsStr::new("--baseline"), b.as_os_str()]))
+        .args(["--pairs", "board"])
         .arg("--html")
         .arg(&out)
         .arg("--overwrite")

@@ -6,6 +6,7 @@
 //! address = "127.0.0.1:8080"        # loopback unless told otherwise
 //! workers = 1                       # evaluations at a time
 //! max_upload_mb = 64
+//! baselines = ["dead-reckoning", "onnx:baselines/angle.onnx"]   # flown once per phase, on every board
 //!
 //! [[phases]]
 //! name = "dev"
@@ -42,6 +43,9 @@ struct RawConfig {
     /// Seconds an evaluation may run before it is stopped and failed.
     #[serde(default = "default_eval_timeout")]
     eval_timeout_s: u64,
+    /// `bench --model` values flown once per phase and shown on its board beside the teams.
+    #[serde(default)]
+    baselines: Vec<String>,
     phases: Vec<Phase>,
 }
 
@@ -92,7 +96,18 @@ pub struct Config {
     pub workers: usize,
     pub max_upload_bytes: u64,
     pub eval_timeout_s: u64,
+    pub baselines: Vec<Baseline>,
     pub phases: Vec<Phase>,
+}
+
+/// A model the host flies on every phase, for the teams to be compared with.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Baseline {
+    /// As the config gives it, and as the board shows it.
+    pub name: String,
+    /// The `bench --model` value: a file of an `onnx:` or `candle:` model made the config
+    /// folder's when relative.
+    pub model: String,
 }
 
 impl Config {
@@ -136,6 +151,17 @@ impl Config {
                 bail!("{}: phase {:?} is named twice", path.display(), phase.name);
             }
         }
+        let mut baselines = Vec::new();
+        for (i, name) in raw.baselines.iter().enumerate() {
+            if name.trim().is_empty() || name.len() > 200 || raw.baselines[..i].contains(name) {
+                bail!("{}: baselines[{i}] {name:?}: expected a `bench --model` value, each once", path.display());
+            }
+            let model = match name.split_once(':') {
+                Some((kind @ ("onnx" | "candle"), file)) => format!("{kind}:{}", resolve(Path::new(file)).display()),
+                _ => name.clone(),
+            };
+            baselines.push(Baseline { name: name.clone(), model });
+        }
         let mut phases = raw.phases;
         for phase in &mut phases {
             // A scenario file is the config's folder's; a built-in name stays a name.
@@ -162,6 +188,7 @@ impl Config {
             workers: raw.workers,
             max_upload_bytes: raw.max_upload_mb * 1024 * 1024,
             eval_timeout_s: raw.eval_timeout_s,
+            baselines,
             phases,
         })
     }
@@ -182,5 +209,13 @@ impl Config {
     }
     pub fn boards(&self) -> PathBuf {
         self.state.join("leaderboards")
+    }
+    /// Where `baseline` flies on `phase`: a folder named by its model's sha256, so that a
+    /// config whose list changes keeps each baseline's run.
+    pub fn baseline_run(&self, phase: &str, baseline: &Baseline) -> PathBuf {
+        use sha2::{Digest, Sha256};
+        let digest = Sha256::digest(baseline.model.as_bytes());
+        let name: String = digest.iter().take(8).map(|b| format!("{b:02x}")).collect();
+        self.state.join("baselines").join(phase).join(name)
     }
 }

@@ -329,8 +329,9 @@ async fn board_page(
 ) -> Result<Html<String>, Refusal> {
     let phase = phase_of(&shared, &phase)?;
     let entries = board::entries(&shared, &phase.name).map_err(internal)?;
+    let baselines = board::baselines(&shared, &phase.name);
     let report = !phase.hidden && board::report_file(&shared, &phase.name, "index.html").is_some();
-    Ok(Html(pages::board(&phase, &entries, report)))
+    Ok(Html(pages::board(&phase, &entries, &baselines, report)))
 }
 
 async fn board_json(
@@ -347,7 +348,11 @@ async fn board_json(
         .enumerate()
         .map(|(i, (s, scores))| serde_json::json!({ "rank": i + 1, "team": s.team, "submission": s.id, "scores": scores }))
         .collect();
-    Ok(Json(serde_json::json!({ "phase": phase.name, "entries": rows })))
+    let baselines: Vec<_> = board::baselines(&shared, &phase.name)
+        .iter()
+        .map(|(b, scores)| serde_json::json!({ "baseline": b.name, "scores": scores }))
+        .collect();
+    Ok(Json(serde_json::json!({ "phase": phase.name, "entries": rows, "baselines": baselines })))
 }
 
 async fn report_file(

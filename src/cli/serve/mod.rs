@@ -124,6 +124,7 @@ fn serve(config: Config) -> Result<ExitCode> {
         exe,
         stop: AtomicBool::new(false),
         boards: Mutex::new(()),
+        baselines_taken: Mutex::new(std::collections::BTreeSet::new()),
     });
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)

@@ -100,7 +100,12 @@ pub fn status(view: &serde_json::Value) -> String {
     page("Submission", &body)
 }
 
-pub fn board(phase: &Phase, entries: &[(Submission, Scores)], report: bool) -> String {
+pub fn board(
+    phase: &Phase,
+    entries: &[(Submission, Scores)],
+    baselines: &[(super::config::Baseline, Scores)],
+    report: bool,
+) -> String {
     let mut body = format!("<h1>Leaderboard: {}</h1>\n", escape(&phase.name));
     if !phase.scores_open {
         body.push_str(&format!(
@@ -111,10 +116,11 @@ pub fn board(phase: &Phase, entries: &[(Submission, Scores)], report: bool) -> S
     }
     if entries.is_empty() {
         body.push_str("<p>No scored submission yet.</p>\n");
-    } else {
+    }
+    if !entries.is_empty() || !baselines.is_empty() {
         body.push_str(
-            "<p>Each team's best submission, ranked by SR@25 without disturbances, then with; in brackets the \
-             95 % interval over test routes.</p>\n<table id=\"board\">\n<tr><th>rank</th><th>team</th><th>submission</th>\
+            "<p>Each team's best submission, ranked by SR@25 with disturbances, then without; in brackets the \
+             95 % interval over test routes. Baselines are the host's, unranked.</p>\n<table id=\"board\">\n<tr><th>rank</th><th>team</th><th>submission</th>\
              <th>SR@25 w/o</th><th>SR@25 w/</th></tr>\n",
         );
         for (i, (s, scores)) in entries.iter().enumerate() {
@@ -123,6 +129,14 @@ pub fn board(phase: &Phase, entries: &[(Submission, Scores)], report: bool) -> S
                 i + 1,
                 escape(&s.team),
                 s.id,
+                rate_cell(&scores.ideal),
+                rate_cell(&scores.disturbed)
+            ));
+        }
+        for (baseline, scores) in baselines {
+            body.push_str(&format!(
+                "<tr class=\"baseline\"><td>-</td><td>baseline {}</td><td></td><td>{}</td><td>{}</td></tr>\n",
+                escape(&baseline.name),
                 rate_cell(&scores.ideal),
                 rate_cell(&scores.disturbed)
             ));
@@ -183,7 +197,7 @@ mod tests {
             sr25_disturbed: Some(0.5),
             scores: None,
         };
-        let page = board(&phase, &[(submission, scores)], false);
+        let page = board(&phase, &[(submission, scores)], &[], false);
         assert!(page.contains("&lt;script&gt;alert(1)&lt;/script&gt;") && !page.contains("<script>"), "{page}");
         assert!(page.contains("50.0 % [25.0, 75.0]"), "{page}");
     }

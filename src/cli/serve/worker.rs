@@ -1,7 +1,8 @@
-//! The evaluation workers: each takes the oldest queued submission and scores it with a
-//! `uavnav bench` child process (the limits bench applies to any submission hold there), then
-//! makes the phase's leaderboard again. A run journals every flight, so one the server was
-//! killed in resumes where it stopped.
+//! The evaluation workers: each first flies the config's baselines that a phase has no run of
+//! yet, then takes the oldest queued submission and scores it with a `uavnav bench` child
+//! process (the limits bench applies to any submission hold there), then makes the phase's
+//! leaderboard again. A run journals every flight, so one the server was killed in resumes
+//! where it stopped.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -40,6 +41,9 @@ pub struct Shared {
     pub stop: AtomicBool,
     /// Serialises the leaderboards' regeneration.
     pub boards: Mutex<()>,
+    /// Baseline runs (phase, model) a worker has taken since the server started: each is
+    /// flown once, and one that failed is not tried again until the next start.
+    pub baselines_taken: Mutex<std::collections::BTreeSet<(String, String)>>,
 }
 
 impl Shared {
@@ -57,16 +61,17 @@ pub fn run_dir(config: &Config, id: i64) -> PathBuf {
     config.runs().join(format!("{id}"))
 }
 
-/// The journal bench keeps while a run is under way ([`uavnav::sim::journal`]).
-fn journal_path(config: &Config, id: i64) -> PathBuf {
-    config.runs().join(format!(".{id}.staging")).join("journal.jsonl")
+/// The journal bench keeps while a run into `out` is under way ([`uavnav::sim::journal`]).
+fn journal_path(out: &Path) -> PathBuf {
+    let name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    out.with_file_name(format!(".{name}.staging")).join("journal.jsonl")
 }
 
 /// Flights done and to do of a running submission, from its journal (the first line is the
 /// run's identity, each other one a flight).
 pub fn progress(config: &Config, submission: &Submission) -> Option<(usize, usize)> {
     let total = config.phase(&submission.phase)?.flights;
-    let text = std::fs::read_to_string(journal_path(config, submission.id)).unwrap_or_default();
+    let text = std::fs::read_to_string(journal_path(&run_dir(config, submission.id))).unwrap_or_default();
     Some((text.lines().count().saturating_sub(1).min(total), total))
 }
 
@@ -83,8 +88,38 @@ pub fn start(shared: &Arc<Shared>, count: usize) -> Vec<std::thread::JoinHandle<
         .collect()
 }
 
+/// Takes a baseline that a phase has no run of and no worker has taken, if any.
+fn take_baseline(shared: &Shared) -> Option<(String, super::config::Baseline)> {
+    let mut taken = shared.baselines_taken.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+    for phase in &shared.config.phases {
+        for baseline in &shared.config.baselines {
+            let key = (phase.name.clone(), baseline.model.clone());
+            if taken.contains(&key) {
+                continue;
+            }
+            taken.insert(key);
+            if !shared.config.baseline_run(&phase.name, baseline).join("results.json").is_file() {
+                return Some((phase.name.clone(), baseline.clone()));
+            }
+        }
+    }
+    None
+}
+
 fn work(shared: &Shared) {
     while !shared.stop.load(Ordering::Relaxed) {
+        if let Some((phase, baseline)) = take_baseline(shared) {
+            let out = shared.config.baseline_run(&phase, &baseline);
+            match fly(shared, &baseline.model, &phase, &out) {
+                Ok(()) => {
+                    if let Err(e) = super::board::regenerate(shared, &phase) {
+                        eprintln!("serve: the {phase} leaderboard: {e:#}");
+                    }
+                }
+                Err(e) => eprintln!("serve: baseline {} on {phase}: {e:#}", baseline.name),
+            }
+            continue;
+        }
         let claimed = shared.store().claim();
         match claimed {
             Ok(Some(submission)) => {
@@ -120,13 +155,22 @@ fn work(shared: &Shared) {
 
 /// Flies one submission (or finishes its interrupted run) and reads its scores.
 fn evaluate(shared: &Shared, submission: &Submission) -> Result<Scores> {
+    let out = run_dir(&shared.config, submission.id);
+    let blob = blob_path(&shared.config, &submission.sha256);
+    fly(shared, &format!("onnx:{}", blob.display()), &submission.phase, &out)?;
+    scores_of(&out)
+}
+
+/// Flies `model` (a `bench --model` value) on `phase`'s scenario into `out`, unless `out`
+/// has its results: from its journal if a run into it was stopped, with its log beside it.
+fn fly(shared: &Shared, model: &str, phase: &str, out: &Path) -> Result<()> {
     let config = &shared.config;
-    let phase = config
-        .phase(&submission.phase)
-        .with_context(|| format!("phase {:?} is no longer in {}", submission.phase, config.path.display()))?;
-    let out = run_dir(config, submission.id);
+    let phase =
+        config.phase(phase).with_context(|| format!("phase {phase:?} is no longer in {}", config.path.display()))?;
     if !out.join("results.json").is_file() {
-        let blob = blob_path(config, &submission.sha256);
+        if let Some(parent) = out.parent() {
+            std::fs::create_dir_all(parent).with_context(|| format!("{}", parent.display()))?;
+        }
         let threads =
             (std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get) / config.workers).max(1);
         let mut command = Command::new(&shared.exe);
@@ -137,14 +181,15 @@ fn evaluate(shared: &Shared, submission: &Submission) -> Result<Scores> {
             .arg("--scenario")
             .arg(&phase.scenario)
             .arg("--model")
-            .arg(format!("onnx:{}", blob.display()))
+            .arg(model)
             .arg("--threads")
             .arg(threads.to_string())
             .arg("--out")
-            .arg(&out);
+            .arg(out);
         // A run the server was stopped in goes on from its journal.
-        command.arg(if journal_path(config, submission.id).is_file() { "--resume" } else { "--overwrite" });
-        let log_path = config.runs().join(format!("{}.log", submission.id));
+        command.arg(if journal_path(out).is_file() { "--resume" } else { "--overwrite" });
+        let name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let log_path = out.with_file_name(format!("{name}.log"));
         let log = std::fs::OpenOptions::new()
             .create(true)
             .append(true)
@@ -173,7 +218,7 @@ fn evaluate(shared: &Shared, submission: &Submission) -> Result<Scores> {
             anyhow::bail!("bench failed ({status}): {}", last_error(&log_path));
         }
     }
-    scores_of(&out)
+    Ok(())
 }
 
 /// Makes a child process end when the server does, even by `kill -9`: an evaluation left
