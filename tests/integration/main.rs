@@ -4,6 +4,7 @@
 
 mod backbone;
 mod bench;
+mod browser;
 mod build;
 mod check;
 mod cli;
