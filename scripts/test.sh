@@ -7,8 +7,10 @@ cd "$(dirname "$0")/.."
 
 cargo fmt --all -- --check
 cargo clippy --release --all-targets -- -D warnings
-cargo clippy --release -p uavnav-python -- -D warnings
+cargo clippy --release -p uavnav-python --all-targets -- -D warnings
 cargo test --release
+# The extension's own unit tests (its worker crew); they link no Python.
+cargo test --release -p uavnav-python
 RUSTDOCFLAGS="-D warnings" cargo doc --no-deps --release --quiet
 
 out=$(mktemp -d)

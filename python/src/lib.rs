@@ -15,6 +15,8 @@
 //! when the window reaches the strip's end are its views copied back to the front, once every
 //! `window - K` steps, so a step copies about one view per environment instead of K.
 
+mod crew;
+
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
@@ -29,6 +31,8 @@ use uavnav::adapter::{Answer, SeenFrame, Track};
 use uavnav::dataset::Split;
 use uavnav::geo::MapPoint;
 use uavnav::sim::env::{Env, EnvError, EnvOptions, EnvShared};
+
+use crew::Crew;
 
 // As in the binary: frames are 170 KB buffers, which glibc serves with mmap/munmap and a page
 // fault per page; mimalloc reuses them. Only Rust's allocations use it; Python's are its own.
@@ -349,23 +353,23 @@ fn advance_one(
     }
 }
 
-/// Runs `work` on every item on the caller's thread and the pool's workers at once, each
+/// Runs `work` on every item on the caller's thread and the crew's workers at once, each
 /// taking the next item no one has taken, in order. A thread that finishes early takes over
-/// what is left instead of waiting, and the caller works too, so no thread is woken to wait
-/// for the others. Returns the first error; no item is started after it.
+/// what is left instead of waiting, and the caller works too. Returns the first error; no item
+/// is started after it.
 fn run_all<T: Send>(
-    pool: Option<&rayon::ThreadPool>,
+    crew: Option<&Crew>,
     items: Vec<T>,
     work: impl Fn(T) -> Result<(), EnvError> + Sync,
 ) -> Result<(), EnvError> {
-    let Some(pool) = pool else { return items.into_iter().try_for_each(work) };
+    let Some(crew) = crew else { return items.into_iter().try_for_each(work) };
     let slots: Vec<Mutex<Option<T>>> = items.into_iter().map(|item| Mutex::new(Some(item))).collect();
     let next = AtomicUsize::new(0);
     let failed: Mutex<Option<EnvError>> = Mutex::new(None);
     let drain = || {
         while let Some(slot) = slots.get(next.fetch_add(1, Ordering::Relaxed)) {
             // Each slot is taken once (the counter hands it to one thread), so the lock is
-            // never contended; a poisoned one (a panic, which the scope re-raises) is skipped.
+            // never contended; a poisoned one (a panic, which the crew re-raises) is skipped.
             let Some(item) = slot.lock().ok().and_then(|mut s| s.take()) else { continue };
             if let Err(e) = work(item) {
                 if let Ok(mut first) = failed.lock() {
@@ -376,12 +380,7 @@ fn run_all<T: Send>(
             }
         }
     };
-    pool.in_place_scope(|scope| {
-        for _ in 0..pool.current_num_threads() {
-            scope.spawn(|_| drain());
-        }
-        drain();
-    });
+    crew.run(&drain);
     match failed.into_inner() {
         Ok(Some(e)) => Err(e),
         Ok(None) => Ok(()),
@@ -389,12 +388,6 @@ fn run_all<T: Send>(
     }
 }
 
-/// N environments over one world, stepped together with the GIL released, each writing its
-/// observation into its row of the shared arrays. The scenario's flights are one queue: at a
-/// reset environment i takes the i-th next one, and an environment whose flight ended takes the
-/// next one on the following step (by environment index when several do), so the vector flies
-/// them in order, each once, then again from the first. Which environment flies a flight
-/// changes nothing in it.
 /// A shared array and a view of it held as long as it is: a bytearray with a view cannot be
 /// resized, so the slices written with the GIL released stay where they are.
 struct Pinned {
@@ -425,12 +418,18 @@ impl Pinned {
 /// a few (a replay buffer keeps its own, and those go to it).
 const SPARES: usize = 3;
 
+/// N environments over one world, stepped together with the GIL released, each writing its
+/// observation into its row of the shared arrays. The scenario's flights are one queue: at a
+/// reset environment i takes the i-th next one, and an environment whose flight ended takes the
+/// next one on the following step (by environment index when several do), so the vector flies
+/// them in order, each once, then again from the first. Which environment flies a flight
+/// changes nothing in it.
 #[pyclass(module = "uavnav._native")]
 struct NativeVecEnv {
     envs: Vec<Env>,
     /// The workers besides the caller's thread (threads - 1); absent for one thread or one
     /// environment, where the steps run on the caller's thread alone.
-    pool: Option<rayon::ThreadPool>,
+    crew: Option<Crew>,
     layout: Layout,
     /// "heading" or "position".
     kind: &'static str,
@@ -525,13 +524,12 @@ impl NativeVecEnv {
         }
         let envs: Vec<Env> = (0..num_envs).map(|_| Env::new(Arc::clone(&shared), 0, 1)).collect();
         let threads = threads.unwrap_or_else(rayon::current_num_threads);
-        let pool = if threads <= 1 || num_envs == 1 {
+        // More threads than environments would have nothing to do.
+        let crew = if threads <= 1 || num_envs == 1 {
             None
         } else {
             Some(
-                rayon::ThreadPoolBuilder::new()
-                    .num_threads(threads - 1)
-                    .build()
+                Crew::new(threads.min(num_envs) - 1)
                     .map_err(|e| PyRuntimeError::new_err(format!("cannot start the worker threads: {e}")))?,
             )
         };
@@ -540,7 +538,7 @@ impl NativeVecEnv {
             .collect::<PyResult<Vec<_>>>()?;
         Ok(NativeVecEnv {
             envs,
-            pool,
+            crew,
             layout,
             kind,
             buffers,
@@ -560,7 +558,7 @@ impl NativeVecEnv {
 
     /// Threads a step runs on.
     fn threads(&self) -> usize {
-        self.pool.as_ref().map_or(1, |pool| pool.current_num_threads() + 1)
+        self.crew.as_ref().map_or(1, Crew::threads)
     }
 
     /// (height, width) of a frame.
@@ -621,13 +619,13 @@ impl NativeVecEnv {
             self.renew(py, FRAMES)?;
             self.renew(py, END_FRAME)?;
         }
-        let NativeVecEnv { envs, pool, buffers, done, .. } = self;
+        let NativeVecEnv { envs, crew, buffers, done, .. } = self;
         // SAFETY: the buffers were made by this environment and are pinned by a view (see
         // `_pins`), so nothing resizes them; each is borrowed once here.
         let slices: Vec<&mut [u8]> = buffers.iter().map(|b| unsafe { b.buffer.bind(py).as_bytes_mut() }).collect();
         let run = || -> Result<(), EnvError> {
             let items: Vec<_> = envs.iter_mut().zip(rows(slices, &layout, n)).enumerate().collect();
-            run_all(pool.as_ref(), items, |(i, (env, mut row))| {
+            run_all(crew.as_ref(), items, |(i, (env, mut row))| {
                 env.reset(seeds.as_ref().and_then(|s| s[i]), Some(chosen[i]))?;
                 write_row(env, &mut row, &layout, 0, true, true);
                 put_f64(row[REWARD], 0, 0.0);
@@ -686,7 +684,7 @@ impl NativeVecEnv {
             self.renew(py, FRAMES)?;
             self.renew(py, END_FRAME)?;
         }
-        let NativeVecEnv { envs, pool, buffers, done, costs, .. } = self;
+        let NativeVecEnv { envs, crew, buffers, done, costs, .. } = self;
         // SAFETY: as in `reset`.
         let slices: Vec<&mut [u8]> = buffers.iter().map(|b| unsafe { b.buffer.bind(py).as_bytes_mut() }).collect();
         let run = || -> Result<(), EnvError> {
@@ -703,7 +701,7 @@ impl NativeVecEnv {
             items.sort_by_key(|(((_, _), (_, action)), cost)| {
                 (!matches!(action, Move::Restart(_)), std::cmp::Reverse(**cost))
             });
-            run_all(pool.as_ref(), items, |(((env, mut row), (done, action)), cost)| {
+            run_all(crew.as_ref(), items, |(((env, mut row), (done, action)), cost)| {
                 let started = Instant::now();
                 *done = advance_one(env, &mut row, &layout, to, from, action)?;
                 *cost = started.elapsed().as_nanos().try_into().unwrap_or(u64::MAX);
