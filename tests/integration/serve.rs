@@ -33,10 +33,10 @@ fn free_port() -> u16 {
 
 impl Challenge {
     fn new(per_day: u32, workers: usize) -> Challenge {
-        Challenge::with_baselines(per_day, workers, &[])
+        Challenge::with_options(per_day, workers, &[], false)
     }
 
-    fn with_baselines(per_day: u32, workers: usize, baselines: &[&str]) -> Challenge {
+    fn with_options(per_day: u32, workers: usize, baselines: &[&str], process_archives: bool) -> Challenge {
         let dir = tempdir().unwrap();
         let (dataset, _) = build_tiny(dir.path(), "tiny");
         let port = free_port();
@@ -46,7 +46,7 @@ impl Challenge {
             &config,
             format!(
                 "dataset = {dataset:?}\nstate = \"state\"\naddress = \"127.0.0.1:{port}\"\nworkers = {workers}\n\
-                 max_upload_mb = 1\nbaselines = {baselines:?}\n\n[[phases]]\nname = \"dev\"\nscenario = {scenario:?}\nper_day = {per_day}\n\n\
+                 max_upload_mb = 1\nbaselines = {baselines:?}\nprocess_archives = {process_archives}\n\n[[phases]]\nname = \"dev\"\nscenario = {scenario:?}\nper_day = {per_day}\n\n\
                  [[phases]]\nname = \"test\"\nscenario = {scenario:?}\nhidden = true\nscores_open = false\n"
             ),
         )
@@ -186,7 +186,7 @@ fn flights_without_timing(run: &Path) -> Vec<Value> {
 
 #[test]
 fn a_submission_is_scored_as_bench_scores_it_and_leads_its_phase() {
-    let mut challenge = Challenge::with_baselines(2, 1, &["dead-reckoning"]);
+    let mut challenge = Challenge::with_options(2, 1, &["dead-reckoning"], false);
     let token = challenge.team("Team A");
     challenge.start();
     let out = challenge.submit(&token, "dev", &angle_model(), true);
@@ -277,6 +277,11 @@ fn the_api_refuses_bad_requests_and_stores_nothing_of_them() {
         ("an unknown phase", 400, {
             let (k, other) = multipart(&[("phase", "final")], "model.onnx", &model);
             post(&url, Some(&a), &k, &other)
+        }),
+        ("a process: archive where only ONNX files are taken", 422, {
+            let program = tar_gz(&[("policy.toml", b"command = \"python3 policy.py\"\n"), ("policy.py", b"")]);
+            let (k, archive) = multipart(&[("phase", "dev")], "program.tar.gz", &program);
+            post(&url, Some(&a), &k, &archive)
         }),
     ];
     for (what, expected, (status, answer)) in &cases {
@@ -443,4 +448,69 @@ fn a_submission_made_through_the_page_form_is_scored_and_shown_on_the_board() {
     // The hidden phase's board shows no score.
     page.goto(&challenge.url("/leaderboard/test"));
     assert!(page.text().contains("Scores are hidden"), "{}", page.text());
+}
+
+/// An archive's members: (name, bytes).
+type Members<'a> = &'a [(&'a str, &'a [u8])];
+
+/// A gzipped tar of `members`: (name, bytes) files, or (name, target) symlinks when the bytes
+/// start with `->`. Names are written raw, so that ones tar's own checks refuse still go in.
+fn tar_gz(members: Members) -> Vec<u8> {
+    let mut builder = tar::Builder::new(flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::fast()));
+    for (name, bytes) in members {
+        let mut header = tar::Header::new_gnu();
+        header.set_mode(0o644);
+        header.as_old_mut().name[..name.len()].copy_from_slice(name.as_bytes());
+        if let Some(target) = bytes.strip_prefix(b"->") {
+            header.set_entry_type(tar::EntryType::Symlink);
+            header.set_size(0);
+            header.as_old_mut().linkname[..target.len()].copy_from_slice(target);
+            header.set_cksum();
+            builder.append(&header, &[][..]).unwrap();
+        } else {
+            header.set_entry_type(tar::EntryType::Regular);
+            header.set_size(bytes.len() as u64);
+            header.set_cksum();
+            builder.append(&header, *bytes).unwrap();
+        }
+    }
+    builder.into_inner().unwrap().finish().unwrap()
+}
+
+#[test]
+fn a_process_archive_is_scored_in_the_sandbox_and_a_bad_one_is_refused_with_why() {
+    let mut challenge = Challenge::with_options(10, 1, &[], true);
+    let token = challenge.team("Programs");
+    challenge.start();
+    let policy =
+        std::fs::read(Path::new(env!("CARGO_MANIFEST_DIR")).join("benchmark/policies/example_policy.py")).unwrap();
+    let command: &[u8] = b"command = \"python3 policy.py\"\n";
+    let archive = challenge.dir.path().join("program.tar.gz");
+    std::fs::write(&archive, tar_gz(&[("policy.toml", command), ("policy.py", &policy)])).unwrap();
+    ok(challenge.submit(&token, "dev", &archive, true));
+    let status = challenge.finished(&token, 1);
+    assert_eq!((status["status"].as_str(), status["family"].as_str()), (Some("scored"), Some("process")), "{status}");
+    // It ran sandboxed, from its own folder, and flew as the CLI flies the same program.
+    let served = challenge.state().join("runs/1");
+    assert_ne!(results(&served)["containment"]["sandbox"], "none", "{}", results(&served)["containment"]);
+    let unpacked = challenge.state().join("programs").join(status["sha256"].as_str().unwrap());
+    let cli = challenge.dir.path().join("cli");
+    let model = format!("process:python3 {}", unpacked.join("policy.py").display());
+    ok(bench(&challenge.dir.path().join("tiny"), &model, &cli, &["--sandbox"]));
+    assert_eq!(flights_without_timing(&served), flights_without_timing(&cli));
+    // Each refused with the archive's problem named, and nothing stored.
+    let before = stored_files(&challenge.state());
+    let cases: [(Members, &str); 4] = [
+        (&[("policy.toml", command), ("../escape.py", b"x")], "a relative path inside the archive"),
+        (&[("policy.toml", command), ("/etc/cron.d/x", b"x")], "a relative path inside the archive"),
+        (&[("policy.toml", command), ("policy.py", b"->/etc/shadow")], "only plain files and folders"),
+        (&[("policy.py", &policy)], "no policy.toml"),
+    ];
+    for (members, why) in cases {
+        let (kind, body) = multipart(&[("phase", "dev")], "bad.tar.gz", &tar_gz(members));
+        let (code, answer) = post(&challenge.url("/api/submissions"), Some(&token), &kind, &body);
+        assert_eq!(code, 422, "{answer}");
+        assert!(answer["error"].as_str().unwrap_or_default().contains(why), "{why}: {answer}");
+    }
+    assert_eq!(stored_files(&challenge.state()), before);
 }

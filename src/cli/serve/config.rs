@@ -7,6 +7,7 @@
 //! workers = 1                       # evaluations at a time
 //! max_upload_mb = 64
 //! baselines = ["dead-reckoning", "onnx:baselines/angle.onnx"]   # flown once per phase, on every board
+//! process_archives = false          # also take process: programs (tar.gz), run in the sandbox
 //!
 //! [[phases]]
 //! name = "dev"
@@ -46,6 +47,9 @@ struct RawConfig {
     /// `bench --model` values flown once per phase and shown on its board beside the teams.
     #[serde(default)]
     baselines: Vec<String>,
+    /// Also take `process:` programs as archives; they run in bench's sandbox only.
+    #[serde(default)]
+    process_archives: bool,
     phases: Vec<Phase>,
 }
 
@@ -97,6 +101,7 @@ pub struct Config {
     pub max_upload_bytes: u64,
     pub eval_timeout_s: u64,
     pub baselines: Vec<Baseline>,
+    pub process_archives: bool,
     pub phases: Vec<Phase>,
 }
 
@@ -189,6 +194,7 @@ impl Config {
             max_upload_bytes: raw.max_upload_mb * 1024 * 1024,
             eval_timeout_s: raw.eval_timeout_s,
             baselines,
+            process_archives: raw.process_archives,
             phases,
         })
     }
@@ -203,6 +209,10 @@ impl Config {
     /// Submitted files, by sha256, outside anything the server serves.
     pub fn blobs(&self) -> PathBuf {
         self.state.join("submissions")
+    }
+    /// Unpacked `process:` archives, one folder each by sha256, shown to their sandboxes only.
+    pub fn programs(&self) -> PathBuf {
+        self.state.join("programs")
     }
     pub fn runs(&self) -> PathBuf {
         self.state.join("runs")

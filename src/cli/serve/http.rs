@@ -15,7 +15,7 @@ use tokio::io::AsyncWriteExt;
 use super::board;
 use super::pages;
 use super::store::{now_s, NewSubmission, Status, Store, Submission, Team};
-use super::worker::{blob_path, progress, Shared};
+use super::worker::{blob_path, progress, Shared, PROCESS_FAMILY};
 
 pub const TOKEN_COOKIE: &str = "uavnav_token";
 
@@ -251,8 +251,20 @@ async fn accept(shared: &Shared, headers: &HeaderMap, multipart: Multipart) -> R
         upload.file.ok_or_else(|| Refusal(StatusCode::BAD_REQUEST, "no file field".into()))?;
     // Refused early when the quota is used up, and checked again as the submission is added.
     quota(&shared.store(), &team, &phase)?;
-    let family = contract_family(shared, &temp, &file_name)?;
-    let blob = blob_path(&shared.config, &sha256);
+    let family = if super::archive::is_gzip(&temp) {
+        if !shared.config.process_archives {
+            return Err(Refusal(
+                StatusCode::UNPROCESSABLE_ENTITY,
+                format!("{file_name}: a gzipped archive, and this challenge takes ONNX files only (process_archives is off)"),
+            ));
+        }
+        super::archive::check(&temp, super::archive_limit(&shared.config))
+            .map_err(|e| Refusal(StatusCode::UNPROCESSABLE_ENTITY, format!("not scored: {file_name}: {e:#}")))?;
+        PROCESS_FAMILY.to_string()
+    } else {
+        contract_family(shared, &temp, &file_name)?
+    };
+    let blob = blob_path(&shared.config, &sha256, &family);
     // One request at a time from here: the quota and the insert see the same submissions.
     let store = shared.store();
     quota(&store, &team, &phase)?;

@@ -9,6 +9,7 @@
 //! uavnav submit --server http://127.0.0.1:8080 --token T --phase dev model.onnx
 //! ```
 
+mod archive;
 mod board;
 pub mod config;
 mod http;
@@ -103,7 +104,17 @@ fn phase_names(config: &Config) -> String {
     config.phases.iter().map(|p| p.name.as_str()).collect::<Vec<_>>().join(", ")
 }
 
+/// Bytes a `process:` archive may unpack to: four times the upload limit, at most 1 GiB.
+fn archive_limit(config: &Config) -> u64 {
+    (config.max_upload_bytes * 4).min(1 << 30)
+}
+
 fn serve(config: Config) -> Result<ExitCode> {
+    if config.process_archives {
+        // Archives run in bench's sandbox or not at all: refuse to take them without one.
+        uavnav::adapter::sandbox::Sandbox::new(None, uavnav::adapter::sandbox::Limits::default(), &[], &[])
+            .with_context(|| format!("{}: process_archives = true needs the sandbox", config.path.display()))?;
+    }
     let store = Store::open(&config.database())?;
     let requeued = store.requeue_running()?;
     for dir in [config.blobs(), config.runs(), config.boards()] {

@@ -40,7 +40,12 @@ pub fn index(config: &Config) -> String {
             if phase.hidden { " (hidden test phase)" } else { "" }
         ));
     }
-    body.push_str("</ul>\n<h2>Submit an ONNX model</h2>\n");
+    body.push_str(if config.process_archives {
+        "</ul>\n<h2>Submit an ONNX model or a process: archive</h2>\n<p>An archive is a .tar.gz with a policy.toml \
+         (command = \"python3 policy.py\") beside its program; it runs in a sandbox.</p>\n"
+    } else {
+        "</ul>\n<h2>Submit an ONNX model</h2>\n"
+    });
     body.push_str(
         "<form id=\"submit\" method=\"post\" action=\"/api/submissions\" enctype=\"multipart/form-data\">\n\
          <p><label>Team token <input name=\"token\" type=\"password\" required></label></p>\n<p><label>Phase <select name=\"phase\">",
@@ -48,10 +53,9 @@ pub fn index(config: &Config) -> String {
     for phase in &config.phases {
         body.push_str(&format!("<option>{}</option>", escape(&phase.name)));
     }
-    body.push_str(
-        "</select></label></p>\n<p><label>Model <input name=\"file\" type=\"file\" accept=\".onnx\" required></label></p>\n\
-         <p><button type=\"submit\">Submit</button></p>\n</form>\n",
-    );
+    body.push_str("</select></label></p>\n<p><label>Model <input name=\"file\" type=\"file\" accept=\"");
+    body.push_str(if config.process_archives { ".onnx,.tar.gz,.tgz" } else { ".onnx" });
+    body.push_str("\" required></label></p>\n<p><button type=\"submit\">Submit</button></p>\n</form>\n");
     page("Challenge", &body)
 }
 

@@ -53,8 +53,13 @@ impl Shared {
     }
 }
 
-pub fn blob_path(config: &Config, sha256: &str) -> PathBuf {
-    config.blobs().join(format!("{sha256}.onnx"))
+/// The family recorded for a `process:` archive (an ONNX file's is its contract's).
+pub const PROCESS_FAMILY: &str = "process";
+
+/// Where a submitted file is kept: an ONNX file, or a `process:` archive.
+pub fn blob_path(config: &Config, sha256: &str, family: &str) -> PathBuf {
+    let extension = if family == PROCESS_FAMILY { "tar.gz" } else { "onnx" };
+    config.blobs().join(format!("{sha256}.{extension}"))
 }
 
 pub fn run_dir(config: &Config, id: i64) -> PathBuf {
@@ -155,9 +160,19 @@ fn work(shared: &Shared) {
 
 /// Flies one submission (or finishes its interrupted run) and reads its scores.
 fn evaluate(shared: &Shared, submission: &Submission) -> Result<Scores> {
-    let out = run_dir(&shared.config, submission.id);
-    let blob = blob_path(&shared.config, &submission.sha256);
-    fly(shared, &format!("onnx:{}", blob.display()), &submission.phase, &out)?;
+    let config = &shared.config;
+    let out = run_dir(config, submission.id);
+    let blob = blob_path(config, &submission.sha256, &submission.family);
+    let model = if submission.family == PROCESS_FAMILY {
+        // Unpacked once, by its sha256; bench runs it in the sandbox or not at all.
+        let folder = config.programs().join(&submission.sha256);
+        let command = super::archive::unpack(&blob, &folder, super::archive_limit(config))
+            .with_context(|| format!("the archive of submission {}", submission.id))?;
+        format!("process:{}", command.join(" "))
+    } else {
+        format!("onnx:{}", blob.display())
+    };
+    fly(shared, &model, &submission.phase, &out)?;
     scores_of(&out)
 }
 
@@ -182,6 +197,7 @@ fn fly(shared: &Shared, model: &str, phase: &str, out: &Path) -> Result<()> {
             .arg(&phase.scenario)
             .arg("--model")
             .arg(model)
+            .args(if model.starts_with("process:") { &["--sandbox"][..] } else { &[] })
             .arg("--threads")
             .arg(threads.to_string())
             .arg("--out")
