@@ -25,6 +25,8 @@ struct Challenge {
     config: PathBuf,
     port: u16,
     server: Option<Child>,
+    /// Set in the server's environment.
+    env: Vec<(String, PathBuf)>,
 }
 
 fn free_port() -> u16 {
@@ -52,7 +54,7 @@ impl Challenge {
         )
         .unwrap();
         ok(uavnav().args(["serve", "init", "--config"]).arg(&config).output().unwrap());
-        Challenge { dir, config, port, server: None }
+        Challenge { dir, config, port, server: None, env: Vec::new() }
     }
 
     fn team(&self, name: &str) -> String {
@@ -65,6 +67,7 @@ impl Challenge {
         let mut child = uavnav()
             .args(["serve", "--config"])
             .arg(&self.config)
+            .envs(self.env.iter().map(|(k, v)| (k, v)))
             .stdout(Stdio::null())
             .stderr(Stdio::piped())
             .spawn()
@@ -513,4 +516,32 @@ fn a_process_archive_is_scored_in_the_sandbox_and_a_bad_one_is_refused_with_why(
         assert!(answer["error"].as_str().unwrap_or_default().contains(why), "{why}: {answer}");
     }
     assert_eq!(stored_files(&challenge.state()), before);
+}
+
+#[test]
+fn with_a_slurm_partition_an_evaluation_is_a_sharded_array_merged_to_what_bench_scores() {
+    let name = "with_a_slurm_partition_an_evaluation_is_a_sharded_array_merged_to_what_bench_scores";
+    let Some(slurm) = crate::slurm::slurm_or_skip(name) else { return };
+    let mut challenge = Challenge::new(5, 1);
+    let mut config = std::fs::read_to_string(&challenge.config).unwrap();
+    config.push_str("\n[slurm]\npartition = \"test\"\nshards = 3\ncpus_per_task = 1\nmem = \"1G\"\n");
+    std::fs::write(&challenge.config, config).unwrap();
+    challenge.env.push(("SLURM_CONF".into(), slurm.conf().to_path_buf()));
+    let token = challenge.team("Cluster Team");
+    challenge.start();
+    ok(challenge.submit(&token, "dev", &angle_model(), true));
+    let status = challenge.finished(&token, 1);
+    assert_eq!(status["status"], "scored", "{status}");
+    // Three array tasks, one shard each, then the merge; the jobs are Slurm's own.
+    let cluster = challenge.state().join("runs/1.slurm");
+    for shard in 0..3 {
+        assert!(cluster.join(format!("shard-{shard}/results.json")).is_file(), "shard {shard}");
+    }
+    let jobs = std::fs::read_to_string(cluster.join("jobs")).unwrap();
+    let array = jobs.split_whitespace().next().unwrap();
+    assert_eq!(slurm.job_field(&format!("{array}_2"), "JobState").as_deref(), Some("COMPLETED"), "{jobs}");
+    // The merged run scores what one bench run of the same file scores.
+    let cli = challenge.dir.path().join("cli");
+    ok(bench(&challenge.dir.path().join("tiny"), &format!("onnx:{}", angle_model().display()), &cli, &[]));
+    assert_eq!(flights_without_timing(&challenge.state().join("runs/1")), flights_without_timing(&cli));
 }

@@ -181,6 +181,11 @@ impl Slurm {
         lines[lines.len().saturating_sub(15)..].join("\n")
     }
 
+    /// The cluster's slurm.conf: `SLURM_CONF` of the clients that use it.
+    pub fn conf(&self) -> &Path {
+        &self.conf
+    }
+
     /// A Slurm client command (sbatch, squeue, scontrol) of this cluster.
     pub fn command(&self, program: &str) -> Command {
         let mut command = Command::new(program);

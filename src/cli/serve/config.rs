@@ -9,6 +9,11 @@
 //! baselines = ["dead-reckoning", "onnx:baselines/angle.onnx"]   # flown once per phase, on every board
 //! process_archives = false          # also take process: programs (tar.gz), run in the sandbox
 //!
+//! [slurm]                           # optional: each evaluation a sharded Slurm array instead
+//! partition = "gpu"                 # of a bench child (benchmark/cluster/slurm.sh, merge.sh)
+//! shards = 8
+//! cpus_per_task = 2                 # optional, as are mem = "8G" and time = "02:00:00"
+//!
 //! [[phases]]
 //! name = "dev"
 //! scenario = "quick"                # a built-in name or a scenario file
@@ -50,7 +55,20 @@ struct RawConfig {
     /// Also take `process:` programs as archives; they run in bench's sandbox only.
     #[serde(default)]
     process_archives: bool,
+    slurm: Option<Slurm>,
     phases: Vec<Phase>,
+}
+
+/// Evaluations on a Slurm cluster: each one a job array of `shards` tasks
+/// (benchmark/cluster/slurm.sh) and a merge job after it (merge.sh), on storage the nodes share.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Slurm {
+    pub partition: String,
+    pub shards: u32,
+    pub cpus_per_task: Option<u32>,
+    pub mem: Option<String>,
+    pub time: Option<String>,
 }
 
 fn default_address() -> String {
@@ -102,6 +120,7 @@ pub struct Config {
     pub eval_timeout_s: u64,
     pub baselines: Vec<Baseline>,
     pub process_archives: bool,
+    pub slurm: Option<Slurm>,
     pub phases: Vec<Phase>,
 }
 
@@ -156,6 +175,22 @@ impl Config {
                 bail!("{}: phase {:?} is named twice", path.display(), phase.name);
             }
         }
+        if let Some(slurm) = &raw.slurm {
+            let word = |w: &str| {
+                !w.is_empty() && w.len() <= 64 && w.chars().all(|c| c.is_ascii_alphanumeric() || "-_:.".contains(c))
+            };
+            if !word(&slurm.partition) {
+                bail!("{}: slurm.partition {:?}: expected a partition name", path.display(), slurm.partition);
+            }
+            if slurm.shards == 0 || slurm.shards > 1000 {
+                bail!("{}: slurm.shards = {}: expected 1 to 1000", path.display(), slurm.shards);
+            }
+            for (key, value) in [("mem", &slurm.mem), ("time", &slurm.time)] {
+                if value.as_deref().is_some_and(|v| !word(v)) {
+                    bail!("{}: slurm.{key} {value:?}: expected a value sbatch takes (8G, 02:00:00)", path.display());
+                }
+            }
+        }
         let mut baselines = Vec::new();
         for (i, name) in raw.baselines.iter().enumerate() {
             if name.trim().is_empty() || name.len() > 200 || raw.baselines[..i].contains(name) {
@@ -195,6 +230,7 @@ impl Config {
             eval_timeout_s: raw.eval_timeout_s,
             baselines,
             process_archives: raw.process_archives,
+            slurm: raw.slurm,
             phases,
         })
     }

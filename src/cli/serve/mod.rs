@@ -14,6 +14,7 @@ mod board;
 pub mod config;
 mod http;
 mod pages;
+mod slurm;
 pub mod store;
 mod worker;
 

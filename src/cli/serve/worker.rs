@@ -186,6 +186,9 @@ fn fly(shared: &Shared, model: &str, phase: &str, out: &Path) -> Result<()> {
         if let Some(parent) = out.parent() {
             std::fs::create_dir_all(parent).with_context(|| format!("{}", parent.display()))?;
         }
+        if let Some(slurm) = &config.slurm {
+            return super::slurm::fly(shared, slurm, model, phase, out);
+        }
         let threads =
             (std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get) / config.workers).max(1);
         let mut command = Command::new(&shared.exe);
