@@ -191,6 +191,7 @@ fn flights_without_timing(run: &Path) -> Vec<Value> {
 fn a_submission_is_scored_as_bench_scores_it_and_leads_its_phase() {
     let mut challenge = Challenge::with_options(2, 1, &["dead-reckoning"], false);
     let token = challenge.team("Team A");
+    let other = challenge.team("Team B");
     challenge.start();
     let out = challenge.submit(&token, "dev", &angle_model(), true);
     let stdout = ok(out);
@@ -203,6 +204,16 @@ fn a_submission_is_scored_as_bench_scores_it_and_leads_its_phase() {
     ok(bench(&dataset, &format!("onnx:{}", angle_model().display()), &cli, &[]));
     let served = challenge.state().join("runs/1");
     assert_eq!(flights_without_timing(&served), flights_without_timing(&cli));
+    // Its log and results, to its team only.
+    let (code, log) = get(&challenge.url("/api/submissions/1/log"), Some(&token));
+    assert!(code == 200 && log.as_str().is_some_and(|l| l.contains("== 1.log")), "{code} {log}");
+    let (code, served_results) = get(&challenge.url("/api/submissions/1/results"), Some(&token));
+    assert_eq!(code, 200);
+    assert_eq!(served_results["flights"].as_array().map(Vec::len), results(&cli)["flights"].as_array().map(Vec::len));
+    for what in ["log", "results"] {
+        let (code, answer) = get(&challenge.url(&format!("/api/submissions/1/{what}")), Some(&other));
+        assert_eq!(code, 404, "another team's {what}: {answer}");
+    }
     let (code, board) = get(&challenge.url("/api/leaderboard/dev"), None);
     assert_eq!(code, 200);
     assert_eq!(board["entries"][0]["team"], "Team A");
@@ -321,6 +332,25 @@ fn a_hidden_phase_shows_no_scores_until_opened_and_never_its_tracks() {
     let (code, _) = get(&challenge.url("/leaderboard/test/report/index.html"), None);
     assert_eq!(code, 404);
     assert!(!challenge.state().join("leaderboards/test").exists(), "no report of a hidden phase is made");
+    // Neither its log nor its results, even to its team, while the scores are closed.
+    for what in ["log", "results"] {
+        let (code, answer) = get(&challenge.url(&format!("/api/submissions/1/{what}")), Some(&token));
+        assert_eq!(code, 404, "{what}: {answer}");
+    }
+    // The host opens the scores: the rates show, still no flight of a hidden route.
+    challenge.kill();
+    let config =
+        std::fs::read_to_string(&challenge.config).unwrap().replace("scores_open = false", "scores_open = true");
+    std::fs::write(&challenge.config, config).unwrap();
+    challenge.start();
+    let (_, board) = get(&challenge.url("/api/leaderboard/test"), None);
+    assert_eq!(board["entries"].as_array().map(Vec::len), Some(1), "{board}");
+    let (code, results) = get(&challenge.url("/api/submissions/1/results"), Some(&token));
+    assert_eq!(code, 200, "{results}");
+    assert!(results["ideal"]["metrics"]["sr25"].is_number() && results.get("flights").is_none(), "{results}");
+    assert!(!results.to_string().contains("track_true"), "{results}");
+    let (code, _) = get(&challenge.url("/api/submissions/1/log"), Some(&token));
+    assert_eq!(code, 404);
 }
 
 #[test]

@@ -40,6 +40,8 @@ pub fn router(shared: Arc<Shared>) -> Router {
         .route("/api/submissions", post(submit).get(list))
         .route("/api/submissions/{id}", get(status_json))
         .route("/submissions/{id}", get(status_page))
+        .route("/api/submissions/{id}/log", get(run_log))
+        .route("/api/submissions/{id}/results", get(run_results))
         .route("/leaderboard/{phase}", get(board_page))
         .route("/api/leaderboard/{phase}", get(board_json))
         .route("/leaderboard/{phase}/report/{*file}", get(report_file))
@@ -329,6 +331,87 @@ async fn status_page(
     let team = team(&shared, token_of(&headers).as_deref())?;
     let submission = own(&shared, &team, id)?;
     Ok(Html(pages::status(&view(&shared, &submission))))
+}
+
+/// What of a run's log a team is shown: its last 64 KiB.
+const LOG_TAIL: u64 = 64 * 1024;
+
+/// The last `LOG_TAIL` bytes of a file, as text.
+fn tail_of(path: &std::path::Path) -> Option<String> {
+    use std::io::{Read, Seek, SeekFrom};
+    let mut file = std::fs::File::open(path).ok()?;
+    let len = file.metadata().ok()?.len();
+    file.seek(SeekFrom::Start(len.saturating_sub(LOG_TAIL))).ok()?;
+    let mut bytes = Vec::new();
+    file.take(LOG_TAIL).read_to_end(&mut bytes).ok()?;
+    Some(String::from_utf8_lossy(&bytes).into_owned())
+}
+
+/// A run's log, its team's only: bench's (or, on Slurm, the merge's and each task's), the last
+/// 64 KiB of each. A hidden phase's logs are not shown: they would tell its routes and rates.
+async fn run_log(
+    State(shared): State<Arc<Shared>>,
+    headers: HeaderMap,
+    UrlPath(id): UrlPath<i64>,
+) -> Result<Response, Refusal> {
+    let team = team(&shared, token_of(&headers).as_deref())?;
+    let submission = own(&shared, &team, id)?;
+    if shared.config.phase(&submission.phase).is_none_or(|p| p.hidden) {
+        return Err(Refusal(
+            StatusCode::NOT_FOUND,
+            format!("phase {} is hidden: its logs are not shown", submission.phase),
+        ));
+    }
+    let runs = shared.config.runs();
+    let mut parts: Vec<std::path::PathBuf> = vec![runs.join(format!("{id}.log"))];
+    if let Ok(entries) = std::fs::read_dir(runs.join(format!("{id}.slurm"))) {
+        let mut logs: Vec<_> =
+            entries.flatten().map(|e| e.path()).filter(|p| p.extension().is_some_and(|x| x == "out")).collect();
+        logs.sort();
+        parts.extend(logs);
+    }
+    let text: Vec<String> = parts
+        .iter()
+        .filter_map(|p| tail_of(p).map(|t| format!("== {}\n{t}", p.file_name().unwrap_or_default().to_string_lossy())))
+        .collect();
+    if text.is_empty() {
+        return Err(Refusal(
+            StatusCode::NOT_FOUND,
+            format!("submission {id} has no log yet ({})", submission.status.as_str()),
+        ));
+    }
+    Ok(([(header::CONTENT_TYPE, "text/plain; charset=utf-8")], text.join("\n")).into_response())
+}
+
+/// A scored run's results, its team's only: bench's results.json for an open phase; for a
+/// hidden one its rates and metrics per set only (no flight, so no track of a hidden route),
+/// and nothing while the phase's scores are closed.
+async fn run_results(
+    State(shared): State<Arc<Shared>>,
+    headers: HeaderMap,
+    UrlPath(id): UrlPath<i64>,
+) -> Result<Response, Refusal> {
+    let team = team(&shared, token_of(&headers).as_deref())?;
+    let submission = own(&shared, &team, id)?;
+    let phase = phase_of(&shared, &submission.phase)?;
+    let run = super::worker::run_dir(&shared.config, id);
+    let missing =
+        || Refusal(StatusCode::NOT_FOUND, format!("submission {id} has no results ({})", submission.status.as_str()));
+    if !run.join("results.json").is_file() {
+        return Err(missing());
+    }
+    if !phase.scores_open {
+        return Err(Refusal(
+            StatusCode::NOT_FOUND,
+            format!("phase {}'s scores are hidden until the host opens them", phase.name),
+        ));
+    }
+    if phase.hidden {
+        let results = uavnav::report::RunResults::read(&run).map_err(internal)?;
+        return Ok(Json(serde_json::to_value(results.summary()).map_err(internal)?).into_response());
+    }
+    let bytes = tokio::fs::read(run.join("results.json")).await.map_err(internal)?;
+    Ok(([(header::CONTENT_TYPE, "application/json")], bytes).into_response())
 }
 
 fn phase_of(shared: &Shared, name: &str) -> Result<super::config::Phase, Refusal> {

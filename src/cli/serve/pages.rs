@@ -100,7 +100,11 @@ pub fn status(view: &serde_json::Value) -> String {
     } else if let (Some(i), Some(d)) = (view["sr25_ideal"].as_f64(), view["sr25_disturbed"].as_f64()) {
         body.push_str(&format!("<tr><th>SR@25 w/o, w/</th><td>{}, {}</td></tr>\n", percent(i), percent(d)));
     }
-    body.push_str("</table>\n<p><a href=\"/\">Back</a></p>\n");
+    body.push_str(&format!(
+        "</table>\n<p><a href=\"/api/submissions/{0}/log\">The run's log</a> · <a href=\"/api/submissions/{0}/results\">its \
+         results</a> (open phases; a hidden one's rates only, once its scores are open) · <a href=\"/\">Back</a></p>\n",
+        escape(&field("id"))
+    ));
     page("Submission", &body)
 }
 

@@ -59,6 +59,15 @@ pub enum Status {
 }
 
 impl Status {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Status::Queued => "queued",
+            Status::Running => "running",
+            Status::Scored => "scored",
+            Status::Failed => "failed",
+        }
+    }
+
     fn parse(text: &str) -> Status {
         match text {
             "queued" => Status::Queued,
