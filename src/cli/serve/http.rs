@@ -72,6 +72,12 @@ fn own(shared: &Shared, team: &Team, id: i64) -> Result<Submission, Refusal> {
     }
 }
 
+/// The submission `id` of the team whose token the request carries.
+fn owned(shared: &Shared, headers: &HeaderMap, id: i64) -> Result<Submission, Refusal> {
+    let team = team(shared, token_of(headers).as_deref())?;
+    own(shared, &team, id)
+}
+
 async fn index(State(shared): State<Arc<Shared>>) -> Html<String> {
     Html(pages::index(&shared.config))
 }
@@ -318,8 +324,7 @@ async fn status_json(
     headers: HeaderMap,
     UrlPath(id): UrlPath<i64>,
 ) -> Result<Json<serde_json::Value>, Refusal> {
-    let team = team(&shared, token_of(&headers).as_deref())?;
-    let submission = own(&shared, &team, id)?;
+    let submission = owned(&shared, &headers, id)?;
     Ok(Json(view(&shared, &submission)))
 }
 
@@ -328,8 +333,7 @@ async fn status_page(
     headers: HeaderMap,
     UrlPath(id): UrlPath<i64>,
 ) -> Result<Html<String>, Refusal> {
-    let team = team(&shared, token_of(&headers).as_deref())?;
-    let submission = own(&shared, &team, id)?;
+    let submission = owned(&shared, &headers, id)?;
     Ok(Html(pages::status(&view(&shared, &submission))))
 }
 
@@ -354,8 +358,7 @@ async fn run_log(
     headers: HeaderMap,
     UrlPath(id): UrlPath<i64>,
 ) -> Result<Response, Refusal> {
-    let team = team(&shared, token_of(&headers).as_deref())?;
-    let submission = own(&shared, &team, id)?;
+    let submission = owned(&shared, &headers, id)?;
     if shared.config.phase(&submission.phase).is_none_or(|p| p.hidden) {
         return Err(Refusal(
             StatusCode::NOT_FOUND,
@@ -391,8 +394,7 @@ async fn run_results(
     headers: HeaderMap,
     UrlPath(id): UrlPath<i64>,
 ) -> Result<Response, Refusal> {
-    let team = team(&shared, token_of(&headers).as_deref())?;
-    let submission = own(&shared, &team, id)?;
+    let submission = owned(&shared, &headers, id)?;
     let phase = phase_of(&shared, &submission.phase)?;
     let run = super::worker::run_dir(&shared.config, id);
     let missing =
