@@ -128,7 +128,11 @@ pub fn check(path: &Path, max_bytes: u64) -> Result<Program> {
 /// # Errors
 /// An archive that fails [`check`], or a folder that cannot be written.
 pub fn unpack(path: &Path, folder: &Path, max_bytes: u64) -> Result<Vec<String>> {
-    if !folder.is_dir() {
+    // One read of the archive: unpacking it reads its command too; an archive unpacked before
+    // is only read again for its command.
+    let program = if folder.is_dir() {
+        walk(path, max_bytes, None)?
+    } else {
         let parent = folder.parent().unwrap_or(Path::new("."));
         std::fs::create_dir_all(parent)?;
         let staging: PathBuf = parent.join(format!(
@@ -138,13 +142,16 @@ pub fn unpack(path: &Path, folder: &Path, max_bytes: u64) -> Result<Vec<String>>
         ));
         let _ = std::fs::remove_dir_all(&staging);
         std::fs::create_dir_all(&staging)?;
-        if let Err(e) = walk(path, max_bytes, Some(&staging)) {
-            let _ = std::fs::remove_dir_all(&staging);
-            return Err(e);
-        }
+        let program = match walk(path, max_bytes, Some(&staging)) {
+            Ok(program) => program,
+            Err(e) => {
+                let _ = std::fs::remove_dir_all(&staging);
+                return Err(e);
+            }
+        };
         std::fs::rename(&staging, folder).with_context(|| format!("{}", folder.display()))?;
-    }
-    let program = walk(path, max_bytes, None)?;
+        program
+    };
     Ok(program
         .command
         .iter()
