@@ -44,6 +44,13 @@ publish() {
     } >"$tmp"
     mv "$tmp" "$dest"
     echo "published $dest" >&2
+    # A page quoted elsewhere needs its quotes refreshed, or the docs test fails in CI.
+    local quoting
+    quoting=$(grep -rlF -- "<!-- results $dest " README.md docs 2>/dev/null || true)
+    if [ -n "$quoting" ]; then
+        echo "$dest is quoted in: $(echo $quoting); refresh the quotes:" >&2
+        echo "  UAVNAV_BLESS=1 cargo test --release --test integration -- docs::quoted" >&2
+    fi
 }
 
 # `training_log_table DIR` prints a model directory's log.csv (uavnav train's per-epoch lines)
