@@ -89,6 +89,8 @@ pub type Describe<'a> = &'a (dyn Fn(&[u8], &RgbImage, f64) -> Result<Vec<f32>, S
 /// The train split's frames that `gallery-fix` registers views against.
 pub struct Gallery {
     pub(crate) references: Vec<Reference>,
+    /// Where each unaugmented train route's first frame was taken, in the files' order.
+    pub(crate) starts: Vec<MapPoint>,
 }
 
 impl Gallery {
@@ -126,6 +128,7 @@ impl Gallery {
         progress.set_length(rows);
         let every = every.max(1);
         let mut references = Vec::new();
+        let mut starts = Vec::new();
         let mut descriptors = Vec::new();
         for item in tables::frame_batches(&parts, None) {
             let (path, batch) = item?;
@@ -137,6 +140,7 @@ impl Gallery {
                     r.split == Split::Train && r.augmentation == Augmentation::None && r.frame_index % every == 0
                 })
                 .collect();
+            starts.extend(kept.iter().map(|&i| &records[i]).filter(|r| r.frame_index == 0).map(|r| r.position));
             let decoded: Vec<Result<(Reference, Vec<f32>), GalleryError>> = kept
                 .par_iter()
                 .map(|&i| {
@@ -176,7 +180,7 @@ impl Gallery {
         if references.is_empty() {
             return Err(GalleryError::Empty(dataset.display().to_string()));
         }
-        Ok((Gallery { references }, descriptors))
+        Ok((Gallery { references, starts }, descriptors))
     }
 
     pub fn len(&self) -> usize {
@@ -196,6 +200,18 @@ impl Gallery {
     /// Where gallery frame `index` was taken (the origin for an index out of range).
     pub fn position(&self, index: usize) -> MapPoint {
         self.references.get(index).map_or(MapPoint::new(0.0, 0.0), |r| r.position)
+    }
+
+    /// The one place every train route starts from, if they all start within `radius_m` of
+    /// the mean of their starts (a shared-pair dataset, as the paper's): their mean.
+    pub fn shared_start(&self, radius_m: f64) -> Option<MapPoint> {
+        let n = self.starts.len();
+        if n == 0 {
+            return None;
+        }
+        let (x, y) = self.starts.iter().fold((0.0, 0.0), |(x, y), p| (x + p.x_m, y + p.y_m));
+        let mean = MapPoint::new(x / n as f64, y / n as f64);
+        self.starts.iter().all(|p| p.distance_to(mean) <= radius_m).then_some(mean)
     }
 
     /// The reference nearest to `point` (the first one on ties) and its distance.
@@ -433,7 +449,7 @@ mod tests {
                 }
             })
             .collect();
-        let factory = GalleryFixFactory::new(Gallery { references }, GalleryOptions::default());
+        let factory = GalleryFixFactory::new(Gallery { references, starts: Vec::new() }, GalleryOptions::default());
         let (off_route, from_end) = fly(factory.create().unwrap().as_mut(), &renderer, &camera, altitude);
         assert!(off_route < 10.0, "gallery-fix: {off_route:.1} m off the route");
         assert!(from_end < 25.0, "gallery-fix: {from_end:.1} m from the end at the closest");
@@ -447,8 +463,23 @@ mod tests {
             metres_per_pixel: 1.0,
             image: RgbImage::new(160, 90),
         };
-        let factory = GalleryFixFactory::new(Gallery { references: vec![far] }, GalleryOptions::default());
+        let factory =
+            GalleryFixFactory::new(Gallery { references: vec![far], starts: Vec::new() }, GalleryOptions::default());
         let (alone, _) = fly(factory.create().unwrap().as_mut(), &renderer, &camera, altitude);
         assert!((alone - off_route).abs() < 1e-9, "{alone} against {off_route}");
+    }
+
+    #[test]
+    fn routes_that_all_start_at_one_place_share_their_start_and_spread_ones_do_not() {
+        let at = |points: &[(f64, f64)]| Gallery {
+            references: Vec::new(),
+            starts: points.iter().map(|&(x, y)| MapPoint::new(x, y)).collect(),
+        };
+        let shared = at(&[(1000.0, 2000.0), (1020.0, 2000.0), (1010.0, 2030.0)]).shared_start(100.0);
+        let start = shared.expect("three starts within 30 m of each other");
+        assert!(start.distance_to(MapPoint::new(1010.0, 2010.0)) < 1e-9);
+        // One route of its own start is enough to make the place no one's.
+        assert!(at(&[(1000.0, 2000.0), (1020.0, 2000.0), (1010.0, 2500.0)]).shared_start(100.0).is_none());
+        assert!(at(&[]).shared_start(100.0).is_none());
     }
 }

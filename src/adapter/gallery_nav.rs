@@ -333,6 +333,12 @@ pub struct NavOptions {
     /// from the UAV, are registered first: a flight starts facing along its route, so the end
     /// is more likely ahead than behind. Degrees.
     pub ahead_deg: f64,
+    /// When every train route starts within this of one place (a shared-pair dataset, as the
+    /// paper's, whose test routes start there too), a flight starts from that place, as the
+    /// `full` track would give it, and tracks from there as `gallery-fix` does, without
+    /// looking its views up on the whole gallery. Metres; None finds every start on the
+    /// gallery.
+    pub shared_start_m: Option<f64>,
 }
 
 impl Default for NavOptions {
@@ -347,6 +353,7 @@ impl Default for NavOptions {
             relocalise_after: 8,
             homing_widths: 0.9,
             ahead_deg: 35.0,
+            shared_start_m: Some(100.0),
         }
     }
 }
@@ -365,14 +372,23 @@ impl GalleryNavFactory {
 
 impl PolicyFactory for GalleryNavFactory {
     fn name(&self) -> String {
-        "gallery-nav".into()
+        match self.options.shared_start_m {
+            Some(_) => "gallery-nav".into(),
+            None => "gallery-nav-retrieval-start".into(),
+        }
     }
     fn needs(&self) -> Needs {
         // The start view, the end frame and its own frames: the paper track.
         Needs::default()
     }
     fn create(&self) -> Result<Box<dyn Policy>, PolicyError> {
-        Ok(Box::new(GalleryNav { localiser: Arc::clone(&self.localiser), options: self.options, flight: None }))
+        let shared_start = self.options.shared_start_m.and_then(|radius| self.localiser.gallery().shared_start(radius));
+        Ok(Box::new(GalleryNav {
+            localiser: Arc::clone(&self.localiser),
+            options: self.options,
+            shared_start,
+            flight: None,
+        }))
     }
 }
 
@@ -397,6 +413,9 @@ struct Flight {
     goal: Option<Goal>,
     /// Where the UAV is, once localised, carried by the commanded moves.
     estimate: Option<MapPoint>,
+    /// Whether the flight started from the train routes' shared start: it then never looks a
+    /// view up on the whole gallery.
+    known_start: bool,
     /// A sighting not yet believed (for the estimate, or against it), carried likewise.
     pending: Option<MapPoint>,
     last_dr: Option<MapPoint>,
@@ -443,6 +462,8 @@ impl Flight {
 struct GalleryNav {
     localiser: Arc<Localiser>,
     options: NavOptions,
+    /// [`Gallery::shared_start`], if the train routes have one.
+    shared_start: Option<MapPoint>,
     flight: Option<Flight>,
 }
 
@@ -547,7 +568,8 @@ impl Policy for GalleryNav {
             end_config,
             end_queue,
             goal: None,
-            estimate: None,
+            estimate: self.shared_start,
+            known_start: self.shared_start.is_some(),
             pending: None,
             last_dr: None,
             steps_since_fix: 0,
@@ -599,7 +621,9 @@ impl GalleryNav {
         }
         if flight.homed {
             self.home(flight, current);
-        } else if flight.estimate.is_none() || flight.steps_since_fix > self.options.relocalise_after {
+        } else if flight.estimate.is_none()
+            || (!flight.known_start && flight.steps_since_fix > self.options.relocalise_after)
+        {
             if let Some(sighting) = self.sight(flight, current)? {
                 let alone = sighting.score >= self.options.accept_score;
                 flight.consider(sighting.position, alone, self.options.agree_m);

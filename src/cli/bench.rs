@@ -154,6 +154,10 @@ pub struct BenchArgs {
     /// frame and, once two fixes agree, steer straight at the end (reported as MODEL+homing)
     #[arg(long)]
     homing: bool,
+    /// gallery-nav: find the start on the whole gallery even when every train route starts at
+    /// one place (which it otherwise takes as the start; reported as gallery-nav-retrieval-start)
+    #[arg(long)]
+    start_by_retrieval: bool,
     /// The offline localisation track: score every test frame where it was taken instead of
     /// flying (Recall@1/5 at 25 and 50 m, the first position's distance, SDM@1/5, the heading
     /// error of angle models); a matching model ranks a gallery of views along each route
@@ -270,6 +274,9 @@ fn factory(args: &BenchArgs, world: &World, work_dir: &Path) -> Result<Box<dyn P
     if runtime != RuntimeKind::Tract && !args.model.starts_with("onnx:") {
         bail!("--runtime is for onnx:FILE models");
     }
+    if args.start_by_retrieval && args.model != "gallery-nav" {
+        bail!("--start-by-retrieval is for --model gallery-nav");
+    }
     if let Some(count) = args.candidates {
         check_candidate_count(count).map_err(anyhow::Error::msg).context("--candidates")?;
     }
@@ -351,6 +358,9 @@ fn gallery_nav(args: &BenchArgs, world: &World) -> Result<GalleryNavFactory> {
     };
     let progress = super::bar(0, "gallery");
     let mut options = NavOptions::default();
+    if args.start_by_retrieval {
+        options.shared_start_m = None;
+    }
     // Registration needs overlap: keep frames about a quarter of the smallest footprint apart
     // at most, at the mean frame spacing (every 4th at generalize's 300-500 m, every frame at
     // the tests' 60-80 m).
@@ -367,8 +377,12 @@ fn gallery_nav(args: &BenchArgs, world: &World) -> Result<GalleryNavFactory> {
         Gallery::load_described(&args.dataset, &world.camera, options.tracking.every, Some(&describe), &progress)
             .with_context(|| format!("gallery-nav: reading the train frames of {}", args.dataset.display()))?;
     progress.finish_and_clear();
+    let start = match options.shared_start_m.and_then(|radius| gallery.shared_start(radius)) {
+        Some(p) => format!("; every train route starts near ({:.0}, {:.0}), and so does each flight", p.x_m, p.y_m),
+        None => "; each flight finds its start on the gallery".into(),
+    };
     eprintln!(
-        "gallery-nav: a gallery of {} unaugmented train frames, described in {:.0} s",
+        "gallery-nav: a gallery of {} unaugmented train frames, described in {:.0} s{start}",
         gallery.len(),
         started.elapsed().as_secs_f64()
     );

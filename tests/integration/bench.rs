@@ -450,16 +450,22 @@ fn gallery_nav_finds_its_start_and_the_end_frame_on_the_train_frames_and_arrives
     let wind = "{ kind = \"random\", max_m_per_step = 2.0 }";
     let scenario = windy_scenario(dir.path(), 3, "random_wind", 4, wind);
     let cache = dir.path().join("cache");
-    let run = |name: &str, threads: &str| {
-        let extra = ["--track", "paper", "--threads", threads, "--cache", cache.to_str().unwrap()];
+    let run = |name: &str, threads: &str, more: &[&str]| {
+        let mut extra = vec!["--track", "paper", "--threads", threads, "--cache", cache.to_str().unwrap()];
+        extra.extend_from_slice(more);
         fly(&dataset, "gallery-nav", &scenario, &dir.path().join(name), &extra)
     };
-    let one = run("one", "1");
+    // The tiny dataset's train routes share their start, so a flight starts there.
+    let one = run("one", "1", &[]);
     // The second run reads the descriptors the first one cached, and flies the same tracks.
-    let two = run("two", "2");
+    let two = run("two", "2", &[]);
     assert_eq!(one["model"], "gallery-nav");
     assert_eq!(identity(one.clone()), identity(two));
     assert!(arrived(&one) >= 5, "{:?}", terminations(&one));
+    // Told not to, it finds its start on the gallery as on a dataset whose routes start apart.
+    let found = run("found", "2", &["--start-by-retrieval"]);
+    assert_eq!(found["model"], "gallery-nav-retrieval-start");
+    assert!(arrived(&found) >= 5, "{:?}", terminations(&found));
 }
 
 /// A policy that checks what the paper track gives: no start, end, route or CRS, and

@@ -566,4 +566,7 @@ fn the_matcher_and_retrieval_reference_models_fly_and_refuse_the_wrong_inputs() 
     let run = bench_builtin(&dataset, "retrieval", &dir.path().join("x"), &["--candidates", "9"]);
     assert_eq!(run.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&run.stderr).contains("--candidates is for matching policies"));
+    let run = bench_builtin(&dataset, "retrieval", &dir.path().join("x"), &["--start-by-retrieval"]);
+    assert_eq!(run.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&run.stderr).contains("--start-by-retrieval is for --model gallery-nav"));
 }
