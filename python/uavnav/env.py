@@ -151,6 +151,7 @@ class _Shared:
         self.terminated = view("terminated", np.bool_)
         self.truncated = view("truncated", np.bool_)
         self.action = view("action", np.float64, 1 if action == "heading" else 2)
+        self._action_flat = self.action.reshape(-1)
 
     def label(self, which):
         """Reads the set and image effect of the flights just started in ``which``."""
@@ -158,6 +159,10 @@ class _Shared:
             self.set[i], self.effect[i] = self.native.labels(int(i))
 
     def put_action(self, actions):
+        if type(actions) is np.ndarray and actions.size == self._action_flat.size and actions.dtype.kind in "fiu":
+            # The common case, a float array of the right size, without np.reshape's cost.
+            self._action_flat[:] = actions.reshape(-1)
+            return
         try:
             self.action[...] = np.reshape(actions, self.action.shape)
         except (ValueError, TypeError):
