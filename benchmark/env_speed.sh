@@ -9,7 +9,7 @@ cd "$(dirname "$0")/.."
 source benchmark/publish.sh
 DATA=${DATA:-out/default}
 SCENARIO=${SCENARIO:-default}
-ROUNDS=${ROUNDS:-3}
+ROUNDS=${ROUNDS:-5}
 publish_command="DATA=$DATA SCENARIO=$SCENARIO ROUNDS=$ROUNDS bash benchmark/env_speed.sh"
 cargo build --release --quiet
 PIP_BREAK_SYSTEM_PACKAGES=1 python3 -m pip install -q --disable-pip-version-check --root-user-action=ignore ./python

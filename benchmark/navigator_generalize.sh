@@ -25,7 +25,8 @@
 # `paper` track, and `gallery-fix` with homing on the `full` track as the ceiling; the page
 # has gallery-nav minus each of them, paired flight by flight.
 #
-# Publishes docs/results/navigator-generalize-$PART-s$SEED.md. REUSE=1 keeps a finished run.
+# Publishes docs/results/navigator-generalize-$PART-s$SEED.md. REUSE=1 keeps a finished run or
+# training, and finishes one killed with its session (bench --resume, train --resume).
 # PART=summary flies nothing: it makes docs/results/navigator-generalize.md from the parts'
 # pages of one commit (benchmark/navigator_generalize_summary.py).
 set -euo pipefail
@@ -59,6 +60,14 @@ bench_run() {  # bench_run DIR ARGS...: one bench run with scenario seed SEED, u
         echo "== reusing $dir" >&2
         return
     fi
+    # A run killed with its session (the machine's jobs end with it) left its journal: finish it.
+    local staging
+    staging="$(dirname "$dir")/.$(basename "$dir").staging/journal.jsonl"
+    if [ "$REUSE" = 1 ] && [ -f "$staging" ]; then
+        echo "== resuming $dir" >&2
+        $uavnav bench --seed "$SEED" --out "$dir" --resume "$@" >/dev/null
+        return
+    fi
     echo "== $dir" >&2
     $uavnav bench --seed "$SEED" --out "$dir" --overwrite "$@" >/dev/null
 }
@@ -69,14 +78,29 @@ fly() {  # fly DIR ARGS...: gallery-nav on the paper track
 }
 trainings=()
 train_once() {  # train_once DIR EPOCHS ARGS...: trains into DIR unless a finished training is there
-    local dir=$1 epochs=$2 start=$SECONDS
+    local dir=$1 epochs=$2 start=$SECONDS before=0 resume=()
     shift 2
-    if [ ! -f "$dir/log.csv" ] || [ "$(tail -n +2 "$dir/log.csv" | wc -l)" -lt "$epochs" ]; then
+    if [ -f "$dir/log.csv" ] && [ "$(tail -n +2 "$dir/log.csv" | wc -l)" -ge "$epochs" ]; then
+        trainings+=("$dir")
+        return
+    fi
+    if [ "$REUSE" = 1 ] && [ -f "$dir/resume.safetensors" ]; then
+        # A training killed with its session continues exactly from its last resume point
+        # (train leaves one every 10 minutes); its earlier time is in training_wall_s.
+        echo "== resuming the training $dir" >&2
+        before=$(cat "$dir/training_wall_s" 2>/dev/null || echo 0)
+        resume=(--resume)
+    else
         rm -rf "$dir"
         echo "== training $dir" >&2
-        $uavnav train --dataset "$DATA" --out "$dir" --epochs "$epochs" --seed "$SEED" "$@" >/dev/null
-        echo "$((SECONDS - start))" >"$dir/training_wall_s"
+        mkdir -p "$dir"
     fi
+    # The wall time so far, every minute, so that a killed training leaves it.
+    (while sleep 60 && kill -0 $$ 2>/dev/null; do echo "$((before + SECONDS - start))" >"$dir/training_wall_s"; done) &
+    local ticker=$!
+    $uavnav train --dataset "$DATA" --out "$dir" --epochs "$epochs" --seed "$SEED" "${resume[@]}" "$@" >/dev/null
+    kill "$ticker" 2>/dev/null || true
+    echo "$((before + SECONDS - start))" >"$dir/training_wall_s"
     trainings+=("$dir")
 }
 case "$PART" in
