@@ -36,17 +36,20 @@ fn key(s: &Scores) -> (f64, f64) {
 
 /// The config's baselines that have flown on `phase`, in the config's order, with their scores.
 pub fn baselines(shared: &Shared, phase: &str) -> Vec<(super::config::Baseline, Scores)> {
+    let mut known = shared.baseline_scores.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
     shared
         .config
         .baselines
         .iter()
         .filter_map(|b| {
+            let key = (phase.to_string(), b.model.clone());
+            if let Some(scores) = known.get(&key) {
+                return Some((b.clone(), scores.clone()));
+            }
             let run = shared.config.baseline_run(phase, b);
-            run.join("results.json")
-                .is_file()
-                .then(|| super::worker::scores_of(&run).ok())
-                .flatten()
-                .map(|s| (b.clone(), s))
+            let scores = run.join("results.json").is_file().then(|| super::worker::scores_of(&run).ok()).flatten()?;
+            known.insert(key, scores.clone());
+            Some((b.clone(), scores))
         })
         .collect()
 }

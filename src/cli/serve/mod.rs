@@ -137,6 +137,7 @@ fn serve(config: Config) -> Result<ExitCode> {
         stop: AtomicBool::new(false),
         boards: Mutex::new(()),
         baselines_taken: Mutex::new(std::collections::BTreeSet::new()),
+        baseline_scores: Mutex::new(std::collections::BTreeMap::new()),
     });
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)

@@ -44,6 +44,9 @@ pub struct Shared {
     /// Baseline runs (phase, model) a worker has taken since the server started: each is
     /// flown once, and one that failed is not tried again until the next start.
     pub baselines_taken: Mutex<std::collections::BTreeSet<(String, String)>>,
+    /// The scores of the baseline runs (phase, model) read so far: a finished run does not
+    /// change, and the board would otherwise recompute its summary at every request.
+    pub baseline_scores: Mutex<std::collections::BTreeMap<(String, String), Scores>>,
 }
 
 impl Shared {
