@@ -117,6 +117,14 @@ fn check_file_name(name: &str) -> Result<(), Refusal> {
     Ok(())
 }
 
+/// Reads a refused request's body to its end (or to the body limit, or a broken part) without
+/// keeping any of it.
+async fn discard(mut multipart: Multipart) {
+    while let Ok(Some(mut field)) = multipart.next_field().await {
+        while let Ok(Some(_)) = field.chunk().await {}
+    }
+}
+
 async fn read_upload(shared: &Shared, mut multipart: Multipart, incoming: &mut Incoming) -> Result<Upload, Refusal> {
     let limit = shared.config.max_upload_bytes;
     let broken = |e: axum::extract::multipart::MultipartError| {
@@ -241,9 +249,14 @@ async fn submit(State(shared): State<Arc<Shared>>, headers: HeaderMap, multipart
 }
 
 async fn accept(shared: &Shared, headers: &HeaderMap, multipart: Multipart) -> Result<(i64, bool, String), Refusal> {
-    // A token in the Authorization header is checked before the body is read.
+    // A token in the Authorization header is checked before the body is stored; the body is
+    // still read to its end (within the body limit, discarded), because a client that is
+    // still sending when the connection closes sees a broken pipe instead of the refusal.
     if headers.contains_key(header::AUTHORIZATION) {
-        team(shared, token_of(headers).as_deref())?;
+        if let Err(refusal) = team(shared, token_of(headers).as_deref()) {
+            discard(multipart).await;
+            return Err(refusal);
+        }
     }
     let mut incoming = Incoming(None);
     let upload = read_upload(shared, multipart, &mut incoming).await?;
