@@ -362,11 +362,19 @@ impl Default for NavOptions {
 pub struct GalleryNavFactory {
     localiser: Arc<Localiser>,
     options: NavOptions,
+    /// [`Gallery::shared_start`] under [`NavOptions::shared_start_m`], found once.
+    shared_start: Option<MapPoint>,
 }
 
 impl GalleryNavFactory {
     pub fn new(localiser: Localiser, options: NavOptions) -> GalleryNavFactory {
-        GalleryNavFactory { localiser: Arc::new(localiser), options }
+        let shared_start = options.shared_start_m.and_then(|radius| localiser.gallery().shared_start(radius));
+        GalleryNavFactory { localiser: Arc::new(localiser), options, shared_start }
+    }
+
+    /// Where every flight starts, if the train routes share a start and the options use it.
+    pub fn shared_start(&self) -> Option<MapPoint> {
+        self.shared_start
     }
 }
 
@@ -382,11 +390,10 @@ impl PolicyFactory for GalleryNavFactory {
         Needs::default()
     }
     fn create(&self) -> Result<Box<dyn Policy>, PolicyError> {
-        let shared_start = self.options.shared_start_m.and_then(|radius| self.localiser.gallery().shared_start(radius));
         Ok(Box::new(GalleryNav {
             localiser: Arc::clone(&self.localiser),
             options: self.options,
-            shared_start,
+            shared_start: self.shared_start,
             flight: None,
         }))
     }

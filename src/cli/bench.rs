@@ -377,19 +377,17 @@ fn gallery_nav(args: &BenchArgs, world: &World) -> Result<GalleryNavFactory> {
         Gallery::load_described(&args.dataset, &world.camera, options.tracking.every, Some(&describe), &progress)
             .with_context(|| format!("gallery-nav: reading the train frames of {}", args.dataset.display()))?;
     progress.finish_and_clear();
-    let start = match options.shared_start_m.and_then(|radius| gallery.shared_start(radius)) {
-        Some(p) => format!("; every train route starts near ({:.0}, {:.0}), and so does each flight", p.x_m, p.y_m),
-        None => "; each flight finds its start on the gallery".into(),
-    };
-    eprintln!(
-        "gallery-nav: a gallery of {} unaugmented train frames, described in {:.0} s{start}",
-        gallery.len(),
-        started.elapsed().as_secs_f64()
-    );
+    let (frames, described_s) = (gallery.len(), started.elapsed().as_secs_f64());
     let localiser = Localiser::new(Arc::new(gallery), &descriptors, backbone, options.localiser)
         .map_err(anyhow::Error::msg)
         .context("gallery-nav")?;
-    Ok(GalleryNavFactory::new(localiser, options))
+    let factory = GalleryNavFactory::new(localiser, options);
+    let start = match factory.shared_start() {
+        Some(p) => format!("; every train route starts near ({:.0}, {:.0}), and so does each flight", p.x_m, p.y_m),
+        None => "; each flight finds its start on the gallery".into(),
+    };
+    eprintln!("gallery-nav: a gallery of {frames} unaugmented train frames, described in {described_s:.0} s{start}");
+    Ok(factory)
 }
 
 fn frozen_mobilenet_v2(weights: &Path) -> Result<Frozen> {
