@@ -43,8 +43,15 @@ impl BrightParams {
     }
 }
 
-/// Applies brightness in place.
-pub fn bright(image: &mut RgbImage, params: &BrightParams, rng: &mut impl Rng) {
+/// One image's severity, as the scale of a pixel per its largest channel value and the grey
+/// of a black pixel.
+#[derive(Debug, Clone)]
+pub struct BrightDraw {
+    scale: Vec<f64>,
+    grey: u8,
+}
+
+pub fn draw(params: &BrightParams, rng: &mut impl Rng) -> BrightDraw {
     let severity = rng.random_range(params.severity.0..=params.severity.1);
     let shift = SHIFT[severity as usize - 1];
     // The result depends only on (channel, max channel): tabulate the scale per max value.
@@ -58,16 +65,22 @@ pub fn bright(image: &mut RgbImage, params: &BrightParams, rng: &mut impl Rng) {
             }
         })
         .collect();
-    let grey = (shift * 255.0) as u8;
-    for px in image.pixels_mut() {
-        let max = px.0[0].max(px.0[1]).max(px.0[2]);
-        if max == 0 {
-            px.0 = [grey; 3];
-            continue;
-        }
-        let s = scale[max as usize];
-        for c in px.0.iter_mut() {
-            *c = (*c as f64 * s).min(255.0) as u8;
+    BrightDraw { scale, grey: (shift * 255.0) as u8 }
+}
+
+impl BrightDraw {
+    /// Brightens the image in place.
+    pub fn apply(&self, image: &mut RgbImage) {
+        for px in image.pixels_mut() {
+            let max = px.0[0].max(px.0[1]).max(px.0[2]);
+            if max == 0 {
+                px.0 = [self.grey; 3];
+                continue;
+            }
+            let s = self.scale[max as usize];
+            for c in px.0.iter_mut() {
+                *c = (*c as f64 * s).min(255.0) as u8;
+            }
         }
     }
 }

@@ -30,18 +30,32 @@ impl CutoutParams {
     }
 }
 
-/// Applies cutout in place.
-pub fn cutout(image: &mut RgbImage, params: &CutoutParams, rng: &mut impl Rng) {
-    let (w, h) = (image.width() as f64, image.height() as f64);
+/// The square of one image of `width` x `height` px: the part of it inside the image.
+#[derive(Debug, Clone)]
+pub struct CutoutDraw {
+    x: (u32, u32),
+    y: (u32, u32),
+    fill: u8,
+}
+
+pub fn draw(width: u32, height: u32, params: &CutoutParams, rng: &mut impl Rng) -> CutoutDraw {
+    let (w, h) = (width as f64, height as f64);
     let side = params.size.sample(rng) * w.min(h);
     let (cx, cy) = (rng.random::<f64>() * w, rng.random::<f64>() * h);
     let x0 = (cx - side / 2.0).round().max(0.0) as u32;
     let y0 = (cy - side / 2.0).round().max(0.0) as u32;
     let x1 = ((cx + side / 2.0).round().min(w)) as u32;
     let y1 = ((cy + side / 2.0).round().min(h)) as u32;
-    for y in y0..y1 {
-        for x in x0..x1 {
-            image.put_pixel(x, y, image::Rgb([params.fill; 3]));
+    CutoutDraw { x: (x0, x1), y: (y0, y1), fill: params.fill }
+}
+
+impl CutoutDraw {
+    /// Fills the square in place.
+    pub fn apply(&self, image: &mut RgbImage) {
+        for y in self.y.0..self.y.1 {
+            for x in self.x.0..self.x.1 {
+                image.put_pixel(x, y, image::Rgb([self.fill; 3]));
+            }
         }
     }
 }

@@ -73,9 +73,17 @@ impl FogParams {
     }
 }
 
-/// Applies fog in place.
-pub fn fog(image: &mut RgbImage, params: &FogParams, rng: &mut impl Rng) {
-    let (w, h) = (image.width() as usize, image.height() as usize);
+/// One image's cloud: its intensity fields and alpha noise at the image's size, and the shade.
+#[derive(Debug, Clone)]
+pub struct FogDraw {
+    shade: Shade,
+    coarse: Plane,
+    fine: Plane,
+    alpha_local: Plane,
+}
+
+pub fn draw(width: u32, height: u32, params: &FogParams, rng: &mut impl Rng) -> FogDraw {
+    let (w, h) = (width as usize, height as usize);
     let intensity_mean = params.intensity_mean.sample(rng) as f32;
     let alpha_min = params.alpha_min.sample(rng) as f32;
     let density = params.density_multiplier.sample(rng) as f32;
@@ -97,10 +105,18 @@ pub fn fog(image: &mut RgbImage, params: &FogParams, rng: &mut impl Rng) {
         sparsity: params.sparsity as f32,
         density,
     };
-    shade.apply(image, &intensity_coarse.data, &fine.data, &alpha_local.data);
+    FogDraw { shade, coarse: intensity_coarse, fine, alpha_local }
+}
+
+impl FogDraw {
+    /// Blends the cloud over the image in place.
+    pub fn apply(&self, image: &mut RgbImage) {
+        self.shade.apply(image, &self.coarse.data, &self.fine.data, &self.alpha_local.data);
+    }
 }
 
 /// The per-pixel part of fog: the cloud's intensity and alpha, and the blend.
+#[derive(Debug, Clone)]
 struct Shade {
     intensity_mean: f32,
     alpha_min: f32,

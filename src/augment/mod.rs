@@ -35,6 +35,8 @@ pub enum AugmentError {
     Parameters { kind: String, reason: String },
     #[error("image of {width}x{height} px is empty")]
     EmptyImage { width: u32, height: u32 },
+    #[error("draws made for {}x{} px applied to an image of {}x{} px", drawn.0, drawn.1, image.0, image.1)]
+    SizeMismatch { drawn: (u32, u32), image: (u32, u32) },
     #[error("pipeline: {0}")]
     Pipeline(String),
 }
@@ -137,20 +139,71 @@ impl Effect {
         }
     }
 
-    /// Applies the effect in place.
+    /// Applies the effect in place: [`Effect::draw`] for the image's size, then
+    /// [`Drawn::apply`].
     ///
     /// # Errors
     /// An empty image.
     pub fn apply(&self, image: &mut RgbImage, rng: &mut impl Rng) -> Result<(), AugmentError> {
-        if image.width() == 0 || image.height() == 0 {
-            return Err(AugmentError::EmptyImage { width: image.width(), height: image.height() });
+        self.draw(image.width(), image.height(), rng)?.apply(image)
+    }
+
+    /// Every random draw of the effect for one image of `width` x `height` px, and all that
+    /// follows from the draws alone (particle planes, cloud fields, tables): none depends on
+    /// the image's pixels, so they can be made before the image exists, on another thread.
+    /// The draws take from `rng` exactly what [`Effect::apply`] takes.
+    ///
+    /// # Errors
+    /// An empty image size.
+    pub fn draw(&self, width: u32, height: u32, rng: &mut impl Rng) -> Result<Drawn, AugmentError> {
+        if width == 0 || height == 0 {
+            return Err(AugmentError::EmptyImage { width, height });
         }
-        match self {
-            Effect::Cutout(p) => cutout::cutout(image, p, rng),
-            Effect::Rain(p) => particles::rain(image, p, rng),
-            Effect::Snow(p) => particles::snow(image, p, rng),
-            Effect::Fog(p) => fog::fog(image, p, rng),
-            Effect::Bright(p) => brightness::bright(image, p, rng),
+        let kind = match self {
+            Effect::Cutout(p) => DrawnKind::Cutout(cutout::draw(width, height, p, rng)),
+            Effect::Rain(p) => DrawnKind::Particles(particles::draw_rain(width, height, p, rng)),
+            Effect::Snow(p) => DrawnKind::Particles(particles::draw_snow(width, height, p, rng)),
+            Effect::Fog(p) => DrawnKind::Fog(fog::draw(width, height, p, rng)),
+            Effect::Bright(p) => DrawnKind::Bright(brightness::draw(p, rng)),
+        };
+        Ok(Drawn { width, height, kind })
+    }
+}
+
+/// An effect's draws for one image (from [`Effect::draw`]): what is left is to blend them
+/// over the image, which draws nothing.
+#[derive(Debug, Clone)]
+pub struct Drawn {
+    width: u32,
+    height: u32,
+    kind: DrawnKind,
+}
+
+#[derive(Debug, Clone)]
+enum DrawnKind {
+    Cutout(cutout::CutoutDraw),
+    Particles(particles::ParticleDraw),
+    Fog(fog::FogDraw),
+    Bright(brightness::BrightDraw),
+}
+
+impl Drawn {
+    /// Blends the draws over `image` in place.
+    ///
+    /// # Errors
+    /// An image of another size than the draws were made for.
+    pub fn apply(&self, image: &mut RgbImage) -> Result<(), AugmentError> {
+        if (image.width(), image.height()) != (self.width, self.height) {
+            return Err(AugmentError::SizeMismatch {
+                drawn: (self.width, self.height),
+                image: (image.width(), image.height()),
+            });
+        }
+        match &self.kind {
+            DrawnKind::Cutout(d) => d.apply(image),
+            DrawnKind::Particles(d) => d.apply(image),
+            DrawnKind::Fog(d) => d.apply(image),
+            DrawnKind::Bright(d) => d.apply(image),
         }
         Ok(())
     }
@@ -278,6 +331,25 @@ mod tests {
         assert_eq!(applied[0], Augmentation::Cutout);
         let bad: Pipeline = serde_json::from_str(r#"{"sometimes": {"p": 2.0, "then": {"one_of": []}}}"#).unwrap();
         assert!(bad.validate().is_err());
+    }
+
+    #[test]
+    fn draws_made_first_and_applied_later_equal_the_effect_applied_at_once() {
+        for kind in ["cutout", "rain", "snow", "fog", "bright"] {
+            let effect = Effect::default_for(kind).unwrap();
+            let (mut at_once, mut later) = (stream(6, Purpose::Augment, 0), stream(6, Purpose::Augment, 0));
+            // Two images in a row from one stream: the second starts where the first's draws left it.
+            let drawn: Vec<Drawn> = (0..2).map(|_| effect.draw(64, 36, &mut later).unwrap()).collect();
+            for (i, d) in drawn.iter().enumerate() {
+                let (mut a, mut b) = (grey(), grey());
+                effect.apply(&mut a, &mut at_once).unwrap();
+                d.apply(&mut b).unwrap();
+                assert_eq!(a, b, "{kind}, image {i}");
+            }
+            assert_eq!(at_once.random::<u64>(), later.random::<u64>(), "{kind} draws as much either way");
+            let mut small = RgbImage::new(32, 36);
+            assert!(matches!(drawn[0].apply(&mut small), Err(AugmentError::SizeMismatch { .. })), "{kind}");
+        }
     }
 
     #[test]

@@ -224,27 +224,54 @@ fn layer_count(layers: (u32, u32), rng: &mut impl Rng) -> u32 {
     rng.random_range(layers.0..=layers.1)
 }
 
-/// Applies rain in place.
-pub fn rain(image: &mut RgbImage, params: &RainParams, rng: &mut impl Rng) {
-    let (w, h) = (image.width() as usize, image.height() as usize);
+/// One image's particle layers, each its plane and its blend, blended in order. No draw
+/// depends on the image, so they are all made before the image is.
+#[derive(Debug, Clone)]
+pub struct ParticleDraw {
+    layers: Vec<(Plane, Lut)>,
+}
+
+impl ParticleDraw {
+    /// Blends the layers over the image in place.
+    pub fn apply(&self, image: &mut RgbImage) {
+        for (noise, table) in &self.layers {
+            table.apply(image, noise);
+        }
+    }
+}
+
+/// Rain's layers for an image of `width` x `height` px.
+pub fn draw_rain(width: u32, height: u32, params: &RainParams, rng: &mut impl Rng) -> ParticleDraw {
+    let (w, h) = (width as usize, height as usize);
     let layers = layer_count(params.layers, rng);
     let draws = if params.distinct_layers { layers } else { 1 };
-    for _ in 0..draws {
-        let (noise, colour) = rain_layer(params, w, h, rng);
-        // Each channel value moves towards the drop grey by the drop's alpha and is truncated,
-        // as imgaug's float-to-uint8 cast does: with whole noise values, a table per noise value.
-        let table = Lut::new(|n, c| {
-            let a = (DROP_VISIBILITY * n as f32 / 255.0).min(1.0);
-            truncate_u8((1.0 - a) * c as f32 + a * colour) as u8
-        });
-        let repeats = if params.distinct_layers { 1 } else { layers };
-        table.repeated(repeats).apply(image, &noise);
-    }
+    let layers = (0..draws)
+        .map(|_| {
+            let (noise, colour) = rain_layer(params, w, h, rng);
+            // Each channel value moves towards the drop grey by the drop's alpha and is
+            // truncated, as imgaug's float-to-uint8 cast does: with whole noise values, a
+            // table per noise value.
+            let table = Lut::new(|n, c| {
+                let a = (DROP_VISIBILITY * n as f32 / 255.0).min(1.0);
+                truncate_u8((1.0 - a) * c as f32 + a * colour) as u8
+            });
+            let repeats = if params.distinct_layers { 1 } else { layers };
+            (noise, table.repeated(repeats))
+        })
+        .collect();
+    ParticleDraw { layers }
 }
 
 /// A blend of one particle layer as a table: `out = table[noise][channel value]`, for noise
 /// planes of whole values 0-255.
+#[derive(Clone)]
 struct Lut(Vec<u8>);
+
+impl std::fmt::Debug for Lut {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Lut({} entries)", self.0.len())
+    }
+}
 
 impl Lut {
     fn new(f: impl Fn(usize, usize) -> u8) -> Lut {
@@ -331,14 +358,17 @@ fn snow_layer(params: &SnowParams, w: usize, h: usize, rng: &mut impl Rng) -> (P
     (noise, Lut::new(|n, c| (c as u8).saturating_add(glow_add[n]).max(peak[n])))
 }
 
-/// Applies snow in place.
-pub fn snow(image: &mut RgbImage, params: &SnowParams, rng: &mut impl Rng) {
-    let (w, h) = (image.width() as usize, image.height() as usize);
+/// Snow's layers for an image of `width` x `height` px.
+pub fn draw_snow(width: u32, height: u32, params: &SnowParams, rng: &mut impl Rng) -> ParticleDraw {
+    let (w, h) = (width as usize, height as usize);
     let layers = layer_count(params.layers, rng);
     let draws = if params.distinct_layers { layers } else { 1 };
-    for _ in 0..draws {
-        let (noise, table) = snow_layer(params, w, h, rng);
-        let repeats = if params.distinct_layers { 1 } else { layers };
-        table.repeated(repeats).apply(image, &noise);
-    }
+    let layers = (0..draws)
+        .map(|_| {
+            let (noise, table) = snow_layer(params, w, h, rng);
+            let repeats = if params.distinct_layers { 1 } else { layers };
+            (noise, table.repeated(repeats))
+        })
+        .collect();
+    ParticleDraw { layers }
 }
