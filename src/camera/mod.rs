@@ -226,6 +226,17 @@ impl Renderer {
                 height: camera.height_px,
             });
         }
+        let view = self.prepare(camera, pose)?;
+        Ok(RenderStats { outside_pixels: view.rows(0, out) })
+    }
+
+    /// Everything of the view of `pose` but its pixels, which [`View::rows`] then renders a
+    /// band of rows at a time (on as many threads as there are bands; each row comes out the
+    /// same whichever band renders it). [`Renderer::render_into`] is this and one band.
+    ///
+    /// # Errors
+    /// As [`Renderer::render_into`], but for the buffer.
+    pub fn prepare(&self, camera: &Camera, pose: &Pose) -> Result<View<'_>, RenderError> {
         if !pose.position.is_finite() || !pose.heading_deg.is_finite() {
             return Err(RenderError::InvalidPose { reason: format!("non-finite pose {pose:?}") });
         }
@@ -261,24 +272,54 @@ impl Renderer {
         let row_v = t[4] * step_v.0 + t[5] * step_v.1;
 
         let width = camera.width_px as usize;
+        let height = camera.height_px as usize;
         let samples = match &self.levels {
             Levels::Memory(levels) => {
                 Samples { pixels: Cow::Borrowed(&levels[level_index]), stride: level.width, col0: 0, row0: 0 }
             }
             Levels::Tiled(pyramid) => {
-                let rect =
-                    footprint_window(&level, origin, (col_u, row_u), (col_v, row_v), width, camera.height_px as usize);
+                let rect = footprint_window(&level, origin, (col_u, row_u), (col_v, row_v), width, height);
                 let pixels = pyramid.window(level_index, rect)?;
                 Samples { pixels: Cow::Owned(pixels), stride: rect.width, col0: rect.col, row0: rect.row }
             }
         };
+        Ok(View { level, origin, col_u, row_u, col_v, row_v, width, height, samples, fill: self.fill })
+    }
+}
+
+/// A view about to be rendered ([`Renderer::prepare`]): where each output pixel samples the
+/// map, and the map pixels it samples.
+pub struct View<'a> {
+    level: LevelGeom,
+    origin: (f64, f64),
+    col_u: f64,
+    row_u: f64,
+    col_v: f64,
+    row_v: f64,
+    width: usize,
+    height: usize,
+    samples: Samples<'a>,
+    fill: [u8; 3],
+}
+
+impl View<'_> {
+    /// Output rows, of `width * 3` bytes each.
+    pub fn height(&self) -> usize {
+        self.height
+    }
+
+    /// Renders output rows `first..` into `out` (whole rows, at most to the last); returns
+    /// how many of their pixels fell off the map.
+    pub fn rows(&self, first: usize, out: &mut [u8]) -> u32 {
+        let View { level, origin, col_u, row_u, col_v, row_v, width, ref samples, .. } = *self;
         let (src, stride) = (&samples.pixels[..], samples.stride);
         let (base_c, base_r) = ((samples.col0 as i64) << 16, (samples.row0 as i64) << 16);
 
         let mut outside = 0u32;
         let (lw, lh) = (level.width as f64, level.height as f64);
-        for (v, row_out) in out.chunks_exact_mut(width * 3).enumerate() {
-            let vf = v as f64;
+        let last = self.height.saturating_sub(first);
+        for (v, row_out) in out.chunks_exact_mut(width * 3).take(last).enumerate() {
+            let vf = (first + v) as f64;
             let c_start = origin.0 + vf * col_v;
             let r_start = origin.1 + vf * row_v;
             let c_end = c_start + (width - 1) as f64 * col_u;
@@ -327,9 +368,11 @@ impl Renderer {
                 put(px, bilinear(at(r0, c0), at(r0, c1), at(r1, c0), at(r1, c1), wx.min(255), wy.min(255)));
             }
         }
-        Ok(RenderStats { outside_pixels: outside })
+        outside
     }
+}
 
+impl Renderer {
     /// Renders the view of `pose` as a new image.
     ///
     /// # Errors
@@ -468,6 +511,28 @@ mod tests {
         assert_eq!(stats.outside_pixels, 6 * 8);
         assert_eq!(img.get_pixel(0, 0).0, [7, 7, 7]);
         assert_ne!(img.get_pixel(15, 0).0, [7, 7, 7]);
+    }
+
+    #[test]
+    fn a_view_rendered_in_bands_is_the_view_rendered_whole() {
+        let map = gradient_map();
+        let camera = small_camera();
+        // Rotated and part off the map, from memory and from tiles.
+        let pose = Pose { position: MapPoint::new(1003.0, 2030.0), altitude_m: 10.0, heading_deg: 33.0 };
+        for renderer in [Renderer::new(&map).with_fill([7, 7, 7]), Renderer::windowed(&map).with_fill([7, 7, 7])] {
+            let (whole, stats) = renderer.render(&camera, &pose).unwrap();
+            assert!(stats.outside_pixels > 0);
+            let view = renderer.prepare(&camera, &pose).unwrap();
+            let mut banded = vec![0u8; camera.buffer_len()];
+            let row = camera.width_px as usize * 3;
+            let mut outside = 0;
+            // Bands of 3, 3 and 2 rows.
+            for (i, band) in banded.chunks_mut(3 * row).enumerate() {
+                outside += view.rows(3 * i, band);
+            }
+            assert_eq!(banded, whole.into_raw());
+            assert_eq!(outside, stats.outside_pixels);
+        }
     }
 
     #[test]
