@@ -11,13 +11,14 @@
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use super::flight::{Flight, FlightRecord};
+use super::flight::{Flight, FlightRecord, ImageDraws};
 use super::runner::{plan_flights, FlightSpec, Shard};
 use super::scenario::Scenario;
 use super::world::World;
 use super::SimError;
 use crate::adapter::{check_candidate_count, Answer, Briefing, Needs, Observation, Track};
-use crate::augment::Effect;
+use crate::augment::{Drawn, Effect};
+use crate::camera::Pose;
 use crate::dataset::Split;
 use crate::geo::MapPoint;
 use crate::metrics::Termination;
@@ -176,6 +177,17 @@ pub struct Env {
     /// The last finished flight's record.
     finished: Option<FlightRecord>,
     along_m: f64,
+    /// The pose of the view a begun step waits for, and the step's reward so far.
+    viewing: Option<(Pose, f64)>,
+}
+
+/// How [`Env::step_begin`] left a step.
+#[derive(Debug, Clone)]
+pub enum Begun {
+    /// The flight ended: the step is over.
+    Ended(EnvStep),
+    /// The view of this pose is to be rendered and given to [`Env::step_end`].
+    View(Pose),
 }
 
 impl Env {
@@ -192,6 +204,7 @@ impl Env {
             flight: None,
             finished: None,
             along_m: 0.0,
+            viewing: None,
         }
     }
 
@@ -242,6 +255,7 @@ impl Env {
         self.along_m = self.along(spec.route_index, flight.position());
         self.flight = Some((flight, briefing, spec));
         self.finished = None;
+        self.viewing = None;
         Ok(())
     }
 
@@ -255,6 +269,22 @@ impl Env {
     /// No flight in progress, a non-finite answer (which fails a flight in `bench`), or an
     /// image effect or candidate set that cannot be made.
     pub fn step(&mut self, answer: Answer) -> Result<EnvStep, EnvError> {
+        match self.step_begin(answer)? {
+            Begun::Ended(step) => Ok(step),
+            Begun::View(pose) => {
+                let frame = self.shared.world.view_renderer().render(&self.shared.world.camera, &pose).ok();
+                self.step_end(frame.map(|(frame, _)| frame))
+            }
+        }
+    }
+
+    /// [`Env::step`] up to the render: moves by `answer`, and either ends the step (the
+    /// flight is over) or gives the pose whose view [`Env::step_end`] takes next, rendered
+    /// with `shared().world.view_renderer()` (in bands, on other threads, if need be).
+    ///
+    /// # Errors
+    /// As [`Env::step`]; also a step begun while the last one is not ended.
+    pub fn step_begin(&mut self, answer: Answer) -> Result<Begun, EnvError> {
         let finite = match answer {
             Answer::Heading { heading_deg } => heading_deg.is_finite(),
             Answer::Position { position } => position.is_finite(),
@@ -262,6 +292,9 @@ impl Env {
         if !finite {
             // Refused before the flight sees it, so a corrected action continues the flight.
             return Err(EnvError::Action(format!("non-finite answer {answer:?}")));
+        }
+        if self.viewing.is_some() {
+            return Err(EnvError::Options("a step was begun and its view not given (step_end)".into()));
         }
         let Some((mut flight, briefing, spec)) = self.flight.take() else {
             return Err(EnvError::NotStarted(if self.finished.is_some() { " (the last flight is over)" } else { "" }));
@@ -272,23 +305,88 @@ impl Env {
             return Err(EnvError::Flight { flight_id: spec.flight_id, reason: format!("{ended:?}") });
         }
         let along = self.along(spec.route_index, flight.position());
-        let mut reward = (along - self.along_m) / scenario.step_m;
+        let reward = (along - self.along_m) / scenario.step_m;
         self.along_m = along;
-        match flight.observe(world, scenario, shared.needs) {
+        match flight.begin_view(world, scenario) {
+            Ok(pose) => {
+                self.flight = Some((flight, briefing, spec));
+                self.viewing = Some((pose, reward));
+                Ok(Begun::View(pose))
+            }
+            Err(ended) => self.end(flight, spec, ended, reward).map(Begun::Ended),
+        }
+    }
+
+    /// [`Env::step`] from the render on: `frame` is the view of the pose
+    /// [`Env::step_begin`] gave, `None` if it could not be rendered (the view left the map).
+    ///
+    /// # Errors
+    /// As [`Env::step`]; also no step begun.
+    pub fn step_end(&mut self, frame: Option<image::RgbImage>) -> Result<EnvStep, EnvError> {
+        let (Some((pose, reward)), Some((mut flight, briefing, spec))) = (self.viewing.take(), self.flight.take())
+        else {
+            return Err(EnvError::Options("no step begun (step_begin) to end".into()));
+        };
+        let shared = Arc::clone(&self.shared);
+        let viewed = match frame {
+            Some(frame) => flight.end_view(&shared.world, &self.scenario, shared.needs, &pose, frame),
+            None => Err(Termination::LeftMap),
+        };
+        match viewed {
             Ok(()) => {
                 self.flight = Some((flight, briefing, spec));
                 Ok(EnvStep { reward, terminated: false, truncated: false })
             }
-            Err(Termination::PolicyFailed { reason }) => Err(EnvError::Flight { flight_id: spec.flight_id, reason }),
-            Err(ended) => {
-                let terminated = ended == Termination::Arrived;
-                if terminated {
-                    reward += shared.arrival_bonus;
-                }
-                let (record, _) = flight.finish(ended);
-                self.finished = Some(record);
-                Ok(EnvStep { reward, terminated, truncated: !terminated })
-            }
+            Err(ended) => self.end(flight, spec, ended, reward),
+        }
+    }
+
+    /// Ends the flight in progress as `ended`, after the step that earned `reward`.
+    fn end(
+        &mut self,
+        flight: Flight,
+        spec: FlightSpec,
+        ended: Termination,
+        mut reward: f64,
+    ) -> Result<EnvStep, EnvError> {
+        if let Termination::PolicyFailed { reason } = ended {
+            return Err(EnvError::Flight { flight_id: spec.flight_id, reason });
+        }
+        let terminated = ended == Termination::Arrived;
+        if terminated {
+            reward += self.shared.arrival_bonus;
+        }
+        let (record, _) = flight.finish(ended);
+        self.finished = Some(record);
+        Ok(EnvStep { reward, terminated, truncated: !terminated })
+    }
+
+    /// Makes the image effect's draws for the flight's next view now ([`Flight::draw_ahead`]);
+    /// nothing without a flight in progress.
+    ///
+    /// # Errors
+    /// The effect cannot be drawn; the next step fails the same way.
+    pub fn draw_ahead(&mut self) -> Result<(), EnvError> {
+        match self.flight.as_mut() {
+            Some((flight, _, spec)) => flight
+                .draw_ahead()
+                .map_err(|e| EnvError::Flight { flight_id: spec.flight_id, reason: format!("image effect: {e}") }),
+            None => Ok(()),
+        }
+    }
+
+    /// Lends out the flight's stream of image draws while its next view's are made
+    /// ([`Flight::lend_draws`]): another thread can then make the draws after them during
+    /// the next step.
+    pub fn lend_draws(&mut self) -> Option<ImageDraws> {
+        self.flight.as_mut().and_then(|(flight, _, _)| flight.lend_draws())
+    }
+
+    /// Takes back what [`Env::lend_draws`] lent, with the draws made from it since. If the
+    /// flight ended meanwhile, they go with it.
+    pub fn return_draws(&mut self, draws: ImageDraws, made: impl IntoIterator<Item = Drawn>) {
+        if let Some((flight, _, _)) = self.flight.as_mut() {
+            flight.return_draws(draws, made);
         }
     }
 

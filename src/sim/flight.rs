@@ -13,7 +13,7 @@ use super::world::World;
 use crate::adapter::{
     steer_along, Answer, Briefing, CandidateSet, Coordinates, Needs, Observation, Policy, PolicyError, SeenFrame, Track,
 };
-use crate::augment::Effect;
+use crate::augment::{AugmentError, Drawn, Effect};
 use crate::camera::Pose;
 use crate::geo::MapPoint;
 use crate::metrics::Termination;
@@ -138,9 +138,13 @@ pub struct Flight {
     set_index: usize,
     route_index: usize,
     rng: rand_chacha::ChaCha8Rng,
-    image_rng: rand_chacha::ChaCha8Rng,
+    /// The image effect and its draws; `None` without an effect, or while lent out
+    /// ([`Flight::lend_draws`]).
+    images: Option<ImageDraws>,
+    /// The effect's draws for the next views, in order, made ahead ([`Flight::draw_ahead`]).
+    ahead: VecDeque<Drawn>,
+    has_effect: bool,
     wind_signs: [f64; 2],
-    effect: Option<Effect>,
     position: MapPoint,
     position_dr: MapPoint,
     heading: f64,
@@ -155,6 +159,24 @@ pub struct Flight {
     /// When the current step began and when its observation was ready (for the timing).
     started: Instant,
     prepared: Instant,
+}
+
+/// A flight's image effect and the stream its draws come from, one image's draws at a time.
+pub struct ImageDraws {
+    effect: Effect,
+    rng: rand_chacha::ChaCha8Rng,
+    /// The camera's image size, width x height px.
+    size: (u32, u32),
+}
+
+impl ImageDraws {
+    /// The next image's draws.
+    ///
+    /// # Errors
+    /// The effect cannot be drawn for the image size.
+    pub fn draw(&mut self) -> Result<Drawn, AugmentError> {
+        self.effect.draw(self.size.0, self.size.1, &mut self.rng)
+    }
 }
 
 impl Flight {
@@ -213,9 +235,14 @@ impl Flight {
             set_index: spec.set_index,
             route_index: spec.route_index,
             rng,
-            image_rng,
+            has_effect: effect.is_some(),
+            images: effect.map(|effect| ImageDraws {
+                effect,
+                rng: image_rng,
+                size: (world.camera.width_px, world.camera.height_px),
+            }),
+            ahead: VecDeque::new(),
             wind_signs,
-            effect,
             position,
             position_dr: route.start,
             heading: route.plan.at(0.0).1,
@@ -241,6 +268,20 @@ impl Flight {
     /// # Errors
     /// The flight is over, and how it ended.
     pub fn observe(&mut self, world: &World, scenario: &Scenario, needs: Needs) -> Result<(), Termination> {
+        let pose = self.begin_view(world, scenario)?;
+        let Ok((frame, _)) = world.view_renderer().render(&world.camera, &pose) else {
+            return Err(Termination::LeftMap);
+        };
+        self.end_view(world, scenario, needs, &pose, frame)
+    }
+
+    /// [`Flight::observe`] up to the render: ends the flight if it arrived, reached the step
+    /// limit or left the map, else gives the pose to render (with `world.view_renderer()`)
+    /// and hand to [`Flight::end_view`].
+    ///
+    /// # Errors
+    /// The flight is over, and how it ended.
+    pub fn begin_view(&mut self, world: &World, scenario: &Scenario) -> Result<Pose, Termination> {
         let set = &scenario.sets[self.set_index];
         let route = &world.routes[self.route_index];
         if self.position.distance_to(route.end) <= scenario.arrival_m {
@@ -257,13 +298,32 @@ impl Flight {
             Some(a) => route.altitude_m * (1.0 + self.rng.random_range(-a.max_fraction..=a.max_fraction)),
             None => route.altitude_m,
         };
-        let pose = Pose { position: self.position, altitude_m, heading_deg: self.heading };
-        let Ok((mut frame, _)) = world.view_renderer().render(&world.camera, &pose) else {
-            return Err(Termination::LeftMap);
-        };
+        Ok(Pose { position: self.position, altitude_m, heading_deg: self.heading })
+    }
+
+    /// [`Flight::observe`] from the render on: disturbs `frame`, the view of `pose` from
+    /// [`Flight::begin_view`], and prepares what the policy sees.
+    ///
+    /// # Errors
+    /// The image effect or the candidate set cannot be made: the flight fails.
+    pub fn end_view(
+        &mut self,
+        world: &World,
+        scenario: &Scenario,
+        needs: Needs,
+        pose: &Pose,
+        mut frame: image::RgbImage,
+    ) -> Result<(), Termination> {
+        let route = &world.routes[self.route_index];
+        let altitude_m = pose.altitude_m;
         let rendered = Instant::now();
-        if let Some(effect) = &self.effect {
-            if let Err(e) = effect.apply(&mut frame, &mut self.image_rng) {
+        if self.has_effect {
+            let drawn = match (self.ahead.pop_front(), self.images.as_mut()) {
+                (Some(drawn), _) => Ok(drawn),
+                (None, Some(images)) => images.draw(),
+                (None, None) => Err(AugmentError::Pipeline("the draws were lent out and not returned".into())),
+            };
+            if let Err(e) = drawn.and_then(|d| d.apply(&mut frame)) {
                 return Err(Termination::PolicyFailed { reason: format!("step {}: image effect: {e}", self.step) });
             }
         }
@@ -295,6 +355,40 @@ impl Flight {
         self.timing.disturbance_s += (disturbed - rendered).as_secs_f64();
         self.timing.observation_s += (self.prepared - disturbed).as_secs_f64();
         Ok(())
+    }
+
+    /// Makes the image effect's draws for the next view now, if it has an effect and they
+    /// are not made yet: what the next [`Flight::observe`] then blends. The draws are the
+    /// same whenever they are made (they come from the flight's own image stream, which
+    /// nothing else draws from), so the flight is the same.
+    ///
+    /// # Errors
+    /// The effect cannot be drawn for the camera's image size.
+    pub fn draw_ahead(&mut self) -> Result<(), AugmentError> {
+        if self.ahead.is_empty() {
+            if let Some(images) = self.images.as_mut() {
+                self.ahead.push_back(images.draw()?);
+            }
+        }
+        Ok(())
+    }
+
+    /// Lends out the effect's stream of draws while the next view's are already made, so
+    /// that another thread makes the draws of the views after them while this flight steps.
+    /// `None` without an effect or without the next view's draws made.
+    pub fn lend_draws(&mut self) -> Option<ImageDraws> {
+        if !self.ahead.is_empty() {
+            self.images.take()
+        } else {
+            None
+        }
+    }
+
+    /// Takes back the stream [`Flight::lend_draws`] lent, with the draws made from it since,
+    /// in order: they follow the draws that were ready when it was lent.
+    pub fn return_draws(&mut self, draws: ImageDraws, made: impl IntoIterator<Item = Drawn>) {
+        self.images = Some(draws);
+        self.ahead.extend(made);
     }
 
     /// What the policy sees at the step [`Flight::observe`] began.
