@@ -18,8 +18,8 @@
 mod crew;
 
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex, OnceLock};
 use std::time::Instant;
 
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
@@ -28,9 +28,12 @@ use pyo3::types::{PyByteArray, PyDict, PyMemoryView};
 
 use uavnav::adapter::process::briefing_message;
 use uavnav::adapter::{Answer, SeenFrame, Track};
+use uavnav::augment::Drawn;
+use uavnav::camera::View;
 use uavnav::dataset::Split;
 use uavnav::geo::MapPoint;
-use uavnav::sim::env::{Env, EnvError, EnvOptions, EnvShared};
+use uavnav::sim::env::{Begun, Env, EnvError, EnvOptions, EnvShared, EnvStep};
+use uavnav::sim::flight::ImageDraws;
 
 use crew::Crew;
 
@@ -327,10 +330,14 @@ fn advance_one(
     to: usize,
     from: usize,
     action: Move,
+    ahead: bool,
 ) -> Result<bool, EnvError> {
     match action {
         Move::Restart(flight_id) => {
             env.reset(None, Some(flight_id))?;
+            if ahead {
+                env.draw_ahead()?;
+            }
             write_row(env, row, layout, to, true, true);
             put_f64(row[REWARD], 0, 0.0);
             row[TERMINATED][0] = 0;
@@ -339,18 +346,280 @@ fn advance_one(
         }
         Move::Step(answer) => {
             let s = env.step(answer)?;
-            put_f64(row[REWARD], 0, s.reward);
-            row[TERMINATED][0] = u8::from(s.terminated);
-            row[TRUNCATED][0] = u8::from(s.truncated);
-            let ended = s.terminated || s.truncated;
-            if ended {
-                repeat_row(row, layout, from, to);
-            } else {
-                write_row(env, row, layout, to, to != from + 1, false);
-            }
-            Ok(ended)
+            Ok(write_step(env, row, layout, to, from, &s))
         }
     }
+}
+
+/// Writes a step's outcome and what the environment sees after it into its row; returns
+/// whether its flight ended.
+fn write_step(env: &Env, row: &mut Row<'_>, layout: &Layout, to: usize, from: usize, s: &EnvStep) -> bool {
+    put_f64(row[REWARD], 0, s.reward);
+    row[TERMINATED][0] = u8::from(s.terminated);
+    row[TRUNCATED][0] = u8::from(s.truncated);
+    let ended = s.terminated || s.truncated;
+    if ended {
+        repeat_row(row, layout, from, to);
+    } else {
+        write_row(env, row, layout, to, to != from + 1, false);
+    }
+    ended
+}
+
+/// A piece of the parallel part of a vector's step ([`step_in_pieces`]).
+enum Piece<'v, 'a, 'r, 's> {
+    /// An environment whose flight ended at the last step starts its next flight.
+    Restart { env: &'a mut Env, row: &'a mut Row<'r>, done: &'a mut bool, flight_id: u32 },
+    /// An environment moves: its flight ends, or its view is prepared for its bands.
+    Begin { viewing: &'v Viewing<'a, 'r, 's>, answer: Answer },
+    /// Rows `first..` of an environment's view, `len` bytes at `out`, once its move is made;
+    /// the thread that renders the view's last band ends the environment's step.
+    Band { viewing: &'v Viewing<'a, 'r, 's>, first: usize, out: Band, estimate: u64 },
+    /// The image draws of an environment's view after this one, from the stream it lent.
+    Draw { draws: &'a mut ImageDraws, made: &'a mut Option<Drawn>, cost: &'a mut u64 },
+}
+
+/// A band of a frame being rendered: `len` bytes at `at`, which no other band overlaps.
+struct Band {
+    at: *mut u8,
+    len: usize,
+}
+
+// SAFETY: a band is written by the one thread that takes its piece (see `Viewing`).
+unsafe impl Send for Band {}
+
+/// An environment's step in pieces: its move, the bands of its view, and its end, which
+/// waits for all of them.
+struct Viewing<'a, 'r, 's> {
+    /// Set once by the move: the view to render, or `None` (the flight ended at the move, the
+    /// move failed, or the view left the map). Bands wait for it.
+    view: OnceLock<Option<View<'s>>>,
+    /// Bands not rendered yet. The thread that renders the last ends the step; the counter's
+    /// acquire-release order makes every band's writes visible to it.
+    bands_left: AtomicUsize,
+    step: Mutex<Option<Stepping<'a, 'r>>>,
+    /// What rendering took, all bands.
+    render_cost: &'a AtomicU64,
+}
+
+/// What an environment's step needs of it: the environment, its row, its frame.
+struct Stepping<'a, 'r> {
+    env: &'a mut Env,
+    row: &'a mut Row<'r>,
+    done: &'a mut bool,
+    /// The frame its bands are rendered into.
+    frame: Vec<u8>,
+    /// Where the frame came from, and where the next step's is made ready.
+    spare: &'a mut Vec<u8>,
+    cost: &'a mut u64,
+}
+
+/// Sets a view to `None` if it was not set when dropped (a move that failed or panicked), so
+/// that no band waits for it forever.
+struct Release<'x, 's>(&'x OnceLock<Option<View<'s>>>);
+
+impl Drop for Release<'_, '_> {
+    fn drop(&mut self) {
+        let _ = self.0.set(None);
+    }
+}
+
+impl Piece<'_, '_, '_, '_> {
+    /// The order pieces are handed out in: restarts (a new flight's end frame, first view and
+    /// draws) and moves first, then the longest, by what the same piece took at the last step.
+    /// Every move is handed out before any band, so a band waits only for a move under way.
+    fn rank(&self) -> (bool, std::cmp::Reverse<u64>) {
+        match self {
+            Piece::Restart { .. } | Piece::Begin { .. } => (false, std::cmp::Reverse(0)),
+            Piece::Band { estimate, .. } => (true, std::cmp::Reverse(*estimate)),
+            Piece::Draw { cost, .. } => (true, std::cmp::Reverse(**cost)),
+        }
+    }
+}
+
+/// What each environment's step took, for the order its pieces are handed out in at the next.
+struct Costs {
+    /// Its view's render, all bands.
+    render: Vec<AtomicU64>,
+    /// Its draws made ahead.
+    draw: Vec<u64>,
+    /// Its step's end.
+    end: Vec<u64>,
+}
+
+fn nanos(since: Instant) -> u64 {
+    since.elapsed().as_nanos().try_into().unwrap_or(u64::MAX)
+}
+
+/// Bands of views a step aims at per thread: enough that the threads finish its renders
+/// within a band of each other. Eight measured better than four with 2 and 8 environments on
+/// 2 threads (docs/results/env-speed.md has the page these runs make).
+const PIECES_PER_THREAD: usize = 8;
+
+/// Bands a view is rendered in, for `views` views on `threads` threads: about
+/// [`PIECES_PER_THREAD`] per thread, at most 8 per view; one band each when the views alone
+/// are that many.
+fn bands_per_view(views: usize, threads: usize) -> usize {
+    (PIECES_PER_THREAD * threads).div_ceil(views.max(1)).clamp(1, 8)
+}
+
+/// One step of every environment on the crew's threads, each environment's step the same as
+/// [`advance_one`]'s, in pieces handed out longest first: the restarts, the moves (after which
+/// a flight ends or has a view to render), the views in bands, and the draws of the views
+/// after these (lent by the environments whose next draws were made ahead). The thread that
+/// renders a view's last band ends that environment's step (its image effect, its history,
+/// its row).
+///
+/// A step is then many small pieces instead of one per environment, so the threads finish it
+/// together even with few environments, whose steps cost different times (another effect,
+/// altitude or heading).
+#[allow(clippy::too_many_arguments)]
+fn step_in_pieces(
+    crew: &Crew,
+    envs: &mut [Env],
+    mut rows: Vec<Row<'_>>,
+    done: &mut [bool],
+    moves: Vec<Move>,
+    costs: &mut Costs,
+    spares: &mut [Vec<u8>],
+    layout: &Layout,
+    (to, from): (usize, usize),
+) -> Result<(), EnvError> {
+    let n = envs.len();
+    let Some(shared) = envs.first().map(|e| Arc::clone(e.shared())) else { return Ok(()) };
+    let (renderer, camera) = (shared.world.view_renderer(), &shared.world.camera);
+    let (width, height, len) = (camera.width_px, camera.height_px, camera.buffer_len());
+    let mut lent: Vec<Option<ImageDraws>> = envs
+        .iter_mut()
+        .zip(&moves)
+        .map(|(env, action)| if matches!(action, Move::Step(_)) { env.lend_draws() } else { None })
+        .collect();
+    let mut made: Vec<Option<Drawn>> = (0..n).map(|_| None).collect();
+    let stepping = moves.iter().filter(|m| matches!(m, Move::Step(_))).count();
+    let bands = bands_per_view(stepping, crew.threads());
+    let band_rows = (height as usize).div_ceil(bands).max(1);
+    let band_bytes = band_rows * width as usize * 3;
+    let mut others: Vec<Piece<'_, '_, '_, '_>> = Vec::new();
+    let mut viewings: Vec<(Viewing<'_, '_, '_>, Answer, *mut u8)> = Vec::with_capacity(stepping);
+    for ((((env, row), done), action), ((draws, made), ((cost, end_cost), (render_cost, spare)))) in
+        envs.iter_mut().zip(rows.iter_mut()).zip(done.iter_mut()).zip(&moves).zip(
+            lent.iter_mut()
+                .zip(made.iter_mut())
+                .zip(costs.draw.iter_mut().zip(costs.end.iter_mut()).zip(costs.render.iter().zip(spares.iter_mut()))),
+        )
+    {
+        let answer = match *action {
+            Move::Restart(flight_id) => {
+                others.push(Piece::Restart { env, row, done, flight_id });
+                continue;
+            }
+            Move::Step(answer) => answer,
+        };
+        if let Some(draws) = draws.as_mut() {
+            others.push(Piece::Draw { draws, made, cost });
+        }
+        let mut frame = std::mem::take(spare);
+        if frame.len() != len {
+            frame = vec![0u8; len];
+        }
+        // The bands write through this pointer; the Vec itself moves into `step`, its buffer
+        // stays where it is.
+        let at = frame.as_mut_ptr();
+        let step = Stepping { env, row, done, frame, spare, cost: end_cost };
+        let viewing = Viewing {
+            view: OnceLock::new(),
+            bands_left: AtomicUsize::new(len.div_ceil(band_bytes)),
+            step: Mutex::new(Some(step)),
+            render_cost,
+        };
+        viewings.push((viewing, answer, at));
+    }
+    let mut pieces: Vec<Piece<'_, '_, '_, '_>> = others;
+    for (viewing, answer, at) in &viewings {
+        pieces.push(Piece::Begin { viewing, answer: *answer });
+        let estimate = viewing.render_cost.swap(0, Ordering::Relaxed) / bands as u64;
+        for b in 0..len.div_ceil(band_bytes) {
+            let offset = b * band_bytes;
+            // SAFETY: the bands are disjoint parts of the frame's `len` bytes.
+            let out = Band { at: unsafe { at.add(offset) }, len: band_bytes.min(len - offset) };
+            pieces.push(Piece::Band { viewing, first: b * band_rows, out, estimate });
+        }
+    }
+    pieces.sort_by_key(Piece::rank);
+    let outcome = run_all(Some(crew), pieces, |piece| {
+        let started = Instant::now();
+        match piece {
+            Piece::Restart { env, row, done, flight_id } => {
+                *done = advance_one(env, row, layout, to, from, Move::Restart(flight_id), true)?;
+            }
+            Piece::Begin { viewing, answer } => {
+                let release = Release(&viewing.view);
+                let mut guard = viewing.step.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+                let Some(step) = guard.as_mut() else { return Ok(()) };
+                let view = match step.env.step_begin(answer) {
+                    Err(e) => {
+                        // The vector stops; no band's end is to run.
+                        guard.take();
+                        return Err(e);
+                    }
+                    Ok(Begun::View(pose)) => renderer.prepare(camera, &pose).ok(),
+                    Ok(Begun::Ended(s)) => {
+                        // Over at its move: nothing to render, and this is its step's end.
+                        if let Some(step) = guard.take() {
+                            *step.done = write_step(step.env, step.row, layout, to, from, &s);
+                            *step.spare = step.frame;
+                        }
+                        None
+                    }
+                };
+                drop(guard);
+                let _ = release.0.set(view);
+            }
+            Piece::Band { viewing, first, out, .. } => {
+                // Moves are handed out before bands, so this one is under way or made.
+                let view = loop {
+                    match viewing.view.get() {
+                        Some(view) => break view,
+                        None => std::hint::spin_loop(),
+                    }
+                };
+                if let Some(view) = view {
+                    // SAFETY: the band is `out.len` bytes of a frame no other piece writes
+                    // there, and the frame is not read or freed before its last band is done.
+                    view.rows(first, unsafe { std::slice::from_raw_parts_mut(out.at, out.len) });
+                    viewing.render_cost.fetch_add(nanos(started), Ordering::Relaxed);
+                }
+                if viewing.bands_left.fetch_sub(1, Ordering::AcqRel) == 1 {
+                    // The step's end, on the thread that rendered its last band.
+                    let taken = viewing.step.lock().unwrap_or_else(std::sync::PoisonError::into_inner).take();
+                    let Some(Stepping { env, row, done, frame, spare, cost }) = taken else { return Ok(()) };
+                    let started = Instant::now();
+                    // No view to render: the move left the map.
+                    let frame = viewing.view.get().is_some_and(Option::is_some).then_some(frame);
+                    let s = env.step_end(frame.and_then(|f| image::RgbImage::from_raw(width, height, f)))?;
+                    *done = write_step(env, row, layout, to, from, &s);
+                    // The next step's frame, made here rather than on the thread that hands
+                    // out the pieces.
+                    *spare = vec![0u8; len];
+                    *cost = nanos(started);
+                }
+            }
+            Piece::Draw { draws, made, cost } => {
+                // A failed draw is made again, inline, by the step that needs it, which then
+                // fails the flight as bench's does.
+                *made = draws.draw().ok();
+                *cost = nanos(started);
+            }
+        }
+        Ok(())
+    });
+    drop(viewings);
+    for ((env, draws), made) in envs.iter_mut().zip(lent.iter_mut()).zip(made.iter_mut()) {
+        if let Some(draws) = draws.take() {
+            env.return_draws(draws, made.take());
+        }
+    }
+    outcome
 }
 
 /// Runs `work` on every item on the caller's thread and the crew's workers at once, each
@@ -444,8 +713,11 @@ struct NativeVecEnv {
     /// `bench`'s flight ids in order (the queue), and the position of the next one to fly.
     queue: Vec<u32>,
     next: usize,
-    /// Nanoseconds each environment's last step took: the order they are handed out in.
-    costs: Vec<u64>,
+    /// What each environment's last step took, part by part: the order the parts of the next
+    /// are handed out in.
+    costs: Costs,
+    /// Each environment's frame for its next view, made at the end of its last step.
+    frames: Vec<Vec<u8>>,
     started: bool,
 }
 
@@ -547,7 +819,12 @@ impl NativeVecEnv {
             done: vec![true; num_envs],
             queue,
             next: 0,
-            costs: vec![0; num_envs],
+            costs: Costs {
+                render: (0..num_envs).map(|_| AtomicU64::new(0)).collect(),
+                draw: vec![0; num_envs],
+                end: vec![0; num_envs],
+            },
+            frames: vec![Vec::new(); num_envs],
             started: false,
         })
     }
@@ -625,8 +902,12 @@ impl NativeVecEnv {
         let slices: Vec<&mut [u8]> = buffers.iter().map(|b| unsafe { b.buffer.bind(py).as_bytes_mut() }).collect();
         let run = || -> Result<(), EnvError> {
             let items: Vec<_> = envs.iter_mut().zip(rows(slices, &layout, n)).enumerate().collect();
+            let ahead = crew.is_some();
             run_all(crew.as_ref(), items, |(i, (env, mut row))| {
                 env.reset(seeds.as_ref().and_then(|s| s[i]), Some(chosen[i]))?;
+                if ahead {
+                    env.draw_ahead()?;
+                }
                 write_row(env, &mut row, &layout, 0, true, true);
                 put_f64(row[REWARD], 0, 0.0);
                 row[TERMINATED][0] = 0;
@@ -684,29 +965,20 @@ impl NativeVecEnv {
             self.renew(py, FRAMES)?;
             self.renew(py, END_FRAME)?;
         }
-        let NativeVecEnv { envs, crew, buffers, done, costs, .. } = self;
+        let NativeVecEnv { envs, crew, buffers, done, costs, frames: spares, .. } = self;
         // SAFETY: as in `reset`.
         let slices: Vec<&mut [u8]> = buffers.iter().map(|b| unsafe { b.buffer.bind(py).as_bytes_mut() }).collect();
         let run = || -> Result<(), EnvError> {
-            let mut items: Vec<_> = envs
-                .iter_mut()
-                .zip(rows(slices, &layout, n))
-                .zip(done.iter_mut().zip(moves))
-                .zip(costs.iter_mut())
-                .collect();
-            // Longest first, so that what is left for the last thread to take is short: a
-            // restart (a new flight's end frame and first view), then by what the env's last
-            // step took (the same flight's next step costs about as much: the same effect,
-            // altitude and heading). The order changes only who flies what, never a flight.
-            items.sort_by_key(|(((_, _), (_, action)), cost)| {
-                (!matches!(action, Move::Restart(_)), std::cmp::Reverse(**cost))
-            });
-            run_all(crew.as_ref(), items, |(((env, mut row), (done, action)), cost)| {
-                let started = Instant::now();
-                *done = advance_one(env, &mut row, &layout, to, from, action)?;
-                *cost = started.elapsed().as_nanos().try_into().unwrap_or(u64::MAX);
-                Ok(())
-            })
+            let rows = rows(slices, &layout, n);
+            match crew.as_ref() {
+                Some(crew) => step_in_pieces(crew, envs, rows, done, moves, costs, spares, &layout, (to, from)),
+                None => envs.iter_mut().zip(rows).zip(done.iter_mut().zip(moves)).try_for_each(
+                    |((env, mut row), (done, action))| {
+                        *done = advance_one(env, &mut row, &layout, to, from, action, false)?;
+                        Ok(())
+                    },
+                ),
+            }
         };
         let outcome = py.detach(run);
         if let Err(e) = outcome {
