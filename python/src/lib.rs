@@ -370,6 +370,8 @@ fn write_step(env: &Env, row: &mut Row<'_>, layout: &Layout, to: usize, from: us
 enum Piece<'v, 'a, 'r, 's> {
     /// An environment whose flight ended at the last step starts its next flight.
     Restart { env: &'a mut Env, row: &'a mut Row<'r>, done: &'a mut bool, flight_id: u32 },
+    /// An environment's whole step, on one thread, when views are not split.
+    Move { env: &'a mut Env, row: &'a mut Row<'r>, done: &'a mut bool, answer: Answer, cost: &'a mut u64 },
     /// An environment moves: its flight ends, or its view is prepared for its bands.
     Begin { viewing: &'v Viewing<'a, 'r, 's>, answer: Answer },
     /// Rows `first..` of an environment's view, `len` bytes at `out`, once its move is made;
@@ -431,6 +433,7 @@ impl Piece<'_, '_, '_, '_> {
     fn rank(&self) -> (bool, std::cmp::Reverse<u64>) {
         match self {
             Piece::Restart { .. } | Piece::Begin { .. } => (false, std::cmp::Reverse(0)),
+            Piece::Move { cost, .. } => (true, std::cmp::Reverse(**cost)),
             Piece::Band { estimate, .. } => (true, std::cmp::Reverse(*estimate)),
             Piece::Draw { cost, .. } => (true, std::cmp::Reverse(**cost)),
         }
@@ -451,28 +454,30 @@ fn nanos(since: Instant) -> u64 {
     since.elapsed().as_nanos().try_into().unwrap_or(u64::MAX)
 }
 
-/// Bands of views a step aims at per thread: enough that the threads finish its renders
-/// within a band of each other. Eight measured better than four with 2 and 8 environments on
-/// 2 threads (docs/results/env-speed.md has the page these runs make).
-const PIECES_PER_THREAD: usize = 8;
-
-/// Bands a view is rendered in, for `views` views on `threads` threads: about
-/// [`PIECES_PER_THREAD`] per thread, at most 8 per view; one band each when the views alone
-/// are that many.
+/// Bands a view is rendered in, for `views` views on `threads` threads. With at least four
+/// environments per thread, one: each environment's step is then one piece, on one thread,
+/// whose caches keep its view from the render to the row (splitting views there cost 14 %
+/// against `bench` at 8 environments on 2 threads, 2 % unsplit). With fewer, about eight
+/// bands per thread, at most 8 per view: with 2 environments on 2 threads the threads were
+/// 88 % busy inside a step of whole ones.
 fn bands_per_view(views: usize, threads: usize) -> usize {
-    (PIECES_PER_THREAD * threads).div_ceil(views.max(1)).clamp(1, 8)
+    if views >= 4 * threads {
+        1
+    } else {
+        (8 * threads).div_ceil(views.max(1)).clamp(2, 8)
+    }
 }
 
 /// One step of every environment on the crew's threads, each environment's step the same as
-/// [`advance_one`]'s, in pieces handed out longest first: the restarts, the moves (after which
-/// a flight ends or has a view to render), the views in bands, and the draws of the views
-/// after these (lent by the environments whose next draws were made ahead). The thread that
-/// renders a view's last band ends that environment's step (its image effect, its history,
-/// its row).
+/// [`advance_one`]'s, in pieces handed out longest first: the restarts, the steps, and the
+/// draws of the views after these (lent by the environments whose next draws were made
+/// ahead). With few environments ([`bands_per_view`]), a step is its move (after which the
+/// flight ends or has a view to render) and its view in bands, and the thread that renders a
+/// view's last band ends that environment's step (its image effect, its history, its row).
 ///
-/// A step is then many small pieces instead of one per environment, so the threads finish it
-/// together even with few environments, whose steps cost different times (another effect,
-/// altitude or heading).
+/// A step is then many small pieces instead of one or two per environment, so the threads
+/// finish it together even with few environments, whose steps cost different times (another
+/// effect, altitude or heading).
 #[allow(clippy::too_many_arguments)]
 fn step_in_pieces(
     crew: &Crew,
@@ -496,7 +501,9 @@ fn step_in_pieces(
         .collect();
     let mut made: Vec<Option<Drawn>> = (0..n).map(|_| None).collect();
     let stepping = moves.iter().filter(|m| matches!(m, Move::Step(_))).count();
-    let bands = bands_per_view(stepping, crew.threads());
+    // By the vector's size, not by how many move this step, so that a restart does not
+    // change how the others are stepped.
+    let bands = bands_per_view(n, crew.threads());
     let band_rows = (height as usize).div_ceil(bands).max(1);
     let band_bytes = band_rows * width as usize * 3;
     let mut others: Vec<Piece<'_, '_, '_, '_>> = Vec::new();
@@ -517,6 +524,10 @@ fn step_in_pieces(
         };
         if let Some(draws) = draws.as_mut() {
             others.push(Piece::Draw { draws, made, cost });
+        }
+        if bands == 1 {
+            others.push(Piece::Move { env, row, done, answer, cost: end_cost });
+            continue;
         }
         let mut frame = std::mem::take(spare);
         if frame.len() != len {
@@ -551,6 +562,10 @@ fn step_in_pieces(
         match piece {
             Piece::Restart { env, row, done, flight_id } => {
                 *done = advance_one(env, row, layout, to, from, Move::Restart(flight_id), true)?;
+            }
+            Piece::Move { env, row, done, answer, cost } => {
+                *done = advance_one(env, row, layout, to, from, Move::Step(answer), true)?;
+                *cost = nanos(started);
             }
             Piece::Begin { viewing, answer } => {
                 let release = Release(&viewing.view);

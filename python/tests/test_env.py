@@ -137,32 +137,37 @@ class Env(unittest.TestCase):
             np.testing.assert_array_equal(obs[key][0], start[key], err_msg=f"the next flight's start: {key}")
 
     def test_the_vectors_views_with_image_effects_are_the_single_envs(self):
-        # On two threads a vector renders its views in bands and draws each effect's next
-        # particles and clouds ahead, on any thread: the views must still be the single env's,
-        # which does neither, byte for byte.
-        for effect in ("rain", "snow", "fog", "cutout", "bright", "combined"):
-            vec = uavnav.make_vec_env(DATASET, "quick", num_envs=2, threads=2, set=effect)
-            obs, infos = vec.reset(seed=3)
-            flights = [int(i) for i in infos["flight_id"]]
-            headings = np.array([[40.0], [250.0]])
-            seen = [[np.array(obs["frames"][i, -1])] for i in range(2)]
-            over = np.zeros(2, bool)
-            for _ in range(30):
-                obs, _, terminated, truncated, infos = vec.step(headings)
-                over |= terminated | truncated
-                for i in np.flatnonzero(~over):
-                    seen[i].append(np.array(obs["frames"][i, -1]))
-            single = uavnav.make_env(DATASET, "quick", set=effect)
-            for i, flight in enumerate(flights):
-                first, info = single.reset(seed=3, options={"flight": flight})
-                self.assertEqual(info["effect"] is not None, True, f"{effect}: flight {flight} has an effect")
-                views = [first["frames"][-1]]
-                while len(views) < len(seen[i]):
-                    step, _, terminated, truncated, _ = single.step(headings[i])
-                    self.assertFalse(terminated or truncated)
-                    views.append(step["frames"][-1])
-                for t, (a, b) in enumerate(zip(seen[i], views)):
-                    np.testing.assert_array_equal(a, b, err_msg=f"{effect}: flight {flight}, step {t}")
+        # On two threads a vector draws each effect's next particles and clouds ahead, on any
+        # thread, and with few environments renders its views in bands: the views must still
+        # be the single env's, which does neither, byte for byte. 8 environments step whole
+        # (the queue's two flights of a set, flown four times over).
+        for num_envs in (2, 8):
+            for effect in ("rain", "snow", "fog", "cutout", "bright", "combined"):
+                self._views_equal_the_single_envs(num_envs, effect)
+
+    def _views_equal_the_single_envs(self, num_envs, effect):
+        vec = uavnav.make_vec_env(DATASET, "quick", num_envs=num_envs, threads=2, set=effect)
+        obs, infos = vec.reset(seed=3)
+        flights = [int(i) for i in infos["flight_id"]]
+        headings = np.array([[40.0 + 70.0 * i] for i in range(num_envs)])
+        seen = [[np.array(obs["frames"][i, -1])] for i in range(num_envs)]
+        over = np.zeros(num_envs, bool)
+        for _ in range(30):
+            obs, _, terminated, truncated, infos = vec.step(headings)
+            over |= terminated | truncated
+            for i in np.flatnonzero(~over):
+                seen[i].append(np.array(obs["frames"][i, -1]))
+        single = uavnav.make_env(DATASET, "quick", set=effect)
+        for i, flight in enumerate(flights):
+            first, info = single.reset(seed=3, options={"flight": flight})
+            self.assertIsNotNone(info["effect"], f"{effect}: flight {flight} has an effect")
+            views = [first["frames"][-1]]
+            while len(views) < len(seen[i]):
+                step, _, terminated, truncated, _ = single.step(headings[i])
+                self.assertFalse(terminated or truncated)
+                views.append(step["frames"][-1])
+            for t, (a, b) in enumerate(zip(seen[i], views)):
+                np.testing.assert_array_equal(a, b, err_msg=f"{num_envs} envs, {effect}: flight {flight}, step {t}")
 
     def test_vector_arrays_are_views_until_the_next_step_or_copies(self):
         for copy in (False, True):
