@@ -368,10 +368,9 @@ fn write_step(env: &Env, row: &mut Row<'_>, layout: &Layout, to: usize, from: us
 
 /// A piece of the parallel part of a vector's step ([`step_in_pieces`]).
 enum Piece<'v, 'a, 'r, 's> {
-    /// An environment whose flight ended at the last step starts its next flight.
-    Restart { env: &'a mut Env, row: &'a mut Row<'r>, done: &'a mut bool, flight_id: u32 },
-    /// An environment's whole step, on one thread, when views are not split.
-    Move { env: &'a mut Env, row: &'a mut Row<'r>, done: &'a mut bool, answer: Answer, cost: &'a mut u64 },
+    /// An environment's whole move on one thread ([`advance_one`]): a restart (its flight
+    /// ended at the last step), or a step when views are not split.
+    Whole { env: &'a mut Env, row: &'a mut Row<'r>, done: &'a mut bool, action: Move, cost: &'a mut u64 },
     /// An environment moves: its flight ends, or its view is prepared for its bands.
     Begin { viewing: &'v Viewing<'a, 'r, 's>, answer: Answer },
     /// Rows `first..` of an environment's view, `len` bytes at `out`, once its move is made;
@@ -432,8 +431,8 @@ impl Piece<'_, '_, '_, '_> {
     /// Every move is handed out before any band, so a band waits only for a move under way.
     fn rank(&self) -> (bool, std::cmp::Reverse<u64>) {
         match self {
-            Piece::Restart { .. } | Piece::Begin { .. } => (false, std::cmp::Reverse(0)),
-            Piece::Move { cost, .. } => (true, std::cmp::Reverse(**cost)),
+            Piece::Whole { action: Move::Restart(_), .. } | Piece::Begin { .. } => (false, std::cmp::Reverse(0)),
+            Piece::Whole { cost, .. } => (true, std::cmp::Reverse(**cost)),
             Piece::Band { estimate, .. } => (true, std::cmp::Reverse(*estimate)),
             Piece::Draw { cost, .. } => (true, std::cmp::Reverse(**cost)),
         }
@@ -500,14 +499,13 @@ fn step_in_pieces(
         .map(|(env, action)| if matches!(action, Move::Step(_)) { env.lend_draws() } else { None })
         .collect();
     let mut made: Vec<Option<Drawn>> = (0..n).map(|_| None).collect();
-    let stepping = moves.iter().filter(|m| matches!(m, Move::Step(_))).count();
     // By the vector's size, not by how many move this step, so that a restart does not
     // change how the others are stepped.
     let bands = bands_per_view(n, crew.threads());
     let band_rows = (height as usize).div_ceil(bands).max(1);
     let band_bytes = band_rows * width as usize * 3;
     let mut others: Vec<Piece<'_, '_, '_, '_>> = Vec::new();
-    let mut viewings: Vec<(Viewing<'_, '_, '_>, Answer, *mut u8)> = Vec::with_capacity(stepping);
+    let mut viewings: Vec<(Viewing<'_, '_, '_>, Answer, *mut u8)> = Vec::with_capacity(n);
     for ((((env, row), done), action), ((draws, made), ((cost, end_cost), (render_cost, spare)))) in
         envs.iter_mut().zip(rows.iter_mut()).zip(done.iter_mut()).zip(&moves).zip(
             lent.iter_mut()
@@ -515,20 +513,16 @@ fn step_in_pieces(
                 .zip(costs.draw.iter_mut().zip(costs.end.iter_mut()).zip(costs.render.iter().zip(spares.iter_mut()))),
         )
     {
-        let answer = match *action {
-            Move::Restart(flight_id) => {
-                others.push(Piece::Restart { env, row, done, flight_id });
-                continue;
-            }
-            Move::Step(answer) => answer,
-        };
         if let Some(draws) = draws.as_mut() {
             others.push(Piece::Draw { draws, made, cost });
         }
-        if bands == 1 {
-            others.push(Piece::Move { env, row, done, answer, cost: end_cost });
-            continue;
-        }
+        let answer = match *action {
+            Move::Step(answer) if bands > 1 => answer,
+            action => {
+                others.push(Piece::Whole { env, row, done, action, cost: end_cost });
+                continue;
+            }
+        };
         let mut frame = std::mem::take(spare);
         if frame.len() != len {
             frame = vec![0u8; len];
@@ -560,11 +554,8 @@ fn step_in_pieces(
     let outcome = run_all(Some(crew), pieces, |piece| {
         let started = Instant::now();
         match piece {
-            Piece::Restart { env, row, done, flight_id } => {
-                *done = advance_one(env, row, layout, to, from, Move::Restart(flight_id), true)?;
-            }
-            Piece::Move { env, row, done, answer, cost } => {
-                *done = advance_one(env, row, layout, to, from, Move::Step(answer), true)?;
+            Piece::Whole { env, row, done, action, cost } => {
+                *done = advance_one(env, row, layout, to, from, action, true)?;
                 *cost = nanos(started);
             }
             Piece::Begin { viewing, answer } => {
